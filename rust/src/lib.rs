@@ -1,0 +1,9 @@
+//! Numeric core of ctabs. Every module here is free of pyo3; the binding lives in
+//! `python.rs`, compiled only with the `python` feature.
+
+pub mod error;
+
+#[cfg(feature = "python")]
+mod python;
+
+pub use error::{CoreError, CoreResult};
