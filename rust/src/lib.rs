@@ -2,6 +2,7 @@
 //! `python.rs`, compiled only with the `python` feature.
 
 pub mod error;
+pub mod sparse;
 
 #[cfg(feature = "python")]
 mod python;
