@@ -2,9 +2,17 @@
 //! `python.rs`, compiled only with the `python` feature.
 
 pub mod error;
+pub mod grid;
+pub mod kernel;
+pub mod mdp;
+pub mod normal;
 pub mod sparse;
+pub mod structured;
+pub mod vi;
 
 #[cfg(feature = "python")]
 mod python;
 
 pub use error::{CoreError, CoreResult};
+
+// ---- modules of the "scale" helper (issue 5) below this line ----

@@ -3,8 +3,8 @@
 //! networks too large for a dense eigenvalue computation.
 
 use crate::error::{CoreError, CoreResult};
-use faer::sparse::linalg::LltError;
 use faer::sparse::linalg::solvers::{Llt, SymbolicLlt};
+use faer::sparse::linalg::LltError;
 use faer::sparse::{SparseColMat, Triplet};
 use faer::Side;
 
@@ -43,10 +43,16 @@ fn lower_triplets(
         ));
     }
     if let Some(k) = indptr.windows(2).position(|w| w[1] < w[0]) {
-        return Err(CoreError::invalid("indptr", format!("decreases at row {k}")));
+        return Err(CoreError::invalid(
+            "indptr",
+            format!("decreases at row {k}"),
+        ));
     }
     if let Some(k) = data.iter().position(|v| !v.is_finite()) {
-        return Err(CoreError::invalid("data", format!("entry {k} is {}", data[k])));
+        return Err(CoreError::invalid(
+            "data",
+            format!("entry {k} is {}", data[k]),
+        ));
     }
     let mut lower = Vec::with_capacity(data.len());
     let mut upper = Vec::new();
@@ -151,7 +157,11 @@ mod tests {
         for &a in &[2.0, 1.999, 2.01, 3.0, 1.0] {
             for &lower in &[true, false] {
                 let (p, i, d) = csr(&tridiag(n, a, lower));
-                assert_eq!(sparse_llt_check(n, &p, &i, &d).unwrap(), lam_min(a) > 0.0, "a={a}");
+                assert_eq!(
+                    sparse_llt_check(n, &p, &i, &d).unwrap(),
+                    lam_min(a) > 0.0,
+                    "a={a}"
+                );
             }
         }
     }

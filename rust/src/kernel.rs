@@ -1,0 +1,469 @@
+//! Transition kernels of the finite abstraction `x̂' = Π(x̂ + ν̂ + D̃ŵ + R̃ς)` (SPEC §3,
+//! eq. `Eq:1`) with a diagonal covariance: the cell probability factors over the axes.
+//!
+//! Truncation rule (shared with the structured engine): on each axis the 1-D cell
+//! probabilities `p_j(i)` below `cutoff` (or exactly 0) are dropped; the row's entries are
+//! the products of the kept per-axis values; `1 − Σ kept` goes to the sink, never
+//! renormalized, so every safety probability computed on the kernel stays a lower bound.
+
+use crate::error::{CoreError, CoreResult};
+use crate::grid::Grid;
+use crate::mdp::SparseMdp;
+use crate::normal::{cell_prob, interval_prob};
+use rayon::prelude::*;
+
+/// Bytes per stored nonzero: a `u32` column index and an `f64` probability.
+pub const BYTES_PER_NNZ: u64 = 12;
+
+/// The kept 1-D cell probabilities on one axis for one (cell, choice).
+#[derive(Debug, Clone, Copy, Default)]
+struct AxisRun {
+    /// First kept cell on the axis.
+    start: u32,
+    /// Offset of the probabilities in the axis's value buffer.
+    offset: u32,
+    len: u32,
+    /// Σ of the kept probabilities.
+    kept: f64,
+    /// Probability of landing inside the box on this axis.
+    inside: f64,
+}
+
+/// Per-axis tables of [`AxisRun`]s, indexed `[choice * counts_j + cell_j]`.
+struct AxisTable {
+    runs: Vec<AxisRun>,
+    values: Vec<f64>,
+}
+
+/// Everything needed to build the kernel, validated.
+#[derive(Debug, Clone)]
+pub struct KernelSpec<'a> {
+    pub grid: &'a Grid,
+    /// Shift per choice of a state, `shifts[c * dim + j]`, choice `c = iu * n_internal + iw`
+    /// (the total shift `ν̂ + D̃ŵ`).
+    pub shifts: &'a [f64],
+    /// Noise standard deviation per axis (`0` = deterministic on that axis).
+    pub sigma: &'a [f64],
+    pub cutoff: f64,
+    /// Internal-input choices per input; the sink gets this many self-loops.
+    pub n_internal: usize,
+}
+
+/// Counts and masses known before allocating the kernel.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KernelStats {
+    pub n_states: usize,
+    pub n_choices: usize,
+    pub nnz: usize,
+    /// Largest mass a row sends to the sink by truncation alone.
+    pub dropped_mass: f64,
+    /// Bytes the stored kernel needs.
+    pub bytes: u64,
+}
+
+impl KernelSpec<'_> {
+    fn dim(&self) -> usize {
+        self.grid.dim()
+    }
+
+    fn choices_per_state(&self) -> usize {
+        self.shifts.len() / self.dim()
+    }
+
+    pub fn validate(&self) -> CoreResult<()> {
+        let d = self.dim();
+        if self.shifts.is_empty() || self.shifts.len() % d != 0 {
+            return Err(CoreError::invalid(
+                "inputs",
+                format!(
+                    "need at least one input with {d} coordinates (got {} numbers)",
+                    self.shifts.len()
+                ),
+            ));
+        }
+        if let Some(k) = self.shifts.iter().position(|v| !v.is_finite()) {
+            return Err(CoreError::invalid(
+                "inputs",
+                format!(
+                    "input shift {} coordinate {} is {}",
+                    k / d,
+                    k % d,
+                    self.shifts[k]
+                ),
+            ));
+        }
+        if self.sigma.len() != d {
+            return Err(CoreError::invalid(
+                "noise_std",
+                format!(
+                    "need {d} standard deviations (one per axis), got {}",
+                    self.sigma.len()
+                ),
+            ));
+        }
+        if let Some(j) = self
+            .sigma
+            .iter()
+            .position(|s| !(s.is_finite() && *s >= 0.0))
+        {
+            return Err(CoreError::invalid(
+                "noise_std",
+                format!(
+                    "axis {j}: {} is not a finite non-negative standard deviation",
+                    self.sigma[j]
+                ),
+            ));
+        }
+        if !(self.cutoff >= 0.0 && self.cutoff < 1.0) {
+            return Err(CoreError::invalid(
+                "cutoff",
+                format!("{} is outside [0, 1)", self.cutoff),
+            ));
+        }
+        if self.n_internal == 0 || self.choices_per_state() % self.n_internal != 0 {
+            return Err(CoreError::invalid(
+                "w_points",
+                format!(
+                    "{} choices per state are not a multiple of n_internal = {}",
+                    self.choices_per_state(),
+                    self.n_internal
+                ),
+            ));
+        }
+        let n_states = self.grid.n_cells.checked_add(1).unwrap_or(usize::MAX);
+        if n_states > u32::MAX as usize {
+            return Err(CoreError::invalid(
+                "grid",
+                format!("{n_states} states exceed the u32 column index range"),
+            ));
+        }
+        Ok(())
+    }
+
+    fn axis_table(&self, j: usize) -> AxisTable {
+        let g = self.grid;
+        let (n, nc, d) = (g.counts[j], self.choices_per_state(), self.dim());
+        let sigma = self.sigma[j];
+        let mut runs = Vec::with_capacity(n * nc);
+        let mut values = Vec::new();
+        for c in 0..nc {
+            for i in 0..n {
+                let mean = g.axis_center(j, i) + self.shifts[c * d + j];
+                let offset = values.len() as u32;
+                let run = if sigma == 0.0 {
+                    match g.axis_index(j, mean) {
+                        Some(k) => {
+                            values.push(1.0);
+                            AxisRun {
+                                start: k as u32,
+                                offset,
+                                len: 1,
+                                kept: 1.0,
+                                inside: 1.0,
+                            }
+                        }
+                        None => AxisRun {
+                            offset,
+                            ..Default::default()
+                        },
+                    }
+                } else {
+                    let p = |k: usize| {
+                        let (lo, hi) = g.axis_edges(j, k);
+                        cell_prob(lo, hi, mean, sigma)
+                    };
+                    let keep = |v: f64| v > 0.0 && v >= self.cutoff;
+                    // The interval probability is log-concave in the interval's position,
+                    // so the kept cells form one run around the cell nearest the mean.
+                    let peak = ((mean - g.lower[j]) / g.widths[j])
+                        .floor()
+                        .clamp(0.0, (n - 1) as f64) as usize;
+                    let mut lo = peak;
+                    let mut hi = peak; // exclusive end once extended
+                    let mut buf_left = Vec::new();
+                    let pk = p(peak);
+                    if keep(pk) {
+                        hi = peak + 1;
+                        while lo > 0 {
+                            let v = p(lo - 1);
+                            if !keep(v) {
+                                break;
+                            }
+                            buf_left.push(v);
+                            lo -= 1;
+                        }
+                        values.extend(buf_left.iter().rev());
+                        values.push(pk);
+                        while hi < n {
+                            let v = p(hi);
+                            if !keep(v) {
+                                break;
+                            }
+                            values.push(v);
+                            hi += 1;
+                        }
+                    }
+                    let len = (hi - lo) as u32;
+                    let kept = values[offset as usize..].iter().sum();
+                    let inside =
+                        interval_prob((g.lower[j] - mean) / sigma, (g.upper[j] - mean) / sigma);
+                    AxisRun {
+                        start: lo as u32,
+                        offset,
+                        len,
+                        kept,
+                        inside,
+                    }
+                };
+                runs.push(run);
+            }
+        }
+        AxisTable { runs, values }
+    }
+}
+
+/// Calls `f(choice, runs)` for every choice of cell `flat`, `runs[j]` the axis run.
+#[inline]
+fn for_each_choice(
+    grid: &Grid,
+    tables: &[AxisTable],
+    nc: usize,
+    flat: usize,
+    mut f: impl FnMut(usize, &[AxisRun]),
+) {
+    let d = grid.dim();
+    let mut cell = [0usize; 16];
+    let mut rem = flat;
+    for j in 0..d {
+        cell[j] = rem / grid.strides[j];
+        rem %= grid.strides[j];
+    }
+    let mut runs = [AxisRun::default(); 16];
+    for c in 0..nc {
+        for j in 0..d {
+            runs[j] = tables[j].runs[c * grid.counts[j] + cell[j]];
+        }
+        f(c, &runs[..d]);
+    }
+}
+
+#[inline]
+fn row_info(runs: &[AxisRun]) -> (usize, bool, f64) {
+    let len: usize = runs.iter().map(|r| r.len as usize).product();
+    let kept: f64 = runs.iter().map(|r| r.kept).product();
+    let inside: f64 = runs.iter().map(|r| r.inside).product();
+    (len, kept < 1.0, (inside - kept).max(0.0))
+}
+
+/// The kernel's tables plus counts; building this allocates only O(Σ_j counts_j × choices).
+pub struct Plan<'a> {
+    spec: KernelSpec<'a>,
+    tables: Vec<AxisTable>,
+    pub stats: KernelStats,
+}
+
+/// Plans the kernel: validates, builds the per-axis tables, counts the nonzeros and the
+/// dropped mass exactly (one parallel pass over the rows, no allocation per row).
+pub fn plan<'a>(spec: KernelSpec<'a>) -> CoreResult<Plan<'a>> {
+    spec.validate()?;
+    if spec.dim() > 16 {
+        return Err(CoreError::invalid("grid", "at most 16 axes are supported"));
+    }
+    let tables: Vec<AxisTable> = (0..spec.dim())
+        .into_par_iter()
+        .map(|j| spec.axis_table(j))
+        .collect();
+    let g = spec.grid;
+    let nc = spec.choices_per_state();
+    let (nnz_cells, dropped) = (0..g.n_cells)
+        .into_par_iter()
+        .with_min_len(256)
+        .map(|s| {
+            let mut nnz = 0usize;
+            let mut dropped = 0.0f64;
+            for_each_choice(g, &tables, nc, s, |_, runs| {
+                let (len, sink, drop) = row_info(runs);
+                nnz += len + sink as usize;
+                dropped = dropped.max(drop);
+            });
+            (nnz, dropped)
+        })
+        .reduce(|| (0, 0.0), |a, b| (a.0 + b.0, a.1.max(b.1)));
+    let n_states = g.n_cells + 1;
+    let n_choices = g.n_cells * nc + spec.n_internal;
+    let nnz = nnz_cells + spec.n_internal;
+    let bytes = nnz as u64 * BYTES_PER_NNZ + (n_choices as u64 + n_states as u64 + 2) * 8;
+    Ok(Plan {
+        spec,
+        tables,
+        stats: KernelStats {
+            n_states,
+            n_choices,
+            nnz,
+            dropped_mass: dropped,
+            bytes,
+        },
+    })
+}
+
+/// Fills the rows of one state; returns the number of entries written.
+#[inline]
+fn write_state(
+    plan: &Plan<'_>,
+    flat: usize,
+    indptr: &mut [usize],
+    base: usize,
+    idx: &mut [u32],
+    val: &mut [f64],
+) {
+    let g = plan.spec.grid;
+    let d = g.dim();
+    let sink = g.n_cells as u32;
+    let mut pos = 0usize;
+    for_each_choice(
+        g,
+        &plan.tables,
+        plan.spec.choices_per_state(),
+        flat,
+        |c, runs| {
+            let (_, has_sink, _) = row_info(runs);
+            let row_start = pos;
+            let last = runs[d - 1];
+            let last_vals = &plan.tables[d - 1].values[last.offset as usize..][..last.len as usize];
+            let all_nonempty = runs.iter().all(|r| r.len > 0);
+            if all_nonempty {
+                // Odometer over the outer axes; the last axis is the contiguous inner run.
+                let mut k = [0usize; 16];
+                'rows: loop {
+                    let mut col = last.start as usize;
+                    let mut p = 1.0f64;
+                    for j in 0..d - 1 {
+                        let r = runs[j];
+                        col += (r.start as usize + k[j]) * g.strides[j];
+                        p *= plan.tables[j].values[r.offset as usize + k[j]];
+                    }
+                    for (t, &v) in last_vals.iter().enumerate() {
+                        idx[pos] = (col + t) as u32;
+                        val[pos] = p * v;
+                        pos += 1;
+                    }
+                    let mut j = d - 1;
+                    loop {
+                        if j == 0 {
+                            break 'rows;
+                        }
+                        j -= 1;
+                        k[j] += 1;
+                        if k[j] < runs[j].len as usize {
+                            break;
+                        }
+                        k[j] = 0;
+                    }
+                }
+            }
+            if has_sink {
+                let s: f64 = val[row_start..pos].iter().sum();
+                idx[pos] = sink;
+                val[pos] = (1.0 - s).max(0.0);
+                pos += 1;
+            }
+            indptr[c] = base + pos;
+        },
+    );
+    debug_assert_eq!(pos, idx.len());
+}
+
+/// Allocates and fills the kernel (CSR with row groups), in parallel over states.
+pub fn materialize(plan: &Plan<'_>) -> SparseMdp {
+    let g = plan.spec.grid;
+    let nc = plan.spec.choices_per_state();
+    let st = plan.stats;
+    // Row lengths first: the prefix sum gives every state its disjoint output slice.
+    let mut state_nnz = vec![0usize; g.n_cells + 1];
+    state_nnz[1..]
+        .par_iter_mut()
+        .enumerate()
+        .with_min_len(256)
+        .for_each(|(s, out)| {
+            let mut n = 0;
+            for_each_choice(g, &plan.tables, nc, s, |_, runs| {
+                let (len, sink, _) = row_info(runs);
+                n += len + sink as usize;
+            });
+            *out = n;
+        });
+    for s in 0..g.n_cells {
+        state_nnz[s + 1] += state_nnz[s];
+    }
+    let state_ptr = state_nnz;
+    let mut indices = vec![0u32; st.nnz];
+    let mut data = vec![0f64; st.nnz];
+    let mut indptr = vec![0usize; st.n_choices + 1];
+
+    const CHUNK: usize = 512;
+    let mut chunks = Vec::with_capacity(g.n_cells / CHUNK + 1);
+    {
+        let (mut ir, mut dr, mut pr) = (&mut indices[..], &mut data[..], &mut indptr[1..]);
+        let mut s0 = 0;
+        while s0 < g.n_cells {
+            let s1 = (s0 + CHUNK).min(g.n_cells);
+            let len = state_ptr[s1] - state_ptr[s0];
+            let (a, b) = std::mem::take(&mut ir).split_at_mut(len);
+            let (c, e) = std::mem::take(&mut dr).split_at_mut(len);
+            let (p, q) = std::mem::take(&mut pr).split_at_mut((s1 - s0) * nc);
+            chunks.push((s0, s1, a, c, p));
+            ir = b;
+            dr = e;
+            pr = q;
+            s0 = s1;
+        }
+        // The sink: n_internal self-loops, one input group.
+        let base = state_ptr[g.n_cells];
+        for k in 0..plan.spec.n_internal {
+            ir[k] = g.n_cells as u32;
+            dr[k] = 1.0;
+            pr[k] = base + k + 1;
+        }
+    }
+    chunks.into_par_iter().for_each(|(s0, s1, idx, val, ptr)| {
+        let mut off = 0;
+        for s in s0..s1 {
+            let n = state_ptr[s + 1] - state_ptr[s];
+            write_state(
+                plan,
+                s,
+                &mut ptr[(s - s0) * nc..(s - s0 + 1) * nc],
+                state_ptr[s],
+                &mut idx[off..off + n],
+                &mut val[off..off + n],
+            );
+            off += n;
+        }
+    });
+    let mut row_groups: Vec<usize> = (0..=g.n_cells).map(|s| s * nc).collect();
+    row_groups.push(g.n_cells * nc + plan.spec.n_internal);
+    SparseMdp {
+        n_states: st.n_states,
+        row_groups,
+        indptr,
+        indices,
+        data,
+        n_internal: plan.spec.n_internal,
+    }
+}
+
+/// Plans, checks the memory estimate against `memory_limit` (bytes), then builds.
+pub fn build(spec: KernelSpec<'_>, memory_limit: u64) -> CoreResult<(SparseMdp, KernelStats)> {
+    let p = plan(spec)?;
+    if p.stats.bytes > memory_limit {
+        return Err(CoreError::MemoryLimit {
+            estimate_bytes: p.stats.bytes,
+            limit_bytes: memory_limit,
+            what: format!(
+                "the kernel ({} nonzeros, {} choices)",
+                p.stats.nnz, p.stats.n_choices
+            ),
+        });
+    }
+    Ok((materialize(&p), p.stats))
+}

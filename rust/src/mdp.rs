@@ -1,0 +1,169 @@
+//! Finite MDPs in the layout of Storm and PRISM: one CSR row per choice, the rows of a
+//! state contiguous (row groups), column indices `u32` (half the bandwidth of `u64`;
+//! value iteration is memory bound), probabilities `f64`.
+
+use crate::error::{CoreError, CoreResult};
+use rayon::prelude::*;
+
+/// Tolerance on `|Σ_row p − 1|` accepted from user data.
+pub const ROW_SUM_TOL: f64 = 1e-9;
+
+/// A finite MDP. State `s` owns rows `row_groups[s] .. row_groups[s+1]`; with
+/// `n_internal > 1` they are grouped further into inputs of `n_internal` consecutive
+/// rows each (one row per internal input, SPEC §8: max over inputs of min over internal
+/// inputs).
+#[derive(Debug, Clone, PartialEq)]
+pub struct SparseMdp {
+    pub n_states: usize,
+    pub row_groups: Vec<usize>,
+    pub indptr: Vec<usize>,
+    pub indices: Vec<u32>,
+    pub data: Vec<f64>,
+    pub n_internal: usize,
+}
+
+/// Borrowed view of the CSR arrays, as handed over from NumPy without copying.
+#[derive(Debug, Clone, Copy)]
+pub struct MdpRef<'a> {
+    pub n_states: usize,
+    pub row_groups: &'a [i64],
+    pub indptr: &'a [i64],
+    pub indices: &'a [u32],
+    pub data: &'a [f64],
+    pub n_internal: usize,
+}
+
+impl SparseMdp {
+    pub fn n_choices(&self) -> usize {
+        self.indptr.len() - 1
+    }
+    pub fn nnz(&self) -> usize {
+        self.data.len()
+    }
+}
+
+/// Checks the structure of the arrays (cheap: O(states + choices) plus a parallel scan of
+/// the column indices), so the value iteration may index without bounds checks.
+pub fn check_structure(m: &MdpRef<'_>) -> CoreResult<()> {
+    let n_choices = m.indptr.len().checked_sub(1).ok_or_else(|| {
+        CoreError::invalid("indptr", "must have at least one entry (n_choices + 1)")
+    })?;
+    if m.n_states == 0 {
+        return Err(CoreError::invalid(
+            "row_groups",
+            "the MDP needs at least one state",
+        ));
+    }
+    if m.n_states > u32::MAX as usize {
+        return Err(CoreError::invalid(
+            "row_groups",
+            format!("{} states exceed the u32 column index range", m.n_states),
+        ));
+    }
+    if m.n_internal == 0 {
+        return Err(CoreError::invalid("n_internal", "must be at least 1"));
+    }
+    if m.row_groups.len() != m.n_states + 1 {
+        return Err(CoreError::invalid(
+            "row_groups",
+            format!(
+                "length {} != n_states + 1 = {}",
+                m.row_groups.len(),
+                m.n_states + 1
+            ),
+        ));
+    }
+    if m.row_groups[0] != 0 || m.row_groups[m.n_states] != n_choices as i64 {
+        return Err(CoreError::invalid(
+            "row_groups",
+            format!(
+                "must start at 0 and end at the number of rows {} (got {} .. {})",
+                n_choices, m.row_groups[0], m.row_groups[m.n_states]
+            ),
+        ));
+    }
+    for s in 0..m.n_states {
+        let k = m.row_groups[s + 1] - m.row_groups[s];
+        if k <= 0 {
+            return Err(CoreError::invalid(
+                "row_groups",
+                format!("state {s} has no choice (every state needs at least one row)"),
+            ));
+        }
+        if k as usize % m.n_internal != 0 {
+            return Err(CoreError::invalid(
+                "n_internal",
+                format!(
+                    "state {s} has {k} choices, not a multiple of n_internal = {}",
+                    m.n_internal
+                ),
+            ));
+        }
+    }
+    if m.indices.len() != m.data.len() {
+        return Err(CoreError::invalid(
+            "indices",
+            format!("length {} != len(data) = {}", m.indices.len(), m.data.len()),
+        ));
+    }
+    if m.indptr[0] != 0 || m.indptr[n_choices] != m.data.len() as i64 {
+        return Err(CoreError::invalid(
+            "indptr",
+            format!(
+                "must start at 0 and end at nnz = {} (got {} .. {})",
+                m.data.len(),
+                m.indptr[0],
+                m.indptr[n_choices]
+            ),
+        ));
+    }
+    if let Some(r) = m.indptr.windows(2).position(|w| w[1] < w[0]) {
+        return Err(CoreError::invalid(
+            "indptr",
+            format!("decreases at row {r}"),
+        ));
+    }
+    let n = m.n_states as u32;
+    if let Some(k) = m.indices.par_iter().position_any(|&j| j >= n) {
+        return Err(CoreError::invalid(
+            "indices",
+            format!(
+                "entry {k} = {} is not a state (n_states = {})",
+                m.indices[k], m.n_states
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// Full validation of user-supplied data: structure, finite non-negative probabilities,
+/// rows summing to 1 within [`ROW_SUM_TOL`].
+pub fn validate(m: &MdpRef<'_>) -> CoreResult<()> {
+    check_structure(m)?;
+    if let Some(k) = m
+        .data
+        .par_iter()
+        .position_any(|&p| !(p.is_finite() && p >= 0.0))
+    {
+        return Err(CoreError::invalid(
+            "data",
+            format!("entry {k} = {} is not a probability", m.data[k]),
+        ));
+    }
+    let bad = (0..m.indptr.len() - 1).into_par_iter().find_any(|&r| {
+        let s: f64 = m.data[m.indptr[r] as usize..m.indptr[r + 1] as usize]
+            .iter()
+            .sum();
+        (s - 1.0).abs() > ROW_SUM_TOL
+    });
+    if let Some(r) = bad {
+        let s: f64 = m.data[m.indptr[r] as usize..m.indptr[r + 1] as usize]
+            .iter()
+            .sum();
+        return Err(CoreError::invalid(
+            "data",
+            format!("row {r} sums to {s:.17} (must be 1 within {ROW_SUM_TOL:e})"),
+        ));
+    }
+    Ok(())
+}

@@ -1,0 +1,367 @@
+//! Finite-horizon safety and reach-avoid value iteration on a [`MdpRef`] (SPEC §8).
+//!
+//! One step is a sparse matrix–vector product followed by a min over the internal inputs
+//! and a max over the inputs of each state. The step is memory bound: the CSR arrays
+//! (12 bytes per nonzero) are streamed once per step, states are processed in parallel
+//! chunks, and nothing is allocated per state.
+//!
+//! Infinite horizon is deliberately not offered: a plain value iteration that stops on
+//! small successive differences gives no bound on its error.
+
+use crate::error::{CoreError, CoreResult};
+use crate::mdp::{check_structure, MdpRef};
+use rayon::prelude::*;
+
+/// Tie rule shared with the structured engine: the policy is the smallest input whose
+/// value is within this of the maximum.
+pub const TIE_TOL: f64 = 1e-12;
+
+/// States per parallel task.
+const CHUNK: usize = 2048;
+
+/// Unsigned integer types a policy can be stored in.
+pub trait PolicyInt: Copy + Send + Sync + Default {
+    const MAX: u64;
+    fn from_usize(x: usize) -> Self;
+}
+macro_rules! policy_int {
+    ($($t:ty),*) => {$(
+        impl PolicyInt for $t {
+            const MAX: u64 = <$t>::MAX as u64;
+            #[inline]
+            fn from_usize(x: usize) -> Self { x as $t }
+        }
+    )*};
+}
+policy_int!(u8, u16, u32);
+
+/// The masks of a problem: safety (`target = None`) or reach-avoid.
+#[derive(Debug, Clone, Copy)]
+pub struct Problem<'a> {
+    pub safe: &'a [bool],
+    pub target: Option<&'a [bool]>,
+    pub horizon: usize,
+}
+
+/// The largest number of inputs (choice groups) of any state.
+pub fn max_inputs(m: &MdpRef<'_>) -> usize {
+    m.row_groups
+        .windows(2)
+        .map(|w| (w[1] - w[0]) as usize / m.n_internal)
+        .max()
+        .unwrap_or(0)
+}
+
+#[inline]
+fn row_dot(m: &MdpRef<'_>, r: usize, v: &[f64]) -> f64 {
+    // SAFETY: `check_structure` proved indptr monotone within 0..=nnz and every column
+    // index < n_states = v.len().
+    unsafe {
+        let a = *m.indptr.get_unchecked(r) as usize;
+        let b = *m.indptr.get_unchecked(r + 1) as usize;
+        let idx = m.indices.get_unchecked(a..b);
+        let dat = m.data.get_unchecked(a..b);
+        let (mut s0, mut s1) = (0.0f64, 0.0f64);
+        let mut k = 0;
+        while k + 1 < idx.len() {
+            s0 += dat.get_unchecked(k) * v.get_unchecked(*idx.get_unchecked(k) as usize);
+            s1 += dat.get_unchecked(k + 1) * v.get_unchecked(*idx.get_unchecked(k + 1) as usize);
+            k += 2;
+        }
+        if k < idx.len() {
+            s0 += dat.get_unchecked(k) * v.get_unchecked(*idx.get_unchecked(k) as usize);
+        }
+        s0 + s1
+    }
+}
+
+/// One Bellman step for the states `s0 .. s0 + out.len()`.
+#[inline]
+fn step_chunk<P: PolicyInt>(
+    m: &MdpRef<'_>,
+    pb: &Problem<'_>,
+    s0: usize,
+    next: &[f64],
+    out: &mut [f64],
+    pol: &mut [P],
+    scratch: &mut Vec<f64>,
+) {
+    let ni = m.n_internal;
+    for (k, (o, p)) in out.iter_mut().zip(pol.iter_mut()).enumerate() {
+        let s = s0 + k;
+        if pb.target.is_some_and(|t| t[s]) {
+            *o = 1.0;
+            *p = P::default();
+            continue;
+        }
+        if !pb.safe[s] {
+            *o = 0.0;
+            *p = P::default();
+            continue;
+        }
+        let (r0, r1) = (m.row_groups[s] as usize, m.row_groups[s + 1] as usize);
+        scratch.clear();
+        let mut best = f64::NEG_INFINITY;
+        let mut r = r0;
+        while r < r1 {
+            let mut g = f64::INFINITY;
+            for rr in r..r + ni {
+                g = g.min(row_dot(m, rr, next));
+            }
+            best = best.max(g);
+            scratch.push(g);
+            r += ni;
+        }
+        let arg = scratch
+            .iter()
+            .position(|&g| g >= best - TIE_TOL)
+            .unwrap_or(0);
+        *o = best.clamp(0.0, 1.0);
+        *p = P::from_usize(arg);
+    }
+}
+
+/// Runs the value iteration. `values` has `(horizon + 1) × n_states` entries (row `k` =
+/// probability from step `k`), `policy` `horizon × n_states` (the input group chosen at
+/// step `k`). `cancel` is called between steps; returning `true` aborts with
+/// [`CoreError::Interrupted`].
+pub fn value_iteration<P: PolicyInt>(
+    m: &MdpRef<'_>,
+    pb: &Problem<'_>,
+    values: &mut [f64],
+    policy: &mut [P],
+    cancel: &mut dyn FnMut() -> bool,
+) -> CoreResult<()> {
+    check_structure(m)?;
+    let n = m.n_states;
+    if pb.safe.len() != n {
+        return Err(CoreError::invalid(
+            "safe",
+            format!("mask has {} entries, the MDP has {n} states", pb.safe.len()),
+        ));
+    }
+    if let Some(t) = pb.target {
+        if t.len() != n {
+            return Err(CoreError::invalid(
+                "target",
+                format!("mask has {} entries, the MDP has {n} states", t.len()),
+            ));
+        }
+    }
+    if (max_inputs(m) as u64) > P::MAX + 1 {
+        return Err(CoreError::invalid(
+            "policy",
+            "policy integer type too small for the inputs",
+        ));
+    }
+    let h = pb.horizon;
+    if values.len() != (h + 1) * n || policy.len() != h * n {
+        return Err(CoreError::invalid(
+            "values",
+            "output buffers have the wrong size",
+        ));
+    }
+    let term = &mut values[h * n..];
+    for s in 0..n {
+        term[s] = match pb.target {
+            Some(t) => t[s] as u8 as f64,
+            None => pb.safe[s] as u8 as f64,
+        };
+    }
+    for k in (0..h).rev() {
+        if cancel() {
+            return Err(CoreError::Interrupted);
+        }
+        let (head, tail) = values.split_at_mut((k + 1) * n);
+        let next = &tail[..n];
+        let out = &mut head[k * n..];
+        let pol = &mut policy[k * n..(k + 1) * n];
+        out.par_chunks_mut(CHUNK)
+            .zip(pol.par_chunks_mut(CHUNK))
+            .enumerate()
+            .for_each_init(Vec::new, |scratch, (c, (o, p))| {
+                step_chunk(m, pb, c * CHUNK, next, o, p, scratch)
+            });
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::grid::Grid;
+    use crate::kernel::{build, KernelSpec};
+    use crate::mdp::{SparseMdp, ROW_SUM_TOL};
+    use proptest::prelude::*;
+
+    fn as_ref(m: &SparseMdp) -> (Vec<i64>, Vec<i64>) {
+        (
+            m.row_groups.iter().map(|&x| x as i64).collect(),
+            m.indptr.iter().map(|&x| x as i64).collect(),
+        )
+    }
+
+    /// A random 1- to 3-D Gaussian or deterministic kernel.
+    fn mdp_strategy() -> impl Strategy<Value = (SparseMdp, Grid)> {
+        (
+            1usize..4,
+            2usize..6,
+            1usize..4,
+            prop::bool::ANY,
+            0.0f64..1.5,
+            1usize..3,
+        )
+            .prop_flat_map(|(d, n, nu, det, sig, nw)| {
+                let shifts = prop::collection::vec(-1.5f64..1.5, d * nu * nw);
+                shifts.prop_map(move |sh| {
+                    let g = Grid::new(&vec![0.0; d], &vec![n as f64; d], &vec![n; d]).unwrap();
+                    let sigma = vec![if det { 0.0 } else { sig + 0.05 }; d];
+                    let spec = KernelSpec {
+                        grid: &g,
+                        shifts: &sh,
+                        sigma: &sigma,
+                        cutoff: 1e-9,
+                        n_internal: nw,
+                    };
+                    let (m, _) = build(spec, u64::MAX).unwrap();
+                    (m, g)
+                })
+            })
+    }
+
+    fn run(m: &SparseMdp, safe: &[bool], target: Option<&[bool]>, h: usize) -> Vec<f64> {
+        let (rg, ip) = as_ref(m);
+        let r = MdpRef {
+            n_states: m.n_states,
+            row_groups: &rg,
+            indptr: &ip,
+            indices: &m.indices,
+            data: &m.data,
+            n_internal: m.n_internal,
+        };
+        let mut v = vec![0.0; (h + 1) * m.n_states];
+        let mut p = vec![0u32; h * m.n_states];
+        value_iteration(
+            &r,
+            &Problem {
+                safe,
+                target,
+                horizon: h,
+            },
+            &mut v,
+            &mut p,
+            &mut || false,
+        )
+        .unwrap();
+        v
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+        #[test]
+        fn rows_sum_to_one_with_the_sink((m, g) in mdp_strategy()) {
+            for r in 0..m.n_choices() {
+                let row = &m.data[m.indptr[r]..m.indptr[r + 1]];
+                let s: f64 = row.iter().sum();
+                prop_assert!((s - 1.0).abs() < 1e-12, "row {} sums to {}", r, s);
+                prop_assert!(row.iter().all(|&p| (0.0..=1.0).contains(&p)));
+                let cols = &m.indices[m.indptr[r]..m.indptr[r + 1]];
+                prop_assert!(cols.windows(2).all(|w| w[0] < w[1]));
+                prop_assert!(cols.iter().all(|&c| (c as usize) <= g.n_cells));
+            }
+            prop_assert!(ROW_SUM_TOL > 0.0);
+        }
+
+        #[test]
+        fn values_are_probabilities_monotone_in_horizon(
+            (m, _g) in mdp_strategy(), bits in prop::collection::vec(prop::bool::ANY, 64)
+        ) {
+            let n = m.n_states;
+            let mut safe: Vec<bool> = (0..n).map(|s| bits[s % 64] || s % 3 == 0).collect();
+            safe[n - 1] = false;
+            let target: Vec<bool> = (0..n).map(|s| bits[(s + 7) % 64] && s % 2 == 0 && s + 1 < n).collect();
+            let h = 6;
+            let vs = run(&m, &safe, None, h);
+            let vr = run(&m, &safe, Some(&target), h);
+            for k in 0..h {
+                for s in 0..n {
+                    let (a, b) = (vs[k * n + s], vs[(k + 1) * n + s]);
+                    prop_assert!((0.0..=1.0).contains(&a));
+                    // Safety over more remaining steps is harder, reach-avoid easier.
+                    prop_assert!(a <= b + 1e-12);
+                    let (a, b) = (vr[k * n + s], vr[(k + 1) * n + s]);
+                    prop_assert!((0.0..=1.0).contains(&a));
+                    prop_assert!(a + 1e-12 >= b);
+                }
+            }
+            // The sink never counts.
+            prop_assert_eq!(vs[n - 1], 0.0);
+            prop_assert_eq!(vr[n - 1], 0.0);
+        }
+    }
+
+    #[test]
+    fn hand_computed_two_state_game() {
+        // State 0: input 0 = {w0: stay, w1: go to 1}; input 1 = {w0: 0.5/0.5, w1: 0.7/0.3}.
+        // min over w: input 0 -> 0 (w1 leaves), input 1 -> 0.5 (w0) ... safety of {0}.
+        let rg = [0i64, 4, 6];
+        let ip = [0i64, 1, 2, 4, 6, 7, 8];
+        let idx = [0u32, 1, 0, 1, 0, 1, 1, 1];
+        let dat = [1.0, 1.0, 0.5, 0.5, 0.7, 0.3, 1.0, 1.0];
+        let m = MdpRef {
+            n_states: 2,
+            row_groups: &rg,
+            indptr: &ip,
+            indices: &idx,
+            data: &dat,
+            n_internal: 2,
+        };
+        let safe = [true, false];
+        let mut v = vec![0.0; 3 * 2];
+        let mut p = vec![0u8; 2 * 2];
+        value_iteration(
+            &m,
+            &Problem {
+                safe: &safe,
+                target: None,
+                horizon: 2,
+            },
+            &mut v,
+            &mut p,
+            &mut || false,
+        )
+        .unwrap();
+        assert_eq!(&v[4..], &[1.0, 0.0]);
+        assert_eq!(&v[2..4], &[0.5, 0.0]);
+        assert_eq!(&v[0..2], &[0.25, 0.0]);
+        assert_eq!(p, vec![1, 0, 1, 0]);
+    }
+
+    #[test]
+    fn cancel_interrupts() {
+        let rg = [0i64, 1];
+        let ip = [0i64, 1];
+        let m = MdpRef {
+            n_states: 1,
+            row_groups: &rg,
+            indptr: &ip,
+            indices: &[0],
+            data: &[1.0],
+            n_internal: 1,
+        };
+        let mut v = vec![0.0; 4];
+        let mut p = vec![0u8; 3];
+        let r = value_iteration(
+            &m,
+            &Problem {
+                safe: &[true],
+                target: None,
+                horizon: 3,
+            },
+            &mut v,
+            &mut p,
+            &mut || true,
+        );
+        assert_eq!(r, Err(CoreError::Interrupted));
+    }
+}
