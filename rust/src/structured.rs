@@ -1,0 +1,995 @@
+//! Shift-invariant structured value iteration (SPEC §3 "Structure worth exploiting", §8).
+//!
+//! For the shift-form abstraction Π(x + u + D̃w + R̃ς) with diagonal noise the kernel row
+//! of (x, u, w) is the tensor product of one 1-D row per axis (TRUNCATION RULE: 1-D
+//! probabilities below `cutoff` are dropped on that axis, their mass goes to the sink).
+//! A Bellman step is then, per input shift, a separable product of 1-D banded operators
+//! applied to the value array (sink value 0, so zero padding outside the grid is exact),
+//! followed by a max over inputs (min over internal inputs) with the TIE RULE.
+//!
+//! Two kinds of sharing keep the cost near O(states × (stencil width × axes + choices)):
+//! - choices whose shift differs by whole cells on an axis use ONE operator on that axis,
+//!   evaluated on an extended row range; the choice reads it at an index offset. Sharing
+//!   is accepted only after checking, row by row on the real grid, that the offset rows
+//!   equal the directly computed ones (same kept cells, probabilities within
+//!   `SHARE_TOL`), so deterministic axes and cell-face cases never silently differ;
+//! - choices with the same operators on the first-processed axes share the partial
+//!   convolutions (depth-first over the sorted operator tuples).
+//!
+//! Memory: one array per distinct operator tuple ("class") plus one buffer per level,
+//! each about the size of the grid; no kernel is stored.
+
+use crate::error::{CoreError, CoreResult};
+use crate::grid::Grid;
+use crate::normal::cell_prob;
+use rayon::prelude::*;
+use std::collections::HashMap;
+
+// ---- 1-D rows (TRUNCATION RULE), the same floating-point recipe as the core's kernel
+// (`kernel.rs`: centre, edges, Π and the scan from the peak cell), so both engines see
+// bit-identical per-axis probabilities on the real rows. ----
+
+/// One grid axis with its noise standard deviation (0 = deterministic on this axis).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Axis1d {
+    pub lower: f64,
+    pub upper: f64,
+    pub width: f64,
+    pub count: usize,
+    pub sigma: f64,
+}
+
+impl Axis1d {
+    /// Axis with `count` cells on [lower, upper] (width (upper − lower)/count, like `Grid`).
+    pub fn new(lower: f64, upper: f64, count: usize, sigma: f64) -> Self {
+        Axis1d {
+            lower,
+            upper,
+            width: (upper - lower) / count as f64,
+            count,
+            sigma,
+        }
+    }
+
+    /// The axes of a core grid with per-axis noise.
+    pub fn from_grid(g: &Grid, sigma: &[f64]) -> Vec<Axis1d> {
+        (0..g.dim())
+            .map(|j| Axis1d {
+                lower: g.lower[j],
+                upper: g.upper[j],
+                width: g.widths[j],
+                count: g.counts[j],
+                sigma: sigma[j],
+            })
+            .collect()
+    }
+
+    /// Centre of cell i (virtual cells outside the grid included), as `Grid::axis_center`.
+    #[inline]
+    pub fn center(&self, i: isize) -> f64 {
+        self.lower + (i as f64 + 0.5) * self.width
+    }
+
+    /// As `Grid::axis_edges`.
+    #[inline]
+    pub fn edges(&self, k: usize) -> (f64, f64) {
+        let lo = self.lower + k as f64 * self.width;
+        let hi = if k + 1 == self.count {
+            self.upper
+        } else {
+            self.lower + (k + 1) as f64 * self.width
+        };
+        (lo, hi)
+    }
+
+    /// Π on this axis, as `Grid::axis_index`.
+    #[inline]
+    pub fn cell_of(&self, x: f64) -> Option<usize> {
+        if !(x >= self.lower && x <= self.upper) {
+            return None;
+        }
+        let i = ((x - self.lower) / self.width).floor();
+        Some((i as usize).min(self.count - 1))
+    }
+}
+
+/// Kept 1-D row of (virtual) cell i under shift s: (cell, probability), cells of the grid
+/// only (the rest is the sink's).
+pub fn axis_row(ax: &Axis1d, i: isize, s: f64, cutoff: f64, out: &mut Vec<(usize, f64)>) {
+    axis_row_at(ax, ax.center(i) + s, cutoff, out)
+}
+
+/// Kept 1-D row for the mean m: the run of cells with p > 0 and p >= cutoff around the
+/// cell nearest the mean (p is log-concave in the cell position, so the run is all of
+/// them).
+pub fn axis_row_at(ax: &Axis1d, m: f64, cutoff: f64, out: &mut Vec<(usize, f64)>) {
+    out.clear();
+    if ax.sigma == 0.0 {
+        if let Some(k) = ax.cell_of(m) {
+            out.push((k, 1.0));
+        }
+        return;
+    }
+    let n = ax.count;
+    let p = |k: usize| {
+        let (lo, hi) = ax.edges(k);
+        cell_prob(lo, hi, m, ax.sigma)
+    };
+    let keep = |v: f64| v > 0.0 && v >= cutoff;
+    let peak = ((m - ax.lower) / ax.width)
+        .floor()
+        .clamp(0.0, (n - 1) as f64) as usize;
+    let pk = p(peak);
+    if !keep(pk) {
+        return;
+    }
+    let mut lo = peak;
+    while lo > 0 {
+        let v = p(lo - 1);
+        if !keep(v) {
+            break;
+        }
+        out.push((lo - 1, v));
+        lo -= 1;
+    }
+    out.reverse();
+    out.push((peak, pk));
+    let mut hi = peak + 1;
+    while hi < n {
+        let v = p(hi);
+        if !keep(v) {
+            break;
+        }
+        out.push((hi, v));
+        hi += 1;
+    }
+}
+
+/// TIE RULE window: the policy is the smallest input whose value is >= max − TIE_TOL.
+pub const TIE_TOL: f64 = 1e-12;
+
+/// Largest difference of a 1-D probability accepted when one operator serves two shifts
+/// that differ by whole cells (roundoff of the cell centre, a few ulps).
+const SHARE_TOL: f64 = 4e-15;
+
+/// A 1-D banded operator on one axis, rows `row0 .. row0 + n_rows` (virtual rows outside
+/// the grid serve choices that read it at an offset); row r reads grid cells
+/// `row0 + r + c + t`, t < w, with coefficient `coef[t * n_rows + r]` (0 where dropped).
+#[derive(Clone, Debug)]
+struct AxisOp {
+    row0: isize,
+    n_rows: usize,
+    c: isize,
+    w: usize,
+    coef: Vec<f64>,
+}
+
+impl AxisOp {
+    fn build(ax: &Axis1d, s: f64, row_lo: isize, row_hi: isize, cutoff: f64) -> Self {
+        let n_rows = (row_hi - row_lo + 1) as usize;
+        let mut rows = Vec::with_capacity(n_rows);
+        let mut buf = Vec::new();
+        let (mut cmin, mut cmax) = (isize::MAX, isize::MIN);
+        for r in 0..n_rows {
+            let i = row_lo + r as isize;
+            axis_row(ax, i, s, cutoff, &mut buf);
+            for &(k, _) in &buf {
+                cmin = cmin.min(k as isize - i);
+                cmax = cmax.max(k as isize - i);
+            }
+            rows.push(buf.clone());
+        }
+        if cmin > cmax {
+            return AxisOp {
+                row0: row_lo,
+                n_rows,
+                c: 0,
+                w: 0,
+                coef: Vec::new(),
+            };
+        }
+        let w = (cmax - cmin + 1) as usize;
+        let mut coef = vec![0.0; w * n_rows];
+        for (r, row) in rows.iter().enumerate() {
+            let i = row_lo + r as isize;
+            for &(k, p) in row {
+                let t = (k as isize - i - cmin) as usize;
+                coef[t * n_rows + r] = p;
+            }
+        }
+        AxisOp {
+            row0: row_lo,
+            n_rows,
+            c: cmin,
+            w,
+            coef,
+        }
+    }
+}
+
+/// Index types a policy can be stored in.
+pub trait PolicyIndex: Copy + Send + Sync + Default {
+    const MAX_INDEX: usize;
+    fn from_index(i: usize) -> Self;
+}
+macro_rules! policy_index {
+    ($t:ty) => {
+        impl PolicyIndex for $t {
+            const MAX_INDEX: usize = <$t>::MAX as usize;
+            #[inline]
+            fn from_index(i: usize) -> Self {
+                i as $t
+            }
+        }
+    };
+}
+policy_index!(u8);
+policy_index!(u16);
+policy_index!(u32);
+policy_index!(u64);
+
+/// Precomputed operators and sharing plan of one structured MDP.
+#[derive(Clone, Debug)]
+pub struct Plan {
+    axes: Vec<Axis1d>,
+    n_u: usize,
+    n_w: usize,
+    /// ops[j][id]: distinct operators of axis j.
+    ops: Vec<Vec<AxisOp>>,
+    /// Operator id per axis of each class, classes sorted for prefix sharing (last axis
+    /// first, the order the passes run in).
+    classes: Vec<Vec<usize>>,
+    /// Per choice (u-major, choice = iu * n_w + iw): its class and its flat read offset
+    /// into the class array (index offsets and the class' row origin folded in).
+    choice_class: Vec<usize>,
+    choice_base: Vec<isize>,
+}
+
+fn shape_len(shape: &[usize]) -> usize {
+    shape.iter().product()
+}
+
+impl Plan {
+    /// `shifts`: (n_u * n_w) × dim, row-major, u-major choices, shift = u + D̃w.
+    pub fn new(
+        axes: Vec<Axis1d>,
+        shifts: &[f64],
+        n_u: usize,
+        n_w: usize,
+        cutoff: f64,
+    ) -> CoreResult<Plan> {
+        let d = axes.len();
+        if d == 0 {
+            return Err(CoreError::invalid("grid", "the grid has no axes"));
+        }
+        if n_u == 0 || n_w == 0 {
+            return Err(CoreError::invalid(
+                "inputs",
+                "need at least one input and one internal input",
+            ));
+        }
+        let n_ch = n_u * n_w;
+        if shifts.len() != n_ch * d {
+            return Err(CoreError::invalid(
+                "inputs",
+                format!(
+                    "expected {} shift coordinates, got {}",
+                    n_ch * d,
+                    shifts.len()
+                ),
+            ));
+        }
+        if shifts.iter().any(|v| !v.is_finite()) {
+            return Err(CoreError::invalid("inputs", "shifts must be finite"));
+        }
+        if !(cutoff >= 0.0 && cutoff < 1.0) {
+            return Err(CoreError::invalid(
+                "cutoff",
+                format!("must lie in [0, 1), got {cutoff}"),
+            ));
+        }
+        for (j, ax) in axes.iter().enumerate() {
+            if ax.count == 0 || !(ax.width > 0.0) || !ax.width.is_finite() || !ax.lower.is_finite()
+            {
+                return Err(CoreError::invalid(
+                    "grid",
+                    format!("axis {j} is malformed: {ax:?}"),
+                ));
+            }
+            if !(ax.sigma >= 0.0) || !ax.sigma.is_finite() {
+                return Err(CoreError::invalid(
+                    "noise_std",
+                    format!("axis {j}: must be finite and >= 0, got {}", ax.sigma),
+                ));
+            }
+        }
+        let mut ops = Vec::with_capacity(d);
+        // per axis, per choice: (op id, whole-cell offset)
+        let mut ch_op = vec![(0usize, 0isize); n_ch * d];
+        let mut buf_a = Vec::new();
+        let mut buf_b = Vec::new();
+        for (j, ax) in axes.iter().enumerate() {
+            let mut vals: Vec<f64> = (0..n_ch).map(|c| shifts[c * d + j]).collect();
+            vals.sort_by(f64::total_cmp);
+            vals.dedup();
+            // reps: (shift, min offset, max offset)
+            let mut reps: Vec<(f64, isize, isize)> = Vec::new();
+            let mut assign: HashMap<u64, (usize, isize)> = HashMap::new();
+            for &s in &vals {
+                let mut found = None;
+                for (ri, rep) in reps.iter().enumerate() {
+                    let q = (s - rep.0) / ax.width;
+                    let k = q.round();
+                    if (q - k).abs() > 1e-6 || k.abs() > ax.count as f64 {
+                        continue;
+                    }
+                    let k = k as isize;
+                    let ok = (0..ax.count as isize).all(|i| {
+                        axis_row(ax, i, s, cutoff, &mut buf_a);
+                        axis_row(ax, i + k, rep.0, cutoff, &mut buf_b);
+                        buf_a.len() == buf_b.len()
+                            && buf_a
+                                .iter()
+                                .zip(&buf_b)
+                                .all(|(a, b)| a.0 == b.0 && (a.1 - b.1).abs() <= SHARE_TOL)
+                    });
+                    if ok {
+                        found = Some((ri, k));
+                        break;
+                    }
+                }
+                let (ri, k) = match found {
+                    Some(f) => f,
+                    None => {
+                        reps.push((s, 0, 0));
+                        (reps.len() - 1, 0)
+                    }
+                };
+                reps[ri].1 = reps[ri].1.min(k);
+                reps[ri].2 = reps[ri].2.max(k);
+                assign.insert(s.to_bits(), (ri, k));
+            }
+            let axis_ops: Vec<AxisOp> = reps
+                .par_iter()
+                .map(|&(s, kmin, kmax)| {
+                    AxisOp::build(ax, s, kmin, ax.count as isize - 1 + kmax, cutoff)
+                })
+                .collect();
+            for c in 0..n_ch {
+                ch_op[c * d + j] = assign[&shifts[c * d + j].to_bits()];
+            }
+            ops.push(axis_ops);
+        }
+        // classes = distinct operator tuples
+        let mut class_of: HashMap<Vec<usize>, usize> = HashMap::new();
+        let mut classes: Vec<Vec<usize>> = Vec::new();
+        for c in 0..n_ch {
+            let key: Vec<usize> = (0..d).map(|j| ch_op[c * d + j].0).collect();
+            if !class_of.contains_key(&key) {
+                class_of.insert(key.clone(), classes.len());
+                classes.push(key);
+            }
+        }
+        // Sort by (op of axis d-1, op of axis d-2, ...): passes run last axis first, so
+        // consecutive classes share the longest prefix of partial convolutions.
+        classes.sort_by(|a, b| a.iter().rev().cmp(b.iter().rev()));
+        for (i, k) in classes.iter().enumerate() {
+            class_of.insert(k.clone(), i);
+        }
+        let mut choice_class = Vec::with_capacity(n_ch);
+        let mut choice_base = Vec::with_capacity(n_ch);
+        for c in 0..n_ch {
+            let key: Vec<usize> = (0..d).map(|j| ch_op[c * d + j].0).collect();
+            let cl = class_of[&key];
+            let mut stride = 1isize;
+            let mut base = 0isize;
+            for j in (0..d).rev() {
+                let op = &ops[j][key[j]];
+                base += (ch_op[c * d + j].1 - op.row0) * stride;
+                stride *= op.n_rows as isize;
+            }
+            choice_class.push(cl);
+            choice_base.push(base);
+        }
+        Ok(Plan {
+            axes,
+            n_u,
+            n_w,
+            ops,
+            classes,
+            choice_class,
+            choice_base,
+        })
+    }
+
+    pub fn n_cells(&self) -> usize {
+        self.axes.iter().map(|a| a.count).product()
+    }
+
+    pub fn n_classes(&self) -> usize {
+        self.classes.len()
+    }
+
+    fn class_shape(&self, cl: usize) -> Vec<usize> {
+        (0..self.axes.len())
+            .map(|j| self.ops[j][self.classes[cl][j]].n_rows)
+            .collect()
+    }
+
+    /// Shape after the passes of axes d-1 ..= a of class `cl`.
+    fn level_shape(&self, cl: usize, level: usize) -> Vec<usize> {
+        let d = self.axes.len();
+        (0..d)
+            .map(|j| {
+                if j >= d - 1 - level {
+                    self.ops[j][self.classes[cl][j]].n_rows
+                } else {
+                    self.axes[j].count
+                }
+            })
+            .collect()
+    }
+
+    /// Working memory of `run` in bytes, outputs excluded.
+    pub fn working_bytes(&self) -> u64 {
+        let d = self.axes.len();
+        let mut total = 0u64;
+        for cl in 0..self.classes.len() {
+            total += shape_len(&self.class_shape(cl)) as u64 * 8;
+        }
+        for level in 0..d.saturating_sub(1) {
+            let m = (0..self.classes.len())
+                .map(|cl| shape_len(&self.level_shape(cl, level)))
+                .max()
+                .unwrap_or(0);
+            total += m as u64 * 8;
+        }
+        total
+    }
+
+    /// Finite-horizon safety (target None) or reach-avoid value iteration.
+    ///
+    /// `safe`, `target`: one flag per state (n_cells + 1, the sink's flag is ignored: the
+    /// sink is never safe nor a target). `values`: (horizon + 1) × n_states when
+    /// `keep_all`, else n_states (step 0 only). `policy`: horizon × n_states.
+    /// `check` runs between steps (Ctrl-C).
+    #[allow(clippy::too_many_arguments)]
+    pub fn run<P: PolicyIndex>(
+        &self,
+        safe: &[bool],
+        target: Option<&[bool]>,
+        horizon: usize,
+        values: &mut [f64],
+        keep_all: bool,
+        policy: &mut [P],
+        check: &mut dyn FnMut() -> CoreResult<()>,
+    ) -> CoreResult<()> {
+        let n_cells = self.n_cells();
+        let n_states = n_cells + 1;
+        if safe.len() != n_states {
+            return Err(CoreError::invalid(
+                "safe",
+                format!(
+                    "expected {n_states} flags (one per state, sink included), got {}",
+                    safe.len()
+                ),
+            ));
+        }
+        if let Some(t) = target {
+            if t.len() != n_states {
+                return Err(CoreError::invalid(
+                    "target",
+                    format!(
+                        "expected {n_states} flags (one per state, sink included), got {}",
+                        t.len()
+                    ),
+                ));
+            }
+        }
+        let rows = if keep_all { horizon + 1 } else { 1 };
+        if values.len() != rows * n_states {
+            return Err(CoreError::invalid(
+                "values",
+                "output buffer has the wrong length",
+            ));
+        }
+        if policy.len() != horizon * n_states {
+            return Err(CoreError::invalid(
+                "policy",
+                "output buffer has the wrong length",
+            ));
+        }
+        if self.n_u - 1 > P::MAX_INDEX {
+            return Err(CoreError::invalid(
+                "policy",
+                "index type too small for the inputs",
+            ));
+        }
+        let d = self.axes.len();
+        let counts: Vec<usize> = self.axes.iter().map(|a| a.count).collect();
+        let mut class_arrays: Vec<Vec<f64>> = (0..self.classes.len())
+            .map(|cl| vec![0.0; shape_len(&self.class_shape(cl))])
+            .collect();
+        let mut bufs: Vec<Vec<f64>> = (0..d.saturating_sub(1))
+            .map(|level| {
+                let m = (0..self.classes.len())
+                    .map(|cl| shape_len(&self.level_shape(cl, level)))
+                    .max()
+                    .unwrap_or(0);
+                vec![0.0; m]
+            })
+            .collect();
+        let mut scratch_vals: Vec<Vec<f64>> = if keep_all {
+            Vec::new()
+        } else {
+            vec![vec![0.0; n_states], vec![0.0; n_states]]
+        };
+
+        // terminal values
+        let init = |dst: &mut [f64]| {
+            for (s, v) in dst.iter_mut().enumerate() {
+                let hit = match target {
+                    Some(t) => t[s],
+                    None => safe[s],
+                };
+                *v = if hit && s < n_cells { 1.0 } else { 0.0 };
+            }
+        };
+        if keep_all {
+            init(&mut values[horizon * n_states..]);
+        } else {
+            init(&mut scratch_vals[0]);
+        }
+
+        for k in (0..horizon).rev() {
+            let (next, cur): (&[f64], &mut [f64]) = if keep_all {
+                let (a, b) = values.split_at_mut((k + 1) * n_states);
+                (&b[..n_states], &mut a[k * n_states..])
+            } else {
+                let (a, b) = scratch_vals.split_at_mut(1);
+                // step parity: next lives in a[0] when (horizon - 1 - k) is even
+                if (horizon - 1 - k) % 2 == 0 {
+                    (&a[0][..], &mut b[0][..])
+                } else {
+                    (&b[0][..], &mut a[0][..])
+                }
+            };
+            let v_grid = &next[..n_cells];
+            // partial convolutions, depth-first over the sorted classes
+            let mut prev: Option<&Vec<usize>> = None;
+            for cl in 0..self.classes.len() {
+                let key = &self.classes[cl];
+                let first = match prev {
+                    None => 0,
+                    Some(p) => (0..d)
+                        .find(|&lv| p[d - 1 - lv] != key[d - 1 - lv])
+                        .unwrap_or(d),
+                };
+                prev = Some(key);
+                for level in first..d {
+                    let a = d - 1 - level;
+                    let op = &self.ops[a][key[a]];
+                    let in_shape = if level == 0 {
+                        counts.clone()
+                    } else {
+                        self.level_shape(cl, level - 1)
+                    };
+                    let out_len = shape_len(&self.level_shape(cl, level));
+                    if level == d - 1 {
+                        let out = &mut class_arrays[cl][..out_len];
+                        let input: &[f64] = if level == 0 { v_grid } else { &bufs[level - 1] };
+                        pass(op, input, &in_shape, a, out);
+                    } else if level == 0 {
+                        pass(op, v_grid, &in_shape, a, &mut bufs[0][..out_len]);
+                    } else {
+                        let (lo, hi) = bufs.split_at_mut(level);
+                        pass(op, &lo[level - 1], &in_shape, a, &mut hi[0][..out_len]);
+                    }
+                }
+            }
+            self.bellman(
+                &class_arrays,
+                safe,
+                target,
+                cur,
+                &mut policy[k * n_states..(k + 1) * n_states],
+            );
+            check()?;
+        }
+        if !keep_all {
+            let last = if horizon % 2 == 0 {
+                &scratch_vals[0]
+            } else {
+                &scratch_vals[1]
+            };
+            values.copy_from_slice(last);
+        }
+        Ok(())
+    }
+
+    /// Max over inputs of min over internal inputs, TIE RULE, masks; writes one step.
+    fn bellman<P: PolicyIndex>(
+        &self,
+        class_arrays: &[Vec<f64>],
+        safe: &[bool],
+        target: Option<&[bool]>,
+        cur: &mut [f64],
+        pol: &mut [P],
+    ) {
+        let d = self.axes.len();
+        let n_cells = self.n_cells();
+        let l = self.axes[d - 1].count;
+        let (n_u, n_w) = (self.n_u, self.n_w);
+        // per class: strides of the non-last axes
+        let class_strides: Vec<Vec<usize>> = (0..self.classes.len())
+            .map(|cl| {
+                let sh = self.class_shape(cl);
+                let mut st = vec![1usize; d];
+                for j in (0..d - 1).rev() {
+                    st[j] = st[j + 1] * sh[j + 1];
+                }
+                st
+            })
+            .collect();
+        let chunk = if d >= 2 { l * (4096 / l).max(1) } else { 4096 };
+        cur[n_cells] = 0.0;
+        pol[n_cells] = P::default();
+        let (cur_cells, pol_cells) = (&mut cur[..n_cells], &mut pol[..n_cells]);
+        cur_cells
+            .par_chunks_mut(chunk)
+            .zip(pol_cells.par_chunks_mut(chunk))
+            .enumerate()
+            .for_each_init(
+                || {
+                    (
+                        vec![0.0f64; 0],
+                        vec![0.0f64; 0],
+                        vec![0usize; 0],
+                        vec![0usize; 0],
+                    )
+                },
+                |(best, qmin, idx, line_base), (ci, (vals, pols))| {
+                    let f0 = ci * chunk;
+                    let f1 = f0 + vals.len();
+                    let mut f = f0;
+                    while f < f1 {
+                        let line = f / l;
+                        let x_last = f % l;
+                        let len = (l - x_last).min(f1 - f);
+                        // multi-index of the line
+                        line_base.clear();
+                        line_base.resize(self.classes.len(), 0);
+                        let mut rem = line;
+                        for j in (0..d - 1).rev() {
+                            let xj = rem % self.axes[j].count;
+                            rem /= self.axes[j].count;
+                            for (cl, b) in line_base.iter_mut().enumerate() {
+                                *b += xj * class_strides[cl][j];
+                            }
+                        }
+                        let src = |ch: usize| -> &[f64] {
+                            let cl = self.choice_class[ch];
+                            let start = (line_base[cl] + x_last) as isize + self.choice_base[ch];
+                            &class_arrays[cl][start as usize..start as usize + len]
+                        };
+                        best.clear();
+                        best.resize(len, f64::NEG_INFINITY);
+                        if n_w > 1 {
+                            qmin.clear();
+                            qmin.resize(n_u * len, f64::INFINITY);
+                            for u in 0..n_u {
+                                let q = &mut qmin[u * len..(u + 1) * len];
+                                for w in 0..n_w {
+                                    for (a, &b) in q.iter_mut().zip(src(u * n_w + w)) {
+                                        *a = a.min(b);
+                                    }
+                                }
+                                for (bv, &qv) in best.iter_mut().zip(q.iter()) {
+                                    *bv = bv.max(qv);
+                                }
+                            }
+                        } else {
+                            for u in 0..n_u {
+                                for (bv, &qv) in best.iter_mut().zip(src(u)) {
+                                    *bv = bv.max(qv);
+                                }
+                            }
+                        }
+                        idx.clear();
+                        idx.resize(len, 0);
+                        for u in (0..n_u).rev() {
+                            let q: &[f64] = if n_w > 1 {
+                                &qmin[u * len..(u + 1) * len]
+                            } else {
+                                src(u)
+                            };
+                            for ((ix, &bv), &qv) in idx.iter_mut().zip(best.iter()).zip(q) {
+                                if qv >= bv - TIE_TOL {
+                                    *ix = u;
+                                }
+                            }
+                        }
+                        let o = f - f0;
+                        for i in 0..len {
+                            let s = f + i;
+                            let (v, p) = match target {
+                                Some(t) if t[s] => (1.0, 0),
+                                _ if safe[s] => (best[i], idx[i]),
+                                _ => (0.0, 0),
+                            };
+                            vals[o + i] = v;
+                            pols[o + i] = P::from_index(p);
+                        }
+                        f += len;
+                    }
+                },
+            );
+    }
+}
+
+struct SyncPtr(*mut f64);
+unsafe impl Sync for SyncPtr {}
+unsafe impl Send for SyncPtr {}
+
+/// One 1-D pass along axis `a`: `in_shape[a]` is the grid's count on that axis, the output
+/// has `op.n_rows` there; zero outside the grid (the sink's value).
+fn pass(op: &AxisOp, input: &[f64], in_shape: &[usize], a: usize, out: &mut [f64]) {
+    let d = in_shape.len();
+    let n_in = in_shape[a] as isize;
+    let nr = op.n_rows;
+    let outer: usize = in_shape[..a].iter().product();
+    let inner: usize = in_shape[a + 1..].iter().product();
+    debug_assert_eq!(out.len(), outer * nr * inner);
+    if op.w == 0 {
+        out.fill(0.0);
+        return;
+    }
+    let base = op.row0 + op.c;
+    if a == d - 1 {
+        const LINES: usize = 64;
+        let n_in_u = n_in as usize;
+        out.par_chunks_mut(nr * LINES)
+            .enumerate()
+            .for_each(|(ci, chunk)| {
+                for (li, oline) in chunk.chunks_mut(nr).enumerate() {
+                    let o = ci * LINES + li;
+                    let iline = &input[o * n_in_u..(o + 1) * n_in_u];
+                    oline.fill(0.0);
+                    for t in 0..op.w {
+                        let off = base + t as isize;
+                        let r_lo = (-off).max(0);
+                        let r_hi = (nr as isize).min(n_in - off);
+                        if r_hi <= r_lo {
+                            continue;
+                        }
+                        let (r_lo, r_hi) = (r_lo as usize, r_hi as usize);
+                        let cf = &op.coef[t * nr + r_lo..t * nr + r_hi];
+                        let s0 = (r_lo as isize + off) as usize;
+                        let src = &iline[s0..s0 + (r_hi - r_lo)];
+                        for ((o, &c), &v) in oline[r_lo..r_hi].iter_mut().zip(cf).zip(src) {
+                            *o += c * v;
+                        }
+                    }
+                }
+            });
+    } else {
+        const BLK: usize = 1024;
+        let nblk = inner.div_ceil(BLK);
+        let ptr = SyncPtr(out.as_mut_ptr());
+        let ptr = &ptr;
+        (0..outer * nblk).into_par_iter().for_each(|it| {
+            let o = it / nblk;
+            let j0 = (it % nblk) * BLK;
+            let len = BLK.min(inner - j0);
+            for r in 0..nr {
+                // SAFETY: work item (o, block) alone writes out[o, r, j0..j0+len] for all r.
+                let dst = unsafe {
+                    std::slice::from_raw_parts_mut(ptr.0.add((o * nr + r) * inner + j0), len)
+                };
+                dst.fill(0.0);
+                for t in 0..op.w {
+                    let col = r as isize + base + t as isize;
+                    if col < 0 || col >= n_in {
+                        continue;
+                    }
+                    let c = op.coef[t * nr + r];
+                    if c == 0.0 {
+                        continue;
+                    }
+                    let s0 = (o * n_in as usize + col as usize) * inner + j0;
+                    for (dv, &sv) in dst.iter_mut().zip(&input[s0..s0 + len]) {
+                        *dv += c * sv;
+                    }
+                }
+            }
+        });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// Dense reference: explicit rows (tensor product of the 1-D rows), plain Bellman
+    /// step with the TIE RULE, no sharing.
+    fn reference(
+        axes: &[Axis1d],
+        shifts: &[f64],
+        n_u: usize,
+        n_w: usize,
+        cutoff: f64,
+        safe: &[bool],
+        target: Option<&[bool]>,
+        horizon: usize,
+    ) -> (Vec<Vec<f64>>, Vec<Vec<usize>>) {
+        let d = axes.len();
+        let n: usize = axes.iter().map(|a| a.count).product();
+        let mut rows: Vec<Vec<Vec<(usize, f64)>>> = vec![Vec::new(); n]; // [state][choice] -> entries
+        let mut buf = Vec::new();
+        for (x, row_x) in rows.iter_mut().enumerate() {
+            let mut mi = vec![0usize; d];
+            let mut rem = x;
+            for j in (0..d).rev() {
+                mi[j] = rem % axes[j].count;
+                rem /= axes[j].count;
+            }
+            for ch in 0..n_u * n_w {
+                let mut entries = vec![(0usize, 1.0f64)];
+                for j in 0..d {
+                    axis_row(
+                        &axes[j],
+                        mi[j] as isize,
+                        shifts[ch * d + j],
+                        cutoff,
+                        &mut buf,
+                    );
+                    let mut nxt = Vec::new();
+                    for &(f, p) in &entries {
+                        for &(k, q) in &buf {
+                            nxt.push((f * axes[j].count + k, p * q));
+                        }
+                    }
+                    entries = nxt;
+                }
+                row_x.push(entries);
+            }
+        }
+        let mut vals = vec![vec![0.0; n + 1]; horizon + 1];
+        let mut pol = vec![vec![0usize; n + 1]; horizon];
+        for s in 0..n {
+            vals[horizon][s] = if target.map_or(safe[s], |t| t[s]) {
+                1.0
+            } else {
+                0.0
+            };
+        }
+        for k in (0..horizon).rev() {
+            for s in 0..n {
+                if target.is_some_and(|t| t[s]) {
+                    vals[k][s] = 1.0;
+                    continue;
+                }
+                if !safe[s] {
+                    continue;
+                }
+                let q: Vec<f64> = (0..n_u)
+                    .map(|u| {
+                        (0..n_w)
+                            .map(|w| {
+                                rows[s][u * n_w + w]
+                                    .iter()
+                                    .map(|&(c, p)| p * vals[k + 1][c])
+                                    .sum::<f64>()
+                            })
+                            .fold(f64::INFINITY, f64::min)
+                    })
+                    .collect();
+                let m = q.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                vals[k][s] = m;
+                pol[k][s] = q.iter().position(|&v| v >= m - TIE_TOL).unwrap();
+            }
+        }
+        (vals, pol)
+    }
+
+    fn case() -> impl Strategy<
+        Value = (
+            Vec<Axis1d>,
+            Vec<f64>,
+            usize,
+            usize,
+            f64,
+            Vec<bool>,
+            Vec<bool>,
+            bool,
+        ),
+    > {
+        (1usize..=3, 1usize..=4, 1usize..=2, any::<u64>()).prop_map(|(d, n_u, n_w, seed)| {
+            let mut st = seed | 1;
+            let mut rnd = move || {
+                st ^= st << 13;
+                st ^= st >> 7;
+                st ^= st << 17;
+                (st >> 11) as f64 / (1u64 << 53) as f64
+            };
+            let axes: Vec<Axis1d> = (0..d)
+                .map(|_| {
+                    let count = 2 + (rnd() * 5.0) as usize;
+                    let width = 0.25 + rnd();
+                    let lower = rnd() * 4.0 - 2.0;
+                    let sigma = if rnd() < 0.3 {
+                        0.0
+                    } else {
+                        rnd() * 1.5 * width
+                    };
+                    Axis1d::new(lower, lower + count as f64 * width, count, sigma)
+                })
+                .collect();
+            let on_lattice = rnd() < 0.5;
+            let shifts: Vec<f64> = (0..n_u * n_w * d)
+                .map(|i| {
+                    let w = axes[i % d].width;
+                    let k = (rnd() * 5.0).floor() - 2.0;
+                    if on_lattice {
+                        k * w
+                    } else {
+                        (k + rnd()) * w
+                    }
+                })
+                .collect();
+            let n: usize = axes.iter().map(|a| a.count).product();
+            let safe: Vec<bool> = (0..=n).map(|s| s < n && rnd() < 0.8).collect();
+            let target: Vec<bool> = (0..=n).map(|s| s < n && rnd() < 0.15).collect();
+            let cutoff = if rnd() < 0.5 { 1e-12 } else { 1e-3 };
+            (axes, shifts, n_u, n_w, cutoff, safe, target, rnd() < 0.5)
+        })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(200))]
+        #[test]
+        fn matches_dense_reference(c in case()) {
+            let (axes, shifts, n_u, n_w, cutoff, safe, target, ra) = c;
+            let horizon = 4;
+            let plan = Plan::new(axes.clone(), &shifts, n_u, n_w, cutoff).unwrap();
+            let n = plan.n_cells() + 1;
+            let tgt = if ra { Some(&target[..]) } else { None };
+            let mut vals = vec![0.0; (horizon + 1) * n];
+            let mut pol = vec![0u32; horizon * n];
+            plan.run(&safe, tgt, horizon, &mut vals, true, &mut pol, &mut || Ok(())).unwrap();
+            let (rv, rp) = reference(&axes, &shifts, n_u, n_w, cutoff, &safe, tgt, horizon);
+            for k in 0..=horizon {
+                for s in 0..n {
+                    prop_assert!((vals[k * n + s] - rv[k][s]).abs() <= 1e-12, "k={} s={} {} vs {}", k, s, vals[k*n+s], rv[k][s]);
+                }
+            }
+            for k in 0..horizon {
+                for s in 0..n {
+                    prop_assert_eq!(pol[k * n + s] as usize, rp[k][s]);
+                }
+            }
+            // memory-saving path returns the same step-0 values
+            let mut v0 = vec![0.0; n];
+            let mut pol2 = vec![0u32; horizon * n];
+            plan.run(&safe, tgt, horizon, &mut v0, false, &mut pol2, &mut || Ok(())).unwrap();
+            prop_assert_eq!(&v0[..], &vals[..n]);
+            prop_assert_eq!(pol2, pol);
+        }
+    }
+
+    #[test]
+    fn lattice_inputs_share_one_class() {
+        let axes: Vec<Axis1d> = (0..3).map(|_| Axis1d::new(0.0, 1.2, 12, 0.1)).collect();
+        let mut shifts = Vec::new();
+        for a in -1..=1 {
+            for b in -1..=1 {
+                for c in -1..=1 {
+                    shifts.extend([a as f64 * 0.1, b as f64 * 0.1, c as f64 * 0.1]);
+                }
+            }
+        }
+        let plan = Plan::new(axes, &shifts, 27, 1, 1e-12).unwrap();
+        assert_eq!(plan.n_classes(), 1);
+    }
+}
