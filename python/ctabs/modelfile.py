@@ -1,0 +1,928 @@
+"""Model files: a network of stochastic affine subsystems described in TOML.
+
+The file is data only (read with :mod:`tomllib`, nothing in it is executed). Every
+problem is reported as a :class:`~ctabs.exceptions.ModelFileError` whose one-line message
+names the file and the dotted key that is wrong, and says why. The format is documented
+in ``docs/modelfile.md``.
+
+Layout (see the documentation for every key)::
+
+    [model]           name, description
+    [options]         mode, tau, mu
+    [subsystems.NAME] A, B, C1, C2, D, G, b, X, X_hat, x0, x_hat0 (+ per-template
+                      [subsystems.NAME.abstraction], .certificate, .spec overrides)
+    [network]         members, coupling, [[network.override]]
+    [abstraction]     widths | counts, inputs, noise_std | R_tilde, D_tilde, W_hat,
+                      w_points, cutoff
+    [certificate]     kappa_tilde | k_max, pi, kappa_bar, M_bar, K, P, F
+    [spec]            kind, safe, target, horizon, eps | closeness_target
+    [simulation]      paths, seed, substeps, plot_paths, representative
+    [paper]           nu_hat_sup
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from ctabs.exceptions import ModelFileError
+
+__all__ = [
+    "Box",
+    "AbstractionOptions",
+    "CertificateOptions",
+    "SpecOptions",
+    "SimulationOptions",
+    "SubsystemModel",
+    "Model",
+    "load_model",
+    "parse_model",
+]
+
+_TOP_KEYS = {
+    "model",
+    "options",
+    "subsystems",
+    "network",
+    "abstraction",
+    "certificate",
+    "spec",
+    "simulation",
+    "paper",
+}
+_MODEL_KEYS = {"name", "description"}
+_OPTIONS_KEYS = {"mode", "tau", "mu"}
+_MATRIX_KEYS = {"A", "B", "C1", "C2", "D", "G", "b"}
+_TEMPLATE_KEYS = _MATRIX_KEYS | {
+    "X",
+    "X_hat",
+    "x0",
+    "x_hat0",
+    "abstraction",
+    "certificate",
+    "spec",
+}
+_ABSTRACTION_KEYS = {
+    "widths",
+    "counts",
+    "inputs",
+    "noise_std",
+    "R_tilde",
+    "D_tilde",
+    "W_hat",
+    "w_points",
+    "cutoff",
+}
+_INPUTS_KEYS = {"step", "max", "points"}
+_CERT_KEYS = {"kappa_tilde", "k_max", "pi", "kappa_bar", "M_bar", "K", "P", "F"}
+_SPEC_KEYS = {"kind", "safe", "target", "horizon", "eps", "closeness_target"}
+_SPEC_LOCAL_KEYS = {"safe", "target"}
+_SIM_KEYS = {"paths", "seed", "substeps", "plot_paths", "representative"}
+_PAPER_KEYS = {"nu_hat_sup"}
+_NETWORK_KEYS = {"members", "coupling", "override"}
+_COUPLING_KEYS = {"kind", "weight", "shape", "entries"}
+_COUPLING_KINDS = {"none", "ring", "line", "grid", "entries"}
+
+
+@dataclass(frozen=True)
+class Box:
+    """An axis-aligned box ``[lower, upper]`` (closed)."""
+
+    lower: np.ndarray
+    upper: np.ndarray
+
+    @property
+    def dim(self) -> int:
+        return int(self.lower.shape[0])
+
+    def as_tuple(self) -> tuple[np.ndarray, np.ndarray]:
+        return (self.lower, self.upper)
+
+    def shrink(self, eps: float) -> Box:
+        """The box deflated by ``eps`` on every coordinate (may be empty)."""
+        return Box(self.lower + eps, self.upper - eps)
+
+    @property
+    def empty(self) -> bool:
+        return bool(np.any(self.lower > self.upper))
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """Boolean mask over the leading axes of ``points`` (last axis = coordinates)."""
+        return np.all((points >= self.lower) & (points <= self.upper), axis=-1)
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {"lower": self.lower.tolist(), "upper": self.upper.tolist()}
+
+
+@dataclass
+class AbstractionOptions:
+    """How the finite MDP of one subsystem is built (SPEC §3)."""
+
+    widths: np.ndarray | None
+    counts: np.ndarray | None
+    inputs: np.ndarray  # (n_u, n), sorted by increasing 2-norm
+    noise_std: np.ndarray | None  # per axis (diagonal R̃)
+    R_tilde: np.ndarray | None
+    D_tilde: np.ndarray | None
+    W_hat: Box | None
+    w_points: np.ndarray | None
+    cutoff: float
+
+
+@dataclass
+class CertificateOptions:
+    """Options of the storage-function synthesis (SPEC §4)."""
+
+    kappa_tilde: float | None = None
+    k_max: float | None = None
+    pi: float = 1.0
+    kappa_bar: float | None = None
+    M_bar: np.ndarray | None = None
+    K: np.ndarray | None = None
+    P: np.ndarray | None = None
+    F: np.ndarray | None = None
+
+
+@dataclass
+class SpecOptions:
+    """The specification: safety or reach-avoid on the external outputs ζ1."""
+
+    kind: str
+    safe: Box
+    target: Box | None
+    horizon: int
+    eps: float | None
+    closeness_target: float | None
+
+
+@dataclass
+class SimulationOptions:
+    paths: int = 1000
+    seed: int = 0
+    substeps: int = 10
+    plot_paths: int = 20
+    representative: int = 0
+
+
+@dataclass
+class SubsystemModel:
+    """One subsystem of the network with everything needed to treat it.
+
+    ``key`` is a canonical text of all its data: two subsystems with equal keys are
+    identical and share one certificate, one MDP and one controller.
+    """
+
+    template: str
+    A: np.ndarray
+    B: np.ndarray
+    C1: np.ndarray
+    C2: np.ndarray
+    D: np.ndarray
+    G: np.ndarray
+    b: np.ndarray
+    X: Box
+    X_hat: Box
+    x0: np.ndarray
+    x_hat0: np.ndarray | None
+    abstraction: AbstractionOptions
+    certificate: CertificateOptions
+    safe: Box
+    target: Box | None
+    key: str = ""
+    # the key without x0 / x_hat0: subsystems that differ only in their initial state
+    # share certificate, MDP and controller.
+    class_key: str = ""
+
+    @property
+    def n(self) -> int:
+        return int(self.A.shape[0])
+
+    @property
+    def m(self) -> int:
+        return int(self.B.shape[1])
+
+    @property
+    def p(self) -> int:
+        return int(self.D.shape[1])
+
+    @property
+    def q1(self) -> int:
+        return int(self.C1.shape[0])
+
+    @property
+    def q2(self) -> int:
+        return int(self.C2.shape[0])
+
+
+@dataclass
+class Model:
+    """A parsed, validated model file."""
+
+    path: str
+    name: str
+    description: str
+    mode: str
+    tau: float
+    mu: np.ndarray | None
+    subsystems: list[SubsystemModel]
+    M: sp.csr_matrix
+    coupling_kind: str
+    spec: SpecOptions
+    simulation: SimulationOptions
+    paper_nu_hat_sup: float | None
+    raw: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def N(self) -> int:
+        return len(self.subsystems)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+class _Ctx:
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def fail(self, key: str, why: str) -> ModelFileError:
+        return ModelFileError(f"{self.path}: {key}: {why}", path=self.path, key=key)
+
+
+def _check_keys(ctx: _Ctx, table: Any, allowed: set[str], where: str) -> dict[str, Any]:
+    if not isinstance(table, dict):
+        raise ctx.fail(where, f"must be a table, got {type(table).__name__}")
+    for k in table:
+        if k not in allowed:
+            full = f"{where}.{k}" if where else k
+            raise ctx.fail(full, f"unknown key (allowed: {', '.join(sorted(allowed))})")
+    return table
+
+
+def _number(ctx: _Ctx, value: Any, key: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ctx.fail(key, f"must be a number, got {type(value).__name__}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ctx.fail(key, f"must be finite, got {v}")
+    return v
+
+
+def _positive(ctx: _Ctx, value: Any, key: str) -> float:
+    v = _number(ctx, value, key)
+    if v <= 0:
+        raise ctx.fail(key, f"must be > 0, got {v}")
+    return v
+
+
+def _integer(ctx: _Ctx, value: Any, key: str, minimum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ctx.fail(key, f"must be an integer, got {value!r}")
+    if minimum is not None and value < minimum:
+        raise ctx.fail(key, f"must be >= {minimum}, got {value}")
+    return int(value)
+
+
+def _array(ctx: _Ctx, value: Any, key: str) -> np.ndarray:
+    """A numeric array from a number or a (nested) list; rectangular and finite."""
+
+    def check(v: Any) -> None:
+        if isinstance(v, list):
+            for x in v:
+                check(x)
+        elif isinstance(v, bool) or not isinstance(v, int | float):
+            raise ctx.fail(key, f"entries must be numbers, got {v!r}")
+
+    check(value)
+    try:
+        arr = np.array(value, dtype=float)
+    except ValueError:
+        raise ctx.fail(key, "rows have different lengths (not a rectangular array)") from None
+    if arr.dtype == object:
+        raise ctx.fail(key, "rows have different lengths (not a rectangular array)")
+    if not np.all(np.isfinite(arr)):
+        raise ctx.fail(key, "entries must be finite")
+    return arr
+
+
+def _matrix(ctx: _Ctx, value: Any, key: str, rows: int | None, cols: int | None) -> np.ndarray:
+    arr = _array(ctx, value, key)
+    if arr.ndim == 0:
+        arr = arr.reshape(1, 1)
+    elif arr.ndim == 1:
+        # a flat list is a column when the rows are known to be its length, as the paper
+        # writes G ∈ R^n; otherwise a single row
+        arr = arr.reshape(-1, 1) if (rows is not None and arr.shape[0] == rows) else arr[None]
+    if arr.ndim != 2:
+        raise ctx.fail(key, f"must be a matrix, got {arr.ndim} dimensions")
+    if (rows is not None and arr.shape[0] != rows) or (cols is not None and arr.shape[1] != cols):
+        want = f"({rows if rows is not None else '?'}, {cols if cols is not None else '?'})"
+        raise ctx.fail(key, f"wrong shape {arr.shape}, expected {want}")
+    return arr
+
+
+def _vector(ctx: _Ctx, value: Any, key: str, length: int | None) -> np.ndarray:
+    arr = _array(ctx, value, key)
+    if arr.ndim == 0:
+        arr = arr.reshape(1)
+    if arr.ndim != 1:
+        raise ctx.fail(key, f"must be a list of numbers, got {arr.ndim} dimensions")
+    if length is not None and arr.shape[0] != length:
+        raise ctx.fail(key, f"wrong length {arr.shape[0]}, expected {length}")
+    return arr
+
+
+def _box(ctx: _Ctx, value: Any, key: str, dim: int) -> Box:
+    t = _check_keys(ctx, value, {"lower", "upper"}, key)
+    for k in ("lower", "upper"):
+        if k not in t:
+            raise ctx.fail(f"{key}.{k}", "missing")
+    lo = _vector(ctx, t["lower"], f"{key}.lower", dim)
+    hi = _vector(ctx, t["upper"], f"{key}.upper", dim)
+    bad = np.nonzero(lo > hi)[0]
+    if bad.size:
+        j = int(bad[0])
+        raise ctx.fail(key, f"lower > upper on axis {j} ({lo[j]} > {hi[j]})")
+    return Box(lo, hi)
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def _canonical(obj: Any) -> str:
+    def conv(o: Any) -> Any:
+        if isinstance(o, np.ndarray):
+            return {"shape": list(o.shape), "data": o.ravel().tolist()}
+        if isinstance(o, Box):
+            return {"box": [o.lower.tolist(), o.upper.tolist()]}
+        if isinstance(o, dict):
+            return {k: conv(v) for k, v in sorted(o.items())}
+        if isinstance(o, list | tuple):
+            return [conv(v) for v in o]
+        if hasattr(o, "__dataclass_fields__"):
+            return {k: conv(getattr(o, k)) for k in sorted(o.__dataclass_fields__)}
+        return o
+
+    return json.dumps(conv(obj), sort_keys=True)
+
+
+# --------------------------------------------------------------------------- sections
+
+
+def _input_lattice(ctx: _Ctx, t: Any, key: str, n: int, widths: np.ndarray) -> np.ndarray:
+    t = _check_keys(ctx, t, _INPUTS_KEYS, key)
+    if "points" in t:
+        if "step" in t or "max" in t:
+            raise ctx.fail(key, "give either points or step/max, not both")
+        pts = _array(ctx, t["points"], f"{key}.points")
+        if pts.ndim == 1 and n == 1:
+            pts = pts[:, None]
+        if pts.ndim != 2 or pts.shape[1] != n or pts.shape[0] == 0:
+            raise ctx.fail(f"{key}.points", f"must be a non-empty list of length-{n} points")
+    else:
+        if "max" not in t:
+            raise ctx.fail(f"{key}.max", "missing (the largest |input| per axis)")
+        mx = _vector(ctx, t["max"], f"{key}.max", None)
+        if mx.shape[0] == 1 and n > 1:
+            mx = np.repeat(mx, n)
+        if mx.shape[0] != n:
+            raise ctx.fail(f"{key}.max", f"wrong length {mx.shape[0]}, expected {n}")
+        if np.any(mx < 0):
+            raise ctx.fail(f"{key}.max", "must be >= 0")
+        if "step" in t:
+            st = _vector(ctx, t["step"], f"{key}.step", None)
+            if st.shape[0] == 1 and n > 1:
+                st = np.repeat(st, n)
+            if st.shape[0] != n:
+                raise ctx.fail(f"{key}.step", f"wrong length {st.shape[0]}, expected {n}")
+            if np.any(st <= 0):
+                raise ctx.fail(f"{key}.step", "must be > 0")
+        else:
+            st = widths  # aligned with the state lattice: x + u lands on cell centres
+        axes = []
+        for j in range(n):
+            k = int(np.floor(mx[j] / st[j] + 1e-9))
+            if k > 10_000:
+                raise ctx.fail(f"{key}.max", f"axis {j}: {2 * k + 1} input values is too many")
+            axes.append(np.arange(-k, k + 1) * st[j])
+        mesh = np.meshgrid(*axes, indexing="ij")
+        pts = np.stack([g.ravel() for g in mesh], axis=1)
+    # smallest inputs first: the value iteration's tie rule picks the smallest index, so
+    # among equally good inputs the policy uses the smallest one, which keeps ||ν̂||∞ and
+    # hence the closeness bound small.
+    order = np.argsort(np.linalg.norm(pts, axis=1), kind="stable")
+    return np.ascontiguousarray(pts[order])
+
+
+def _abstraction(ctx: _Ctx, t: dict[str, Any], key: str, n: int, p: int, X_hat: Box):
+    _check_keys(ctx, t, _ABSTRACTION_KEYS, key)
+    widths = counts = None
+    if ("widths" in t) == ("counts" in t):
+        raise ctx.fail(f"{key}.widths", "give exactly one of widths or counts")
+    span = X_hat.upper - X_hat.lower
+    if "widths" in t:
+        widths = _vector(ctx, t["widths"], f"{key}.widths", None)
+        if widths.shape[0] == 1 and n > 1:
+            widths = np.repeat(widths, n)
+        if widths.shape[0] != n:
+            raise ctx.fail(f"{key}.widths", f"wrong length {widths.shape[0]}, expected {n}")
+        if np.any(widths <= 0):
+            raise ctx.fail(f"{key}.widths", "must be > 0")
+        cnt = span / widths
+        if np.any(np.abs(cnt - np.round(cnt)) > 1e-6 * np.maximum(1, cnt)):
+            raise ctx.fail(f"{key}.widths", "must divide the X_hat box evenly on every axis")
+        eff_widths = widths
+    else:
+        c = t["counts"]
+        c = [c] * n if isinstance(c, int) and not isinstance(c, bool) else c
+        if not isinstance(c, list) or len(c) != n:
+            raise ctx.fail(f"{key}.counts", f"must be a list of {n} integers")
+        counts = np.array([_integer(ctx, v, f"{key}.counts", 1) for v in c], dtype=np.int64)
+        eff_widths = span / counts
+        if np.any(eff_widths <= 0):
+            raise ctx.fail("X_hat", "has zero width on an axis")
+    if "inputs" not in t:
+        raise ctx.fail(f"{key}.inputs", "missing (the abstract input lattice)")
+    inputs = _input_lattice(ctx, t["inputs"], f"{key}.inputs", n, eff_widths)
+    noise_std = R_tilde = None
+    if "noise_std" in t and "R_tilde" in t:
+        raise ctx.fail(f"{key}.noise_std", "give either noise_std or R_tilde, not both")
+    if "noise_std" in t:
+        noise_std = _vector(ctx, t["noise_std"], f"{key}.noise_std", None)
+        if noise_std.shape[0] == 1 and n > 1:
+            noise_std = np.repeat(noise_std, n)
+        if noise_std.shape[0] != n or np.any(noise_std < 0):
+            raise ctx.fail(f"{key}.noise_std", f"must be {n} numbers >= 0")
+        R_tilde = np.diag(noise_std)
+    elif "R_tilde" in t:
+        R_tilde = _matrix(ctx, t["R_tilde"], f"{key}.R_tilde", n, None)
+        cov = R_tilde @ R_tilde.T
+        if np.any(np.abs(cov - np.diag(np.diag(cov))) > 0):
+            raise ctx.fail(
+                f"{key}.R_tilde",
+                "R_tilde R_tilde^T must be diagonal (correlated abstraction noise is "
+                "not supported)",
+            )
+        noise_std = np.sqrt(np.diag(cov))
+    D_tilde = W_hat = w_points = None
+    if "D_tilde" in t:
+        D_tilde = _matrix(ctx, t["D_tilde"], f"{key}.D_tilde", n, p)
+        if np.any(D_tilde != 0):
+            if "W_hat" not in t:
+                raise ctx.fail(f"{key}.W_hat", "missing (needed when D_tilde != 0)")
+            W_hat = _box(ctx, t["W_hat"], f"{key}.W_hat", p)
+            if "w_points" not in t:
+                raise ctx.fail(
+                    f"{key}.w_points", "missing (the internal inputs ŵ the MDP ranges over)"
+                )
+            w_points = _array(ctx, t["w_points"], f"{key}.w_points")
+            if w_points.ndim == 1 and p == 1:
+                w_points = w_points[:, None]
+            if w_points.ndim != 2 or w_points.shape[1] != p or w_points.shape[0] == 0:
+                raise ctx.fail(f"{key}.w_points", f"must be a list of length-{p} points")
+            if not np.all(W_hat.contains(w_points)):
+                raise ctx.fail(f"{key}.w_points", "points must lie in W_hat")
+        else:
+            D_tilde = None
+    for k in ("W_hat", "w_points"):
+        if k in t and D_tilde is None:
+            raise ctx.fail(f"{key}.{k}", "only meaningful with a nonzero D_tilde")
+    cutoff = 1e-12
+    if "cutoff" in t:
+        cutoff = _number(ctx, t["cutoff"], f"{key}.cutoff")
+        if not 0 <= cutoff < 1:
+            raise ctx.fail(f"{key}.cutoff", f"must be in [0, 1), got {cutoff}")
+    return AbstractionOptions(
+        widths=widths,
+        counts=counts,
+        inputs=inputs,
+        noise_std=noise_std,
+        R_tilde=R_tilde,
+        D_tilde=D_tilde,
+        W_hat=W_hat,
+        w_points=w_points,
+        cutoff=cutoff,
+    )
+
+
+def _certificate(ctx: _Ctx, t: dict[str, Any], key: str, n: int, m: int) -> CertificateOptions:
+    _check_keys(ctx, t, _CERT_KEYS, key)
+    o = CertificateOptions()
+    if "kappa_tilde" in t and "k_max" in t:
+        raise ctx.fail(f"{key}.kappa_tilde", "give either kappa_tilde or k_max, not both")
+    if "kappa_tilde" in t:
+        o.kappa_tilde = _positive(ctx, t["kappa_tilde"], f"{key}.kappa_tilde")
+    if "k_max" in t:
+        o.k_max = _positive(ctx, t["k_max"], f"{key}.k_max")
+    if o.kappa_tilde is None and o.k_max is None and "K" not in t:
+        raise ctx.fail(f"{key}.kappa_tilde", "missing (give kappa_tilde, k_max, or M_bar and K)")
+    if "pi" in t:
+        o.pi = _positive(ctx, t["pi"], f"{key}.pi")
+    if "kappa_bar" in t:
+        o.kappa_bar = _positive(ctx, t["kappa_bar"], f"{key}.kappa_bar")
+        if o.kappa_bar >= 1:
+            raise ctx.fail(f"{key}.kappa_bar", f"must be < 1, got {o.kappa_bar}")
+    if "M_bar" in t:
+        o.M_bar = _matrix(ctx, t["M_bar"], f"{key}.M_bar", n, n)
+        if not np.allclose(o.M_bar, o.M_bar.T) or np.linalg.eigvalsh(o.M_bar).min() <= 0:
+            raise ctx.fail(f"{key}.M_bar", "must be symmetric positive definite")
+    if "K" in t:
+        o.K = _matrix(ctx, t["K"], f"{key}.K", m, n)
+        if o.M_bar is None:
+            raise ctx.fail(f"{key}.M_bar", "missing (needed with a given K)")
+    if "P" in t:
+        o.P = _matrix(ctx, t["P"], f"{key}.P", n, n)
+    if "F" in t:
+        f = t["F"]
+        if isinstance(f, int | float) and not isinstance(f, bool) and float(f) == 0.0:
+            o.F = np.zeros((m, n))
+        else:
+            o.F = _matrix(ctx, f, f"{key}.F", m, n)
+    return o
+
+
+def _subsystem(
+    ctx: _Ctx, raw: dict[str, Any], key: str, template: str, glob: dict[str, Any]
+) -> SubsystemModel:
+    _check_keys(ctx, raw, _TEMPLATE_KEYS, key)
+    for k in ("A", "B", "C1", "X", "X_hat", "x0"):
+        if k not in raw:
+            raise ctx.fail(f"{key}.{k}", "missing")
+    A = _matrix(ctx, raw["A"], f"{key}.A", None, None)
+    n = A.shape[0]
+    if A.shape != (n, n):
+        raise ctx.fail(f"{key}.A", f"must be square, got shape {A.shape}")
+    B = _matrix(ctx, raw["B"], f"{key}.B", n, None)
+    m = B.shape[1]
+    C1 = _matrix(ctx, raw["C1"], f"{key}.C1", None, n)
+    if "C2" in raw:
+        C2 = _matrix(ctx, raw["C2"], f"{key}.C2", None, n)
+    else:
+        C2 = np.zeros((0, n))
+    if "D" in raw:
+        D = _matrix(ctx, raw["D"], f"{key}.D", n, None)
+    else:
+        D = np.zeros((n, 0))
+    G = _matrix(ctx, raw["G"], f"{key}.G", n, None) if "G" in raw else np.zeros((n, 1))
+    b = _vector(ctx, raw["b"], f"{key}.b", n) if "b" in raw else np.zeros(n)
+    X = _box(ctx, raw["X"], f"{key}.X", n)
+    X_hat = _box(ctx, raw["X_hat"], f"{key}.X_hat", n)
+    if np.any(X_hat.upper <= X_hat.lower):
+        raise ctx.fail(f"{key}.X_hat", "must have positive width on every axis")
+    x0 = _vector(ctx, raw["x0"], f"{key}.x0", n)
+    if not np.all(X.contains(x0)):
+        raise ctx.fail(f"{key}.x0", f"must lie in X, got {x0.tolist()}")
+    x_hat0 = None
+    if "x_hat0" in raw:
+        x_hat0 = _vector(ctx, raw["x_hat0"], f"{key}.x_hat0", n)
+        if not np.all(X_hat.contains(x_hat0)):
+            raise ctx.fail(f"{key}.x_hat0", f"must lie in X_hat, got {x_hat0.tolist()}")
+    elif not np.all(X_hat.contains(x0)):
+        raise ctx.fail(f"{key}.x0", "lies outside X_hat: give x_hat0 explicitly")
+
+    abs_raw = _merge(glob.get("abstraction", {}), raw.get("abstraction", {}))
+    abs_key = f"{key}.abstraction" if "abstraction" in raw else "abstraction"
+    abstraction = _abstraction(ctx, abs_raw, abs_key, n, D.shape[1], X_hat)
+    cert_raw = _merge(glob.get("certificate", {}), raw.get("certificate", {}))
+    cert_key = f"{key}.certificate" if "certificate" in raw else "certificate"
+    certificate = _certificate(ctx, cert_raw, cert_key, n, m)
+
+    spec_raw = _merge(
+        {k: v for k, v in glob.get("spec", {}).items() if k in _SPEC_LOCAL_KEYS},
+        raw.get("spec", {}),
+    )
+    if "spec" in raw:
+        _check_keys(ctx, raw["spec"], _SPEC_LOCAL_KEYS, f"{key}.spec")
+    spec_key = f"{key}.spec" if "spec" in raw else "spec"
+    q1 = C1.shape[0]
+    if "safe" not in spec_raw:
+        raise ctx.fail(f"{spec_key}.safe", "missing")
+    safe = _box(ctx, spec_raw["safe"], f"{spec_key}.safe", q1)
+    target = None
+    if "target" in spec_raw:
+        target = _box(ctx, spec_raw["target"], f"{spec_key}.target", q1)
+    sub = SubsystemModel(
+        template=template,
+        A=A,
+        B=B,
+        C1=C1,
+        C2=C2,
+        D=D,
+        G=G,
+        b=b,
+        X=X,
+        X_hat=X_hat,
+        x0=x0,
+        x_hat0=x_hat0,
+        abstraction=abstraction,
+        certificate=certificate,
+        safe=safe,
+        target=target,
+    )
+    fields = {
+        k: getattr(sub, k)
+        for k in ("A", "B", "C1", "C2", "D", "G", "b", "X", "X_hat", "safe", "target")
+    }
+    fields["abstraction"] = abstraction
+    fields["certificate"] = certificate
+    sub.class_key = _canonical(fields)
+    sub.key = _canonical({"class": sub.class_key, "x0": x0, "x_hat0": x_hat0})
+    return sub
+
+
+def _coupling(ctx: _Ctx, t: Any, subs: list[SubsystemModel]) -> tuple[sp.csr_matrix, str]:
+    t = _check_keys(ctx, t, _COUPLING_KEYS, "network.coupling")
+    kind = t.get("kind", "none")
+    if kind not in _COUPLING_KINDS:
+        raise ctx.fail(
+            "network.coupling.kind",
+            f"unknown kind {kind!r} (allowed: {', '.join(sorted(_COUPLING_KINDS))})",
+        )
+    N = len(subs)
+    p = [s.p for s in subs]
+    q = [s.q2 for s in subs]
+    row0 = np.concatenate([[0], np.cumsum(p)]).astype(int)
+    col0 = np.concatenate([[0], np.cumsum(q)]).astype(int)
+    shape = (int(row0[-1]), int(col0[-1]))
+    if kind == "entries":
+        for k in ("weight", "shape"):
+            if k in t:
+                raise ctx.fail(f"network.coupling.{k}", "not used with kind = 'entries'")
+        if "entries" not in t:
+            raise ctx.fail("network.coupling.entries", "missing ([[row, col, value], ...])")
+        ent = t["entries"]
+        if not isinstance(ent, list):
+            raise ctx.fail("network.coupling.entries", "must be a list of [row, col, value]")
+        rows, cols, vals = [], [], []
+        for i, e in enumerate(ent):
+            k = f"network.coupling.entries[{i}]"
+            if not isinstance(e, list) or len(e) != 3:
+                raise ctx.fail(k, "must be [row, col, value]")
+            r = _integer(ctx, e[0], k, 0)
+            c = _integer(ctx, e[1], k, 0)
+            if r >= shape[0] or c >= shape[1]:
+                raise ctx.fail(k, f"index ({r}, {c}) outside M of shape {shape}")
+            rows.append(r)
+            cols.append(c)
+            vals.append(_number(ctx, e[2], k))
+        M = sp.csr_matrix((vals, (rows, cols)), shape=shape)
+        return M, kind
+    if "entries" in t:
+        raise ctx.fail("network.coupling.entries", f"not used with kind = {kind!r}")
+    if kind == "none":
+        return sp.csr_matrix(shape), kind
+    weight = _number(ctx, t.get("weight", 1.0), "network.coupling.weight")
+    if kind == "ring":
+        if N < 2:
+            raise ctx.fail("network.coupling.kind", "a ring needs at least 2 subsystems")
+        edges = {(i, j) for i in range(N) for j in ((i - 1) % N, (i + 1) % N) if j != i}
+    elif kind == "line":
+        edges = {(i, j) for i in range(N) for j in (i - 1, i + 1) if 0 <= j < N}
+    else:  # grid
+        if "shape" not in t:
+            raise ctx.fail("network.coupling.shape", "missing ([rows, cols] of the grid)")
+        sh = t["shape"]
+        if not isinstance(sh, list) or len(sh) != 2:
+            raise ctx.fail("network.coupling.shape", "must be [rows, cols]")
+        r_, c_ = (_integer(ctx, v, "network.coupling.shape", 1) for v in sh)
+        if r_ * c_ != N:
+            raise ctx.fail("network.coupling.shape", f"{r_}x{c_} != {N} subsystems")
+        edges = set()
+        for i in range(r_):
+            for j in range(c_):
+                for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+                    a, bb = i + di, j + dj
+                    if 0 <= a < r_ and 0 <= bb < c_:
+                        edges.add((i * c_ + j, a * c_ + bb))
+    if "shape" in t and kind != "grid":
+        raise ctx.fail("network.coupling.shape", f"not used with kind = {kind!r}")
+    rows, cols, vals = [], [], []
+    for i, j in sorted(edges):
+        if p[i] != q[j]:
+            raise ctx.fail(
+                "network.coupling.kind",
+                f"{kind} coupling needs p_i = q2_j: subsystem {i} has {p[i]} internal inputs, "
+                f"its neighbour {j} has {q[j]} internal outputs",
+            )
+        for d in range(p[i]):
+            rows.append(row0[i] + d)
+            cols.append(col0[j] + d)
+            vals.append(weight)
+    for i in range(N):
+        if p[i] and not any(e[0] == i for e in edges):
+            pass  # a subsystem without neighbours gets w = 0
+    return sp.csr_matrix((vals, (rows, cols)), shape=shape), kind
+
+
+def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
+    """Validate a parsed TOML document and build a :class:`Model`.
+
+    Raises
+    ------
+    ModelFileError
+        With ``key`` set to the dotted key that is wrong.
+    """
+    ctx = _Ctx(path)
+    _check_keys(ctx, data, _TOP_KEYS, "")
+    mdl = _check_keys(ctx, data.get("model", {}), _MODEL_KEYS, "model")
+    name = mdl.get("name", Path(path).stem)
+    if not isinstance(name, str):
+        raise ctx.fail("model.name", "must be a string")
+    description = mdl.get("description", "")
+    if not isinstance(description, str):
+        raise ctx.fail("model.description", "must be a string")
+
+    opts = _check_keys(ctx, data.get("options", {}), _OPTIONS_KEYS, "options")
+    mode = opts.get("mode", "sound")
+    if mode not in ("sound", "paper"):
+        raise ctx.fail("options.mode", f"must be 'sound' or 'paper', got {mode!r}")
+    if "tau" not in opts:
+        raise ctx.fail("options.tau", "missing (the sampling time)")
+    tau = _positive(ctx, opts["tau"], "options.tau")
+
+    glob: dict[str, Any] = {}
+    for sec, allowed in (
+        ("abstraction", _ABSTRACTION_KEYS),
+        ("certificate", _CERT_KEYS),
+        ("spec", _SPEC_KEYS),
+    ):
+        glob[sec] = _check_keys(ctx, data.get(sec, {}), allowed, sec)
+
+    spec_t = glob["spec"]
+    kind = spec_t.get("kind", "safety")
+    if kind not in ("safety", "reach_avoid"):
+        raise ctx.fail("spec.kind", f"must be 'safety' or 'reach_avoid', got {kind!r}")
+    if "horizon" not in spec_t:
+        raise ctx.fail("spec.horizon", "missing (the horizon T_d in sampling steps)")
+    horizon = _integer(ctx, spec_t["horizon"], "spec.horizon", 1)
+    eps = closeness_target = None
+    if ("eps" in spec_t) == ("closeness_target" in spec_t):
+        raise ctx.fail("spec.eps", "give exactly one of eps or closeness_target")
+    if "eps" in spec_t:
+        eps = _positive(ctx, spec_t["eps"], "spec.eps")
+    else:
+        closeness_target = _number(ctx, spec_t["closeness_target"], "spec.closeness_target")
+        if not 0 < closeness_target < 1:
+            raise ctx.fail(
+                "spec.closeness_target",
+                f"must be in (0, 1) (an upper bound on P(sup ||ζ-ζ̂|| >= ε)), got "
+                f"{closeness_target}",
+            )
+
+    templates = data.get("subsystems")
+    if not isinstance(templates, dict) or not templates:
+        raise ctx.fail("subsystems", "missing (at least one [subsystems.NAME] table)")
+    net = _check_keys(ctx, data.get("network", {}), _NETWORK_KEYS, "network")
+    members = net.get("members")
+    if members is None:
+        if len(templates) != 1:
+            raise ctx.fail("network.members", "missing (needed with several templates)")
+        members = [{"template": next(iter(templates)), "count": 1}]
+    if not isinstance(members, list) or not members:
+        raise ctx.fail("network.members", "must be a non-empty list")
+    order: list[str] = []
+    for i, mem in enumerate(members):
+        k = f"network.members[{i}]"
+        if isinstance(mem, str):
+            mem = {"template": mem}
+        mem = _check_keys(ctx, mem, {"template", "count"}, k)
+        tname = mem.get("template")
+        if tname not in templates:
+            raise ctx.fail(f"{k}.template", f"unknown template {tname!r}")
+        count = _integer(ctx, mem.get("count", 1), f"{k}.count", 1)
+        order.extend([tname] * count)
+    if len(order) > 1_000_000:
+        raise ctx.fail("network.members", f"{len(order)} subsystems is too many")
+
+    overrides: dict[int, dict[str, Any]] = {}
+    ov = net.get("override", [])
+    if not isinstance(ov, list):
+        raise ctx.fail("network.override", "must be an array of tables [[network.override]]")
+    for i, o in enumerate(ov):
+        k = f"network.override[{i}]"
+        o = _check_keys(ctx, o, _TEMPLATE_KEYS | {"index"}, k)
+        if "index" not in o:
+            raise ctx.fail(f"{k}.index", "missing")
+        idx = _integer(ctx, o["index"], f"{k}.index", 0)
+        if idx >= len(order):
+            raise ctx.fail(f"{k}.index", f"{idx} >= number of subsystems {len(order)}")
+        overrides[idx] = {kk: vv for kk, vv in o.items() if kk != "index"}
+
+    cache: dict[str, SubsystemModel] = {}
+    subs: list[SubsystemModel] = []
+    for idx, tname in enumerate(order):
+        if idx in overrides:
+            raw = _merge(templates[tname], overrides[idx])
+            sub = _subsystem(ctx, raw, f"network.override[index={idx}]", tname, glob)
+        else:
+            if tname not in cache:
+                cache[tname] = _subsystem(ctx, templates[tname], f"subsystems.{tname}", tname, glob)
+            sub = cache[tname]
+        subs.append(sub)
+
+    M, ckind = _coupling(ctx, net.get("coupling", {"kind": "none"}), subs)
+
+    mu = None
+    if "mu" in opts:
+        mu_v = opts["mu"]
+        if isinstance(mu_v, int | float) and not isinstance(mu_v, bool):
+            mu = np.full(len(subs), _positive(ctx, mu_v, "options.mu"))
+        else:
+            mu = _vector(ctx, mu_v, "options.mu", len(subs))
+            if np.any(mu <= 0):
+                raise ctx.fail("options.mu", "must be > 0")
+
+    sim_t = _check_keys(ctx, data.get("simulation", {}), _SIM_KEYS, "simulation")
+    sim = SimulationOptions()
+    if "paths" in sim_t:
+        sim.paths = _integer(ctx, sim_t["paths"], "simulation.paths", 1)
+    if "seed" in sim_t:
+        sim.seed = _integer(ctx, sim_t["seed"], "simulation.seed", 0)
+    if "substeps" in sim_t:
+        sim.substeps = _integer(ctx, sim_t["substeps"], "simulation.substeps", 1)
+    if "plot_paths" in sim_t:
+        sim.plot_paths = _integer(ctx, sim_t["plot_paths"], "simulation.plot_paths", 0)
+    if "representative" in sim_t:
+        sim.representative = _integer(ctx, sim_t["representative"], "simulation.representative", 0)
+        if sim.representative >= len(subs):
+            raise ctx.fail("simulation.representative", f">= number of subsystems {len(subs)}")
+
+    paper_t = _check_keys(ctx, data.get("paper", {}), _PAPER_KEYS, "paper")
+    paper_nu = None
+    if "nu_hat_sup" in paper_t:
+        paper_nu = _number(ctx, paper_t["nu_hat_sup"], "paper.nu_hat_sup")
+        if paper_nu < 0:
+            raise ctx.fail("paper.nu_hat_sup", "must be >= 0")
+
+    if kind == "reach_avoid" and any(s.target is None for s in subs):
+        raise ctx.fail("spec.target", "missing (needed for kind = 'reach_avoid')")
+    if kind == "safety" and any(s.target is not None for s in subs):
+        raise ctx.fail("spec.target", "only meaningful for kind = 'reach_avoid'")
+
+    spec = SpecOptions(
+        kind=kind,
+        safe=subs[0].safe,
+        target=subs[0].target,
+        horizon=horizon,
+        eps=eps,
+        closeness_target=closeness_target,
+    )
+    return Model(
+        path=path,
+        name=name,
+        description=description,
+        mode=mode,
+        tau=tau,
+        mu=mu,
+        subsystems=subs,
+        M=M,
+        coupling_kind=ckind,
+        spec=spec,
+        simulation=sim,
+        paper_nu_hat_sup=paper_nu,
+        raw=data,
+    )
+
+
+def load_model(path: str | Path) -> Model:
+    """Read and validate a TOML model file.
+
+    Parameters
+    ----------
+    path : str or Path
+        The model file.
+
+    Returns
+    -------
+    Model
+
+    Raises
+    ------
+    ModelFileError
+        The file is missing, not TOML, or a key is wrong; ``key`` names it.
+    """
+    p = str(path)
+    try:
+        with open(p, "rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ModelFileError(f"{p}: no such file", path=p, key="") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ModelFileError(f"{p}: not valid TOML: {exc}", path=p, key="") from None
+    except OSError as exc:
+        raise ModelFileError(f"{p}: cannot read: {exc.strerror}", path=p, key="") from None
+    return parse_model(data, p)
