@@ -1,0 +1,603 @@
+"""Composition of subsystem certificates into a network certificate (Theorem ``Thm: Comp1``).
+
+``V(x, x̂) = Σ μ_i S_i(x_i, x̂_i)`` is a stochastic simulation function of the network
+(``Def_1b``) if ``Con_1a`` (``[M; I]ᵀ X̄_cmp [M; I] ⪯ 0``, ``Def_3a``), ``Con_2a``
+(``M̂ = M``) and ``Con111`` (``M̂ Π Ŷ2_i ⊆ Π Ŵ_i``) hold. Network constants (SPEC §6,
+sound in both modes, and equal to what the paper prints for its case study):
+``κ = max κ_i``, ``ρ_ext(s) = ‖(μ_i L_i)‖₂ s``, ``ψ = Σ μ_i ψ_i``,
+``α(s) = min_i(μ_i c_i) s²``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import cvxpy as cp
+import numpy as np
+import scipy.sparse as sp
+
+from ctabs import _lmi
+from ctabs.exceptions import (
+    CompositionError,
+    InfeasibleError,
+    InvalidArgumentError,
+    SolverError,
+)
+from ctabs.storage import StorageCertificate, _eq8a_lhs, _verify_eq8a
+from ctabs.systems import Network
+
+__all__ = ["NetworkCertificate", "compose", "con_1a_matrix", "check_con_1a"]
+
+JOINT_LIMIT = 600
+"""Largest Σq2_i for which compose(mu=None) solves the joint SDP (dense PSD cone)."""
+DENSE_LIMIT = 2500
+"""Largest Σq2_i for which Con_1a is verified with a dense eigenvalue computation."""
+CHOLESKY_MARGIN = 1e-8
+"""Relative margin m: the sparse check certifies −(Con_1a matrix) − m·‖·‖_∞·I ≻ 0."""
+
+
+@dataclass(frozen=True)
+class NetworkCertificate:
+    """A stochastic simulation function ``V = Σ μ_i S_i`` for the network (``Def_1b``).
+
+    ``E[V'] ≤ κ V + rho_gain·‖ν̂‖ + ψ`` and ``alpha_gain·‖ζ − ζ̂‖² ≤ V`` at sampling
+    instants, while the states stay in the subsystems' compact sets.
+
+    Attributes
+    ----------
+    network : Network
+    certificates : list of StorageCertificate
+        One per subsystem (shared objects for shared certificates); with the X̄ used.
+    mu : ndarray, (N,)
+    kappa, psi, rho_gain, alpha_gain : float
+    holds : bool
+        Whether Con_1a, Con_2a and Con111 were verified.
+    margin : float
+        An upper bound on the largest eigenvalue of the Con_1a matrix (≤ 0 when it holds).
+    method : str
+        How Con_1a was verified: ``"eigh"`` (dense), ``"gershgorin"`` or ``"cholesky"``.
+    con111 : bool or None
+        Con111 verified (None: no Ŵ given, Ŵ = R^p).
+    mode : str
+    tau : float
+    joint : bool
+        μ and X̄ chosen by the joint SDP.
+    """
+
+    network: Network
+    certificates: list[StorageCertificate]
+    mu: np.ndarray
+    kappa: float
+    psi: float
+    rho_gain: float
+    alpha_gain: float
+    holds: bool
+    margin: float
+    method: str
+    con111: bool | None
+    mode: str
+    tau: float
+    joint: bool = False
+    classes: list[StorageCertificate] = field(default_factory=list)
+
+    @property
+    def n_subsystems(self) -> int:
+        """N."""
+        return self.network.n_subsystems
+
+    def rho_ext(self, s: Any) -> Any:
+        """``ρ_ext(s) = rho_gain · s``."""
+        return self.rho_gain * np.asarray(s, dtype=float)
+
+    def alpha(self, s: Any) -> Any:
+        """``α(s) = alpha_gain · s²``."""
+        return self.alpha_gain * np.asarray(s, dtype=float) ** 2
+
+    def assumptions(self) -> str:
+        """In words."""
+        base = (
+            f"V = Σμ_i S_i, at sampling instants k·τ (τ = {self.tau:g}) only, while every "
+            f"ξ_i ∈ X_i and ξ̂_i ∈ X̂_i"
+            + (", ŵ_i ∈ Ŵ_i" if self.con111 else "")
+            + f"; Con_1a verified by {self.method} (largest eigenvalue <= {self.margin:.3g})"
+        )
+        if self.mode == "paper":
+            return "PAPER MODE (printed constants, NOT a guarantee, SPEC §9): " + base
+        return "sound: " + base
+
+    def to_dict(self, include_subsystems: bool = True) -> dict[str, Any]:
+        """Plain floats and lists; per distinct certificate once, with its members."""
+        mu = np.asarray(self.mu, dtype=float)
+        uniq = np.unique(mu)
+        out: dict[str, Any] = {
+            "mode": self.mode,
+            "tau": float(self.tau),
+            "n_subsystems": int(self.n_subsystems),
+            "kappa": float(self.kappa),
+            "psi": float(self.psi),
+            "rho_gain": float(self.rho_gain),
+            "alpha_gain": float(self.alpha_gain),
+            "holds": bool(self.holds),
+            "margin": float(self.margin),
+            "method": self.method,
+            "con111": self.con111,
+            "joint": bool(self.joint),
+            "mu": float(uniq[0]) if uniq.size == 1 else mu.tolist(),
+            "assumptions": self.assumptions(),
+        }
+        if include_subsystems:
+            ids: dict[int, int] = {}
+            members: list[list[int]] = []
+            certs: list[StorageCertificate] = []
+            for i, c in enumerate(self.certificates):
+                k = ids.get(id(c))
+                if k is None:
+                    k = ids[id(c)] = len(certs)
+                    certs.append(c)
+                    members.append([])
+                members[k].append(i)
+            out["certificates"] = [
+                {"members": m if len(m) < len(self.certificates) else "all", **c.to_dict()}
+                for c, m in zip(certs, members, strict=True)
+            ]
+        return out
+
+    def __repr__(self) -> str:
+        return (
+            f"NetworkCertificate(mode={self.mode!r}, N={self.n_subsystems}, "
+            f"kappa={self.kappa:.6g}, psi={self.psi:.6g}, rho_gain={self.rho_gain:.6g}, "
+            f"alpha_gain={self.alpha_gain:.6g}, holds={self.holds}, margin={self.margin:.3g}, "
+            f"method={self.method!r})"
+        )
+
+
+# ----------------------------------------------------------------------------------------
+# helpers
+
+
+def _classes(certs: list[StorageCertificate]) -> tuple[list[StorageCertificate], np.ndarray]:
+    """Distinct certificate objects and each subsystem's class index."""
+    ids: dict[int, int] = {}
+    reps: list[StorageCertificate] = []
+    cls = np.empty(len(certs), dtype=np.int64)
+    for i, c in enumerate(certs):
+        k = ids.get(id(c))
+        if k is None:
+            k = ids[id(c)] = len(reps)
+            reps.append(c)
+        cls[i] = k
+    return reps, cls
+
+
+def _block_diag(
+    blocks: list[np.ndarray],
+    cls: np.ndarray,
+    scale: np.ndarray,
+    row_off: np.ndarray,
+    col_off: np.ndarray,
+    shape: tuple[int, int],
+) -> sp.csr_matrix:
+    """Sparse block-diagonal-like matrix with block ``scale[i]·blocks[cls[i]]`` at
+    ``(row_off[i], col_off[i])``; vectorized per class (fast for 10^6 equal blocks)."""
+    rows, cols, data = [], [], []
+    for k, B in enumerate(blocks):
+        members = np.nonzero(cls == k)[0]
+        if B.size == 0 or members.size == 0:
+            continue
+        r, c = np.nonzero(B)
+        if r.size == 0:
+            continue
+        rows.append((row_off[members][:, None] + r[None, :]).ravel())
+        cols.append((col_off[members][:, None] + c[None, :]).ravel())
+        data.append((scale[members][:, None] * B[r, c][None, :]).ravel())
+    if not rows:
+        return sp.csr_matrix(shape)
+    return sp.csr_matrix(
+        (np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))), shape=shape
+    )
+
+
+def con_1a_matrix(
+    network: Network, certificates: Sequence[StorageCertificate], mu: Any
+) -> sp.csr_matrix:
+    """The Con_1a matrix ``Mᵀ X11 M + Mᵀ X12 + X21 M + X22`` (sparse, Σq2 × Σq2), with
+    ``X_ab = blockdiag(μ_i X̄_i^ab)`` (``Def_3a``)."""
+    certs = list(certificates)
+    reps, cls = _classes(certs)
+    mu = np.broadcast_to(np.asarray(mu, dtype=float), (len(certs),))
+    M = network.coupling
+    po, qo = network.p_offsets[:-1], network.q2_offsets[:-1]
+    P, Q = int(network.p_offsets[-1]), int(network.q2_offsets[-1])
+    X11 = _block_diag([c.X_bar11 for c in reps], cls, mu, po, po, (P, P))
+    X12 = _block_diag([c.X_bar12 for c in reps], cls, mu, po, qo, (P, Q))
+    X22 = _block_diag([c.X_bar22 for c in reps], cls, mu, qo, qo, (Q, Q))
+    T = M.T @ X12
+    out = (M.T @ X11 @ M) + T + T.T + X22
+    out = sp.csr_matrix(out)
+    out.sum_duplicates()
+    return out
+
+
+def check_con_1a(matrix: sp.spmatrix, method: str = "auto") -> tuple[bool, float, str]:
+    """Verify ``matrix ⪯ 0`` (the Con_1a matrix).
+
+    Returns ``(holds, bound, method)``: ``bound`` is the largest eigenvalue (``eigh``), a
+    Gershgorin upper bound, ``−m`` for a successful Cholesky of ``−matrix − m I``, or,
+    when the check fails, the best estimate of the (positive) largest eigenvalue.
+
+    Methods: ``"eigh"`` dense symmetric eigenvalues (small); ``"gershgorin"`` (sound,
+    O(nnz)); ``"cholesky"`` (faer sparse Cholesky via ``ctabs._core.sparse_llt_check``);
+    ``"auto"``: eigh up to DENSE_LIMIT rows, else Gershgorin, then Cholesky.
+    """
+    A = sp.csr_matrix(matrix, dtype=float)
+    n = A.shape[0]
+    if n == 0:
+        return True, float("-inf"), "empty"
+    absA = abs(A)
+    norm_inf = float(absA.sum(axis=1).max())
+    tol = _lmi.rounding_tol(max(int(np.diff(A.indptr).max()), 1), norm_inf)
+    if method == "auto":
+        method = "eigh" if n <= DENSE_LIMIT else "sparse"
+    if method == "eigh":
+        lam = _lmi.max_eig(A.toarray())
+        tol = _lmi.rounding_tol(n, norm_inf)
+        return lam <= tol, lam, "eigh"
+    diag = A.diagonal()
+    off = np.asarray(absA.sum(axis=1)).ravel() - np.abs(diag)
+    g = float(np.max(diag + off))
+    if method in ("gershgorin", "sparse") and g <= tol:
+        return True, g, "gershgorin"
+    if method == "gershgorin":
+        return False, g, "gershgorin"
+    # sparse Cholesky of −A − m I
+    m = CHOLESKY_MARGIN * norm_inf
+    B = sp.csr_matrix(-A - m * sp.identity(n, format="csr"))
+    B.sort_indices()
+    ok = _llt(B)
+    if ok:
+        return True, -m, "cholesky"
+    try:
+        from scipy.sparse.linalg import eigsh
+
+        lam = float(eigsh(A, k=1, which="LA", return_eigenvectors=False, tol=1e-8)[0])
+    except Exception:  # noqa: BLE001 - an estimate for the message only
+        lam = g
+    return False, lam, "cholesky"
+
+
+def _llt(B: sp.csr_matrix) -> bool:
+    try:
+        from ctabs._core import sparse_llt_check
+    except ImportError:  # pragma: no cover - the extension is part of the package
+        sparse_llt_check = None
+    if sparse_llt_check is not None:
+        return bool(
+            sparse_llt_check(
+                int(B.shape[0]),
+                B.indptr.astype(np.int64),
+                B.indices.astype(np.int64),
+                B.data.astype(np.float64),
+            )
+        )
+    # fallback: SuperLU without pivoting on a symmetric matrix is LDLᵀ; PD iff pivots > 0
+    from scipy.sparse.linalg import splu
+
+    try:
+        lu = splu(
+            B.tocsc(),
+            permc_spec="MMD_AT_PLUS_A",
+            diag_pivot_thresh=0.0,
+            options={"SymmetricMode": True},
+        )
+    except RuntimeError:
+        return False
+    if not np.array_equal(lu.perm_r, lu.perm_c):
+        return False
+    return bool(np.all(lu.U.diagonal() > 0))
+
+
+def _con111(network: Network, reps: list[StorageCertificate], cls: np.ndarray) -> bool | None:
+    """Check M Π(C2_i P_i X̂_i) ⊆ Π Ŵ_i by exact interval arithmetic (linear map of a box)."""
+    if all(c.W_hat is None for c in reps):
+        return None
+    N = network.n_subsystems
+    n_off = np.concatenate([[0], np.cumsum([reps[k].subsystem.n for k in cls])])
+    nt = int(n_off[-1])
+    T = _block_diag(
+        [c.subsystem.C2 @ c.P for c in reps],
+        cls,
+        np.ones(N),
+        network.q2_offsets[:-1],
+        n_off[:-1],
+        (int(network.q2_offsets[-1]), nt),
+    )
+    cen = np.concatenate([reps[k].X_hat.mean(axis=0) for k in range(len(reps))])
+    # stacked per subsystem (vectorized through class lookups)
+    centers = np.empty(nt)
+    radii = np.empty(nt)
+    for k, c in enumerate(reps):
+        members = np.nonzero(cls == k)[0]
+        nk = c.subsystem.n
+        idx = (n_off[members][:, None] + np.arange(nk)[None, :]).ravel()
+        centers[idx] = np.tile(c.X_hat.mean(axis=0), members.size)
+        radii[idx] = np.tile(0.5 * (c.X_hat[1] - c.X_hat[0]), members.size)
+    del cen
+    MT = network.coupling @ T
+    mid = MT @ centers
+    half = abs(MT) @ radii
+    lo_w = np.full(int(network.p_offsets[-1]), -np.inf)
+    hi_w = np.full(int(network.p_offsets[-1]), np.inf)
+    for k, c in enumerate(reps):
+        if c.W_hat is None:
+            continue
+        members = np.nonzero(cls == k)[0]
+        pk = c.subsystem.p
+        idx = (network.p_offsets[:-1][members][:, None] + np.arange(pk)[None, :]).ravel()
+        lo_w[idx] = np.tile(c.W_hat[0], members.size)
+        hi_w[idx] = np.tile(c.W_hat[1], members.size)
+    scale = np.maximum(np.abs(mid) + half, 1.0)
+    viol = np.maximum((mid - half) * -1 + lo_w, (mid + half) - hi_w)
+    viol = np.where(np.isfinite(viol), viol, -np.inf)
+    k = int(np.argmax(viol / scale)) if viol.size else 0
+    if viol.size and viol[k] > 1e-12 * scale[k]:
+        raise CompositionError(
+            f"Con111 fails: the abstract internal input ŵ[{k}] = (M ŷ2)[{k}] ranges over "
+            f"[{mid[k] - half[k]:.6g}, {mid[k] + half[k]:.6g}] on Π Ĉ2_i X̂_i, outside "
+            f"Ŵ = [{lo_w[k]:.6g}, {hi_w[k]:.6g}]",
+            condition="Con111",
+        )
+    return True
+
+
+def _joint_sdp(
+    network: Network, reps: list[StorageCertificate], cls: np.ndarray, nu_hat_sup: float
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Choose μ and X̄ per distinct certificate in one SDP (SPEC §6): Eq_8a·μ is linear
+    in (μ, Z = μX̄), Con_1a is linear in Z; normalize min μ_i c_i ≥ 1, minimize
+    Σ μ_i ψ_i + ν̂·‖(μ_i L_i)‖₂."""
+    M = network.coupling
+    Qn = int(network.q2_offsets[-1])
+    Pn = int(network.p_offsets[-1])
+    po, qo = network.p_offsets[:-1], network.q2_offsets[:-1]
+    counts = np.bincount(cls, minlength=len(reps))
+    mus = [cp.Variable(nonneg=True) for _ in reps]
+    Zs = []
+    cons = []
+    total = 0
+    vecs = []
+    ops = []
+    s_M = 0.0
+    for k, c in enumerate(reps):
+        s = c.subsystem
+        p, q2, n = s.p, s.q2, s.n
+        d = p + q2
+        Z = cp.Variable((d, d), symmetric=True)
+        Zs.append(Z)
+        mu = mus[k]
+        Le, Lw = _eq8a_lhs(s, c.M_bar, c.F, c.pi, c.phi)
+        C2 = s.C2
+        top = mu * (Le - c.kappa_bar * c.M_bar) - C2.T @ Z[p:, p:] @ C2
+        s_e = c.kappa_bar * float(np.max(np.linalg.eigvalsh(c.M_bar)))
+        s_w = max(float(np.linalg.norm(Lw, 2)), 1e-6 * s_e)
+        if p:
+            off = -(C2.T @ Z[:p, p:].T)
+            mat = cp.bmat([[top, off], [off.T, mu * Lw - Z[:p, :p]]])
+        else:
+            mat = top
+        scale = np.concatenate([np.full(n, s_e), np.full(p, s_w)])
+        cons.append(0.5 * (mat + mat.T) << -_lmi.SOLVE_MARGIN * mu * np.diag(scale))
+        cons.append(mu * c.alpha_gain >= 1.0)
+        cc = float(np.max(np.linalg.eigvalsh(C2.T @ C2))) if q2 else 1.0
+        s_M = max(s_M, s_e / max(c.alpha_gain, 1e-300) / max(cc, 1e-300))
+        # Con_1a operator for this class: one sparse (Qn², d²) matrix on vec(Z)
+        members = np.nonzero(cls == k)[0]
+        cols = []
+        for b in range(d):
+            for a in range(d):
+                U_rows = (po if a < p else qo)[members] + (a if a < p else a - p)
+                U_cols = (po if b < p else qo)[members] + (b if b < p else b - p)
+                shp = ((Pn if a < p else Qn), (Pn if b < p else Qn))
+                U = sp.csr_matrix((np.ones(members.size), (U_rows, U_cols)), shape=shp)
+                if a < p and b < p:
+                    E = M.T @ U @ M
+                elif a < p:
+                    E = M.T @ U
+                elif b < p:
+                    E = U @ M
+                else:
+                    E = U
+                cols.append(sp.csr_matrix(E).reshape((Qn * Qn, 1), order="F"))
+        ops.append(sp.hstack(cols).tocsr())
+        vecs.append(cp.vec(Z, order="F"))
+        total += counts[k]
+    expr = sum(op @ v for op, v in zip(ops, vecs, strict=True))
+    Mexpr = cp.reshape(expr, (Qn, Qn), order="F")
+    cons.append(0.5 * (Mexpr + Mexpr.T) << -_lmi.SOLVE_MARGIN * s_M * np.eye(Qn))
+    obj = sum(counts[k] * c.psi * mus[k] for k, c in enumerate(reps))
+    if nu_hat_sup > 0:
+        obj = obj + nu_hat_sup * cp.norm(
+            cp.hstack([math.sqrt(counts[k]) * c.rho_gain * mus[k] for k, c in enumerate(reps)]),
+            2,
+        )
+    prob = cp.Problem(cp.Minimize(obj), cons)
+    try:
+        _lmi.solve(prob, "Con_1a", "the joint SDP for μ and X̄ (Eq_8a·μ_i and Con_1a)")
+    except InfeasibleError as exc:
+        raise CompositionError(
+            f"Con_1a cannot be met: the joint SDP over μ_i and X̄_i (Eq_8a for every "
+            f"subsystem, Con_1a for the network) is infeasible ({exc})",
+            condition="Con_1a",
+        ) from exc
+    mu_v = np.array([float(m.value) for m in mus])
+    Xbs = [_lmi.sym(_lmi.value(Z)) / mu_v[k] for k, Z in enumerate(Zs)]
+    return mu_v, Xbs
+
+
+def compose(
+    network: Network,
+    certificates: StorageCertificate | Sequence[StorageCertificate],
+    mu: Any = None,
+    *,
+    M_hat: Any = None,
+    nu_hat_sup: float = 0.0,
+    method: str = "auto",
+    raise_on_failure: bool = True,
+) -> NetworkCertificate:
+    """Compose subsystem certificates into a network certificate (Theorem ``Thm: Comp1``).
+
+    Parameters
+    ----------
+    network : Network
+    certificates : StorageCertificate or sequence of them
+        One per subsystem; the same object may repeat (and then shares μ and X̄). A
+        single certificate is used for every subsystem.
+    mu : float or array_like (N,), optional
+        The weights μ_i > 0. If omitted: in sound mode the joint SDP chooses μ and the X̄
+        of every distinct certificate (up to ``JOINT_LIMIT`` internal outputs; beyond, μ_i
+        = 1/c_i with the certificates' X̄ and a sparse check); in paper mode μ_i = 1 with
+        the certificates' X̄, as the case study does.
+    M_hat : array_like or sparse, optional
+        The abstract coupling; ``Con_2a`` requires it to equal M (default M).
+    nu_hat_sup : float
+        Expected ‖ν̂‖∞, only to weigh ρ_ext in the joint SDP's objective.
+    method : {"auto", "eigh", "gershgorin", "cholesky", "sparse"}
+        How to verify Con_1a (see :func:`check_con_1a`).
+    raise_on_failure : bool
+        Raise :class:`CompositionError` when Con_1a fails (default); else return a
+        certificate with ``holds=False``.
+
+    Raises
+    ------
+    CompositionError
+        Con_1a (with the largest eigenvalue), Con_2a or Con111 fails.
+    InvalidArgumentError
+        Certificates that do not belong to the network's subsystems, mixed modes or τ.
+    """
+    if not isinstance(network, Network):
+        raise InvalidArgumentError("network must be a ctabs.Network", "network")
+    N = network.n_subsystems
+    if isinstance(certificates, StorageCertificate):
+        certs = [certificates] * N
+    else:
+        certs = list(certificates)
+    if len(certs) != N:
+        raise InvalidArgumentError(
+            f"{len(certs)} certificates for {N} subsystems", argument="certificates"
+        )
+    reps, cls = _classes(certs)
+    for k, c in enumerate(reps):
+        if not isinstance(c, StorageCertificate):
+            raise InvalidArgumentError(
+                f"certificates contain a {type(c).__name__}", argument="certificates"
+            )
+        members = np.nonzero(cls == k)[0]
+        groups = np.unique(network.group_of[members])
+        for g in groups:
+            if network.representatives[g] != c.subsystem:
+                i = int(members[network.group_of[members] == g][0])
+                raise InvalidArgumentError(
+                    f"certificate for subsystem {i} was synthesized for another subsystem "
+                    f"({c.subsystem!r} vs {network.subsystems[i]!r})",
+                    argument="certificates",
+                )
+    modes = {c.mode for c in reps}
+    if len(modes) != 1:
+        raise InvalidArgumentError(f"certificates mix modes {sorted(modes)}", "certificates")
+    mode = modes.pop()
+    taus = np.array([c.tau for c in reps])
+    if np.ptp(taus) > 1e-12 * taus.max():
+        raise InvalidArgumentError(
+            f"certificates have different sampling times {sorted(set(taus.tolist()))}",
+            "certificates",
+        )
+    tau = float(taus[0])
+    if nu_hat_sup < 0 or not math.isfinite(nu_hat_sup):
+        raise InvalidArgumentError(f"nu_hat_sup must be >= 0, got {nu_hat_sup}", "nu_hat_sup")
+
+    # Con_2a
+    if M_hat is not None:
+        Mh = sp.csr_matrix(M_hat, dtype=float)
+        if Mh.shape != network.coupling.shape or abs(Mh - network.coupling).max() > 0:
+            diff = (
+                float(abs(Mh - network.coupling).max())
+                if Mh.shape == network.coupling.shape
+                else float("inf")
+            )
+            raise CompositionError(
+                f"Con_2a fails: M_hat differs from M (largest entry difference {diff:.6g}, "
+                f"shapes {Mh.shape} vs {network.coupling.shape})",
+                condition="Con_2a",
+            )
+
+    Qn = int(network.q2_offsets[-1])
+    joint = False
+    if mu is None:
+        if mode == "sound" and Qn <= JOINT_LIMIT:
+            mu_cls, Xbs = _joint_sdp(network, reps, cls, nu_hat_sup)
+            new_reps = []
+            for c, Xb in zip(reps, Xbs, strict=True):
+                lam = _verify_eq8a(
+                    c.subsystem, c.M_bar, c.F, c.pi, c.phi, c.kappa_bar, Xb, from_solver=True
+                )
+                margins = dict(c.margins)
+                margins["Eq_8a"] = lam
+                from dataclasses import replace
+
+                new_reps.append(replace(c, X_bar=Xb, margins=margins))
+            reps = new_reps
+            mu_arr = mu_cls[cls]
+            joint = True
+        elif mode == "sound":
+            mu_arr = np.array([1.0 / c.alpha_gain for c in reps])[cls]
+        else:
+            mu_arr = np.ones(N)
+    else:
+        mu_arr = np.array(np.broadcast_to(np.asarray(mu, dtype=float), (N,)))
+        if not np.all(np.isfinite(mu_arr)) or np.any(mu_arr <= 0):
+            raise InvalidArgumentError("every mu_i must be > 0 and finite", "mu")
+    certs_out = [reps[k] for k in cls] if joint else certs
+
+    con111 = _con111(network, reps, cls)
+    A = con_1a_matrix(network, certs_out, mu_arr)
+    holds, bound, used = check_con_1a(A, method)
+    if not holds and raise_on_failure:
+        raise CompositionError(
+            f"Con_1a fails: the largest eigenvalue of [M; I]ᵀ X̄_cmp [M; I] is "
+            f"{bound:.6g} > 0 ({used}; Σq2 = {Qn}); it must be <= 0",
+            condition="Con_1a",
+            max_eigenvalue=bound,
+        )
+
+    kap = np.array([c.kappa for c in reps])
+    psi = np.array([c.psi for c in reps])
+    L = np.array([c.rho_gain for c in reps])
+    cc = np.array([c.alpha_gain for c in reps])
+    kappa = float(kap.max())
+    if not kappa < 1:
+        raise CompositionError(f"κ = max κ_i = {kappa} must be < 1", condition="kappa<1")
+    psi_net = float(np.sum(mu_arr * psi[cls]))
+    rho = float(np.linalg.norm(mu_arr * L[cls]))
+    alpha = float(np.min(mu_arr * cc[cls]))
+    for name, v in (("psi", psi_net), ("rho_gain", rho), ("alpha_gain", alpha)):
+        if not math.isfinite(v):
+            raise SolverError(f"network {name} is not finite ({v})")
+    return NetworkCertificate(
+        network=network,
+        certificates=certs_out,
+        mu=mu_arr,
+        kappa=kappa,
+        psi=psi_net,
+        rho_gain=rho,
+        alpha_gain=alpha,
+        holds=bool(holds),
+        margin=float(bound),
+        method=used,
+        con111=con111,
+        mode=mode,
+        tau=tau,
+        joint=joint,
+        classes=reps,
+    )

@@ -1,0 +1,965 @@
+"""Storage-function synthesis for one subsystem (paper section 5, SPEC §4–§5).
+
+The storage function is ``S(x, x̂) = (x − P x̂)ᵀ M̄ (x − P x̂)`` (``Eq_7a``). Synthesis
+solves ``Con_1`` (an LMI for M̄ and the feedback K), ``Con_2`` and ``Con_3`` (linear
+equations for Q and H) and ``Eq_8a`` (an LMI for the supply-rate matrix X̄), then
+computes the constants of Theorem ``Thm_3a``:
+
+* ``mode="sound"`` (default): the constants that hold (SPEC §5): the Gronwall factor
+  ``φ = (1 − e^{−κ̂τ})/κ̂``, the decay rate ``κ̂ = κ̃ − j/π`` left by Young's inequality,
+  and ``ψ`` with the linear ``γ(s) = L s``.
+* ``mode="paper"``: the constants exactly as the paper prints them (``τ e^{−κ̃τ}`` in
+  place of φ, κ̃ in place of κ̂, its printed ρ_ext and ψ). They are *not* guarantees
+  (SPEC §9); use them to compare with the paper.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import cvxpy as cp
+import numpy as np
+
+from ctabs import _lmi
+from ctabs.exceptions import ConditionError, InfeasibleError, InvalidArgumentError, SolverError
+from ctabs.systems import AffineSubsystem
+
+__all__ = ["StorageCertificate", "synthesize_storage"]
+
+MODES = ("sound", "paper")
+CON23_RTOL = 1e-9
+"""Relative least-squares residual below which Con_2 / Con_3 count as solved."""
+VERTEX_LIMIT = 12
+"""Enumerate the vertices of X × X̂ (2^{2n} points) for the Lipschitz constant up to this 2n."""
+
+
+# ----------------------------------------------------------------------------------------
+# argument handling
+
+
+def _box(name: str, value: Any, dim: int, allow_none: bool = False) -> np.ndarray | None:
+    """A box ``(lower, upper)`` as a (2, dim) array; scalars allowed for dim 1."""
+    if value is None:
+        if allow_none:
+            return None
+        raise InvalidArgumentError(f"{name} is required: a box (lower, upper)", argument=name)
+    try:
+        lo, hi = value
+    except (TypeError, ValueError) as exc:
+        raise InvalidArgumentError(
+            f"{name} must be a box (lower, upper), got {value!r}", argument=name
+        ) from exc
+    lo = np.atleast_1d(np.asarray(lo, dtype=float)).reshape(-1)
+    hi = np.atleast_1d(np.asarray(hi, dtype=float)).reshape(-1)
+    if lo.shape[0] == 1 and dim > 1:
+        lo = np.full(dim, lo[0])
+    if hi.shape[0] == 1 and dim > 1:
+        hi = np.full(dim, hi[0])
+    if lo.shape[0] != dim or hi.shape[0] != dim:
+        raise InvalidArgumentError(
+            f"{name} bounds have lengths {lo.shape[0]} and {hi.shape[0]}, expected {dim}",
+            argument=name,
+        )
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise InvalidArgumentError(f"{name} must be a compact (finite) box", argument=name)
+    if np.any(lo > hi):
+        k = int(np.argmax(lo > hi))
+        raise InvalidArgumentError(
+            f"{name} has lower[{k}] = {lo[k]} > upper[{k}] = {hi[k]}", argument=name
+        )
+    return np.stack([lo, hi])
+
+
+def _matrix(name: str, value: Any, shape: tuple[int, int]) -> np.ndarray:
+    arr = np.array(value, dtype=float)
+    if arr.ndim == 0 and shape == (1, 1):
+        arr = arr.reshape(1, 1)
+    elif arr.ndim == 0 and shape[0] == shape[1]:
+        arr = float(arr) * np.eye(shape[0])
+    elif arr.ndim == 1 and shape[1] == 1 and arr.shape[0] == shape[0]:
+        arr = arr.reshape(shape)
+    if arr.shape != shape:
+        raise InvalidArgumentError(f"{name} has shape {arr.shape}, expected {shape}", argument=name)
+    if not np.all(np.isfinite(arr)):
+        raise InvalidArgumentError(f"{name} has NaN or infinite entries", argument=name)
+    return arr
+
+
+def _positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise InvalidArgumentError(f"{name} must be a number, got {value!r}", name) from exc
+    if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        raise InvalidArgumentError(
+            f"{name} must be {'>= 0' if allow_zero else '> 0'} and finite, got {v}", name
+        )
+    return v
+
+
+# ----------------------------------------------------------------------------------------
+# the certificate
+
+
+@dataclass(frozen=True)
+class StorageCertificate:
+    """A stochastic storage function ``S(x, x̂) = (x − P x̂)ᵀ M̄ (x − P x̂)`` from the
+    abstraction to one subsystem (Definition ``Def_1a``), with its constants.
+
+    The dissipation inequality it certifies (``eq:V_dec``), for ``ξ ∈ X``, ``ξ̂ ∈ X̂``
+    and the interface ``Eq_405a`` with feedback ``F``::
+
+        E[S(ξ((k+1)τ), ξ̂(k+1))] ≤ κ S(ξ, ξ̂) + rho_gain·‖ν̂‖ + ψ
+                                  + [w − ŵ; C2 ξ − Ĉ2 ξ̂]ᵀ X̄ [w − ŵ; C2 ξ − Ĉ2 ξ̂]
+
+    and ``alpha_gain·‖C1 ξ − Ĉ1 ξ̂‖² ≤ S`` (``eq:V_dec1``). Only sampling instants are
+    covered; the bound assumes the trajectories stay in the compact sets X, X̂ (and Ŵ).
+    In ``mode="paper"`` the constants are the paper's printed ones, which are not sound
+    (SPEC §9).
+
+    Attributes
+    ----------
+    subsystem : AffineSubsystem
+    M_bar, K, P, Q, H, F : ndarray
+        Storage matrix, feedback of ``Con_1``, abstraction map, ``Con_2``/``Con_3``
+        solutions, interface feedback on the sampled error.
+    X_bar : ndarray, (p + q2, p + q2)
+        ``[[X̄11, X̄12], [X̄21, X̄22]]`` of ``Eq_8a``; the first ``p`` rows belong to
+        ``w − ŵ``.
+    kappa, psi : float
+        Contraction factor (< 1) and offset of ``eq:V_dec``.
+    alpha_gain : float
+        ``c`` in ``α(s) = c s²``.
+    rho_gain : float
+        ``L`` in ``ρ_ext(s) = γ(s) = L s``.
+    kappa_tilde, kappa_hat, kappa_bar, pi, phi : float
+        ``Con_1``'s decay rate, the rate left after Young's inequality (``= κ̃`` in paper
+        mode), ``Eq_8a``'s κ̄ and π, the Gronwall factor (``τ e^{−κ̃τ}`` in paper mode).
+    j : int
+        Number of nonzero terms among ``B F``, ``D``, ``b`` (Young splits).
+    tau : float
+    mode : str
+    X, X_hat : ndarray, (2, n)
+        The compact state boxes ``[lower, upper]`` the constants hold on.
+    delta : float
+    R_tilde, D_tilde : ndarray
+    W_hat : ndarray (2, p) or None
+    margins : dict
+        The a posteriori eigenvalue checks: for each condition the largest eigenvalue of
+        its (scaled) matrix, which must be ≤ 0 (``Con_1``: the verified κ̃).
+    """
+
+    subsystem: AffineSubsystem
+    M_bar: np.ndarray
+    K: np.ndarray
+    P: np.ndarray
+    Q: np.ndarray
+    H: np.ndarray
+    F: np.ndarray
+    X_bar: np.ndarray
+    kappa: float
+    psi: float
+    alpha_gain: float
+    rho_gain: float
+    kappa_tilde: float
+    kappa_hat: float
+    kappa_bar: float
+    pi: float
+    phi: float
+    j: int
+    tau: float
+    mode: str
+    X: np.ndarray
+    X_hat: np.ndarray
+    delta: float
+    R_tilde: np.ndarray
+    D_tilde: np.ndarray
+    W_hat: np.ndarray | None
+    margins: dict[str, float] = field(default_factory=dict)
+    eta_bar: tuple[float, float, float] = (1.0, 1.0, 1.0)
+
+    # blocks of X̄ -------------------------------------------------------------------
+    @property
+    def X_bar11(self) -> np.ndarray:
+        """``X̄11`` (p × p), the ``w − ŵ`` block."""
+        p = self.subsystem.p
+        return self.X_bar[:p, :p]
+
+    @property
+    def X_bar12(self) -> np.ndarray:
+        """``X̄12`` (p × q2)."""
+        p = self.subsystem.p
+        return self.X_bar[:p, p:]
+
+    @property
+    def X_bar21(self) -> np.ndarray:
+        """``X̄21 = X̄12ᵀ`` (q2 × p)."""
+        p = self.subsystem.p
+        return self.X_bar[p:, :p]
+
+    @property
+    def X_bar22(self) -> np.ndarray:
+        """``X̄22`` (q2 × q2), the internal-output block."""
+        p = self.subsystem.p
+        return self.X_bar[p:, p:]
+
+    def storage(self, x: Any, x_hat: Any) -> np.ndarray:
+        """``S(x, x̂)`` for points (last axis = state)."""
+        e = np.asarray(x, dtype=float) - np.asarray(x_hat, dtype=float) @ self.P.T
+        return np.einsum("...i,ij,...j->...", e, self.M_bar, e)
+
+    def rho_ext(self, s: Any) -> Any:
+        """``ρ_ext(s) = L s``."""
+        return self.rho_gain * np.asarray(s, dtype=float)
+
+    def alpha(self, s: Any) -> Any:
+        """``α(s) = c s²``."""
+        return self.alpha_gain * np.asarray(s, dtype=float) ** 2
+
+    def with_X_bar(self, X_bar: Any) -> StorageCertificate:
+        """The same certificate with another X̄, verified against ``Eq_8a``.
+
+        Raises
+        ------
+        ConditionError
+            ``Eq_8a`` does not hold for this X̄ (the message gives the eigenvalue).
+        """
+        s = self.subsystem
+        Xb = _matrix("X_bar", X_bar, (s.p + s.q2, s.p + s.q2))
+        Xb = _lmi.sym(Xb)
+        lam = _verify_eq8a(
+            s, self.M_bar, self.F, self.pi, self.phi, self.kappa_bar, Xb, from_solver=False
+        )
+        margins = dict(self.margins)
+        margins["Eq_8a"] = lam
+        return replace(self, X_bar=Xb, margins=margins)
+
+    def assumptions(self) -> str:
+        """The assumptions under which the constants hold, in words."""
+        base = (
+            f"holds at sampling instants k·τ (τ = {self.tau:g}) for ξ ∈ X, ξ̂ ∈ X̂"
+            + (", ŵ ∈ Ŵ" if self.W_hat is not None else "")
+            + f", interface Eq_405a with the certificate's K, Q, H, F; δ = {self.delta:g}"
+        )
+        if self.mode == "paper":
+            return (
+                "PAPER MODE: the paper's printed constants, NOT a guarantee (SPEC §9: "
+                "Gronwall factor, dropped Young terms); " + base
+            )
+        return "sound: " + base
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain floats and lists (for results.json)."""
+
+        def arr(a: np.ndarray | None) -> Any:
+            return None if a is None else np.asarray(a, dtype=float).tolist()
+
+        return {
+            "mode": self.mode,
+            "tau": float(self.tau),
+            "kappa": float(self.kappa),
+            "psi": float(self.psi),
+            "alpha_gain": float(self.alpha_gain),
+            "rho_gain": float(self.rho_gain),
+            "kappa_tilde": float(self.kappa_tilde),
+            "kappa_hat": float(self.kappa_hat),
+            "kappa_bar": float(self.kappa_bar),
+            "pi": float(self.pi),
+            "phi": float(self.phi),
+            "j": int(self.j),
+            "M_bar": arr(self.M_bar),
+            "K": arr(self.K),
+            "P": arr(self.P),
+            "Q": arr(self.Q),
+            "H": arr(self.H),
+            "F": arr(self.F),
+            "X_bar": arr(self.X_bar),
+            "X": arr(self.X),
+            "X_hat": arr(self.X_hat),
+            "delta": float(self.delta),
+            "R_tilde": arr(self.R_tilde),
+            "D_tilde": arr(self.D_tilde),
+            "W_hat": arr(self.W_hat),
+            "margins": {k: float(v) for k, v in self.margins.items()},
+            "eta_bar": [float(v) for v in self.eta_bar],
+            "assumptions": self.assumptions(),
+        }
+
+    def __repr__(self) -> str:
+        return (
+            f"StorageCertificate(mode={self.mode!r}, kappa={self.kappa:.6g}, "
+            f"psi={self.psi:.6g}, alpha_gain={self.alpha_gain:.6g}, "
+            f"rho_gain={self.rho_gain:.6g}, kappa_tilde={self.kappa_tilde:.6g})"
+        )
+
+
+# ----------------------------------------------------------------------------------------
+# Con_1
+
+
+def _uncontrollable_modes(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Eigenvalues λ of A with rank [A − λI, B] < n (PBH test)."""
+    n = A.shape[0]
+    lams = np.linalg.eigvals(A)
+    scale = max(np.linalg.norm(A, 2), np.linalg.norm(B, 2) if B.size else 0.0, 1.0)
+    bad = []
+    for lam in lams:
+        Mx = np.hstack([A - lam * np.eye(n), B.astype(complex)])
+        sv = np.linalg.svd(Mx, compute_uv=False)
+        if sv[n - 1] <= 1e-9 * scale:
+            bad.append(lam)
+    return np.array(bad, dtype=complex)
+
+
+def _check_stabilizable(A: np.ndarray, B: np.ndarray, kappa_tilde: float | None) -> None:
+    bad = _uncontrollable_modes(A, B)
+    if bad.size == 0:
+        return
+    worst = bad[np.argmax(bad.real)]
+    if worst.real >= 0:
+        raise ConditionError(
+            f"Con_1 cannot hold: (A, B) is not stabilizable; the uncontrollable mode "
+            f"λ = {worst:.6g} has Re λ = {worst.real:.6g} >= 0",
+            condition="Con_1",
+        )
+    if kappa_tilde is not None and kappa_tilde >= -2.0 * worst.real:
+        raise ConditionError(
+            f"Con_1 cannot hold for κ̃ = {kappa_tilde:.6g}: the uncontrollable mode "
+            f"λ = {worst:.6g} limits the decay rate to κ̃ < −2·Re λ = {-2 * worst.real:.6g}",
+            condition="Con_1",
+        )
+
+
+def _kappa_tilde_of(A: np.ndarray, B: np.ndarray, K: np.ndarray, M_bar: np.ndarray) -> float:
+    """The largest κ̃ with (A+BK)ᵀM̄ + M̄(A+BK) ⪯ −κ̃ M̄ (a generalized eigenvalue),
+    lowered by the eigenvalue rounding tolerance."""
+    Acl = A + B @ K
+    Lc = np.linalg.cholesky(_lmi.sym(M_bar))
+    Li = np.linalg.inv(Lc)
+    T = Li @ (Acl.T @ M_bar + M_bar @ Acl) @ Li.T
+    lam = _lmi.max_eig(T)
+    ref = 2 * np.linalg.norm(Acl, 2) * np.linalg.cond(M_bar)
+    return -lam - _lmi.rounding_tol(A.shape[0], ref)
+
+
+def _con1_free(
+    A: np.ndarray, B: np.ndarray, kappa_tilde: float, k_max: float | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Solve Con_1 as the LMI in W = M̄⁻¹, Y = K W (SPEC §4)."""
+    n, m = B.shape
+    W = cp.Variable((n, n), symmetric=True)
+    Y = cp.Variable((m, n))
+    tW = cp.Variable()
+    tY = cp.Variable()
+    ks = kappa_tilde * (1.0 + 10 * _lmi.SOLVE_MARGIN) + _lmi.SOLVE_MARGIN
+    E = A @ W + W @ A.T + B @ Y + Y.T @ B.T + ks * W
+    cons = [0.5 * (E + E.T) << 0, W >> np.eye(n), W << tW * np.eye(n)]
+    if m:
+        cons.append(cp.norm(Y, 2) <= tY)
+    else:
+        cons.append(tY == 0)
+    if k_max is not None:
+        # ‖Y‖ ≤ k_max with W ⪰ I gives ‖K‖ = ‖Y W⁻¹‖ ≤ k_max (sufficient).
+        cons.append(tY <= k_max * (1.0 - 10 * _lmi.SOLVE_MARGIN))
+    nb = np.linalg.norm(B, 2) if B.size else 0.0
+    wy = nb / (np.linalg.norm(A, 2) + kappa_tilde + 1.0)
+    prob = cp.Problem(cp.Minimize(tW + wy * tY), cons)
+    _lmi.solve(prob, "Con_1", f"the Con_1 LMI in (W, Y) with κ̃ = {kappa_tilde:.6g}")
+    Wv = _lmi.sym(_lmi.value(W))
+    Yv = _lmi.value(Y) if m else np.zeros((0, n))
+    M_bar = _lmi.sym(np.linalg.inv(Wv))
+    K = Yv @ M_bar
+    return M_bar, K
+
+
+def _con1_fixed_M(
+    A: np.ndarray,
+    B: np.ndarray,
+    M_bar: np.ndarray,
+    kappa_tilde: float | None,
+    k_max: float | None,
+) -> tuple[np.ndarray, float | None]:
+    """Con_1 with M̄ given: linear in K (and in κ̃ when κ̃ is searched)."""
+    n, m = B.shape
+    K = cp.Variable((m, n))
+    Acl = A + B @ K
+    E = Acl.T @ M_bar + M_bar @ Acl
+    cons = []
+    if kappa_tilde is None:
+        kt = cp.Variable()
+        cons.append(0.5 * (E + E.T) + kt * M_bar << -_lmi.SOLVE_MARGIN * M_bar)
+        assert k_max is not None
+        cons.append(cp.norm(K, 2) <= k_max * (1.0 - 10 * _lmi.SOLVE_MARGIN))
+        obj = cp.Maximize(kt)
+    else:
+        ks = kappa_tilde * (1.0 + 10 * _lmi.SOLVE_MARGIN) + _lmi.SOLVE_MARGIN
+        cons.append(0.5 * (E + E.T) + ks * M_bar << 0)
+        if k_max is not None:
+            cons.append(cp.norm(K, 2) <= k_max)
+        obj = cp.Minimize(cp.norm(K, 2))
+    prob = cp.Problem(obj, cons)
+    _lmi.solve(prob, "Con_1", "the Con_1 LMI in K with the given M_bar")
+    kt_val = None if kappa_tilde is not None else float(kt.value)
+    return _lmi.value(K), kt_val
+
+
+def _con1_fixed_K(A: np.ndarray, B: np.ndarray, K: np.ndarray, kappa_tilde: float) -> np.ndarray:
+    """Con_1 with K given: a Lyapunov LMI in M̄."""
+    n = A.shape[0]
+    Acl = A + B @ K
+    Mv = cp.Variable((n, n), symmetric=True)
+    t = cp.Variable()
+    ks = kappa_tilde * (1.0 + 10 * _lmi.SOLVE_MARGIN) + _lmi.SOLVE_MARGIN
+    E = Acl.T @ Mv + Mv @ Acl + ks * Mv
+    prob = cp.Problem(cp.Minimize(t), [0.5 * (E + E.T) << 0, Mv >> np.eye(n), Mv << t * np.eye(n)])
+    _lmi.solve(prob, "Con_1", "the Con_1 Lyapunov LMI in M_bar with the given K")
+    return _lmi.sym(_lmi.value(Mv))
+
+
+def _solve_con1(
+    sub: AffineSubsystem,
+    kappa_tilde: float | None,
+    k_max: float | None,
+    M_bar: np.ndarray | None,
+    K: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Return (M̄, K, κ̃ used, κ̃ verified)."""
+    A, B = sub.A, sub.B
+    n, m = B.shape
+    user_given = M_bar is not None and K is not None
+    if M_bar is not None:
+        ev = np.linalg.eigvalsh(_lmi.sym(M_bar))
+        if ev[0] <= 0:
+            raise ConditionError(
+                f"M_bar must be positive definite (Eq_7a); its smallest eigenvalue is {ev[0]:.6g}",
+                condition="M_bar>0",
+            )
+        M_bar = _lmi.sym(M_bar)
+    if not user_given:
+        _check_stabilizable(A, B, kappa_tilde)
+
+    if user_given:
+        assert M_bar is not None and K is not None
+        kt_ok = _kappa_tilde_of(A, B, K, M_bar)
+        if kappa_tilde is None:
+            kappa_tilde = kt_ok
+        if kt_ok < kappa_tilde:
+            raise ConditionError(
+                f"Con_1 fails for the given M_bar and K: (A+BK)ᵀM̄ + M̄(A+BK) ⪯ −κ̃M̄ holds "
+                f"only for κ̃ <= {kt_ok:.6g}, but κ̃ = {kappa_tilde:.6g} was asked",
+                condition="Con_1",
+            )
+        if k_max is not None and np.linalg.norm(K, 2) > k_max:
+            raise ConditionError(
+                f"the given K has ‖K‖ = {np.linalg.norm(K, 2):.6g} > k_max = {k_max:.6g}",
+                condition="k_max",
+            )
+        if kt_ok <= 0:
+            raise ConditionError(
+                f"Con_1 needs κ̃ > 0; the given M_bar, K give at most {kt_ok:.6g}",
+                condition="Con_1",
+            )
+        return M_bar, K, float(kappa_tilde), float(kt_ok)
+
+    if M_bar is not None:
+        if kappa_tilde is None and k_max is None:
+            raise InvalidArgumentError(
+                "with M_bar given, give kappa_tilde or k_max (the largest κ̃ under ‖K‖ <= k_max)",
+                argument="kappa_tilde",
+            )
+        Kv, kt_found = _con1_fixed_M(A, B, M_bar, kappa_tilde, k_max)
+        if kappa_tilde is None:
+            assert kt_found is not None
+            kappa_tilde = kt_found * (1.0 - 1e-6)
+        M_out = M_bar
+    elif K is not None:
+        if kappa_tilde is None:
+            abscissa = float(np.max(np.linalg.eigvals(A + B @ K).real))
+            if abscissa >= 0:
+                raise ConditionError(
+                    f"Con_1 cannot hold: A + BK is not Hurwitz (spectral abscissa {abscissa:.6g})",
+                    condition="Con_1",
+                )
+            kappa_tilde = -2.0 * abscissa * (1.0 - 1e-3)
+        M_out = _con1_fixed_K(A, B, K, kappa_tilde)
+        Kv = K
+    else:
+        if kappa_tilde is None:
+            if k_max is None:
+                raise InvalidArgumentError(
+                    "give kappa_tilde (the decay rate of Con_1), or k_max (then the largest κ̃ "
+                    "under ‖K‖ <= k_max is found by bisection), or M_bar and K",
+                    argument="kappa_tilde",
+                )
+            kappa_tilde = _bisect_kappa_tilde(A, B, k_max)
+        M_out, Kv = _con1_free(A, B, kappa_tilde, k_max)
+
+    kt_ok = _kappa_tilde_of(A, B, Kv, M_out)
+    if kt_ok < kappa_tilde:
+        raise SolverError(
+            f"Con_1 fails a posteriori: the solver's M_bar, K satisfy Con_1 only for "
+            f"κ̃ <= {kt_ok:.9g} < κ̃ = {kappa_tilde:.9g}; the solver's answer is inaccurate"
+        )
+    if k_max is not None and m and np.linalg.norm(Kv, 2) > k_max:
+        raise SolverError(
+            f"the solver's K has ‖K‖ = {np.linalg.norm(Kv, 2):.9g} > k_max = {k_max:.9g}"
+        )
+    return M_out, Kv, float(kappa_tilde), float(kt_ok)
+
+
+def _bisect_kappa_tilde(A: np.ndarray, B: np.ndarray, k_max: float) -> float:
+    """Largest κ̃ for which Con_1 with ‖Y‖ ≤ k_max, W ⪰ I is feasible (quasi-convex)."""
+    nb = np.linalg.norm(B, 2) if B.size else 0.0
+    hi = 2.0 * (np.linalg.norm(A, 2) + nb * k_max) + 1.0
+    lo = 0.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        try:
+            _con1_free(A, B, mid, k_max)
+            lo = mid
+        except (InfeasibleError, SolverError):
+            hi = mid
+        if hi - lo <= 1e-6 * max(hi, 1e-9):
+            break
+    if lo <= 0.0:
+        raise InfeasibleError(
+            f"Con_1 is infeasible for every κ̃ > 0 under ‖K‖ <= k_max = {k_max:.6g}",
+            condition="Con_1",
+        )
+    return lo
+
+
+# ----------------------------------------------------------------------------------------
+# Con_2, Con_3
+
+
+def _lstsq_condition(B: np.ndarray, rhs: np.ndarray, condition: str, words: str) -> np.ndarray:
+    m = B.shape[1]
+    if rhs.size == 0:
+        return np.zeros((m, rhs.shape[1]))
+    if m == 0:
+        sol = np.zeros((0, rhs.shape[1]))
+    else:
+        sol = np.linalg.lstsq(B, rhs, rcond=None)[0]
+    res = np.linalg.norm(B @ sol - rhs) if m else np.linalg.norm(rhs)
+    ref = max(np.linalg.norm(rhs), (np.linalg.norm(B) * np.linalg.norm(sol)) if m else 0.0)
+    if res > CON23_RTOL * ref and res > 0:
+        raise ConditionError(
+            f"{condition} fails: {words}; the least-squares residual is {res:.6g} "
+            f"(relative {res / ref:.3g} > {CON23_RTOL:g})",
+            condition=condition,
+        )
+    return sol
+
+
+# ----------------------------------------------------------------------------------------
+# Eq_8a
+
+
+def _eq8a_lhs(
+    sub: AffineSubsystem, M_bar: np.ndarray, F: np.ndarray, pi: float, phi: float
+) -> tuple[np.ndarray, np.ndarray]:
+    BF = sub.B @ F
+    Le = pi * phi * _lmi.sym(BF.T @ M_bar @ BF)
+    Lw = pi * phi * _lmi.sym(sub.D.T @ M_bar @ sub.D)
+    return Le, Lw
+
+
+def _eq8a_matrix(
+    sub: AffineSubsystem,
+    M_bar: np.ndarray,
+    F: np.ndarray,
+    pi: float,
+    phi: float,
+    kappa_bar: float,
+    X_bar: np.ndarray,
+) -> tuple[np.ndarray, float, np.ndarray]:
+    """LHS − RHS of Eq_8a (must be ⪯ 0), a reference norm, and the block scaling."""
+    n, p = sub.n, sub.p
+    C2 = sub.C2
+    Le, Lw = _eq8a_lhs(sub, M_bar, F, pi, phi)
+    X11, X12, X22 = X_bar[:p, :p], X_bar[:p, p:], X_bar[p:, p:]
+    top = Le - kappa_bar * M_bar - C2.T @ X22 @ C2
+    off = -(C2.T @ X12.T)
+    mat = np.block([[top, off], [off.T, Lw - X11]]) if p else top
+    ref = (
+        np.linalg.norm(Le)
+        + kappa_bar * np.linalg.norm(M_bar)
+        + np.linalg.norm(C2) ** 2 * np.linalg.norm(X_bar)
+        + np.linalg.norm(Lw)
+        + np.linalg.norm(X_bar)
+    )
+    s_e = kappa_bar * float(np.max(np.linalg.eigvalsh(M_bar)))
+    s_w = max(float(np.linalg.norm(Lw, 2)), 1e-6 * s_e)
+    scale = np.concatenate([np.full(n, s_e), np.full(p, s_w)])
+    return mat, float(ref), scale
+
+
+def _verify_eq8a(
+    sub: AffineSubsystem,
+    M_bar: np.ndarray,
+    F: np.ndarray,
+    pi: float,
+    phi: float,
+    kappa_bar: float,
+    X_bar: np.ndarray,
+    *,
+    from_solver: bool,
+) -> float:
+    mat, ref, scale = _eq8a_matrix(sub, M_bar, F, pi, phi, kappa_bar, X_bar)
+    return _lmi.verify_nsd(
+        mat,
+        "Eq_8a",
+        "Eq_8a (LHS − RHS)",
+        ref_norm=ref,
+        scale_diag=scale,
+        from_solver=from_solver,
+    )
+
+
+def _solve_eq8a(
+    sub: AffineSubsystem,
+    M_bar: np.ndarray,
+    F: np.ndarray,
+    pi: float,
+    phi: float,
+    kappa_bar: float,
+) -> np.ndarray:
+    """Default X̄: X̄12 = 0, X̄11 = the w-block's LHS (tight), X̄22 = −s·I with s as large as
+    Eq_8a allows (capped at κ̄λ_max(M̄)/λ_max(C2ᵀC2)). Negative X̄22 and small X̄11 are
+    what the compositionality condition Con_1a needs; compose(mu=None) re-optimizes X̄
+    jointly for the network."""
+    n, p, q2 = sub.n, sub.p, sub.q2
+    C2 = sub.C2
+    Le, Lw = _eq8a_lhs(sub, M_bar, F, pi, phi)
+    s_e = kappa_bar * float(np.max(np.linalg.eigvalsh(M_bar)))
+    s_w = max(float(np.linalg.norm(Lw, 2)), 1e-6 * s_e)
+    X11 = Lw + 2 * _lmi.SOLVE_MARGIN * s_w * np.eye(p)
+    cc = float(np.max(np.linalg.eigvalsh(C2.T @ C2))) if q2 else 0.0
+    s = cp.Variable()
+    top = Le - kappa_bar * M_bar + s * (C2.T @ C2)
+    cons = [0.5 * (top + top.T) << -_lmi.SOLVE_MARGIN * s_e * np.eye(n)]
+    if cc > 0:
+        cons.append(s <= s_e / cc)
+    else:
+        cons.append(s <= 0)
+    prob = cp.Problem(cp.Maximize(s), cons)
+    _lmi.solve(prob, "Eq_8a", f"the Eq_8a LMI in X̄ (κ̄ = {kappa_bar:.6g}, π = {pi:.6g})")
+    sv = float(s.value)
+    Xb = np.zeros((p + q2, p + q2))
+    Xb[:p, :p] = X11
+    Xb[p:, p:] = -sv * np.eye(q2)
+    return Xb
+
+
+def _paper_X_bar(
+    sub: AffineSubsystem, M_bar: np.ndarray, F: np.ndarray, pi: float, phi: float
+) -> np.ndarray:
+    """The case study's construction (Eq_22), for an invertible C2: X̄11 = π φ DᵀM̄D,
+    X̄12 = 0, C2ᵀX̄22C2 = −π φ FᵀBᵀM̄BF."""
+    p, q2 = sub.p, sub.q2
+    Le, Lw = _eq8a_lhs(sub, M_bar, F, pi, phi)
+    C2i = np.linalg.inv(sub.C2)
+    Xb = np.zeros((p + q2, p + q2))
+    Xb[:p, :p] = Lw
+    Xb[p:, p:] = -_lmi.sym(C2i.T @ Le @ C2i)
+    return Xb
+
+
+# ----------------------------------------------------------------------------------------
+# constants
+
+
+def _lipschitz(M_bar: np.ndarray, P: np.ndarray, X: np.ndarray, X_hat: np.ndarray) -> float:
+    """L = ‖√M̄P‖₂ · sup_{x∈X, x',x''∈X̂} ‖√M̄(2x − Px' − Px'')‖₂ (SPEC §5).
+
+    Since x' + x'' ranges over 2X̂, the sup is 2·sup_{x∈X, y∈X̂} ‖√M̄(x − P y)‖, a convex
+    function over a box: exact at the 2^{2n} vertices for small n, else bounded by the
+    triangle inequality over the zonotope's generators (sound, not tight).
+    """
+    n = M_bar.shape[0]
+    R = np.linalg.cholesky(_lmi.sym(M_bar)).T  # M̄ = RᵀR, ‖√M̄ v‖ = ‖R v‖
+    first = float(np.linalg.norm(R @ P, 2))
+    cx, rx = X.mean(axis=0), 0.5 * (X[1] - X[0])
+    cy, ry = X_hat.mean(axis=0), 0.5 * (X_hat[1] - X_hat[0])
+    if 2 * n <= VERTEX_LIMIT:
+        signs = np.array(list(itertools.product((-1.0, 1.0), repeat=2 * n)))
+        x = cx + signs[:, :n] * rx
+        y = cy + signs[:, n:] * ry
+        v = (x - y @ P.T) @ R.T
+        sup = float(np.max(np.linalg.norm(v, axis=1)))
+    else:
+        c = R @ (cx - P @ cy)
+        gens = np.hstack([R * rx[None, :], (R @ P) * ry[None, :]])
+        sup = float(np.linalg.norm(c) + np.sum(np.linalg.norm(gens, axis=0)))
+    return first * 2.0 * sup
+
+
+def _count_young_terms(sub: AffineSubsystem, F: np.ndarray) -> int:
+    return int(np.any(sub.B @ F != 0)) + int(np.any(sub.D != 0)) + int(np.any(sub.b != 0))
+
+
+def synthesize_storage(
+    subsystem: AffineSubsystem,
+    tau: float,
+    *,
+    X: Any,
+    X_hat: Any,
+    mode: str = "sound",
+    kappa_tilde: float | None = None,
+    k_max: float | None = None,
+    M_bar: Any = None,
+    K: Any = None,
+    P: Any = None,
+    F: Any = None,
+    pi: float | None = None,
+    kappa_bar: float | None = None,
+    delta: float = 0.0,
+    R_tilde: Any = None,
+    D_tilde: Any = None,
+    W_hat: Any = None,
+    X_bar: Any = None,
+    eta_bar: tuple[float, float, float] = (1.0, 1.0, 1.0),
+) -> StorageCertificate:
+    """Synthesize a stochastic storage function for one subsystem (Theorem ``Thm_3a``).
+
+    Parameters
+    ----------
+    subsystem : AffineSubsystem
+    tau : float
+        Sampling time τ > 0.
+    X, X_hat : (lower, upper)
+        Compact boxes of concrete and abstract states on which the constants hold
+        (scalars allowed for n = 1).
+    mode : {"sound", "paper"}
+        ``"sound"``: SPEC §5 constants; ``"paper"``: the paper's printed formulas (not a
+        guarantee, SPEC §9).
+    kappa_tilde : float, optional
+        Decay rate κ̃ of ``Con_1``. If omitted: the largest under ``‖K‖ <= k_max``
+        (bisection), or the one the given ``M_bar`` and ``K`` achieve.
+    k_max : float, optional
+        Gain bound ``‖K‖₂ <= k_max`` (with M̄ free the LMI uses the sufficient condition
+        ``‖Y‖ <= k_max``, ``W ⪰ I``).
+    M_bar, K : array_like, optional
+        Given storage matrix and/or feedback; given ones are checked against ``Con_1``.
+    P : array_like, optional
+        The square abstraction map of ``Eq_7a``; default the identity.
+    F : array_like, optional
+        Interface feedback (m × n) on the sampled error ``ξ(kτ) − Pξ̂(k)``; default I
+        when m = n, else 0. ``F = 0`` only removes a penalty from ``Eq_8a``.
+    pi : float, optional
+        Young's-inequality weight π > 0; default 1.
+    kappa_bar : float, optional
+        κ̄ of ``Eq_8a``, ``0 < κ̄ < 1 − e^{−κ̂τ}``; default the middle of that range.
+    delta : float
+        Quantization bound δ = sup‖Π(x) − x‖ of the finite abstraction (0 for Σ̃).
+    R_tilde, D_tilde : array_like, optional
+        The abstraction's noise (n × r̃) and internal-input (n × p) matrices; default 0.
+    W_hat : (lower, upper), optional
+        Box of abstract internal inputs Ŵ; needed when ``D_tilde != 0`` (and for the
+        ``Con111`` check).
+    X_bar : array_like or {"sdp", "paper"}, optional
+        ``Eq_8a``'s X̄. An array is checked; ``"sdp"`` (sound default) solves the LMI;
+        ``"paper"`` (paper-mode default when C2 is invertible) uses the case study's
+        construction ``X̄11 = πφDᵀM̄D, X̄12 = 0, C2ᵀX̄22C2 = −πφFᵀBᵀM̄BF``.
+    eta_bar : (float, float, float)
+        The paper's splitting constants η̄, η̄', η̄'' (paper mode only; with linear γ the
+        sound mode does not need them).
+
+    Returns
+    -------
+    StorageCertificate
+
+    Raises
+    ------
+    ConditionError
+        With ``condition`` ``"Con_1"`` (not stabilizable, or the given M̄, K fail),
+        ``"Con_2"`` (im AP ⊄ im B), ``"Con_3"`` (im D ⊄ im B), ``"kappa_hat>0"``,
+        ``"kappa<1"``, ``"Eq_8a"`` (a given X̄ fails).
+    InfeasibleError
+        An LMI is infeasible.
+    SolverError
+        A solver answer is not optimal or fails its a posteriori check.
+    InvalidArgumentError
+        Shapes or values that do not fit.
+    """
+    if not isinstance(subsystem, AffineSubsystem):
+        raise InvalidArgumentError(
+            f"subsystem must be an AffineSubsystem, got {type(subsystem).__name__}", "subsystem"
+        )
+    if mode not in MODES:
+        raise InvalidArgumentError(f"mode must be 'sound' or 'paper', got {mode!r}", "mode")
+    sub = subsystem
+    n, m, p = sub.n, sub.m, sub.p
+    tau = _positive("tau", tau)
+    Xb = _box("X", X, n)
+    Xh = _box("X_hat", X_hat, n)
+    assert Xb is not None and Xh is not None
+    Wh = _box("W_hat", W_hat, p, allow_none=True)
+    delta = _positive("delta", delta, allow_zero=True)
+    if kappa_tilde is not None:
+        kappa_tilde = _positive("kappa_tilde", kappa_tilde)
+    if k_max is not None:
+        k_max = _positive("k_max", k_max)
+    pi = 1.0 if pi is None else _positive("pi", pi)
+    Pm = np.eye(n) if P is None else _matrix("P", P, (n, n))
+    if F is None:
+        Fm = np.eye(n) if m == n else np.zeros((m, n))
+    else:
+        Fm = _matrix("F", F, (m, n))
+    Mb = None if M_bar is None else _matrix("M_bar", M_bar, (n, n))
+    Km = None if K is None else _matrix("K", K, (m, n))
+    if R_tilde is None:
+        Rt = np.zeros((n, n))
+    else:
+        Rt = np.array(R_tilde, dtype=float)
+        if Rt.ndim == 0:
+            Rt = float(Rt) * np.eye(n)
+        elif Rt.ndim == 1:
+            Rt = Rt.reshape(n, -1) if Rt.shape[0] == n else Rt
+        if Rt.ndim != 2 or Rt.shape[0] != n or not np.all(np.isfinite(Rt)):
+            raise InvalidArgumentError(
+                f"R_tilde must be a finite (n, r) matrix with n = {n}, got shape {Rt.shape}",
+                "R_tilde",
+            )
+    Dt = np.zeros((n, p)) if D_tilde is None else _matrix("D_tilde", D_tilde, (n, p))
+    eta = tuple(_positive("eta_bar", e) for e in eta_bar)
+    if len(eta) != 3:
+        raise InvalidArgumentError("eta_bar must have three entries", "eta_bar")
+    if np.any(Dt != 0) and Wh is None:
+        raise InvalidArgumentError(
+            "D_tilde != 0 needs W_hat, the box of abstract internal inputs: ψ contains "
+            "‖D̃‖·max_{ŵ∈Ŵ}‖ŵ‖",
+            "W_hat",
+        )
+
+    # Con_1
+    M_out, K_out, kt, kt_verified = _solve_con1(sub, kappa_tilde, k_max, Mb, Km)
+    # Con_2, Con_3
+    Q = _lstsq_condition(sub.B, sub.A @ Pm, "Con_2", "im(AP) ⊄ im(B): no Q with BQ = AP")
+    H = _lstsq_condition(sub.B, sub.D, "Con_3", "im(D) ⊄ im(B): no H with D = BH")
+
+    # Eq_8a
+    j = _count_young_terms(sub, Fm)
+    if mode == "sound":
+        kh = kt - j / pi
+        if kh <= 0:
+            raise ConditionError(
+                f"κ̂ = κ̃ − j/π = {kt:.6g} − {j}/{pi:.6g} = {kh:.6g} must be > 0 (Young's "
+                f"inequality leaves j/π of the decay rate); raise kappa_tilde or pi",
+                condition="kappa_hat>0",
+            )
+        phi = -math.expm1(-kh * tau) / kh
+        decay = math.exp(-kh * tau)
+    else:
+        kh = kt
+        phi = tau * math.exp(-kt * tau)
+        decay = math.exp(-kt * tau)
+    room = -math.expm1(-kh * tau)  # 1 − e^{−κ̂τ}
+    if kappa_bar is None:
+        kb = 0.5 * room
+    else:
+        kb = _positive("kappa_bar", kappa_bar)
+    if not kb < room:
+        raise ConditionError(
+            f"κ = κ̄ + e^{{−κ̂τ}} = {kb:.6g} + {decay:.6g} = {kb + decay:.6g} must be < 1 "
+            f"(κ̄ < 1 − e^{{−κ̂τ}} = {room:.6g})",
+            condition="kappa<1",
+        )
+    if isinstance(X_bar, str):
+        choice = X_bar
+        if choice not in ("sdp", "paper"):
+            raise InvalidArgumentError(
+                f"X_bar must be an array, 'sdp' or 'paper', got {X_bar!r}", "X_bar"
+            )
+    elif X_bar is None:
+        invertible_c2 = sub.q2 == n and abs(np.linalg.det(sub.C2)) > 0
+        choice = "paper" if (mode == "paper" and invertible_c2) else "sdp"
+    else:
+        choice = "given"
+    if choice == "paper":
+        if sub.q2 != n or np.linalg.matrix_rank(sub.C2) < n:
+            raise InvalidArgumentError("X_bar='paper' needs an invertible C2 (q2 = n)", "X_bar")
+        Xbar = _paper_X_bar(sub, M_out, Fm, pi, phi)
+        from_solver = False
+    elif choice == "sdp":
+        Xbar = _solve_eq8a(sub, M_out, Fm, pi, phi, kb)
+        from_solver = True
+    else:
+        Xbar = _lmi.sym(_matrix("X_bar", X_bar, (p + sub.q2, p + sub.q2)))
+        from_solver = False
+    lam8 = _verify_eq8a(sub, M_out, Fm, pi, phi, kb, Xbar, from_solver=from_solver)
+
+    # constants (Thm_3a)
+    c1 = float(np.max(np.linalg.eigvalsh(sub.C1.T @ sub.C1)))
+    if c1 <= 0:
+        raise InvalidArgumentError("C1 is zero: α(s) = c s² is undefined", "C1")
+    alpha_gain = float(np.min(np.linalg.eigvalsh(M_out))) / c1
+    L = _lipschitz(M_out, Pm, Xb, Xh)
+    kappa = kb + decay
+    if not kappa < 1:
+        raise ConditionError(f"κ = {kappa:.9g} must be < 1", condition="kappa<1")
+    noise = float(np.trace(sub.G.T @ M_out @ sub.G))
+    bterm = pi * float(sub.b @ M_out @ sub.b)
+    w_sup = 0.0 if Wh is None else float(np.linalg.norm(np.max(np.abs(Wh), axis=0)))
+    r_term = math.sqrt(float(np.trace(Rt.T @ Rt)))
+    d_term = float(np.linalg.norm(Dt, 2)) * w_sup if Dt.size else 0.0
+    if mode == "sound":
+        psi = phi * (bterm + noise) + L * (delta + r_term + d_term)
+        rho = L
+    else:
+        e1, e2, e3 = eta
+        base = phi * (noise + bterm)
+        if delta == 0 and r_term == 0 and d_term == 0:
+            # Remark Non-stochastic: ρ_ext = γ, ψ = e^{−κ̃τ}τ(GᵀM̄G + π‖√M̄b‖²).
+            rho = L
+            psi = base
+        elif delta == 0:
+            # Remark Non-stochastic, the discrete-time system Σ̃.
+            rho = L * (1 + e1) * (1 + e2)
+            psi = base + L * (1 + 1 / e1) * r_term + L * (1 + e1) * (1 + 1 / e2) * d_term
+        else:
+            # after Thm_3a (with e^{−κ̃τ}: the printed e^{−κ̄τ} contradicts its own proof)
+            rho = L * (1 + 1 / e1) * (1 + e2) * (1 + e3)
+            psi = (
+                base
+                + L * (1 + e1) * delta
+                + L * (1 + 1 / e1) * (1 + 1 / e2) * r_term
+                + L * (1 + 1 / e1) * (1 + e2) * (1 + 1 / e3) * d_term
+            )
+    for name, val in (("psi", psi), ("rho_gain", rho), ("alpha_gain", alpha_gain)):
+        if not math.isfinite(val):
+            raise SolverError(f"{name} is not finite ({val})")
+    return StorageCertificate(
+        subsystem=sub,
+        M_bar=M_out,
+        K=K_out,
+        P=Pm,
+        Q=Q,
+        H=H,
+        F=Fm,
+        X_bar=Xbar,
+        kappa=float(kappa),
+        psi=float(psi),
+        alpha_gain=float(alpha_gain),
+        rho_gain=float(rho),
+        kappa_tilde=float(kt),
+        kappa_hat=float(kh),
+        kappa_bar=float(kb),
+        pi=float(pi),
+        phi=float(phi),
+        j=j,
+        tau=float(tau),
+        mode=mode,
+        X=Xb,
+        X_hat=Xh,
+        delta=float(delta),
+        R_tilde=Rt,
+        D_tilde=Dt,
+        W_hat=Wh,
+        margins={"Con_1_kappa_tilde_verified": kt_verified, "Eq_8a": lam8},
+        eta_bar=(float(eta[0]), float(eta[1]), float(eta[2])),
+    )

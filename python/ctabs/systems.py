@@ -1,0 +1,419 @@
+"""Models: continuous-time stochastic affine subsystems and their networks.
+
+A subsystem is the paper's ``Eq_5a``::
+
+    dξ = (A ξ + B ν + D w + b) dt + G dW,   ζ1 = C1 ξ,   ζ2 = C2 ξ,
+
+and a network stacks the internal outputs and feeds them back through a coupling
+matrix, ``w = M [ζ2_1; …; ζ2_N]`` (Definition ``Concrete interconnection``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+
+from ctabs.exceptions import InvalidArgumentError
+
+__all__ = ["AffineSubsystem", "Network"]
+
+
+def _finite(name: str, arr: np.ndarray) -> np.ndarray:
+    if not np.all(np.isfinite(arr)):
+        bad = np.argwhere(~np.isfinite(arr))[0]
+        raise InvalidArgumentError(
+            f"{name} has a NaN or infinite entry at index {tuple(int(i) for i in bad)} "
+            f"(value {arr[tuple(bad)]!r})",
+            argument=name,
+        )
+    return arr
+
+
+def _as_matrix(name: str, value: Any, rows: int | None, cols: int | None) -> np.ndarray:
+    """A 2-D float array; scalars and 1-D inputs are accepted where unambiguous."""
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise InvalidArgumentError(f"{name} is not a numeric array: {exc}", argument=name) from exc
+    if arr.ndim == 0:
+        arr = arr.reshape(1, 1)
+    elif arr.ndim == 1:
+        # A 1-D array is a column when the row count is known to match (G ∈ R^n as the
+        # paper writes it, b), otherwise a single row (C1, C2 of a scalar output).
+        if rows is not None and arr.shape[0] == rows and rows != 1:
+            arr = arr.reshape(rows, 1)
+        elif cols is not None and arr.shape[0] == cols:
+            arr = arr.reshape(1, cols)
+        else:
+            arr = arr.reshape(-1, 1)
+    elif arr.ndim != 2:
+        raise InvalidArgumentError(
+            f"{name} must be a matrix, got an array with {arr.ndim} dimensions", argument=name
+        )
+    if rows is not None and arr.shape[0] != rows:
+        raise InvalidArgumentError(
+            f"{name} has {arr.shape[0]} rows, expected {rows} (shape {arr.shape})", argument=name
+        )
+    if cols is not None and arr.shape[1] != cols:
+        raise InvalidArgumentError(
+            f"{name} has {arr.shape[1]} columns, expected {cols} (shape {arr.shape})",
+            argument=name,
+        )
+    return _finite(name, arr)
+
+
+class AffineSubsystem:
+    """A continuous-time stochastic affine control subsystem (paper eq. ``Eq_5a``).
+
+    ``dξ = (A ξ + B ν + D w + b) dt + G dW``, external output ``ζ1 = C1 ξ``, internal
+    output ``ζ2 = C2 ξ``.
+
+    Parameters
+    ----------
+    A : array_like, (n, n)
+    B : array_like, (n, m)
+        Control input matrix.
+    C1 : array_like, (q1, n)
+        External output matrix.
+    C2 : array_like, (q2, n)
+        Internal output matrix (what the neighbours see).
+    D : array_like, (n, p)
+        Internal input matrix. ``p = 0`` (an ``(n, 0)`` array) for no internal input.
+    G : array_like, (n, r)
+        Diffusion matrix, ``r`` independent Brownian motions (the paper's ``G ∈ R^n``
+        is ``r = 1``; a 1-D array of length n is taken as that column).
+    b : array_like, (n,)
+        Constant drift.
+
+    Scalars are accepted everywhere for the scalar (``n = m = 1``) case, as in the
+    paper's room model.
+
+    Raises
+    ------
+    InvalidArgumentError
+        A shape does not fit or an entry is NaN / infinite (the message names the matrix).
+    """
+
+    def __init__(self, A: Any, B: Any, C1: Any, C2: Any, D: Any, G: Any, b: Any) -> None:
+        A = _as_matrix("A", A, None, None)
+        if A.shape[0] != A.shape[1]:
+            raise InvalidArgumentError(f"A must be square, got shape {A.shape}", argument="A")
+        n = A.shape[0]
+        self.A = A
+        self.B = _as_matrix("B", B, n, None)
+        self.C1 = _as_matrix("C1", C1, None, n)
+        self.C2 = _as_matrix("C2", C2, None, n)
+        D_arr = np.array(D, dtype=float)
+        if D_arr.size == 0:
+            self.D = np.zeros((n, 0))
+        else:
+            self.D = _as_matrix("D", D, n, None)
+        self.G = _as_matrix("G", G, n, None)
+        b_arr = np.array(b, dtype=float)
+        if b_arr.ndim == 0:
+            b_arr = np.full(n, float(b_arr)) if n == 1 else b_arr.reshape(1)
+        b_arr = b_arr.reshape(-1)
+        if b_arr.shape[0] != n:
+            raise InvalidArgumentError(
+                f"b has length {b_arr.shape[0]}, expected n = {n}", argument="b"
+            )
+        self.b = _finite("b", b_arr)
+        for arr in (self.A, self.B, self.C1, self.C2, self.D, self.G, self.b):
+            arr.setflags(write=False)
+        self._key: str | None = None
+
+    # dimensions -------------------------------------------------------------------
+    @property
+    def n(self) -> int:
+        """State dimension."""
+        return int(self.A.shape[0])
+
+    @property
+    def m(self) -> int:
+        """Control input dimension."""
+        return int(self.B.shape[1])
+
+    @property
+    def p(self) -> int:
+        """Internal input dimension."""
+        return int(self.D.shape[1])
+
+    @property
+    def q1(self) -> int:
+        """External output dimension."""
+        return int(self.C1.shape[0])
+
+    @property
+    def q2(self) -> int:
+        """Internal output dimension."""
+        return int(self.C2.shape[0])
+
+    @property
+    def r(self) -> int:
+        """Number of independent Brownian motions."""
+        return int(self.G.shape[1])
+
+    def key(self) -> str:
+        """A content hash: two subsystems with equal matrices have equal keys."""
+        if self._key is None:
+            h = hashlib.sha256()
+            for arr in (self.A, self.B, self.C1, self.C2, self.D, self.G, self.b):
+                h.update(str(arr.shape).encode())
+                h.update(np.ascontiguousarray(arr).tobytes())
+            self._key = h.hexdigest()
+        return self._key
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, AffineSubsystem):
+            return NotImplemented
+        return self is other or self.key() == other.key()
+
+    def __hash__(self) -> int:
+        return hash(self.key())
+
+    def __repr__(self) -> str:
+        return (
+            f"AffineSubsystem(n={self.n}, m={self.m}, p={self.p}, q1={self.q1}, "
+            f"q2={self.q2}, r={self.r})"
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain lists, for JSON."""
+        return {k: getattr(self, k).tolist() for k in ("A", "B", "C1", "C2", "D", "G", "b")}
+
+
+def _ring_matrix(n: int, weight: float, cyclic: bool) -> sp.csr_matrix:
+    i = np.arange(n - 1)
+    rows = np.concatenate([i, i + 1])
+    cols = np.concatenate([i + 1, i])
+    if cyclic:
+        rows = np.concatenate([rows, [0, n - 1]])
+        cols = np.concatenate([cols, [n - 1, 0]])
+    data = np.full(rows.shape[0], float(weight))
+    return sp.csr_matrix((data, (rows, cols)), shape=(n, n))
+
+
+class Network:
+    """Interconnection of subsystems: ``w = M [ζ2_1; …; ζ2_N]``.
+
+    Parameters
+    ----------
+    subsystems : sequence of AffineSubsystem
+        The same object may repeat (a ring of identical rooms stores one object).
+    coupling : array_like or scipy.sparse matrix, (Σ p_i, Σ q2_i)
+        The coupling matrix M; any real entries. Stored as CSR.
+
+    Attributes
+    ----------
+    subsystems : list of AffineSubsystem
+    coupling : scipy.sparse.csr_matrix
+    group_of : ndarray of int, (N,)
+        Index of each subsystem's group of identical subsystems.
+    groups : list of ndarray of int
+        Members of each group; identical subsystems share one certificate and one
+        abstraction.
+    """
+
+    def __init__(self, subsystems: Sequence[AffineSubsystem], coupling: Any) -> None:
+        subsystems = list(subsystems)
+        if not subsystems:
+            raise InvalidArgumentError("a network needs at least one subsystem", "subsystems")
+        for i, s in enumerate(subsystems):
+            if not isinstance(s, AffineSubsystem):
+                raise InvalidArgumentError(
+                    f"subsystems[{i}] is a {type(s).__name__}, not an AffineSubsystem",
+                    argument="subsystems",
+                )
+        self.subsystems = subsystems
+        # Group identical subsystems: first by object identity (cheap for 10^6 copies of
+        # one room), then by content.
+        by_id: dict[int, int] = {}
+        by_key: dict[str, int] = {}
+        group_of = np.empty(len(subsystems), dtype=np.int64)
+        reps: list[AffineSubsystem] = []
+        for i, s in enumerate(subsystems):
+            g = by_id.get(id(s))
+            if g is None:
+                k = s.key()
+                g = by_key.get(k)
+                if g is None:
+                    g = len(reps)
+                    reps.append(s)
+                    by_key[k] = g
+                by_id[id(s)] = g
+            group_of[i] = g
+        self.group_of = group_of
+        self.representatives = reps
+        order = np.argsort(group_of, kind="stable")
+        counts = np.bincount(group_of, minlength=len(reps))
+        self.groups = np.split(order, np.cumsum(counts)[:-1])
+
+        p = np.array([r.p for r in reps], dtype=np.int64)[group_of]
+        q2 = np.array([r.q2 for r in reps], dtype=np.int64)[group_of]
+        self.p_offsets = np.concatenate([[0], np.cumsum(p)])
+        self.q2_offsets = np.concatenate([[0], np.cumsum(q2)])
+        shape = (int(self.p_offsets[-1]), int(self.q2_offsets[-1]))
+
+        if sp.issparse(coupling):
+            M = sp.csr_matrix(coupling, dtype=float)
+        else:
+            arr = np.array(coupling, dtype=float)
+            if arr.size == 0:
+                arr = np.zeros(shape)
+            if arr.ndim != 2:
+                raise InvalidArgumentError(
+                    f"coupling must be a matrix, got {arr.ndim} dimensions", argument="coupling"
+                )
+            M = sp.csr_matrix(arr)
+        if M.shape != shape:
+            raise InvalidArgumentError(
+                f"coupling has shape {M.shape}, expected (Σp_i, Σq2_i) = {shape}",
+                argument="coupling",
+            )
+        M.sum_duplicates()
+        _finite("coupling", M.data)
+        M.eliminate_zeros()
+        self.coupling = M
+
+    @property
+    def n_subsystems(self) -> int:
+        """Number of subsystems N."""
+        return len(self.subsystems)
+
+    def __len__(self) -> int:
+        return len(self.subsystems)
+
+    def __repr__(self) -> str:
+        return (
+            f"Network(N={self.n_subsystems}, groups={len(self.groups)}, "
+            f"coupling nnz={self.coupling.nnz})"
+        )
+
+    # topologies ---------------------------------------------------------------------
+    @classmethod
+    def ring(cls, subsystem: AffineSubsystem, n: int, weight: float = 1.0) -> Network:
+        """``n`` copies of ``subsystem`` on a ring: ``w_i = weight·(ζ2_{i-1} + ζ2_{i+1})``.
+
+        This is the case study's coupling (``m_{i,i±1} = m_{1,n} = m_{n,1} = 1``). Needs
+        ``p = q2`` (the coupling per edge is ``weight·I``) and ``n ≥ 3``.
+        """
+        n = int(n)
+        if n < 3:
+            raise InvalidArgumentError(f"a ring needs n >= 3 subsystems, got {n}", argument="n")
+        cls._check_square_coupling(subsystem)
+        M = _ring_matrix(n, weight, cyclic=True)
+        if subsystem.p > 1:
+            M = sp.kron(M, sp.identity(subsystem.p), format="csr")
+        return cls([subsystem] * n, M)
+
+    @classmethod
+    def line(cls, subsystem: AffineSubsystem, n: int, weight: float = 1.0) -> Network:
+        """``n`` copies of ``subsystem`` on a path: ``w_i = weight·(ζ2_{i-1} + ζ2_{i+1})``
+        (missing neighbours at the ends contribute nothing). Needs ``p = q2``."""
+        n = int(n)
+        if n < 1:
+            raise InvalidArgumentError(f"a line needs n >= 1 subsystems, got {n}", argument="n")
+        cls._check_square_coupling(subsystem)
+        M = _ring_matrix(n, weight, cyclic=False) if n > 1 else sp.csr_matrix((1, 1))
+        if subsystem.p > 1:
+            M = sp.kron(M, sp.identity(subsystem.p), format="csr")
+        return cls([subsystem] * n, M)
+
+    @classmethod
+    def from_edges(
+        cls,
+        subsystems: Sequence[AffineSubsystem],
+        edges: Iterable[tuple[int, int]],
+        weights: Iterable[Any] | None = None,
+    ) -> Network:
+        """A network from directed edges ``(i, j)``: subsystem ``i`` receives ``ζ2_j``.
+
+        Parameters
+        ----------
+        subsystems : sequence of AffineSubsystem
+        edges : iterable of (i, j)
+            ``w_i += W_e ζ2_j``. Repeated edges add up.
+        weights : iterable, optional
+            Per edge a scalar (the block ``weight·I``, needs ``p_i = q2_j``) or a
+            ``(p_i, q2_j)`` matrix. Default 1.
+        """
+        net = cls(subsystems, _zeros_for(subsystems))
+        edges = [(int(i), int(j)) for i, j in edges]
+        ws = [1.0] * len(edges) if weights is None else list(weights)
+        if len(ws) != len(edges):
+            raise InvalidArgumentError(
+                f"{len(ws)} weights for {len(edges)} edges", argument="weights"
+            )
+        N = net.n_subsystems
+        rows: list[np.ndarray] = []
+        cols: list[np.ndarray] = []
+        data: list[np.ndarray] = []
+        for e, ((i, j), w) in enumerate(zip(edges, ws, strict=True)):
+            if not (0 <= i < N and 0 <= j < N):
+                raise InvalidArgumentError(
+                    f"edge {e} = ({i}, {j}) refers to a subsystem outside 0..{N - 1}",
+                    argument="edges",
+                )
+            pi, qj = net.subsystems[i].p, net.subsystems[j].q2
+            W = np.array(w, dtype=float)
+            if W.ndim == 0:
+                if pi != qj:
+                    raise InvalidArgumentError(
+                        f"edge {e} = ({i}, {j}) has a scalar weight but p_{i} = {pi} != "
+                        f"q2_{j} = {qj}; give a ({pi}, {qj}) matrix",
+                        argument="weights",
+                    )
+                W = float(W) * np.eye(pi)
+            if W.shape != (pi, qj):
+                raise InvalidArgumentError(
+                    f"weight of edge {e} has shape {W.shape}, expected ({pi}, {qj})",
+                    argument="weights",
+                )
+            r, c = np.nonzero(np.ones_like(W, dtype=bool))
+            rows.append(r + net.p_offsets[i])
+            cols.append(c + net.q2_offsets[j])
+            data.append(W[r, c])
+        shape = net.coupling.shape
+        if rows:
+            M = sp.csr_matrix(
+                (np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))), shape=shape
+            )
+        else:
+            M = sp.csr_matrix(shape)
+        return cls(net.subsystems, M)
+
+    @staticmethod
+    def _check_square_coupling(subsystem: AffineSubsystem) -> None:
+        if subsystem.p != subsystem.q2:
+            raise InvalidArgumentError(
+                f"this topology couples ζ2 of one subsystem into w of the next with weight·I, "
+                f"which needs p = q2; got p = {subsystem.p}, q2 = {subsystem.q2}",
+                argument="subsystem",
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain lists for JSON: one entry per group plus the coupling in COO form."""
+        M = self.coupling.tocoo()
+        return {
+            "n_subsystems": self.n_subsystems,
+            "groups": [
+                {"subsystem": r.to_dict(), "members": g.tolist()}
+                for r, g in zip(self.representatives, self.groups, strict=True)
+            ],
+            "coupling": {
+                "shape": list(M.shape),
+                "row": M.row.tolist(),
+                "col": M.col.tolist(),
+                "data": M.data.tolist(),
+            },
+        }
+
+
+def _zeros_for(subsystems: Sequence[AffineSubsystem]) -> sp.csr_matrix:
+    p = sum(s.p for s in subsystems)
+    q2 = sum(s.q2 for s in subsystems)
+    return sp.csr_matrix((p, q2))
