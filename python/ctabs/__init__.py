@@ -8,11 +8,39 @@ from ctabs.closeness import (
     kappa_tilde_for_confidence,
 )
 from ctabs.composition import NetworkCertificate, check_con_1a, compose, con_1a_matrix
+from ctabs.exceptions import (
+    CompositionError,
+    ConditionError,
+    CtabsError,
+    InfeasibleError,
+    InvalidArgumentError,
+    MemoryLimitError,
+    ModelFileError,
+    SolverError,
+)
+from ctabs.grid import Grid
+from ctabs.mdp import FiniteMDP, ShiftStructure, build_mdp
 from ctabs.storage import StorageCertificate, synthesize_storage
+from ctabs.synthesis import SynthesisResult, reach_avoid, safety
 from ctabs.systems import AffineSubsystem, Network
 
 __all__ = [
     "__version__",
+    "CtabsError",
+    "InvalidArgumentError",
+    "MemoryLimitError",
+    "ConditionError",
+    "InfeasibleError",
+    "SolverError",
+    "CompositionError",
+    "ModelFileError",
+    "Grid",
+    "FiniteMDP",
+    "ShiftStructure",
+    "build_mdp",
+    "SynthesisResult",
+    "safety",
+    "reach_avoid",
     "AffineSubsystem",
     "Network",
     "StorageCertificate",

@@ -1,6 +1,11 @@
+"""Private compiled core of ctabs (Rust, pyo3). Use the public API in ``ctabs``."""
+
+from typing import Any
+
 import numpy as np
 from numpy.typing import NDArray
 
+__all__: list[str]
 __version__: str
 
 def sparse_llt_check(
@@ -9,3 +14,35 @@ def sparse_llt_check(
     indices: NDArray[np.int64],
     data: NDArray[np.float64],
 ) -> bool: ...
+def build_kernel(
+    lower: NDArray[np.float64],
+    upper: NDArray[np.float64],
+    counts: NDArray[np.uint64],
+    shifts: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    cutoff: float,
+    n_internal: int,
+    memory_limit: int,
+    materialize: bool,
+) -> dict[str, Any]: ...
+def validate_csr(
+    n_states: int,
+    row_groups: NDArray[np.int64],
+    indptr: NDArray[np.int64],
+    indices: NDArray[np.uint32],
+    data: NDArray[np.float64],
+    n_internal: int,
+) -> None: ...
+def value_iteration(
+    n_states: int,
+    row_groups: NDArray[np.int64],
+    indptr: NDArray[np.int64],
+    indices: NDArray[np.uint32],
+    data: NDArray[np.float64],
+    n_internal: int,
+    safe: NDArray[np.bool_],
+    target: NDArray[np.bool_] | None,
+    horizon: int,
+) -> tuple[NDArray[np.float64], NDArray[np.unsignedinteger]]: ...
+
+# ---- stubs of the "scale" helper (issue 5) below this line ----

@@ -1,10 +1,19 @@
 //! The one binding module: converts arrays and errors, releases the GIL around heavy
 //! calls, and contains no numerics of its own.
 
+use numpy::{
+    IntoPyArray, PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2,
+    PyUntypedArrayMethods,
+};
 use pyo3::exceptions::PyKeyboardInterrupt;
 use pyo3::prelude::*;
+use pyo3::types::PyDict;
 
 use crate::error::CoreError;
+use crate::grid::Grid;
+use crate::kernel::{self, KernelSpec};
+use crate::mdp::{self, MdpRef};
+use crate::vi::{self, PolicyInt, Problem};
 
 /// Maps a core error onto the `ctabs.exceptions` hierarchy.
 fn to_pyerr(py: Python<'_>, err: CoreError) -> PyErr {
@@ -16,7 +25,11 @@ fn to_pyerr(py: Python<'_>, err: CoreError) -> PyErr {
                 let cls = exc.getattr("InvalidArgumentError")?;
                 PyErr::from_value(cls.call1((msg.clone(), arg))?)
             }
-            CoreError::MemoryLimit { estimate_bytes, limit_bytes, .. } => {
+            CoreError::MemoryLimit {
+                estimate_bytes,
+                limit_bytes,
+                ..
+            } => {
                 let cls = exc.getattr("MemoryLimitError")?;
                 PyErr::from_value(cls.call1((msg.clone(), estimate_bytes, limit_bytes))?)
             }
@@ -26,18 +39,191 @@ fn to_pyerr(py: Python<'_>, err: CoreError) -> PyErr {
     built.unwrap_or_else(|e| e)
 }
 
+fn slice<'a, T: numpy::Element>(a: &'a PyReadonlyArray1<'_, T>, name: &str) -> PyResult<&'a [T]> {
+    a.as_slice().map_err(|_| {
+        pyo3::exceptions::PyValueError::new_err(format!("`{name}` must be C-contiguous"))
+    })
+}
+
 /// True iff the symmetric CSR matrix (lower, upper or full storage) is positive
 /// definite, i.e. faer's sparse Cholesky factorization succeeds.
 #[pyfunction]
 fn sparse_llt_check(
     py: Python<'_>,
     n: usize,
-    indptr: numpy::PyReadonlyArray1<'_, i64>,
-    indices: numpy::PyReadonlyArray1<'_, i64>,
-    data: numpy::PyReadonlyArray1<'_, f64>,
+    indptr: PyReadonlyArray1<'_, i64>,
+    indices: PyReadonlyArray1<'_, i64>,
+    data: PyReadonlyArray1<'_, f64>,
 ) -> PyResult<bool> {
-    let (p, i, d) = (indptr.as_slice()?, indices.as_slice()?, data.as_slice()?);
-    py.detach(|| crate::sparse::sparse_llt_check(n, p, i, d)).map_err(|e| to_pyerr(py, e))
+    let (p, i, d) = (slice(&indptr, "indptr")?, slice(&indices, "indices")?, slice(&data, "data")?);
+    py.detach(|| crate::sparse::sparse_llt_check(n, p, i, d))
+        .map_err(|e| to_pyerr(py, e))
+}
+
+/// Builds (or, with `materialize=False`, only plans) the diagonal-noise kernel.
+///
+/// Returns a dict with `n_states, n_choices, nnz, dropped_mass, bytes` and, when
+/// materialized, `row_groups, indptr` (int64), `indices` (uint32), `data` (float64).
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn build_kernel<'py>(
+    py: Python<'py>,
+    lower: PyReadonlyArray1<'py, f64>,
+    upper: PyReadonlyArray1<'py, f64>,
+    counts: PyReadonlyArray1<'py, u64>,
+    shifts: PyReadonlyArray2<'py, f64>,
+    sigma: PyReadonlyArray1<'py, f64>,
+    cutoff: f64,
+    n_internal: usize,
+    memory_limit: u64,
+    materialize: bool,
+) -> PyResult<Bound<'py, PyDict>> {
+    let counts: Vec<usize> = slice(&counts, "counts")?.iter().map(|&c| c as usize).collect();
+    let grid = Grid::new(slice(&lower, "lower")?, slice(&upper, "upper")?, &counts)
+        .map_err(|e| to_pyerr(py, e))?;
+    if shifts.shape()[1] != grid.dim() {
+        return Err(to_pyerr(
+            py,
+            CoreError::invalid(
+                "inputs",
+                format!("shifts have {} coordinates, the grid {}", shifts.shape()[1], grid.dim()),
+            ),
+        ));
+    }
+    let shifts = shifts.as_slice().map_err(|_| {
+        pyo3::exceptions::PyValueError::new_err("`shifts` must be C-contiguous")
+    })?;
+    let sigma = slice(&sigma, "sigma")?;
+    let spec = KernelSpec { grid: &grid, shifts, sigma, cutoff, n_internal };
+    let out = py
+        .detach(|| -> Result<_, CoreError> {
+            if materialize {
+                let (m, st) = kernel::build(spec, memory_limit)?;
+                Ok((Some(m), st))
+            } else {
+                Ok((None, kernel::plan(spec)?.stats))
+            }
+        })
+        .map_err(|e| to_pyerr(py, e))?;
+    let (m, st) = out;
+    let d = PyDict::new(py);
+    d.set_item("n_states", st.n_states)?;
+    d.set_item("n_choices", st.n_choices)?;
+    d.set_item("nnz", st.nnz)?;
+    d.set_item("dropped_mass", st.dropped_mass)?;
+    d.set_item("bytes", st.bytes)?;
+    if let Some(m) = m {
+        let rg: Vec<i64> = m.row_groups.iter().map(|&x| x as i64).collect();
+        let ip: Vec<i64> = m.indptr.iter().map(|&x| x as i64).collect();
+        d.set_item("row_groups", rg.into_pyarray(py))?;
+        d.set_item("indptr", ip.into_pyarray(py))?;
+        d.set_item("indices", m.indices.into_pyarray(py))?;
+        d.set_item("data", m.data.into_pyarray(py))?;
+    }
+    Ok(d)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn mdp_ref<'a>(
+    n_states: usize,
+    row_groups: &'a PyReadonlyArray1<'_, i64>,
+    indptr: &'a PyReadonlyArray1<'_, i64>,
+    indices: &'a PyReadonlyArray1<'_, u32>,
+    data: &'a PyReadonlyArray1<'_, f64>,
+    n_internal: usize,
+) -> PyResult<MdpRef<'a>> {
+    Ok(MdpRef {
+        n_states,
+        row_groups: slice(row_groups, "row_groups")?,
+        indptr: slice(indptr, "indptr")?,
+        indices: slice(indices, "indices")?,
+        data: slice(data, "data")?,
+        n_internal,
+    })
+}
+
+/// Validates user CSR data (shapes, indices in range, probabilities, row sums).
+#[pyfunction]
+fn validate_csr(
+    py: Python<'_>,
+    n_states: usize,
+    row_groups: PyReadonlyArray1<'_, i64>,
+    indptr: PyReadonlyArray1<'_, i64>,
+    indices: PyReadonlyArray1<'_, u32>,
+    data: PyReadonlyArray1<'_, f64>,
+    n_internal: usize,
+) -> PyResult<()> {
+    let m = mdp_ref(n_states, &row_groups, &indptr, &indices, &data, n_internal)?;
+    py.detach(|| mdp::validate(&m)).map_err(|e| to_pyerr(py, e))
+}
+
+fn run_vi<'py, P: PolicyInt + numpy::Element>(
+    py: Python<'py>,
+    m: &MdpRef<'_>,
+    pb: &Problem<'_>,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let n = m.n_states;
+    let h = pb.horizon;
+    let mut values = vec![0.0f64; (h + 1) * n];
+    let mut policy = vec![P::default(); h * n];
+    let mut pending: Option<PyErr> = None;
+    let res = py.detach(|| {
+        let mut cancel = || {
+            Python::attach(|py| match py.check_signals() {
+                Ok(()) => false,
+                Err(e) => {
+                    pending = Some(e);
+                    true
+                }
+            })
+        };
+        vi::value_iteration(m, pb, &mut values, &mut policy, &mut cancel)
+    });
+    if let Some(e) = pending {
+        return Err(e);
+    }
+    res.map_err(|e| to_pyerr(py, e))?;
+    let v = PyArray1::from_vec(py, values).reshape([h + 1, n])?;
+    let p = PyArray1::from_vec(py, policy).reshape([h, n])?;
+    Ok((v.into_any(), p.into_any()))
+}
+
+/// Finite-horizon safety (`target=None`) or reach-avoid value iteration.
+///
+/// Returns `(values, policy)`: float64 `(horizon + 1, n_states)` and the smallest of
+/// uint8/uint16/uint32 that holds every input index, `(horizon, n_states)`.
+#[pyfunction]
+#[pyo3(signature = (n_states, row_groups, indptr, indices, data, n_internal, safe, target, horizon))]
+#[allow(clippy::too_many_arguments)]
+fn value_iteration<'py>(
+    py: Python<'py>,
+    n_states: usize,
+    row_groups: PyReadonlyArray1<'py, i64>,
+    indptr: PyReadonlyArray1<'py, i64>,
+    indices: PyReadonlyArray1<'py, u32>,
+    data: PyReadonlyArray1<'py, f64>,
+    n_internal: usize,
+    safe: PyReadonlyArray1<'py, bool>,
+    target: Option<PyReadonlyArray1<'py, bool>>,
+    horizon: usize,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let m = mdp_ref(n_states, &row_groups, &indptr, &indices, &data, n_internal)?;
+    let safe = slice(&safe, "safe")?;
+    let target = match &target {
+        Some(t) => Some(slice(t, "target")?),
+        None => None,
+    };
+    let pb = Problem { safe, target, horizon };
+    // Structure is checked again inside; this pass only sizes the policy type.
+    py.detach(|| mdp::check_structure(&m)).map_err(|e| to_pyerr(py, e))?;
+    let k = vi::max_inputs(&m);
+    if k <= 1 << 8 {
+        run_vi::<u8>(py, &m, &pb)
+    } else if k <= 1 << 16 {
+        run_vi::<u16>(py, &m, &pb)
+    } else {
+        run_vi::<u32>(py, &m, &pb)
+    }
 }
 
 #[pymodule]
@@ -45,5 +231,162 @@ fn sparse_llt_check(
 fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add_function(wrap_pyfunction!(sparse_llt_check, m)?)?;
+    m.add_function(wrap_pyfunction!(build_kernel, m)?)?;
+    m.add_function(wrap_pyfunction!(validate_csr, m)?)?;
+    m.add_function(wrap_pyfunction!(value_iteration, m)?)?;
+    // ---- bindings of the "scale" helper (issue 5) below this line ----
+    m.add_function(wrap_pyfunction!(structured_plan, m)?)?;
+    m.add_function(wrap_pyfunction!(structured_value_iteration, m)?)?;
     Ok(())
+}
+
+// ==== bindings of the "scale" helper (issue 5): structured engine, affine kernels ====
+
+fn structured_plan_of(
+    py: Python<'_>,
+    lower: &PyReadonlyArray1<'_, f64>,
+    upper: &PyReadonlyArray1<'_, f64>,
+    counts: &PyReadonlyArray1<'_, u64>,
+    shifts: &PyReadonlyArray2<'_, f64>,
+    sigma: &PyReadonlyArray1<'_, f64>,
+    cutoff: f64,
+    n_internal: usize,
+) -> PyResult<crate::structured::Plan> {
+    let counts: Vec<usize> = slice(counts, "counts")?.iter().map(|&c| c as usize).collect();
+    let grid = Grid::new(slice(lower, "lower")?, slice(upper, "upper")?, &counts)
+        .map_err(|e| to_pyerr(py, e))?;
+    let d = grid.dim();
+    let bad = |msg: String| to_pyerr(py, CoreError::invalid("inputs", msg));
+    if shifts.shape()[1] != d {
+        return Err(bad(format!("shifts have {} coordinates, the grid {d}", shifts.shape()[1])));
+    }
+    let n_ch = shifts.shape()[0];
+    if n_internal == 0 || n_ch % n_internal != 0 {
+        return Err(bad(format!("{n_ch} choices are not a multiple of n_internal = {n_internal}")));
+    }
+    let sigma = slice(sigma, "noise_std")?;
+    if sigma.len() != d {
+        return Err(to_pyerr(
+            py,
+            CoreError::invalid("noise_std", format!("need {d} values, got {}", sigma.len())),
+        ));
+    }
+    let sh = shifts.as_slice().map_err(|_| {
+        pyo3::exceptions::PyValueError::new_err("`shifts` must be C-contiguous")
+    })?;
+    let axes = crate::structured::Axis1d::from_grid(&grid, sigma);
+    py.detach(|| crate::structured::Plan::new(axes, sh, n_ch / n_internal, n_internal, cutoff))
+        .map_err(|e| to_pyerr(py, e))
+}
+
+/// Plans the structured engine: `{n_classes, working_bytes, n_cells}`.
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn structured_plan<'py>(
+    py: Python<'py>,
+    lower: PyReadonlyArray1<'py, f64>,
+    upper: PyReadonlyArray1<'py, f64>,
+    counts: PyReadonlyArray1<'py, u64>,
+    shifts: PyReadonlyArray2<'py, f64>,
+    sigma: PyReadonlyArray1<'py, f64>,
+    cutoff: f64,
+    n_internal: usize,
+) -> PyResult<Bound<'py, PyDict>> {
+    let plan = structured_plan_of(py, &lower, &upper, &counts, &shifts, &sigma, cutoff, n_internal)?;
+    let d = PyDict::new(py);
+    d.set_item("n_classes", plan.n_classes())?;
+    d.set_item("working_bytes", plan.working_bytes())?;
+    d.set_item("n_cells", plan.n_cells())?;
+    Ok(d)
+}
+
+fn run_structured<'py, P: PolicyInt + numpy::Element>(
+    py: Python<'py>,
+    plan: &crate::structured::Plan,
+    safe: &[bool],
+    target: Option<&[bool]>,
+    horizon: usize,
+    keep_all: bool,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let n = plan.n_cells() + 1;
+    let rows = if keep_all { horizon + 1 } else { 1 };
+    let mut values = vec![0.0f64; rows * n];
+    let mut policy = vec![P::default(); horizon * n];
+    let mut pending: Option<PyErr> = None;
+    let res = py.detach(|| {
+        let mut cancel = || {
+            Python::attach(|py| match py.check_signals() {
+                Ok(()) => false,
+                Err(e) => {
+                    pending = Some(e);
+                    true
+                }
+            })
+        };
+        plan.run(safe, target, horizon, &mut values, keep_all, &mut policy, &mut cancel)
+    });
+    if let Some(e) = pending {
+        return Err(e);
+    }
+    res.map_err(|e| to_pyerr(py, e))?;
+    let v = PyArray1::from_vec(py, values).reshape([rows, n])?;
+    let p = PyArray1::from_vec(py, policy).reshape([horizon, n])?;
+    Ok((v.into_any(), p.into_any()))
+}
+
+/// Structured (shift-invariant, no stored kernel) safety / reach-avoid value iteration.
+///
+/// `shifts`: (n_inputs * n_internal, dim) total shifts ν̂ + D̃ŵ, u-major. Returns
+/// `(values, policy)` like `value_iteration`; with `keep_all=False` only step 0 of the
+/// values is kept (shape (1, n_states)).
+#[pyfunction]
+#[pyo3(signature = (lower, upper, counts, shifts, sigma, cutoff, n_internal, safe, target, horizon, keep_all=true, memory_limit=u64::MAX))]
+#[allow(clippy::too_many_arguments)]
+fn structured_value_iteration<'py>(
+    py: Python<'py>,
+    lower: PyReadonlyArray1<'py, f64>,
+    upper: PyReadonlyArray1<'py, f64>,
+    counts: PyReadonlyArray1<'py, u64>,
+    shifts: PyReadonlyArray2<'py, f64>,
+    sigma: PyReadonlyArray1<'py, f64>,
+    cutoff: f64,
+    n_internal: usize,
+    safe: PyReadonlyArray1<'py, bool>,
+    target: Option<PyReadonlyArray1<'py, bool>>,
+    horizon: usize,
+    keep_all: bool,
+    memory_limit: u64,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let plan = structured_plan_of(py, &lower, &upper, &counts, &shifts, &sigma, cutoff, n_internal)?;
+    let safe = slice(&safe, "safe")?;
+    let target = match &target {
+        Some(t) => Some(slice(t, "target")?),
+        None => None,
+    };
+    let n = plan.n_cells() as u64 + 1;
+    let n_u = shifts.shape()[0] / n_internal;
+    let pol_bytes: u64 = if n_u <= 1 << 8 { 1 } else if n_u <= 1 << 16 { 2 } else { 4 };
+    let rows = if keep_all { horizon as u64 + 1 } else { 1 };
+    let need = plan.working_bytes() + rows * n * 8 + horizon as u64 * n * pol_bytes;
+    if need > memory_limit {
+        return Err(to_pyerr(
+            py,
+            CoreError::MemoryLimit {
+                estimate_bytes: need,
+                limit_bytes: memory_limit,
+                what: format!(
+                    "structured value iteration ({} classes, horizon {horizon}, {} values kept)",
+                    plan.n_classes(),
+                    if keep_all { "all" } else { "step-0" }
+                ),
+            },
+        ));
+    }
+    if n_u <= 1 << 8 {
+        run_structured::<u8>(py, &plan, safe, target, horizon, keep_all)
+    } else if n_u <= 1 << 16 {
+        run_structured::<u16>(py, &plan, safe, target, horizon, keep_all)
+    } else {
+        run_structured::<u32>(py, &plan, safe, target, horizon, keep_all)
+    }
 }

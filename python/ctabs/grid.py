@@ -1,0 +1,262 @@
+"""The quantization Π of SPEC §3 (eq. ``eq:Pi_delta``): a uniform rectilinear grid."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ctabs.exceptions import InvalidArgumentError
+
+__all__ = ["Grid"]
+
+
+def as_vector(x: ArrayLike, name: str, dim: int | None = None) -> NDArray[np.float64]:
+    """A finite float64 vector (a scalar counts as length 1 unless ``dim`` is given)."""
+    try:
+        a = np.array(x, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise InvalidArgumentError(f"{name}: not an array of numbers ({e})", name) from None
+    if a.ndim == 0:
+        a = np.full(dim if dim is not None else 1, float(a))
+    if a.ndim != 1 or a.shape[0] == 0 or (dim is not None and a.shape[0] != dim):
+        want = f"({dim},)" if dim is not None else "(n,) with n >= 1"
+        raise InvalidArgumentError(f"{name}: need shape {want}, got {a.shape}", name)
+    bad = np.flatnonzero(~np.isfinite(a))
+    if bad.size:
+        raise InvalidArgumentError(f"{name}: entry {int(bad[0])} is {a[bad[0]]!r}", name)
+    return a
+
+
+def as_matrix(x: ArrayLike, name: str, cols: int | None = None) -> NDArray[np.float64]:
+    """A finite 2-D float64 array with ``cols`` columns (a vector counts as one row)."""
+    try:
+        a = np.array(x, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise InvalidArgumentError(f"{name}: not an array of numbers ({e})", name) from None
+    if a.ndim == 1 and cols is not None and a.shape[0] == cols:
+        a = a[None, :]
+    if a.ndim != 2 or a.shape[0] == 0 or (cols is not None and a.shape[1] != cols):
+        want = f"(n, {cols})" if cols is not None else "(n, m)"
+        raise InvalidArgumentError(f"{name}: need shape {want}, got {a.shape}", name)
+    bad = np.argwhere(~np.isfinite(a))
+    if bad.size:
+        r, c = (int(v) for v in bad[0])
+        raise InvalidArgumentError(f"{name}: entry [{r}, {c}] is {a[r, c]!r}", name)
+    return np.ascontiguousarray(a)
+
+
+# (upper - lower) / widths must be this close to an integer for `widths` to be accepted.
+_WIDTH_REL_TOL = 1e-9
+
+
+class Grid:
+    """Uniform grid on the box ``[lower, upper]`` with cell centres as representatives.
+
+    Cell ``i`` on axis ``j`` is ``[lower_j + i η_j, lower_j + (i+1) η_j)``; the box's upper
+    face belongs to the last cell, so every point of the closed box has a cell. Cells are
+    numbered in row-major (C) order, last axis fastest; points outside the box map to the
+    sink index ``n_cells``.
+
+    Parameters
+    ----------
+    lower, upper : array_like, shape (dim,)
+        The box X̂ (finite, ``lower < upper`` on every axis).
+    widths : array_like, shape (dim,) or float, optional
+        Cell widths η. ``(upper - lower) / widths`` must be an integer on every axis (within
+        a relative 1e-9); the widths are then recomputed as ``(upper - lower) / counts``.
+    counts : array_like of int, shape (dim,) or int, optional
+        Number of cells per axis. Give exactly one of ``widths`` and ``counts``.
+
+    Attributes
+    ----------
+    lower, upper, widths : ndarray of float64, shape (dim,)
+    counts : ndarray of int64, shape (dim,)
+    dim, n_cells : int
+    delta : float
+        ``δ = sup_x ||Π(x) − x||₂ = ½ ||η||₂`` (half the cell diagonal, attained at a
+        corner; the paper's cell diameter is twice this).
+    """
+
+    def __init__(
+        self,
+        lower: ArrayLike,
+        upper: ArrayLike,
+        widths: ArrayLike | None = None,
+        counts: ArrayLike | None = None,
+    ) -> None:
+        lo = as_vector(lower, "lower")
+        dim = lo.shape[0]
+        up = as_vector(upper, "upper", dim)
+        empty = np.flatnonzero(~(up > lo))
+        if empty.size:
+            j = int(empty[0])
+            raise InvalidArgumentError(
+                f"upper: the box is empty on axis {j} (lower = {lo[j]!r}, upper = {up[j]!r})",
+                "upper",
+            )
+        if (widths is None) == (counts is None):
+            raise InvalidArgumentError("give exactly one of `widths` and `counts`", "widths")
+        if widths is not None:
+            w = as_vector(widths, "widths", dim)
+            bad = np.flatnonzero(~(w > 0))
+            if bad.size:
+                j = int(bad[0])
+                raise InvalidArgumentError(f"widths: axis {j} has width {w[j]!r} <= 0", "widths")
+            ratio = (up - lo) / w
+            n = np.rint(ratio)
+            tol = _WIDTH_REL_TOL * np.maximum(ratio, 1)
+            off = np.flatnonzero((np.abs(ratio - n) > tol) | (n < 1))
+            if off.size:
+                j = int(off[0])
+                raise InvalidArgumentError(
+                    f"widths: on axis {j} the box length {up[j] - lo[j]!r} is not a whole "
+                    f"number of cells of width {w[j]!r} ({ratio[j]!r}); pass `counts` instead",
+                    "widths",
+                )
+            cnt = n.astype(np.int64)
+        else:
+            c = np.asarray(counts)
+            if c.ndim == 0:
+                c = np.full(dim, c)
+            if c.shape != (dim,) or not np.issubdtype(c.dtype, np.integer):
+                if c.shape == (dim,) and np.all(np.asarray(c, dtype=float) == np.rint(c)):
+                    c = np.asarray(c, dtype=np.int64)
+                else:
+                    raise InvalidArgumentError(
+                        f"counts: need {dim} integers (one per axis), got {counts!r}", "counts"
+                    )
+            if np.any(c < 1):
+                raise InvalidArgumentError(f"counts: every axis needs >= 1 cell, got {c}", "counts")
+            cnt = c.astype(np.int64)
+        total = 1
+        for k in cnt:
+            total *= int(k)
+        if total >= 2**32 - 1:
+            raise InvalidArgumentError(
+                f"counts: {total} cells exceed the 32-bit state index range", "counts"
+            )
+        self.lower: NDArray[np.float64] = lo
+        self.upper: NDArray[np.float64] = up
+        self.counts: NDArray[np.int64] = cnt
+        # Same formula as the Rust core (grid.rs), so both sides see the same edges.
+        self.widths: NDArray[np.float64] = (up - lo) / cnt
+        self.dim: int = dim
+        self.n_cells: int = total
+        self.delta: float = 0.5 * float(np.sqrt(np.sum(self.widths**2)))
+        for a in (self.lower, self.upper, self.counts, self.widths):
+            a.flags.writeable = False
+
+    def __repr__(self) -> str:
+        return (
+            f"Grid(lower={self.lower.tolist()}, upper={self.upper.tolist()}, "
+            f"counts={self.counts.tolist()})"
+        )
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Grid):
+            return NotImplemented
+        return (
+            np.array_equal(self.lower, other.lower)
+            and np.array_equal(self.upper, other.upper)
+            and np.array_equal(self.counts, other.counts)
+        )
+
+    def __hash__(self) -> int:
+        return hash((self.lower.tobytes(), self.upper.tobytes(), self.counts.tobytes()))
+
+    @property
+    def strides(self) -> NDArray[np.int64]:
+        """Flat-index step of one cell along each axis (C order)."""
+        s = np.ones(self.dim, dtype=np.int64)
+        for j in range(self.dim - 2, -1, -1):
+            s[j] = s[j + 1] * self.counts[j + 1]
+        return s
+
+    def axis_edges(self, j: int) -> NDArray[np.float64]:
+        """The ``counts[j] + 1`` cell faces on axis ``j`` (the last one is ``upper[j]``)."""
+        e = self.lower[j] + np.arange(self.counts[j] + 1) * self.widths[j]
+        e[-1] = self.upper[j]
+        return e
+
+    def axis_centers(self, j: int) -> NDArray[np.float64]:
+        """Cell centres on axis ``j``."""
+        return self.lower[j] + (np.arange(self.counts[j]) + 0.5) * self.widths[j]
+
+    def centers(self) -> NDArray[np.float64]:
+        """Cell centres, shape ``(n_cells, dim)``, row ``i`` the centre of flat cell ``i``."""
+        axes = [self.axis_centers(j) for j in range(self.dim)]
+        mesh = np.meshgrid(*axes, indexing="ij")
+        return np.stack([m.ravel() for m in mesh], axis=1)
+
+    def _axis_index(self, j: int, x: NDArray[np.float64]) -> NDArray[np.int64]:
+        """Per-axis cell index, -1 outside ``[lower_j, upper_j]``; the same floating-point
+        recipe as the Rust core (``Grid::axis_index``), so both agree bit for bit."""
+        n = int(self.counts[j])
+        lo, w = self.lower[j], self.widths[j]
+        inside = (x >= lo) & (x <= self.upper[j])
+        with np.errstate(invalid="ignore"):
+            i = np.floor((np.where(inside, x, lo) - lo) / w).astype(np.int64)
+        i = np.minimum(i, n - 1)
+        # Correct a division that rounded across a cell face (faces lo + k w, k < n).
+        up_step = (i + 1 < n) & (x >= lo + (i + 1) * w)
+        down_step = ~up_step & (i > 0) & (x < lo + i * w)
+        i = i + up_step.astype(np.int64) - down_step.astype(np.int64)
+        return np.where(inside, i, -1)
+
+    def index_of(self, points: ArrayLike) -> NDArray[np.int64]:
+        """Flat index of Π(x) for each point; ``n_cells`` (the sink) outside the closed box.
+
+        Parameters
+        ----------
+        points : array_like, shape (n, dim) or (dim,)
+
+        Returns
+        -------
+        ndarray of int64, shape (n,) (or a 0-d array for a single point)
+        """
+        p = np.asarray(points, dtype=float)
+        single = p.ndim == 1
+        if single:
+            p = p[None, :]
+        if p.ndim != 2 or p.shape[1] != self.dim:
+            raise InvalidArgumentError(
+                f"points: need shape (n, {self.dim}), got {np.shape(points)}", "points"
+            )
+        if np.isnan(p).any():
+            raise InvalidArgumentError("points: contains NaN", "points")
+        flat = np.zeros(p.shape[0], dtype=np.int64)
+        outside = np.zeros(p.shape[0], dtype=bool)
+        strides = self.strides
+        for j in range(self.dim):
+            i = self._axis_index(j, p[:, j])
+            outside |= i < 0
+            flat += np.maximum(i, 0) * strides[j]
+        flat[outside] = self.n_cells
+        return flat[0] if single else flat
+
+    def flat_index(self, multi: ArrayLike) -> NDArray[np.int64]:
+        """Flat index of multi-indices, shape ``(n, dim)`` or ``(dim,)``."""
+        m = np.asarray(multi)
+        if m.shape[-1:] != (self.dim,) or not np.issubdtype(m.dtype, np.integer):
+            raise InvalidArgumentError(
+                f"multi: need integers of shape (n, {self.dim}), got {m.shape} {m.dtype}", "multi"
+            )
+        if np.any(m < 0) or np.any(m >= self.counts):
+            raise InvalidArgumentError("multi: index outside the grid", "multi")
+        return np.asarray(m @ self.strides, dtype=np.int64)
+
+    def multi_index(self, flat: ArrayLike) -> NDArray[np.int64]:
+        """Multi-indices of flat indices; shape ``(n, dim)`` (or ``(dim,)``)."""
+        f = np.asarray(flat)
+        if not np.issubdtype(f.dtype, np.integer):
+            raise InvalidArgumentError(f"flat: need integers, got {f.dtype}", "flat")
+        if np.any(f < 0) or np.any(f >= self.n_cells):
+            raise InvalidArgumentError(f"flat: index outside 0..{self.n_cells - 1}", "flat")
+        return np.stack(np.unravel_index(f, tuple(int(c) for c in self.counts)), axis=-1).astype(
+            np.int64
+        )
+
+    def center_of(self, flat: ArrayLike) -> NDArray[np.float64]:
+        """Centres of the given flat cells."""
+        m = self.multi_index(flat)
+        return self.lower + (m + 0.5) * self.widths

@@ -1,0 +1,593 @@
+"""Finite MDPs: the abstraction's transition kernel (SPEC §3, eq. ``Eq:1``) in sparse form.
+
+Rows are choices, grouped by state (CSR with row groups, as in Storm and PRISM); column
+indices are ``uint32`` and probabilities ``float64``. One absorbing sink state collects
+everything that leaves the grid and every probability dropped by truncation, so safety
+values computed on the kernel are lower bounds.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.sparse as sp
+from numpy.typing import ArrayLike, NDArray
+
+from ctabs import _core
+from ctabs.exceptions import InvalidArgumentError
+from ctabs.grid import Grid, as_matrix, as_vector
+
+__all__ = ["FiniteMDP", "ShiftStructure", "build_mdp", "default_memory_limit"]
+
+# Covariances with |correlation| below this are treated as diagonal: the effect on any
+# cell probability is of the same order, far below the truncation cutoffs in use.
+_CORRELATION_TOL = 1e-12
+
+
+def default_memory_limit() -> int:
+    """80 % of the machine's memory (``MemTotal`` of ``/proc/meminfo``), in bytes.
+
+    Falls back to ``os.sysconf`` where ``/proc/meminfo`` is missing.
+    """
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemTotal:"):
+                    return int(0.8 * int(line.split()[1]) * 1024)
+    except OSError:
+        pass
+    try:
+        return int(0.8 * os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"))
+    except (ValueError, OSError, AttributeError):
+        return 8 << 30
+
+
+@dataclass(frozen=True, eq=False)
+class ShiftStructure:
+    """The data of a shift-form abstraction ``Π(x + ν̂ + D̃ŵ + R̃ς)`` with diagonal noise.
+
+    Enough to rebuild any kernel row, and all the structured engine needs: the kernel is
+    shift-invariant (SPEC §3), so one stencil per input shift serves every row.
+
+    Attributes
+    ----------
+    grid : Grid
+    inputs : ndarray, shape (n_u, dim)
+        Abstract input shifts ν̂.
+    noise_std : ndarray, shape (dim,)
+        Per-axis standard deviation σ_j of ``R̃ς`` (0: deterministic on that axis).
+    D_tilde : ndarray, shape (dim, p), or None
+    w_points : ndarray, shape (n_w, p), or None
+        Internal inputs ŵ (adversarial: max over ν̂ of min over ŵ).
+    cutoff : float
+        Truncation threshold on each axis's 1-D cell probabilities.
+    """
+
+    grid: Grid
+    inputs: NDArray[np.float64]
+    noise_std: NDArray[np.float64]
+    D_tilde: NDArray[np.float64] | None
+    w_points: NDArray[np.float64] | None
+    cutoff: float
+
+    @property
+    def n_inputs(self) -> int:
+        return int(self.inputs.shape[0])
+
+    @property
+    def n_internal(self) -> int:
+        return 1 if self.w_points is None else int(self.w_points.shape[0])
+
+    @property
+    def shifts(self) -> NDArray[np.float64]:
+        """Total shift ``ν̂ + D̃ŵ`` per choice, shape ``(n_u * n_w, dim)``, u-major."""
+        return _shifts(self.inputs, self.D_tilde, self.w_points)
+
+
+def _shifts(
+    inputs: NDArray[np.float64],
+    D_tilde: NDArray[np.float64] | None,
+    w_points: NDArray[np.float64] | None,
+) -> NDArray[np.float64]:
+    if D_tilde is None or w_points is None:
+        return np.ascontiguousarray(inputs)
+    dw = w_points @ D_tilde.T  # (n_w, dim)
+    s = inputs[:, None, :] + dw[None, :, :]
+    return np.ascontiguousarray(s.reshape(-1, inputs.shape[1]))
+
+
+def _readonly(a: NDArray[Any]) -> NDArray[Any]:
+    a.flags.writeable = False
+    return a
+
+
+class FiniteMDP:
+    """A finite MDP with one row per choice, the rows of a state contiguous.
+
+    Build one with :func:`build_mdp` (the abstraction of SPEC §3) or
+    :meth:`FiniteMDP.from_csr` (any MDP).
+
+    Attributes
+    ----------
+    n_states : int
+        Number of states, the sink included.
+    n_choices, nnz : int
+        Rows and stored nonzeros (``nnz`` also known without a stored kernel).
+    sink : int or None
+        Index of the absorbing sink (``grid.n_cells`` for :func:`build_mdp`).
+    dropped_mass : float
+        The largest probability a row sends to the sink by truncation alone (not by
+        leaving the grid); never renormalized onto other cells.
+    n_internal : int
+        Internal-input choices per input (consecutive rows of a state); with
+        ``n_internal > 1`` values are max over inputs of min over internal inputs.
+    grid : Grid or None
+    structure : ShiftStructure or None
+        Set when the structured engine can apply.
+    materialized : bool
+        Whether the kernel is stored (``build_mdp(..., materialize=False)`` stores none).
+    """
+
+    def __init__(
+        self,
+        *,
+        n_states: int,
+        n_choices: int,
+        nnz: int,
+        row_groups: NDArray[np.int64] | None,
+        indptr: NDArray[np.int64] | None,
+        indices: NDArray[np.uint32] | None,
+        data: NDArray[np.float64] | None,
+        n_internal: int = 1,
+        sink: int | None = None,
+        dropped_mass: float = 0.0,
+        grid: Grid | None = None,
+        structure: ShiftStructure | None = None,
+    ) -> None:
+        self.n_states = int(n_states)
+        self.n_choices = int(n_choices)
+        self.nnz = int(nnz)
+        self.n_internal = int(n_internal)
+        self.sink = sink
+        self.dropped_mass = float(dropped_mass)
+        self.grid = grid
+        self.structure = structure
+        self._row_groups = None if row_groups is None else _readonly(row_groups)
+        self._indptr = None if indptr is None else _readonly(indptr)
+        self._indices = None if indices is None else _readonly(indices)
+        self._data = None if data is None else _readonly(data)
+
+    def __repr__(self) -> str:
+        return (
+            f"FiniteMDP(n_states={self.n_states}, n_choices={self.n_choices}, nnz={self.nnz}, "
+            f"n_internal={self.n_internal}, sink={self.sink}, "
+            f"dropped_mass={self.dropped_mass:.3g}, materialized={self.materialized})"
+        )
+
+    @property
+    def materialized(self) -> bool:
+        return self._data is not None
+
+    def _arrays(
+        self,
+    ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.uint32], NDArray[np.float64]]:
+        if (
+            self._row_groups is None
+            or self._indptr is None
+            or self._indices is None
+            or self._data is None
+        ):
+            raise InvalidArgumentError(
+                "mdp: this MDP was built with materialize=False and stores no kernel; only "
+                "the structured engine can use it (rebuild with materialize=True)",
+                "mdp",
+            )
+        return self._row_groups, self._indptr, self._indices, self._data
+
+    @property
+    def row_groups(self) -> NDArray[np.int64]:
+        """Row-group starts, length ``n_states + 1`` (state ``s`` owns rows
+        ``row_groups[s]:row_groups[s+1]``)."""
+        return self._arrays()[0]
+
+    @property
+    def indptr(self) -> NDArray[np.int64]:
+        return self._arrays()[1]
+
+    @property
+    def indices(self) -> NDArray[np.uint32]:
+        return self._arrays()[2]
+
+    @property
+    def data(self) -> NDArray[np.float64]:
+        return self._arrays()[3]
+
+    @property
+    def n_inputs(self) -> NDArray[np.int64]:
+        """Number of inputs (choice groups) per state."""
+        return np.diff(self.row_groups) // self.n_internal
+
+    @classmethod
+    def from_csr(
+        cls,
+        indptr: ArrayLike,
+        indices: ArrayLike,
+        data: ArrayLike,
+        row_groups: ArrayLike,
+        n_internal: int = 1,
+    ) -> FiniteMDP:
+        """An MDP from CSR arrays with row groups (Storm's / PRISM's layout).
+
+        Parameters
+        ----------
+        indptr : array_like of int, shape (n_choices + 1,)
+        indices : array_like of int, shape (nnz,)
+            Successor states, ``0 <= j < n_states``.
+        data : array_like of float, shape (nnz,)
+            Probabilities: finite, non-negative, each row summing to 1 within 1e-9.
+        row_groups : array_like of int, shape (n_states + 1,)
+            State ``s`` owns rows ``row_groups[s]:row_groups[s+1]`` (at least one).
+        n_internal : int
+            Consecutive rows per input; every state's row count must be a multiple.
+
+        Raises
+        ------
+        InvalidArgumentError
+            Naming the offending array and entry.
+        """
+        ip = _int_array(indptr, "indptr")
+        rg = _int_array(row_groups, "row_groups")
+        idx64 = _int_array(indices, "indices")
+        try:
+            dat = np.ascontiguousarray(np.asarray(data, dtype=np.float64).ravel())
+        except (TypeError, ValueError) as e:
+            raise InvalidArgumentError(f"data: not an array of numbers ({e})", "data") from None
+        if np.ndim(data) != 1:
+            raise InvalidArgumentError(f"data: need a 1-D array, got {np.shape(data)}", "data")
+        if not isinstance(n_internal, int | np.integer) or n_internal < 1:
+            raise InvalidArgumentError(
+                f"n_internal: need an int >= 1, got {n_internal!r}", "n_internal"
+            )
+        if rg.shape[0] < 2:
+            raise InvalidArgumentError(
+                "row_groups: need at least one state (length >= 2)", "row_groups"
+            )
+        n_states = rg.shape[0] - 1
+        if n_states >= 2**32:
+            raise InvalidArgumentError(
+                f"row_groups: {n_states} states exceed 2**32 - 1", "row_groups"
+            )
+        if idx64.size and (idx64.min() < 0 or idx64.max() >= n_states):
+            k = int(np.flatnonzero((idx64 < 0) | (idx64 >= n_states))[0])
+            raise InvalidArgumentError(
+                f"indices: entry {k} = {int(idx64[k])} is not a state (n_states = {n_states})",
+                "indices",
+            )
+        idx = np.ascontiguousarray(idx64.astype(np.uint32))
+        _core.validate_csr(n_states, rg, ip, idx, dat, int(n_internal))
+        return cls(
+            n_states=n_states,
+            n_choices=ip.shape[0] - 1,
+            nnz=dat.shape[0],
+            row_groups=rg,
+            indptr=ip,
+            indices=idx,
+            data=dat,
+            n_internal=int(n_internal),
+        )
+
+    def to_scipy(self) -> tuple[sp.csr_matrix, NDArray[np.int64]]:
+        """``(matrix, row_groups)``: a SciPy CSR matrix of shape (n_choices, n_states) and a
+        copy of the row-group starts (length n_states + 1)."""
+        rg, ip, idx, dat = self._arrays()
+        itype = np.int32 if max(self.nnz, self.n_states) < 2**31 else np.int64
+        m = sp.csr_matrix(
+            (dat.copy(), idx.astype(itype), ip.astype(itype)),
+            shape=(self.n_choices, self.n_states),
+        )
+        return m, rg.copy()
+
+    def _labels(
+        self,
+        safe: ArrayLike | None,
+        target: ArrayLike | None,
+        init: ArrayLike | None,
+    ) -> dict[str, NDArray[np.bool_]]:
+        labels: dict[str, NDArray[np.bool_]] = {}
+        if init is None:
+            labels["init"] = np.ones(self.n_states, dtype=bool)
+        else:
+            labels["init"] = _mask(init, self.n_states, "init", self.sink, keep_sink=True)
+        if safe is not None:
+            labels["safe"] = _mask(safe, self.n_states, "safe", self.sink)
+        if target is not None:
+            labels["target"] = _mask(target, self.n_states, "target", self.sink)
+        return labels
+
+    def to_drn(
+        self,
+        path: str | os.PathLike[str],
+        safe: ArrayLike | None = None,
+        target: ArrayLike | None = None,
+        init: ArrayLike | None = None,
+    ) -> Path:
+        """Write Storm's explicit DRN format (``stormpy.build_model_from_drn`` reads it).
+
+        Parameters
+        ----------
+        path : path-like
+        safe, target : array_like of bool, shape (n_states,), optional
+            Written as the state labels ``"safe"`` and ``"target"`` (the sink never
+            carries them).
+        init : array_like of bool, shape (n_states,), optional
+            States labelled ``"init"``; default all, so Storm keeps (and reports) every
+            state.
+
+        Returns
+        -------
+        pathlib.Path
+        """
+        rg, ip, idx, dat = self._arrays()
+        labels = self._labels(safe, target, init)
+        names = list(labels)
+        p = Path(path)
+        with open(p, "w") as f:
+            f.write("// Exported by ctabs\n@type: MDP\n@value_type: double\n@parameters\n\n")
+            f.write("@reward_models\n\n")
+            f.write(f"@nr_states\n{self.n_states}\n@nr_choices\n{self.n_choices}\n@model\n")
+            for s in range(self.n_states):
+                lab = " ".join(n for n in names if labels[n][s])
+                f.write(f"state {s} {lab}\n" if lab else f"state {s}\n")
+                for a, r in enumerate(range(int(rg[s]), int(rg[s + 1]))):
+                    f.write(f"\taction {a}\n")
+                    a0, a1 = int(ip[r]), int(ip[r + 1])
+                    f.write(
+                        "".join(
+                            f"\t\t{int(j)} : {float(v)!r}\n"
+                            for j, v in zip(idx[a0:a1].tolist(), dat[a0:a1].tolist(), strict=True)
+                        )
+                    )
+        return p
+
+    def to_prism(
+        self,
+        prefix: str | os.PathLike[str],
+        safe: ArrayLike | None = None,
+        target: ArrayLike | None = None,
+        init: ArrayLike | None = None,
+    ) -> tuple[Path, Path, Path]:
+        """Write PRISM's explicit files ``prefix.tra``, ``prefix.sta``, ``prefix.lab``.
+
+        States are numbered from 0, choices per state from 0. Labels as in
+        :meth:`to_drn`. Returns the three paths.
+        """
+        rg, ip, idx, dat = self._arrays()
+        labels = self._labels(safe, target, init)
+        base = str(prefix)
+        tra, sta, lab = Path(base + ".tra"), Path(base + ".sta"), Path(base + ".lab")
+        with open(tra, "w") as f:
+            f.write(f"{self.n_states} {self.n_choices} {self.nnz}\n")
+            for s in range(self.n_states):
+                for a, r in enumerate(range(int(rg[s]), int(rg[s + 1]))):
+                    a0, a1 = int(ip[r]), int(ip[r + 1])
+                    f.write(
+                        "".join(
+                            f"{s} {a} {int(j)} {float(v)!r}\n"
+                            for j, v in zip(idx[a0:a1].tolist(), dat[a0:a1].tolist(), strict=True)
+                        )
+                    )
+        with open(sta, "w") as f:
+            f.write("(s)\n")
+            f.write("".join(f"{s}:({s})\n" for s in range(self.n_states)))
+        names = list(labels)
+        with open(lab, "w") as f:
+            f.write(" ".join(f'{i}="{n}"' for i, n in enumerate(names)) + "\n")
+            for s in range(self.n_states):
+                ids = [str(i) for i, n in enumerate(names) if labels[n][s]]
+                if ids:
+                    f.write(f"{s}: {' '.join(ids)}\n")
+        return tra, sta, lab
+
+
+def _int_array(x: ArrayLike, name: str) -> NDArray[np.int64]:
+    a = np.asarray(x)
+    if a.ndim != 1:
+        raise InvalidArgumentError(f"{name}: need a 1-D array, got shape {a.shape}", name)
+    if a.size and not np.issubdtype(a.dtype, np.integer):
+        raise InvalidArgumentError(f"{name}: need integers, got dtype {a.dtype}", name)
+    if a.dtype == np.uint64 and a.size and a.max() > np.iinfo(np.int64).max:
+        raise InvalidArgumentError(f"{name}: entries exceed int64", name)
+    return np.ascontiguousarray(a.astype(np.int64))
+
+
+def _mask(
+    x: ArrayLike, n_states: int, name: str, sink: int | None, keep_sink: bool = False
+) -> NDArray[np.bool_]:
+    """A boolean mask of length ``n_states``; the sink entry is cleared (the sink is never
+    safe and never a target)."""
+    a = np.asarray(x)
+    if a.dtype != np.bool_:
+        if a.size and np.issubdtype(a.dtype, np.number) and np.all(np.isin(a, (0, 1))):
+            a = a.astype(bool)
+        else:
+            raise InvalidArgumentError(f"{name}: need a boolean array, got dtype {a.dtype}", name)
+    if a.shape != (n_states,):
+        raise InvalidArgumentError(
+            f"{name}: need shape ({n_states},) (one entry per state, the sink included), "
+            f"got {a.shape}",
+            name,
+        )
+    a = np.ascontiguousarray(a, dtype=bool).copy()
+    if sink is not None and not keep_sink:
+        a[sink] = False
+    return a
+
+
+def build_mdp(
+    grid: Grid,
+    inputs: ArrayLike,
+    noise_std: ArrayLike | None = None,
+    R_tilde: ArrayLike | None = None,
+    D_tilde: ArrayLike | None = None,
+    w_points: ArrayLike | None = None,
+    cutoff: float = 1e-12,
+    memory_limit: int | None = None,
+    materialize: bool = True,
+) -> FiniteMDP:
+    """The finite abstraction ``x̂' = Π(x̂ + ν̂ + D̃ŵ + R̃ς)`` (SPEC §3, eq. ``Eq:1``).
+
+    States ``0 .. n_cells-1`` are the grid's cells (flat index), state ``n_cells`` the
+    absorbing sink. The choices of a state are ``n_u × n_w``, u-major
+    (``choice = iu * n_w + iw``); the sink has ``n_w`` self-loops. Gaussian cell
+    probabilities are exact: per axis ``Φ((hi − m)/σ) − Φ((lo − m)/σ)`` evaluated with
+    ``erfc`` on the interval's side of the mean, the row the product over axes.
+
+    Truncation: on each axis the 1-D probabilities below ``cutoff`` are dropped; the mass
+    ``1 − Σ kept`` goes to the sink, never renormalized, so safety probabilities computed
+    on the kernel are lower bounds of the untruncated abstraction's.
+
+    Parameters
+    ----------
+    grid : Grid
+        The quantization Π on the box X̂.
+    inputs : array_like, shape (n_u, dim)
+        Abstract input shifts ν̂ (state dimension).
+    noise_std : float or array_like, shape (dim,), optional
+        Per-axis standard deviation of ``R̃ς``; 0 on an axis = deterministic there.
+    R_tilde : array_like, shape (dim, r), optional
+        Alternative to ``noise_std``. ``R̃R̃ᵀ`` must be diagonal (a correlated Gaussian's
+        rectangle probabilities are not supported: refused).
+    D_tilde : array_like, shape (dim, p), optional
+    w_points : array_like, shape (n_w, p), optional
+        Internal inputs ŵ, adversarial (max over ν̂ of min over ŵ). Give both or neither.
+    cutoff : float
+        Truncation threshold in [0, 1) (0: keep every cell with nonzero probability).
+    memory_limit : int, optional
+        Bytes the stored kernel may use; default 80 % of the machine's memory. The need
+        is computed exactly before anything is allocated.
+    materialize : bool
+        ``False``: store no kernel (only the structured engine can run on the result;
+        ``nnz`` and ``dropped_mass`` are still computed).
+
+    Returns
+    -------
+    FiniteMDP
+
+    Raises
+    ------
+    InvalidArgumentError
+        An argument is malformed (named in the error).
+    MemoryLimitError
+        The kernel would exceed ``memory_limit`` (the error states the estimate).
+    """
+    if not isinstance(grid, Grid):
+        raise InvalidArgumentError(f"grid: need a ctabs.Grid, got {type(grid).__name__}", "grid")
+    dim = grid.dim
+    u = as_matrix(inputs, "inputs", dim)
+    if noise_std is not None and R_tilde is not None:
+        raise InvalidArgumentError("give at most one of `noise_std` and `R_tilde`", "R_tilde")
+    if R_tilde is not None:
+        R = as_matrix(R_tilde, "R_tilde")
+        if R.shape[0] != dim:
+            raise InvalidArgumentError(f"R_tilde: need shape ({dim}, r), got {R.shape}", "R_tilde")
+        cov = R @ R.T
+        d = np.sqrt(np.diag(cov))
+        off = np.abs(cov - np.diag(np.diag(cov)))
+        scale = np.outer(d, d)
+        bad = np.argwhere(off > _CORRELATION_TOL * scale)
+        if bad.size:
+            i, j = (int(v) for v in bad[0])
+            raise InvalidArgumentError(
+                f"R_tilde: the covariance R_tilde R_tilde^T is not diagonal (entry [{i}, {j}] "
+                f"= {cov[i, j]!r}); correlated noise needs rectangle probabilities of a "
+                "correlated Gaussian, which ctabs does not compute yet (transform the state "
+                "coordinates so the noise is uncorrelated)",
+                "R_tilde",
+            )
+        sigma = d
+    elif noise_std is not None:
+        sigma = as_vector(noise_std, "noise_std", dim)
+        if np.any(sigma < 0):
+            j = int(np.flatnonzero(sigma < 0)[0])
+            raise InvalidArgumentError(
+                f"noise_std: axis {j} has a negative standard deviation {sigma[j]!r}", "noise_std"
+            )
+    else:
+        sigma = np.zeros(dim)
+    Dt: NDArray[np.float64] | None = None
+    W: NDArray[np.float64] | None = None
+    if (D_tilde is None) != (w_points is None):
+        missing = "w_points" if w_points is None else "D_tilde"
+        raise InvalidArgumentError(
+            f"{missing}: `D_tilde` and `w_points` go together (give both or neither)", missing
+        )
+    if D_tilde is not None and w_points is not None:
+        Dt = np.asarray(D_tilde, dtype=float)
+        if Dt.ndim == 1 and dim == 1:
+            Dt = Dt[None, :]
+        Dt = as_matrix(Dt, "D_tilde")
+        if Dt.shape[0] != dim:
+            raise InvalidArgumentError(f"D_tilde: need shape ({dim}, p), got {Dt.shape}", "D_tilde")
+        Wa = np.asarray(w_points, dtype=float)
+        if Wa.ndim == 1 and Dt.shape[1] == 1:
+            Wa = Wa[:, None]
+        W = as_matrix(Wa, "w_points", Dt.shape[1])
+    if isinstance(cutoff, bool) or not isinstance(cutoff, int | float | np.floating | np.integer):
+        raise InvalidArgumentError(f"cutoff: need a number in [0, 1), got {cutoff!r}", "cutoff")
+    cut = float(cutoff)
+    if not (0.0 <= cut < 1.0):
+        raise InvalidArgumentError(f"cutoff: {cut!r} is outside [0, 1)", "cutoff")
+    if memory_limit is None:
+        limit = default_memory_limit()
+    else:
+        if isinstance(memory_limit, bool) or not isinstance(memory_limit, int | np.integer):
+            raise InvalidArgumentError(
+                f"memory_limit: need an int (bytes), got {memory_limit!r}", "memory_limit"
+            )
+        if memory_limit <= 0:
+            raise InvalidArgumentError(
+                f"memory_limit: need a positive number of bytes, got {memory_limit}",
+                "memory_limit",
+            )
+        limit = int(memory_limit)
+    shifts = _shifts(u, Dt, W)
+    if not np.all(np.isfinite(shifts)):
+        raise InvalidArgumentError("inputs: ν̂ + D̃ŵ overflows to a non-finite shift", "inputs")
+    n_w = 1 if W is None else W.shape[0]
+    out = _core.build_kernel(
+        np.ascontiguousarray(grid.lower),
+        np.ascontiguousarray(grid.upper),
+        np.ascontiguousarray(grid.counts, dtype=np.uint64),
+        shifts,
+        np.ascontiguousarray(sigma),
+        cut,
+        n_w,
+        limit,
+        bool(materialize),
+    )
+    structure = ShiftStructure(
+        grid=grid,
+        inputs=_readonly(u.copy()),
+        noise_std=_readonly(np.array(sigma, dtype=float)),
+        D_tilde=None if Dt is None else _readonly(Dt.copy()),
+        w_points=None if W is None else _readonly(W.copy()),
+        cutoff=cut,
+    )
+    return FiniteMDP(
+        n_states=out["n_states"],
+        n_choices=out["n_choices"],
+        nnz=out["nnz"],
+        row_groups=out.get("row_groups"),
+        indptr=out.get("indptr"),
+        indices=out.get("indices"),
+        data=out.get("data"),
+        n_internal=n_w,
+        sink=grid.n_cells,
+        dropped_mass=out["dropped_mass"],
+        grid=grid,
+        structure=structure,
+    )

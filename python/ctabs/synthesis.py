@@ -1,0 +1,178 @@
+"""Safety and reach-avoid controllers on finite MDPs (SPEC §8): finite-horizon dynamic
+programming with a time-varying optimal policy.
+
+Safety over horizon T: ``V_T = 1_S``, ``V_k(x) = 1_S(x) · max_u min_w Σ_x' T(x'|x,u,w)
+V_{k+1}(x')``. Reach-avoid: ``V_T = 1_G``, ``V_k = 1_G + 1_{S∖G} · max_u min_w Σ T V_{k+1}``.
+The sink is never safe and never a target. Tie rule (both engines): the value is the
+max; the policy is the smallest input whose value is ``>= max − 1e-12``.
+
+Infinite horizon is not offered: a value iteration that stops on small successive
+differences bounds nothing, and the guarantees of SPEC §7 are finite-horizon anyway.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ctabs import _core
+from ctabs.exceptions import InvalidArgumentError
+from ctabs.mdp import FiniteMDP, _mask
+
+__all__ = ["SynthesisResult", "safety", "reach_avoid", "TIE_TOL"]
+
+#: Inputs within this of the best value count as optimal; the smallest index wins.
+TIE_TOL = 1e-12
+
+Engine = Literal["auto", "sparse", "structured"]
+
+
+@dataclass(frozen=True, eq=False)
+class SynthesisResult:
+    """Values and optimal time-varying policy of a finite-horizon problem.
+
+    Attributes
+    ----------
+    values : ndarray of float64, shape (horizon + 1, n_states)
+        ``values[k, x]``: the optimal probability from state ``x`` at step ``k``
+        (``values[0]`` over the whole horizon, ``values[horizon]`` the terminal indicator).
+    policy : ndarray of unsigned int, shape (horizon, n_states)
+        The input index (the u index; with internal inputs the input group) to apply in
+        state ``x`` at step ``k``; 0 where nothing is to be decided (unsafe, target, sink).
+    engine : str
+        ``"sparse"`` or ``"structured"``.
+    horizon : int
+    problem : str
+        ``"safety"`` or ``"reach_avoid"``.
+    """
+
+    values: NDArray[np.float64]
+    policy: NDArray[np.unsignedinteger]
+    engine: str
+    horizon: int
+    problem: str
+
+    def __repr__(self) -> str:
+        return (
+            f"SynthesisResult(problem={self.problem!r}, horizon={self.horizon}, "
+            f"engine={self.engine!r}, n_states={self.values.shape[1]})"
+        )
+
+
+def _horizon(horizon: object) -> int:
+    if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer):
+        raise InvalidArgumentError(f"horizon: need an int >= 0, got {horizon!r}", "horizon")
+    if horizon < 0:
+        raise InvalidArgumentError(f"horizon: need an int >= 0, got {horizon}", "horizon")
+    return int(horizon)
+
+
+def _resolve_engine(mdp: FiniteMDP, engine: object) -> str:
+    if engine not in ("auto", "sparse", "structured"):
+        raise InvalidArgumentError(
+            f"engine: need 'auto', 'sparse' or 'structured', got {engine!r}", "engine"
+        )
+    if engine == "sparse":
+        if not mdp.materialized:
+            raise InvalidArgumentError(
+                "engine: 'sparse' needs a stored kernel (this MDP was built with "
+                "materialize=False)",
+                "engine",
+            )
+        return "sparse"
+    if engine == "auto" and mdp.materialized:
+        # The stored kernel is exactly what was cross-checked against Storm.
+        return "sparse"
+    if mdp.structure is None:
+        raise InvalidArgumentError(
+            "engine: the structured engine needs an MDP from build_mdp (mdp.structure is None)",
+            "engine",
+        )
+    structured = importlib.import_module("ctabs._structured")
+    if not structured.applies(mdp.structure):
+        raise InvalidArgumentError(
+            "engine: the structured engine does not apply to this MDP's structure"
+            + ("" if mdp.materialized else " and no kernel is stored"),
+            "engine",
+        )
+    return "structured"
+
+
+def _solve(
+    mdp: FiniteMDP,
+    safe: ArrayLike,
+    target: ArrayLike | None,
+    horizon: object,
+    engine: object,
+) -> SynthesisResult:
+    if not isinstance(mdp, FiniteMDP):
+        raise InvalidArgumentError(f"mdp: need a ctabs.FiniteMDP, got {type(mdp).__name__}", "mdp")
+    h = _horizon(horizon)
+    s = _mask(safe, mdp.n_states, "safe", mdp.sink)
+    t = None if target is None else _mask(target, mdp.n_states, "target", mdp.sink)
+    eng = _resolve_engine(mdp, engine)
+    problem = "safety" if t is None else "reach_avoid"
+    if eng == "structured":
+        structured = importlib.import_module("ctabs._structured")
+        values, policy = structured.value_iteration(mdp.structure, s, t, h)
+    else:
+        rg, ip, idx, dat = mdp.row_groups, mdp.indptr, mdp.indices, mdp.data
+        values, policy = _core.value_iteration(
+            mdp.n_states, rg, ip, idx, dat, mdp.n_internal, s, t, h
+        )
+    return SynthesisResult(values=values, policy=policy, engine=eng, horizon=h, problem=problem)
+
+
+def safety(
+    mdp: FiniteMDP, safe: ArrayLike, horizon: int, *, engine: Engine = "auto"
+) -> SynthesisResult:
+    """Maximal probability of staying in ``safe`` at steps ``0 .. horizon`` (SPEC §8).
+
+    ``V_T = 1_S``, ``V_k(x) = 1_S(x) max_u min_w Σ T(x'|x,u,w) V_{k+1}(x')``; equals
+    Storm's ``1 − Pmin=? [F<=horizon !"safe"]``. Finite horizon only (no infinite-horizon
+    variant is offered: see the module docstring).
+
+    Parameters
+    ----------
+    mdp : FiniteMDP
+    safe : array_like of bool, shape (n_states,)
+        One entry per state, the sink included (the sink's entry is ignored: never safe).
+    horizon : int
+        Number of steps T >= 0.
+    engine : {"auto", "sparse", "structured"}
+        ``"auto"``: the stored kernel when there is one, else the structured engine.
+
+    Returns
+    -------
+    SynthesisResult
+        ``values`` (horizon + 1, n_states) float64, ``values[0]`` the probability at step
+        0; ``policy`` (horizon, n_states), the input index per step and state.
+
+    Notes
+    -----
+    The guarantee is for the finite MDP; for the concrete system it holds at the sampling
+    instants only, for trajectories in the compact sets, minus the closeness bound of
+    Theorem ``Thm_1a`` (SPEC §8).
+    """
+    return _solve(mdp, safe, None, horizon, engine)
+
+
+def reach_avoid(
+    mdp: FiniteMDP,
+    target: ArrayLike,
+    safe: ArrayLike,
+    horizon: int,
+    *,
+    engine: Engine = "auto",
+) -> SynthesisResult:
+    """Maximal probability of reaching ``target`` within ``horizon`` steps while staying in
+    ``safe`` before (Storm's ``Pmax=? ["safe" U<=horizon "target"]``).
+
+    ``V_T = 1_G``, ``V_k = 1_G + 1_{S∖G} max_u min_w Σ T V_{k+1}``. Target states count as
+    reached whether or not they are safe. Parameters and result as in :func:`safety`.
+    """
+    return _solve(mdp, safe, target, horizon, engine)
