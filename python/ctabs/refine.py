@@ -62,11 +62,8 @@ class AbstractController:
 
     def centres(self, index: np.ndarray) -> np.ndarray:
         """Cell centres of flat indices inside the grid."""
-        multi = np.asarray(self.grid.multi_index(index.reshape(-1)), dtype=float)
-        multi = multi.reshape(*index.shape, self.n)
-        lo = np.asarray(self.grid.lower, dtype=float)
-        w = np.asarray(self.grid.widths, dtype=float)
-        return lo + (multi + 0.5) * w
+        c = np.asarray(self.grid.center_of(index.reshape(-1)), dtype=float)
+        return c.reshape(*index.shape, self.n)
 
     def quantize(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Π of the points: ``(values, index, in_grid)``.

@@ -1,0 +1,7 @@
+"""``python -m ctabs`` is the ``ctabs`` command."""
+
+import sys
+
+from ctabs.cli import main
+
+sys.exit(main())

@@ -1,0 +1,833 @@
+"""The whole method, end to end (SPEC §1 and §8).
+
+``run_model`` takes a validated :class:`~ctabs.modelfile.Model` and
+
+1. synthesizes one storage certificate per distinct subsystem (``Thm_3a``), in the
+   chosen mode and, for comparison, in the other one;
+2. composes them into the network's simulation function (``Thm: Comp1``);
+3. fixes ε (given, or the smallest one meeting ``spec.closeness_target``) and deflates
+   the safe (and target) boxes by ε per output coordinate;
+4. builds one finite MDP per distinct subsystem and synthesizes its safety /
+   reach-avoid controller (time-varying policy);
+5. computes ``||ν̂||∞`` from the synthesized policies over the states they can reach;
+6. bounds ``P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε)`` (``Thm_1a``) and the end-to-end guarantee
+   ``P(concrete network meets the spec) ≥ P_abs − P_close``;
+7. refines the controllers through the interface ``Eq_405a`` and simulates the closed
+   loop (Monte Carlo with Clopper–Pearson intervals).
+
+Every guarantee holds at the sampling instants only, for trajectories inside the compact
+sets X and X̂, in the stated mode (paper mode is not a guarantee, SPEC §9).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ctabs._progress import Progress
+from ctabs.exceptions import CtabsError, InvalidArgumentError
+from ctabs.modelfile import Box, Model, SubsystemModel, load_model
+from ctabs.refine import AbstractController, Interface
+from ctabs.simulate import GroupSpec, SimulationResult, simulate_closed_loop
+from ctabs.stats import clopper_pearson
+
+__all__ = ["RunResult", "run", "run_model", "check_model", "export_prism"]
+
+CONFIDENCE = 0.95
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _ctabs() -> Any:
+    import ctabs
+
+    return ctabs
+
+
+@dataclass
+class _Class:
+    """A class of identical subsystems (equal data up to the initial state)."""
+
+    index: int
+    model: SubsystemModel
+    members: np.ndarray
+    subsystem: Any = None
+    grid: Any = None
+    delta_grid: float = 0.0
+    delta: float = 0.0
+    delta_reason: str = ""
+    certificates: dict[str, Any] = field(default_factory=dict)
+    cert_errors: dict[str, str] = field(default_factory=dict)
+    mdp: Any = None
+    vi: Any = None
+    safe_mask: np.ndarray | None = None
+    target_mask: np.ndarray | None = None
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def _classes(model: Model) -> list[_Class]:
+    order: dict[str, int] = {}
+    members: list[list[int]] = []
+    reps: list[SubsystemModel] = []
+    for i, s in enumerate(model.subsystems):
+        c = order.get(s.class_key)
+        if c is None:
+            c = order[s.class_key] = len(reps)
+            reps.append(s)
+            members.append([])
+        members[c].append(i)
+    return [
+        _Class(index=c, model=reps[c], members=np.array(members[c], dtype=np.int64))
+        for c in range(len(reps))
+    ]
+
+
+def _make_grid(sm: SubsystemModel) -> Any:
+    ab = sm.abstraction
+    ct = _ctabs()
+    if ab.widths is not None:
+        return ct.Grid(sm.X_hat.lower, sm.X_hat.upper, widths=ab.widths)
+    return ct.Grid(sm.X_hat.lower, sm.X_hat.upper, counts=ab.counts)
+
+
+def _lattice_aligned(grid: Any, inputs: np.ndarray, starts: np.ndarray) -> bool:
+    """Every input is a multiple of the cell widths and every start is a cell centre."""
+    w = np.asarray(grid.widths, dtype=float)
+    lo = np.asarray(grid.lower, dtype=float)
+    ratio = inputs / w
+    if np.any(np.abs(ratio - np.round(ratio)) > 1e-9):
+        return False
+    off = (starts - lo) / w - 0.5
+    return bool(np.all(np.abs(off - np.round(off)) <= 1e-9))
+
+
+def _effective_delta(cls: _Class, model: Model) -> tuple[float, str]:
+    """δ for the certificate.
+
+    With R̃ = 0, D̃ = 0, lattice-aligned inputs and centred starts every successor
+    ``ξ̂ + ν̂`` is itself a cell centre, so Π moves no reachable point: the finite
+    abstraction coincides with Σ̃ along its runs and δ = 0 is exact (the paper's
+    non-quantized abstraction). Otherwise δ = ½||η||₂.
+    """
+    ab = cls.model.abstraction
+    g = cls.grid
+    deterministic = ab.noise_std is None or not np.any(ab.noise_std > 0)
+    starts = np.stack([_x_hat0(model.subsystems[i], g) for i in cls.members])
+    if deterministic and ab.D_tilde is None and _lattice_aligned(g, ab.inputs, starts):
+        return 0.0, (
+            "R̃ = 0, D̃ = 0, inputs on the cell lattice and ξ̂(0) a cell centre: every "
+            "abstract successor is a cell centre, so Π is exact along the abstract runs"
+        )
+    return float(g.delta), "δ = ½‖η‖₂ (half the cell diagonal)"
+
+
+def _x_hat0(sm: SubsystemModel, grid: Any) -> np.ndarray:
+    """ξ̂(0): the given one, else Π(ξ(0)) (the centre of the cell holding ξ(0))."""
+    pt = sm.x_hat0 if sm.x_hat0 is not None else sm.x0
+    idx = int(np.asarray(grid.index_of(pt[None, :].astype(float)))[0])
+    if idx >= grid.n_cells:
+        raise InvalidArgumentError(f"ξ̂(0) = {pt.tolist()} lies outside X̂", argument="x_hat0")
+    multi = np.asarray(grid.multi_index(np.array([idx])), dtype=float).reshape(-1)
+    return np.asarray(grid.lower, float) + (multi + 0.5) * np.asarray(grid.widths, float)
+
+
+def _synthesize(cls: _Class, model: Model, mode: str) -> Any:
+    ct = _ctabs()
+    sm = cls.model
+    co = sm.certificate
+    ab = sm.abstraction
+    kw: dict[str, Any] = {
+        "X": sm.X.as_tuple(),
+        "X_hat": sm.X_hat.as_tuple(),
+        "mode": mode,
+        "kappa_tilde": co.kappa_tilde,
+        "k_max": co.k_max,
+        "M_bar": co.M_bar,
+        "K": co.K,
+        "P": co.P,
+        "F": co.F,
+        "pi": co.pi,
+        "kappa_bar": co.kappa_bar,
+        "delta": cls.delta,
+        "R_tilde": ab.R_tilde,
+        "D_tilde": ab.D_tilde,
+        "W_hat": None if ab.W_hat is None else ab.W_hat.as_tuple(),
+    }
+    return ct.synthesize_storage(cls.subsystem, model.tau, **kw)
+
+
+def _network_nu_hat(per_subsystem: np.ndarray) -> float:
+    """sup_k ||ν̂(k)||₂ of the stacked input ≤ sqrt(Σ_i (sup_k ||ν̂_i(k)||)²)."""
+    return float(np.sqrt(np.sum(np.asarray(per_subsystem, dtype=float) ** 2)))
+
+
+def reachable_input_sup(mdp: Any, policy: np.ndarray, inputs: np.ndarray, start: int) -> float:
+    """Largest ||ν̂|| the time-varying policy applies along the states it can reach.
+
+    Forward reachability from ``start`` over the kernel's support: at step k the policy
+    applies ``inputs[policy[k, s]]`` in every reachable s, and every internal-input
+    choice is followed (the adversary may pick any). Without a stored kernel (the
+    structured engine's ``materialize=False``) every state counts as reachable, which
+    can only enlarge the value.
+    """
+    T = policy.shape[0]
+    norms = np.linalg.norm(inputs, axis=1)
+    n_u = inputs.shape[0]
+    try:
+        P, groups = mdp.to_scipy()
+    except CtabsError:
+        return float(norms[np.unique(np.asarray(policy, dtype=np.int64))].max())
+    P = P.tocsr()
+    groups = np.asarray(groups, dtype=np.int64)
+    n_states = P.shape[1]
+    reach = np.zeros(n_states, dtype=bool)
+    reach[start] = True
+    sup = 0.0
+    for k in range(T):
+        states = np.nonzero(reach)[0]
+        u = np.asarray(policy[k], dtype=np.int64)[states]
+        sup = max(sup, float(norms[u].max()))
+        cnt = groups[states + 1] - groups[states]
+        n_w = np.maximum(1, cnt // n_u)
+        full = cnt >= n_u
+        # states with fewer choices than inputs (an absorbing sink): follow every row
+        rows = [np.arange(groups[s], groups[s + 1]) for s in states[~full]]
+        base = groups[states[full]] + u[full] * n_w[full]
+        if base.size:
+            nw = n_w[full]
+            rows.append(
+                np.repeat(base, nw) + (np.arange(nw.sum()) - np.repeat(np.cumsum(nw) - nw, nw))
+            )
+        rows_all = np.concatenate(rows) if rows else np.zeros(0, dtype=np.int64)
+        nxt = np.zeros(n_states, dtype=bool)
+        if rows_all.size:
+            sub = P[rows_all]
+            nxt[sub.indices[sub.data > 0]] = True
+        reach = nxt
+    return sup
+
+
+# --------------------------------------------------------------------------- result
+
+
+@dataclass
+class RunResult:
+    """Everything a run computed; ``to_dict()`` is ``results.json``."""
+
+    data: dict[str, Any]
+    simulation: SimulationResult | None = None
+    bound_curve: dict[str, Any] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return self.data
+
+    def __getitem__(self, key: str) -> Any:
+        return self.data[key]
+
+    @property
+    def guarantee(self) -> dict[str, Any]:
+        return self.data["guarantee"]
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.floating | float):
+        v = float(x)
+        return v if math.isfinite(v) else (None if math.isnan(v) else str(v))
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def _closeness(netcert: Any, eps: float, T: int, nu: float, V0: float) -> float:
+    return float(_ctabs().closeness_bound(netcert, eps, T, nu, V0=V0))
+
+
+def _smallest_eps(netcert: Any, target: float, T: int, nu: float, V0: float) -> float | None:
+    """Smallest ε with closeness bound ≤ target (None when no ε reaches it)."""
+    try:
+        return float(
+            _ctabs().epsilon_for_confidence(netcert, 1.0 - target, T, nu, V0=V0, rtol=1e-8)
+        )
+    except CtabsError:
+        return None
+
+
+def _net_info(netcert: Any) -> dict[str, Any]:
+    if hasattr(netcert, "to_dict"):
+        d = dict(netcert.to_dict())
+    else:
+        d = {}
+    for k in ("kappa", "psi", "rho_gain", "alpha_gain", "holds", "margin", "mode"):
+        if hasattr(netcert, k):
+            d[k] = getattr(netcert, k)
+    if "mu" in d and isinstance(d["mu"], np.ndarray) and d["mu"].size > 20:
+        mu = np.asarray(d["mu"])
+        d["mu"] = {"min": float(mu.min()), "max": float(mu.max()), "n": int(mu.size)}
+    return d
+
+
+# --------------------------------------------------------------------------- the run
+
+
+def _certify(
+    model: Model, classes: list[_Class], modes: list[str], progress: Progress
+) -> tuple[Any, dict[str, Any], dict[str, str], dict[str, float]]:
+    """Certificates per class and mode, network composition per mode."""
+    ct = _ctabs()
+    timings: dict[str, float] = {}
+    nets: dict[str, Any] = {}
+    net_errors: dict[str, str] = {}
+    subsystems = [None] * model.N
+    for c in classes:
+        sm = c.model
+        c.subsystem = ct.AffineSubsystem(sm.A, sm.B, sm.C1, sm.C2, sm.D, sm.G, sm.b)
+        for i in c.members:
+            subsystems[i] = c.subsystem
+        c.grid = _make_grid(sm)
+        c.delta_grid = float(c.grid.delta)
+        c.delta, c.delta_reason = _effective_delta(c, model)
+    network = ct.Network(subsystems, model.M)
+    for mode in modes:
+        t0 = time.perf_counter()
+        with progress.bar(f"certificates ({mode})", total=len(classes), unit="class") as bar:
+            for c in classes:
+                try:
+                    c.certificates[mode] = _synthesize(c, model, mode)
+                except CtabsError as exc:
+                    if mode == modes[0]:
+                        raise
+                    c.cert_errors[mode] = f"{type(exc).__name__}: {exc}"
+                bar.update(1)
+        if all(mode in c.certificates for c in classes):
+            certs = [None] * model.N
+            for c in classes:
+                for i in c.members:
+                    certs[i] = c.certificates[mode]
+            try:
+                nets[mode] = ct.compose(network, certs, mu=model.mu)
+            except CtabsError as exc:
+                if mode == modes[0]:
+                    raise
+                net_errors[mode] = f"{type(exc).__name__}: {exc}"
+        timings[f"certificates_{mode}"] = time.perf_counter() - t0
+    return network, nets, net_errors, timings
+
+
+def _V0(model: Model, classes: list[_Class], netcert: Any, mode: str, x_hat0: list) -> float:
+    mu = np.asarray(getattr(netcert, "mu", np.ones(model.N)), dtype=float).reshape(-1)
+    if mu.size == 1:
+        mu = np.full(model.N, float(mu[0]))
+    v = 0.0
+    for c in classes:
+        cert = c.certificates[mode]
+        for i in c.members:
+            v += mu[i] * float(cert.storage(model.subsystems[i].x0, x_hat0[i]))
+    return v
+
+
+def _abstract_spec(c: _Class, eps: float, kind: str) -> tuple[Box, Box | None]:
+    safe = c.model.safe.shrink(eps)
+    target = c.model.target.shrink(eps) if (kind == "reach_avoid" and c.model.target) else None
+    return safe, target
+
+
+def _masks(c: _Class, P: np.ndarray, safe: Box, target: Box | None) -> tuple:
+    centres = np.asarray(c.grid.centers(), dtype=float)
+    y = centres @ (c.model.C1 @ P).T
+    n_states = c.grid.n_cells + 1
+    safe_mask = np.zeros(n_states, dtype=bool)
+    if not safe.empty:
+        safe_mask[:-1] = safe.contains(y)
+    tmask = None
+    if target is not None:
+        tmask = np.zeros(n_states, dtype=bool)
+        if not target.empty:
+            tmask[:-1] = target.contains(y)
+    return safe_mask, tmask
+
+
+def run_model(
+    model: Model,
+    *,
+    mode: str | None = None,
+    simulate: bool = True,
+    paths: int | None = None,
+    seed: int | None = None,
+    quiet: bool = True,
+    engine: str = "auto",
+) -> RunResult:
+    """Run the whole pipeline on a model (see the module docstring).
+
+    Parameters
+    ----------
+    model : Model
+        From :func:`ctabs.load_model`.
+    mode : {"sound", "paper"}, optional
+        Which constants drive the guarantee; default the model's ``options.mode``. The
+        other mode is computed too and reported beside it.
+    simulate : bool
+        Run the closed-loop Monte Carlo check.
+    paths, seed : int, optional
+        Override ``simulation.paths`` / ``simulation.seed``.
+    quiet : bool
+        No progress bars.
+    engine : str
+        Value-iteration engine (``"auto"``, ``"sparse"``, ``"structured"``).
+
+    Returns
+    -------
+    RunResult
+        ``to_dict()`` is the content of ``results.json``.
+    """
+    ct = _ctabs()
+    progress = Progress(quiet)
+    t_all = time.perf_counter()
+    mode = mode or model.mode
+    if mode not in ("sound", "paper"):
+        raise InvalidArgumentError(f"mode must be 'sound' or 'paper', got {mode!r}", "mode")
+    other = "paper" if mode == "sound" else "sound"
+    spec = model.spec
+    T = spec.horizon
+    classes = _classes(model)
+    timings: dict[str, float] = {}
+
+    network, nets, net_errors, t_cert = _certify(model, classes, [mode, other], progress)
+    timings.update(t_cert)
+    netcert = nets[mode]
+
+    x_hat0 = [None] * model.N
+    for c in classes:
+        for i in c.members:
+            x_hat0[i] = _x_hat0(model.subsystems[i], c.grid)
+
+    # a priori ||ν̂||∞ (every input of the lattice) for the inverse query
+    nu_prior = _network_nu_hat(
+        np.concatenate(
+            [
+                np.full(
+                    len(c.members), float(np.linalg.norm(c.model.abstraction.inputs, axis=1).max())
+                )
+                for c in classes
+            ]
+        )
+    )
+    V0 = {m: _V0(model, classes, nets[m], m, x_hat0) for m in nets}
+    if spec.eps is not None:
+        eps = float(spec.eps)
+        eps_source = "spec.eps"
+    else:
+        e = _smallest_eps(netcert, float(spec.closeness_target), T, nu_prior, V0[mode])
+        if e is None:
+            raise CtabsError(
+                f"spec.closeness_target = {spec.closeness_target}: no ε reaches it "
+                f"({mode} mode, ||ν̂||∞ ≤ {nu_prior:.4g})"
+            )
+        eps = e
+        eps_source = (
+            f"smallest ε with closeness bound ≤ {spec.closeness_target} for any policy on "
+            f"the input lattice (||ν̂||∞ ≤ {nu_prior:.4g})"
+        )
+
+    # finite MDPs and controllers, one per class
+    t0 = time.perf_counter()
+    controllers: list[AbstractController] = []
+    p_abs_sub = np.zeros(model.N)
+    nu_sub = np.zeros(model.N)
+    with progress.bar("MDPs + controllers", total=len(classes), unit="class") as bar:
+        for c in classes:
+            sm = c.model
+            ab = sm.abstraction
+            cert = c.certificates[mode]
+            t1 = time.perf_counter()
+            kw: dict[str, Any] = {"cutoff": ab.cutoff}
+            if ab.noise_std is not None and np.any(ab.noise_std > 0):
+                kw["noise_std"] = ab.noise_std
+            if ab.D_tilde is not None:
+                kw["D_tilde"] = ab.D_tilde
+                kw["w_points"] = ab.w_points
+            c.mdp = ct.build_mdp(c.grid, ab.inputs, **kw)
+            t_build = time.perf_counter() - t1
+            safe, target = _abstract_spec(c, eps, spec.kind)
+            c.safe_mask, c.target_mask = _masks(c, cert.P, safe, target)
+            t1 = time.perf_counter()
+            if spec.kind == "safety":
+                c.vi = ct.safety(c.mdp, c.safe_mask, T, engine=engine)
+            else:
+                c.vi = ct.reach_avoid(c.mdp, c.target_mask, c.safe_mask, T, engine=engine)
+            t_vi = time.perf_counter() - t1
+            policy = np.asarray(c.vi.policy)
+            values0 = np.asarray(c.vi.values)[0]
+            starts: dict[int, float] = {}
+            for i in c.members:
+                s0 = int(np.asarray(c.grid.index_of(x_hat0[i][None, :]))[0])
+                p_abs_sub[i] = float(values0[s0])
+                if s0 not in starts:
+                    starts[s0] = reachable_input_sup(c.mdp, policy, ab.inputs, s0)
+                nu_sub[i] = starts[s0]
+            controllers.append(
+                AbstractController(
+                    grid=c.grid,
+                    inputs=ab.inputs,
+                    policy=policy,
+                    noise_std=ab.noise_std if kw.get("noise_std") is not None else None,
+                    D_tilde=ab.D_tilde,
+                )
+            )
+            c.info = {
+                "members": int(len(c.members)),
+                "member_indices": c.members.tolist(),
+                "grid": {
+                    "lower": np.asarray(c.grid.lower).tolist(),
+                    "upper": np.asarray(c.grid.upper).tolist(),
+                    "widths": np.asarray(c.grid.widths).tolist(),
+                    "counts": np.asarray(c.grid.counts).tolist(),
+                    "n_cells": int(c.grid.n_cells),
+                    "delta_grid": c.delta_grid,
+                },
+                "delta": c.delta,
+                "delta_reason": c.delta_reason,
+                "n_inputs": int(ab.inputs.shape[0]),
+                "input_max_norm": float(np.linalg.norm(ab.inputs, axis=1).max()),
+                "noise_std": None if ab.noise_std is None else ab.noise_std.tolist(),
+                "D_tilde": None if ab.D_tilde is None else ab.D_tilde.tolist(),
+                "mdp": {
+                    "n_states": int(c.mdp.n_states),
+                    "n_choices": int(c.mdp.n_choices),
+                    "nnz": int(c.mdp.nnz),
+                    "dropped_mass": float(c.mdp.dropped_mass),
+                    "cutoff": ab.cutoff,
+                },
+                "engine": str(getattr(c.vi, "engine", engine)),
+                "safe_abstract": safe.to_dict(),
+                "safe_abstract_empty": bool(safe.empty),
+                "target_abstract": None if target is None else target.to_dict(),
+                "n_safe_states": int(c.safe_mask.sum()),
+                "p_abs": sorted({float(p_abs_sub[i]) for i in c.members}),
+                "nu_hat_sup": sorted({float(nu_sub[i]) for i in c.members}),
+                "seconds_build": t_build,
+                "seconds_value_iteration": t_vi,
+            }
+            bar.update(1)
+    timings["mdp_and_controllers"] = time.perf_counter() - t0
+
+    coupled_abs = any(c.model.abstraction.D_tilde is not None for c in classes)
+    if coupled_abs:
+        p_abs = max(0.0, 1.0 - float(np.sum(1.0 - p_abs_sub)))
+        p_abs_rule = (
+            "union bound 1 − Σ(1 − P_i) (D̃ ≠ 0: the abstractions interact through ŵ, "
+            "each P_i holds for any ŵ the MDP's internal inputs cover)"
+        )
+    else:
+        p_abs = float(np.prod(p_abs_sub))
+        p_abs_rule = "product of the subsystems' probabilities (D̃ = 0: they decouple)"
+    nu_hat = _network_nu_hat(nu_sub)
+
+    # closeness and end-to-end, both modes
+    bounds: dict[str, Any] = {}
+    for m, nc in nets.items():
+        pc = _closeness(nc, eps, T, nu_hat, V0[m])
+        e90 = _smallest_eps(nc, 0.1, T, nu_hat, V0[m])
+        e_any = _smallest_eps(nc, 1.0 - 1e-6, T, nu_hat, V0[m])
+        bounds[m] = {
+            "mode": m,
+            "network": _net_info(nc),
+            "V0": V0[m],
+            "psi_hat": float(nc.rho_gain * nu_hat + nc.psi),
+            "closeness_bound": pc,
+            "closeness_probability_lower": 1.0 - pc,
+            "end_to_end_lower": max(0.0, p_abs - pc),
+            "vacuous": bool(p_abs - pc <= 0.0),
+            "eps_for_closeness_0.9": e90,
+            "eps_for_nonvacuous_closeness": e_any,
+        }
+    paper_ref = None
+    if "paper" in nets and model.paper_nu_hat_sup is not None:
+        nc = nets["paper"]
+        pc = _closeness(nc, eps, T, model.paper_nu_hat_sup, V0["paper"])
+        paper_ref = {
+            "nu_hat_sup": model.paper_nu_hat_sup,
+            "psi_hat": float(nc.rho_gain * model.paper_nu_hat_sup + nc.psi),
+            "closeness_bound": pc,
+            "closeness_probability_lower": 1.0 - pc,
+            "note": "paper mode with the ||ν̂||∞ given in [paper] (not a guarantee)",
+        }
+
+    assumptions = (
+        f"{mode} mode; at the sampling instants kτ (τ = {model.tau:g}, k = 0..{T}) only; "
+        "for trajectories that stay in the compact sets X (concrete) and X̂ (abstract)"
+        + (" and Ŵ" if coupled_abs else "")
+        + "; the refined controller is the interface Eq_405a with the certificate's K, P, Q, "
+        "H, F and the synthesized abstract policies"
+    )
+    if mode == "paper":
+        assumptions = "PAPER MODE — NOT A GUARANTEE (SPEC §9). " + assumptions
+    b = bounds[mode]
+    guarantee = {
+        "mode": mode,
+        "eps": eps,
+        "eps_source": eps_source,
+        "horizon": T,
+        "kind": spec.kind,
+        "p_abs": p_abs,
+        "p_abs_rule": p_abs_rule,
+        "closeness_bound": b["closeness_bound"],
+        "end_to_end_lower": b["end_to_end_lower"],
+        "vacuous": b["vacuous"],
+        "nu_hat_sup": nu_hat,
+        "nu_hat_sup_rule": "sqrt(Σ_i (max ||ν̂_i|| over the states reachable under the policy)²)",
+        "assumptions": assumptions,
+    }
+
+    data: dict[str, Any] = {
+        "model": {
+            "name": model.name,
+            "path": model.path,
+            "description": model.description,
+            "N": model.N,
+            "classes": len(classes),
+            "coupling": model.coupling_kind,
+            "coupling_nnz": int(model.M.nnz),
+            "tau": model.tau,
+            "spec": {
+                "kind": spec.kind,
+                "horizon": T,
+                "eps": spec.eps,
+                "closeness_target": spec.closeness_target,
+                "safe": classes[0].model.safe.to_dict(),
+                "target": None
+                if classes[0].model.target is None
+                else classes[0].model.target.to_dict(),
+            },
+        },
+        "mode": mode,
+        "classes": [],
+        "network": {m: bounds[m]["network"] for m in bounds},
+        "network_errors": net_errors,
+        "bounds": bounds,
+        "paper_reference": paper_ref,
+        "guarantee": guarantee,
+    }
+    for c in classes:
+        d = dict(c.info)
+        d["certificates"] = {m: c.certificates[m].to_dict() for m in c.certificates}
+        d["certificate_errors"] = c.cert_errors
+        data["classes"].append(d)
+
+    sim = None
+    curve = None
+    if simulate:
+        t0 = time.perf_counter()
+        groups = []
+        for c, ctrl in zip(classes, controllers, strict=True):
+            cert = c.certificates[mode]
+            itf = Interface(K=cert.K, P=cert.P, Q=cert.Q, H=cert.H, F=cert.F)
+            safe, target = _abstract_spec(c, eps, spec.kind)
+            groups.append(
+                GroupSpec(
+                    subsystem=c.subsystem,
+                    interface=itf,
+                    controller=ctrl,
+                    members=c.members,
+                    safe=c.model.safe.as_tuple(),
+                    X=c.model.X.as_tuple(),
+                    safe_abs=safe.as_tuple(),
+                    target=None if c.model.target is None else c.model.target.as_tuple(),
+                    target_abs=None if target is None else target.as_tuple(),
+                )
+            )
+        so = model.simulation
+        n_paths = paths if paths is not None else so.paths
+        with progress.bar("closed-loop Monte Carlo", total=T, unit="step") as bar:
+            sim = simulate_closed_loop(
+                groups,
+                model.M,
+                [s.x0 for s in model.subsystems],
+                x_hat0,
+                tau=model.tau,
+                horizon=T,
+                paths=n_paths,
+                seed=so.seed if seed is None else seed,
+                substeps=so.substeps,
+                kind=spec.kind,
+                n_record=so.plot_paths,
+                representative=so.representative,
+                progress=bar.update,
+            )
+        timings["simulation"] = time.perf_counter() - t0
+        data["monte_carlo"] = _mc_summary(sim, eps, bounds, p_abs, p_abs_sub, classes)
+        curve = _bound_curve(nets, sim, eps, T, nu_hat, V0)
+    timings["total"] = time.perf_counter() - t_all
+    data["timings"] = timings
+    return RunResult(data=_jsonable(data), simulation=sim, bound_curve=curve)
+
+
+def _mc_summary(
+    sim: SimulationResult,
+    eps: float,
+    bounds: dict[str, Any],
+    p_abs: float,
+    p_abs_sub: np.ndarray,
+    classes: list[_Class],
+) -> dict[str, Any]:
+    n = sim.paths
+    k_close = sim.close_count(eps)
+    k_safe = int(sim.concrete_ok.sum())
+    k_safe_c = int(sim.concrete_ok_continuous.sum())
+    k_abs = int(sim.abstract_ok.sum())
+    k_in = int(sim.in_X.sum())
+
+    def est(k: int) -> dict[str, Any]:
+        lo, hi = clopper_pearson(k, n, CONFIDENCE)
+        return {"successes": k, "paths": n, "estimate": k / n, "ci95": [lo, hi]}
+
+    checks = {}
+    for m, b in bounds.items():
+        checks[m] = {
+            "closeness_lower_le_mc_upper": bool(
+                b["closeness_probability_lower"] <= clopper_pearson(k_close, n)[1]
+            ),
+            "end_to_end_lower_le_mc_upper": bool(
+                b["end_to_end_lower"] <= clopper_pearson(k_safe, n)[1]
+            ),
+        }
+    return {
+        "paths": n,
+        "seed": sim.seed,
+        "substeps": sim.substeps,
+        "method": sim.method,
+        "closeness": est(k_close),
+        "concrete_spec": est(k_safe),
+        "concrete_spec_continuous": est(k_safe_c),
+        "abstract_spec": est(k_abs),
+        "abstract_spec_formal": p_abs,
+        "abstract_left_X_hat": est(int(sim.abstract_sink.sum())),
+        "stayed_in_X": est(k_in),
+        "distance_sup": {
+            "mean": float(sim.distance.max(axis=1).mean()),
+            "max": float(sim.distance.max()),
+            "quantiles": {
+                str(q): float(np.quantile(sim.distance.max(axis=1), q)) for q in (0.5, 0.9, 0.99)
+            },
+        },
+        "inputs": sim.nu_stats,
+        "inputs_warning": (
+            "the paper bounds no input set: these are the concrete inputs ν(t) the interface "
+            "Eq_405a needed (large κ̃ means a large gain K)"
+        ),
+        "bound_checks": checks,
+        "seconds": sim.seconds,
+    }
+
+
+def _bound_curve(
+    nets: dict[str, Any], sim: SimulationResult, eps: float, T: int, nu: float, V0: dict
+) -> dict[str, Any]:
+    sup = sim.distance.max(axis=1)
+    hi = max(2.5 * eps, float(np.quantile(sup, 0.999)) * 1.2)
+    grid = np.linspace(hi / 200, hi, 200)
+    out: dict[str, Any] = {"eps": grid, "eps_chosen": eps}
+    for m, nc in nets.items():
+        out[m] = np.array([_closeness(nc, e, T, nu, V0[m]) for e in grid])
+    emp = np.array([np.mean(sup >= e) for e in grid])
+    out["mc"] = emp
+    out["mc_hi"] = np.array([clopper_pearson(int(np.sum(sup >= e)), sim.paths)[1] for e in grid])
+    return out
+
+
+def run(
+    path_or_model: str | Path | Model,
+    *,
+    out: str | Path | None = None,
+    mode: str | None = None,
+    quiet: bool = True,
+    **kw: Any,
+) -> RunResult:
+    """Load a model file (or take a Model), run the pipeline, optionally write ``out``.
+
+    With ``out``, ``results.json``, ``report.md`` and the figures are written into a
+    temporary directory next to ``out`` and renamed into place at the end, so ``out``
+    never holds a half-written result.
+    """
+    model = path_or_model if isinstance(path_or_model, Model) else load_model(path_or_model)
+    result = run_model(model, mode=mode, quiet=quiet, **kw)
+    if out is not None:
+        from ctabs.report import write_outputs
+
+        write_outputs(result, model, out)
+    return result
+
+
+def check_model(model: Model, *, quiet: bool = True) -> dict[str, Any]:
+    """Validate a model and compute the certificates and composition (no MDPs)."""
+    classes = _classes(model)
+    progress = Progress(quiet)
+    _, nets, net_errors, timings = _certify(
+        model, classes, [model.mode, "paper" if model.mode == "sound" else "sound"], progress
+    )
+    return _jsonable(
+        {
+            "model": model.name,
+            "N": model.N,
+            "classes": [
+                {
+                    "members": int(len(c.members)),
+                    "delta": c.delta,
+                    "delta_reason": c.delta_reason,
+                    "certificates": {m: c.certificates[m].to_dict() for m in c.certificates},
+                    "certificate_errors": c.cert_errors,
+                }
+                for c in classes
+            ],
+            "network": {m: _net_info(nc) for m, nc in nets.items()},
+            "network_errors": net_errors,
+            "timings": timings,
+        }
+    )
+
+
+def export_prism(model: Model, directory: str | Path, *, eps: float | None = None) -> list[str]:
+    """Write each distinct subsystem's finite MDP in PRISM's explicit format.
+
+    Files ``DIR/class<c>.tra/.sta/.lab``; the label ``safe`` marks the ε-deflated safe
+    states (ε from the spec; with a closeness target, the undeflated box unless ``eps``
+    is given).
+    """
+    ct = _ctabs()
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    written = []
+    e = eps if eps is not None else (model.spec.eps or 0.0)
+    for c in _classes(model):
+        c.grid = _make_grid(c.model)
+        ab = c.model.abstraction
+        kw: dict[str, Any] = {"cutoff": ab.cutoff}
+        if ab.noise_std is not None and np.any(ab.noise_std > 0):
+            kw["noise_std"] = ab.noise_std
+        if ab.D_tilde is not None:
+            kw["D_tilde"] = ab.D_tilde
+            kw["w_points"] = ab.w_points
+        mdp = ct.build_mdp(c.grid, ab.inputs, **kw)
+        P = c.model.certificate.P if c.model.certificate.P is not None else np.eye(c.model.n)
+        safe, target = _abstract_spec(c, e, model.spec.kind)
+        safe_mask, tmask = _masks(c, P, safe, target)
+        labels = {"safe": safe_mask}
+        if tmask is not None:
+            labels["target"] = tmask
+        prefix = directory / f"class{c.index}"
+        files = mdp.to_prism(str(prefix), labels=labels)
+        written.extend(files if files else [str(prefix) + s for s in (".tra", ".sta", ".lab")])
+    return written

@@ -1,0 +1,399 @@
+"""Outputs of a run: ``results.json``, ``report.md`` and PNG figures.
+
+Everything is written into a fresh temporary directory next to the target and renamed
+into place at the end, so the output directory never holds a half-written result.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["write_outputs", "render_report", "write_figures"]
+
+FIGURES = {
+    "trajectories": "fig_trajectories.png",
+    "closeness": "fig_closeness.png",
+    "bound_vs_eps": "fig_bound_vs_eps.png",
+}
+
+
+def write_outputs(result: Any, model: Any, out: str | Path) -> Path:
+    """Write results.json, report.md and the figures into ``out`` atomically.
+
+    Returns
+    -------
+    Path
+        The output directory.
+    """
+    out = Path(out).resolve()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        figs = write_figures(result, model, tmp)
+        data = dict(result.to_dict())
+        data["figures"] = figs
+        with open(tmp / "results.json", "w", encoding="utf-8") as fh:
+            json.dump(data, fh, indent=2, ensure_ascii=False, allow_nan=False)
+            fh.write("\n")
+        (tmp / "report.md").write_text(render_report(data), encoding="utf-8")
+        old = None
+        if out.exists():
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+            os.rename(out, old / "x")
+        os.rename(tmp, out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+# --------------------------------------------------------------------------- figures
+
+
+def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
+    """The paper's Fig. 2 and Fig. 3 analogues and the closeness bound against ε."""
+    sim = result.simulation
+    if sim is None:
+        return {}
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    d = result.to_dict()
+    g = d["guarantee"]
+    eps = float(g["eps"])
+    out: dict[str, str] = {}
+    rep = sim.record_index
+    sub = model.subsystems[rep]
+    C1 = sub.C1
+    P = _class_of(d, model, rep)
+    T = sim.horizon
+    tau = sim.tau
+
+    # Fig. 2: closed-loop trajectories of a representative subsystem with the safe band
+    y = sim.record_xi @ C1.T  # (paths, fine, q1)
+    yh = sim.record_x_hat @ (C1 @ P).T
+    q1 = y.shape[-1]
+    fig, axes = plt.subplots(q1, 1, figsize=(7, 3.2 * q1), squeeze=False)
+    kk = np.arange(T + 1) * tau
+    for j in range(q1):
+        ax = axes[j, 0]
+        lo, hi = sub.safe.lower[j], sub.safe.upper[j]
+        ax.axhspan(lo, hi, color="tab:green", alpha=0.12, label="safe set")
+        if hi - lo > 2 * eps:
+            ax.axhline(lo + eps, color="tab:green", ls=":", lw=1, label="ε-deflated set")
+            ax.axhline(hi - eps, color="tab:green", ls=":", lw=1)
+        for i in range(y.shape[0]):
+            ax.plot(sim.times_fine, y[i, :, j], lw=0.8, alpha=0.8)
+        if y.shape[0]:
+            ax.step(kk, yh[0, :, j], where="post", color="k", lw=1.2, label="abstract ζ̂ (path 1)")
+        ax.set_xlabel("t")
+        ax.set_ylabel(f"ζ1[{j}] of subsystem {rep}")
+        ax.legend(loc="upper right", fontsize=8)
+    axes[0, 0].set_title(
+        f"{d['model']['name']}: {y.shape[0]} closed-loop trajectories of subsystem {rep}"
+    )
+    fig.tight_layout()
+    fig.savefig(directory / FIGURES["trajectories"], dpi=110)
+    plt.close(fig)
+    out["trajectories"] = FIGURES["trajectories"]
+
+    # Fig. 3: realizations of ||ζ(kτ) − ζ̂(k)|| against ε
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    npl = min(50, sim.distance.shape[0])
+    for i in range(npl):
+        ax.plot(kk, sim.distance[i], marker=".", lw=0.7, alpha=0.7)
+    ax.axhline(eps, color="r", ls="--", label=f"ε = {eps:.4g}")
+    ax.plot(
+        kk,
+        np.quantile(sim.distance, 0.99, axis=0),
+        color="k",
+        lw=1.5,
+        label="99 % quantile (all paths)",
+    )
+    ax.set_xlabel("t = kτ")
+    ax.set_ylabel("||ζ(kτ) − ζ̂(k)||₂")
+    ax.set_title(f"{npl} realizations of the output distance (network of {model.N})")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(directory / FIGURES["closeness"], dpi=110)
+    plt.close(fig)
+    out["closeness"] = FIGURES["closeness"]
+
+    # closeness bound as a function of ε
+    cv = result.bound_curve
+    if cv is not None:
+        fig, ax = plt.subplots(figsize=(7, 3.8))
+        for m, style in (("sound", "-"), ("paper", "--")):
+            if m in cv:
+                ax.plot(cv["eps"], cv[m], style, label=f"{m}-mode bound (Thm_1a)")
+        ax.plot(cv["eps"], cv["mc"], color="k", lw=1.2, label="Monte Carlo estimate")
+        ax.plot(cv["eps"], cv["mc_hi"], color="k", lw=0.7, ls=":", label="MC 95 % upper end")
+        ax.axvline(eps, color="r", ls="--", lw=1, label=f"chosen ε = {eps:.4g}")
+        ax.set_xlabel("ε")
+        ax.set_ylabel("P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_title("closeness: formal upper bounds vs Monte Carlo")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(directory / FIGURES["bound_vs_eps"], dpi=110)
+        plt.close(fig)
+        out["bound_vs_eps"] = FIGURES["bound_vs_eps"]
+    return out
+
+
+def _class_of(d: dict[str, Any], model: Any, i: int) -> np.ndarray:
+    """P of the certificate of subsystem i (in the run's mode)."""
+    for c in d["classes"]:
+        if i in c["member_indices"]:
+            return np.asarray(c["certificates"][d["mode"]]["P"], dtype=float)
+    return np.eye(model.subsystems[i].n)
+
+
+# --------------------------------------------------------------------------- report
+
+
+def _f(x: Any, digits: int = 4) -> str:
+    if x is None:
+        return "—"
+    if isinstance(x, str):
+        return x
+    if isinstance(x, bool):
+        return str(x)
+    x = float(x)
+    if x == 0:
+        return "0"
+    if abs(x) >= 1e-3 and abs(x) < 1e5:
+        return f"{x:.{digits}g}"
+    return f"{x:.{digits - 1}e}"
+
+
+def _ci(e: dict[str, Any]) -> str:
+    lo, hi = e["ci95"]
+    return f"{_f(e['estimate'])} (95 % CI [{_f(lo)}, {_f(hi)}], {e['successes']}/{e['paths']})"
+
+
+def render_report(d: dict[str, Any]) -> str:
+    """report.md from the results dictionary."""
+    m = d["model"]
+    g = d["guarantee"]
+    mode = d["mode"]
+    other = "paper" if mode == "sound" else "sound"
+    b = d["bounds"]
+    L: list[str] = []
+    add = L.append
+    add(f"# ctabs report: {m['name']}")
+    add("")
+    if m.get("description"):
+        add(m["description"])
+        add("")
+    add(
+        f"Network of N = {m['N']} subsystems ({m['classes']} distinct), coupling "
+        f"`{m['coupling']}` (nnz(M) = {m['coupling_nnz']}), sampling time τ = {_f(m['tau'])}, "
+        f"{m['spec']['kind']} over T_d = {m['spec']['horizon']} steps, ε = {_f(g['eps'])} "
+        f"({g['eps_source']}). Guarantee mode: **{mode}**."
+    )
+    add("")
+
+    add("## Guarantee")
+    add("")
+    e2e = g["end_to_end_lower"]
+    spec_words = (
+        "stays in its safe set"
+        if g["kind"] == "safety"
+        else "reaches its target while staying in its safe set"
+    )
+    if mode == "sound":
+        if g["vacuous"]:
+            add(
+                f"**The sound end-to-end guarantee is vacuous at ε = {_f(g['eps'])}**: "
+                f"P_abs = {_f(g['p_abs'])} and the sound closeness bound is "
+                f"{_f(g['closeness_bound'])}, so P_abs − P_close = "
+                f"{_f(g['p_abs'] - g['closeness_bound'])} ≤ 0 and nothing is guaranteed."
+            )
+            e90 = b["sound"].get("eps_for_closeness_0.9")
+            e_any = b["sound"].get("eps_for_nonvacuous_closeness")
+            add("")
+            add(
+                f"The smallest ε with a non-trivial sound closeness bound (< 1) is "
+                f"{_f(e_any)}; P(sup_k ||ζ(kτ) − ζ̂(k)|| < ε) ≥ 0.9 needs ε ≥ {_f(e90)} "
+                f"(with the synthesized ||ν̂||∞ = {_f(g['nu_hat_sup'])})."
+            )
+        else:
+            add(
+                f"With probability at least **{_f(e2e)}** every subsystem of the concrete "
+                f"network {spec_words} at every sampling instant kτ, k = 0..{g['horizon']}."
+            )
+    else:
+        add(f"Paper-mode number (NOT a guarantee, SPEC §9): P_abs − P_close = {_f(e2e)}.")
+    add("")
+    add(f"- P_abs (abstraction, ε-deflated spec) = {_f(g['p_abs'])}: {g['p_abs_rule']}.")
+    add(
+        f"- P_close = P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε) ≤ {_f(g['closeness_bound'])} "
+        f"(Theorem Thm_1a, {mode} constants, ||ν̂||∞ = {_f(g['nu_hat_sup'])})."
+    )
+    add(f"- ||ν̂||∞ = {g['nu_hat_sup_rule']}.")
+    add(f"- Assumptions: {g['assumptions']}.")
+    add("")
+
+    add("## Sound and paper numbers side by side")
+    add("")
+    modes = [x for x in ("sound", "paper") if x in b]
+    add("| quantity | " + " | ".join(modes) + " |")
+    add("|---|" + "---|" * len(modes))
+
+    def row(name: str, fn: Any) -> None:
+        vals = []
+        for x in modes:
+            try:
+                vals.append(_f(fn(x)))
+            except (KeyError, TypeError, IndexError):
+                vals.append("—")
+        add(f"| {name} | " + " | ".join(vals) + " |")
+
+    c0 = d["classes"][0]["certificates"]
+    row("κ̃ (Con_1)", lambda x: c0[x]["kappa_tilde"])
+    row("κ̂ = κ̃ − j/π", lambda x: c0[x]["kappa_hat"])
+    row("κ_i", lambda x: c0[x]["kappa"])
+    row("ψ_i", lambda x: c0[x]["psi"])
+    row("ρ_ext,i gain L", lambda x: c0[x]["rho_gain"])
+    row("α_i gain c", lambda x: c0[x]["alpha_gain"])
+    row("Q", lambda x: np.asarray(c0[x]["Q"]).ravel()[0])
+    row("H", lambda x: np.asarray(c0[x]["H"]).ravel()[0] if np.size(c0[x]["H"]) else None)
+    row("network κ", lambda x: b[x]["network"]["kappa"])
+    row("network ψ", lambda x: b[x]["network"]["psi"])
+    row("network ρ_ext gain", lambda x: b[x]["network"]["rho_gain"])
+    row("network α gain", lambda x: b[x]["network"]["alpha_gain"])
+    row("Con_1a margin (≤ 0)", lambda x: b[x]["network"]["margin"])
+    row("V0", lambda x: b[x]["V0"])
+    row("ψ̂ = ρ_ext(||ν̂||∞) + ψ", lambda x: b[x]["psi_hat"])
+    row(f"closeness bound at ε = {_f(g['eps'])}", lambda x: b[x]["closeness_bound"])
+    row("P_abs − P_close", lambda x: b[x]["end_to_end_lower"])
+    row("ε for closeness ≥ 0.9", lambda x: b[x]["eps_for_closeness_0.9"])
+    add("")
+    pr = d.get("paper_reference")
+    if pr:
+        add(
+            f"Paper reproduction: with the ||ν̂||∞ = {_f(pr['nu_hat_sup'])} of the model's "
+            f"`[paper]` table, the paper-mode constants give ψ̂ = {_f(pr['psi_hat'])} and "
+            f"P(||ζ(kτ) − ζ̂(k)|| ≤ ε ∀k ≤ T_d) ≥ **{_f(pr['closeness_probability_lower'])}** "
+            f"(the paper prints 0.91). {pr['note']}."
+        )
+        add("")
+    for x, err in d.get("network_errors", {}).items():
+        add(f"- {x} mode composition failed: {err}")
+    for i, c in enumerate(d["classes"]):
+        for x, err in c.get("certificate_errors", {}).items():
+            add(f"- class {i}: {x} mode certificate failed: {err}")
+    add(
+        f"Paper mode uses the paper's printed formulas (Gronwall factor τe^(−κ̃τ), κ̃ in "
+        f"place of κ̂, κ_K = κ in Kushner's bound); SPEC §9 shows they are not sound. "
+        f"The {other} column is for comparison only."
+    )
+    add("")
+
+    add("## Abstractions and controllers")
+    add("")
+    for i, c in enumerate(d["classes"]):
+        gr = c["grid"]
+        mdp = c["mdp"]
+        add(
+            f"- class {i} ({c['members']} subsystem(s)): grid {gr['counts']} cells on X̂ = "
+            f"[{gr['lower']}, {gr['upper']}], widths {[_f(w) for w in gr['widths']]}; "
+            f"δ used = {_f(c['delta'])} ({c['delta_reason']}); {c['n_inputs']} abstract "
+            f"inputs (max norm {_f(c['input_max_norm'])}); R̃ noise std "
+            f"{c['noise_std'] if c['noise_std'] is not None else 0}; MDP {mdp['n_states']} "
+            f"states, {mdp['n_choices']} choices, {mdp['nnz']} nonzeros, largest dropped "
+            f"mass {_f(mdp['dropped_mass'])}; deflated safe box "
+            f"{c['safe_abstract']}{' (EMPTY)' if c['safe_abstract_empty'] else ''} "
+            f"({c['n_safe_states']} safe cells); engine {c['engine']}; P_abs,i = "
+            f"{[_f(v) for v in c['p_abs']]}; max ||ν̂_i|| over reachable states = "
+            f"{[_f(v) for v in c['nu_hat_sup']]}; build {_f(c['seconds_build'])} s, "
+            f"value iteration {_f(c['seconds_value_iteration'])} s."
+        )
+    add("")
+
+    mc = d.get("monte_carlo")
+    if mc:
+        add("## Monte Carlo check of the closed loop")
+        add("")
+        add(
+            f"{mc['paths']} paths (seed {mc['seed']}), exact discretization with "
+            f"{mc['substeps']} sub-steps per period, refined controllers (Eq_405a)."
+        )
+        add("")
+        add(f"- P(sup_k ||ζ(kτ) − ζ̂(k)|| < ε) ≈ {_ci(mc['closeness'])}")
+        for x in modes:
+            add(f"  - formal lower bound ({x}): {_f(b[x]['closeness_probability_lower'])}")
+        add(f"- P(concrete network meets the spec at every kτ) ≈ {_ci(mc['concrete_spec'])}")
+        for x in modes:
+            add(f"  - formal lower bound ({x}): {_f(b[x]['end_to_end_lower'])}")
+        if g["kind"] == "safety":
+            add(
+                f"- also at every sub-step (between samples, not covered by the guarantee): "
+                f"{_ci(mc['concrete_spec_continuous'])}"
+            )
+        add(
+            f"- abstraction meets the deflated spec: {_ci(mc['abstract_spec'])}; value "
+            f"iteration says {_f(mc['abstract_spec_formal'])}"
+        )
+        add(f"- some abstraction left X̂: {_ci(mc['abstract_left_X_hat'])}")
+        add(f"- every concrete state stayed in X at every kτ: {_ci(mc['stayed_in_X'])}")
+        ds = mc["distance_sup"]
+        add(
+            f"- sup_k ||ζ − ζ̂||: mean {_f(ds['mean'])}, median {_f(ds['quantiles']['0.5'])}, "
+            f"99 % quantile {_f(ds['quantiles']['0.99'])}, max {_f(ds['max'])}"
+        )
+        for x, chk in mc["bound_checks"].items():
+            ok = chk["closeness_lower_le_mc_upper"] and chk["end_to_end_lower_le_mc_upper"]
+            add(
+                f"- {x} bounds ≤ upper end of the Monte Carlo 95 % interval: "
+                f"{'yes' if ok else '**NO — the bound is contradicted by the simulation**'}"
+            )
+        add("")
+        add("### Concrete inputs ν(t)")
+        add("")
+        add(f"**Warning:** {mc['inputs_warning']}.")
+        add("")
+        for i, st in enumerate(mc["inputs"]):
+            pc = st["percentiles"]
+            add(
+                f"- class {i}: min {[_f(v) for v in st['min']]}, max "
+                f"{[_f(v) for v in st['max']]}, max ||ν|| {_f(st['max_norm'])}; percentiles "
+                f"(over {st['percentile_paths']} paths) 1 %: {[_f(v) for v in pc['1']]}, "
+                f"50 %: {[_f(v) for v in pc['50']]}, 99 %: {[_f(v) for v in pc['99']]}"
+            )
+        add("")
+
+    figs = d.get("figures") or {}
+    if figs:
+        add("## Figures")
+        add("")
+        cap = {
+            "trajectories": "closed-loop trajectories of a representative subsystem with the "
+            "safe band (cf. the paper's Fig. 2)",
+            "closeness": "realizations of ||ζ(kτ) − ζ̂(k)|| against ε (cf. Fig. 3)",
+            "bound_vs_eps": "closeness bound as a function of ε, sound and paper, with the "
+            "Monte Carlo estimate",
+        }
+        for k, f in figs.items():
+            add(f"![{cap.get(k, k)}]({f})")
+            add("")
+    t = d.get("timings", {})
+    if t:
+        add("## Timings (seconds)")
+        add("")
+        for k, v in t.items():
+            add(f"- {k}: {_f(v)}")
+        add("")
+    return "\n".join(L)
