@@ -145,12 +145,20 @@ pub fn axis_row_at(ax: &Axis1d, m: f64, cutoff: f64, out: &mut Vec<(usize, f64)>
     }
 }
 
-/// TIE RULE window: the policy is the smallest input whose value is >= max − TIE_TOL.
-pub const TIE_TOL: f64 = 1e-12;
+pub use crate::vi::{PolicyInt, TIE_TOL};
 
 /// Largest difference of a 1-D probability accepted when one operator serves two shifts
-/// that differ by whole cells (roundoff of the cell centre, a few ulps).
-const SHARE_TOL: f64 = 4e-15;
+/// that differ by whole cells. The two rows differ only by the rounding of the mean
+/// (centre + shift, a few ulps of the coordinates' magnitude M), which moves a cell
+/// probability by about ulp(M)/σ · φ ≤ 0.4 ulp(M)/σ; that is the kernel's own
+/// floating-point noise. Allow 16× that, never more than 1e-13.
+fn share_tol(ax: &Axis1d, max_shift: f64) -> f64 {
+    let m = ax.lower.abs().max(ax.upper.abs()) + max_shift;
+    if ax.sigma == 0.0 {
+        return 0.0;
+    }
+    (16.0 * 0.4 * f64::EPSILON * m / ax.sigma).clamp(4e-15, 1e-13)
+}
 
 /// A 1-D banded operator on one axis, rows `row0 .. row0 + n_rows` (virtual rows outside
 /// the grid serve choices that read it at an offset); row r reads grid cells
@@ -206,27 +214,6 @@ impl AxisOp {
         }
     }
 }
-
-/// Index types a policy can be stored in.
-pub trait PolicyIndex: Copy + Send + Sync + Default {
-    const MAX_INDEX: usize;
-    fn from_index(i: usize) -> Self;
-}
-macro_rules! policy_index {
-    ($t:ty) => {
-        impl PolicyIndex for $t {
-            const MAX_INDEX: usize = <$t>::MAX as usize;
-            #[inline]
-            fn from_index(i: usize) -> Self {
-                i as $t
-            }
-        }
-    };
-}
-policy_index!(u8);
-policy_index!(u16);
-policy_index!(u32);
-policy_index!(u64);
 
 /// Precomputed operators and sharing plan of one structured MDP.
 #[derive(Clone, Debug)]
@@ -310,6 +297,7 @@ impl Plan {
         let mut buf_b = Vec::new();
         for (j, ax) in axes.iter().enumerate() {
             let mut vals: Vec<f64> = (0..n_ch).map(|c| shifts[c * d + j]).collect();
+            let tol = share_tol(ax, vals.iter().fold(0.0f64, |a, v| a.max(v.abs())));
             vals.sort_by(f64::total_cmp);
             vals.dedup();
             // reps: (shift, min offset, max offset)
@@ -331,7 +319,7 @@ impl Plan {
                             && buf_a
                                 .iter()
                                 .zip(&buf_b)
-                                .all(|(a, b)| a.0 == b.0 && (a.1 - b.1).abs() <= SHARE_TOL)
+                                .all(|(a, b)| a.0 == b.0 && (a.1 - b.1).abs() <= tol)
                     });
                     if ok {
                         found = Some((ri, k));
@@ -452,9 +440,9 @@ impl Plan {
     /// `safe`, `target`: one flag per state (n_cells + 1, the sink's flag is ignored: the
     /// sink is never safe nor a target). `values`: (horizon + 1) × n_states when
     /// `keep_all`, else n_states (step 0 only). `policy`: horizon × n_states.
-    /// `check` runs between steps (Ctrl-C).
+    /// `cancel` runs before every step; `true` aborts with `CoreError::Interrupted` (Ctrl-C).
     #[allow(clippy::too_many_arguments)]
-    pub fn run<P: PolicyIndex>(
+    pub fn run<P: PolicyInt>(
         &self,
         safe: &[bool],
         target: Option<&[bool]>,
@@ -462,7 +450,7 @@ impl Plan {
         values: &mut [f64],
         keep_all: bool,
         policy: &mut [P],
-        check: &mut dyn FnMut() -> CoreResult<()>,
+        cancel: &mut dyn FnMut() -> bool,
     ) -> CoreResult<()> {
         let n_cells = self.n_cells();
         let n_states = n_cells + 1;
@@ -499,7 +487,7 @@ impl Plan {
                 "output buffer has the wrong length",
             ));
         }
-        if self.n_u - 1 > P::MAX_INDEX {
+        if self.n_u - 1 > P::MAX as usize {
             return Err(CoreError::invalid(
                 "policy",
                 "index type too small for the inputs",
@@ -542,6 +530,9 @@ impl Plan {
         }
 
         for k in (0..horizon).rev() {
+            if cancel() {
+                return Err(CoreError::Interrupted);
+            }
             let (next, cur): (&[f64], &mut [f64]) = if keep_all {
                 let (a, b) = values.split_at_mut((k + 1) * n_states);
                 (&b[..n_states], &mut a[k * n_states..])
@@ -594,7 +585,6 @@ impl Plan {
                 cur,
                 &mut policy[k * n_states..(k + 1) * n_states],
             );
-            check()?;
         }
         if !keep_all {
             let last = if horizon % 2 == 0 {
@@ -608,7 +598,7 @@ impl Plan {
     }
 
     /// Max over inputs of min over internal inputs, TIE RULE, masks; writes one step.
-    fn bellman<P: PolicyIndex>(
+    fn bellman<P: PolicyInt>(
         &self,
         class_arrays: &[Vec<f64>],
         safe: &[bool],
@@ -644,11 +634,12 @@ impl Plan {
                     (
                         vec![0.0f64; 0],
                         vec![0.0f64; 0],
-                        vec![0usize; 0],
+                        vec![0.0f64; 0],
+                        vec![0.0f64; 0],
                         vec![0usize; 0],
                     )
                 },
-                |(best, qmin, idx, line_base), (ci, (vals, pols))| {
+                |(best, qmin, thr, idx, line_base), (ci, (vals, pols))| {
                     let f0 = ci * chunk;
                     let f1 = f0 + vals.len();
                     let mut f = f0;
@@ -680,45 +671,39 @@ impl Plan {
                             for u in 0..n_u {
                                 let q = &mut qmin[u * len..(u + 1) * len];
                                 for w in 0..n_w {
-                                    for (a, &b) in q.iter_mut().zip(src(u * n_w + w)) {
-                                        *a = a.min(b);
-                                    }
+                                    simd::vmin(q, src(u * n_w + w));
                                 }
-                                for (bv, &qv) in best.iter_mut().zip(q.iter()) {
-                                    *bv = bv.max(qv);
-                                }
+                                simd::vmax(best, q);
                             }
                         } else {
                             for u in 0..n_u {
-                                for (bv, &qv) in best.iter_mut().zip(src(u)) {
-                                    *bv = bv.max(qv);
-                                }
+                                simd::vmax(best, src(u));
                             }
                         }
+                        // index as f64 lanes: compare and blend stay in one lane width
+                        thr.clear();
+                        thr.extend(best.iter().map(|b| b - TIE_TOL));
                         idx.clear();
-                        idx.resize(len, 0);
+                        idx.resize(len, 0.0);
                         for u in (0..n_u).rev() {
                             let q: &[f64] = if n_w > 1 {
                                 &qmin[u * len..(u + 1) * len]
                             } else {
                                 src(u)
                             };
-                            for ((ix, &bv), &qv) in idx.iter_mut().zip(best.iter()).zip(q) {
-                                if qv >= bv - TIE_TOL {
-                                    *ix = u;
-                                }
-                            }
+                            simd::tie(idx, thr, q, u as f64);
                         }
                         let o = f - f0;
                         for i in 0..len {
                             let s = f + i;
                             let (v, p) = match target {
                                 Some(t) if t[s] => (1.0, 0),
-                                _ if safe[s] => (best[i], idx[i]),
+                                // clamped like the sparse engine (sums of kept entries may exceed 1 by an ulp)
+                                _ if safe[s] => (best[i].clamp(0.0, 1.0), idx[i] as usize),
                                 _ => (0.0, 0),
                             };
                             vals[o + i] = v;
-                            pols[o + i] = P::from_index(p);
+                            pols[o + i] = P::from_usize(p);
                         }
                         f += len;
                     }
@@ -766,9 +751,7 @@ fn pass(op: &AxisOp, input: &[f64], in_shape: &[usize], a: usize, out: &mut [f64
                         let cf = &op.coef[t * nr + r_lo..t * nr + r_hi];
                         let s0 = (r_lo as isize + off) as usize;
                         let src = &iline[s0..s0 + (r_hi - r_lo)];
-                        for ((o, &c), &v) in oline[r_lo..r_hi].iter_mut().zip(cf).zip(src) {
-                            *o += c * v;
-                        }
+                        simd::axpy_v(&mut oline[r_lo..r_hi], cf, src);
                     }
                 }
             });
@@ -797,13 +780,72 @@ fn pass(op: &AxisOp, input: &[f64], in_shape: &[usize], a: usize, out: &mut [f64
                         continue;
                     }
                     let s0 = (o * n_in as usize + col as usize) * inner + j0;
-                    for (dv, &sv) in dst.iter_mut().zip(&input[s0..s0 + len]) {
-                        *dv += c * sv;
-                    }
+                    simd::axpy(dst, c, &input[s0..s0 + len]);
                 }
             }
         });
     }
+}
+
+/// Hot loops, compiled twice: for the baseline target and with AVX2 (chosen at run time,
+/// the crate is built for generic x86-64). IEEE add/mul/max/compare give the same bits
+/// either way.
+mod simd {
+    macro_rules! dispatch {
+        ($name:ident, $body:ident, ($($a:ident: $t:ty),*)) => {
+            #[inline]
+            pub fn $name($($a: $t),*) {
+                #[cfg(target_arch = "x86_64")]
+                {
+                    #[target_feature(enable = "avx2")]
+                    unsafe fn avx2($($a: $t),*) {
+                        $body($($a),*)
+                    }
+                    if std::arch::is_x86_feature_detected!("avx2") {
+                        // SAFETY: the CPU supports AVX2 (checked just above).
+                        return unsafe { avx2($($a),*) };
+                    }
+                }
+                $body($($a),*)
+            }
+        };
+    }
+
+    #[inline(always)]
+    fn axpy_b(dst: &mut [f64], c: f64, src: &[f64]) {
+        for (d, &s) in dst.iter_mut().zip(src) {
+            *d += c * s;
+        }
+    }
+    #[inline(always)]
+    fn axpy_v_b(dst: &mut [f64], cf: &[f64], src: &[f64]) {
+        for ((d, &c), &s) in dst.iter_mut().zip(cf).zip(src) {
+            *d += c * s;
+        }
+    }
+    #[inline(always)]
+    fn vmax_b(best: &mut [f64], q: &[f64]) {
+        for (b, &v) in best.iter_mut().zip(q) {
+            *b = if v > *b { v } else { *b };
+        }
+    }
+    #[inline(always)]
+    fn vmin_b(acc: &mut [f64], q: &[f64]) {
+        for (a, &v) in acc.iter_mut().zip(q) {
+            *a = if v < *a { v } else { *a };
+        }
+    }
+    #[inline(always)]
+    fn tie_b(idx: &mut [f64], thr: &[f64], q: &[f64], u: f64) {
+        for ((ix, &t), &v) in idx.iter_mut().zip(thr).zip(q) {
+            *ix = if v >= t { u } else { *ix };
+        }
+    }
+    dispatch!(axpy, axpy_b, (dst: &mut [f64], c: f64, src: &[f64]));
+    dispatch!(axpy_v, axpy_v_b, (dst: &mut [f64], cf: &[f64], src: &[f64]));
+    dispatch!(vmax, vmax_b, (best: &mut [f64], q: &[f64]));
+    dispatch!(vmin, vmin_b, (acc: &mut [f64], q: &[f64]));
+    dispatch!(tie, tie_b, (idx: &mut [f64], thr: &[f64], q: &[f64], u: f64));
 }
 
 #[cfg(test)]
@@ -886,7 +928,7 @@ mod tests {
                     })
                     .collect();
                 let m = q.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
-                vals[k][s] = m;
+                vals[k][s] = m.clamp(0.0, 1.0);
                 pol[k][s] = q.iter().position(|&v| v >= m - TIE_TOL).unwrap();
             }
         }
@@ -957,7 +999,7 @@ mod tests {
             let tgt = if ra { Some(&target[..]) } else { None };
             let mut vals = vec![0.0; (horizon + 1) * n];
             let mut pol = vec![0u32; horizon * n];
-            plan.run(&safe, tgt, horizon, &mut vals, true, &mut pol, &mut || Ok(())).unwrap();
+            plan.run(&safe, tgt, horizon, &mut vals, true, &mut pol, &mut || false).unwrap();
             let (rv, rp) = reference(&axes, &shifts, n_u, n_w, cutoff, &safe, tgt, horizon);
             for k in 0..=horizon {
                 for s in 0..n {
@@ -972,9 +1014,99 @@ mod tests {
             // memory-saving path returns the same step-0 values
             let mut v0 = vec![0.0; n];
             let mut pol2 = vec![0u32; horizon * n];
-            plan.run(&safe, tgt, horizon, &mut v0, false, &mut pol2, &mut || Ok(())).unwrap();
+            plan.run(&safe, tgt, horizon, &mut v0, false, &mut pol2, &mut || false).unwrap();
             prop_assert_eq!(&v0[..], &vals[..n]);
             prop_assert_eq!(pol2, pol);
+        }
+    }
+
+    /// The core's stored kernel + sparse engine on the same grids: values within 1e-12,
+    /// policies equal.
+    #[test]
+    fn matches_core_sparse_engine() {
+        use crate::kernel::{build, KernelSpec};
+        use crate::mdp::MdpRef;
+        use crate::vi::{value_iteration, Problem};
+        let mut st = 0x9e3779b97f4a7c15u64;
+        let mut rnd = move || {
+            st ^= st << 13;
+            st ^= st >> 7;
+            st ^= st << 17;
+            (st >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for case in 0..60 {
+            let d = 1 + case % 3;
+            let counts: Vec<usize> = (0..d).map(|_| 2 + (rnd() * 6.0) as usize).collect();
+            let lower: Vec<f64> = (0..d).map(|_| rnd() * 4.0 - 2.0).collect();
+            let upper: Vec<f64> = (0..d).map(|j| lower[j] + 0.5 + rnd() * 3.0).collect();
+            let g = Grid::new(&lower, &upper, &counts).unwrap();
+            let sigma: Vec<f64> = (0..d)
+                .map(|j| {
+                    if rnd() < 0.3 {
+                        0.0
+                    } else {
+                        (0.1 + rnd()) * g.widths[j]
+                    }
+                })
+                .collect();
+            let (n_u, n_w) = (1 + (rnd() * 4.0) as usize, 1 + (rnd() * 2.0) as usize);
+            let on = rnd() < 0.5;
+            let shifts: Vec<f64> = (0..n_u * n_w * d)
+                .map(|i| {
+                    let k = (rnd() * 5.0).floor() - 2.0;
+                    g.widths[i % d] * if on { k } else { k + rnd() }
+                })
+                .collect();
+            let cutoff = if case % 2 == 0 { 1e-12 } else { 1e-4 };
+            let spec = KernelSpec {
+                grid: &g,
+                shifts: &shifts,
+                sigma: &sigma,
+                cutoff,
+                n_internal: n_w,
+            };
+            let (m, _) = build(spec, u64::MAX).unwrap();
+            let rg: Vec<i64> = m.row_groups.iter().map(|&x| x as i64).collect();
+            let ip: Vec<i64> = m.indptr.iter().map(|&x| x as i64).collect();
+            let r = MdpRef {
+                n_states: m.n_states,
+                row_groups: &rg,
+                indptr: &ip,
+                indices: &m.indices,
+                data: &m.data,
+                n_internal: n_w,
+            };
+            let n = m.n_states;
+            let safe: Vec<bool> = (0..n).map(|s| s + 1 < n && rnd() < 0.8).collect();
+            let target: Vec<bool> = (0..n).map(|s| s + 1 < n && rnd() < 0.2).collect();
+            let tgt = if case % 4 < 2 {
+                None
+            } else {
+                Some(&target[..])
+            };
+            let h = 5;
+            let mut v1 = vec![0.0; (h + 1) * n];
+            let mut p1 = vec![0u32; h * n];
+            let pb = Problem {
+                safe: &safe,
+                target: tgt,
+                horizon: h,
+            };
+            value_iteration(&r, &pb, &mut v1, &mut p1, &mut || false).unwrap();
+            let plan = Plan::new(Axis1d::from_grid(&g, &sigma), &shifts, n_u, n_w, cutoff).unwrap();
+            let mut v2 = vec![0.0; (h + 1) * n];
+            let mut p2 = vec![0u32; h * n];
+            plan.run(&safe, tgt, h, &mut v2, true, &mut p2, &mut || false)
+                .unwrap();
+            for i in 0..v1.len() {
+                assert!(
+                    (v1[i] - v2[i]).abs() <= 1e-12,
+                    "case {case} entry {i}: {} vs {}",
+                    v1[i],
+                    v2[i]
+                );
+            }
+            assert_eq!(p1, p2, "case {case}");
         }
     }
 
