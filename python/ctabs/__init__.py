@@ -20,6 +20,11 @@ from ctabs.exceptions import (
 )
 from ctabs.grid import Grid
 from ctabs.mdp import FiniteMDP, ShiftStructure, build_mdp
+from ctabs.modelfile import Model, load_model
+from ctabs.pipeline import RunResult, check_model, export_prism, run, run_model
+from ctabs.refine import AbstractController, Interface
+from ctabs.simulate import simulate_closed_loop
+from ctabs.stats import clopper_pearson
 from ctabs.storage import StorageCertificate, synthesize_storage
 from ctabs.synthesis import SynthesisResult, reach_avoid, safety
 from ctabs.systems import AffineSubsystem, Network
@@ -53,4 +58,15 @@ __all__ = [
     "epsilon_for_confidence",
     "kappa_tilde_for_confidence",
     "KappaTildeResult",
+    "Model",
+    "load_model",
+    "RunResult",
+    "run",
+    "run_model",
+    "check_model",
+    "export_prism",
+    "AbstractController",
+    "Interface",
+    "simulate_closed_loop",
+    "clopper_pearson",
 ]
