@@ -16,6 +16,7 @@ The policy (stated once, used everywhere):
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import cvxpy as cp
@@ -54,7 +55,10 @@ def solve(problem: cp.Problem, condition: str, what: str) -> None:
         Any other non-optimal status, or the solver failed.
     """
     try:
-        problem.solve(solver=cp.CLARABEL)
+        with warnings.catch_warnings():
+            # an inaccurate answer is rejected below by its status; no need to warn too
+            warnings.simplefilter("ignore", UserWarning)
+            problem.solve(solver=cp.CLARABEL)
     except cp.error.SolverError as exc:
         raise SolverError(f"{condition}: Clarabel failed while solving {what}: {exc}") from exc
     status = problem.status

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cvxpy as cp
@@ -314,7 +314,6 @@ def _con111(network: Network, reps: list[StorageCertificate], cls: np.ndarray) -
         n_off[:-1],
         (int(network.q2_offsets[-1]), nt),
     )
-    cen = np.concatenate([reps[k].X_hat.mean(axis=0) for k in range(len(reps))])
     # stacked per subsystem (vectorized through class lookups)
     centers = np.empty(nt)
     radii = np.empty(nt)
@@ -324,7 +323,6 @@ def _con111(network: Network, reps: list[StorageCertificate], cls: np.ndarray) -
         idx = (n_off[members][:, None] + np.arange(nk)[None, :]).ravel()
         centers[idx] = np.tile(c.X_hat.mean(axis=0), members.size)
         radii[idx] = np.tile(0.5 * (c.X_hat[1] - c.X_hat[0]), members.size)
-    del cen
     MT = network.coupling @ T
     mid = MT @ centers
     half = abs(MT) @ radii
@@ -544,8 +542,6 @@ def compose(
                 )
                 margins = dict(c.margins)
                 margins["Eq_8a"] = lam
-                from dataclasses import replace
-
                 new_reps.append(replace(c, X_bar=Xb, margins=margins))
             reps = new_reps
             mu_arr = mu_cls[cls]

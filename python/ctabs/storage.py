@@ -494,8 +494,9 @@ def _solve_con1(
                     "under ‖K‖ <= k_max is found by bisection), or M_bar and K",
                     argument="kappa_tilde",
                 )
-            kappa_tilde = _bisect_kappa_tilde(A, B, k_max)
-        M_out, Kv = _con1_free(A, B, kappa_tilde, k_max)
+            kappa_tilde, M_out, Kv = _bisect_kappa_tilde(A, B, k_max)
+        else:
+            M_out, Kv = _con1_free(A, B, kappa_tilde, k_max)
 
     kt_ok = _kappa_tilde_of(A, B, Kv, M_out)
     if kt_ok < kappa_tilde:
@@ -510,26 +511,34 @@ def _solve_con1(
     return M_out, Kv, float(kappa_tilde), float(kt_ok)
 
 
-def _bisect_kappa_tilde(A: np.ndarray, B: np.ndarray, k_max: float) -> float:
-    """Largest κ̃ for which Con_1 with ‖Y‖ ≤ k_max, W ⪰ I is feasible (quasi-convex)."""
+def _bisect_kappa_tilde(
+    A: np.ndarray, B: np.ndarray, k_max: float
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """Largest κ̃ for which Con_1 with ‖Y‖ ≤ k_max, W ⪰ I is feasible (quasi-convex);
+    a candidate counts as feasible only if its answer passes the a posteriori check."""
     nb = np.linalg.norm(B, 2) if B.size else 0.0
     hi = 2.0 * (np.linalg.norm(A, 2) + nb * k_max) + 1.0
     lo = 0.0
+    best: tuple[np.ndarray, np.ndarray] | None = None
     for _ in range(60):
         mid = 0.5 * (lo + hi)
         try:
-            _con1_free(A, B, mid, k_max)
-            lo = mid
+            M_bar, K = _con1_free(A, B, mid, k_max)
+            ok = _kappa_tilde_of(A, B, K, M_bar) >= mid and np.linalg.norm(K, 2) <= k_max
         except (InfeasibleError, SolverError):
+            ok = False
+        if ok:
+            lo, best = mid, (M_bar, K)
+        else:
             hi = mid
         if hi - lo <= 1e-6 * max(hi, 1e-9):
             break
-    if lo <= 0.0:
+    if best is None:
         raise InfeasibleError(
             f"Con_1 is infeasible for every κ̃ > 0 under ‖K‖ <= k_max = {k_max:.6g}",
             condition="Con_1",
         )
-    return lo
+    return lo, best[0], best[1]
 
 
 # ----------------------------------------------------------------------------------------
