@@ -12,14 +12,13 @@ from __future__ import annotations
 
 import math
 
+import ctabs
 import numpy as np
 import pytest
 import scipy.linalg as sla
+from ctabs.exceptions import ConditionError, InfeasibleError, SolverError
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
-
-import ctabs
-from ctabs.exceptions import ConditionError, InfeasibleError, SolverError
 
 BOX = 3.0  # X = X̂ = [−BOX, BOX]^n
 
@@ -220,7 +219,13 @@ ROOM = dict(A=-0.105, B=0.5, C1=1.0, C2=1.0, D=0.05, G=0.5, b=-0.005)
 def _room_cert(mode):
     room = ctabs.AffineSubsystem(**ROOM)
     return room, ctabs.synthesize_storage(
-        room, 0.1, X=(20, 21), X_hat=(20, 21), mode=mode, kappa_tilde=191.8, M_bar=1,
+        room,
+        0.1,
+        X=(20, 21),
+        X_hat=(20, 21),
+        mode=mode,
+        kappa_tilde=191.8,
+        M_bar=1,
         kappa_bar=0.499,
     )
 
@@ -253,13 +258,22 @@ def test_sound_constants_hold_on_the_case_study():
         xi, xh, xn = rng.uniform(20, 21, 3)
         w, wh = rng.uniform(20, 21, 2)
         lhs, mean = exact_expected_storage(
-            room, cert, np.array([xi]), np.array([xh]), np.array([xn]), np.array([w]),
+            room,
+            cert,
+            np.array([xi]),
+            np.array([xh]),
+            np.array([xn]),
+            np.array([w]),
             np.array([wh]),
         )
         if not 20 <= mean[0] <= 21:
             continue
         rhs = certificate_rhs(
-            cert, np.array([xi]), np.array([xh]), np.array([xn - xh]), np.array([w]),
+            cert,
+            np.array([xi]),
+            np.array([xh]),
+            np.array([xn - xh]),
+            np.array([w]),
             np.array([wh]),
         )
         assert lhs <= rhs * (1 + 1e-12)
@@ -268,7 +282,8 @@ def test_sound_constants_hold_on_the_case_study():
 def test_ou_moments_match_scalar_closed_form():
     # guard the test's own truth: scalar OU mean and variance
     a, u, g, x0, tau = -1.7, 0.4, 0.6, 2.0, 0.3
-    mean, cov = one_period_moments(np.array([[a]]), np.array([u]), np.array([[g]]),
-                                   np.array([x0]), tau)
+    mean, cov = one_period_moments(
+        np.array([[a]]), np.array([u]), np.array([[g]]), np.array([x0]), tau
+    )
     assert mean[0] == pytest.approx(math.exp(a * tau) * x0 + u * (math.exp(a * tau) - 1) / a)
     assert cov[0, 0] == pytest.approx(g * g * (math.exp(2 * a * tau) - 1) / (2 * a))
