@@ -348,28 +348,32 @@ def _kappa_tilde_of(A: np.ndarray, B: np.ndarray, K: np.ndarray, M_bar: np.ndarr
 def _con1_free(
     A: np.ndarray, B: np.ndarray, kappa_tilde: float, k_max: float | None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Solve Con_1 as the LMI in W = M̄⁻¹, Y = K W (SPEC §4)."""
+    """Solve Con_1 as the LMI in W = M̄⁻¹, Y = K W (SPEC §4).
+
+    The LMI is divided by c0 = ‖A‖ + κ̃ + 1 and Y = (c0/‖B‖)·Ỹ, so that all entries are
+    O(1) whatever κ̃ (gains of order κ̃/‖B‖ otherwise make the solver inaccurate)."""
     n, m = B.shape
+    nb = np.linalg.norm(B, 2) if B.size else 0.0
+    c0 = np.linalg.norm(A, 2) + kappa_tilde + 1.0
+    sY = c0 / nb if nb > 0 else 1.0
     W = cp.Variable((n, n), symmetric=True)
-    Y = cp.Variable((m, n))
+    Yt = cp.Variable((m, n))
     tW = cp.Variable()
     tY = cp.Variable()
     ks = kappa_tilde * (1.0 + 10 * _lmi.SOLVE_MARGIN) + _lmi.SOLVE_MARGIN
-    E = A @ W + W @ A.T + B @ Y + Y.T @ B.T + ks * W
+    E = (A @ W + W @ A.T + ks * W) / c0 + (sY / c0) * (B @ Yt + Yt.T @ B.T)
     cons = [0.5 * (E + E.T) << 0, W >> np.eye(n), W << tW * np.eye(n)]
     if m:
-        cons.append(cp.norm(Y, 2) <= tY)
+        cons.append(cp.norm(Yt, 2) <= tY)
     else:
         cons.append(tY == 0)
     if k_max is not None:
         # ‖Y‖ ≤ k_max with W ⪰ I gives ‖K‖ = ‖Y W⁻¹‖ ≤ k_max (sufficient).
-        cons.append(tY <= k_max * (1.0 - 10 * _lmi.SOLVE_MARGIN))
-    nb = np.linalg.norm(B, 2) if B.size else 0.0
-    wy = nb / (np.linalg.norm(A, 2) + kappa_tilde + 1.0)
-    prob = cp.Problem(cp.Minimize(tW + wy * tY), cons)
+        cons.append(tY <= (k_max / sY) * (1.0 - 10 * _lmi.SOLVE_MARGIN))
+    prob = cp.Problem(cp.Minimize(tW + tY), cons)
     _lmi.solve(prob, "Con_1", f"the Con_1 LMI in (W, Y) with κ̃ = {kappa_tilde:.6g}")
     Wv = _lmi.sym(_lmi.value(W))
-    Yv = _lmi.value(Y) if m else np.zeros((0, n))
+    Yv = sY * _lmi.value(Yt) if m else np.zeros((0, n))
     M_bar = _lmi.sym(np.linalg.inv(Wv))
     K = Yv @ M_bar
     return M_bar, K
@@ -382,28 +386,38 @@ def _con1_fixed_M(
     kappa_tilde: float | None,
     k_max: float | None,
 ) -> tuple[np.ndarray, float | None]:
-    """Con_1 with M̄ given: linear in K (and in κ̃ when κ̃ is searched)."""
+    """Con_1 with M̄ given: linear in K (and in κ̃ when κ̃ is searched); scaled so the
+    entries are O(1) (K = s·K̃, the LMI divided by c0·‖M̄‖)."""
     n, m = B.shape
-    K = cp.Variable((m, n))
-    Acl = A + B @ K
-    E = Acl.T @ M_bar + M_bar @ Acl
+    nb = np.linalg.norm(B, 2) if B.size else 0.0
+    nm = float(np.linalg.norm(M_bar, 2))
+    if kappa_tilde is None:
+        assert k_max is not None
+        c0 = np.linalg.norm(A, 2) + nb * k_max + 1.0
+        sK = k_max
+    else:
+        c0 = np.linalg.norm(A, 2) + kappa_tilde + 1.0
+        sK = c0 / nb if nb > 0 else 1.0
+    Kt = cp.Variable((m, n))
+    Acl = A + sK * (B @ Kt)
+    E = (Acl.T @ M_bar + M_bar @ Acl) / (c0 * nm)
+    Mn = M_bar / (c0 * nm)
     cons = []
     if kappa_tilde is None:
         kt = cp.Variable()
-        cons.append(0.5 * (E + E.T) + kt * M_bar << -_lmi.SOLVE_MARGIN * M_bar)
-        assert k_max is not None
-        cons.append(cp.norm(K, 2) <= k_max * (1.0 - 10 * _lmi.SOLVE_MARGIN))
+        cons.append(0.5 * (E + E.T) + kt * Mn << -_lmi.SOLVE_MARGIN * Mn)
+        cons.append(cp.norm(Kt, 2) <= 1.0 - 10 * _lmi.SOLVE_MARGIN)
         obj = cp.Maximize(kt)
     else:
         ks = kappa_tilde * (1.0 + 10 * _lmi.SOLVE_MARGIN) + _lmi.SOLVE_MARGIN
-        cons.append(0.5 * (E + E.T) + ks * M_bar << 0)
+        cons.append(0.5 * (E + E.T) + ks * Mn << 0)
         if k_max is not None:
-            cons.append(cp.norm(K, 2) <= k_max)
-        obj = cp.Minimize(cp.norm(K, 2))
+            cons.append(cp.norm(Kt, 2) <= k_max / sK)
+        obj = cp.Minimize(cp.norm(Kt, 2))
     prob = cp.Problem(obj, cons)
     _lmi.solve(prob, "Con_1", "the Con_1 LMI in K with the given M_bar")
     kt_val = None if kappa_tilde is not None else float(kt.value)
-    return _lmi.value(K), kt_val
+    return sK * _lmi.value(Kt), kt_val
 
 
 def _con1_fixed_K(A: np.ndarray, B: np.ndarray, K: np.ndarray, kappa_tilde: float) -> np.ndarray:
