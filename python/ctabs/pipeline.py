@@ -317,8 +317,13 @@ def _certify(
             for c in classes:
                 for i in c.members:
                     certs[i] = c.certificates[mode]
+            mu = model.mu
+            if mu is None and model.M.shape[1] == 0:
+                # no internal signals: the joint SDP's optimum is μ_i = 1/c_i (its
+                # normalization min μ_i c_i ≥ 1 with nothing else to trade off)
+                mu = np.array([1.0 / cert.alpha_gain for cert in certs])
             try:
-                nets[mode] = ct.compose(network, certs, mu=model.mu)
+                nets[mode] = ct.compose(network, certs, mu=mu)
             except CtabsError as exc:
                 if mode == modes[0]:
                     raise
