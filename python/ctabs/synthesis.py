@@ -20,8 +20,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ctabs import _core
-from ctabs.exceptions import InvalidArgumentError
-from ctabs.mdp import FiniteMDP, _mask
+from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
+from ctabs.mdp import FiniteMDP, _mask, default_memory_limit
 
 __all__ = ["SynthesisResult", "safety", "reach_avoid", "TIE_TOL"]
 
@@ -115,6 +115,17 @@ def _solve(
     s = _mask(safe, mdp.n_states, "safe", mdp.sink)
     t = None if target is None else _mask(target, mdp.n_states, "target", mdp.sink)
     eng = _resolve_engine(mdp, engine)
+    # values (h+1) x n float64 plus the policy, at most 4 bytes per entry.
+    need = (h + 1) * mdp.n_states * 8 + h * mdp.n_states * 4
+    limit = default_memory_limit()
+    if need > limit:
+        raise MemoryLimitError(
+            f"horizon: the value and policy arrays for horizon {h} and {mdp.n_states} states "
+            f"need about {need / 2**30:.3g} GiB, above the memory limit of "
+            f"{limit / 2**30:.3g} GiB",
+            need,
+            limit,
+        )
     problem = "safety" if t is None else "reach_avoid"
     if eng == "structured":
         structured = importlib.import_module("ctabs._structured")

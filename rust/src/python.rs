@@ -55,7 +55,11 @@ fn sparse_llt_check(
     indices: PyReadonlyArray1<'_, i64>,
     data: PyReadonlyArray1<'_, f64>,
 ) -> PyResult<bool> {
-    let (p, i, d) = (slice(&indptr, "indptr")?, slice(&indices, "indices")?, slice(&data, "data")?);
+    let (p, i, d) = (
+        slice(&indptr, "indptr")?,
+        slice(&indices, "indices")?,
+        slice(&data, "data")?,
+    );
     py.detach(|| crate::sparse::sparse_llt_check(n, p, i, d))
         .map_err(|e| to_pyerr(py, e))
 }
@@ -78,7 +82,10 @@ fn build_kernel<'py>(
     memory_limit: u64,
     materialize: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let counts: Vec<usize> = slice(&counts, "counts")?.iter().map(|&c| c as usize).collect();
+    let counts: Vec<usize> = slice(&counts, "counts")?
+        .iter()
+        .map(|&c| c as usize)
+        .collect();
     let grid = Grid::new(slice(&lower, "lower")?, slice(&upper, "upper")?, &counts)
         .map_err(|e| to_pyerr(py, e))?;
     if shifts.shape()[1] != grid.dim() {
@@ -86,15 +93,25 @@ fn build_kernel<'py>(
             py,
             CoreError::invalid(
                 "inputs",
-                format!("shifts have {} coordinates, the grid {}", shifts.shape()[1], grid.dim()),
+                format!(
+                    "shifts have {} coordinates, the grid {}",
+                    shifts.shape()[1],
+                    grid.dim()
+                ),
             ),
         ));
     }
-    let shifts = shifts.as_slice().map_err(|_| {
-        pyo3::exceptions::PyValueError::new_err("`shifts` must be C-contiguous")
-    })?;
+    let shifts = shifts
+        .as_slice()
+        .map_err(|_| pyo3::exceptions::PyValueError::new_err("`shifts` must be C-contiguous"))?;
     let sigma = slice(&sigma, "sigma")?;
-    let spec = KernelSpec { grid: &grid, shifts, sigma, cutoff, n_internal };
+    let spec = KernelSpec {
+        grid: &grid,
+        shifts,
+        sigma,
+        cutoff,
+        n_internal,
+    };
     let out = py
         .detach(|| -> Result<_, CoreError> {
             if materialize {
@@ -164,8 +181,24 @@ fn run_vi<'py, P: PolicyInt + numpy::Element>(
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
     let n = m.n_states;
     let h = pb.horizon;
-    let mut values = vec![0.0f64; (h + 1) * n];
-    let mut policy = vec![P::default(); h * n];
+    // A huge horizon must raise, not abort the interpreter on a failed allocation.
+    let too_big = |what: &str| {
+        to_pyerr(
+            py,
+            CoreError::MemoryLimit {
+                estimate_bytes: ((h as u64).saturating_add(1)).saturating_mul(n as u64 * 8),
+                limit_bytes: 0,
+                what: format!("the {what} array for `horizon` = {h}"),
+            },
+        )
+    };
+    let nv = h.checked_add(1).and_then(|x| x.checked_mul(n)).ok_or_else(|| too_big("value"))?;
+    let mut values: Vec<f64> = Vec::new();
+    values.try_reserve_exact(nv).map_err(|_| too_big("value"))?;
+    values.resize(nv, 0.0);
+    let mut policy: Vec<P> = Vec::new();
+    policy.try_reserve_exact(h * n).map_err(|_| too_big("policy"))?;
+    policy.resize(h * n, P::default());
     let mut pending: Option<PyErr> = None;
     let res = py.detach(|| {
         let mut cancel = || {
@@ -213,9 +246,14 @@ fn value_iteration<'py>(
         Some(t) => Some(slice(t, "target")?),
         None => None,
     };
-    let pb = Problem { safe, target, horizon };
+    let pb = Problem {
+        safe,
+        target,
+        horizon,
+    };
     // Structure is checked again inside; this pass only sizes the policy type.
-    py.detach(|| mdp::check_structure(&m)).map_err(|e| to_pyerr(py, e))?;
+    py.detach(|| mdp::check_structure(&m))
+        .map_err(|e| to_pyerr(py, e))?;
     let k = vi::max_inputs(&m);
     if k <= 1 << 8 {
         run_vi::<u8>(py, &m, &pb)
@@ -237,6 +275,7 @@ fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     // ---- bindings of the "scale" helper (issue 5) below this line ----
     m.add_function(wrap_pyfunction!(structured_plan, m)?)?;
     m.add_function(wrap_pyfunction!(structured_value_iteration, m)?)?;
+    m.add_function(wrap_pyfunction!(build_affine_kernel, m)?)?;
     Ok(())
 }
 
@@ -252,17 +291,25 @@ fn structured_plan_of(
     cutoff: f64,
     n_internal: usize,
 ) -> PyResult<crate::structured::Plan> {
-    let counts: Vec<usize> = slice(counts, "counts")?.iter().map(|&c| c as usize).collect();
+    let counts: Vec<usize> = slice(counts, "counts")?
+        .iter()
+        .map(|&c| c as usize)
+        .collect();
     let grid = Grid::new(slice(lower, "lower")?, slice(upper, "upper")?, &counts)
         .map_err(|e| to_pyerr(py, e))?;
     let d = grid.dim();
     let bad = |msg: String| to_pyerr(py, CoreError::invalid("inputs", msg));
     if shifts.shape()[1] != d {
-        return Err(bad(format!("shifts have {} coordinates, the grid {d}", shifts.shape()[1])));
+        return Err(bad(format!(
+            "shifts have {} coordinates, the grid {d}",
+            shifts.shape()[1]
+        )));
     }
     let n_ch = shifts.shape()[0];
     if n_internal == 0 || n_ch % n_internal != 0 {
-        return Err(bad(format!("{n_ch} choices are not a multiple of n_internal = {n_internal}")));
+        return Err(bad(format!(
+            "{n_ch} choices are not a multiple of n_internal = {n_internal}"
+        )));
     }
     let sigma = slice(sigma, "noise_std")?;
     if sigma.len() != d {
@@ -271,9 +318,9 @@ fn structured_plan_of(
             CoreError::invalid("noise_std", format!("need {d} values, got {}", sigma.len())),
         ));
     }
-    let sh = shifts.as_slice().map_err(|_| {
-        pyo3::exceptions::PyValueError::new_err("`shifts` must be C-contiguous")
-    })?;
+    let sh = shifts
+        .as_slice()
+        .map_err(|_| pyo3::exceptions::PyValueError::new_err("`shifts` must be C-contiguous"))?;
     let axes = crate::structured::Axis1d::from_grid(&grid, sigma);
     py.detach(|| crate::structured::Plan::new(axes, sh, n_ch / n_internal, n_internal, cutoff))
         .map_err(|e| to_pyerr(py, e))
@@ -292,7 +339,9 @@ fn structured_plan<'py>(
     cutoff: f64,
     n_internal: usize,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let plan = structured_plan_of(py, &lower, &upper, &counts, &shifts, &sigma, cutoff, n_internal)?;
+    let plan = structured_plan_of(
+        py, &lower, &upper, &counts, &shifts, &sigma, cutoff, n_internal,
+    )?;
     let d = PyDict::new(py);
     d.set_item("n_classes", plan.n_classes())?;
     d.set_item("working_bytes", plan.working_bytes())?;
@@ -323,7 +372,15 @@ fn run_structured<'py, P: PolicyInt + numpy::Element>(
                 }
             })
         };
-        plan.run(safe, target, horizon, &mut values, keep_all, &mut policy, &mut cancel)
+        plan.run(
+            safe,
+            target,
+            horizon,
+            &mut values,
+            keep_all,
+            &mut policy,
+            &mut cancel,
+        )
     });
     if let Some(e) = pending {
         return Err(e);
@@ -357,7 +414,9 @@ fn structured_value_iteration<'py>(
     keep_all: bool,
     memory_limit: u64,
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-    let plan = structured_plan_of(py, &lower, &upper, &counts, &shifts, &sigma, cutoff, n_internal)?;
+    let plan = structured_plan_of(
+        py, &lower, &upper, &counts, &shifts, &sigma, cutoff, n_internal,
+    )?;
     let safe = slice(&safe, "safe")?;
     let target = match &target {
         Some(t) => Some(slice(t, "target")?),
@@ -365,7 +424,13 @@ fn structured_value_iteration<'py>(
     };
     let n = plan.n_cells() as u64 + 1;
     let n_u = shifts.shape()[0] / n_internal;
-    let pol_bytes: u64 = if n_u <= 1 << 8 { 1 } else if n_u <= 1 << 16 { 2 } else { 4 };
+    let pol_bytes: u64 = if n_u <= 1 << 8 {
+        1
+    } else if n_u <= 1 << 16 {
+        2
+    } else {
+        4
+    };
     let rows = if keep_all { horizon as u64 + 1 } else { 1 };
     let need = plan.working_bytes() + rows * n * 8 + horizon as u64 * n * pol_bytes;
     if need > memory_limit {
@@ -389,4 +454,65 @@ fn structured_value_iteration<'py>(
     } else {
         run_structured::<u32>(py, &plan, safe, target, horizon, keep_all)
     }
+}
+
+/// Builds the kernel of `x' = Ã x + B̃ u + c + R̃ς` (diagonal noise, per-axis σ) on the
+/// grid. Returns a dict like `build_kernel` (with the CSR arrays).
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn build_affine_kernel<'py>(
+    py: Python<'py>,
+    lower: PyReadonlyArray1<'py, f64>,
+    upper: PyReadonlyArray1<'py, f64>,
+    counts: PyReadonlyArray1<'py, u64>,
+    a_tilde: PyReadonlyArray2<'py, f64>,
+    b_tilde: PyReadonlyArray2<'py, f64>,
+    inputs: PyReadonlyArray2<'py, f64>,
+    c: PyReadonlyArray1<'py, f64>,
+    sigma: PyReadonlyArray1<'py, f64>,
+    cutoff: f64,
+    memory_limit: u64,
+) -> PyResult<Bound<'py, PyDict>> {
+    let counts: Vec<usize> = slice(&counts, "counts")?.iter().map(|&c| c as usize).collect();
+    let grid = Grid::new(slice(&lower, "lower")?, slice(&upper, "upper")?, &counts)
+        .map_err(|e| to_pyerr(py, e))?;
+    let contiguous = |name: &str| {
+        pyo3::exceptions::PyValueError::new_err(format!("`{name}` must be C-contiguous"))
+    };
+    let m = b_tilde.shape()[1];
+    if inputs.shape()[1] != m {
+        return Err(to_pyerr(
+            py,
+            CoreError::invalid(
+                "inputs",
+                format!("inputs have {} columns, B_tilde has {m}", inputs.shape()[1]),
+            ),
+        ));
+    }
+    let spec = crate::affine::AffineSpec {
+        grid: &grid,
+        a: a_tilde.as_slice().map_err(|_| contiguous("A_tilde"))?,
+        b: b_tilde.as_slice().map_err(|_| contiguous("B_tilde"))?,
+        inputs: inputs.as_slice().map_err(|_| contiguous("inputs"))?,
+        m,
+        c: slice(&c, "c")?,
+        sigma: slice(&sigma, "noise_std")?,
+        cutoff,
+    };
+    let (mdp, st) = py
+        .detach(|| crate::affine::build(&spec, memory_limit))
+        .map_err(|e| to_pyerr(py, e))?;
+    let d = PyDict::new(py);
+    d.set_item("n_states", st.n_states)?;
+    d.set_item("n_choices", st.n_choices)?;
+    d.set_item("nnz", st.nnz)?;
+    d.set_item("dropped_mass", st.dropped_mass)?;
+    d.set_item("bytes", st.bytes)?;
+    let rg: Vec<i64> = mdp.row_groups.iter().map(|&x| x as i64).collect();
+    let ip: Vec<i64> = mdp.indptr.iter().map(|&x| x as i64).collect();
+    d.set_item("row_groups", rg.into_pyarray(py))?;
+    d.set_item("indptr", ip.into_pyarray(py))?;
+    d.set_item("indices", mdp.indices.into_pyarray(py))?;
+    d.set_item("data", mdp.data.into_pyarray(py))?;
+    Ok(d)
 }

@@ -1,0 +1,85 @@
+"""The quantization Π (SPEC §3): cells, centres, δ, the sink index, index round trips."""
+
+from __future__ import annotations
+
+import ctabs
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+
+@st.composite
+def grids(draw):
+    dim = draw(st.integers(1, 4))
+    lower = [draw(st.floats(-100, 100)) for _ in range(dim)]
+    length = [draw(st.floats(1e-3, 50)) for _ in range(dim)]
+    counts = [draw(st.integers(1, 9)) for _ in range(dim)]
+    return ctabs.Grid(lower, np.add(lower, length), counts=counts)
+
+
+@given(
+    grids(),
+    st.integers(0, 2**31),
+    st.lists(st.floats(0.0, 1.0, exclude_max=True), min_size=4, max_size=4),
+)
+def test_every_point_of_a_cell_maps_to_the_cell(g, k, frac):
+    flat = k % g.n_cells
+    m = g.multi_index(flat)
+    edges = [g.axis_edges(j) for j in range(g.dim)]
+    # A point of [lo, hi) of each axis (the lower face included).
+    x = np.array(
+        [edges[j][m[j]] + frac[j] * (edges[j][m[j] + 1] - edges[j][m[j]]) for j in range(g.dim)]
+    )
+    x = np.minimum(x, [np.nextafter(edges[j][m[j] + 1], -np.inf) for j in range(g.dim)])
+    assert g.index_of(x) == flat
+    c = g.centers()[flat]
+    np.testing.assert_allclose(c, [(edges[j][m[j]] + edges[j][m[j] + 1]) / 2 for j in range(g.dim)])
+    # δ up to the rounding of coordinates of this magnitude (a few ulps of |x|).
+    assert np.linalg.norm(x - c) <= g.delta + 8 * np.finfo(float).eps * np.abs(x).max()
+
+
+@given(grids(), st.integers(0, 2**31))
+def test_delta_is_attained_at_the_lower_corner(g, k):
+    flat = k % g.n_cells
+    m = g.multi_index(flat)
+    corner = np.array([g.axis_edges(j)[m[j]] for j in range(g.dim)])
+    assert g.index_of(corner) == flat
+    dist = np.linalg.norm(corner - g.centers()[flat])
+    assert dist == pytest.approx(
+        g.delta, rel=1e-12, abs=8 * np.finfo(float).eps * np.abs(corner).max()
+    )
+    assert g.delta == pytest.approx(0.5 * np.linalg.norm((g.upper - g.lower) / g.counts))
+
+
+@given(grids(), st.integers(0, 3), st.floats(1e-9, 10.0))
+def test_outside_the_closed_box_is_the_sink(g, j, eps):
+    j %= g.dim
+    x = g.centers()[:1].copy()
+    x[0, j] = g.upper[j] + eps * (g.upper[j] - g.lower[j])
+    assert g.index_of(x)[0] == g.n_cells
+    x[0, j] = g.lower[j] - eps * (g.upper[j] - g.lower[j])
+    assert g.index_of(x)[0] == g.n_cells
+    # The upper face belongs to the last cell.
+    x[0, j] = g.upper[j]
+    assert g.multi_index(g.index_of(x)[0])[j] == g.counts[j] - 1
+
+
+@given(grids())
+def test_flat_and_multi_index_round_trip_in_c_order(g):
+    flat = np.arange(g.n_cells)
+    m = g.multi_index(flat)
+    assert np.array_equal(g.flat_index(m), flat)
+    assert np.array_equal(m, np.stack(np.unravel_index(flat, tuple(g.counts)), axis=1))
+    assert np.array_equal(g.index_of(g.centers()), flat)
+    assert g.centers().shape == (g.n_cells, g.dim)
+
+
+def test_widths_and_counts():
+    g = ctabs.Grid([20.0], [21.0], widths=0.1)
+    assert g.counts.tolist() == [10] and g.widths[0] == pytest.approx(0.1)
+    g2 = ctabs.Grid([0, 0], [1, 2], counts=[4, 5])
+    assert g2.n_cells == 20 and g2.dim == 2 and g2.counts.dtype == np.int64
+    with pytest.raises(ctabs.InvalidArgumentError) as e:
+        ctabs.Grid([0.0], [1.0], widths=0.3)
+    assert e.value.argument == "widths"

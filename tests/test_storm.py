@@ -1,0 +1,171 @@
+"""Cross-check against Storm (stormpy): every state's value within 1e-9 on 1-D, 2-D and
+3-D abstractions, Gaussian, mixed and deterministic, safety and reach-avoid; also
+through ctabs' DRN and PRISM exports."""
+
+from __future__ import annotations
+
+import ctabs
+import numpy as np
+import pytest
+import stormpy
+import stormpy.datastructures
+import stormpy.models
+
+TOL = 1e-9
+
+
+def to_storm(mdp: ctabs.FiniteMDP, labels: dict[str, np.ndarray]):
+    """A stormpy sparse MDP with the same rows, built entry by entry."""
+    A, rg = mdp.to_scipy()
+    b = stormpy.datastructures.SparseMatrixBuilder(
+        rows=0,
+        columns=0,
+        entries=0,
+        force_dimensions=False,
+        has_custom_row_grouping=True,
+        row_groups=0,
+    )
+    for s in range(mdp.n_states):
+        b.new_row_group(int(rg[s]))
+        for r in range(rg[s], rg[s + 1]):
+            for k in range(A.indptr[r], A.indptr[r + 1]):
+                b.add_next_value(int(r), int(A.indices[k]), float(A.data[k]))
+    lab = stormpy.models.StateLabeling(mdp.n_states)
+    for name, mask in {"init": np.ones(mdp.n_states, bool), **labels}.items():
+        lab.add_label(name)
+        for s in np.flatnonzero(mask):
+            lab.add_label_to_state(name, int(s))
+    comp = stormpy.models.SparseModelComponents(transition_matrix=b.build(), state_labeling=lab)
+    return stormpy.models.SparseMdp(comp)
+
+
+def storm_values(model, formula: str) -> np.ndarray:
+    prop = stormpy.parse_properties(formula)[0]
+    res = stormpy.model_checking(model, prop, only_initial_states=False)
+    return np.array(res.get_value_vector())
+
+
+def storm_safety(model, horizon: int) -> np.ndarray:
+    # Storm has no step-bounded G: Pmax[G<=k safe] = 1 − Pmin[F<=k !safe].
+    return 1.0 - storm_values(model, f'Pmin=? [F<={horizon} !"safe"]')
+
+
+def storm_reach_avoid(model, horizon: int) -> np.ndarray:
+    return storm_values(model, f'Pmax=? ["safe" U<={horizon} "target"]')
+
+
+def masks(grid: ctabs.Grid, safe_frac: float, target_frac: float):
+    """A centred safe box and a smaller target box, as state masks (sink: False)."""
+    c = (grid.centers() - grid.lower) / (grid.upper - grid.lower)
+    safe = np.all(np.abs(c - 0.5) <= safe_frac / 2, axis=1)
+    target = np.all(np.abs(c - 0.5) <= target_frac / 2, axis=1)
+    return np.append(safe, False), np.append(target, False)
+
+
+CASES = [
+    # (name, lower, upper, counts, inputs, noise_std)
+    ("1d-gauss", [0.0], [10.0], [40], [[0.0], [0.5], [-0.5], [1.25]], [0.6]),
+    ("1d-det", [0.0], [10.0], [40], [[0.0], [0.25], [-0.75]], [0.0]),
+    (
+        "2d-gauss",
+        [0.0, -1.0],
+        [4.0, 1.0],
+        [12, 8],
+        [[0.0, 0.0], [0.3, 0.0], [0.0, -0.2], [-0.3, 0.1]],
+        [0.3, 0.15],
+    ),
+    ("2d-mixed", [0.0, 0.0], [3.0, 3.0], [9, 9], [[0.0, 0.0], [0.33, -0.33]], [0.25, 0.0]),
+    ("2d-det", [0.0, 0.0], [3.0, 3.0], [10, 10], [[0.3, 0.0], [0.0, 0.3], [-0.3, -0.3]], [0, 0]),
+    (
+        "3d-gauss",
+        [0.0, 0.0, 0.0],
+        [2.0, 2.0, 1.0],
+        [6, 5, 4],
+        [[0.0, 0.0, 0.0], [0.2, -0.2, 0.1], [-0.3, 0.0, 0.0]],
+        [0.25, 0.3, 0.2],
+    ),
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
+def test_values_equal_storm(case):
+    _, lower, upper, counts, inputs, noise = case
+    grid = ctabs.Grid(lower, upper, counts=counts)
+    mdp = ctabs.build_mdp(grid, inputs, noise_std=noise, cutoff=1e-10)
+    safe, target = masks(grid, 0.8, 0.3)
+    model = to_storm(mdp, {"safe": safe, "target": target})
+    for h in (1, 7, 25):
+        ours = ctabs.safety(mdp, safe, h).values
+        np.testing.assert_allclose(ours[0], storm_safety(model, h), rtol=0, atol=TOL)
+        ours = ctabs.reach_avoid(mdp, target, safe, h).values
+        np.testing.assert_allclose(ours[0], storm_reach_avoid(model, h), rtol=0, atol=TOL)
+    # values[k] is the horizon-(h−k) problem, so Storm at h−k checks every row.
+    ours = ctabs.safety(mdp, safe, 7).values
+    for k in range(8):
+        np.testing.assert_allclose(ours[k], storm_safety(model, 7 - k), rtol=0, atol=TOL)
+
+
+def test_nontrivial_values_are_compared():
+    """Guard against a vacuous comparison: the chosen cases have values strictly inside
+    (0, 1) and the inputs matter."""
+    _, lower, upper, counts, inputs, noise = CASES[2]
+    grid = ctabs.Grid(lower, upper, counts=counts)
+    mdp = ctabs.build_mdp(grid, inputs, noise_std=noise)
+    safe, _ = masks(grid, 0.8, 0.3)
+    r = ctabs.safety(mdp, safe, 7)
+    inner = r.values[0][(r.values[0] > 0.01) & (r.values[0] < 0.99)]
+    assert inner.size > 10
+    assert len(np.unique(r.policy)) > 1
+
+
+@pytest.mark.parametrize("case", CASES[::2], ids=[c[0] for c in CASES[::2]])
+def test_drn_export_loads_in_storm(tmp_path, case):
+    _, lower, upper, counts, inputs, noise = case
+    grid = ctabs.Grid(lower, upper, counts=counts)
+    mdp = ctabs.build_mdp(grid, inputs, noise_std=noise, cutoff=1e-10)
+    safe, target = masks(grid, 0.7, 0.2)
+    path = mdp.to_drn(tmp_path / "m.drn", safe=safe, target=target)
+    model = stormpy.build_model_from_drn(str(path))
+    assert model.nr_states == mdp.n_states and model.nr_choices == mdp.n_choices
+    assert model.nr_transitions == mdp.nnz
+    h = 10
+    np.testing.assert_allclose(
+        ctabs.safety(mdp, safe, h).values[0], storm_safety(model, h), rtol=0, atol=TOL
+    )
+    np.testing.assert_allclose(
+        ctabs.reach_avoid(mdp, target, safe, h).values[0],
+        storm_reach_avoid(model, h),
+        rtol=0,
+        atol=TOL,
+    )
+
+
+def test_prism_export(tmp_path):
+    _, lower, upper, counts, inputs, noise = CASES[2]
+    grid = ctabs.Grid(lower, upper, counts=counts)
+    mdp = ctabs.build_mdp(grid, inputs, noise_std=noise, cutoff=1e-8)
+    safe, target = masks(grid, 0.7, 0.2)
+    tra, sta, lab = mdp.to_prism(tmp_path / "m", safe=safe, target=target)
+    lines = tra.read_text().splitlines()
+    assert lines[0].split() == [str(mdp.n_states), str(mdp.n_choices), str(mdp.nnz)]
+    # Storm reads the PRISM transition lines once the count header is replaced by its
+    # model-type hint; the labels go through Storm's own .lab syntax.
+    (tmp_path / "s.tra").write_text("\n".join(["mdp", *lines[1:]]) + "\n")
+    decl = lab.read_text().splitlines()[0].split()
+    names = {int(d.split("=")[0]): d.split("=")[1].strip('"') for d in decl}
+    state_labels = {
+        int(s): [names[int(i)] for i in ids.split()]
+        for s, ids in (ln.split(":") for ln in lab.read_text().splitlines()[1:])
+    }
+    assert [s for s, ls in state_labels.items() if "safe" in ls] == np.flatnonzero(safe).tolist()
+    assert [s for s, ls in state_labels.items() if "target" in ls] == np.flatnonzero(
+        target
+    ).tolist()
+    body = "\n".join(f"{s} {' '.join(ls)}" for s, ls in state_labels.items())
+    (tmp_path / "s.lab").write_text(f"#DECLARATION\n{' '.join(names.values())}\n#END\n{body}\n")
+    model = stormpy.build_model_from_explicit(str(tmp_path / "s.tra"), str(tmp_path / "s.lab"))
+    assert model.nr_states == mdp.n_states and model.nr_transitions == mdp.nnz
+    np.testing.assert_allclose(
+        ctabs.safety(mdp, safe, 10).values[0], storm_safety(model, 10), rtol=0, atol=TOL
+    )
+    assert sta.read_text().splitlines()[0] == "(s)"

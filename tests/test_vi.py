@@ -1,0 +1,138 @@
+"""Value iteration against an independent NumPy/SciPy dynamic programme (conftest), on
+random user MDPs and on abstractions with adversarial internal inputs."""
+
+from __future__ import annotations
+
+import ctabs
+import numpy as np
+import pytest
+from conftest import numpy_value_iteration
+from hypothesis import given
+from hypothesis import strategies as st
+
+
+@st.composite
+def random_mdps(draw):
+    """A random MDP from CSR arrays, with n_internal internal inputs per input."""
+    n = draw(st.integers(1, 8))
+    ni = draw(st.integers(1, 3))
+    seed = draw(st.integers(0, 2**32 - 1))
+    rng = np.random.default_rng(seed)
+    rg = [0]
+    indptr = [0]
+    indices: list[int] = []
+    data: list[float] = []
+    for _ in range(n):
+        n_in = int(rng.integers(1, 4))
+        for _ in range(n_in * ni):
+            k = int(rng.integers(1, n + 1))
+            cols = np.sort(rng.choice(n, size=k, replace=False))
+            # Coarse probabilities make exact ties (and tie-rule decisions) common.
+            w = rng.integers(1, 4, size=k).astype(float)
+            indices.extend(cols.tolist())
+            data.extend((w / w.sum()).tolist())
+            indptr.append(len(indices))
+        rg.append(rg[-1] + n_in * ni)
+    mdp = ctabs.FiniteMDP.from_csr(indptr, indices, data, rg, n_internal=ni)
+    safe = rng.random(n) < 0.7
+    target = rng.random(n) < 0.3
+    return mdp, safe, target, draw(st.integers(0, 6))
+
+
+@given(random_mdps())
+def test_safety_matches_numpy(p):
+    mdp, safe, _, h = p
+    r = ctabs.safety(mdp, safe, h)
+    V, P = numpy_value_iteration(mdp, safe, None, h)
+    assert r.values.shape == (h + 1, mdp.n_states) and r.values.dtype == np.float64
+    assert r.policy.shape == (h, mdp.n_states) and r.policy.dtype.kind == "u"
+    np.testing.assert_allclose(r.values, V, rtol=0, atol=1e-13)
+    # The tie rule makes the policy unique, so it must agree exactly.
+    assert np.array_equal(r.policy, P)
+    assert r.engine == "sparse" and r.horizon == h and r.problem == "safety"
+
+
+@given(random_mdps())
+def test_reach_avoid_matches_numpy(p):
+    mdp, safe, target, h = p
+    r = ctabs.reach_avoid(mdp, target, safe, h)
+    V, P = numpy_value_iteration(mdp, safe, target, h)
+    np.testing.assert_allclose(r.values, V, rtol=0, atol=1e-13)
+    assert np.array_equal(r.policy, P)
+
+
+@given(random_mdps())
+def test_monotone_in_horizon_and_in_unit_interval(p):
+    mdp, safe, target, h = p
+    s = ctabs.safety(mdp, safe, h).values
+    ra = ctabs.reach_avoid(mdp, target, safe, h).values
+    assert np.all((s >= 0) & (s <= 1)) and np.all((ra >= 0) & (ra <= 1))
+    # values[k] has horizon - k steps to go: safety decreases, reach-avoid increases with it.
+    assert np.all(np.diff(s, axis=0) >= -1e-12)
+    assert np.all(np.diff(ra, axis=0) <= 1e-12)
+    # Time-invariant MDP: the horizon-h run's tail equals a shorter run.
+    if h >= 1:
+        s1 = ctabs.safety(mdp, safe, h - 1).values
+        np.testing.assert_array_equal(s[1:], s1)
+
+
+def test_adversarial_internal_inputs_on_an_abstraction():
+    grid = ctabs.Grid([0.0, 0.0], [4.0, 3.0], counts=[8, 6])
+    inputs = np.array([[0.0, 0.0], [0.5, 0.0], [-0.5, 0.0], [0.0, 0.5], [0.0, -0.5]])
+    D = np.array([[0.6], [0.3]])
+    w = np.array([[-1.0], [0.0], [1.0]])
+    mdp = ctabs.build_mdp(grid, inputs, noise_std=[0.3, 0.2], D_tilde=D, w_points=w)
+    c = grid.centers()
+    safe = np.append((np.abs(c[:, 0] - 2) < 1.6) & (np.abs(c[:, 1] - 1.5) < 1.2), False)
+    target = np.append(np.linalg.norm(c - [2.0, 1.5], axis=1) < 0.6, False)
+    for tgt in (None, target):
+        r = ctabs.safety(mdp, safe, 12) if tgt is None else ctabs.reach_avoid(mdp, tgt, safe, 12)
+        V, P = numpy_value_iteration(mdp, safe, tgt, 12)
+        np.testing.assert_allclose(r.values, V, rtol=0, atol=1e-13)
+        assert np.array_equal(r.policy, P)
+        assert r.policy.max() < inputs.shape[0]
+    # The adversary only hurts: more internal inputs cannot raise the value.
+    calm = ctabs.build_mdp(grid, inputs, noise_std=[0.3, 0.2], D_tilde=D, w_points=w[1:2])
+    assert np.all(ctabs.safety(calm, safe, 12).values >= ctabs.safety(mdp, safe, 12).values)
+
+
+def test_sink_mask_entry_is_ignored_and_horizon_zero():
+    grid = ctabs.Grid([0.0], [1.0], counts=[4])
+    mdp = ctabs.build_mdp(grid, [[0.0]], noise_std=0.1)
+    safe = np.ones(mdp.n_states, bool)
+    r = ctabs.safety(mdp, safe, 0)
+    assert r.values.shape == (1, 5) and r.policy.shape == (0, 5)
+    assert r.values[0, mdp.sink] == 0.0 and np.all(r.values[0, :4] == 1.0)
+
+
+def test_policy_dtype_grows_with_the_number_of_inputs():
+    n_in = 300
+    mdp = ctabs.FiniteMDP.from_csr(
+        np.arange(n_in + 1), np.zeros(n_in, np.int64), np.ones(n_in), [0, n_in]
+    )
+    r = ctabs.safety(mdp, [True], 2)
+    assert r.policy.dtype == np.uint16 and np.all(r.policy == 0)
+
+
+def test_ctrl_c_interrupts_between_steps():
+    import os
+    import signal
+    import threading
+
+    grid = ctabs.Grid([0.0, 0.0], [1.0, 1.0], counts=[200, 200])
+    mdp = ctabs.build_mdp(grid, np.zeros((8, 2)), noise_std=0.004)
+    safe = np.ones(mdp.n_states, bool)
+    # About 10 s of work (8e6 nonzeros per step); the interrupt comes after 0.3 s.
+    t = threading.Timer(0.3, lambda: os.kill(os.getpid(), signal.SIGINT))
+    t.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            ctabs.safety(mdp, safe, 2000)
+    finally:
+        t.cancel()
+
+
+def test_value_arrays_beyond_the_memory_limit_are_refused():
+    mdp = ctabs.FiniteMDP.from_csr([0, 1], [0], [1.0], [0, 1])
+    with pytest.raises(ctabs.MemoryLimitError, match="horizon"):
+        ctabs.safety(mdp, [True], 10**15)
