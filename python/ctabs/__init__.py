@@ -1,6 +1,7 @@
 """ctabs: compositional finite abstractions of continuous-time stochastic networks."""
 
 from ctabs._core import __version__
+from ctabs.affine import build_affine_mdp
 from ctabs.closeness import (
     KappaTildeResult,
     closeness_bound,
@@ -43,6 +44,7 @@ __all__ = [
     "FiniteMDP",
     "ShiftStructure",
     "build_mdp",
+    "build_affine_mdp",
     "SynthesisResult",
     "safety",
     "reach_avoid",

@@ -46,3 +46,39 @@ def value_iteration(
 ) -> tuple[NDArray[np.float64], NDArray[np.unsignedinteger]]: ...
 
 # ---- stubs of the "scale" helper (issue 5) below this line ----
+
+def structured_plan(
+    lower: NDArray[np.float64],
+    upper: NDArray[np.float64],
+    counts: NDArray[np.uint64],
+    shifts: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    cutoff: float,
+    n_internal: int,
+) -> dict[str, int]: ...
+def structured_value_iteration(
+    lower: NDArray[np.float64],
+    upper: NDArray[np.float64],
+    counts: NDArray[np.uint64],
+    shifts: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    cutoff: float,
+    n_internal: int,
+    safe: NDArray[np.bool_],
+    target: NDArray[np.bool_] | None,
+    horizon: int,
+    keep_all: bool = True,
+    memory_limit: int = ...,
+) -> tuple[NDArray[np.float64], NDArray[np.unsignedinteger]]: ...
+def build_affine_kernel(
+    lower: NDArray[np.float64],
+    upper: NDArray[np.float64],
+    counts: NDArray[np.uint64],
+    a_tilde: NDArray[np.float64],
+    b_tilde: NDArray[np.float64],
+    inputs: NDArray[np.float64],
+    c: NDArray[np.float64],
+    sigma: NDArray[np.float64],
+    cutoff: float,
+    memory_limit: int,
+) -> dict[str, Any]: ...

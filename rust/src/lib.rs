@@ -1,6 +1,7 @@
 //! Numeric core of ctabs. Every module here is free of pyo3; the binding lives in
 //! `python.rs`, compiled only with the `python` feature.
 
+pub mod affine;
 pub mod error;
 pub mod grid;
 pub mod kernel;

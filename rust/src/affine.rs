@@ -1,0 +1,456 @@
+//! General affine kernels `x' = Ã x + B̃ u + c + R̃ς` on a grid (issue 5), for monolithic
+//! models (several rooms in one subsystem) where rows differ per state, so no stencil is
+//! shared. Diagonal noise only (σ_j per axis; 0 = deterministic on that axis).
+//!
+//! Row of (cell x, input u): mean `m = Ã centre(x) + B̃ u + c`; per axis the kept 1-D cell
+//! probabilities (TRUNCATION RULE, the same recipe as the shift kernel: exact erfc
+//! differences, entries below `cutoff` dropped on their axis), their tensor product in
+//! flat-index order, and `1 − Σ` to the sink (never renormalized). Layout as `kernel.rs`:
+//! `n_u` rows per cell, one self-loop row for the sink.
+
+use crate::error::{CoreError, CoreResult};
+use crate::grid::Grid;
+use crate::kernel::{KernelStats, BYTES_PER_NNZ};
+use crate::mdp::SparseMdp;
+use crate::normal::interval_prob;
+use crate::structured::{axis_row_at, Axis1d};
+use rayon::prelude::*;
+
+/// The affine map, validated by [`AffineSpec::validate`].
+#[derive(Debug, Clone)]
+pub struct AffineSpec<'a> {
+    pub grid: &'a Grid,
+    /// Ã, dim × dim, row-major.
+    pub a: &'a [f64],
+    /// B̃, dim × m, row-major.
+    pub b: &'a [f64],
+    /// Inputs, n_u × m, row-major.
+    pub inputs: &'a [f64],
+    pub m: usize,
+    /// Offset c, dim.
+    pub c: &'a [f64],
+    /// Noise standard deviation per axis.
+    pub sigma: &'a [f64],
+    pub cutoff: f64,
+}
+
+fn finite(name: &str, v: &[f64]) -> CoreResult<()> {
+    match v.iter().position(|x| !x.is_finite()) {
+        Some(k) => Err(CoreError::invalid(name, format!("entry {k} is {}", v[k]))),
+        None => Ok(()),
+    }
+}
+
+impl AffineSpec<'_> {
+    fn dim(&self) -> usize {
+        self.grid.dim()
+    }
+
+    fn n_u(&self) -> usize {
+        if self.m == 0 {
+            0
+        } else {
+            self.inputs.len() / self.m
+        }
+    }
+
+    pub fn validate(&self) -> CoreResult<()> {
+        let d = self.dim();
+        if self.a.len() != d * d {
+            return Err(CoreError::invalid(
+                "A_tilde",
+                format!("need {d}×{d} entries, got {}", self.a.len()),
+            ));
+        }
+        if self.m == 0 || self.b.len() != d * self.m {
+            return Err(CoreError::invalid(
+                "B_tilde",
+                format!(
+                    "need {d}×m entries with m >= 1, got {} (m = {})",
+                    self.b.len(),
+                    self.m
+                ),
+            ));
+        }
+        if self.inputs.is_empty() || self.inputs.len() % self.m != 0 {
+            return Err(CoreError::invalid(
+                "inputs",
+                format!(
+                    "need n_u × {} numbers with n_u >= 1, got {}",
+                    self.m,
+                    self.inputs.len()
+                ),
+            ));
+        }
+        if self.c.len() != d {
+            return Err(CoreError::invalid(
+                "c",
+                format!("need {d} entries, got {}", self.c.len()),
+            ));
+        }
+        if self.sigma.len() != d {
+            return Err(CoreError::invalid(
+                "noise_std",
+                format!("need {d} standard deviations, got {}", self.sigma.len()),
+            ));
+        }
+        finite("A_tilde", self.a)?;
+        finite("B_tilde", self.b)?;
+        finite("inputs", self.inputs)?;
+        finite("c", self.c)?;
+        if let Some(j) = self
+            .sigma
+            .iter()
+            .position(|s| !(s.is_finite() && *s >= 0.0))
+        {
+            return Err(CoreError::invalid(
+                "noise_std",
+                format!(
+                    "axis {j}: {} is not a finite non-negative standard deviation",
+                    self.sigma[j]
+                ),
+            ));
+        }
+        if !(self.cutoff >= 0.0 && self.cutoff < 1.0) {
+            return Err(CoreError::invalid(
+                "cutoff",
+                format!("{} is outside [0, 1)", self.cutoff),
+            ));
+        }
+        if self.grid.n_cells >= u32::MAX as usize {
+            return Err(CoreError::invalid(
+                "grid",
+                format!(
+                    "{} states exceed the u32 column index range",
+                    self.grid.n_cells + 1
+                ),
+            ));
+        }
+        if d > 16 {
+            return Err(CoreError::invalid("grid", "at most 16 axes are supported"));
+        }
+        Ok(())
+    }
+}
+
+/// Per-axis rows of one (cell, input): kept entries, kept mass and in-box mass.
+struct RowParts {
+    /// `offs[j]..offs[j+1]` index `ent` for axis j.
+    offs: [usize; 17],
+    ent: Vec<(usize, f64)>,
+    kept: f64,
+    inside: f64,
+}
+
+struct Ctx<'a> {
+    spec: &'a AffineSpec<'a>,
+    axes: Vec<Axis1d>,
+    /// B̃u + c per input, n_u × dim.
+    bu: Vec<f64>,
+}
+
+impl Ctx<'_> {
+    fn row(&self, centre: &[f64], u: usize, parts: &mut RowParts, buf: &mut Vec<(usize, f64)>) {
+        let d = self.axes.len();
+        parts.ent.clear();
+        parts.kept = 1.0;
+        parts.inside = 1.0;
+        parts.offs[0] = 0;
+        for j in 0..d {
+            let mut mean = self.bu[u * d + j];
+            for (l, &x) in centre.iter().enumerate() {
+                mean += self.spec.a[j * d + l] * x;
+            }
+            let ax = &self.axes[j];
+            axis_row_at(ax, mean, self.spec.cutoff, buf);
+            let kept: f64 = buf.iter().map(|e| e.1).sum();
+            let inside = if ax.sigma == 0.0 {
+                kept
+            } else {
+                interval_prob((ax.lower - mean) / ax.sigma, (ax.upper - mean) / ax.sigma)
+            };
+            parts.kept *= kept;
+            parts.inside *= inside;
+            parts.ent.extend_from_slice(buf);
+            parts.offs[j + 1] = parts.ent.len();
+        }
+    }
+
+    fn row_len(parts: &RowParts, d: usize) -> (usize, bool) {
+        let len: usize = (0..d).map(|j| parts.offs[j + 1] - parts.offs[j]).product();
+        (len, parts.kept < 1.0)
+    }
+}
+
+fn centre_of(g: &Grid, flat: usize, out: &mut [f64]) {
+    let mut rem = flat;
+    for j in 0..g.dim() {
+        let i = rem / g.strides[j];
+        rem %= g.strides[j];
+        out[j] = g.axis_center(j, i);
+    }
+}
+
+fn new_parts() -> RowParts {
+    RowParts {
+        offs: [0; 17],
+        ent: Vec::new(),
+        kept: 1.0,
+        inside: 1.0,
+    }
+}
+
+/// Counts the kernel exactly (nonzeros, dropped mass) without allocating it.
+pub fn plan(spec: &AffineSpec<'_>) -> CoreResult<KernelStats> {
+    spec.validate()?;
+    let ctx = context(spec);
+    Ok(count(&ctx).0)
+}
+
+fn context<'a>(spec: &'a AffineSpec<'a>) -> Ctx<'a> {
+    let d = spec.dim();
+    let n_u = spec.n_u();
+    let mut bu = vec![0.0; n_u * d];
+    for u in 0..n_u {
+        for j in 0..d {
+            let mut s = 0.0;
+            for k in 0..spec.m {
+                s += spec.b[j * spec.m + k] * spec.inputs[u * spec.m + k];
+            }
+            bu[u * d + j] = s + spec.c[j];
+        }
+    }
+    Ctx {
+        spec,
+        axes: Axis1d::from_grid(spec.grid, spec.sigma),
+        bu,
+    }
+}
+
+fn count(ctx: &Ctx<'_>) -> (KernelStats, Vec<usize>) {
+    let g = ctx.spec.grid;
+    let d = g.dim();
+    let n_u = ctx.spec.n_u();
+    let per_state: Vec<(usize, f64)> = (0..g.n_cells)
+        .into_par_iter()
+        .with_min_len(64)
+        .map_init(
+            || (new_parts(), Vec::new(), vec![0.0; d]),
+            |(parts, buf, centre), s| {
+                centre_of(g, s, centre);
+                let mut nnz = 0;
+                let mut drop = 0.0f64;
+                for u in 0..n_u {
+                    ctx.row(centre, u, parts, buf);
+                    let (len, sink) = Ctx::row_len(parts, d);
+                    nnz += len + sink as usize;
+                    drop = drop.max((parts.inside - parts.kept).max(0.0));
+                }
+                (nnz, drop)
+            },
+        )
+        .collect();
+    let nnz_cells: usize = per_state.iter().map(|p| p.0).sum();
+    let dropped = per_state.iter().fold(0.0f64, |a, p| a.max(p.1));
+    let n_states = g.n_cells + 1;
+    let n_choices = g.n_cells * n_u + 1;
+    let nnz = nnz_cells + 1;
+    let bytes = nnz as u64 * BYTES_PER_NNZ + (n_choices as u64 + n_states as u64 + 2) * 8;
+    (
+        KernelStats {
+            n_states,
+            n_choices,
+            nnz,
+            dropped_mass: dropped,
+            bytes,
+        },
+        per_state.into_iter().map(|p| p.0).collect(),
+    )
+}
+
+/// Plans, checks the estimate against `memory_limit` (bytes), then builds the kernel in
+/// parallel over cells.
+pub fn build(spec: &AffineSpec<'_>, memory_limit: u64) -> CoreResult<(SparseMdp, KernelStats)> {
+    spec.validate()?;
+    let ctx = context(spec);
+    let (st, per_state) = count(&ctx);
+    if st.bytes > memory_limit {
+        return Err(CoreError::MemoryLimit {
+            estimate_bytes: st.bytes,
+            limit_bytes: memory_limit,
+            what: format!(
+                "the affine kernel ({} nonzeros, {} choices)",
+                st.nnz, st.n_choices
+            ),
+        });
+    }
+    let g = spec.grid;
+    let d = g.dim();
+    let n_u = spec.n_u();
+    let sink = g.n_cells as u32;
+    let mut state_ptr = vec![0usize; g.n_cells + 1];
+    for s in 0..g.n_cells {
+        state_ptr[s + 1] = state_ptr[s] + per_state[s];
+    }
+    let mut indices = vec![0u32; st.nnz];
+    let mut data = vec![0f64; st.nnz];
+    let mut indptr = vec![0usize; st.n_choices + 1];
+    // Disjoint mutable slices per chunk of states.
+    const CHUNK: usize = 256;
+    let mut chunks = Vec::with_capacity(g.n_cells / CHUNK + 1);
+    {
+        let (mut ir, mut dr, mut pr) = (&mut indices[..], &mut data[..], &mut indptr[1..]);
+        let mut s0 = 0;
+        while s0 < g.n_cells {
+            let s1 = (s0 + CHUNK).min(g.n_cells);
+            let len = state_ptr[s1] - state_ptr[s0];
+            let (a, b) = std::mem::take(&mut ir).split_at_mut(len);
+            let (c, e) = std::mem::take(&mut dr).split_at_mut(len);
+            let (p, q) = std::mem::take(&mut pr).split_at_mut((s1 - s0) * n_u);
+            chunks.push((s0, s1, a, c, p));
+            ir = b;
+            dr = e;
+            pr = q;
+            s0 = s1;
+        }
+        ir[0] = sink;
+        dr[0] = 1.0;
+        pr[0] = state_ptr[g.n_cells] + 1;
+    }
+    let strides = &g.strides;
+    chunks.into_par_iter().for_each(|(s0, s1, idx, val, ptr)| {
+        let mut parts = new_parts();
+        let mut buf = Vec::new();
+        let mut centre = vec![0.0; d];
+        let mut pos = 0usize;
+        let base = state_ptr[s0];
+        for s in s0..s1 {
+            centre_of(g, s, &mut centre);
+            for u in 0..n_u {
+                ctx.row(&centre, u, &mut parts, &mut buf);
+                let row_start = pos;
+                let lens: Vec<usize> = (0..d).map(|j| parts.offs[j + 1] - parts.offs[j]).collect();
+                if lens.iter().all(|&l| l > 0) {
+                    // odometer over the axes, last axis fastest: flat-index order
+                    let mut k = [0usize; 16];
+                    'entries: loop {
+                        let mut col = 0usize;
+                        let mut p = 1.0f64;
+                        for j in 0..d {
+                            let (c, v) = parts.ent[parts.offs[j] + k[j]];
+                            col += c * strides[j];
+                            p *= v;
+                        }
+                        idx[pos] = col as u32;
+                        val[pos] = p;
+                        pos += 1;
+                        let mut j = d;
+                        loop {
+                            if j == 0 {
+                                break 'entries;
+                            }
+                            j -= 1;
+                            k[j] += 1;
+                            if k[j] < lens[j] {
+                                break;
+                            }
+                            k[j] = 0;
+                        }
+                    }
+                }
+                if parts.kept < 1.0 {
+                    let sum: f64 = val[row_start..pos].iter().sum();
+                    idx[pos] = sink;
+                    val[pos] = (1.0 - sum).max(0.0);
+                    pos += 1;
+                }
+                ptr[(s - s0) * n_u + u] = base + pos;
+            }
+        }
+        debug_assert_eq!(pos, idx.len());
+    });
+    let mut row_groups: Vec<usize> = (0..=g.n_cells).map(|s| s * n_u).collect();
+    row_groups.push(g.n_cells * n_u + 1);
+    Ok((
+        SparseMdp {
+            n_states: st.n_states,
+            row_groups,
+            indptr,
+            indices,
+            data,
+            n_internal: 1,
+        },
+        st,
+    ))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernel::{self, KernelSpec};
+
+    /// With Ã = I, B̃ = I, c = 0 the affine kernel is the shift kernel: identical arrays.
+    #[test]
+    fn identity_dynamics_equal_the_shift_kernel() {
+        let g = Grid::new(&[0.0, -1.0], &[1.0, 2.0], &[5, 7]).unwrap();
+        let inputs = [0.0, 0.0, 0.2, -0.43, -0.31, 0.9];
+        let sigma = [0.15, 0.0];
+        let eye = [1.0, 0.0, 0.0, 1.0];
+        let spec = AffineSpec {
+            grid: &g,
+            a: &eye,
+            b: &eye,
+            inputs: &inputs,
+            m: 2,
+            c: &[0.0, 0.0],
+            sigma: &sigma,
+            cutoff: 1e-9,
+        };
+        let (m1, s1) = build(&spec, u64::MAX).unwrap();
+        let ks = KernelSpec {
+            grid: &g,
+            shifts: &inputs,
+            sigma: &sigma,
+            cutoff: 1e-9,
+            n_internal: 1,
+        };
+        let (m2, s2) = kernel::build(ks, u64::MAX).unwrap();
+        assert_eq!(s1, s2);
+        assert_eq!(m1, m2);
+    }
+
+    #[test]
+    fn rows_sum_to_one_and_bad_input_is_refused() {
+        let g = Grid::new(&[0.0, 0.0, 0.0], &[1.0, 1.0, 1.0], &[4, 3, 5]).unwrap();
+        let a = [0.9, 0.05, 0.0, 0.0, 0.8, 0.1, 0.02, 0.0, 0.95];
+        let b = [0.1, 0.0, 0.05];
+        let spec = AffineSpec {
+            grid: &g,
+            a: &a,
+            b: &b,
+            inputs: &[0.0, 1.0, 2.0],
+            m: 1,
+            c: &[0.01, 0.02, 0.0],
+            sigma: &[0.05, 0.1, 0.0],
+            cutoff: 1e-12,
+        };
+        let (m, st) = build(&spec, u64::MAX).unwrap();
+        assert_eq!(st.n_choices, 4 * 3 * 5 * 3 + 1);
+        for r in 0..m.n_choices() {
+            let s: f64 = m.data[m.indptr[r]..m.indptr[r + 1]].iter().sum();
+            assert!((s - 1.0).abs() < 1e-12, "row {r}: {s}");
+        }
+        assert!(build(&spec, 10).is_err());
+        let bad = AffineSpec {
+            sigma: &[0.05, -1.0, 0.0],
+            ..spec.clone()
+        };
+        assert!(
+            matches!(bad.validate(), Err(CoreError::InvalidArgument { ref arg, .. }) if arg == "noise_std")
+        );
+        let bad = AffineSpec { a: &a[..4], ..spec };
+        assert!(
+            matches!(bad.validate(), Err(CoreError::InvalidArgument { ref arg, .. }) if arg == "A_tilde")
+        );
+    }
+}
