@@ -829,10 +829,12 @@ def export_prism(model: Model, directory: str | Path, *, eps: float | None = Non
         P = c.model.certificate.P if c.model.certificate.P is not None else np.eye(c.model.n)
         safe, target = _abstract_spec(c, e, model.spec.kind)
         safe_mask, tmask = _masks(c, P, safe, target)
-        labels = {"safe": safe_mask}
-        if tmask is not None:
-            labels["target"] = tmask
+        init = np.zeros(mdp.n_states, dtype=bool)
+        for i in c.members:
+            init[
+                int(np.asarray(c.grid.index_of(_x_hat0(model.subsystems[i], c.grid)[None]))[0])
+            ] = 1
         prefix = directory / f"class{c.index}"
-        files = mdp.to_prism(str(prefix), labels=labels)
-        written.extend(files if files else [str(prefix) + s for s in (".tra", ".sta", ".lab")])
+        files = mdp.to_prism(str(prefix), safe=safe_mask, target=tmask, init=init)
+        written.extend(str(f) for f in files)
     return written

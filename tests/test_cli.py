@@ -1,0 +1,185 @@
+"""The ``ctabs`` command through a subprocess (``python -m ctabs``)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import ctabs
+import pytest
+from ctabs.modelfile import parse_model
+
+SMALL = """
+[model]
+name = "small"
+[options]
+tau = 0.1
+[subsystems.room]
+A = [[-0.105]]
+B = [[0.5]]
+C1 = [[1.0]]
+C2 = [[1.0]]
+D = [[0.05]]
+G = [[0.5]]
+b = [-0.005]
+X = { lower = [20.0], upper = [21.0] }
+X_hat = { lower = [20.0], upper = [21.0] }
+x0 = [20.5]
+[network]
+members = [{ template = "room", count = 3 }]
+coupling = { kind = "ring" }
+[abstraction]
+counts = [21]
+inputs = { max = [0.1] }
+noise_std = [0.02]
+[certificate]
+kappa_tilde = 191.8
+kappa_bar = 0.499
+[spec]
+safe = { lower = [20.0], upper = [21.0] }
+horizon = 5
+eps = 0.3
+[simulation]
+paths = 300
+seed = 9
+substeps = 2
+plot_paths = 5
+"""
+
+
+def _ctabs(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = dict(os.environ, PYTHONPATH=str(Path(ctabs.__file__).resolve().parents[1]))
+    return subprocess.run(
+        [sys.executable, "-m", "ctabs", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+    )
+
+
+def _numbers(d, prefix=""):
+    """Every number in a JSON tree, keyed by its path."""
+    out = {}
+    if isinstance(d, dict):
+        for k, v in d.items():
+            out.update(_numbers(v, f"{prefix}.{k}"))
+    elif isinstance(d, list):
+        for i, v in enumerate(d):
+            out.update(_numbers(v, f"{prefix}[{i}]"))
+    elif isinstance(d, int | float) and not isinstance(d, bool):
+        out[prefix] = d
+    return out
+
+
+def test_run_writes_outputs_matching_the_api(tmp_path: Path) -> None:
+    f = tmp_path / "small.toml"
+    f.write_text(SMALL)
+    out = tmp_path / "out"
+    r = _ctabs("run", str(f), "--out", str(out), "--quiet", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert r.stderr == ""  # --quiet: no progress bars
+    assert "sampling instants" in r.stdout
+    for name in (
+        "results.json",
+        "report.md",
+        "fig_trajectories.png",
+        "fig_closeness.png",
+        "fig_bound_vs_eps.png",
+    ):
+        assert (out / name).is_file(), name
+    assert (out / "fig_trajectories.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    d = json.loads((out / "results.json").read_text())
+    api = ctabs.run_model(parse_model(tomllib.loads(SMALL), str(f))).to_dict()
+    got, want = _numbers(d), _numbers(api)
+    skip = ("timings", "seconds")
+    keys = [k for k in want if not any(s in k for s in skip)]
+    assert len(keys) > 50
+    for k in keys:
+        assert got[k] == pytest.approx(want[k], rel=1e-12, abs=1e-300), k
+    report = (out / "report.md").read_text()
+    assert "sampling instants" in report
+    assert "95 % CI" in report and "sound" in report and "paper" in report
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".out.")]
+
+
+def test_paper_mode_flag(tmp_path: Path) -> None:
+    f = tmp_path / "small.toml"
+    f.write_text(SMALL)
+    out = tmp_path / "o"
+    r = _ctabs(
+        "run",
+        str(f),
+        "--out",
+        str(out),
+        "--quiet",
+        "--mode",
+        "paper",
+        "--paths",
+        "50",
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stderr
+    d = json.loads((out / "results.json").read_text())
+    assert d["mode"] == "paper" and "NOT A GUARANTEE" in d["guarantee"]["assumptions"]
+    assert d["monte_carlo"]["paths"] == 50
+
+
+@pytest.mark.parametrize(
+    "old,new,key",
+    [
+        ("horizon = 5", "horizon = -5", "spec.horizon"),
+        ("B = [[0.5]]", "B = [[0.5, 1.0], [1.0, 2.0]]", "subsystems.room.B"),
+        ("[simulation]", "[simulation]\nbogus = 1", "simulation.bogus"),
+    ],
+)
+def test_malformed_file_exit_2_nothing_written(tmp_path: Path, old: str, new: str, key: str):
+    f = tmp_path / "bad.toml"
+    f.write_text(SMALL.replace(old, new, 1))
+    out = tmp_path / "out"
+    r = _ctabs("run", str(f), "--out", str(out), cwd=tmp_path)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and key in lines[0], r.stderr
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.toml"]
+
+
+def test_failed_run_keeps_previous_output(tmp_path: Path) -> None:
+    f = tmp_path / "m.toml"
+    f.write_text(SMALL)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "results.json").write_text("{}")
+    # κ̃ = 2 leaves κ̂ = κ̃ − j/π = 2 − 3 < 0: the sound certificate fails, exit 1, and
+    # the previous output stays intact
+    f.write_text(SMALL.replace("kappa_tilde = 191.8", "kappa_tilde = 2.0"))
+    r = _ctabs("run", str(f), "--out", str(out), "--quiet", cwd=tmp_path)
+    assert r.returncode == 1, (r.returncode, r.stderr)
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert (out / "results.json").read_text() == "{}"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.toml", "out"]
+
+
+def test_check_and_export_prism(tmp_path: Path) -> None:
+    f = tmp_path / "small.toml"
+    f.write_text(SMALL)
+    r = _ctabs("check", str(f), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert "sound" in r.stdout and "paper" in r.stdout and "Con_1a holds = True" in r.stdout
+    r = _ctabs("check", str(f), "--json", cwd=tmp_path)
+    info = json.loads(r.stdout)
+    assert info["N"] == 3 and info["network"]["sound"]["holds"]
+    r = _ctabs("export-prism", str(f), str(tmp_path / "prism"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    tra = tmp_path / "prism" / "class0.tra"
+    assert tra.is_file()
+    n_states, n_choices, nnz = (int(x) for x in tra.read_text().splitlines()[0].split())
+    assert n_states == 22 and n_choices >= 22 and nnz >= n_choices
+    lab = (tmp_path / "prism" / "class0.lab").read_text()
+    assert "safe" in lab
