@@ -33,7 +33,7 @@ __all__ = ["NetworkCertificate", "compose", "con_1a_matrix", "check_con_1a"]
 
 JOINT_LIMIT = 600
 """Largest Σq2_i for which compose(mu=None) solves the joint SDP (dense PSD cone)."""
-DENSE_LIMIT = 2500
+DENSE_LIMIT = 500
 """Largest Σq2_i for which Con_1a is verified with a dense eigenvalue computation."""
 CHOLESKY_MARGIN = 1e-8
 """Relative margin m: the sparse check certifies −(Con_1a matrix) − m·‖·‖_∞·I ≻ 0."""
