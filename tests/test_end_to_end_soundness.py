@@ -1,0 +1,129 @@
+"""Soundness: every formal lower bound (closeness and end-to-end) is at most the upper end
+of the Monte Carlo 95 % Clopper–Pearson interval of the closed loop — in every example and
+in randomized small networks. A bound above it is a bug, never a tolerance to widen.
+
+The negative control shows the check has power: the paper's printed constants (SPEC §9)
+are contradicted by the same simulation.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+import ctabs
+import numpy as np
+import pytest
+from ctabs.exceptions import CtabsError
+from ctabs.modelfile import parse_model
+from ctabs.stats import clopper_pearson
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = sorted((ROOT / "examples").glob("*.toml"))
+
+
+def _check_sound(d: dict) -> None:
+    mc = d["monte_carlo"]
+    n = mc["paths"]
+    b = d["bounds"]["sound"]
+    close_hi = clopper_pearson(mc["closeness"]["successes"], n)[1]
+    spec_hi = clopper_pearson(mc["concrete_spec"]["successes"], n)[1]
+    assert b["closeness_probability_lower"] <= close_hi, (b, mc["closeness"])
+    assert b["end_to_end_lower"] <= spec_hi, (b, mc["concrete_spec"])
+    # the guarantee is for runs inside X: the simulation must stay there to test it
+    assert mc["stayed_in_X"]["estimate"] >= 0.99
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=[p.stem for p in EXAMPLES])
+def test_examples_sound(path: Path) -> None:
+    model = ctabs.load_model(path)
+    d = ctabs.run_model(model).to_dict()
+    assert d["monte_carlo"]["paths"] >= 10_000
+    _check_sound(d)
+    if d["guarantee"]["mode"] == "sound" and not d["guarantee"]["vacuous"]:
+        # a meaningful guarantee is also below the point estimate here
+        assert d["guarantee"]["end_to_end_lower"] <= d["monte_carlo"]["concrete_spec"]["estimate"]
+
+
+def _random_model(seed: int) -> str:
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 3))
+    N = int(rng.integers(2, 4))
+    A = rng.normal(scale=0.7, size=(n, n))
+    D = rng.normal(scale=0.3, size=(n, 1))
+    G = np.diag(rng.uniform(0.05, 0.3, size=n))
+    b = rng.normal(scale=0.05, size=n)
+    C = np.zeros((1, n))
+    C[0, 0] = 1.0
+    F = "F = 0" if rng.random() < 0.5 else ""
+    noise = f"noise_std = {[0.01] * n}" if rng.random() < 0.5 else ""
+    kind = "line" if (N == 2 or rng.random() < 0.5) else "ring"
+
+    def mat(M):
+        return "[" + ", ".join("[" + ", ".join(f"{v:.6g}" for v in row) + "]" for row in M) + "]"
+
+    return f"""
+[options]
+tau = 0.1
+[subsystems.s]
+A = {mat(A)}
+B = {mat(np.eye(n))}
+C1 = {mat(C)}
+C2 = {mat(C)}
+D = {mat(D)}
+G = {mat(G)}
+b = {[float(v) for v in b]}
+X = {{ lower = {[-30.0] * n}, upper = {[30.0] * n} }}
+X_hat = {{ lower = {[-0.2] * n}, upper = {[0.2] * n} }}
+x0 = {[0.0] * n}
+[network]
+members = [{{ template = "s", count = {N} }}]
+coupling = {{ kind = "{kind}" }}
+[abstraction]
+counts = {[9] * n}
+inputs = {{ max = {[0.05] * n} }}
+{noise}
+[certificate]
+kappa_tilde = {float(rng.uniform(15, 40)):.4g}
+{F}
+[spec]
+safe = {{ lower = [-30.0], upper = [30.0] }}
+horizon = 5
+closeness_target = 0.3
+[simulation]
+paths = 3000
+seed = {seed}
+substeps = 1
+"""
+
+
+def test_randomized_small_networks_sound() -> None:
+    checked = 0
+    for seed in range(10):
+        text = _random_model(seed)
+        try:
+            d = ctabs.run_model(parse_model(tomllib.loads(text), f"random{seed}")).to_dict()
+        except CtabsError:
+            continue  # not certifiable (e.g. Con_1a fails): nothing is claimed
+        # ε was chosen so the sound bound is non-trivial (P(close) >= 0.7), and the
+        # deflated safe set still holds the abstraction: a meaningful end-to-end bound
+        assert d["bounds"]["sound"]["closeness_probability_lower"] >= 0.7 - 1e-9
+        assert d["guarantee"]["end_to_end_lower"] >= 0.6
+        _check_sound(d)
+        checked += 1
+    assert checked >= 5
+
+
+def test_paper_constants_are_contradicted() -> None:
+    """Negative control: in paper mode the case-study room claims closeness far above what
+    the closed loop achieves at a small ε (SPEC §9.1: the Gronwall step), and the same
+    check that passes for the sound constants catches it."""
+    text = (ROOT / "examples" / "rooms100.toml").read_text()
+    text = text.replace("count = 100", "count = 10").replace("eps = 0.5", "eps = 0.12")
+    text = text.replace("paths = 10000", "paths = 4000")
+    model = parse_model(tomllib.loads(text), "rooms10.toml")
+    d = ctabs.run_model(model, mode="paper").to_dict()
+    mc = d["monte_carlo"]
+    hi = clopper_pearson(mc["closeness"]["successes"], mc["paths"])[1]
+    assert d["bounds"]["paper"]["closeness_probability_lower"] > hi
+    _check_sound(d)  # the sound numbers of the same run stay below the simulation
