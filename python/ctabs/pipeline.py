@@ -137,7 +137,7 @@ def _x_hat0(sm: SubsystemModel, grid: Any) -> np.ndarray:
     return np.asarray(grid.lower, float) + (multi + 0.5) * np.asarray(grid.widths, float)
 
 
-def _synthesize(cls: _Class, model: Model, mode: str) -> Any:
+def _synthesize(cls: _Class, model: Model, mode: str, kappa_tilde: float | None = None) -> Any:
     ct = _ctabs()
     sm = cls.model
     co = sm.certificate
@@ -146,8 +146,8 @@ def _synthesize(cls: _Class, model: Model, mode: str) -> Any:
         "X": sm.X.as_tuple(),
         "X_hat": sm.X_hat.as_tuple(),
         "mode": mode,
-        "kappa_tilde": co.kappa_tilde,
-        "k_max": co.k_max,
+        "kappa_tilde": co.kappa_tilde if kappa_tilde is None else kappa_tilde,
+        "k_max": co.k_max if kappa_tilde is None else None,
         "M_bar": co.M_bar,
         "K": co.K,
         "P": co.P,
@@ -264,6 +264,54 @@ def _smallest_eps(netcert: Any, target: float, T: int, nu: float, V0: float) -> 
         )
     except CtabsError:
         return None
+
+
+def _kappa_tilde_needed(
+    model: Model,
+    classes: list[_Class],
+    network: Any,
+    eps: float,
+    T: int,
+    nu: float,
+    V0: float,
+    confidence: float,
+) -> float | None:
+    """The κ̃ (same for every class) whose sound certificate gives closeness ≥ confidence
+    at ε (``kappa_tilde_for_confidence``); None when out of reach or not applicable (a
+    given K fixes κ̃)."""
+    ct = _ctabs()
+    if any(c.model.certificate.K is not None for c in classes):
+        return None
+
+    def build(kt: float) -> Any:
+        per = {c.index: _synthesize(c, model, "sound", kappa_tilde=kt) for c in classes}
+        certs = [None] * model.N
+        for c in classes:
+            for i in c.members:
+                certs[i] = per[c.index]
+        mu = model.mu
+        if mu is None and model.M.shape[1] == 0:
+            mu = np.array([1.0 / x.alpha_gain for x in certs])
+        return ct.compose(network, certs, mu=mu)
+
+    try:
+        r = ct.kappa_tilde_for_confidence(
+            network,
+            model.tau,
+            confidence,
+            eps,
+            T,
+            nu,
+            X=None,
+            X_hat=None,
+            V0=V0,
+            kappa_tilde_range=(1.0, 1e7),
+            rtol=1e-2,
+            build=build,
+        )
+    except CtabsError:
+        return None
+    return float(r.kappa_tilde)
 
 
 def _net_info(netcert: Any) -> dict[str, Any]:
@@ -559,6 +607,12 @@ def run_model(
             "eps_for_closeness_0.9": e90,
             "eps_for_nonvacuous_closeness": e_any,
         }
+    if bounds.get("sound", {}).get("vacuous"):
+        t1 = time.perf_counter()
+        bounds["sound"]["kappa_tilde_for_closeness_0.9"] = _kappa_tilde_needed(
+            model, classes, network, eps, T, nu_hat, V0["sound"], 0.9
+        )
+        timings["kappa_tilde_query"] = time.perf_counter() - t1
     paper_ref = None
     if "paper" in nets and model.paper_nu_hat_sup is not None:
         nc = nets["paper"]

@@ -229,6 +229,29 @@ def render_report(d: dict[str, Any]) -> str:
                 f"{_f(e_any)}; P(sup_k ||ζ(kτ) − ζ̂(k)|| < ε) ≥ 0.9 needs ε ≥ {_f(e90)} "
                 f"(with the synthesized ||ν̂||∞ = {_f(g['nu_hat_sup'])})."
             )
+            kt = b["sound"].get("kappa_tilde_for_closeness_0.9")
+            if kt is not None:
+                add(
+                    f"At ε = {_f(g['eps'])} a sound closeness probability ≥ 0.9 needs "
+                    f"κ̃ ≈ {_f(kt)} (inverse query; the gain K grows with κ̃)."
+                )
+            if e_any is not None:
+                width = min(
+                    float(
+                        np.min(
+                            np.subtract(c["safe_abstract"]["upper"], c["safe_abstract"]["lower"])
+                        )
+                    )
+                    + 2 * g["eps"]
+                    for c in d["classes"]
+                )
+                if 2 * e_any >= width:
+                    add(
+                        f"No ε helps here: ε ≥ {_f(e_any)} empties the ε-deflated safe set "
+                        f"(narrowest safe box width {_f(width)}), so the abstraction cannot be "
+                        f"safe; only a larger κ̃ (or a smaller ψ) can make the guarantee "
+                        f"meaningful."
+                    )
         else:
             add(
                 f"With probability at least **{_f(e2e)}** every subsystem of the concrete "
