@@ -235,7 +235,7 @@ def check_con_1a(matrix: sp.spmatrix, method: str = "auto") -> tuple[bool, float
     A = sp.csr_matrix(matrix, dtype=float)
     n = A.shape[0]
     if n == 0:
-        return True, float("-inf"), "empty"
+        return True, 0.0, "empty"
     absA = abs(A)
     norm_inf = float(absA.sum(axis=1).max())
     tol = _lmi.rounding_tol(max(int(np.diff(A.indptr).max()), 1), norm_inf)
@@ -533,7 +533,7 @@ def compose(
     Qn = int(network.q2_offsets[-1])
     joint = False
     if mu is None:
-        if mode == "sound" and Qn <= JOINT_LIMIT:
+        if mode == "sound" and 0 < Qn <= JOINT_LIMIT:
             mu_cls, Xbs = _joint_sdp(network, reps, cls, nu_hat_sup)
             new_reps = []
             for c, Xb in zip(reps, Xbs, strict=True):

@@ -776,7 +776,8 @@ def synthesize_storage(
     pi : float, optional
         Young's-inequality weight π > 0; default 1.
     kappa_bar : float, optional
-        κ̄ of ``Eq_8a``, ``0 < κ̄ < 1 − e^{−κ̂τ}``; default the middle of that range.
+        κ̄ of ``Eq_8a``, ``0 < κ̄ < 1 − e^{−κ̂τ}``; default the middle between the least
+        value ``Eq_8a`` allows with X̄22 = 0 (``λ_max(πφ FᵀBᵀM̄BF, M̄)``) and ``1 − e^{−κ̂τ}``.
     delta : float
         Quantization bound δ = sup‖Π(x) − x‖ of the finite abstraction (0 for Σ̃).
     R_tilde, D_tilde : array_like, optional
@@ -883,7 +884,24 @@ def synthesize_storage(
         decay = math.exp(-kt * tau)
     room = -math.expm1(-kh * tau)  # 1 − e^{−κ̂τ}
     if kappa_bar is None:
-        kb = 0.5 * room
+        # the middle of the range Eq_8a leaves with X̄22 = 0: κ̄ must cover the e-block's
+        # LHS, and the rest is slack for a negative X̄22
+        Le, _ = _eq8a_lhs(sub, M_out, Fm, pi, phi)
+        Lm = np.linalg.cholesky(M_out)
+        Li = np.linalg.inv(Lm)
+        need = max(_lmi.max_eig(Li @ Le @ Li.T), 0.0)
+        if need < room:
+            kb = 0.5 * (need + room)
+        elif sub.q2 and np.linalg.matrix_rank(sub.C2) == n:
+            kb = 0.5 * room  # only a positive X̄22 can help; let the SDP decide
+        else:
+            raise ConditionError(
+                f"Eq_8a cannot hold: its e-block needs κ̄ >= λ_max(πφ FᵀBᵀM̄BF, M̄) = "
+                f"{need:.6g}, but κ < 1 needs κ̄ < 1 − e^{{−κ̂τ}} = {room:.6g} (and C2 has "
+                f"rank < n, so X̄22 cannot make up the difference); use F = 0, a larger "
+                f"kappa_tilde or a smaller pi",
+                condition="Eq_8a",
+            )
     else:
         kb = _positive("kappa_bar", kappa_bar)
     if not kb < room:
