@@ -270,12 +270,13 @@ def check_con_1a(matrix: sp.spmatrix, method: str = "auto") -> tuple[bool, float
 
 def _llt(B: sp.csr_matrix) -> bool:
     try:
-        from ctabs._core import sparse_llt_check
+        from ctabs import _core
     except ImportError:  # pragma: no cover - the extension is part of the package
-        sparse_llt_check = None
-    if sparse_llt_check is not None:
+        _core = None  # type: ignore[assignment]
+    check = getattr(_core, "sparse_llt_check", None)
+    if check is not None:
         return bool(
-            sparse_llt_check(
+            check(
                 int(B.shape[0]),
                 B.indptr.astype(np.int64),
                 B.indices.astype(np.int64),
@@ -429,7 +430,7 @@ def _joint_sdp(
             f"subsystem, Con_1a for the network) is infeasible ({exc})",
             condition="Con_1a",
         ) from exc
-    mu_v = np.array([float(m.value) for m in mus])
+    mu_v = np.array([float(_lmi.value(m)) for m in mus])
     Xbs = [_lmi.sym(_lmi.value(Z)) / mu_v[k] for k, Z in enumerate(Zs)]
     return mu_v, Xbs
 

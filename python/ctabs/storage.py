@@ -389,7 +389,7 @@ def _con1_fixed_M(
     """Con_1 with M̄ given: linear in K (and in κ̃ when κ̃ is searched); scaled so the
     entries are O(1) (K = s·K̃, the LMI divided by c0·‖M̄‖)."""
     n, m = B.shape
-    nb = np.linalg.norm(B, 2) if B.size else 0.0
+    nb = float(np.linalg.norm(B, 2)) if B.size else 0.0
     nm = float(np.linalg.norm(M_bar, 2))
     if kappa_tilde is None:
         assert k_max is not None
@@ -397,12 +397,13 @@ def _con1_fixed_M(
         sK = k_max
     else:
         c0 = np.linalg.norm(A, 2) + kappa_tilde + 1.0
-        sK = c0 / nb if nb > 0 else 1.0
+        sK = float(c0 / nb) if nb > 0 else 1.0
     Kt = cp.Variable((m, n))
     Acl = A + sK * (B @ Kt)
     E = (Acl.T @ M_bar + M_bar @ Acl) / (c0 * nm)
     Mn = M_bar / (c0 * nm)
     cons = []
+    obj: cp.Minimize | cp.Maximize
     if kappa_tilde is None:
         kt = cp.Variable()
         cons.append(0.5 * (E + E.T) + kt * Mn << -_lmi.SOLVE_MARGIN * Mn)
@@ -416,7 +417,7 @@ def _con1_fixed_M(
         obj = cp.Minimize(cp.norm(Kt, 2))
     prob = cp.Problem(obj, cons)
     _lmi.solve(prob, "Con_1", "the Con_1 LMI in K with the given M_bar")
-    kt_val = None if kappa_tilde is not None else float(kt.value)
+    kt_val = None if kappa_tilde is not None else float(_lmi.value(kt))
     return sK * _lmi.value(Kt), kt_val
 
 
@@ -530,15 +531,15 @@ def _bisect_kappa_tilde(
 ) -> tuple[float, np.ndarray, np.ndarray]:
     """Largest κ̃ for which Con_1 with ‖Y‖ ≤ k_max, W ⪰ I is feasible (quasi-convex);
     a candidate counts as feasible only if its answer passes the a posteriori check."""
-    nb = np.linalg.norm(B, 2) if B.size else 0.0
-    hi = 2.0 * (np.linalg.norm(A, 2) + nb * k_max) + 1.0
+    nb = float(np.linalg.norm(B, 2)) if B.size else 0.0
+    hi = 2.0 * (float(np.linalg.norm(A, 2)) + nb * k_max) + 1.0
     lo = 0.0
     best: tuple[np.ndarray, np.ndarray] | None = None
     for _ in range(60):
         mid = 0.5 * (lo + hi)
         try:
             M_bar, K = _con1_free(A, B, mid, k_max)
-            ok = _kappa_tilde_of(A, B, K, M_bar) >= mid and np.linalg.norm(K, 2) <= k_max
+            ok = bool(_kappa_tilde_of(A, B, K, M_bar) >= mid and np.linalg.norm(K, 2) <= k_max)
         except (InfeasibleError, SolverError):
             ok = False
         if ok:
@@ -671,7 +672,7 @@ def _solve_eq8a(
         cons.append(s <= 0)
     prob = cp.Problem(cp.Maximize(s), cons)
     _lmi.solve(prob, "Eq_8a", f"the Eq_8a LMI in X̄ (κ̄ = {kappa_bar:.6g}, π = {pi:.6g})")
-    sv = float(s.value)
+    sv = float(_lmi.value(s))
     Xb = np.zeros((p + q2, p + q2))
     Xb[:p, :p] = X11
     Xb[p:, p:] = -sv * np.eye(q2)
