@@ -797,7 +797,12 @@ def _bound_curve(
 ) -> dict[str, Any]:
     sup = sim.distance.max(axis=1)
     hi = max(2.5 * eps, float(np.quantile(sup, 0.999)) * 1.2)
-    grid = np.linspace(hi / 200, hi, 200)
+    for m in nets:
+        e90 = _smallest_eps(nets[m], 0.1, T, nu, V0[m])
+        if e90 is not None and e90 < 50 * eps:
+            hi = max(hi, 1.3 * e90)
+    lo = min(eps, max(float(sup.min()), 1e-12)) / 3
+    grid = np.geomspace(lo, hi, 240)
     out: dict[str, Any] = {"eps": grid, "eps_chosen": eps}
     for m, nc in nets.items():
         out[m] = np.array([_closeness(nc, e, T, nu, V0[m]) for e in grid])

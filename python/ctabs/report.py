@@ -84,25 +84,33 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
     y = sim.record_xi @ C1.T  # (paths, fine, q1)
     yh = sim.record_x_hat @ (C1 @ P).T
     q1 = y.shape[-1]
-    fig, axes = plt.subplots(q1, 1, figsize=(7, 3.2 * q1), squeeze=False)
+    span = float(np.ptp(y)) if y.size else 0.0
+    band = float(np.min(sub.safe.upper - sub.safe.lower))
+    zoom = y.size > 0 and span < 0.1 * band
+    ncol = 2 if zoom else 1
+    fig, axes = plt.subplots(q1, ncol, figsize=(7 * ncol, 3.2 * q1), squeeze=False)
     kk = np.arange(T + 1) * tau
     for j in range(q1):
-        ax = axes[j, 0]
-        lo, hi = sub.safe.lower[j], sub.safe.upper[j]
-        ax.axhspan(lo, hi, color="tab:green", alpha=0.12, label="safe set")
-        if hi - lo > 2 * eps:
-            ax.axhline(lo + eps, color="tab:green", ls=":", lw=1, label="ε-deflated set")
-            ax.axhline(hi - eps, color="tab:green", ls=":", lw=1)
-        for i in range(y.shape[0]):
-            ax.plot(sim.times_fine, y[i, :, j], lw=0.8, alpha=0.8)
-        if y.shape[0]:
-            ax.step(kk, yh[0, :, j], where="post", color="k", lw=1.2, label="abstract ζ̂ (path 1)")
-        ax.set_xlabel("t")
-        ax.set_ylabel(f"ζ1[{j}] of subsystem {rep}")
-        ax.legend(loc="upper right", fontsize=8)
-    axes[0, 0].set_title(
-        f"{d['model']['name']}: {y.shape[0]} closed-loop trajectories of subsystem {rep}"
-    )
+        for col in range(ncol):
+            ax = axes[j, col]
+            lo, hi = sub.safe.lower[j], sub.safe.upper[j]
+            if col == 0:
+                ax.axhspan(lo, hi, color="tab:green", alpha=0.12, label="safe set")
+                if hi - lo >= 2 * eps:
+                    ax.axhline(lo + eps, color="tab:green", ls=":", lw=1, label="ε-deflated set")
+                    ax.axhline(hi - eps, color="tab:green", ls=":", lw=1)
+            for i in range(y.shape[0]):
+                ax.plot(sim.times_fine, y[i, :, j], lw=0.8, alpha=0.8)
+            if y.shape[0]:
+                ax.step(
+                    kk, yh[0, :, j], where="post", color="k", lw=1.2, label="abstract ζ̂ (path 1)"
+                )
+            ax.set_xlabel("t")
+            ax.set_ylabel(f"ζ1[{j}] of subsystem {rep}")
+            if col == 0:
+                ax.legend(loc="upper right", fontsize=8)
+            else:
+                ax.set_title("zoom (the safe band is far outside)", fontsize=9)
     fig.tight_layout()
     fig.savefig(directory / FIGURES["trajectories"], dpi=110)
     plt.close(fig)
@@ -143,6 +151,7 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
         ax.set_xlabel("ε")
         ax.set_ylabel("P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε)")
         ax.set_ylim(-0.02, 1.02)
+        ax.set_xscale("log")
         ax.set_title("closeness: formal upper bounds vs Monte Carlo")
         ax.legend(fontsize=8)
         fig.tight_layout()
@@ -173,6 +182,9 @@ def _f(x: Any, digits: int = 4) -> str:
     x = float(x)
     if x == 0:
         return "0"
+    if 0.9999 < x < 1:
+        # a probability next to 1: show the distance from 1
+        return f"1 − {1 - x:.{digits - 1}e}"
     if abs(x) >= 1e-3 and abs(x) < 1e5:
         return f"{x:.{digits}g}"
     return f"{x:.{digits - 1}e}"
