@@ -5,7 +5,18 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__: list[str]
+__all__ = [
+    "__version__",
+    "build_kernel",
+    "sparse_llt_check",
+    "validate_csr",
+    "value_iteration",
+    "write_model",
+    # the "scale" helper's bindings (issue 5)
+    "build_affine_kernel",
+    "structured_plan",
+    "structured_value_iteration",
+]
 __version__: str
 
 def sparse_llt_check(
@@ -44,6 +55,16 @@ def value_iteration(
     target: NDArray[np.bool_] | None,
     horizon: int,
 ) -> tuple[NDArray[np.float64], NDArray[np.unsignedinteger]]: ...
+def write_model(
+    path: str,
+    fmt: str,
+    n_states: int,
+    row_groups: NDArray[np.int64],
+    indptr: NDArray[np.int64],
+    indices: NDArray[np.uint32],
+    data: NDArray[np.float64],
+    labels: list[tuple[str, NDArray[np.bool_]]],
+) -> None: ...
 
 # ---- stubs of the "scale" helper (issue 5) below this line ----
 

@@ -333,24 +333,8 @@ class FiniteMDP:
         """
         rg, ip, idx, dat = self._arrays()
         labels = self._labels(safe, target, init)
-        names = list(labels)
         p = Path(path)
-        with open(p, "w") as f:
-            f.write("// Exported by ctabs\n@type: MDP\n@value_type: double\n@parameters\n\n")
-            f.write("@reward_models\n\n")
-            f.write(f"@nr_states\n{self.n_states}\n@nr_choices\n{self.n_choices}\n@model\n")
-            for s in range(self.n_states):
-                lab = " ".join(n for n in names if labels[n][s])
-                f.write(f"state {s} {lab}\n" if lab else f"state {s}\n")
-                for a, r in enumerate(range(int(rg[s]), int(rg[s + 1]))):
-                    f.write(f"\taction {a}\n")
-                    a0, a1 = int(ip[r]), int(ip[r + 1])
-                    f.write(
-                        "".join(
-                            f"\t\t{int(j)} : {float(v)!r}\n"
-                            for j, v in zip(idx[a0:a1].tolist(), dat[a0:a1].tolist(), strict=True)
-                        )
-                    )
+        _core.write_model(str(p), "drn", self.n_states, rg, ip, idx, dat, list(labels.items()))
         return p
 
     def to_prism(
@@ -369,17 +353,7 @@ class FiniteMDP:
         labels = self._labels(safe, target, init)
         base = str(prefix)
         tra, sta, lab = Path(base + ".tra"), Path(base + ".sta"), Path(base + ".lab")
-        with open(tra, "w") as f:
-            f.write(f"{self.n_states} {self.n_choices} {self.nnz}\n")
-            for s in range(self.n_states):
-                for a, r in enumerate(range(int(rg[s]), int(rg[s + 1]))):
-                    a0, a1 = int(ip[r]), int(ip[r + 1])
-                    f.write(
-                        "".join(
-                            f"{s} {a} {int(j)} {float(v)!r}\n"
-                            for j, v in zip(idx[a0:a1].tolist(), dat[a0:a1].tolist(), strict=True)
-                        )
-                    )
+        _core.write_model(str(tra), "tra", self.n_states, rg, ip, idx, dat, [])
         with open(sta, "w") as f:
             f.write("(s)\n")
             f.write("".join(f"{s}:({s})\n" for s in range(self.n_states)))

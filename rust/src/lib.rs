@@ -3,6 +3,7 @@
 
 pub mod affine;
 pub mod error;
+pub mod export;
 pub mod grid;
 pub mod kernel;
 pub mod mdp;

@@ -192,12 +192,17 @@ fn run_vi<'py, P: PolicyInt + numpy::Element>(
             },
         )
     };
-    let nv = h.checked_add(1).and_then(|x| x.checked_mul(n)).ok_or_else(|| too_big("value"))?;
+    let nv = h
+        .checked_add(1)
+        .and_then(|x| x.checked_mul(n))
+        .ok_or_else(|| too_big("value"))?;
     let mut values: Vec<f64> = Vec::new();
     values.try_reserve_exact(nv).map_err(|_| too_big("value"))?;
     values.resize(nv, 0.0);
     let mut policy: Vec<P> = Vec::new();
-    policy.try_reserve_exact(h * n).map_err(|_| too_big("policy"))?;
+    policy
+        .try_reserve_exact(h * n)
+        .map_err(|_| too_big("policy"))?;
     policy.resize(h * n, P::default());
     let mut pending: Option<PyErr> = None;
     let res = py.detach(|| {
@@ -264,6 +269,35 @@ fn value_iteration<'py>(
     }
 }
 
+/// Writes Storm's DRN (`fmt="drn"`) or PRISM's `.tra` (`fmt="tra"`); `labels` maps label
+/// names to boolean masks (DRN only).
+#[pyfunction]
+#[pyo3(signature = (path, fmt, n_states, row_groups, indptr, indices, data, labels))]
+#[allow(clippy::too_many_arguments)]
+fn write_model(
+    py: Python<'_>,
+    path: &str,
+    fmt: &str,
+    n_states: usize,
+    row_groups: PyReadonlyArray1<'_, i64>,
+    indptr: PyReadonlyArray1<'_, i64>,
+    indices: PyReadonlyArray1<'_, u32>,
+    data: PyReadonlyArray1<'_, f64>,
+    labels: Vec<(String, PyReadonlyArray1<'_, bool>)>,
+) -> PyResult<()> {
+    let m = mdp_ref(n_states, &row_groups, &indptr, &indices, &data, 1)?;
+    let mut lab: Vec<(String, &[bool])> = Vec::with_capacity(labels.len());
+    for (name, mask) in &labels {
+        lab.push((name.clone(), slice(mask, name)?));
+    }
+    let res = match fmt {
+        "drn" => py.detach(|| crate::export::write_drn(path, &m, &lab)),
+        "tra" => py.detach(|| crate::export::write_prism_tra(path, &m)),
+        _ => Err(CoreError::invalid("fmt", format!("unknown format {fmt:?}"))),
+    };
+    res.map_err(|e| to_pyerr(py, e))
+}
+
 #[pymodule]
 #[pyo3(name = "_core")]
 fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
@@ -272,6 +306,7 @@ fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(build_kernel, m)?)?;
     m.add_function(wrap_pyfunction!(validate_csr, m)?)?;
     m.add_function(wrap_pyfunction!(value_iteration, m)?)?;
+    m.add_function(wrap_pyfunction!(write_model, m)?)?;
     // ---- bindings of the "scale" helper (issue 5) below this line ----
     m.add_function(wrap_pyfunction!(structured_plan, m)?)?;
     m.add_function(wrap_pyfunction!(structured_value_iteration, m)?)?;
@@ -281,6 +316,7 @@ fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
 
 // ==== bindings of the "scale" helper (issue 5): structured engine, affine kernels ====
 
+#[allow(clippy::too_many_arguments)]
 fn structured_plan_of(
     py: Python<'_>,
     lower: &PyReadonlyArray1<'_, f64>,
@@ -473,7 +509,10 @@ fn build_affine_kernel<'py>(
     cutoff: f64,
     memory_limit: u64,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let counts: Vec<usize> = slice(&counts, "counts")?.iter().map(|&c| c as usize).collect();
+    let counts: Vec<usize> = slice(&counts, "counts")?
+        .iter()
+        .map(|&c| c as usize)
+        .collect();
     let grid = Grid::new(slice(&lower, "lower")?, slice(&upper, "upper")?, &counts)
         .map_err(|e| to_pyerr(py, e))?;
     let contiguous = |name: &str| {
