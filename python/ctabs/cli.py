@@ -157,6 +157,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("ctabs: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `ctabs run ... | head`
+        return 0
     return 0
 
 

@@ -801,7 +801,7 @@ def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
             mem = {"template": mem}
         mem = _check_keys(ctx, mem, {"template", "count"}, k)
         tname = mem.get("template")
-        if tname not in templates:
+        if not isinstance(tname, str) or tname not in templates:
             raise ctx.fail(f"{k}.template", f"unknown template {tname!r}")
         count = _integer(ctx, mem.get("count", 1), f"{k}.count", 1)
         order.extend([tname] * count)

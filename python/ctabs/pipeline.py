@@ -285,7 +285,7 @@ def _kappa_tilde_needed(
 
     def build(kt: float) -> Any:
         per = {c.index: _synthesize(c, model, "sound", kappa_tilde=kt) for c in classes}
-        certs = [None] * model.N
+        certs: list[Any] = [None] * model.N
         for c in classes:
             for i in c.members:
                 certs[i] = per[c.index]
@@ -361,7 +361,7 @@ def _certify(
                     c.cert_errors[mode] = f"{type(exc).__name__}: {exc}"
                 bar.update(1)
         if all(mode in c.certificates for c in classes):
-            certs = [None] * model.N
+            certs: list[Any] = [None] * model.N
             for c in classes:
                 for i in c.members:
                     certs[i] = c.certificates[mode]
@@ -462,7 +462,7 @@ def run_model(
     timings.update(t_cert)
     netcert = nets[mode]
 
-    x_hat0 = [None] * model.N
+    x_hat0: list[Any] = [None] * model.N
     for c in classes:
         for i in c.members:
             x_hat0[i] = _x_hat0(model.subsystems[i], c.grid)
@@ -483,7 +483,8 @@ def run_model(
         eps = float(spec.eps)
         eps_source = "spec.eps"
     else:
-        e = _smallest_eps(netcert, float(spec.closeness_target), T, nu_prior, V0[mode])
+        target_p = float(spec.closeness_target or 0.0)
+        e = _smallest_eps(netcert, target_p, T, nu_prior, V0[mode])
         if e is None:
             raise CtabsError(
                 f"spec.closeness_target = {spec.closeness_target}: no ε reaches it "
@@ -873,7 +874,7 @@ def export_prism(model: Model, directory: str | Path, *, eps: float | None = Non
     ct = _ctabs()
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
-    written = []
+    written: list[str] = []
     e = eps if eps is not None else (model.spec.eps or 0.0)
     for c in _classes(model):
         c.grid = _make_grid(c.model)

@@ -480,8 +480,8 @@ def simulate_closed_loop(
     for g, grp in enumerate(groups):
         allnu = np.concatenate(nu_samples[g], axis=0) if nu_samples[g] else np.zeros((0, 1))
         pct = {}
-        for q in (0.1, 1, 5, 50, 95, 99, 99.9):
-            pct[str(q)] = np.percentile(allnu, q, axis=0).tolist() if allnu.size else []
+        for pc in (0.1, 1, 5, 50, 95, 99, 99.9):
+            pct[str(pc)] = np.percentile(allnu, pc, axis=0).tolist() if allnu.size else []
         nu_stats.append(
             {
                 "members": int(len(grp.members)),
