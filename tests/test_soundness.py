@@ -287,3 +287,113 @@ def test_ou_moments_match_scalar_closed_form():
     )
     assert mean[0] == pytest.approx(math.exp(a * tau) * x0 + u * (math.exp(a * tau) - 1) / a)
     assert cov[0, 0] == pytest.approx(g * g * (math.exp(2 * a * tau) - 1) / (2 * a))
+
+
+# network level ---------------------------------------------------------------------------
+
+
+def block_diag(mats):
+    return sla.block_diag(*mats) if mats else np.zeros((0, 0))
+
+
+def network_exact_expected_V(net, nc, xi, xi_hat, xi_hat_next):
+    """E[V(ξ((k+1)τ), ξ̂(k+1))] for the interconnected closed loop over one period.
+
+    w(t) = M C2 ξ(t) moves with the state; the interface cancels it through −H w(t), so the
+    closed loop is again linear with constant input. Everything is assembled from the raw
+    model and the certificates' K, Q, H, F, P (not from the certificate's constants).
+    """
+    certs = nc.certificates
+    subs = [c.subsystem for c in certs]
+    Ab = block_diag([s.A for s in subs])
+    Bb = block_diag([s.B for s in subs])
+    Db = block_diag([s.D for s in subs])
+    Gb = block_diag([s.G for s in subs])
+    C2b = block_diag([s.C2 for s in subs])
+    Kb = block_diag([c.K for c in certs])
+    Qb = block_diag([c.Q for c in certs])
+    Hb = block_diag([c.H for c in certs])
+    Fb = block_diag([c.F for c in certs])
+    Pb = block_diag([c.P for c in certs])
+    Mmu = block_diag([mu * c.M_bar for mu, c in zip(nc.mu, certs, strict=True)])
+    b = np.concatenate([s.b for s in subs])
+    M = net.coupling.toarray()
+    e0 = xi - Pb @ xi_hat
+    w0 = M @ C2b @ xi
+    w_hat = M @ C2b @ Pb @ xi_hat  # Con_2a: M̂ = M, Ĉ2 = C2 P
+    # ν(t) = Kξ(t) − KPξ̂ − Qξ̂ + F e0 + H(w0 − ŵ) − H M C2 ξ(t)
+    A_net = Ab + Bb @ Kb + Db @ M @ C2b - Bb @ Hb @ M @ C2b
+    u = Bb @ (-Kb @ Pb @ xi_hat - Qb @ xi_hat + Fb @ e0 + Hb @ (w0 - w_hat)) + b
+    mean, cov = one_period_moments(A_net, u, Gb, xi, nc.tau)
+    d = mean - Pb @ xi_hat_next
+    V0 = float(e0 @ Mmu @ e0)
+    return float(d @ Mmu @ d + np.trace(Mmu @ cov)), mean, V0
+
+
+@st.composite
+def networks(draw):
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    N = draw(st.integers(2, 4))
+    subs = []
+    for _ in range(N):
+        n = int(rng.integers(1, 3))
+        A = rng.normal(0, 1.0, (n, n))
+        B = np.eye(n) + 0.3 * rng.normal(size=(n, n))
+        H = rng.normal(0, 0.5, (n, 1))
+        C2 = rng.normal(size=(1, n)) + np.eye(n)[:1]
+        subs.append(
+            ctabs.AffineSubsystem(
+                A, B, np.eye(n), C2, B @ H, rng.normal(0, 0.4, (n, n)), rng.normal(0, 0.2, n)
+            )
+        )
+    M = rng.normal(0, 0.4, (N, N)) * (rng.random((N, N)) < 0.6)
+    np.fill_diagonal(M, 0.0)
+    net = ctabs.Network(subs, M)
+    F = draw(st.sampled_from(["I", "0"]))
+    kt = draw(st.floats(4.0, 12.0))
+    tau = draw(st.floats(0.05, 0.4))
+    return net, rng, F, kt, tau
+
+
+@settings(
+    max_examples=20,
+    deadline=None,
+    suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow],
+)
+@given(networks())
+def test_sound_network_certificate_holds_exactly(case):
+    net, rng, F, kt, tau = case
+    certs = []
+    try:
+        for s in net.subsystems:
+            n = s.n
+            Fm = np.eye(n) if F == "I" else np.zeros((n, n))
+            certs.append(
+                ctabs.synthesize_storage(
+                    s,
+                    tau,
+                    X=(-BOX * np.ones(n), BOX * np.ones(n)),
+                    X_hat=(-BOX * np.ones(n), BOX * np.ones(n)),
+                    kappa_tilde=kt,
+                    F=Fm,
+                )
+            )
+        nc = ctabs.compose(net, certs)
+    except (InfeasibleError, SolverError, ConditionError):
+        assume(False)
+    ntot = sum(s.n for s in net.subsystems)
+    Pb = block_diag([c.P for c in nc.certificates])
+    checked = 0
+    for k in range(10):
+        xi_hat = rng.uniform(-1, 1, ntot)
+        # k = 0: zero error and the abstraction at rest, where ψ alone carries the bound
+        xi = rng.uniform(-1, 1, ntot) if k else Pb @ xi_hat
+        xi_hat_next = rng.uniform(-1, 1, ntot) if k else xi_hat
+        lhs, mean, V0 = network_exact_expected_V(net, nc, xi, xi_hat, xi_hat_next)
+        if np.any(np.abs(mean) > BOX):
+            continue
+        nu_hat = xi_hat_next - xi_hat
+        rhs = nc.kappa * V0 + nc.rho_gain * float(np.linalg.norm(nu_hat)) + nc.psi
+        assert lhs <= rhs * (1 + 1e-9) + 1e-12, (lhs, rhs)
+        checked += 1
+    assume(checked > 0)

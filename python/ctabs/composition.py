@@ -172,6 +172,23 @@ def _classes(certs: list[StorageCertificate]) -> tuple[list[StorageCertificate],
     return reps, cls
 
 
+_MEMBERS_CACHE: dict[int, tuple[np.ndarray, list[np.ndarray]]] = {}
+
+
+def _members_of(cls: np.ndarray, k: int) -> np.ndarray:
+    """Indices with class k; one O(N log N) split per class array instead of a scan per
+    class (many distinct certificates would otherwise cost O(N · classes))."""
+    hit = _MEMBERS_CACHE.get(id(cls))
+    if hit is None or hit[0] is not cls:
+        order = np.argsort(cls, kind="stable")
+        counts = np.bincount(cls, minlength=int(cls.max()) + 1 if cls.size else 0)
+        hit = (cls, np.split(order, np.cumsum(counts)[:-1]))
+        _MEMBERS_CACHE.clear()
+        _MEMBERS_CACHE[id(cls)] = hit
+    groups = hit[1]
+    return groups[k] if k < len(groups) else np.zeros(0, dtype=np.int64)
+
+
 def _block_diag(
     blocks: list[np.ndarray],
     cls: np.ndarray,
@@ -184,7 +201,7 @@ def _block_diag(
     ``(row_off[i], col_off[i])``; vectorized per class (fast for 10^6 equal blocks)."""
     rows, cols, data = [], [], []
     for k, B in enumerate(blocks):
-        members = np.nonzero(cls == k)[0]
+        members = _members_of(cls, k)
         if B.size == 0 or members.size == 0:
             continue
         r, c = np.nonzero(B)
@@ -319,7 +336,7 @@ def _con111(network: Network, reps: list[StorageCertificate], cls: np.ndarray) -
     centers = np.empty(nt)
     radii = np.empty(nt)
     for k, c in enumerate(reps):
-        members = np.nonzero(cls == k)[0]
+        members = _members_of(cls, k)
         nk = c.subsystem.n
         idx = (n_off[members][:, None] + np.arange(nk)[None, :]).ravel()
         centers[idx] = np.tile(c.X_hat.mean(axis=0), members.size)
@@ -332,7 +349,7 @@ def _con111(network: Network, reps: list[StorageCertificate], cls: np.ndarray) -
     for k, c in enumerate(reps):
         if c.W_hat is None:
             continue
-        members = np.nonzero(cls == k)[0]
+        members = _members_of(cls, k)
         pk = c.subsystem.p
         idx = (network.p_offsets[:-1][members][:, None] + np.arange(pk)[None, :]).ravel()
         lo_w[idx] = np.tile(c.W_hat[0], members.size)
@@ -392,7 +409,7 @@ def _joint_sdp(
         cc = float(np.max(np.linalg.eigvalsh(C2.T @ C2))) if q2 else 1.0
         s_M = max(s_M, s_e / max(c.alpha_gain, 1e-300) / max(cc, 1e-300))
         # Con_1a operator for this class: one sparse (Qn², d²) matrix on vec(Z)
-        members = np.nonzero(cls == k)[0]
+        members = _members_of(cls, k)
         cols = []
         for b in range(d):
             for a in range(d):
@@ -492,7 +509,7 @@ def compose(
             raise InvalidArgumentError(
                 f"certificates contain a {type(c).__name__}", argument="certificates"
             )
-        members = np.nonzero(cls == k)[0]
+        members = _members_of(cls, k)
         groups = np.unique(network.group_of[members])
         for g in groups:
             if network.representatives[g] != c.subsystem:
