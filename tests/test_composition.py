@@ -216,3 +216,44 @@ def test_network_certificate_to_dict():
     json.dumps(d)
     assert d["certificates"][0]["members"] == "all"
     assert d["mu"] == pytest.approx(1.0)
+
+
+def test_joint_sdp_with_matrix_blocks():
+    # p = q2 = 2 per subsystem, a ring with 2×2 identity blocks, two different subsystems
+    rng = np.random.default_rng(11)
+    subs = []
+    for _ in range(2):
+        A = -np.eye(2) + 0.3 * rng.normal(size=(2, 2))
+        B = np.eye(2) + 0.2 * rng.normal(size=(2, 2))
+        subs.append(
+            ctabs.AffineSubsystem(A, B, np.eye(2), np.eye(2), 0.1 * B, 0.2 * np.eye(2), [0, 0])
+        )
+    certs = [
+        ctabs.synthesize_storage(s, 0.2, X=(-1, 1), X_hat=(-1, 1), kappa_tilde=6.0)
+        for s in subs
+    ]
+    N = 6
+    members = [subs[i % 2] for i in range(N)]
+    net = ctabs.Network.from_edges(
+        members, [(i, (i + 1) % N) for i in range(N)] + [((i + 1) % N, i) for i in range(N)]
+    )
+    nc = ctabs.compose(net, [certs[i % 2] for i in range(N)])
+    assert nc.holds and nc.joint
+    # Def_3a assembled densely from the returned μ and X̄
+    M = net.coupling.toarray()
+    X11 = sla_block([nc.mu[i] * nc.certificates[i].X_bar11 for i in range(N)])
+    X12 = sla_block([nc.mu[i] * nc.certificates[i].X_bar12 for i in range(N)])
+    X22 = sla_block([nc.mu[i] * nc.certificates[i].X_bar22 for i in range(N)])
+    stacked = np.vstack([M, np.eye(2 * N)])
+    Xcmp = np.block([[X11, X12], [X12.T, X22]])
+    assert np.linalg.eigvalsh(stacked.T @ Xcmp @ stacked).max() <= 0
+    # the returned X̄ still satisfy Eq_8a (with_X_bar re-verifies)
+    for c in nc.classes:
+        c.with_X_bar(c.X_bar)
+    assert nc.alpha_gain >= 1 - 1e-6
+
+
+def sla_block(mats):
+    import scipy.linalg as sla
+
+    return sla.block_diag(*mats)
