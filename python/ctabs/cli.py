@@ -26,6 +26,8 @@ __all__ = ["main"]
 def _fmt(x: float | None) -> str:
     if x is None:
         return "—"
+    if 0.9999 < x < 1:
+        return f"1 − {1 - x:.3e}"
     return f"{x:.4g}" if 1e-3 <= abs(x) < 1e5 or x == 0 else f"{x:.3e}"
 
 
@@ -46,6 +48,15 @@ def _summary(res: dict) -> str:
                 + ("  (vacuous)" if b[m]["vacuous"] else "")
                 + ("" if m == "sound" else "  [not a guarantee]")
             )
+    snd = b.get("sound")
+    if snd and snd["vacuous"]:
+        extra = ""
+        kt = snd.get("kappa_tilde_for_closeness_0.9")
+        if kt is not None:
+            extra = f", or κ̃ ≈ {_fmt(kt)} at this ε"
+        lines.append(
+            f"  sound closeness ≥ 0.9 needs ε ≥ {_fmt(snd['eps_for_closeness_0.9'])}{extra}"
+        )
     pr = res.get("paper_reference")
     if pr:
         lines.append(
