@@ -121,9 +121,9 @@ def cases(draw):
     n = draw(st.integers(1, 4))
     sub, rng = random_subsystem(draw, n)
     F = draw(st.sampled_from(["I", "0"]))
-    pi = draw(st.floats(0.5, 2.0))
+    pi = draw(st.one_of(st.floats(0.5, 2.0), st.just("auto")))
     tau = draw(st.floats(0.05, 0.5))
-    kt = draw(st.floats(0.3, 8.0)) + 3.0 / pi
+    kt = draw(st.floats(0.3, 8.0)) + 3.0 / (1.0 if pi == "auto" else pi)
     delta = draw(st.sampled_from([0.0, 0.05, 0.2]))
     use_Dt = sub.p > 0 and draw(st.booleans())
     return sub, rng, F, pi, tau, kt, delta, use_Dt

@@ -326,3 +326,13 @@ def test_bad_arguments():
     with pytest.raises(InvalidArgumentError) as ei:
         ctabs.synthesize_storage(room(), -1.0, X=(20, 21), X_hat=(20, 21), kappa_tilde=KT)
     assert ei.value.argument == "tau"
+
+
+def test_pi_auto_minimizes_psi():
+    auto = room_cert("sound", pi="auto")
+    grid = [room_cert("sound", pi=p).psi for p in (0.1, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0)]
+    assert auto.psi <= min(grid) * (1 + 1e-6)
+    # it is close to the exact one-step second moment 1.303e-3 (SPEC §9 item 1)
+    assert 1.303e-3 < auto.psi < 1.31e-3
+    with pytest.raises(InvalidArgumentError):
+        room_cert("paper", pi="auto")

@@ -722,6 +722,47 @@ def _lipschitz(M_bar: np.ndarray, P: np.ndarray, X: np.ndarray, X_hat: np.ndarra
     return first * 2.0 * sup
 
 
+def _best_pi(
+    sub: AffineSubsystem, M_bar: np.ndarray, F: np.ndarray, kt: float, tau: float, j: int
+) -> float:
+    """π minimizing the sound ψ's first term φ(κ̃ − j/π)·(π bᵀM̄b + tr GᵀM̄G) (the rest of ψ
+    does not depend on π), among the π for which Eq_8a's e-block leaves room for κ̄."""
+    from scipy.optimize import minimize_scalar
+
+    if j == 0:
+        return 1.0
+    beta = float(sub.b @ M_bar @ sub.b)
+    g = float(np.trace(sub.G.T @ M_bar @ sub.G))
+    Lm = np.linalg.inv(np.linalg.cholesky(M_bar))
+    BF = sub.B @ F
+    e_unit = max(_lmi.max_eig(Lm @ (BF.T @ M_bar @ BF) @ Lm.T), 0.0)
+    c2_full = sub.q2 > 0 and np.linalg.matrix_rank(sub.C2) == sub.n
+
+    def cost(log_pi: float) -> float:
+        p_ = math.exp(log_pi)
+        kh = kt - j / p_
+        if kh <= 0:
+            return math.inf
+        phi = -math.expm1(-kh * tau) / kh
+        if not c2_full and p_ * phi * e_unit >= -math.expm1(-kh * tau):
+            return math.inf
+        return phi * (p_ * beta + g)
+
+    lo = math.log(j / kt) + 1e-6
+    res = minimize_scalar(
+        cost, bounds=(lo, math.log(1e8)), method="bounded", options={"xatol": 1e-6}
+    )
+    best = float(math.exp(res.x))
+    if not math.isfinite(cost(res.x)):
+        if math.isfinite(cost(0.0)):
+            return 1.0
+        raise ConditionError(
+            f"no π > j/κ̃ = {j / kt:.6g} makes κ̂ > 0 and leaves room in Eq_8a",
+            condition="Eq_8a",
+        )
+    return best
+
+
 def _count_young_terms(sub: AffineSubsystem, F: np.ndarray) -> int:
     return int(np.any(sub.B @ F != 0)) + int(np.any(sub.D != 0)) + int(np.any(sub.b != 0))
 
@@ -739,7 +780,7 @@ def synthesize_storage(
     K: Any = None,
     P: Any = None,
     F: Any = None,
-    pi: float | None = None,
+    pi: float | str | None = None,
     kappa_bar: float | None = None,
     delta: float = 0.0,
     R_tilde: Any = None,
@@ -774,8 +815,10 @@ def synthesize_storage(
     F : array_like, optional
         Interface feedback (m × n) on the sampled error ``ξ(kτ) − Pξ̂(k)``; default I
         when m = n, else 0. ``F = 0`` only removes a penalty from ``Eq_8a``.
-    pi : float, optional
-        Young's-inequality weight π > 0; default 1.
+    pi : float or "auto", optional
+        Young's-inequality weight π > 0; default 1. ``"auto"`` (sound mode) picks the π
+        that minimizes ψ (larger π keeps more decay rate, κ̂ = κ̃ − j/π, but weighs b
+        and the Eq_8a penalties more).
     kappa_bar : float, optional
         κ̄ of ``Eq_8a``, ``0 < κ̄ < 1 − e^{−κ̂τ}``; default the middle between the least
         value ``Eq_8a`` allows with X̄22 = 0 (``λ_max(πφ FᵀBᵀM̄BF, M̄)``) and ``1 − e^{−κ̂τ}``.
@@ -829,7 +872,18 @@ def synthesize_storage(
         kappa_tilde = _positive("kappa_tilde", kappa_tilde)
     if k_max is not None:
         k_max = _positive("k_max", k_max)
-    pi = 1.0 if pi is None else _positive("pi", pi)
+    pi_auto = isinstance(pi, str)
+    if pi_auto:
+        if pi != "auto":
+            raise InvalidArgumentError(f"pi must be a number or 'auto', got {pi!r}", "pi")
+        if mode != "sound":
+            raise InvalidArgumentError(
+                "pi='auto' minimizes the sound ψ over π; paper mode has no such trade-off "
+                "(its ψ decreases to 0 with π, another symptom of the dropped Young terms)",
+                "pi",
+            )
+    else:
+        pi = 1.0 if pi is None else _positive("pi", pi)
     Pm = np.eye(n) if P is None else _matrix("P", P, (n, n))
     if F is None:
         Fm = np.eye(n) if m == n else np.zeros((m, n))
@@ -869,6 +923,9 @@ def synthesize_storage(
 
     # Eq_8a
     j = _count_young_terms(sub, Fm)
+    if pi_auto:
+        pi = _best_pi(sub, M_out, Fm, kt, tau, j)
+    assert not isinstance(pi, str)
     if mode == "sound":
         kh = kt - j / pi
         if kh <= 0:
