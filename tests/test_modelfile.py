@@ -176,6 +176,18 @@ def test_malformed_names_the_key(tmp_path: Path, old: str, new: str, key: str) -
     assert key in msg and str(p) in msg
 
 
+def test_override_errors_name_the_override(tmp_path: Path) -> None:
+    text = BASE + "\n[[network.override]]\nindex = 1\nx0 = [20.1]\n"
+    text += "\n[[network.override]]\nindex = 2\nG = [[0.3], [0.1]]\n"
+    with pytest.raises(ModelFileError) as ei:
+        load_model(_write(tmp_path, text))
+    assert ei.value.key == "network.override[1].G"
+    text = BASE + "\n[[network.override]]\nindex = 7\nx0 = [20.1]\n"
+    with pytest.raises(ModelFileError) as ei:
+        load_model(_write(tmp_path, text))
+    assert ei.value.key == "network.override[0].index"
+
+
 def test_not_toml_and_missing_file(tmp_path: Path) -> None:
     p = _write(tmp_path, "this is = = not toml")
     with pytest.raises(ModelFileError) as ei:

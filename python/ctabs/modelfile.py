@@ -808,7 +808,7 @@ def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
     if len(order) > 1_000_000:
         raise ctx.fail("network.members", f"{len(order)} subsystems is too many")
 
-    overrides: dict[int, dict[str, Any]] = {}
+    overrides: dict[int, tuple[int, dict[str, Any]]] = {}
     ov = net.get("override", [])
     if not isinstance(ov, list):
         raise ctx.fail("network.override", "must be an array of tables [[network.override]]")
@@ -820,14 +820,17 @@ def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
         idx = _integer(ctx, o["index"], f"{k}.index", 0)
         if idx >= len(order):
             raise ctx.fail(f"{k}.index", f"{idx} >= number of subsystems {len(order)}")
-        overrides[idx] = {kk: vv for kk, vv in o.items() if kk != "index"}
+        if idx in overrides:
+            raise ctx.fail(f"{k}.index", f"subsystem {idx} is overridden twice")
+        overrides[idx] = (i, {kk: vv for kk, vv in o.items() if kk != "index"})
 
     cache: dict[str, SubsystemModel] = {}
     subs: list[SubsystemModel] = []
     for idx, tname in enumerate(order):
         if idx in overrides:
-            raw = _merge(templates[tname], overrides[idx])
-            sub = _subsystem(ctx, raw, f"network.override[index={idx}]", tname, glob)
+            oi, ov_t = overrides[idx]
+            raw = _merge(templates[tname], ov_t)
+            sub = _subsystem(ctx, raw, f"network.override[{oi}]", tname, glob)
         else:
             if tname not in cache:
                 cache[tname] = _subsystem(ctx, templates[tname], f"subsystems.{tname}", tname, glob)
