@@ -58,6 +58,8 @@ def _random_model(seed: int) -> str:
     F = "F = 0" if rng.random() < 0.5 else ""
     noise = f"noise_std = {[0.01] * n}" if rng.random() < 0.5 else ""
     kind = "line" if (N == 2 or rng.random() < 0.5) else "ring"
+    # half the networks are heterogeneous: subsystem 0 gets its own noise (its own class)
+    G0 = np.diag(rng.uniform(0.05, 0.3, size=n))
 
     def mat(M):
         return "[" + ", ".join("[" + ", ".join(f"{v:.6g}" for v in row) + "]" for row in M) + "]"
@@ -94,7 +96,7 @@ closeness_target = 0.3
 paths = 3000
 seed = {seed}
 substeps = 1
-"""
+""" + (f"[[network.override]]\nindex = 0\nG = {mat(G0)}\n" if seed % 2 else "")
 
 
 def test_randomized_small_networks_sound() -> None:
