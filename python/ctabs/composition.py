@@ -39,7 +39,7 @@ CHOLESKY_MARGIN = 1e-8
 """Relative margin m: the sparse check certifies −(Con_1a matrix) − m·‖·‖_∞·I ≻ 0."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class NetworkCertificate:
     """A stochastic simulation function ``V = Σ μ_i S_i`` for the network (``Def_1b``).
 

@@ -104,7 +104,7 @@ def _positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
 # the certificate
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class StorageCertificate:
     """A stochastic storage function ``S(x, x̂) = (x − P x̂)ᵀ M̄ (x − P x̂)`` from the
     abstraction to one subsystem (Definition ``Def_1a``), with its constants.
@@ -428,7 +428,8 @@ def _con1_fixed_K(A: np.ndarray, B: np.ndarray, K: np.ndarray, kappa_tilde: floa
     Mv = cp.Variable((n, n), symmetric=True)
     t = cp.Variable()
     ks = kappa_tilde * (1.0 + 10 * _lmi.SOLVE_MARGIN) + _lmi.SOLVE_MARGIN
-    E = Acl.T @ Mv + Mv @ Acl + ks * Mv
+    c0 = float(np.linalg.norm(Acl, 2)) + kappa_tilde + 1.0
+    E = (Acl.T @ Mv + Mv @ Acl + ks * Mv) / c0
     prob = cp.Problem(cp.Minimize(t), [0.5 * (E + E.T) << 0, Mv >> np.eye(n), Mv << t * np.eye(n)])
     _lmi.solve(prob, "Con_1", "the Con_1 Lyapunov LMI in M_bar with the given K")
     return _lmi.sym(_lmi.value(Mv))
