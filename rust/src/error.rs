@@ -7,7 +7,11 @@ pub enum CoreError {
     /// An argument is malformed; `arg` names it as the user spelled it.
     InvalidArgument { arg: String, reason: String },
     /// A kernel would need more memory than allowed.
-    MemoryLimit { estimate_bytes: u64, limit_bytes: u64, what: String },
+    MemoryLimit {
+        estimate_bytes: u64,
+        limit_bytes: u64,
+        what: String,
+    },
     /// The user interrupted a long computation (Ctrl-C).
     Interrupted,
 }
@@ -16,7 +20,10 @@ pub type CoreResult<T> = Result<T, CoreError>;
 
 impl CoreError {
     pub fn invalid(arg: impl Into<String>, reason: impl Into<String>) -> Self {
-        CoreError::InvalidArgument { arg: arg.into(), reason: reason.into() }
+        CoreError::InvalidArgument {
+            arg: arg.into(),
+            reason: reason.into(),
+        }
     }
 }
 
@@ -24,7 +31,11 @@ impl fmt::Display for CoreError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
             CoreError::InvalidArgument { arg, reason } => write!(f, "argument `{arg}`: {reason}"),
-            CoreError::MemoryLimit { estimate_bytes, limit_bytes, what } => write!(
+            CoreError::MemoryLimit {
+                estimate_bytes,
+                limit_bytes,
+                what,
+            } => write!(
                 f,
                 "{what} needs an estimated {:.3} GiB, above the memory limit of {:.3} GiB \
                  (raise `memory_limit` or use a coarser grid)",

@@ -16,11 +16,18 @@ fn check_labels(m: &MdpRef<'_>, labels: &[(String, &[bool])]) -> CoreResult<()> 
         if mask.len() != m.n_states {
             return Err(CoreError::invalid(
                 name.as_str(),
-                format!("mask has {} entries, the MDP has {} states", mask.len(), m.n_states),
+                format!(
+                    "mask has {} entries, the MDP has {} states",
+                    mask.len(),
+                    m.n_states
+                ),
             ));
         }
         if name.is_empty() || !name.chars().all(|c| c.is_ascii_alphanumeric() || c == '_') {
-            return Err(CoreError::invalid("labels", format!("label name {name:?} is not an identifier")));
+            return Err(CoreError::invalid(
+                "labels",
+                format!("label name {name:?} is not an identifier"),
+            ));
         }
     }
     Ok(())
@@ -87,7 +94,7 @@ pub fn write_prism_tra(path: &str, m: &MdpRef<'_>) -> CoreResult<()> {
 mod tests {
     #[test]
     fn debug_formatting_round_trips() {
-        for &x in &[0.1, 1.0 / 3.0, 1e-300, 5e-324, 0.999_999_999_999_999_9, 1.0] {
+        for &x in &[0.1f64, 1.0 / 3.0, 1e-300, 5e-324, 0.999_999_999_999_999_9, 1.0] {
             let s = format!("{x:?}");
             assert_eq!(s.parse::<f64>().unwrap().to_bits(), x.to_bits(), "{s}");
         }

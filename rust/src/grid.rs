@@ -139,9 +139,9 @@ impl Grid {
 
     pub fn multi_index(&self, mut flat: usize) -> Vec<usize> {
         let mut m = vec![0; self.dim()];
-        for j in 0..self.dim() {
-            m[j] = flat / self.strides[j];
-            flat %= self.strides[j];
+        for (mj, &st) in m.iter_mut().zip(&self.strides) {
+            *mj = flat / st;
+            flat %= st;
         }
         m
     }

@@ -130,7 +130,7 @@ impl KernelSpec<'_> {
                 ),
             ));
         }
-        let n_states = self.grid.n_cells.checked_add(1).unwrap_or(usize::MAX);
+        let n_states = self.grid.n_cells.saturating_add(1);
         if n_states > u32::MAX as usize {
             return Err(CoreError::invalid(
                 "grid",
@@ -234,9 +234,9 @@ fn for_each_choice(
     let d = grid.dim();
     let mut cell = [0usize; 16];
     let mut rem = flat;
-    for j in 0..d {
-        cell[j] = rem / grid.strides[j];
-        rem %= grid.strides[j];
+    for (cj, &st) in cell.iter_mut().zip(&grid.strides) {
+        *cj = rem / st;
+        rem %= st;
     }
     let mut runs = [AxisRun::default(); 16];
     for c in 0..nc {

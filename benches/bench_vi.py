@@ -1,0 +1,117 @@
+"""Bounded safety value iteration on one Gaussian abstraction: ctabs vs Storm vs a
+NumPy/SciPy CSR baseline, in one run, on the same MDP.
+
+Usage: python benches/bench_vi.py [--n 250] [--dim 2] [--horizon 50] [--repeat 3]
+
+Prints the kernel build rate, the median time of each solver (Storm: model checking
+only, the model already built), nonzeros processed per second (nnz × horizon / time)
+and the ratios. The values are compared too: a benchmark of wrong answers is no
+benchmark.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+import time
+
+import ctabs
+import numpy as np
+
+
+def build(n: int, dim: int) -> tuple[ctabs.FiniteMDP, np.ndarray, float]:
+    grid = ctabs.Grid([0.0] * dim, [1.0] * dim, counts=[n] * dim)
+    eta = grid.widths
+    inputs = [np.zeros(dim)]
+    for j in range(dim):
+        for s in (1.0, -1.0):
+            u = np.zeros(dim)
+            u[j] = s * eta[j]
+            inputs.append(u)
+    t = time.perf_counter()
+    mdp = ctabs.build_mdp(grid, np.array(inputs), noise_std=0.5 * eta, cutoff=1e-9)
+    dt = time.perf_counter() - t
+    c = grid.centers()
+    safe = np.append(np.all(np.abs(c - 0.5) < 0.45, axis=1), False)
+    return mdp, safe, dt
+
+
+def scipy_safety(mdp: ctabs.FiniteMDP, safe: np.ndarray, horizon: int) -> np.ndarray:
+    """The baseline: one SciPy CSR product per step, then a max over each row group."""
+    A, rg = mdp.to_scipy()
+    v = safe.astype(float)
+    starts = rg[:-1]
+    for _ in range(horizon):
+        q = A @ v
+        v = np.maximum.reduceat(q, starts) * safe
+    return v
+
+
+def median_time(f, repeat: int) -> tuple[float, object]:
+    times, out = [], None
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = f()
+        times.append(time.perf_counter() - t)
+    return statistics.median(times), out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=250, help="cells per axis")
+    ap.add_argument("--dim", type=int, default=2)
+    ap.add_argument("--horizon", type=int, default=50)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--no-storm", action="store_true")
+    args = ap.parse_args()
+    h = args.horizon
+
+    mdp, safe, t_build = build(args.n, args.dim)
+    work = mdp.nnz * h
+    print(
+        f"MDP: {args.dim}-D, {args.n}^{args.dim} cells, {mdp.n_states} states, "
+        f"{mdp.n_choices} choices, {mdp.nnz:.4g} nonzeros; {os.cpu_count()} cores"
+    )
+    print(f"kernel build (ctabs.build_mdp): {t_build:.3f} s, {mdp.nnz / t_build:.3g} nnz/s")
+
+    t_ctabs, res = median_time(lambda: ctabs.safety(mdp, safe, h), args.repeat)
+    v_ctabs = res.values[0]
+    t_scipy, v_scipy = median_time(lambda: scipy_safety(mdp, safe, h), args.repeat)
+    assert np.max(np.abs(v_scipy - v_ctabs)) < 1e-9, "SciPy baseline disagrees"
+    rows = [("ctabs safety (Rust, rayon)", t_ctabs), ("NumPy/SciPy CSR baseline", t_scipy)]
+
+    if not args.no_storm:
+        import stormpy
+
+        with tempfile.TemporaryDirectory() as d:
+            path = os.path.join(d, "m.drn")
+            t = time.perf_counter()
+            mdp.to_drn(path, safe=safe)
+            model = stormpy.build_model_from_drn(path)
+            t_load = time.perf_counter() - t
+        print(
+            f"Storm model via DRN export + stormpy.build_model_from_drn: {t_load:.1f} s "
+            "(not timed below)"
+        )
+        prop = stormpy.parse_properties(f'Pmin=? [F<={h} !"safe"]')[0]
+
+        def storm():
+            return stormpy.model_checking(model, prop, only_initial_states=False)
+
+        t_storm, r = median_time(storm, args.repeat)
+        v_storm = 1.0 - np.array(r.get_value_vector())
+        err = np.max(np.abs(v_storm - v_ctabs))
+        print(f"max |ctabs − Storm| over all states: {err:.2e}")
+        assert err < 1e-9, "Storm disagrees"
+        rows.append((f'Storm Pmin=? [F<={h} !"safe"] (model checking)', t_storm))
+
+    print(f"\nhorizon {h}, median of {args.repeat}; nnz/s = nnz × horizon / time")
+    print(f"{'solver':48s} {'median s':>10s} {'nnz/s':>10s} {'ctabs speed-up':>15s}")
+    for name, t in rows:
+        print(f"{name:48s} {t:10.3f} {work / t:10.3g} {t / t_ctabs:14.2f}x")
+
+
+if __name__ == "__main__":
+    main()
