@@ -94,7 +94,14 @@ pub fn write_prism_tra(path: &str, m: &MdpRef<'_>) -> CoreResult<()> {
 mod tests {
     #[test]
     fn debug_formatting_round_trips() {
-        for &x in &[0.1f64, 1.0 / 3.0, 1e-300, 5e-324, 0.999_999_999_999_999_9, 1.0] {
+        for &x in &[
+            0.1f64,
+            1.0 / 3.0,
+            1e-300,
+            5e-324,
+            0.999_999_999_999_999_9,
+            1.0,
+        ] {
             let s = format!("{x:?}");
             assert_eq!(s.parse::<f64>().unwrap().to_bits(), x.to_bits(), "{s}");
         }
