@@ -229,8 +229,7 @@ def test_joint_sdp_with_matrix_blocks():
             ctabs.AffineSubsystem(A, B, np.eye(2), np.eye(2), 0.1 * B, 0.2 * np.eye(2), [0, 0])
         )
     certs = [
-        ctabs.synthesize_storage(s, 0.2, X=(-1, 1), X_hat=(-1, 1), kappa_tilde=6.0)
-        for s in subs
+        ctabs.synthesize_storage(s, 0.2, X=(-1, 1), X_hat=(-1, 1), kappa_tilde=6.0) for s in subs
     ]
     N = 6
     members = [subs[i % 2] for i in range(N)]
@@ -257,3 +256,19 @@ def sla_block(mats):
     import scipy.linalg as sla
 
     return sla.block_diag(*mats)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_superlu_fallback_agrees_with_dense(seed, monkeypatch):
+    from ctabs import _core
+    from ctabs.composition import _llt
+
+    rng = np.random.default_rng(100 + seed)
+    n = 50
+    S = random_sym_sparse(rng, n, 0.08)
+    lam = np.linalg.eigvalsh(S.toarray())
+    shift = lam[0] + rng.choice([-1, 1]) * rng.uniform(0.05, 1.0)
+    B = sp.csr_matrix(S - shift * sp.identity(n))  # λ_min(B) = λ_min(S) − shift
+    with_core = _llt(B)
+    monkeypatch.delattr(_core, "sparse_llt_check")
+    assert _llt(B) == with_core == (lam[0] - shift > 0)
