@@ -722,9 +722,6 @@ def _coupling(ctx: _Ctx, t: Any, subs: list[SubsystemModel]) -> tuple[sp.csr_mat
             rows.append(row0[i] + d)
             cols.append(col0[j] + d)
             vals.append(weight)
-    for i in range(N):
-        if p[i] and not any(e[0] == i for e in edges):
-            pass  # a subsystem without neighbours gets w = 0
     return sp.csr_matrix((vals, (rows, cols)), shape=shape), kind
 
 

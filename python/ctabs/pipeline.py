@@ -118,7 +118,7 @@ def _effective_delta(cls: _Class, model: Model) -> tuple[float, str]:
     ab = cls.model.abstraction
     g = cls.grid
     deterministic = ab.noise_std is None or not np.any(ab.noise_std > 0)
-    starts = np.stack([_x_hat0(model.subsystems[i], g) for i in cls.members])
+    starts = _x_hat0_batch([model.subsystems[i] for i in cls.members], g)
     if deterministic and ab.D_tilde is None and _lattice_aligned(g, ab.inputs, starts):
         return 0.0, (
             "R̃ = 0, D̃ = 0, inputs on the cell lattice and ξ̂(0) a cell centre: every "
@@ -129,12 +129,19 @@ def _effective_delta(cls: _Class, model: Model) -> tuple[float, str]:
 
 def _x_hat0(sm: SubsystemModel, grid: Any) -> np.ndarray:
     """ξ̂(0): the given one, else Π(ξ(0)) (the centre of the cell holding ξ(0))."""
-    pt = sm.x_hat0 if sm.x_hat0 is not None else sm.x0
-    idx = int(np.asarray(grid.index_of(pt[None, :].astype(float)))[0])
-    if idx >= grid.n_cells:
-        raise InvalidArgumentError(f"ξ̂(0) = {pt.tolist()} lies outside X̂", argument="x_hat0")
-    multi = np.asarray(grid.multi_index(np.array([idx])), dtype=float).reshape(-1)
-    return np.asarray(grid.lower, float) + (multi + 0.5) * np.asarray(grid.widths, float)
+    return _x_hat0_batch([sm], grid)[0]
+
+
+def _x_hat0_batch(sms: list[SubsystemModel], grid: Any) -> np.ndarray:
+    """ξ̂(0) of several subsystems of one class, snapped to their cell centres."""
+    pts = np.stack([s.x_hat0 if s.x_hat0 is not None else s.x0 for s in sms]).astype(float)
+    idx = np.asarray(grid.index_of(pts), dtype=np.int64)
+    bad = np.nonzero(idx >= grid.n_cells)[0]
+    if bad.size:
+        raise InvalidArgumentError(
+            f"ξ̂(0) = {pts[bad[0]].tolist()} lies outside X̂", argument="x_hat0"
+        )
+    return np.asarray(grid.center_of(idx), dtype=float)
 
 
 def _synthesize(cls: _Class, model: Model, mode: str, kappa_tilde: float | None = None) -> Any:
@@ -387,8 +394,9 @@ def _V0(model: Model, classes: list[_Class], netcert: Any, mode: str, x_hat0: li
     v = 0.0
     for c in classes:
         cert = c.certificates[mode]
-        for i in c.members:
-            v += mu[i] * float(cert.storage(model.subsystems[i].x0, x_hat0[i]))
+        x0 = np.stack([model.subsystems[i].x0 for i in c.members])
+        xh = np.stack([x_hat0[i] for i in c.members])
+        v += float(np.dot(mu[c.members], np.asarray(cert.storage(x0, xh), dtype=float)))
     return v
 
 
@@ -464,8 +472,9 @@ def run_model(
 
     x_hat0: list[Any] = [None] * model.N
     for c in classes:
-        for i in c.members:
-            x_hat0[i] = _x_hat0(model.subsystems[i], c.grid)
+        xs = _x_hat0_batch([model.subsystems[i] for i in c.members], c.grid)
+        for i, x in zip(c.members, xs, strict=True):
+            x_hat0[i] = x
 
     # a priori ||ν̂||∞ (every input of the lattice) for the inverse query
     nu_prior = _network_nu_hat(
@@ -525,13 +534,14 @@ def run_model(
             t_vi = time.perf_counter() - t1
             policy = np.asarray(c.vi.policy)
             values0 = np.asarray(c.vi.values)[0]
-            starts: dict[int, float] = {}
-            for i in c.members:
-                s0 = int(np.asarray(c.grid.index_of(x_hat0[i][None, :]))[0])
-                p_abs_sub[i] = float(values0[s0])
-                if s0 not in starts:
-                    starts[s0] = reachable_input_sup(c.mdp, policy, ab.inputs, s0)
-                nu_sub[i] = starts[s0]
+            s0s = np.asarray(
+                c.grid.index_of(np.stack([x_hat0[i] for i in c.members])), dtype=np.int64
+            )
+            p_abs_sub[c.members] = values0[s0s]
+            for s0 in np.unique(s0s):
+                nu_sub[c.members[s0s == s0]] = reachable_input_sup(
+                    c.mdp, policy, ab.inputs, int(s0)
+                )
             controllers.append(
                 AbstractController(
                     grid=c.grid,
@@ -890,10 +900,8 @@ def export_prism(model: Model, directory: str | Path, *, eps: float | None = Non
         safe, target = _abstract_spec(c, e, model.spec.kind)
         safe_mask, tmask = _masks(c, P, safe, target)
         init = np.zeros(mdp.n_states, dtype=bool)
-        for i in c.members:
-            init[
-                int(np.asarray(c.grid.index_of(_x_hat0(model.subsystems[i], c.grid)[None]))[0])
-            ] = 1
+        starts = _x_hat0_batch([model.subsystems[i] for i in c.members], c.grid)
+        init[np.asarray(c.grid.index_of(starts), dtype=np.int64)] = True
         prefix = directory / f"class{c.index}"
         files = mdp.to_prism(str(prefix), safe=safe_mask, target=tmask, init=init)
         written.extend(str(f) for f in files)
