@@ -449,6 +449,9 @@ def _joint_sdp(
         ) from exc
     mu_v = np.array([float(_lmi.value(m)) for m in mus])
     Xbs = [_lmi.sym(_lmi.value(Z)) / mu_v[k] for k, Z in enumerate(Zs)]
+    # Every constraint but the normalization is homogeneous in (μ, Z): rescale so that
+    # min μ_i c_i = 1 exactly instead of up to the solver's tolerance (X̄ = Z/μ unchanged).
+    mu_v = mu_v / float(np.min(mu_v * np.array([c.alpha_gain for c in reps])))
     return mu_v, Xbs
 
 
