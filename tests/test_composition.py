@@ -272,3 +272,12 @@ def test_superlu_fallback_agrees_with_dense(seed, monkeypatch):
     with_core = _llt(B)
     monkeypatch.delattr(_core, "sparse_llt_check")
     assert _llt(B) == with_core == (lam[0] - shift > 0)
+
+
+def test_simulation_function_value():
+    nc = ctabs.compose(ctabs.Network.ring(room(), 4), cert("sound"), mu=2.0)
+    x = np.array([20.1, 20.5, 20.9, 20.0])
+    xh = np.array([20.0, 20.5, 21.0, 20.2])
+    assert nc.simulation_function(x, xh) == pytest.approx(2.0 * np.sum((x - xh) ** 2))
+    with pytest.raises(InvalidArgumentError):
+        nc.simulation_function(x[:3], xh)

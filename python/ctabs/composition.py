@@ -88,6 +88,25 @@ class NetworkCertificate:
         """N."""
         return self.network.n_subsystems
 
+    def simulation_function(self, x: Any, x_hat: Any) -> float:
+        """``V(x, x̂) = Σ μ_i S_i(x_i, x̂_i)`` for stacked concrete and abstract states
+        (``Comp: Simulation Function1``); e.g. ``V0`` for :func:`closeness_bound`."""
+        x = np.asarray(x, dtype=float).reshape(-1)
+        xh = np.asarray(x_hat, dtype=float).reshape(-1)
+        n = np.array([c.subsystem.n for c in self.certificates])
+        off = np.concatenate([[0], np.cumsum(n)])
+        if x.shape[0] != off[-1] or xh.shape[0] != off[-1]:
+            raise InvalidArgumentError(
+                f"x and x_hat must have Σn_i = {int(off[-1])} entries, got {x.shape[0]} and "
+                f"{xh.shape[0]}",
+                argument="x",
+            )
+        total = 0.0
+        for i, c in enumerate(self.certificates):
+            e = x[off[i] : off[i + 1]] - c.P @ xh[off[i] : off[i + 1]]
+            total += float(self.mu[i]) * float(e @ c.M_bar @ e)
+        return total
+
     def rho_ext(self, s: Any) -> Any:
         """``ρ_ext(s) = rho_gain · s``."""
         return self.rho_gain * np.asarray(s, dtype=float)
