@@ -244,6 +244,12 @@ class StorageCertificate:
             + (", ŵ ∈ Ŵ" if self.W_hat is not None else "")
             + f", interface Eq_405a with the certificate's K, Q, H, F; δ = {self.delta:g}"
         )
+        if np.any(self.R_tilde != 0):
+            base += (
+                "; with R̃ != 0 the bound also assumes the abstraction's Gaussian successor "
+                "stays in X̂ (the Lipschitz step γ needs x', x'' ∈ X̂; mass leaving X̂ is not "
+                "accounted for)"
+            )
         if self.mode == "paper":
             return (
                 "PAPER MODE: the paper's printed constants, NOT a guarantee (SPEC §9: "
