@@ -33,7 +33,12 @@ def as_matrix(x: ArrayLike, name: str, cols: int | None = None) -> NDArray[np.fl
         a = np.array(x, dtype=np.float64)
     except (TypeError, ValueError) as e:
         raise InvalidArgumentError(f"{name}: not an array of numbers ({e})", name) from None
-    if a.ndim == 1 and cols is not None and a.shape[0] == cols:
+    if a.ndim == 0 and cols in (None, 1):
+        a = a.reshape(1, 1)
+    elif a.ndim == 1 and cols == 1:
+        # One coordinate per point: a flat list is a column of points.
+        a = a[:, None]
+    elif a.ndim == 1 and cols is not None and a.shape[0] == cols:
         a = a[None, :]
     if a.ndim != 2 or a.shape[0] == 0 or (cols is not None and a.shape[1] != cols):
         want = f"(n, {cols})" if cols is not None else "(n, m)"

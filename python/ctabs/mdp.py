@@ -465,7 +465,8 @@ def build_mdp(
     if noise_std is not None and R_tilde is not None:
         raise InvalidArgumentError("give at most one of `noise_std` and `R_tilde`", "R_tilde")
     if R_tilde is not None:
-        R = as_matrix(R_tilde, "R_tilde")
+        # A scalar r means R̃ = r·I.
+        R = as_matrix(np.eye(dim) * R_tilde if np.ndim(R_tilde) == 0 else R_tilde, "R_tilde")
         if R.shape[0] != dim:
             raise InvalidArgumentError(f"R_tilde: need shape ({dim}, r), got {R.shape}", "R_tilde")
         cov = R @ R.T
@@ -501,6 +502,8 @@ def build_mdp(
         )
     if D_tilde is not None and w_points is not None:
         Dt = np.asarray(D_tilde, dtype=float)
+        if Dt.ndim == 0:
+            Dt = np.eye(dim) * Dt  # a scalar d means D̃ = d·I
         if Dt.ndim == 1 and dim == 1:
             Dt = Dt[None, :]
         Dt = as_matrix(Dt, "D_tilde")
