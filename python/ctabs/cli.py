@@ -23,11 +23,16 @@ from ctabs.exceptions import CtabsError, ModelFileError
 __all__ = ["main"]
 
 
+def _p(x: float | None) -> str:
+    """A probability; next to 1 it is shown as its distance from 1."""
+    if x is not None and 0.9999 < x < 1:
+        return f"1 − {1 - x:.3e}"
+    return _fmt(x)
+
+
 def _fmt(x: float | None) -> str:
     if x is None:
         return "—"
-    if 0.9999 < x < 1:
-        return f"1 − {1 - x:.3e}"
     return f"{x:.4g}" if 1e-3 <= abs(x) < 1e5 or x == 0 else f"{x:.3e}"
 
 
@@ -37,14 +42,14 @@ def _summary(res: dict) -> str:
     lines = [
         f"{res['model']['name']}: N = {res['model']['N']}, ε = {_fmt(g['eps'])}, "
         f"T_d = {g['horizon']}, mode = {g['mode']}",
-        f"  P_abs (abstraction, ε-deflated spec) = {_fmt(g['p_abs'])}, "
+        f"  P_abs (abstraction, ε-deflated spec) = {_p(g['p_abs'])}, "
         f"||ν̂||∞ = {_fmt(g['nu_hat_sup'])}",
     ]
     for m in ("sound", "paper"):
         if m in b:
             lines.append(
-                f"  {m:5s}: closeness bound {_fmt(b[m]['closeness_bound'])}, "
-                f"P_abs − P_close = {_fmt(b[m]['end_to_end_lower'])}"
+                f"  {m:5s}: closeness bound {_p(b[m]['closeness_bound'])}, "
+                f"P_abs − P_close = {_p(b[m]['end_to_end_lower'])}"
                 + ("  (vacuous)" if b[m]["vacuous"] else "")
                 + ("" if m == "sound" else "  [not a guarantee]")
             )
@@ -61,15 +66,15 @@ def _summary(res: dict) -> str:
     if pr:
         lines.append(
             f"  paper mode with ||ν̂||∞ = {_fmt(pr['nu_hat_sup'])}: closeness ≥ "
-            f"{_fmt(pr['closeness_probability_lower'])}"
+            f"{_p(pr['closeness_probability_lower'])}"
         )
     mc = res.get("monte_carlo")
     if mc:
         c, s = mc["closeness"], mc["concrete_spec"]
         lines.append(
-            f"  Monte Carlo ({mc['paths']} paths): P(close) = {_fmt(c['estimate'])} "
-            f"[{_fmt(c['ci95'][0])}, {_fmt(c['ci95'][1])}], P(spec) = {_fmt(s['estimate'])} "
-            f"[{_fmt(s['ci95'][0])}, {_fmt(s['ci95'][1])}]"
+            f"  Monte Carlo ({mc['paths']} paths): P(close) = {_p(c['estimate'])} "
+            f"[{_p(c['ci95'][0])}, {_p(c['ci95'][1])}], P(spec) = {_p(s['estimate'])} "
+            f"[{_p(s['ci95'][0])}, {_p(s['ci95'][1])}]"
         )
     lines.append(f"  ({g['assumptions']})")
     return "\n".join(lines)

@@ -182,17 +182,21 @@ def _f(x: Any, digits: int = 4) -> str:
     x = float(x)
     if x == 0:
         return "0"
-    if 0.9999 < x < 1:
-        # a probability next to 1: show the distance from 1
-        return f"1 − {1 - x:.{digits - 1}e}"
     if abs(x) >= 1e-3 and abs(x) < 1e5:
         return f"{x:.{digits}g}"
     return f"{x:.{digits - 1}e}"
 
 
+def _p(x: Any, digits: int = 4) -> str:
+    """A probability; next to 1 it is shown as its distance from 1."""
+    if isinstance(x, int | float) and not isinstance(x, bool) and 0.9999 < float(x) < 1:
+        return f"1 − {1 - float(x):.{digits - 1}e}"
+    return _f(x, digits)
+
+
 def _ci(e: dict[str, Any]) -> str:
     lo, hi = e["ci95"]
-    return f"{_f(e['estimate'])} (95 % CI [{_f(lo)}, {_f(hi)}], {e['successes']}/{e['paths']})"
+    return f"{_p(e['estimate'])} (95 % CI [{_p(lo)}, {_p(hi)}], {e['successes']}/{e['paths']})"
 
 
 def render_report(d: dict[str, Any]) -> str:
@@ -229,9 +233,9 @@ def render_report(d: dict[str, Any]) -> str:
         if g["vacuous"]:
             add(
                 f"**The sound end-to-end guarantee is vacuous at ε = {_f(g['eps'])}**: "
-                f"P_abs = {_f(g['p_abs'])} and the sound closeness bound is "
-                f"{_f(g['closeness_bound'])}, so P_abs − P_close = "
-                f"{_f(g['p_abs'] - g['closeness_bound'])} ≤ 0 and nothing is guaranteed."
+                f"P_abs = {_p(g['p_abs'])} and the sound closeness bound is "
+                f"{_p(g['closeness_bound'])}, so P_abs − P_close = "
+                f"{_p(g['p_abs'] - g['closeness_bound'])} ≤ 0 and nothing is guaranteed."
             )
             e90 = b["sound"].get("eps_for_closeness_0.9")
             e_any = b["sound"].get("eps_for_nonvacuous_closeness")
@@ -266,15 +270,15 @@ def render_report(d: dict[str, Any]) -> str:
                     )
         else:
             add(
-                f"With probability at least **{_f(e2e)}** every subsystem of the concrete "
+                f"With probability at least **{_p(e2e)}** every subsystem of the concrete "
                 f"network {spec_words} at every sampling instant kτ, k = 0..{g['horizon']}."
             )
     else:
-        add(f"Paper-mode number (NOT a guarantee, SPEC §9): P_abs − P_close = {_f(e2e)}.")
+        add(f"Paper-mode number (NOT a guarantee, SPEC §9): P_abs − P_close = {_p(e2e)}.")
     add("")
-    add(f"- P_abs (abstraction, ε-deflated spec) = {_f(g['p_abs'])}: {g['p_abs_rule']}.")
+    add(f"- P_abs (abstraction, ε-deflated spec) = {_p(g['p_abs'])}: {g['p_abs_rule']}.")
     add(
-        f"- P_close = P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε) ≤ {_f(g['closeness_bound'])} "
+        f"- P_close = P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε) ≤ {_p(g['closeness_bound'])} "
         f"(Theorem Thm_1a, {mode} constants, ||ν̂||∞ = {_f(g['nu_hat_sup'])})."
     )
     add(f"- ||ν̂||∞ = {g['nu_hat_sup_rule']}.")
@@ -287,11 +291,11 @@ def render_report(d: dict[str, Any]) -> str:
     add("| quantity | " + " | ".join(modes) + " |")
     add("|---|" + "---|" * len(modes))
 
-    def row(name: str, fn: Any) -> None:
+    def row(name: str, fn: Any, fmt: Any = _f) -> None:
         vals = []
         for x in modes:
             try:
-                vals.append(_f(fn(x)))
+                vals.append(fmt(fn(x)))
             except (KeyError, TypeError, IndexError):
                 vals.append("—")
         add(f"| {name} | " + " | ".join(vals) + " |")
@@ -312,8 +316,8 @@ def render_report(d: dict[str, Any]) -> str:
     row("Con_1a margin (≤ 0)", lambda x: b[x]["network"]["margin"])
     row("V0", lambda x: b[x]["V0"])
     row("ψ̂ = ρ_ext(||ν̂||∞) + ψ", lambda x: b[x]["psi_hat"])
-    row(f"closeness bound at ε = {_f(g['eps'])}", lambda x: b[x]["closeness_bound"])
-    row("P_abs − P_close", lambda x: b[x]["end_to_end_lower"])
+    row(f"closeness bound at ε = {_f(g['eps'])}", lambda x: b[x]["closeness_bound"], _p)
+    row("P_abs − P_close", lambda x: b[x]["end_to_end_lower"], _p)
     row("ε for closeness ≥ 0.9", lambda x: b[x]["eps_for_closeness_0.9"])
     add("")
     pr = d.get("paper_reference")
@@ -321,7 +325,7 @@ def render_report(d: dict[str, Any]) -> str:
         add(
             f"Paper reproduction: with the ||ν̂||∞ = {_f(pr['nu_hat_sup'])} of the model's "
             f"`[paper]` table, the paper-mode constants give ψ̂ = {_f(pr['psi_hat'])} and "
-            f"P(||ζ(kτ) − ζ̂(k)|| ≤ ε ∀k ≤ T_d) ≥ **{_f(pr['closeness_probability_lower'])}** "
+            f"P(||ζ(kτ) − ζ̂(k)|| ≤ ε ∀k ≤ T_d) ≥ **{_p(pr['closeness_probability_lower'])}** "
             f"(the paper prints 0.91). {pr['note']}."
         )
         add("")
@@ -352,7 +356,7 @@ def render_report(d: dict[str, Any]) -> str:
             f"mass {_f(mdp['dropped_mass'])}; deflated safe box "
             f"{c['safe_abstract']}{' (EMPTY)' if c['safe_abstract_empty'] else ''} "
             f"({c['n_safe_states']} safe cells); engine {c['engine']}; P_abs,i = "
-            f"{[_f(v) for v in c['p_abs']]}; max ||ν̂_i|| over reachable states = "
+            f"{[_p(v) for v in c['p_abs']]}; max ||ν̂_i|| over reachable states = "
             f"{[_f(v) for v in c['nu_hat_sup']]}; build {_f(c['seconds_build'])} s, "
             f"value iteration {_f(c['seconds_value_iteration'])} s."
         )
@@ -369,10 +373,10 @@ def render_report(d: dict[str, Any]) -> str:
         add("")
         add(f"- P(sup_k ||ζ(kτ) − ζ̂(k)|| < ε) ≈ {_ci(mc['closeness'])}")
         for x in modes:
-            add(f"  - formal lower bound ({x}): {_f(b[x]['closeness_probability_lower'])}")
+            add(f"  - formal lower bound ({x}): {_p(b[x]['closeness_probability_lower'])}")
         add(f"- P(concrete network meets the spec at every kτ) ≈ {_ci(mc['concrete_spec'])}")
         for x in modes:
-            add(f"  - formal lower bound ({x}): {_f(b[x]['end_to_end_lower'])}")
+            add(f"  - formal lower bound ({x}): {_p(b[x]['end_to_end_lower'])}")
         if g["kind"] == "safety":
             add(
                 f"- also at every sub-step (between samples, not covered by the guarantee): "
@@ -380,7 +384,7 @@ def render_report(d: dict[str, Any]) -> str:
             )
         add(
             f"- abstraction meets the deflated spec: {_ci(mc['abstract_spec'])}; value "
-            f"iteration says {_f(mc['abstract_spec_formal'])}"
+            f"iteration says {_p(mc['abstract_spec_formal'])}"
         )
         add(f"- some abstraction left X̂: {_ci(mc['abstract_left_X_hat'])}")
         add(f"- every concrete state stayed in X at every kτ: {_ci(mc['stayed_in_X'])}")
