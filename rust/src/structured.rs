@@ -19,6 +19,8 @@
 //! Memory: one array per distinct operator tuple ("class") plus one buffer per level,
 //! each about the size of the grid; no kernel is stored.
 
+#![allow(clippy::needless_range_loop)] // index loops mirror the multi-index math
+
 use crate::error::{CoreError, CoreResult};
 use crate::grid::Grid;
 use crate::normal::cell_prob;
@@ -269,21 +271,24 @@ impl Plan {
         if shifts.iter().any(|v| !v.is_finite()) {
             return Err(CoreError::invalid("inputs", "shifts must be finite"));
         }
-        if !(cutoff >= 0.0 && cutoff < 1.0) {
+        if !(0.0..1.0).contains(&cutoff) {
             return Err(CoreError::invalid(
                 "cutoff",
                 format!("must lie in [0, 1), got {cutoff}"),
             ));
         }
         for (j, ax) in axes.iter().enumerate() {
-            if ax.count == 0 || !(ax.width > 0.0) || !ax.width.is_finite() || !ax.lower.is_finite()
+            if ax.count == 0
+                || ax.width.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
+                || !ax.width.is_finite()
+                || !ax.lower.is_finite()
             {
                 return Err(CoreError::invalid(
                     "grid",
                     format!("axis {j} is malformed: {ax:?}"),
                 ));
             }
-            if !(ax.sigma >= 0.0) || !ax.sigma.is_finite() {
+            if !ax.sigma.is_finite() || ax.sigma < 0.0 {
                 return Err(CoreError::invalid(
                     "noise_std",
                     format!("axis {j}: must be finite and >= 0, got {}", ax.sigma),
@@ -787,8 +792,8 @@ fn pass(op: &AxisOp, input: &[f64], in_shape: &[usize], a: usize, out: &mut [f64
     }
 }
 
-/// Hot loops, compiled twice: for the baseline target and with AVX2 (chosen at run time,
-/// the crate is built for generic x86-64). IEEE add/mul/max/compare give the same bits
+/// Hot loops, compiled three times: baseline, AVX2 and AVX-512F (chosen at run time, the
+/// crate is built for generic x86-64). IEEE add/mul/max/compare give the same bits
 /// either way.
 mod simd {
     macro_rules! dispatch {
@@ -797,9 +802,17 @@ mod simd {
             pub fn $name($($a: $t),*) {
                 #[cfg(target_arch = "x86_64")]
                 {
+                    #[target_feature(enable = "avx512f")]
+                    unsafe fn avx512($($a: $t),*) {
+                        $body($($a),*)
+                    }
                     #[target_feature(enable = "avx2")]
                     unsafe fn avx2($($a: $t),*) {
                         $body($($a),*)
+                    }
+                    if std::arch::is_x86_feature_detected!("avx512f") {
+                        // SAFETY: the CPU supports AVX-512F (checked just above).
+                        return unsafe { avx512($($a),*) };
                     }
                     if std::arch::is_x86_feature_detected!("avx2") {
                         // SAFETY: the CPU supports AVX2 (checked just above).
@@ -855,6 +868,7 @@ mod tests {
 
     /// Dense reference: explicit rows (tensor product of the 1-D rows), plain Bellman
     /// step with the TIE RULE, no sharing.
+    #[allow(clippy::too_many_arguments)]
     fn reference(
         axes: &[Axis1d],
         shifts: &[f64],
@@ -935,6 +949,7 @@ mod tests {
         (vals, pol)
     }
 
+    #[allow(clippy::type_complexity)]
     fn case() -> impl Strategy<
         Value = (
             Vec<Axis1d>,
