@@ -234,7 +234,7 @@ def _ring_model(N: int, counts: int | None = None):
     import ctabs
 
     text = (ROOT / "examples" / "rooms100.toml").read_text()
-    text = re.sub(r'count = 100 \}', f"count = {N} }}", text)
+    text = re.sub(r"count = 100 \}", f"count = {N} }}", text)
     if counts is not None:
         text = re.sub(r"counts = \[101\]", f"counts = [{counts}]", text)
     with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
@@ -281,7 +281,9 @@ def _fmt(x, nd=3) -> str:
 
 def run_grid3d(sizes: list[float], horizon: int) -> list[dict]:
     rows = []
-    print("| states | equiv. nnz | classes | plan (s) | VI (s) | cell updates/s | nnz/s | peak GiB |")
+    print(
+        "| states | equiv. nnz | classes | plan (s) | VI (s) | cell updates/s | nnz/s | peak GiB |"
+    )
     print("|---|---|---|---|---|---|---|---|")
     for s in sizes:
         n = round(s ** (1 / 3))
