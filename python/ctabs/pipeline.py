@@ -739,7 +739,7 @@ def run_model(
             )
         timings["simulation"] = time.perf_counter() - t0
         data["monte_carlo"] = _mc_summary(sim, eps, bounds, p_abs, p_abs_sub, classes)
-        curve = _bound_curve(nets, sim, eps, T, nu_hat, V0)
+        curve = _bound_curve(nets, sim, eps, T, nu_hat, V0, model.paper_nu_hat_sup)
     timings["total"] = time.perf_counter() - t_all
     data["timings"] = timings
     return RunResult(data=_jsonable(data), simulation=sim, bound_curve=curve)
@@ -804,7 +804,13 @@ def _mc_summary(
 
 
 def _bound_curve(
-    nets: dict[str, Any], sim: SimulationResult, eps: float, T: int, nu: float, V0: dict
+    nets: dict[str, Any],
+    sim: SimulationResult,
+    eps: float,
+    T: int,
+    nu: float,
+    V0: dict,
+    paper_nu: float | None = None,
 ) -> dict[str, Any]:
     sup = sim.distance.max(axis=1)
     hi = max(2.5 * eps, float(np.quantile(sup, 0.999)) * 1.2)
@@ -817,6 +823,11 @@ def _bound_curve(
     out: dict[str, Any] = {"eps": grid, "eps_chosen": eps}
     for m, nc in nets.items():
         out[m] = np.array([_closeness(nc, e, T, nu, V0[m]) for e in grid])
+    if paper_nu is not None and "paper" in nets:
+        out["paper_reference"] = np.array(
+            [_closeness(nets["paper"], e, T, paper_nu, V0["paper"]) for e in grid]
+        )
+        out["paper_reference_nu"] = paper_nu
     emp = np.array([np.mean(sup >= e) for e in grid])
     out["mc"] = emp
     out["mc_hi"] = np.array([clopper_pearson(int(np.sum(sup >= e)), sim.paths)[1] for e in grid])

@@ -145,6 +145,14 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
         for m, style in (("sound", "-"), ("paper", "--")):
             if m in cv:
                 ax.plot(cv["eps"], cv[m], style, label=f"{m}-mode bound (Thm_1a)")
+        if "paper_reference" in cv:
+            ax.plot(
+                cv["eps"],
+                cv["paper_reference"],
+                ":",
+                color="tab:orange",
+                label=f"paper mode, ||ν̂||∞ = {cv['paper_reference_nu']:.4g} ([paper])",
+            )
         ax.plot(cv["eps"], cv["mc"], color="k", lw=1.2, label="Monte Carlo estimate")
         ax.plot(cv["eps"], cv["mc_hi"], color="k", lw=0.7, ls=":", label="MC 95 % upper end")
         ax.axvline(eps, color="r", ls="--", lw=1, label=f"chosen ε = {eps:.4g}")
@@ -152,6 +160,9 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
         ax.set_ylabel("P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε)")
         ax.set_ylim(-0.02, 1.02)
         ax.set_xscale("log")
+        from matplotlib.ticker import NullFormatter
+
+        ax.xaxis.set_minor_formatter(NullFormatter())
         ax.set_title("closeness: formal upper bounds vs Monte Carlo")
         ax.legend(fontsize=8)
         fig.tight_layout()
