@@ -54,6 +54,7 @@ def value_iteration(
     safe: NDArray[np.bool_],
     target: NDArray[np.bool_] | None,
     horizon: int,
+    layout: str = "auto",
 ) -> tuple[NDArray[np.float64], NDArray[np.unsignedinteger]]: ...
 def write_model(
     path: str,

@@ -178,6 +178,7 @@ fn run_vi<'py, P: PolicyInt + numpy::Element>(
     py: Python<'py>,
     m: &MdpRef<'_>,
     pb: &Problem<'_>,
+    layout: vi::Layout,
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
     let n = m.n_states;
     let h = pb.horizon;
@@ -215,7 +216,7 @@ fn run_vi<'py, P: PolicyInt + numpy::Element>(
                 }
             })
         };
-        vi::value_iteration(m, pb, &mut values, &mut policy, &mut cancel)
+        vi::value_iteration_with(m, pb, layout, &mut values, &mut policy, &mut cancel)
     });
     if let Some(e) = pending {
         return Err(e);
@@ -231,7 +232,7 @@ fn run_vi<'py, P: PolicyInt + numpy::Element>(
 /// Returns `(values, policy)`: float64 `(horizon + 1, n_states)` and the smallest of
 /// uint8/uint16/uint32 that holds every input index, `(horizon, n_states)`.
 #[pyfunction]
-#[pyo3(signature = (n_states, row_groups, indptr, indices, data, n_internal, safe, target, horizon))]
+#[pyo3(signature = (n_states, row_groups, indptr, indices, data, n_internal, safe, target, horizon, layout="auto"))]
 #[allow(clippy::too_many_arguments)]
 fn value_iteration<'py>(
     py: Python<'py>,
@@ -244,7 +245,19 @@ fn value_iteration<'py>(
     safe: PyReadonlyArray1<'py, bool>,
     target: Option<PyReadonlyArray1<'py, bool>>,
     horizon: usize,
+    layout: &str,
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let layout = match layout {
+        "auto" => vi::Layout::Auto,
+        "plain" => vi::Layout::Plain,
+        "runs" => vi::Layout::Runs,
+        _ => {
+            return Err(to_pyerr(
+                py,
+                CoreError::invalid("layout", format!("{layout:?} is not auto, plain or runs")),
+            ))
+        }
+    };
     let m = mdp_ref(n_states, &row_groups, &indptr, &indices, &data, n_internal)?;
     let safe = slice(&safe, "safe")?;
     let target = match &target {
@@ -261,11 +274,11 @@ fn value_iteration<'py>(
         .map_err(|e| to_pyerr(py, e))?;
     let k = vi::max_inputs(&m);
     if k <= 1 << 8 {
-        run_vi::<u8>(py, &m, &pb)
+        run_vi::<u8>(py, &m, &pb, layout)
     } else if k <= 1 << 16 {
-        run_vi::<u16>(py, &m, &pb)
+        run_vi::<u16>(py, &m, &pb, layout)
     } else {
-        run_vi::<u32>(py, &m, &pb)
+        run_vi::<u32>(py, &m, &pb, layout)
     }
 }
 

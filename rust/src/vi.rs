@@ -75,10 +75,106 @@ fn row_dot(m: &MdpRef<'_>, r: usize, v: &[f64]) -> f64 {
     }
 }
 
+/// Column indices as runs of consecutive states: `(start, len)` per run, the runs of row
+/// `r` at `ptr[r] .. ptr[r+1]`, their probabilities contiguous in `data` as in the CSR.
+///
+/// Kernels of grid abstractions are runs of neighbouring cells along the last axis, so
+/// this replaces 4 bytes of index per nonzero by ~5 bytes per run, and turns the gather
+/// from the value vector into contiguous dot products the compiler can vectorize.
+#[derive(Debug, Default)]
+pub struct Runs {
+    pub ptr: Vec<usize>,
+    pub start: Vec<u32>,
+    pub len: Vec<u16>,
+}
+
+/// Rows per parallel task when encoding runs.
+const RUN_CHUNK: usize = 4096;
+
+/// Encodes the column indices of `m` as runs (parallel over row blocks).
+pub fn encode_runs(m: &MdpRef<'_>) -> Runs {
+    let n_rows = m.indptr.len() - 1;
+    let blocks: Vec<(Vec<usize>, Vec<u32>, Vec<u16>)> = (0..n_rows.div_ceil(RUN_CHUNK))
+        .into_par_iter()
+        .map(|b| {
+            let (r0, r1) = (b * RUN_CHUNK, ((b + 1) * RUN_CHUNK).min(n_rows));
+            let mut counts = Vec::with_capacity(r1 - r0);
+            let mut start = Vec::new();
+            let mut len: Vec<u16> = Vec::new();
+            for r in r0..r1 {
+                let before = start.len();
+                let (a, z) = (m.indptr[r] as usize, m.indptr[r + 1] as usize);
+                let mut k = a;
+                while k < z {
+                    let s = m.indices[k];
+                    let mut l = 1usize;
+                    while k + l < z
+                        && l < u16::MAX as usize
+                        && m.indices[k + l] == s.wrapping_add(l as u32)
+                    {
+                        l += 1;
+                    }
+                    start.push(s);
+                    len.push(l as u16);
+                    k += l;
+                }
+                counts.push(start.len() - before);
+            }
+            (counts, start, len)
+        })
+        .collect();
+    let total: usize = blocks.iter().map(|b| b.1.len()).sum();
+    let mut runs = Runs {
+        ptr: Vec::with_capacity(n_rows + 1),
+        start: Vec::with_capacity(total),
+        len: Vec::with_capacity(total),
+    };
+    runs.ptr.push(0);
+    for (counts, start, len) in blocks {
+        for c in counts {
+            let last = *runs.ptr.last().unwrap_or(&0);
+            runs.ptr.push(last + c);
+        }
+        runs.start.extend_from_slice(&start);
+        runs.len.extend_from_slice(&len);
+    }
+    runs
+}
+
+#[inline]
+fn row_dot_runs(m: &MdpRef<'_>, runs: &Runs, r: usize, v: &[f64]) -> f64 {
+    // SAFETY: the runs were encoded from validated indices (every covered column
+    // < n_states = v.len()) and cover exactly the row's entries indptr[r]..indptr[r+1].
+    unsafe {
+        let mut d = *m.indptr.get_unchecked(r) as usize;
+        let (q0, q1) = (*runs.ptr.get_unchecked(r), *runs.ptr.get_unchecked(r + 1));
+        let (mut s0, mut s1) = (0.0f64, 0.0f64);
+        for q in q0..q1 {
+            let st = *runs.start.get_unchecked(q) as usize;
+            let l = *runs.len.get_unchecked(q) as usize;
+            let dat = m.data.get_unchecked(d..d + l);
+            let val = v.get_unchecked(st..st + l);
+            let mut k = 0;
+            while k + 1 < l {
+                s0 += dat.get_unchecked(k) * val.get_unchecked(k);
+                s1 += dat.get_unchecked(k + 1) * val.get_unchecked(k + 1);
+                k += 2;
+            }
+            if k < l {
+                s0 += dat.get_unchecked(k) * val.get_unchecked(k);
+            }
+            d += l;
+        }
+        s0 + s1
+    }
+}
+
 /// One Bellman step for the states `s0 .. s0 + out.len()`.
 #[inline]
+#[allow(clippy::too_many_arguments)]
 fn step_chunk<P: PolicyInt>(
     m: &MdpRef<'_>,
+    runs: Option<&Runs>,
     pb: &Problem<'_>,
     s0: usize,
     next: &[f64],
@@ -106,7 +202,11 @@ fn step_chunk<P: PolicyInt>(
         while r < r1 {
             let mut g = f64::INFINITY;
             for rr in r..r + ni {
-                g = g.min(row_dot(m, rr, next));
+                let x = match runs {
+                    Some(q) => row_dot_runs(m, q, rr, next),
+                    None => row_dot(m, rr, next),
+                };
+                g = g.min(x);
             }
             best = best.max(g);
             scratch.push(g);
@@ -128,6 +228,30 @@ fn step_chunk<P: PolicyInt>(
 pub fn value_iteration<P: PolicyInt>(
     m: &MdpRef<'_>,
     pb: &Problem<'_>,
+    values: &mut [f64],
+    policy: &mut [P],
+    cancel: &mut dyn FnMut() -> bool,
+) -> CoreResult<()> {
+    value_iteration_with(m, pb, Layout::Auto, values, policy, cancel)
+}
+
+/// How the value iteration reads the column indices.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Layout {
+    /// One `u32` per nonzero (any MDP).
+    Plain,
+    /// Runs of consecutive columns ([`Runs`], encoded once per call).
+    Runs,
+    /// Runs when they average at least two columns, else plain.
+    Auto,
+}
+
+/// [`value_iteration`] with an explicit [`Layout`] (both give identical results up to
+/// the order of floating-point additions within a row).
+pub fn value_iteration_with<P: PolicyInt>(
+    m: &MdpRef<'_>,
+    pb: &Problem<'_>,
+    layout: Layout,
     values: &mut [f64],
     policy: &mut [P],
     cancel: &mut dyn FnMut() -> bool,
@@ -161,6 +285,13 @@ pub fn value_iteration<P: PolicyInt>(
             "output buffers have the wrong size",
         ));
     }
+    let runs = match layout {
+        Layout::Plain => None,
+        _ if h == 0 => None,
+        Layout::Runs => Some(encode_runs(m)),
+        Layout::Auto => Some(encode_runs(m)).filter(|r| 2 * r.start.len() <= m.data.len()),
+    };
+    let runs = runs.as_ref();
     let term = &mut values[h * n..];
     for s in 0..n {
         term[s] = match pb.target {
@@ -180,7 +311,7 @@ pub fn value_iteration<P: PolicyInt>(
             .zip(pol.par_chunks_mut(CHUNK))
             .enumerate()
             .for_each_init(Vec::new, |scratch, (c, (o, p))| {
-                step_chunk(m, pb, c * CHUNK, next, o, p, scratch)
+                step_chunk(m, runs, pb, c * CHUNK, next, o, p, scratch)
             });
     }
     Ok(())
@@ -298,6 +429,51 @@ mod tests {
             prop_assert_eq!(vs[n - 1], 0.0);
             prop_assert_eq!(vr[n - 1], 0.0);
         }
+    }
+
+    #[test]
+    fn layouts_agree() {
+        let g = Grid::new(&[0.0, 0.0], &[3.0, 2.0], &[9, 7]).unwrap();
+        let shifts = [0.0, 0.0, 0.4, -0.2, -0.3, 0.1];
+        let spec = KernelSpec {
+            grid: &g,
+            shifts: &shifts,
+            sigma: &[0.4, 0.3],
+            cutoff: 1e-12,
+            n_internal: 1,
+        };
+        let (m, _) = build(spec, u64::MAX).unwrap();
+        let (rg, ip) = as_ref(&m);
+        let r = MdpRef {
+            n_states: m.n_states,
+            row_groups: &rg,
+            indptr: &ip,
+            indices: &m.indices,
+            data: &m.data,
+            n_internal: 1,
+        };
+        let runs = encode_runs(&r);
+        assert!(runs.start.len() * 3 < m.nnz(), "grid kernels are runs");
+        let safe: Vec<bool> = (0..m.n_states)
+            .map(|s| s % 5 != 0 && s + 1 < m.n_states)
+            .collect();
+        let h = 8;
+        let mut out = vec![];
+        for lay in [Layout::Plain, Layout::Runs] {
+            let mut v = vec![0.0; (h + 1) * m.n_states];
+            let mut p = vec![0u8; h * m.n_states];
+            let pb = Problem {
+                safe: &safe,
+                target: None,
+                horizon: h,
+            };
+            value_iteration_with(&r, &pb, lay, &mut v, &mut p, &mut || false).unwrap();
+            out.push((v, p));
+        }
+        for (a, b) in out[0].0.iter().zip(&out[1].0) {
+            assert!((a - b).abs() < 1e-14);
+        }
+        assert!(out[0].0.iter().any(|&x| x > 0.01 && x < 0.99));
     }
 
     #[test]
