@@ -269,9 +269,7 @@ fn value_iteration<'py>(
         target,
         horizon,
     };
-    // Structure is checked again inside; this pass only sizes the policy type.
-    py.detach(|| mdp::check_structure(&m))
-        .map_err(|e| to_pyerr(py, e))?;
+    // Only sizes the policy type; the structure is validated inside the value iteration.
     let k = vi::max_inputs(&m);
     if k <= 1 << 8 {
         run_vi::<u8>(py, &m, &pb, layout)

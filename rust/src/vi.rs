@@ -45,9 +45,10 @@ pub struct Problem<'a> {
 
 /// The largest number of inputs (choice groups) of any state.
 pub fn max_inputs(m: &MdpRef<'_>) -> usize {
+    // Total on malformed input (the caller validates separately).
     m.row_groups
         .windows(2)
-        .map(|w| (w[1] - w[0]) as usize / m.n_internal)
+        .map(|w| w[1].saturating_sub(w[0]).max(0) as usize / m.n_internal.max(1))
         .max()
         .unwrap_or(0)
 }
