@@ -688,15 +688,21 @@ impl Plan {
                         // index as f64 lanes: compare and blend stay in one lane width
                         thr.clear();
                         thr.extend(best.iter().map(|b| b - TIE_TOL));
+                        // forward over the inputs: the first one within the window wins;
+                        // stop once every lane has one (often after a few inputs)
+                        let unset = n_u as f64;
                         idx.clear();
-                        idx.resize(len, 0.0);
-                        for u in (0..n_u).rev() {
+                        idx.resize(len, unset);
+                        for u in 0..n_u {
                             let q: &[f64] = if n_w > 1 {
                                 &qmin[u * len..(u + 1) * len]
                             } else {
                                 src(u)
                             };
-                            simd::tie(idx, thr, q, u as f64);
+                            simd::tie_first(idx, thr, q, u as f64, unset);
+                            if u % 2 == 1 && u + 1 < n_u && simd::all_below(idx, unset) {
+                                break;
+                            }
                         }
                         let o = f - f0;
                         for i in 0..len {
@@ -798,16 +804,19 @@ fn pass(op: &AxisOp, input: &[f64], in_shape: &[usize], a: usize, out: &mut [f64
 mod simd {
     macro_rules! dispatch {
         ($name:ident, $body:ident, ($($a:ident: $t:ty),*)) => {
+            dispatch!($name, $body, ($($a: $t),*) -> ());
+        };
+        ($name:ident, $body:ident, ($($a:ident: $t:ty),*) -> $r:ty) => {
             #[inline]
-            pub fn $name($($a: $t),*) {
+            pub fn $name($($a: $t),*) -> $r {
                 #[cfg(target_arch = "x86_64")]
                 {
                     #[target_feature(enable = "avx512f")]
-                    unsafe fn avx512($($a: $t),*) {
+                    unsafe fn avx512($($a: $t),*) -> $r {
                         $body($($a),*)
                     }
                     #[target_feature(enable = "avx2")]
-                    unsafe fn avx2($($a: $t),*) {
+                    unsafe fn avx2($($a: $t),*) -> $r {
                         $body($($a),*)
                     }
                     if std::arch::is_x86_feature_detected!("avx512f") {
@@ -849,16 +858,24 @@ mod simd {
         }
     }
     #[inline(always)]
-    fn tie_b(idx: &mut [f64], thr: &[f64], q: &[f64], u: f64) {
+    fn tie_first_b(idx: &mut [f64], thr: &[f64], q: &[f64], u: f64, unset: f64) {
         for ((ix, &t), &v) in idx.iter_mut().zip(thr).zip(q) {
-            *ix = if v >= t { u } else { *ix };
+            *ix = if v >= t && *ix == unset { u } else { *ix };
         }
+    }
+    #[inline(always)]
+    fn all_below_b(idx: &[f64], unset: f64) -> bool {
+        // no short-circuit: a branch-free max reduction vectorizes
+        idx.iter()
+            .fold(f64::NEG_INFINITY, |m, &v| if v > m { v } else { m })
+            < unset
     }
     dispatch!(axpy, axpy_b, (dst: &mut [f64], c: f64, src: &[f64]));
     dispatch!(axpy_v, axpy_v_b, (dst: &mut [f64], cf: &[f64], src: &[f64]));
     dispatch!(vmax, vmax_b, (best: &mut [f64], q: &[f64]));
     dispatch!(vmin, vmin_b, (acc: &mut [f64], q: &[f64]));
-    dispatch!(tie, tie_b, (idx: &mut [f64], thr: &[f64], q: &[f64], u: f64));
+    dispatch!(tie_first, tie_first_b, (idx: &mut [f64], thr: &[f64], q: &[f64], u: f64, unset: f64));
+    dispatch!(all_below, all_below_b, (idx: &[f64], unset: f64) -> bool);
 }
 
 #[cfg(test)]
