@@ -161,7 +161,8 @@ def test_memory_limit_states_the_estimate():
     grid = ctabs.Grid([0.0, 0.0], [5.0, 5.0], counts=[30, 30])
     inputs = np.zeros((2, 2))
     plan = ctabs.build_mdp(grid, inputs, noise_std=0.4, materialize=False)
-    need = 12 * plan.nnz + 8 * (plan.n_choices + plan.n_states + 2)
+    # 12 bytes per nonzero, indptr and row groups twice (usize, then the int64 copy).
+    need = 12 * plan.nnz + 16 * (plan.n_choices + plan.n_states + 2)
     with pytest.raises(ctabs.MemoryLimitError) as e:
         ctabs.build_mdp(grid, inputs, noise_std=0.4, memory_limit=need - 1)
     assert e.value.estimate_bytes == need and e.value.limit_bytes == need - 1

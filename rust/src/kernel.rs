@@ -292,7 +292,9 @@ pub fn plan<'a>(spec: KernelSpec<'a>) -> CoreResult<Plan<'a>> {
     let n_states = g.n_cells + 1;
     let n_choices = g.n_cells * nc + spec.n_internal;
     let nnz = nnz_cells + spec.n_internal;
-    let bytes = nnz as u64 * BYTES_PER_NNZ + (n_choices as u64 + n_states as u64 + 2) * 8;
+    // indptr and row groups are held twice for a moment (usize, then the int64 copy
+    // handed to NumPy).
+    let bytes = nnz as u64 * BYTES_PER_NNZ + 2 * (n_choices as u64 + n_states as u64 + 2) * 8;
     Ok(Plan {
         spec,
         tables,
