@@ -281,3 +281,18 @@ def test_simulation_function_value():
     assert nc.simulation_function(x, xh) == pytest.approx(2.0 * np.sum((x - xh) ** 2))
     with pytest.raises(InvalidArgumentError):
         nc.simulation_function(x[:3], xh)
+
+
+@pytest.mark.parametrize("kind", ["ring", "line"])
+def test_gershgorin_joint_synthesis_rescues_large_networks(kind):
+    c = cert("sound", X_bar=np.diag([1e-3, 0.1]))  # X̄22 > 0: fails Con_1a with μ = 1
+    N = 5000
+    net = getattr(ctabs.Network, kind)(room(), N)
+    with pytest.raises(CompositionError):
+        ctabs.compose(net, c, joint_synthesis=False)
+    nc = ctabs.compose(net, c)
+    assert nc.holds and nc.joint and nc.method == "gershgorin"
+    Xb = nc.classes[0].X_bar
+    # independent check: Gershgorin rows of z11 MᵀM + z12(M + Mᵀ) + z22 I (interior rows)
+    assert 4 * abs(Xb[0, 0]) + 4 * abs(Xb[0, 1]) + Xb[1, 1] <= 0
+    assert nc.psi == pytest.approx(N * c.psi, rel=1e-6)  # μ = 1/c stays optimal

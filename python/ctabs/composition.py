@@ -257,7 +257,9 @@ def con_1a_matrix(
     return out
 
 
-def check_con_1a(matrix: sp.spmatrix, method: str = "auto") -> tuple[bool, float, str]:
+def check_con_1a(
+    matrix: sp.spmatrix, method: str = "auto", estimate: bool = True
+) -> tuple[bool, float, str]:
     """Verify ``matrix ⪯ 0`` (the Con_1a matrix).
 
     Returns ``(holds, bound, method)``: ``bound`` is the largest eigenvalue (``eigh``), a
@@ -295,6 +297,8 @@ def check_con_1a(matrix: sp.spmatrix, method: str = "auto") -> tuple[bool, float
     ok = _llt(B)
     if ok:
         return True, -m, "cholesky"
+    if not estimate:
+        return False, g, "cholesky"
     try:
         from scipy.sparse.linalg import eigsh
 
@@ -387,23 +391,117 @@ def _con111(network: Network, reps: list[StorageCertificate], cls: np.ndarray) -
     return True
 
 
-def _joint_sdp(
-    network: Network, reps: list[StorageCertificate], cls: np.ndarray, nu_hat_sup: float
-) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Choose μ and X̄ per distinct certificate in one SDP (SPEC §6): Eq_8a·μ is linear
-    in (μ, Z = μX̄), Con_1a is linear in Z; normalize min μ_i c_i ≥ 1, minimize
-    Σ μ_i ψ_i + ν̂·‖(μ_i L_i)‖₂."""
+def _con1a_operators(
+    network: Network, reps: list[StorageCertificate], cls: np.ndarray
+) -> list[list[sp.csr_matrix]]:
+    """For each class k and each entry (a, b) of Z_k (column-major), the sparse Σq2 × Σq2
+    matrix E with Con_1a(Z) = Σ_k Σ_ab Z_k[a, b] E_kab (linear in Z, Def_3a)."""
     M = network.coupling
     Qn = int(network.q2_offsets[-1])
     Pn = int(network.p_offsets[-1])
     po, qo = network.p_offsets[:-1], network.q2_offsets[:-1]
+    out = []
+    for k, c in enumerate(reps):
+        p, q2 = c.subsystem.p, c.subsystem.q2
+        d = p + q2
+        members = _members_of(cls, k)
+        Es = []
+        for b in range(d):
+            for a in range(d):
+                U_rows = (po if a < p else qo)[members] + (a if a < p else a - p)
+                U_cols = (po if b < p else qo)[members] + (b if b < p else b - p)
+                shp = ((Pn if a < p else Qn), (Pn if b < p else Qn))
+                U = sp.csr_matrix((np.ones(members.size), (U_rows, U_cols)), shape=shp)
+                if a < p and b < p:
+                    E = M.T @ U @ M
+                elif a < p:
+                    E = M.T @ U
+                elif b < p:
+                    E = U @ M
+                else:
+                    E = U
+                Es.append(sp.csr_matrix(E))
+        out.append(Es)
+    return out
+
+
+GERSHGORIN_MAX_VARS = 400
+"""Largest number of scalar X̄ unknowns (Σ over distinct certificates of d_k²) for the
+Gershgorin-constrained joint synthesis of large networks."""
+
+
+def _gershgorin_constraints(
+    ops: list[list[sp.csr_matrix]], zvec: Any, Qn: int, margin: float
+) -> list[Any]:
+    """Sound LP constraints for Con_1a at any size: every Gershgorin row bound
+    ``A_rr(z) + Σ_{s≠r} |A_rs(z)| <= −margin`` (A linear in z). Rows with the same
+    coefficients (a ring's rows all agree) give one constraint each."""
+    rows, cols, vids, vals = [], [], [], []
+    v = 0
+    for Es in ops:
+        for E in Es:
+            C = E.tocoo()
+            rows.append(C.row.astype(np.int64))
+            cols.append(C.col.astype(np.int64))
+            vids.append(np.full(C.nnz, v, dtype=np.int64))
+            vals.append(C.data)
+            v += 1
+    nv = v
+    r = np.concatenate(rows)
+    c = np.concatenate(cols)
+    pos = r * Qn + c
+    upos, inv = np.unique(pos, return_inverse=True)
+    coef = np.zeros((upos.size, nv))
+    np.add.at(coef, (inv, np.concatenate(vids)), np.concatenate(vals))
+    pr, pc = upos // Qn, upos % Qn
+    diag = pr == pc
+    rng = np.random.default_rng(12345)
+    proj = rng.standard_normal(nv)
+    dcoef = np.zeros((Qn, nv))
+    dcoef[pr[diag]] = coef[diag]
+    off_r = pr[~diag]
+    off_c = coef[~diag]
+    off_key = off_c @ proj
+    order = np.lexsort((off_key, off_r))
+    off_r, off_c, off_key = off_r[order], off_c[order], off_key[order]
+    cnt = np.bincount(off_r, minlength=Qn)
+    width = int(cnt.max()) if cnt.size else 0
+    starts = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+    slot = np.arange(off_r.size) - starts[off_r]
+    sig = np.full((Qn, 1 + width), np.inf)
+    sig[:, 0] = dcoef @ proj
+    sig[off_r, 1 + slot] = off_key
+    _, first = np.unique(np.round(sig, 12), axis=0, return_index=True)
+    cons = []
+    for row in first:
+        lo, hi = starts[row], starts[row] + cnt[row]
+        t = cp.Variable(int(hi - lo), nonneg=True) if hi > lo else None
+        lhs = dcoef[row] @ zvec
+        if t is not None:
+            A = off_c[lo:hi]
+            cons += [A @ zvec <= t, -(A @ zvec) <= t]
+            lhs = lhs + cp.sum(t)
+        cons.append(lhs <= -margin)
+    return cons
+
+
+def _joint_sdp(
+    network: Network,
+    reps: list[StorageCertificate],
+    cls: np.ndarray,
+    nu_hat_sup: float,
+    con1a: str = "psd",
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Choose μ and X̄ per distinct certificate in one SDP (SPEC §6): Eq_8a·μ is linear
+    in (μ, Z = μX̄), Con_1a is linear in Z; normalize min μ_i c_i ≥ 1, minimize
+    Σ μ_i ψ_i + ν̂·‖(μ_i L_i)‖₂. ``con1a="psd"``: Con_1a as one Σq2 × Σq2 LMI;
+    ``"gershgorin"``: as the (sufficient) Gershgorin row LP, for networks of any size."""
+    Qn = int(network.q2_offsets[-1])
     counts = np.bincount(cls, minlength=len(reps))
     mus = [cp.Variable(nonneg=True) for _ in reps]
     Zs = []
     cons = []
-    total = 0
     vecs = []
-    ops = []
     s_M = 0.0
     for k, c in enumerate(reps):
         s = c.subsystem
@@ -427,30 +525,20 @@ def _joint_sdp(
         cons.append(mu * c.alpha_gain >= 1.0)
         cc = float(np.max(np.linalg.eigvalsh(C2.T @ C2))) if q2 else 1.0
         s_M = max(s_M, s_e / max(c.alpha_gain, 1e-300) / max(cc, 1e-300))
-        # Con_1a operator for this class: one sparse (Qn², d²) matrix on vec(Z)
-        members = _members_of(cls, k)
-        cols = []
-        for b in range(d):
-            for a in range(d):
-                U_rows = (po if a < p else qo)[members] + (a if a < p else a - p)
-                U_cols = (po if b < p else qo)[members] + (b if b < p else b - p)
-                shp = ((Pn if a < p else Qn), (Pn if b < p else Qn))
-                U = sp.csr_matrix((np.ones(members.size), (U_rows, U_cols)), shape=shp)
-                if a < p and b < p:
-                    E = M.T @ U @ M
-                elif a < p:
-                    E = M.T @ U
-                elif b < p:
-                    E = U @ M
-                else:
-                    E = U
-                cols.append(sp.csr_matrix(E).reshape((Qn * Qn, 1), order="F"))
-        ops.append(sp.hstack(cols).tocsr())
         vecs.append(cp.vec(Z, order="F"))
-        total += counts[k]
-    expr = sum(op @ v for op, v in zip(ops, vecs, strict=True))
-    Mexpr = cp.reshape(expr, (Qn, Qn), order="F")
-    cons.append(0.5 * (Mexpr + Mexpr.T) << -_lmi.SOLVE_MARGIN * s_M * np.eye(Qn))
+    ops = _con1a_operators(network, reps, cls)
+    if con1a == "psd":
+        stacked = [
+            sp.hstack([E.reshape((Qn * Qn, 1), order="F") for E in Es]).tocsr() for Es in ops
+        ]
+        expr = sum(op @ v for op, v in zip(stacked, vecs, strict=True))
+        Mexpr = cp.reshape(expr, (Qn, Qn), order="F")
+        cons.append(0.5 * (Mexpr + Mexpr.T) << -_lmi.SOLVE_MARGIN * s_M * np.eye(Qn))
+        what = "the joint SDP for μ and X̄ (Eq_8a·μ_i and Con_1a)"
+    else:
+        zvec = cp.hstack(vecs)
+        cons += _gershgorin_constraints(ops, zvec, Qn, 10 * _lmi.SOLVE_MARGIN * s_M)
+        what = "the joint synthesis for μ and X̄ (Eq_8a·μ_i and Gershgorin rows of Con_1a)"
     obj = sum(counts[k] * c.psi * mus[k] for k, c in enumerate(reps))
     if nu_hat_sup > 0:
         obj = obj + nu_hat_sup * cp.norm(
@@ -459,11 +547,10 @@ def _joint_sdp(
         )
     prob = cp.Problem(cp.Minimize(obj), cons)
     try:
-        _lmi.solve(prob, "Con_1a", "the joint SDP for μ and X̄ (Eq_8a·μ_i and Con_1a)")
+        _lmi.solve(prob, "Con_1a", what)
     except InfeasibleError as exc:
         raise CompositionError(
-            f"Con_1a cannot be met: the joint SDP over μ_i and X̄_i (Eq_8a for every "
-            f"subsystem, Con_1a for the network) is infeasible ({exc})",
+            f"Con_1a cannot be met: {what} is infeasible ({exc})",
             condition="Con_1a",
         ) from exc
     mu_v = np.array([float(_lmi.value(m)) for m in mus])
@@ -472,6 +559,25 @@ def _joint_sdp(
     # min μ_i c_i = 1 exactly instead of up to the solver's tolerance (X̄ = Z/μ unchanged).
     mu_v = mu_v / float(np.min(mu_v * np.array([c.alpha_gain for c in reps])))
     return mu_v, Xbs
+
+
+def _run_joint(
+    network: Network,
+    reps: list[StorageCertificate],
+    cls: np.ndarray,
+    nu_hat_sup: float,
+    con1a: str,
+) -> tuple[list[StorageCertificate], np.ndarray]:
+    mu_cls, Xbs = _joint_sdp(network, reps, cls, nu_hat_sup, con1a)
+    new_reps = []
+    for c, Xb in zip(reps, Xbs, strict=True):
+        lam = _verify_eq8a(
+            c.subsystem, c.M_bar, c.F, c.pi, c.phi, c.kappa_bar, Xb, from_solver=True
+        )
+        margins = dict(c.margins)
+        margins["Eq_8a"] = lam
+        new_reps.append(replace(c, X_bar=Xb, margins=margins))
+    return new_reps, mu_cls[cls]
 
 
 def compose(
@@ -483,6 +589,7 @@ def compose(
     nu_hat_sup: float = 0.0,
     method: str = "auto",
     raise_on_failure: bool = True,
+    joint_synthesis: bool | None = None,
 ) -> NetworkCertificate:
     """Compose subsystem certificates into a network certificate (Theorem ``Thm: Comp1``).
 
@@ -493,10 +600,9 @@ def compose(
         One per subsystem; the same object may repeat (and then shares μ and X̄). A
         single certificate is used for every subsystem.
     mu : float or array_like (N,), optional
-        The weights μ_i > 0. If omitted: in sound mode the joint SDP chooses μ and the X̄
-        of every distinct certificate (up to ``JOINT_LIMIT`` internal outputs; beyond, μ_i
-        = 1/c_i with the certificates' X̄ and a sparse check); in paper mode μ_i = 1 with
-        the certificates' X̄, as the case study does.
+        The weights μ_i > 0. If omitted: in sound mode μ and the X̄ of every distinct
+        certificate are chosen jointly (see ``joint_synthesis``); in paper mode μ_i = 1
+        with the certificates' X̄, as the case study does.
     M_hat : array_like or sparse, optional
         The abstract coupling; ``Con_2a`` requires it to equal M (default M).
     nu_hat_sup : float
@@ -506,6 +612,13 @@ def compose(
     raise_on_failure : bool
         Raise :class:`CompositionError` when Con_1a fails (default); else return a
         certificate with ``holds=False``.
+    joint_synthesis : bool, optional
+        Sound mode with ``mu=None`` only. ``None`` (default): the joint SDP up to
+        ``JOINT_LIMIT`` internal outputs; beyond, μ_i = 1/c_i with the certificates' X̄
+        and, if Con_1a fails there, a joint synthesis with Con_1a replaced by its
+        (sufficient) Gershgorin rows, an LP that stays small for structured networks
+        (rows with equal coefficients collapse). ``True``: force that joint synthesis for
+        large networks; ``False``: never re-optimize X̄.
 
     Raises
     ------
@@ -573,23 +686,25 @@ def compose(
     Qn = int(network.q2_offsets[-1])
     joint = False
     if mu is None:
-        if mode == "sound" and 0 < Qn <= JOINT_LIMIT:
-            mu_cls, Xbs = _joint_sdp(network, reps, cls, nu_hat_sup)
-            new_reps = []
-            for c, Xb in zip(reps, Xbs, strict=True):
-                lam = _verify_eq8a(
-                    c.subsystem, c.M_bar, c.F, c.pi, c.phi, c.kappa_bar, Xb, from_solver=True
-                )
-                margins = dict(c.margins)
-                margins["Eq_8a"] = lam
-                new_reps.append(replace(c, X_bar=Xb, margins=margins))
-            reps = new_reps
-            mu_arr = mu_cls[cls]
-            joint = True
-        elif mode == "sound":
-            mu_arr = np.array([1.0 / c.alpha_gain for c in reps])[cls]
-        else:
+        mu_fixed = np.array([1.0 / c.alpha_gain for c in reps])[cls]
+        if mode == "paper":
             mu_arr = np.ones(N)
+        elif Qn == 0 or joint_synthesis is False:
+            mu_arr = mu_fixed
+        elif Qn <= JOINT_LIMIT:
+            reps, mu_arr = _run_joint(network, reps, cls, nu_hat_sup, "psd")
+            joint = True
+        else:
+            # μ_i = 1/c_i is the joint problem's optimum whenever Con_1a holds with the
+            # certificates' X̄ (the objective only grows with μ); try that cheap check first
+            A0 = con_1a_matrix(network, certs, mu_fixed)
+            ok, _, _ = check_con_1a(A0, "sparse", estimate=False)
+            nv = sum((c.subsystem.p + c.subsystem.q2) ** 2 for c in reps)
+            if ok or joint_synthesis is None and nv > GERSHGORIN_MAX_VARS:
+                mu_arr = mu_fixed
+            else:
+                reps, mu_arr = _run_joint(network, reps, cls, nu_hat_sup, "gershgorin")
+                joint = True
     else:
         mu_arr = np.array(np.broadcast_to(np.asarray(mu, dtype=float), (N,)))
         if not np.all(np.isfinite(mu_arr)) or np.any(mu_arr <= 0):
