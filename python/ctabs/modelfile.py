@@ -133,8 +133,9 @@ class AbstractionOptions:
     R_tilde: np.ndarray | None
     D_tilde: np.ndarray | None
     W_hat: Box | None
-    w_points: np.ndarray | None
+    w_points: np.ndarray | None  # user-given ŵ points (None: enumerated by the pipeline)
     cutoff: float
+    key: str = "abstraction"  # the dotted key of this table, for error messages
 
 
 @dataclass
@@ -485,17 +486,17 @@ def _abstraction(ctx: _Ctx, t: dict[str, Any], key: str, n: int, p: int, X_hat: 
             if "W_hat" not in t:
                 raise ctx.fail(f"{key}.W_hat", "missing (needed when D_tilde != 0)")
             W_hat = _box(ctx, t["W_hat"], f"{key}.W_hat", p)
-            if "w_points" not in t:
-                raise ctx.fail(
-                    f"{key}.w_points", "missing (the internal inputs ŵ the MDP ranges over)"
-                )
-            w_points = _array(ctx, t["w_points"], f"{key}.w_points")
-            if w_points.ndim == 1 and p == 1:
-                w_points = w_points[:, None]
-            if w_points.ndim != 2 or w_points.shape[1] != p or w_points.shape[0] == 0:
-                raise ctx.fail(f"{key}.w_points", f"must be a list of length-{p} points")
-            if not np.all(W_hat.contains(w_points)):
-                raise ctx.fail(f"{key}.w_points", "points must lie in W_hat")
+            # optional: by default the pipeline enumerates the exact set of values ŵ can
+            # take (the neighbours' cell centres through M̂ Ĉ2); given points are checked
+            # to contain that set (ctabs.pipeline.internal_input_values)
+            if "w_points" in t:
+                w_points = _array(ctx, t["w_points"], f"{key}.w_points")
+                if w_points.ndim == 1 and p == 1:
+                    w_points = w_points[:, None]
+                if w_points.ndim != 2 or w_points.shape[1] != p or w_points.shape[0] == 0:
+                    raise ctx.fail(f"{key}.w_points", f"must be a list of length-{p} points")
+                if not np.all(W_hat.contains(w_points)):
+                    raise ctx.fail(f"{key}.w_points", "points must lie in W_hat")
         else:
             D_tilde = None
     for k in ("W_hat", "w_points"):
@@ -516,6 +517,7 @@ def _abstraction(ctx: _Ctx, t: dict[str, Any], key: str, n: int, p: int, X_hat: 
         W_hat=W_hat,
         w_points=w_points,
         cutoff=cutoff,
+        key=key,
     )
 
 

@@ -220,6 +220,236 @@ def reachable_input_sup(mdp: Any, policy: np.ndarray, inputs: np.ndarray, start:
     return sup
 
 
+# --------------------------------------------------------------------------- internal inputs
+
+#: The largest number of distinct internal-input values ŵ one MDP ranges over.
+W_HAT_LIMIT = 1000
+
+
+def _dedupe(points: np.ndarray, scale: float) -> np.ndarray:
+    """Distinct rows up to a relative 1e-9 (sums of cell centres in different orders
+    differ in the last bits; they are the same ŵ)."""
+    if points.shape[0] <= 1:
+        return points
+    tol = 1e-9 * max(1.0, scale)
+    keys = np.round(points / tol).astype(np.int64)
+    _, first = np.unique(keys, axis=0, return_index=True)
+    return points[np.sort(first)]
+
+
+def _minkowski(a: np.ndarray, b: np.ndarray, scale: float) -> np.ndarray:
+    return _dedupe((a[:, None, :] + b[None, :, :]).reshape(-1, a.shape[1]), scale)
+
+
+def internal_input_values(
+    M: Any,
+    p: np.ndarray,
+    q2: np.ndarray,
+    grids: list[Any],
+    C2P: list[np.ndarray],
+    i: int,
+    *,
+    limit: int = W_HAT_LIMIT,
+) -> np.ndarray:
+    """Every value the abstract internal input ``ŵ_i = M̂_i [Ĉ2_j ξ̂_j]_j`` can take.
+
+    In the finite abstraction (``Eq:1``) each neighbour j sits on a cell centre of its
+    grid, so ``ŵ_i`` ranges over the finite set ``Σ_j M_ij Ĉ2_j Π(X̂_j)`` with
+    ``Ĉ2_j = C2_j P_j`` (``M̂ = M`` by ``Con_2a``). A grid's centres are a product of
+    per-axis centres, so the set is the iterated Minkowski sum over neighbours j and
+    their axes a of ``{c · (M_ij Ĉ2_j)[:, a] : c an axis-a centre}``, deduplicated after
+    every sum (a lattice for uniform grids and integer couplings). The neighbours' sink
+    is not a cell centre and is not covered: see ``_internal_inputs`` for why that is
+    sound for safety.
+
+    Parameters
+    ----------
+    M : sparse matrix, (Σp, Σq2)
+        The coupling.
+    p, q2 : ndarray of int, (N,)
+        Internal input and output dimensions per subsystem.
+    grids, C2P : list, (N,)
+        Grid and ``C2_j P_j`` of every subsystem.
+    i : int
+        The subsystem whose ŵ is enumerated.
+    limit : int
+        Raise when the set has more points than this.
+
+    Returns
+    -------
+    ndarray, (n_w, p_i)
+
+    Raises
+    ------
+    ConditionError
+        ``condition="w_hat_enumeration"`` when the set exceeds ``limit``.
+    """
+    import scipy.sparse as sp
+
+    from ctabs.exceptions import ConditionError
+
+    M = sp.csr_matrix(M)
+    p_off = np.concatenate([[0], np.cumsum(p)]).astype(np.int64)
+    q_off = np.concatenate([[0], np.cumsum(q2)]).astype(np.int64)
+    rows = M[int(p_off[i]) : int(p_off[i + 1])]
+    cols = np.unique(rows.indices[rows.data != 0])
+    owners = np.unique(np.searchsorted(q_off, cols, side="right") - 1)
+    factors: list[np.ndarray] = []
+    for j in owners:
+        L = rows[:, int(q_off[j]) : int(q_off[j + 1])].toarray() @ C2P[j]  # (p_i, n_j)
+        for a in range(L.shape[1]):
+            if not np.any(L[:, a]):
+                continue
+            c = np.asarray(grids[j].axis_centers(a), dtype=float)
+            factors.append(c[:, None] * L[None, :, a])
+    pi = int(p[i])
+    if not factors:
+        return np.zeros((1, pi))
+    scale = float(sum(np.abs(f).max() for f in factors))
+    # |A + B| >= max(|A|, |B|): once a partial sum exceeds the limit the result does
+    out = _dedupe(factors[0], scale)
+    for f in factors[1:]:
+        if out.shape[0] > limit:
+            break
+        f = _dedupe(f, scale)
+        out = f if f.shape[0] > limit else _minkowski(out, f, scale)
+    if out.shape[0] > limit:
+        raise ConditionError(
+            f"subsystem {i}: the abstract internal input ŵ_{i} = M̂_i [Ĉ2_j ξ̂_j]_j takes "
+            f"more than {limit} distinct values over its neighbours' cell centres "
+            f"({len(owners)} neighbours); the MDP's adversarial internal input must range "
+            "over every one of them for the guarantee to hold, so ctabs refuses rather "
+            "than use fewer. Use coarser neighbour grids, couplings and C2 P on a common "
+            "lattice, or D_tilde = 0",
+            condition="w_hat_enumeration",
+        )
+    return out
+
+
+def _internal_inputs(
+    model: Model, classes: list[_Class], mode: str, limit: int = W_HAT_LIMIT
+) -> dict[int, dict[str, Any]]:
+    """The internal-input points ŵ each class's MDP ranges over (classes with D̃ ≠ 0).
+
+    Soundness of the adversarial treatment (max over ν̂, min over ŵ): the value P_i of
+    subsystem i's MDP is a lower bound on its abstraction meeting the spec for ANY
+    sequence of ŵ_i(k) drawn from the MDP's points, however it depends on the history
+    (the neighbours' states at step k depend on the past only, and ς_i(k) is independent
+    of them). So the points must contain every value ŵ_i can take: the enumerated set
+    (``internal_input_values``) over the neighbours' cell centres, unioned over the
+    class's members. User-given ``w_points`` must contain it.
+
+    The neighbours' sink is not a cell centre, so once a neighbour j has left X̂ the
+    realized ŵ_i may lie outside the points. For safety this does not matter: j in the
+    sink already violates the network's specification, and until the first time any
+    subsystem enters the sink every ŵ is covered. Replacing the ŵ's after that time by
+    covered ones changes no run on the event "every subsystem safe up to T_d", so each
+    subsystem's failure probability is still ≤ 1 − P_i and the union bound
+    ``1 − Σ(1 − P_i)`` holds. For reach-avoid a subsystem that reached its target may
+    still leave X̂ while its neighbours run, which this argument does not cover: refused.
+    """
+    from ctabs.exceptions import ConditionError, ModelFileError
+
+    ct_classes = [c for c in classes if c.model.abstraction.D_tilde is not None]
+    if not ct_classes:
+        return {}
+    if model.spec.kind == "reach_avoid" and model.M.nnz:
+        raise ConditionError(
+            "reach-avoid with D_tilde != 0 on a coupled network is not supported: a "
+            "subsystem that has reached its target may leave X̂ (the sink) while its "
+            "neighbours still run, and their internal inputs ŵ are then not covered by the "
+            "MDP's adversarial choices (safety has no such gap: the sink is unsafe)",
+            condition="w_hat_enumeration",
+        )
+    N = model.N
+    cls_of = np.zeros(N, dtype=np.int64)
+    for c in classes:
+        cls_of[c.members] = c.index
+    p = np.array([s.p for s in model.subsystems], dtype=np.int64)
+    q2 = np.array([s.q2 for s in model.subsystems], dtype=np.int64)
+    grids = [classes[cls_of[i]].grid for i in range(N)]
+
+    def P_of(c: _Class) -> np.ndarray:
+        if mode in c.certificates:
+            return np.asarray(c.certificates[mode].P, dtype=float)
+        # no certificate (export-prism): the synthesis's P, given or the identity
+        return c.model.certificate.P if c.model.certificate.P is not None else np.eye(c.model.n)
+
+    C2P_cls = [c.model.C2 @ P_of(c) for c in classes]
+    C2P = [C2P_cls[cls_of[i]] for i in range(N)]
+    M = model.M.tocsr()
+    p_off = np.concatenate([[0], np.cumsum(p)]).astype(np.int64)
+    q_off = np.concatenate([[0], np.cumsum(q2)]).astype(np.int64)
+    out: dict[int, dict[str, Any]] = {}
+    for c in ct_classes:
+        cache: dict[Any, np.ndarray] = {}
+        parts: list[np.ndarray] = []
+        for i in c.members:
+            a, b = M.indptr[p_off[i]], M.indptr[p_off[i + 1]]
+            cols, vals = M.indices[a:b], M.data[a:b]
+            rows = np.repeat(np.arange(int(p[i])), np.diff(M.indptr[p_off[i] : p_off[i + 1] + 1]))
+            own = np.searchsorted(q_off, cols, side="right") - 1
+            # identical (neighbour class, coupling block) multisets give identical sets
+            sig = tuple(
+                sorted(
+                    (
+                        int(cls_of[j]),
+                        tuple(
+                            zip(
+                                rows[own == j].tolist(),
+                                (cols[own == j] - q_off[j]).tolist(),
+                                vals[own == j].tolist(),
+                                strict=True,
+                            )
+                        ),
+                    )
+                    for j in np.unique(own)
+                )
+            )
+            if sig not in cache:
+                cache[sig] = internal_input_values(M, p, q2, grids, C2P, int(i), limit=limit)
+            parts.append(cache[sig])
+        allp = np.concatenate(parts, axis=0)
+        scale = float(np.abs(allp).max()) if allp.size else 1.0
+        pts = _dedupe(allp, scale)
+        ab = c.model.abstraction
+        if pts.shape[0] > limit:
+            raise ConditionError(
+                f"class {c.index} (subsystems {c.members[:5].tolist()}...): its members' "
+                f"internal inputs ŵ take {pts.shape[0]} > {limit} distinct values together",
+                condition="w_hat_enumeration",
+            )
+        tol = 1e-9 * max(1.0, scale)
+        if ab.W_hat is not None:
+            bad = ~np.all((pts >= ab.W_hat.lower - tol) & (pts <= ab.W_hat.upper + tol), axis=1)
+            if np.any(bad):
+                raise ModelFileError(
+                    f"{model.path}: {ab.key}.W_hat: the abstract internal input "
+                    f"ŵ = {pts[bad][0].tolist()} (neighbours' cell centres through M Ĉ2) "
+                    f"lies outside W_hat = [{ab.W_hat.lower.tolist()}, "
+                    f"{ab.W_hat.upper.tolist()}] (Con111)",
+                    path=model.path,
+                    key=f"{ab.key}.W_hat",
+                )
+        if ab.w_points is not None:
+            d = np.abs(pts[:, None, :] - ab.w_points[None, :, :]).max(axis=2).min(axis=1)
+            missing = pts[d > tol]
+            if missing.size:
+                raise ModelFileError(
+                    f"{model.path}: {ab.key}.w_points: misses {missing.shape[0]} of the "
+                    f"{pts.shape[0]} values the abstract internal input ŵ can take (e.g. "
+                    f"{missing[0].tolist()}); the MDP's adversarial ŵ must cover every one "
+                    "for the guarantee to hold — omit w_points to use the exact set",
+                    path=model.path,
+                    key=f"{ab.key}.w_points",
+                )
+            used, source = ab.w_points, "w_points (checked to contain every reachable ŵ)"
+        else:
+            used, source = pts, "enumerated: every value over the neighbours' cell centres"
+        out[c.index] = {"points": used, "n_reachable": int(pts.shape[0]), "source": source}
+    return out
+
+
 # --------------------------------------------------------------------------- result
 
 
@@ -507,6 +737,8 @@ def run_model(
 
     # finite MDPs and controllers, one per class
     t0 = time.perf_counter()
+    w_sets = _internal_inputs(model, classes, mode)
+    timings["internal_inputs"] = time.perf_counter() - t0
     controllers: list[AbstractController] = []
     p_abs_sub = np.zeros(model.N)
     nu_sub = np.zeros(model.N)
@@ -521,7 +753,7 @@ def run_model(
                 kw["noise_std"] = ab.noise_std
             if ab.D_tilde is not None:
                 kw["D_tilde"] = ab.D_tilde
-                kw["w_points"] = ab.w_points
+                kw["w_points"] = w_sets[c.index]["points"]
             c.mdp = ct.build_mdp(c.grid, ab.inputs, **kw)
             t_build = time.perf_counter() - t1
             safe, target = _abstract_spec(c, eps, spec.kind)
@@ -568,6 +800,15 @@ def run_model(
                 "input_max_norm": float(np.linalg.norm(ab.inputs, axis=1).max()),
                 "noise_std": None if ab.noise_std is None else ab.noise_std.tolist(),
                 "D_tilde": None if ab.D_tilde is None else ab.D_tilde.tolist(),
+                "w_hat": None
+                if c.index not in w_sets
+                else {
+                    "n_points": int(w_sets[c.index]["points"].shape[0]),
+                    "n_reachable": w_sets[c.index]["n_reachable"],
+                    "source": w_sets[c.index]["source"],
+                    "min": w_sets[c.index]["points"].min(axis=0).tolist(),
+                    "max": w_sets[c.index]["points"].max(axis=0).tolist(),
+                },
                 "mdp": {
                     "n_states": int(c.mdp.n_states),
                     "n_choices": int(c.mdp.n_choices),
@@ -592,8 +833,9 @@ def run_model(
     if coupled_abs:
         p_abs = max(0.0, 1.0 - float(np.sum(1.0 - p_abs_sub)))
         p_abs_rule = (
-            "union bound 1 − Σ(1 − P_i) (D̃ ≠ 0: the abstractions interact through ŵ, "
-            "each P_i holds for any ŵ the MDP's internal inputs cover)"
+            "union bound 1 − Σ(1 − P_i) (D̃ ≠ 0: the abstractions interact through ŵ; "
+            "each P_i holds against every value ŵ_i can take over the neighbours' cell "
+            "centres, all of which the MDP's internal inputs cover)"
         )
     else:
         p_abs = float(np.prod(p_abs_sub))
@@ -897,15 +1139,18 @@ def export_prism(model: Model, directory: str | Path, *, eps: float | None = Non
     directory.mkdir(parents=True, exist_ok=True)
     written: list[str] = []
     e = eps if eps is not None else (model.spec.eps or 0.0)
-    for c in _classes(model):
+    classes = _classes(model)
+    for c in classes:
         c.grid = _make_grid(c.model)
+    w_sets = _internal_inputs(model, classes, model.mode)
+    for c in classes:
         ab = c.model.abstraction
         kw: dict[str, Any] = {"cutoff": ab.cutoff}
         if ab.noise_std is not None and np.any(ab.noise_std > 0):
             kw["noise_std"] = ab.noise_std
         if ab.D_tilde is not None:
             kw["D_tilde"] = ab.D_tilde
-            kw["w_points"] = ab.w_points
+            kw["w_points"] = w_sets[c.index]["points"]
         mdp = ct.build_mdp(c.grid, ab.inputs, **kw)
         P = c.model.certificate.P if c.model.certificate.P is not None else np.eye(c.model.n)
         safe, target = _abstract_spec(c, e, model.spec.kind)
