@@ -96,6 +96,28 @@ def bench_sparse(sizes, repeat):
         )
 
 
+def bench_gershgorin_joint(sizes, repeat):
+    """Large rings whose per-subsystem X̄ fails Con_1a (X̄22 > 0): compose must re-choose μ
+    and X̄ jointly; beyond JOINT_LIMIT it uses Con_1a's Gershgorin rows as an LP."""
+    c = ctabs.synthesize_storage(
+        room(),
+        0.1,
+        X=(20, 21),
+        X_hat=(20, 21),
+        kappa_tilde=191.8,
+        kappa_bar=0.499,
+        X_bar=np.diag([1e-3, 0.1]),
+    )
+    print("\n### Joint synthesis at scale (per-subsystem X̄ fails Con_1a)\n")
+    print("| N | compose, joint (s) | method | network ψ | Con_1a bound |")
+    print("|---|---|---|---|---|")
+    for N in sizes:
+        net = ctabs.Network.ring(room(), N)
+        t, nc = median_time(lambda net=net: ctabs.compose(net, c), max(1, repeat // 2))
+        assert nc.holds and nc.joint
+        print(f"| {N:,} | {t:.3f} | {nc.method} | {nc.psi:.4g} | {nc.margin:.3g} |")
+
+
 def monte_carlo_closeness(c, N=100, eps=0.5, horizon=12, runs=20_000, seed=0):
     """P{sup_k ‖ξ(kτ) − ξ̃(k)‖ ≥ ε} for the ring with the interface (Eq_405a, F = 1) and
     ν̂ = 0, by exact discretization of the error SDE (no time-stepping error): per room
@@ -210,6 +232,7 @@ def main():
     print(f"ctabs {ctabs.__version__}; numpy {np.__version__}; median of {args.repeat} runs")
     bench_joint(args.repeat)
     bench_sparse(sizes, args.repeat)
+    bench_gershgorin_joint([100, 1_000] + sizes[2:], args.repeat)
 
 
 if __name__ == "__main__":
