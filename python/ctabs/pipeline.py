@@ -982,6 +982,12 @@ def run_model(
         timings["simulation"] = time.perf_counter() - t0
         data["monte_carlo"] = _mc_summary(sim, eps, bounds, p_abs, p_abs_sub, classes)
         curve = _bound_curve(nets, sim, eps, T, nu_hat, V0, model.paper_nu_hat_sup)
+        data["monte_carlo"]["curve_checks"] = curve_checks(curve)
+        data["bound_curve"] = {
+            k: v
+            for k, v in curve.items()
+            if k in ("eps", "sound", "paper", "paper_reference", "mc", "mc_lo", "mc_hi")
+        }
     timings["total"] = time.perf_counter() - t_all
     data["timings"] = timings
     return RunResult(data=_jsonable(data), simulation=sim, bound_curve=curve)
@@ -1070,9 +1076,58 @@ def _bound_curve(
             [_closeness(nets["paper"], e, T, paper_nu, V0["paper"]) for e in grid]
         )
         out["paper_reference_nu"] = paper_nu
-    emp = np.array([np.mean(sup >= e) for e in grid])
-    out["mc"] = emp
-    out["mc_hi"] = np.array([clopper_pearson(int(np.sum(sup >= e)), sim.paths)[1] for e in grid])
+    far = np.array([int(np.sum(sup >= e)) for e in grid])
+    out["mc"] = far / sim.paths
+    ci = np.array([clopper_pearson(int(k), sim.paths) for k in far])
+    out["mc_lo"] = ci[:, 0]
+    out["mc_hi"] = ci[:, 1]
+    out["mc_count"] = far
+    out["paths"] = sim.paths
+    return out
+
+
+def curve_checks(curve: dict[str, Any]) -> dict[str, Any]:
+    """Where along the bound-vs-ε curve the Monte Carlo data contradicts an upper bound.
+
+    Each curve is an upper bound on ``P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε)``; it is
+    contradicted at ε when it lies below the lower end of the pointwise 95 %
+    Clopper–Pearson interval of that probability. A sound bound must never be (up to
+    the 5 % chance per ε of a misleading interval, which only matters where the bound is
+    close to the truth); the paper-mode bounds are, wherever its errors (SPEC §9) bite.
+    """
+    eps = np.asarray(curve["eps"], dtype=float)
+    lo = np.asarray(curve["mc_lo"], dtype=float)
+    out: dict[str, Any] = {}
+    for name in ("sound", "paper", "paper_reference"):
+        if name not in curve:
+            continue
+        bound = np.asarray(curve[name], dtype=float)
+        bad = bound < lo - 1e-12
+        ranges: list[list[float]] = []
+        idx = np.nonzero(bad)[0]
+        if idx.size:
+            splits = np.nonzero(np.diff(idx) > 1)[0] + 1
+            for run_ in np.split(idx, splits):
+                ranges.append([float(eps[run_[0]]), float(eps[run_[-1]])])
+        pick = idx[np.linspace(0, idx.size - 1, min(6, idx.size)).round().astype(int)]
+        out[name] = {
+            "contradicted": bool(idx.size),
+            "n_contradicted": int(idx.size),
+            "n_eps": int(eps.size),
+            "eps_ranges": ranges,
+            "largest_shortfall": float((lo - bound)[idx].max()) if idx.size else 0.0,
+            "examples": [
+                {
+                    "eps": float(eps[k]),
+                    "bound": float(bound[k]),
+                    "mc_estimate": float(curve["mc"][k]),
+                    "mc_ci95": [float(lo[k]), float(curve["mc_hi"][k])],
+                }
+                for k in pick
+            ],
+        }
+    if "paper_reference" in out:
+        out["paper_reference"]["nu_hat_sup"] = curve.get("paper_reference_nu")
     return out
 
 

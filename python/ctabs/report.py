@@ -109,6 +109,10 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
             ax.set_ylabel(f"ζ1[{j}] of subsystem {rep}")
             if col == 0:
                 ax.legend(loc="upper right", fontsize=8)
+                ax.set_title(
+                    f"closed-loop trajectories ({y.shape[0]} paths) of subsystem {rep}",
+                    fontsize=9,
+                )
             else:
                 ax.set_title("zoom (the safe band is far outside)", fontsize=9)
     fig.tight_layout()
@@ -141,7 +145,7 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
     # closeness bound as a function of ε
     cv = result.bound_curve
     if cv is not None:
-        fig, ax = plt.subplots(figsize=(7, 3.8))
+        fig, ax = plt.subplots(figsize=(9.5, 4.0))
         for m, style in (("sound", "-"), ("paper", "--")):
             if m in cv:
                 ax.plot(cv["eps"], cv[m], style, label=f"{m}-mode bound (Thm_1a)")
@@ -153,23 +157,61 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
                 color="tab:orange",
                 label=f"paper mode, ||ν̂||∞ = {cv['paper_reference_nu']:.4g} ([paper])",
             )
+        ax.fill_between(
+            cv["eps"],
+            cv["mc_lo"],
+            cv["mc_hi"],
+            color="0.6",
+            alpha=0.35,
+            lw=0,
+            label="Monte Carlo 95 % CI",
+        )
         ax.plot(cv["eps"], cv["mc"], color="k", lw=1.2, label="Monte Carlo estimate")
-        ax.plot(cv["eps"], cv["mc_hi"], color="k", lw=0.7, ls=":", label="MC 95 % upper end")
+        # where an upper bound lies below the interval, the simulation contradicts it
+        labelled = False
+        for m in ("sound", "paper", "paper_reference"):
+            if m in cv:
+                bad = np.nonzero(np.asarray(cv[m]) < np.asarray(cv["mc_lo"]) - 1e-12)[0]
+                bad = bad[:: max(1, bad.size // 25)]  # a readable density
+                if bad.size:
+                    ax.plot(
+                        np.asarray(cv["eps"])[bad],
+                        np.asarray(cv[m])[bad],
+                        "x",
+                        ms=4,
+                        mew=1.0,
+                        color="tab:red",
+                        label=None if labelled else "bound below the MC interval (contradicted)",
+                    )
+                    labelled = True
         ax.axvline(eps, color="r", ls="--", lw=1, label=f"chosen ε = {eps:.4g}")
-        ax.set_xlabel("ε")
+        ax.set_xlabel("ε (log scale)")
         ax.set_ylabel("P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε)")
         ax.set_ylim(-0.02, 1.02)
         ax.set_xscale("log")
-        from matplotlib.ticker import NullFormatter
-
-        ax.xaxis.set_minor_formatter(NullFormatter())
+        _log_ticks(ax, float(np.min(cv["eps"])), float(np.max(cv["eps"])))
         ax.set_title("closeness: formal upper bounds vs Monte Carlo")
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
         fig.tight_layout()
         fig.savefig(directory / FIGURES["bound_vs_eps"], dpi=110)
         plt.close(fig)
         out["bound_vs_eps"] = FIGURES["bound_vs_eps"]
     return out
+
+
+def _log_ticks(ax: Any, lo: float, hi: float) -> None:
+    """Few, plain-decimal labels on a log axis (matplotlib's minor labels 2×10⁻¹,
+    3×10⁻¹, ... collide)."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    decades = np.log10(hi / lo) if lo > 0 else 10.0
+    subs = (1.0, 2.0, 5.0) if decades <= 2.5 else (1.0,)
+    ax.xaxis.set_major_locator(LogLocator(base=10.0, subs=subs))
+    ax.xaxis.set_minor_locator(LogLocator(base=10.0, subs=np.arange(1.0, 10.0)))
+    ax.xaxis.set_minor_formatter(NullFormatter())
+    ax.xaxis.set_major_formatter(
+        FuncFormatter(lambda v, _: f"{v:.6g}" if 1e-3 <= v < 1e4 else f"{v:.0e}")
+    )
 
 
 def _class_of(d: dict[str, Any], model: Any, i: int) -> np.ndarray:
@@ -208,6 +250,57 @@ def _p(x: Any, digits: int = 4) -> str:
 def _ci(e: dict[str, Any]) -> str:
     lo, hi = e["ci95"]
     return f"{_p(e['estimate'])} (95 % CI [{_p(lo)}, {_p(hi)}], {e['successes']}/{e['paths']})"
+
+
+_CURVE_NAMES = {
+    "sound": "sound-mode closeness bound",
+    "paper": "paper-mode closeness bound (synthesized ||ν̂||∞)",
+    "paper_reference": "paper-mode closeness bound with the [paper] ||ν̂||∞",
+}
+
+
+def _ranges(r: list[list[float]]) -> str:
+    return ", ".join(f"[{_f(a)}, {_f(b)}]" if a != b else _f(a) for a, b in r)
+
+
+def _curve_section(add: Any, cc: dict[str, Any], curve: dict[str, Any]) -> None:
+    """The bound-vs-ε curve against the Monte Carlo interval, at every ε of the figure."""
+    eps = curve.get("eps") or []
+    span = f" in [{_f(min(eps))}, {_f(max(eps))}]" if eps else ""
+    add("")
+    add("### Bounds along the ε curve (fig_bound_vs_eps.png)")
+    add("")
+    add(
+        "Each curve is an upper bound on P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε); the Monte Carlo "
+        "data contradicts it at ε when it lies below the lower end of the (pointwise) 95 % "
+        "Clopper–Pearson interval of that probability."
+    )
+    add("")
+    for name, chk in cc.items():
+        what = _CURVE_NAMES.get(name, name)
+        if not chk["contradicted"]:
+            add(f"- {what}: never contradicted (at all {chk['n_eps']} ε values{span}).")
+            continue
+        if name == "sound":
+            lead = f"- **{what}: CONTRADICTED — a bug, please report it**"
+        else:
+            lead = f"- **{what} is NOT a guarantee**: contradicted"
+        add(
+            f"{lead} at {chk['n_contradicted']} of {chk['n_eps']} ε values, ε ∈ "
+            f"{_ranges(chk['eps_ranges'])} (largest shortfall below the interval "
+            f"{_f(chk['largest_shortfall'])})."
+        )
+    rows = [(n, e) for n, chk in cc.items() if n != "sound" for e in chk["examples"]]
+    if rows:
+        add("")
+        add("| bound | ε | bound on P(far) | Monte Carlo P(far) | 95 % CI |")
+        add("|---|---|---|---|---|")
+        for n, e in rows:
+            lo, hi = e["mc_ci95"]
+            add(
+                f"| {n} | {_f(e['eps'])} | {_f(e['bound'])} | {_f(e['mc_estimate'])} | "
+                f"[{_f(lo)}, {_f(hi)}] |"
+            )
 
 
 def render_report(d: dict[str, Any]) -> str:
@@ -410,6 +503,9 @@ def render_report(d: dict[str, Any]) -> str:
                 f"- {x} bounds ≤ upper end of the Monte Carlo 95 % interval: "
                 f"{'yes' if ok else '**NO — the bound is contradicted by the simulation**'}"
             )
+        cc = mc.get("curve_checks") or {}
+        if cc:
+            _curve_section(add, cc, d.get("bound_curve") or {})
         add("")
         add("### Concrete inputs ν(t)")
         add("")
