@@ -62,17 +62,22 @@ fn row_dot(m: &MdpRef<'_>, r: usize, v: &[f64]) -> f64 {
         let b = *m.indptr.get_unchecked(r + 1) as usize;
         let idx = m.indices.get_unchecked(a..b);
         let dat = m.data.get_unchecked(a..b);
-        let (mut s0, mut s1) = (0.0f64, 0.0f64);
+        // Four independent sums hide the latency of the floating-point adds.
+        let mut s = [0.0f64; 4];
+        let n = idx.len();
         let mut k = 0;
-        while k + 1 < idx.len() {
-            s0 += dat.get_unchecked(k) * v.get_unchecked(*idx.get_unchecked(k) as usize);
-            s1 += dat.get_unchecked(k + 1) * v.get_unchecked(*idx.get_unchecked(k + 1) as usize);
-            k += 2;
+        while k + 4 <= n {
+            for (t, acc) in s.iter_mut().enumerate() {
+                *acc +=
+                    dat.get_unchecked(k + t) * v.get_unchecked(*idx.get_unchecked(k + t) as usize);
+            }
+            k += 4;
         }
-        if k < idx.len() {
-            s0 += dat.get_unchecked(k) * v.get_unchecked(*idx.get_unchecked(k) as usize);
+        while k < n {
+            s[k & 3] += dat.get_unchecked(k) * v.get_unchecked(*idx.get_unchecked(k) as usize);
+            k += 1;
         }
-        s0 + s1
+        (s[0] + s[1]) + (s[2] + s[3])
     }
 }
 
