@@ -74,10 +74,13 @@ def child_grid3d(n: int, horizon: int, keep: str, repeat: int) -> dict:
     mdp = ctabs.build_mdp(grid, inputs, noise_std=sigma, cutoff=CUTOFF, materialize=False)
     t_plan = time.perf_counter() - t
     info = _structured.plan_info(mdp.structure)
+    ru0 = resource.getrusage(resource.RUSAGE_SELF)
     t_vi, (values, policy) = _median(
         lambda: _structured.value_iteration(mdp.structure, safe, None, horizon, keep_values=keep),
         repeat,
     )
+    ru1 = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = (ru1.ru_utime + ru1.ru_stime - ru0.ru_utime - ru0.ru_stime) / repeat
     N = grid.n_cells
     centre = int(grid.index_of(np.full((1, 3), 0.5))[0])
     return {
@@ -87,6 +90,8 @@ def child_grid3d(n: int, horizon: int, keep: str, repeat: int) -> dict:
         "classes": info["n_classes"],
         "t_plan": t_plan,
         "t_vi": t_vi,
+        "cpu_s": cpu,
+        "load": os.getloadavg()[0],
         "cell_updates_per_s": N * 27 * horizon / t_vi,
         "nnz_per_s": mdp.nnz * horizon / t_vi,
         "keep": keep,
@@ -279,7 +284,7 @@ def _fmt(x, nd=3) -> str:
     return str(x)
 
 
-def run_grid3d(sizes: list[float], horizon: int) -> list[dict]:
+def run_grid3d(sizes: list[float], horizon: int, keep: str | None = None) -> list[dict]:
     rows = []
     print(
         "| states | equiv. nnz | classes | plan (s) | VI (s) | cell updates/s | nnz/s | peak GiB |"
@@ -287,9 +292,9 @@ def run_grid3d(sizes: list[float], horizon: int) -> list[dict]:
     print("|---|---|---|---|---|---|---|---|")
     for s in sizes:
         n = round(s ** (1 / 3))
-        keep = "all" if (n**3) * (horizon + 1) * 8 < 6 * 2**30 else "initial"
+        k = keep or ("all" if (n**3) * (horizon + 1) * 8 < 6 * 2**30 else "initial")
         repeat = 3 if n**3 <= 2e6 else 1
-        r = _spawn("grid3d", str(n), str(horizon), keep, str(repeat))
+        r = _spawn("grid3d", str(n), str(horizon), k, str(repeat))
         rows.append(r)
         if "error" in r:
             print(f"| {n}^3 | error: {r['error']} |")
@@ -297,7 +302,8 @@ def run_grid3d(sizes: list[float], horizon: int) -> list[dict]:
         print(
             f"| {r['states']:,} ({n}^3) | {r['nnz_equiv']:.3g} | {r['classes']} | "
             f"{r['t_plan']:.2f} | {r['t_vi']:.2f} | {r['cell_updates_per_s']:.3g} | "
-            f"{r['nnz_per_s']:.3g} | {r['peak_gib']:.2f} (values: {keep}) |",
+            f"{r['nnz_per_s']:.3g} | {r['peak_gib']:.2f} (values: {k}) | "
+            f"CPU {r['cpu_s']:.1f} s, load {r['load']:.1f} |",
             flush=True,
         )
     return rows
@@ -349,11 +355,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("what", choices=["grid3d", "small", "rooms", "ring", "all"])
     ap.add_argument("--sizes", default=None)
     ap.add_argument("--horizon", type=int, default=50)
+    ap.add_argument("--keep", choices=["all", "initial"], default=None)
     args = ap.parse_args(argv)
     print(f"# {time.strftime('%Y-%m-%d %H:%M:%S')}, {os.cpu_count()} cores", flush=True)
     if args.what in ("grid3d", "all"):
         sizes = [float(s) for s in (args.sizes or "1e5,1e6,1e7,1e8").split(",")]
-        run_grid3d(sizes, args.horizon)
+        run_grid3d(sizes, args.horizon, args.keep)
     if args.what in ("small", "all"):
         run_small(args.horizon)
     if args.what in ("rooms", "all"):
