@@ -121,22 +121,24 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
     out["trajectories"] = FIGURES["trajectories"]
 
     # Fig. 3: realizations of ||ζ(kτ) − ζ̂(k)|| against ε
-    fig, ax = plt.subplots(figsize=(7, 3.6))
     npl = min(50, sim.distance.shape[0])
-    for i in range(npl):
-        ax.plot(kk, sim.distance[i], marker=".", lw=0.7, alpha=0.7)
-    ax.axhline(eps, color="r", ls="--", label=f"ε = {eps:.4g}")
-    ax.plot(
-        kk,
-        np.quantile(sim.distance, 0.99, axis=0),
-        color="k",
-        lw=1.5,
-        label="99 % quantile (all paths)",
-    )
-    ax.set_xlabel("t = kτ")
-    ax.set_ylabel("||ζ(kτ) − ζ̂(k)||₂")
-    ax.set_title(f"{npl} realizations of the output distance (network of {model.N})")
-    ax.legend(fontsize=8)
+    q99 = np.quantile(sim.distance, 0.99, axis=0)
+    top = float(sim.distance[:npl].max()) if npl else 0.0
+    dzoom = 0 < max(top, float(q99.max())) < 0.2 * eps
+    fig, axes = plt.subplots(1, 2 if dzoom else 1, figsize=(12 if dzoom else 7, 3.6), squeeze=False)
+    for col, ax in enumerate(axes[0]):
+        for i in range(npl):
+            ax.plot(kk, sim.distance[i], marker=".", lw=0.7, alpha=0.7)
+        if col == 0:
+            ax.axhline(eps, color="r", ls="--", label=f"ε = {eps:.4g}")
+        ax.plot(kk, q99, color="k", lw=1.5, label="99 % quantile (all paths)")
+        ax.set_xlabel("t = kτ")
+        ax.set_ylabel("||ζ(kτ) − ζ̂(k)||₂")
+        if col == 0:
+            ax.set_title(f"{npl} realizations of the output distance (network of {model.N})")
+            ax.legend(fontsize=8)
+        else:
+            ax.set_title("zoom (ε is far above)", fontsize=9)
     fig.tight_layout()
     fig.savefig(directory / FIGURES["closeness"], dpi=110)
     plt.close(fig)
