@@ -8,6 +8,8 @@
 //! flat-index order, and `1 − Σ` to the sink (never renormalized). Layout as `kernel.rs`:
 //! `n_u` rows per cell, one self-loop row for the sink.
 
+#![allow(clippy::needless_range_loop)] // index loops mirror the multi-index math
+
 use crate::error::{CoreError, CoreResult};
 use crate::grid::Grid;
 use crate::kernel::{KernelStats, BYTES_PER_NNZ};
@@ -47,11 +49,7 @@ impl AffineSpec<'_> {
     }
 
     fn n_u(&self) -> usize {
-        if self.m == 0 {
-            0
-        } else {
-            self.inputs.len() / self.m
-        }
+        self.inputs.len().checked_div(self.m).unwrap_or(0)
     }
 
     pub fn validate(&self) -> CoreResult<()> {
