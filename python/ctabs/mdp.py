@@ -401,6 +401,16 @@ def _mask(
     return a
 
 
+def _eye_if_scalar(x: ArrayLike, dim: int, name: str) -> ArrayLike:
+    """A scalar ``r`` stands for ``r·I`` (dim × dim)."""
+    if np.ndim(x) != 0:
+        return x
+    try:
+        return np.eye(dim) * float(x)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise InvalidArgumentError(f"{name}: not a number or matrix: {x!r}", name) from None
+
+
 def build_mdp(
     grid: Grid,
     inputs: ArrayLike,
@@ -466,7 +476,7 @@ def build_mdp(
         raise InvalidArgumentError("give at most one of `noise_std` and `R_tilde`", "R_tilde")
     if R_tilde is not None:
         # A scalar r means R̃ = r·I.
-        R = as_matrix(np.eye(dim) * R_tilde if np.ndim(R_tilde) == 0 else R_tilde, "R_tilde")
+        R = as_matrix(_eye_if_scalar(R_tilde, dim, "R_tilde"), "R_tilde")
         if R.shape[0] != dim:
             raise InvalidArgumentError(f"R_tilde: need shape ({dim}, r), got {R.shape}", "R_tilde")
         cov = R @ R.T
@@ -501,9 +511,7 @@ def build_mdp(
             f"{missing}: `D_tilde` and `w_points` go together (give both or neither)", missing
         )
     if D_tilde is not None and w_points is not None:
-        Dt = np.asarray(D_tilde, dtype=float)
-        if Dt.ndim == 0:
-            Dt = np.eye(dim) * Dt  # a scalar d means D̃ = d·I
+        Dt = np.asarray(_eye_if_scalar(D_tilde, dim, "D_tilde"), dtype=float)
         if Dt.ndim == 1 and dim == 1:
             Dt = Dt[None, :]
         Dt = as_matrix(Dt, "D_tilde")
