@@ -32,6 +32,28 @@ def _check_sound(d: dict) -> None:
     assert b["end_to_end_lower"] <= spec_hi, (b, mc["concrete_spec"])
     # the guarantee is for runs inside X: the simulation must stay there to test it
     assert mc["stayed_in_X"]["estimate"] >= 0.99
+    _check_curve(d, "sound")
+
+
+def _curve_lower(d: dict) -> tuple[np.ndarray, np.ndarray]:
+    """ε grid and lower ends of simultaneous 95 % intervals of P(sup ||ζ − ζ̂|| ≥ ε)
+    (Clopper–Pearson, Bonferroni over the grid: a sound bound fails with ≤ 5 % chance)."""
+    cv = d["bound_curve"]
+    n = d["monte_carlo"]["paths"]
+    eps = np.asarray(cv["eps"])
+    k = np.rint(np.asarray(cv["mc"]) * n).astype(int)
+    conf = 1 - 0.05 / eps.size
+    return eps, np.array([clopper_pearson(int(x), n, conf)[0] for x in k])
+
+
+def _check_curve(d: dict, mode: str) -> None:
+    """The mode's closeness bound is above the simulation's interval at EVERY ε of the
+    bound-vs-ε curve, not just the chosen one."""
+    eps, lo = _curve_lower(d)
+    bound = np.asarray(d["bound_curve"][mode])
+    bad = np.nonzero(bound < lo)[0]
+    assert bad.size == 0, (mode, eps[bad], bound[bad], lo[bad])
+    assert eps.size >= 100 and eps.min() < d["guarantee"]["eps"] < eps.max()
 
 
 @pytest.mark.parametrize("path", EXAMPLES, ids=[p.stem for p in EXAMPLES])
@@ -129,3 +151,11 @@ def test_paper_constants_are_contradicted() -> None:
     hi = clopper_pearson(mc["closeness"]["successes"], mc["paths"])[1]
     assert d["bounds"]["paper"]["closeness_probability_lower"] > hi
     _check_sound(d)  # the sound numbers of the same run stay below the simulation
+    # along the curve too, even at the simultaneous level; the report says where
+    eps, lo = _curve_lower(d)
+    bad = np.asarray(d["bound_curve"]["paper"]) < lo
+    assert bad.any()
+    chk = d["monte_carlo"]["curve_checks"]
+    assert chk["paper"]["contradicted"] and not chk["sound"]["contradicted"]
+    rng = chk["paper"]["eps_ranges"]
+    assert all(any(a <= e <= b for a, b in rng) for e in eps[bad])
