@@ -52,7 +52,18 @@ def applies(structure: Any) -> bool:
     return bool(sigma.shape == (grid.dim,) and np.all(np.isfinite(sigma)) and np.all(sigma >= 0))
 
 
-def _args(structure: Any) -> tuple[Any, ...]:
+_Args = tuple[
+    NDArray[np.float64],
+    NDArray[np.float64],
+    NDArray[np.uint64],
+    NDArray[np.float64],
+    NDArray[np.float64],
+    float,
+    int,
+]
+
+
+def _args(structure: Any) -> _Args:
     if not applies(structure):
         raise InvalidArgumentError(
             "structure: the structured engine needs the ShiftStructure of an MDP built by "
