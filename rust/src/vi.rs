@@ -17,7 +17,7 @@ use rayon::prelude::*;
 pub const TIE_TOL: f64 = 1e-12;
 
 /// States per parallel task.
-const CHUNK: usize = 2048;
+const CHUNK: usize = 256;
 
 /// Unsigned integer types a policy can be stored in.
 pub trait PolicyInt: Copy + Send + Sync + Default {
