@@ -246,9 +246,9 @@ class StorageCertificate:
         )
         if np.any(self.R_tilde != 0):
             base += (
-                "; with R̃ != 0 the bound also assumes the abstraction's Gaussian successor "
-                "stays in X̂ (the Lipschitz step γ needs x', x'' ∈ X̂; mass leaving X̂ is not "
-                "accounted for)"
+                "; with R̃ != 0 the abstraction's successor can leave X̂ (the sink): the "
+                "inequality holds for the process stopped there (S := 0 in the sink), which "
+                "is what the end-to-end guarantee uses, the sink being unsafe"
             )
         if self.mode == "paper":
             return (
