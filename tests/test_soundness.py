@@ -397,3 +397,62 @@ def test_sound_network_certificate_holds_exactly(case):
         assert lhs <= rhs * (1 + 1e-9) + 1e-12, (lhs, rhs)
         checked += 1
     assume(checked > 0)
+
+
+def _truncated_sq(c, mu, sigma, a, b):
+    """E[(c − y)² 1{a ≤ y ≤ b}] and P(a ≤ y ≤ b) for y ~ N(mu, sigma²), in closed form."""
+    from scipy.stats import norm
+
+    al, be = (a - mu) / sigma, (b - mu) / sigma
+    P = norm.cdf(be) - norm.cdf(al)
+    ez = norm.pdf(al) - norm.pdf(be)
+    ez2 = P + al * norm.pdf(al) - be * norm.pdf(be)
+    d = c - mu
+    return d * d * P - 2 * d * sigma * ez + sigma * sigma * ez2, P
+
+
+@pytest.mark.parametrize("r_tilde", [0.02, 0.2, 1.0])
+def test_sound_certificate_with_abstraction_noise_stopped_at_the_sink(r_tilde):
+    """R̃ != 0, δ = 0 (Σ̃ on X̂ = [20, 21]; successors outside X̂ go to the sink, where the
+    stopped process has S := 0): E[S(ξ', ξ̂') 1{ξ̂' ∈ X̂}] in closed form (Gaussian ξ',
+    independent truncated Gaussian ξ̂') against κS + ρ_ext(|ν̂|) + ψ + X̄ term."""
+    room = ctabs.AffineSubsystem(**ROOM)
+    cert = ctabs.synthesize_storage(
+        room,
+        0.1,
+        X=(20, 21),
+        X_hat=(20, 21),
+        kappa_tilde=50.0,
+        R_tilde=r_tilde,
+    )
+    rng = np.random.default_rng(7)
+    checked = 0
+    for k in range(200):
+        xi, xh, target = rng.uniform(20, 21, 3)
+        w, wh = rng.uniform(20, 21, 2)
+        if k == 0:
+            xi, target, w = xh, xh, wh
+        nu = target - xh
+        _, mean = exact_expected_storage(
+            room,
+            cert,
+            np.array([xi]),
+            np.array([xh]),
+            np.array([xh]),
+            np.array([w]),
+            np.array([wh]),
+        )
+        if not 20 <= mean[0] <= 21:
+            continue
+        # variance of ξ' from the same closed form: E[S] at ξ̂' = mean is the variance
+        var, _ = exact_expected_storage(
+            room, cert, np.array([xi]), np.array([xh]), mean, np.array([w]), np.array([wh])
+        )
+        sq, P_in = _truncated_sq(mean[0], xh + nu, r_tilde, 20.0, 21.0)
+        lhs = P_in * var + sq
+        rhs = certificate_rhs(
+            cert, np.array([xi]), np.array([xh]), np.array([nu]), np.array([w]), np.array([wh])
+        )
+        assert lhs <= rhs * (1 + 1e-12), (lhs, rhs)
+        checked += 1
+    assert checked > 50
