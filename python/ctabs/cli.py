@@ -76,33 +76,83 @@ def _summary(res: dict) -> str:
             f"[{_p(c['ci95'][0])}, {_p(c['ci95'][1])}], P(spec) = {_p(s['estimate'])} "
             f"[{_p(s['ci95'][0])}, {_p(s['ci95'][1])}]"
         )
+    cc = (mc or {}).get("curve_checks") or {}
+    for m, chk in cc.items():
+        if not chk["contradicted"]:
+            if m == "sound":
+                lines.append(
+                    f"  sound bound above the Monte Carlo interval at all {chk['n_eps']} ε "
+                    "of the bound-vs-ε curve"
+                )
+            continue
+        rng = ", ".join(f"[{_fmt(a)}, {_fmt(b)}]" for a, b in chk["eps_ranges"])
+        who = {"paper": "paper-mode bound", "paper_reference": "paper bound ([paper] ||ν̂||∞)"}
+        lines.append(
+            f"  {who.get(m, m)} CONTRADICTED by the Monte Carlo interval at ε ∈ {rng}"
+            + ("  — A BUG, please report" if m == "sound" else "  (not a guarantee)")
+        )
     lines.append(f"  ({g['assumptions']})")
     return "\n".join(lines)
 
 
 def _parser() -> argparse.ArgumentParser:
+    epilog = (
+        "Exit status: 0 success, 2 malformed model file or bad usage, 1 any other ctabs "
+        "error (a condition of the method fails, a solver fails, ...). Model-file format: "
+        "docs/modelfile.md."
+    )
     p = argparse.ArgumentParser(
         prog="ctabs",
         description="Compositional finite abstractions, controllers and guarantees for "
-        "networks of continuous-time stochastic affine systems.",
+        "networks of continuous-time stochastic affine systems (Nejati & Zamani, with "
+        "sound constants by default).",
+        epilog="Example: ctabs run examples/rooms100.toml --out out/rooms100. " + epilog,
     )
-    sub = p.add_subparsers(dest="command", required=True)
-    r = sub.add_parser("run", help="run the whole pipeline on a model file")
-    r.add_argument("file")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    r = sub.add_parser(
+        "run",
+        help="run the whole pipeline on a model file",
+        description="Certificates, composition, ε-deflated spec, one MDP and controller "
+        "per distinct subsystem, closeness and end-to-end bounds, refinement and the "
+        "closed-loop Monte Carlo check. Writes results.json, report.md and PNG figures.",
+        epilog=epilog,
+    )
+    r.add_argument("file", help="the TOML model file")
     r.add_argument("--out", default=None, help="output directory (default out/<model name>)")
-    r.add_argument("--mode", choices=("sound", "paper"), default=None)
-    r.add_argument("--paths", type=int, default=None, help="Monte Carlo paths (override)")
-    r.add_argument("--seed", type=int, default=None)
+    r.add_argument(
+        "--mode",
+        choices=("sound", "paper"),
+        default=None,
+        help="which constants drive the guarantee (default: the file's options.mode); the "
+        "other mode is reported beside it. Paper mode is not a guarantee.",
+    )
+    r.add_argument(
+        "--paths", type=int, default=None, help="Monte Carlo paths (default simulation.paths)"
+    )
+    r.add_argument("--seed", type=int, default=None, help="seed (default simulation.seed)")
     r.add_argument("--no-simulation", action="store_true", help="skip the Monte Carlo check")
-    r.add_argument("--quiet", action="store_true", help="no progress bars")
-    c = sub.add_parser("check", help="validate a model file and print the certificates")
-    c.add_argument("file")
+    r.add_argument("--quiet", action="store_true", help="no progress output")
+    c = sub.add_parser(
+        "check",
+        help="validate a model file and print the certificates",
+        description="Validate the model file, synthesize the certificates (both modes) "
+        "and compose them; no MDPs, no simulation.",
+        epilog=epilog,
+    )
+    c.add_argument("file", help="the TOML model file")
     c.add_argument("--json", action="store_true", help="print the full JSON summary")
-    c.add_argument("--quiet", action="store_true")
-    e = sub.add_parser("export-prism", help="write the finite MDPs in PRISM's explicit format")
-    e.add_argument("file")
-    e.add_argument("dir")
-    e.add_argument("--quiet", action="store_true")
+    c.add_argument("--quiet", action="store_true", help="no progress output")
+    e = sub.add_parser(
+        "export-prism",
+        help="write the finite MDPs in PRISM's explicit format",
+        description="Write each distinct subsystem's finite MDP as DIR/class<c>.tra, .sta, "
+        ".lab (label 'safe': the ε-deflated safe states; 'init': the initial states), for "
+        "cross-checks with Storm or PRISM.",
+        epilog=epilog,
+    )
+    e.add_argument("file", help="the TOML model file")
+    e.add_argument("dir", help="output directory (created if missing)")
+    e.add_argument("--quiet", action="store_true", help="print nothing but errors")
     return p
 
 
@@ -157,12 +207,20 @@ def main(argv: Sequence[str] | None = None) -> int:
                     )
                 for m, err in info["network_errors"].items():
                     print(f"  network {m}: {err}")
+                for i, c in enumerate(info["classes"]):
+                    if c.get("w_hat"):
+                        w = c["w_hat"]
+                        print(
+                            f"  class {i}: internal inputs ŵ: {w['n_reachable']} reachable "
+                            f"values, the MDP ranges over {w['n_points']} ({w['source']})"
+                        )
         else:
             from ctabs.pipeline import export_prism
 
             files = export_prism(model, args.dir)
-            for f in files:
-                print(f)
+            if not args.quiet:
+                for f in files:
+                    print(f)
     except ModelFileError as exc:
         print(f"ctabs: error: {exc}", file=sys.stderr)
         return 2

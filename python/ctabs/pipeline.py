@@ -862,9 +862,10 @@ def run_model(
         }
     if bounds.get("sound", {}).get("vacuous"):
         t1 = time.perf_counter()
-        bounds["sound"]["kappa_tilde_for_closeness_0.9"] = _kappa_tilde_needed(
-            model, classes, network, eps, T, nu_hat, V0["sound"], 0.9
-        )
+        with progress.bar("κ̃ a sound 0.9 closeness needs (inverse query)"):
+            bounds["sound"]["kappa_tilde_for_closeness_0.9"] = _kappa_tilde_needed(
+                model, classes, network, eps, T, nu_hat, V0["sound"], 0.9
+            )
         timings["kappa_tilde_query"] = time.perf_counter() - t1
     paper_ref = None
     if "paper" in nets and model.paper_nu_hat_sup is not None:
@@ -1150,7 +1151,8 @@ def run(
     if out is not None:
         from ctabs.report import write_outputs
 
-        write_outputs(result, model, out)
+        with Progress(quiet).bar("results.json, report.md, figures"):
+            write_outputs(result, model, out)
     return result
 
 
@@ -1161,6 +1163,8 @@ def check_model(model: Model, *, quiet: bool = True) -> dict[str, Any]:
     _, nets, net_errors, timings = _certify(
         model, classes, [model.mode, "paper" if model.mode == "sound" else "sound"], progress
     )
+    # the internal inputs ŵ the MDPs would range over (refusals surface here already)
+    w_sets = _internal_inputs(model, classes, model.mode)
     return _jsonable(
         {
             "model": model.name,
@@ -1172,6 +1176,13 @@ def check_model(model: Model, *, quiet: bool = True) -> dict[str, Any]:
                     "delta_reason": c.delta_reason,
                     "certificates": {m: c.certificates[m].to_dict() for m in c.certificates},
                     "certificate_errors": c.cert_errors,
+                    "w_hat": None
+                    if c.index not in w_sets
+                    else {
+                        "n_points": int(w_sets[c.index]["points"].shape[0]),
+                        "n_reachable": w_sets[c.index]["n_reachable"],
+                        "source": w_sets[c.index]["source"],
+                    },
                 }
                 for c in classes
             ],
