@@ -209,7 +209,7 @@ def _log_ticks(ax: Any, lo: float, hi: float) -> None:
     decades = np.log10(hi / lo) if lo > 0 else 10.0
     subs = (1.0, 2.0, 5.0) if decades <= 2.5 else (1.0,)
     ax.xaxis.set_major_locator(LogLocator(base=10.0, subs=subs))
-    ax.xaxis.set_minor_locator(LogLocator(base=10.0, subs=np.arange(1.0, 10.0)))
+    ax.xaxis.set_minor_locator(LogLocator(base=10.0, subs=tuple(float(k) for k in range(1, 10))))
     ax.xaxis.set_minor_formatter(NullFormatter())
     ax.xaxis.set_major_formatter(
         FuncFormatter(lambda v, _: f"{v:.6g}" if 1e-3 <= v < 1e4 else f"{v:.0e}")
