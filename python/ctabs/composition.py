@@ -148,19 +148,13 @@ class NetworkCertificate:
             "assumptions": self.assumptions(),
         }
         if include_subsystems:
-            ids: dict[int, int] = {}
-            members: list[list[int]] = []
-            certs: list[StorageCertificate] = []
-            for i, c in enumerate(self.certificates):
-                k = ids.get(id(c))
-                if k is None:
-                    k = ids[id(c)] = len(certs)
-                    certs.append(c)
-                    members.append([])
-                members[k].append(i)
+            certs, cls = _classes(self.certificates)
             out["certificates"] = [
-                {"members": m if len(m) < len(self.certificates) else "all", **c.to_dict()}
-                for c, m in zip(certs, members, strict=True)
+                {
+                    "members": "all" if len(certs) == 1 else _members_of(cls, k).tolist(),
+                    **c.to_dict(),
+                }
+                for k, c in enumerate(certs)
             ]
         return out
 
@@ -178,17 +172,17 @@ class NetworkCertificate:
 
 
 def _classes(certs: list[StorageCertificate]) -> tuple[list[StorageCertificate], np.ndarray]:
-    """Distinct certificate objects and each subsystem's class index."""
-    ids: dict[int, int] = {}
-    reps: list[StorageCertificate] = []
-    cls = np.empty(len(certs), dtype=np.int64)
-    for i, c in enumerate(certs):
-        k = ids.get(id(c))
-        if k is None:
-            k = ids[id(c)] = len(reps)
-            reps.append(c)
-        cls[i] = k
-    return reps, cls
+    """Distinct certificate objects (in order of first appearance) and each subsystem's
+    class index; vectorized over object ids (a ring of 10^6 shares one object)."""
+    if not certs:
+        return [], np.zeros(0, dtype=np.int64)
+    ids = np.fromiter(map(id, certs), dtype=np.int64, count=len(certs))
+    _, first, inv = np.unique(ids, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    reps = [certs[int(i)] for i in first[order]]
+    return reps, rank[inv.reshape(-1)].astype(np.int64)
 
 
 _MEMBERS_CACHE: dict[int, tuple[np.ndarray, list[np.ndarray]]] = {}
