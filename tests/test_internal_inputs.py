@@ -200,3 +200,83 @@ def test_too_few_w_points_are_contradicted_by_monte_carlo() -> None:
     safe[:-1] = (y >= -1 + 0.05) & (y <= 1 - 0.05)
     p_i = ctabs.safety(naive, safe, 8).values[0][int(g.index_of(np.array([[0.3]]))[0])]
     assert 1 - 3 * (1 - p_i) > hi
+
+
+def _random_coupled(seed: int) -> str:
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(1, 3))
+    N = int(rng.integers(2, 4))
+    A = rng.normal(scale=0.7, size=(n, n))
+    D = rng.normal(scale=0.3, size=(n, 1))
+    G = np.diag(rng.uniform(0.05, 0.3, size=n))
+    C = np.zeros((1, n))
+    C[0, 0] = 1.0
+    eta = 0.4 / 9
+    # D̃ŵ up to a few cells: the adversary matters but does not always win
+    Dt = rng.uniform(-1, 1, size=(n, 1)) * 4 * eta
+    kind = "line" if (N == 2 or rng.random() < 0.5) else "ring"
+
+    def mat(M):
+        return "[" + ", ".join("[" + ", ".join(f"{v:.6g}" for v in row) + "]" for row in M) + "]"
+
+    return f"""
+[options]
+tau = 0.1
+[subsystems.s]
+A = {mat(A)}
+B = {mat(np.eye(n))}
+C1 = {mat(C)}
+C2 = {mat(C)}
+D = {mat(D)}
+G = {mat(G)}
+X = {{ lower = {[-30.0] * n}, upper = {[30.0] * n} }}
+X_hat = {{ lower = {[-0.2] * n}, upper = {[0.2] * n} }}
+x0 = {[0.0] * n}
+[network]
+members = [{{ template = "s", count = {N} }}]
+coupling = {{ kind = "{kind}" }}
+[abstraction]
+counts = {[9] * n}
+inputs = {{ max = {[0.05] * n} }}
+noise_std = {[0.03] * n}
+D_tilde = {mat(Dt)}
+W_hat = {{ lower = [-0.5], upper = [0.5] }}
+[certificate]
+kappa_tilde = {float(rng.uniform(15, 40)):.4g}
+F = 0
+[spec]
+safe = {{ lower = [-0.13], upper = [0.13] }}
+horizon = 8
+eps = 0.01
+[simulation]
+paths = 3000
+seed = {seed}
+substeps = 1
+"""
+
+
+def test_randomized_coupled_abstractions_sound() -> None:
+    """Random small networks with D̃ ≠ 0: the formal abstract probability, closeness and
+    end-to-end bounds stay below the upper ends of the Monte Carlo intervals."""
+    checked = nontrivial = 0
+    for seed in range(8):
+        try:
+            d = ctabs.run_model(
+                parse_model(tomllib.loads(_random_coupled(seed)), f"coupled{seed}")
+            ).to_dict()
+        except ctabs.CtabsError:
+            continue  # not certifiable: nothing is claimed
+        mc = d["monte_carlo"]
+        n = mc["paths"]
+        w = d["classes"][0]["w_hat"]
+        assert w["n_points"] == w["n_reachable"] >= 9
+        hi = {
+            k: clopper_pearson(mc[k]["successes"], n)[1]
+            for k in ("abstract_spec", "closeness", "concrete_spec")
+        }
+        assert d["guarantee"]["p_abs"] <= hi["abstract_spec"]
+        assert d["bounds"]["sound"]["closeness_probability_lower"] <= hi["closeness"]
+        assert d["guarantee"]["end_to_end_lower"] <= hi["concrete_spec"]
+        checked += 1
+        nontrivial += d["guarantee"]["p_abs"] >= 0.5
+    assert checked >= 4 and nontrivial >= 2
