@@ -465,6 +465,14 @@ def render_report(d: dict[str, Any]) -> str:
             f"{[_p(v) for v in c['p_abs']]}; max ||ν̂_i|| over reachable states = "
             f"{[_f(v) for v in c['nu_hat_sup']]}; build {_f(c['seconds_build'])} s, "
             f"value iteration {_f(c['seconds_value_iteration'])} s."
+            + (
+                f" Internal inputs: D̃ = {c['D_tilde']}; the MDP's adversarial ŵ ranges over "
+                f"{c['w_hat']['n_points']} points covering all {c['w_hat']['n_reachable']} "
+                f"values ŵ can take (from {_f(c['w_hat']['min'][0])} to "
+                f"{_f(c['w_hat']['max'][0])} on axis 0; {c['w_hat']['source']})."
+                if c.get("w_hat")
+                else ""
+            )
         )
     add("")
 
