@@ -315,7 +315,7 @@ def internal_input_values(
         out = f if f.shape[0] > limit else _minkowski(out, f, scale)
     if out.shape[0] > limit:
         raise ConditionError(
-            f"subsystem {i}: the abstract internal input ŵ_{i} = M̂_i [Ĉ2_j ξ̂_j]_j takes "
+            f"subsystem {i}: the abstract internal input ŵ_{i} = M̂_{i} [Ĉ2_j ξ̂_j]_j takes "
             f"more than {limit} distinct values over its neighbours' cell centres "
             f"({len(owners)} neighbours); the MDP's adversarial internal input must range "
             "over every one of them for the guarantee to hold, so ctabs refuses rather "
