@@ -130,3 +130,42 @@ def test_argument_errors():
         ctabs.closeness_bound(nc.certificates[0], 1.0, 12, 0.0)
     with pytest.raises(InvalidArgumentError):
         ctabs.epsilon_for_confidence(nc, 1.0, 12, 0.0)
+
+
+def mc_ring_closeness(c, N, eps, horizon, runs, seed):
+    """P{sup_{k<=T} ‖ζ(kτ) − ζ̂(k)‖ ≥ ε} for a ring of rooms under the interface Eq_405a
+    with ν̂ = 0, ξ(0) = ξ̂(0): the error obeys, per room, de = ((a + BK)e + BF e(kτ)
+    + D(M e(kτ))_i + b) dt + G dW, discretized exactly (no time-stepping error)."""
+    from scipy.stats import beta
+
+    s = c.subsystem
+    a, B, D, G, b = s.A[0, 0], s.B[0, 0], s.D[0, 0], s.G[0, 0], s.b[0]
+    acl = a + B * c.K[0, 0]
+    ph = math.exp(acl * TAU)
+    gam = (ph - 1.0) / acl
+    sd = math.sqrt(G * G * (math.exp(2 * acl * TAU) - 1.0) / (2 * acl))
+    rng = np.random.default_rng(seed)
+    e = np.zeros((runs, N))
+    bad = np.zeros(runs, dtype=bool)
+    for _ in range(horizon):
+        Me = np.roll(e, 1, axis=1) + np.roll(e, -1, axis=1)
+        e = ph * e + gam * (B * c.F[0, 0] * e + D * Me + b) + sd * rng.standard_normal(e.shape)
+        bad |= np.linalg.norm(e, axis=1) >= eps
+    k = int(bad.sum())
+    lo = beta.ppf(0.0005, k, runs - k + 1) if k else 0.0  # 99.9 % one-sided lower bound
+    return k / runs, lo
+
+
+def test_monte_carlo_respects_the_sound_bound_and_breaks_the_paper_bound():
+    N = 100
+    for mode in ("sound", "paper"):
+        nc = network_cert(mode, N=N)
+        c = nc.certificates[0]
+        for eps in (0.4, 4.2):
+            p_hat, p_lo = mc_ring_closeness(c, N, eps, 12, 20_000, seed=1)
+            bound = ctabs.closeness_bound(nc, eps, 12, 0.0)
+            if mode == "sound":
+                assert p_lo <= bound
+            elif eps == 0.4:
+                # the paper's constants promise ~1e-6, the closed loop exceeds 0.4 half the time
+                assert bound < 1e-4 and p_lo > 0.4
