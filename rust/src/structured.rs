@@ -298,8 +298,6 @@ impl Plan {
         let mut ops = Vec::with_capacity(d);
         // per axis, per choice: (op id, whole-cell offset)
         let mut ch_op = vec![(0usize, 0isize); n_ch * d];
-        let mut buf_a = Vec::new();
-        let mut buf_b = Vec::new();
         for (j, ax) in axes.iter().enumerate() {
             let mut vals: Vec<f64> = (0..n_ch).map(|c| shifts[c * d + j]).collect();
             let tol = share_tol(ax, vals.iter().fold(0.0f64, |a, v| a.max(v.abs())));
@@ -317,15 +315,18 @@ impl Plan {
                         continue;
                     }
                     let k = k as isize;
-                    let ok = (0..ax.count as isize).all(|i| {
-                        axis_row(ax, i, s, cutoff, &mut buf_a);
-                        axis_row(ax, i + k, rep.0, cutoff, &mut buf_b);
-                        buf_a.len() == buf_b.len()
-                            && buf_a
-                                .iter()
-                                .zip(&buf_b)
-                                .all(|(a, b)| a.0 == b.0 && (a.1 - b.1).abs() <= tol)
-                    });
+                    let ok = (0..ax.count as isize)
+                        .into_par_iter()
+                        .with_min_len(4096)
+                        .all(|i| {
+                            let (mut a, mut b) = (Vec::new(), Vec::new());
+                            axis_row(ax, i, s, cutoff, &mut a);
+                            axis_row(ax, i + k, rep.0, cutoff, &mut b);
+                            a.len() == b.len()
+                                && a.iter()
+                                    .zip(&b)
+                                    .all(|(a, b)| a.0 == b.0 && (a.1 - b.1).abs() <= tol)
+                        });
                     if ok {
                         found = Some((ri, k));
                         break;
@@ -742,28 +743,37 @@ fn pass(op: &AxisOp, input: &[f64], in_shape: &[usize], a: usize, out: &mut [f64
     }
     let base = op.row0 + op.c;
     if a == d - 1 {
-        const LINES: usize = 64;
+        // Work items are (line, block of rows), so a single long line (1-D grids) is
+        // split across threads too.
+        const BLK: usize = 4096;
         let n_in_u = n_in as usize;
-        out.par_chunks_mut(nr * LINES)
-            .enumerate()
-            .for_each(|(ci, chunk)| {
-                for (li, oline) in chunk.chunks_mut(nr).enumerate() {
-                    let o = ci * LINES + li;
-                    let iline = &input[o * n_in_u..(o + 1) * n_in_u];
-                    oline.fill(0.0);
-                    for t in 0..op.w {
-                        let off = base + t as isize;
-                        let r_lo = (-off).max(0);
-                        let r_hi = (nr as isize).min(n_in - off);
-                        if r_hi <= r_lo {
-                            continue;
-                        }
-                        let (r_lo, r_hi) = (r_lo as usize, r_hi as usize);
-                        let cf = &op.coef[t * nr + r_lo..t * nr + r_hi];
-                        let s0 = (r_lo as isize + off) as usize;
-                        let src = &iline[s0..s0 + (r_hi - r_lo)];
-                        simd::axpy_v(&mut oline[r_lo..r_hi], cf, src);
+        let nblk = nr.div_ceil(BLK);
+        let ptr = SyncPtr(out.as_mut_ptr());
+        let ptr = &ptr;
+        (0..outer * nblk)
+            .into_par_iter()
+            .with_min_len(16)
+            .for_each(|it| {
+                let o = it / nblk;
+                let b0 = (it % nblk) * BLK;
+                let b1 = (b0 + BLK).min(nr);
+                // SAFETY: work item (o, block) alone writes out[o, b0..b1].
+                let oline =
+                    unsafe { std::slice::from_raw_parts_mut(ptr.0.add(o * nr + b0), b1 - b0) };
+                let iline = &input[o * n_in_u..(o + 1) * n_in_u];
+                oline.fill(0.0);
+                for t in 0..op.w {
+                    let off = base + t as isize;
+                    let r_lo = (-off).max(b0 as isize);
+                    let r_hi = (b1 as isize).min(n_in - off);
+                    if r_hi <= r_lo {
+                        continue;
                     }
+                    let (r_lo, r_hi) = (r_lo as usize, r_hi as usize);
+                    let cf = &op.coef[t * nr + r_lo..t * nr + r_hi];
+                    let s0 = (r_lo as isize + off) as usize;
+                    let src = &iline[s0..s0 + (r_hi - r_lo)];
+                    simd::axpy_v(&mut oline[r_lo - b0..r_hi - b0], cf, src);
                 }
             });
     } else {
@@ -1139,6 +1149,73 @@ mod tests {
                 );
             }
             assert_eq!(p1, p2, "case {case}");
+        }
+    }
+
+    /// Axes longer than one pass block (4096 rows), so lines are split across work items.
+    #[test]
+    fn long_axes_match_core_sparse_engine() {
+        use crate::kernel::{build, KernelSpec};
+        use crate::mdp::MdpRef;
+        use crate::vi::{value_iteration, Problem};
+        for (lower, upper, counts, sigma) in [
+            (vec![0.0], vec![9.0], vec![9001usize], vec![1.7e-3]),
+            (
+                vec![-1.0, 0.0],
+                vec![1.0, 2.0],
+                vec![3, 8200],
+                vec![0.0, 4e-4],
+            ),
+        ] {
+            let g = Grid::new(&lower, &upper, &counts).unwrap();
+            let d = g.dim();
+            let e = g.widths[d - 1];
+            let mut shifts = Vec::new();
+            for k in [-2.0, 0.0, 1.0, 0.37] {
+                for j in 0..d {
+                    shifts.push(if j == d - 1 { k * e } else { 0.0 });
+                }
+            }
+            let n_u = shifts.len() / d;
+            let spec = KernelSpec {
+                grid: &g,
+                shifts: &shifts,
+                sigma: &sigma,
+                cutoff: 1e-12,
+                n_internal: 1,
+            };
+            let (m, _) = build(spec, u64::MAX).unwrap();
+            let rg: Vec<i64> = m.row_groups.iter().map(|&x| x as i64).collect();
+            let ip: Vec<i64> = m.indptr.iter().map(|&x| x as i64).collect();
+            let r = MdpRef {
+                n_states: m.n_states,
+                row_groups: &rg,
+                indptr: &ip,
+                indices: &m.indices,
+                data: &m.data,
+                n_internal: 1,
+            };
+            let n = m.n_states;
+            let safe: Vec<bool> = (0..n).map(|s| s + 1 < n && s % 997 != 0).collect();
+            let h = 3;
+            let (mut v1, mut p1) = (vec![0.0; (h + 1) * n], vec![0u8; h * n]);
+            let pb = Problem {
+                safe: &safe,
+                target: None,
+                horizon: h,
+            };
+            value_iteration(&r, &pb, &mut v1, &mut p1, &mut || false).unwrap();
+            let plan = Plan::new(Axis1d::from_grid(&g, &sigma), &shifts, n_u, 1, 1e-12).unwrap();
+            let (mut v2, mut p2) = (vec![0.0; (h + 1) * n], vec![0u8; h * n]);
+            plan.run(&safe, None, h, &mut v2, true, &mut p2, &mut || false)
+                .unwrap();
+            let md = v1
+                .iter()
+                .zip(&v2)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f64::max);
+            assert!(md <= 1e-12, "max diff {md}");
+            assert_eq!(p1, p2);
         }
     }
 
