@@ -218,3 +218,23 @@ def test_errors_name_the_argument():
     assert not _structured.applies(None)
     with pytest.raises(InvalidArgumentError):
         _structured.value_iteration(None, safe, None, 3)
+
+
+def test_memory_is_linear_in_states_not_in_nonzeros():
+    # 60^3 cells × 27 inputs × a 9^3 stencil: the stored kernel would hold ~4e9 nonzeros
+    # (~50 GB); the structured engine needs a few arrays of the grid's size.
+    import resource
+
+    shifts = list(itertools.product([-1, 0, 1], repeat=3))
+    grid, inputs, sigma = _lattice_case(60, 0.0, 0.6, shifts)
+    mdp = ctabs.build_mdp(grid, inputs, noise_std=sigma, materialize=False)
+    assert mdp.nnz > 3e9
+    info = _structured.plan_info(mdp.structure)
+    assert info["working_bytes"] < 4 * 8 * 64**3
+    safe = np.append(np.ones(grid.n_cells, bool), False)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB
+    values, policy = _structured.value_iteration(mdp.structure, safe, None, 3)
+    grown = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) * 1024
+    outputs = values.nbytes + policy.nbytes
+    assert grown < outputs + 2 * info["working_bytes"] + 64 * 2**20
+    assert 0 < values[0].max() <= 1
