@@ -425,6 +425,12 @@ def render_report(d: dict[str, Any]) -> str:
     row(f"closeness bound at ε = {_f(g['eps'])}", lambda x: b[x]["closeness_bound"], _p)
     row("P_abs − P_close", lambda x: b[x]["end_to_end_lower"], _p)
     row("ε for closeness ≥ 0.9", lambda x: b[x]["eps_for_closeness_0.9"])
+    cc = (d.get("monte_carlo") or {}).get("curve_checks") or {}
+    if cc:
+        row(
+            "closeness bound contradicted by Monte Carlo at ε ∈",
+            lambda x: _ranges(cc[x]["eps_ranges"]) if cc[x]["contradicted"] else "never",
+        )
     add("")
     pr = d.get("paper_reference")
     if pr:
