@@ -154,24 +154,33 @@ fn row_dot_runs(m: &MdpRef<'_>, runs: &Runs, r: usize, v: &[f64]) -> f64 {
     unsafe {
         let mut d = *m.indptr.get_unchecked(r) as usize;
         let (q0, q1) = (*runs.ptr.get_unchecked(r), *runs.ptr.get_unchecked(r + 1));
-        let (mut s0, mut s1) = (0.0f64, 0.0f64);
+        // Four sums carried across the runs: runs are short (a stencil's width), so
+        // per-run accumulators would leave the adds latency bound.
+        let (mut s0, mut s1, mut s2, mut s3) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
         for q in q0..q1 {
             let st = *runs.start.get_unchecked(q) as usize;
             let l = *runs.len.get_unchecked(q) as usize;
-            let dat = m.data.get_unchecked(d..d + l);
-            let val = v.get_unchecked(st..st + l);
+            let dat = m.data.as_ptr().add(d);
+            let val = v.as_ptr().add(st);
             let mut k = 0;
-            while k + 1 < l {
-                s0 += dat.get_unchecked(k) * val.get_unchecked(k);
-                s1 += dat.get_unchecked(k + 1) * val.get_unchecked(k + 1);
+            while k + 4 <= l {
+                s0 += *dat.add(k) * *val.add(k);
+                s1 += *dat.add(k + 1) * *val.add(k + 1);
+                s2 += *dat.add(k + 2) * *val.add(k + 2);
+                s3 += *dat.add(k + 3) * *val.add(k + 3);
+                k += 4;
+            }
+            if k + 2 <= l {
+                s0 += *dat.add(k) * *val.add(k);
+                s1 += *dat.add(k + 1) * *val.add(k + 1);
                 k += 2;
             }
             if k < l {
-                s0 += dat.get_unchecked(k) * val.get_unchecked(k);
+                s2 += *dat.add(k) * *val.add(k);
             }
             d += l;
         }
-        s0 + s1
+        (s0 + s1) + (s2 + s3)
     }
 }
 
