@@ -253,7 +253,8 @@ fn count(ctx: &Ctx<'_>) -> (KernelStats, Vec<usize>) {
     let n_states = g.n_cells + 1;
     let n_choices = g.n_cells * n_u + 1;
     let nnz = nnz_cells + 1;
-    let bytes = nnz as u64 * BYTES_PER_NNZ + (n_choices as u64 + n_states as u64 + 2) * 8;
+    // the same estimate as kernel.rs (index arrays twice: usize in Rust, int64 copies)
+    let bytes = nnz as u64 * BYTES_PER_NNZ + 2 * (n_choices as u64 + n_states as u64 + 2) * 8;
     (
         KernelStats {
             n_states,
@@ -327,22 +328,29 @@ pub fn build(spec: &AffineSpec<'_>, memory_limit: u64) -> CoreResult<(SparseMdp,
             for u in 0..n_u {
                 ctx.row(&centre, u, &mut parts, &mut buf);
                 let row_start = pos;
-                let lens: Vec<usize> = (0..d).map(|j| parts.offs[j + 1] - parts.offs[j]).collect();
-                if lens.iter().all(|&l| l > 0) {
-                    // odometer over the axes, last axis fastest: flat-index order
+                let mut lens = [0usize; 16];
+                for j in 0..d {
+                    lens[j] = parts.offs[j + 1] - parts.offs[j];
+                }
+                if lens[..d].iter().all(|&l| l > 0) {
+                    // odometer over the outer axes, the last axis as the inner run:
+                    // flat-index order; the product is associated as in kernel.rs
+                    let last = &parts.ent[parts.offs[d - 1]..parts.offs[d]];
                     let mut k = [0usize; 16];
                     'entries: loop {
                         let mut col = 0usize;
                         let mut p = 1.0f64;
-                        for j in 0..d {
+                        for j in 0..d - 1 {
                             let (c, v) = parts.ent[parts.offs[j] + k[j]];
                             col += c * strides[j];
                             p *= v;
                         }
-                        idx[pos] = col as u32;
-                        val[pos] = p;
-                        pos += 1;
-                        let mut j = d;
+                        for &(c, v) in last {
+                            idx[pos] = (col + c) as u32;
+                            val[pos] = p * v;
+                            pos += 1;
+                        }
+                        let mut j = d - 1;
                         loop {
                             if j == 0 {
                                 break 'entries;
