@@ -257,7 +257,9 @@ pub enum Layout {
     Plain,
     /// Runs of consecutive columns ([`Runs`], encoded once per call).
     Runs,
-    /// Runs when they average at least two columns, else plain.
+    /// Currently [`Layout::Plain`]: measured on grid kernels (runs of ~7 columns), the
+    /// runs layout saves bandwidth but its per-run overhead and its encoding (~4 steps'
+    /// time per call) ate the gain.
     Auto,
 }
 
@@ -304,7 +306,7 @@ pub fn value_iteration_with<P: PolicyInt>(
         Layout::Plain => None,
         _ if h == 0 => None,
         Layout::Runs => Some(encode_runs(m)),
-        Layout::Auto => Some(encode_runs(m)).filter(|r| 2 * r.start.len() <= m.data.len()),
+        Layout::Auto => None,
     };
     let runs = runs.as_ref();
     let term = &mut values[h * n..];
