@@ -183,3 +183,30 @@ def test_check_and_export_prism(tmp_path: Path) -> None:
     assert n_states == 22 and n_choices >= 22 and nnz >= n_choices
     lab = (tmp_path / "prism" / "class0.lab").read_text()
     assert "safe" in lab
+
+
+def test_internal_inputs_through_the_command(tmp_path: Path) -> None:
+    """D̃ ≠ 0: `check` reports the enumerated ŵ set, `export-prism` writes an MDP with a
+    choice per (input, ŵ), and given w_points that miss a value exit with status 2."""
+    text = SMALL.replace(
+        "noise_std = [0.02]",
+        "noise_std = [0.02]\nD_tilde = [[0.01]]\nW_hat = { lower = [40.0], upper = [42.0] }",
+    )
+    f = tmp_path / "coupled.toml"
+    f.write_text(text)
+    r = _ctabs("check", str(f), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    # ring of 3: ŵ_i = sum of two of the 21 centres, i.e. 41 values
+    assert "41 reachable values, the MDP ranges over 41" in r.stdout
+    r = _ctabs("export-prism", str(f), str(tmp_path / "prism"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    n_states, n_choices, _ = (
+        int(x) for x in (tmp_path / "prism" / "class0.tra").read_text().splitlines()[0].split()
+    )
+    assert n_states == 22 and n_choices >= 21 * 5 * 41
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("D_tilde = [[0.01]]", "D_tilde = [[0.01]]\nw_points = [41.0]"))
+    r = _ctabs("run", str(bad), "--out", str(tmp_path / "o"), cwd=tmp_path)
+    assert r.returncode == 2
+    assert "abstraction.w_points" in r.stderr and "misses 40 of the 41" in r.stderr
+    assert not (tmp_path / "o").exists()
