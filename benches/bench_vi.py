@@ -3,10 +3,10 @@ NumPy/SciPy CSR baseline, in one run, on the same MDP.
 
 Usage: python benches/bench_vi.py [--n 250] [--dim 2] [--horizon 50] [--repeat 3]
 
-Prints the kernel build rate, the median time of each solver (Storm: model checking
-only, the model already built), nonzeros processed per second (nnz × horizon / time)
-and the ratios. The values are compared too: a benchmark of wrong answers is no
-benchmark.
+Prints the kernel build rate, the median time of each solver (repeats interleaved;
+Storm: model checking only, the model already built), nonzeros processed per second
+(nnz × horizon / time) and the ratios. The values are compared too: a benchmark of
+wrong answers is no benchmark.
 """
 
 from __future__ import annotations
@@ -49,15 +49,6 @@ def scipy_safety(mdp: ctabs.FiniteMDP, safe: np.ndarray, horizon: int) -> np.nda
     return v
 
 
-def median_time(f, repeat: int) -> tuple[float, object]:
-    times, out = [], None
-    for _ in range(repeat):
-        t = time.perf_counter()
-        out = f()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times), out
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=250, help="cells per axis")
@@ -76,12 +67,10 @@ def main() -> None:
     )
     print(f"kernel build (ctabs.build_mdp): {t_build:.3f} s, {mdp.nnz / t_build:.3g} nnz/s")
 
-    t_ctabs, res = median_time(lambda: ctabs.safety(mdp, safe, h), args.repeat)
-    v_ctabs = res.values[0]
-    t_scipy, v_scipy = median_time(lambda: scipy_safety(mdp, safe, h), args.repeat)
-    assert np.max(np.abs(v_scipy - v_ctabs)) < 1e-9, "SciPy baseline disagrees"
-    rows = [("ctabs safety (Rust, rayon)", t_ctabs), ("NumPy/SciPy CSR baseline", t_scipy)]
-
+    solvers: dict[str, object] = {
+        "ctabs safety (Rust, rayon)": lambda: ctabs.safety(mdp, safe, h).values[0],
+        "NumPy/SciPy CSR baseline": lambda: scipy_safety(mdp, safe, h),
+    }
     if not args.no_storm:
         import stormpy
 
@@ -97,15 +86,27 @@ def main() -> None:
         )
         prop = stormpy.parse_properties(f'Pmin=? [F<={h} !"safe"]')[0]
 
-        def storm():
-            return stormpy.model_checking(model, prop, only_initial_states=False)
+        def storm() -> np.ndarray:
+            r = stormpy.model_checking(model, prop, only_initial_states=False)
+            return 1.0 - np.array(r.get_value_vector())
 
-        t_storm, r = median_time(storm, args.repeat)
-        v_storm = 1.0 - np.array(r.get_value_vector())
-        err = np.max(np.abs(v_storm - v_ctabs))
-        print(f"max |ctabs − Storm| over all states: {err:.2e}")
-        assert err < 1e-9, "Storm disagrees"
-        rows.append((f'Storm Pmin=? [F<={h} !"safe"] (model checking)', t_storm))
+        solvers[f'Storm Pmin=? [F<={h} !"safe"] (model checking)'] = storm
+
+    # Interleaved repeats, so a burst of load from elsewhere hits every solver alike.
+    times: dict[str, list[float]] = {k: [] for k in solvers}
+    values: dict[str, np.ndarray] = {}
+    for _ in range(args.repeat):
+        for name, f in solvers.items():
+            t = time.perf_counter()
+            values[name] = f()  # type: ignore[operator]
+            times[name].append(time.perf_counter() - t)
+    ref = values["ctabs safety (Rust, rayon)"]
+    for name, v in list(values.items())[1:]:
+        err = float(np.max(np.abs(v - ref)))
+        print(f"max |ctabs − {name.split(' ')[0]}| over all states: {err:.2e}")
+        assert err < 1e-9, f"{name} disagrees with ctabs"
+    rows = [(name, statistics.median(ts)) for name, ts in times.items()]
+    t_ctabs = rows[0][1]
 
     print(f"\nhorizon {h}, median of {args.repeat}; nnz/s = nnz × horizon / time")
     print(f"{'solver':48s} {'median s':>10s} {'nnz/s':>10s} {'ctabs speed-up':>15s}")
