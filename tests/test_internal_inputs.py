@@ -280,3 +280,16 @@ def test_randomized_coupled_abstractions_sound() -> None:
         checked += 1
         nontrivial += d["guarantee"]["p_abs"] >= 0.5
     assert checked >= 4 and nontrivial >= 2
+
+
+def test_deterministic_successor_on_a_cell_face_is_refused() -> None:
+    """R̃ = 0 and D̃ = ½: ŵ is a multiple of the cell width η (centres are multiples of
+    η = 2/11), so D̃ŵ is a multiple of η/2 and odd multiples put x + D̃ŵ exactly on a cell
+    face, where rounding decides the successor."""
+    base = {"noise_std = [0.15]\n": ""}
+    with pytest.raises(ConditionError) as ei:
+        ctabs.run_model(_model(**base, **{"D_tilde = [[0.02]]": "D_tilde = [[0.5]]"}))
+    assert ei.value.condition == "face_tie"
+    # a generic D̃ (no exact face hits) is accepted, and so is D̃ = ½ with noise
+    ctabs.run_model(_model(**base, **{"D_tilde = [[0.02]]": "D_tilde = [[0.013]]"}), simulate=False)
+    ctabs.run_model(_model(**{"D_tilde = [[0.02]]": "D_tilde = [[0.5]]"}), simulate=False)

@@ -446,8 +446,51 @@ def _internal_inputs(
             used, source = ab.w_points, "w_points (checked to contain every reachable ŵ)"
         else:
             used, source = pts, "enumerated: every value over the neighbours' cell centres"
-        out[c.index] = {"points": used, "n_reachable": int(pts.shape[0]), "source": source}
+        out[c.index] = {
+            "points": used,
+            "reachable": pts,
+            "n_reachable": int(pts.shape[0]),
+            "source": source,
+        }
     return out
+
+
+def _check_face_ties(c: _Class, w_points: np.ndarray | None) -> None:
+    """Refuse deterministic successors that land exactly on a cell face.
+
+    On an axis without abstraction noise the successor of a centre x is the cell of
+    ``x + ν̂ + D̃ŵ``; from a centre, that point is on a face iff ``½ + s/η`` is an integer
+    (s the shift). There the cell is decided by the last bit of floating-point sums
+    that the MDP and the controller running online may evaluate in different orders, so
+    the MDP need not describe the abstraction that is run. This happens for lattice-
+    aligned shifts of half a cell (e.g. D̃ = ½ with ŵ a sum of centres); with noise on
+    the axis the kernel is continuous in the shift and a last-bit difference is harmless.
+    """
+    from ctabs.exceptions import ConditionError
+
+    ab = c.model.abstraction
+    sigma = np.zeros(c.model.n) if ab.noise_std is None else np.asarray(ab.noise_std)
+    det = np.nonzero(sigma == 0)[0]
+    if det.size == 0:
+        return
+    shifts = ab.inputs[:, det]
+    if ab.D_tilde is not None and w_points is not None:
+        dw = w_points @ ab.D_tilde.T
+        shifts = (shifts[:, None, :] + dw[None, :, det]).reshape(-1, det.size)
+    eta = np.asarray(c.grid.widths, dtype=float)[det]
+    r = shifts / eta + 0.5
+    off = np.abs(r - np.round(r))
+    bad = np.argwhere(off < 1e-9)
+    if bad.size:
+        k, j = bad[0]
+        raise ConditionError(
+            f"class {c.index}: a deterministic abstract successor lands exactly on a cell "
+            f"face (axis {int(det[j])}: shift ν̂ + D̃ŵ = {shifts[k, j]:.6g} is "
+            f"{r[k, j] - 0.5:.6g} cell widths), where floating-point rounding decides the "
+            "cell; the MDP's guarantee would not be reliable. Shift the inputs or D̃ by a "
+            "fraction of a cell, change the grid, or add abstraction noise on that axis",
+            condition="face_tie",
+        )
 
 
 # --------------------------------------------------------------------------- result
@@ -754,6 +797,8 @@ def run_model(
             if ab.D_tilde is not None:
                 kw["D_tilde"] = ab.D_tilde
                 kw["w_points"] = w_sets[c.index]["points"]
+            # extra (unreachable) given points only lower the min over ŵ: check the reachable
+            _check_face_ties(c, w_sets[c.index]["reachable"] if c.index in w_sets else None)
             c.mdp = ct.build_mdp(c.grid, ab.inputs, **kw)
             t_build = time.perf_counter() - t1
             safe, target = _abstract_spec(c, eps, spec.kind)
