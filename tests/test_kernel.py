@@ -89,7 +89,10 @@ def test_kernel_matches_scipy(p):
             ref, drop = reference_row(grid, s, inputs[iu], sigma, cutoff)
             dropped = max(dropped, drop)
             got = A[s * n_u + iu].toarray().ravel()
-            assert np.array_equal(got[:-1] > 0, ref[:-1] > 0), (s, iu)
+            # Same support, except where SciPy underflows to 0 a little earlier than
+            # erfc (subnormal numbers, far below any probability that matters).
+            differ = (got[:-1] > 0) != (ref[:-1] > 0)
+            assert np.all(np.maximum(got[:-1], ref[:-1])[differ] < 1e-290), (s, iu)
             np.testing.assert_allclose(got[:-1], ref[:-1], rtol=1e-12, atol=1e-300)
             assert abs(got[-1] - ref[-1]) < 1e-14
             assert abs(got.sum() - 1.0) < 1e-14

@@ -251,10 +251,14 @@ fn value_iteration<'py>(
         "auto" => vi::Layout::Auto,
         "plain" => vi::Layout::Plain,
         "runs" => vi::Layout::Runs,
+        "offsets" => vi::Layout::Offsets,
         _ => {
             return Err(to_pyerr(
                 py,
-                CoreError::invalid("layout", format!("{layout:?} is not auto, plain or runs")),
+                CoreError::invalid(
+                    "layout",
+                    format!("{layout:?} is not auto, plain, runs or offsets"),
+                ),
             ))
         }
     };

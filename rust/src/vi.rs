@@ -184,12 +184,106 @@ fn row_dot_runs(m: &MdpRef<'_>, runs: &Runs, r: usize, v: &[f64]) -> f64 {
     }
 }
 
+/// Column indices as 16-bit offsets from a per-row base, aligned with `data`; a trailing
+/// entry into a state whose value is always 0 (the sink: never safe, never a target) is
+/// dropped from the row. 10 bytes per nonzero instead of 12 on grid kernels, whose rows
+/// span a few grid lines.
+#[derive(Debug, Default)]
+pub struct Offsets {
+    pub base: Vec<u32>,
+    pub len: Vec<u32>,
+    pub off: Vec<u16>,
+}
+
+/// Encodes `m` as [`Offsets`], or `None` when some row spans more than 65535 columns
+/// (before its trailing dead entry). `dead[s]`: the value of `s` is 0 at every step.
+pub fn encode_offsets(m: &MdpRef<'_>, dead: &[bool]) -> Option<Offsets> {
+    let n_rows = m.indptr.len() - 1;
+    let mut off = vec![0u16; m.data.len()];
+    let mut base = vec![0u32; n_rows];
+    let mut len = vec![0u32; n_rows];
+    // Disjoint output slices per block of rows, filled in parallel.
+    let mut tasks = Vec::with_capacity(n_rows / RUN_CHUNK + 1);
+    {
+        let (mut o, mut b, mut l) = (&mut off[..], &mut base[..], &mut len[..]);
+        let mut r0 = 0;
+        while r0 < n_rows {
+            let r1 = (r0 + RUN_CHUNK).min(n_rows);
+            let nnz = (m.indptr[r1] - m.indptr[r0]) as usize;
+            let (oa, ob) = std::mem::take(&mut o).split_at_mut(nnz);
+            let (ba, bb) = std::mem::take(&mut b).split_at_mut(r1 - r0);
+            let (la, lb) = std::mem::take(&mut l).split_at_mut(r1 - r0);
+            tasks.push((r0, r1, oa, ba, la));
+            o = ob;
+            b = bb;
+            l = lb;
+            r0 = r1;
+        }
+    }
+    let ok = tasks.into_par_iter().all(|(r0, r1, o, b, l)| {
+        let first = m.indptr[r0] as usize;
+        for r in r0..r1 {
+            let (a, mut z) = (m.indptr[r] as usize, m.indptr[r + 1] as usize);
+            if z > a && dead[m.indices[z - 1] as usize] {
+                z -= 1;
+            }
+            let cols = &m.indices[a..z];
+            let lo = cols.iter().copied().min().unwrap_or(0);
+            let hi = cols.iter().copied().max().unwrap_or(0);
+            if hi - lo > u16::MAX as u32 {
+                return false;
+            }
+            b[r - r0] = lo;
+            l[r - r0] = (z - a) as u32;
+            for (k, &c) in cols.iter().enumerate() {
+                o[a - first + k] = (c - lo) as u16;
+            }
+        }
+        true
+    });
+    ok.then_some(Offsets { base, len, off })
+}
+
+#[inline]
+fn row_dot_offsets(m: &MdpRef<'_>, q: &Offsets, r: usize, v: &[f64]) -> f64 {
+    // SAFETY: encoded from validated indices: base + off < n_states = v.len() for the
+    // first len[r] entries of the row, which lie within indptr[r]..indptr[r+1].
+    unsafe {
+        let a = *m.indptr.get_unchecked(r) as usize;
+        let n = *q.len.get_unchecked(r) as usize;
+        let vb = v.as_ptr().add(*q.base.get_unchecked(r) as usize);
+        let dat = m.data.as_ptr().add(a);
+        let off = q.off.as_ptr().add(a);
+        let (mut s0, mut s1, mut s2, mut s3) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+        let mut k = 0;
+        while k + 4 <= n {
+            s0 += *dat.add(k) * *vb.add(*off.add(k) as usize);
+            s1 += *dat.add(k + 1) * *vb.add(*off.add(k + 1) as usize);
+            s2 += *dat.add(k + 2) * *vb.add(*off.add(k + 2) as usize);
+            s3 += *dat.add(k + 3) * *vb.add(*off.add(k + 3) as usize);
+            k += 4;
+        }
+        while k < n {
+            s0 += *dat.add(k) * *vb.add(*off.add(k) as usize);
+            k += 1;
+        }
+        (s0 + s1) + (s2 + s3)
+    }
+}
+
+/// The column encoding chosen for one value iteration.
+enum Cols {
+    Plain,
+    Runs(Runs),
+    Offsets(Offsets),
+}
+
 /// One Bellman step for the states `s0 .. s0 + out.len()`.
 #[inline]
 #[allow(clippy::too_many_arguments)]
 fn step_chunk<P: PolicyInt>(
     m: &MdpRef<'_>,
-    runs: Option<&Runs>,
+    cols: &Cols,
     pb: &Problem<'_>,
     s0: usize,
     next: &[f64],
@@ -217,9 +311,10 @@ fn step_chunk<P: PolicyInt>(
         while r < r1 {
             let mut g = f64::INFINITY;
             for rr in r..r + ni {
-                let x = match runs {
-                    Some(q) => row_dot_runs(m, q, rr, next),
-                    None => row_dot(m, rr, next),
+                let x = match cols {
+                    Cols::Plain => row_dot(m, rr, next),
+                    Cols::Runs(q) => row_dot_runs(m, q, rr, next),
+                    Cols::Offsets(q) => row_dot_offsets(m, q, rr, next),
                 };
                 g = g.min(x);
             }
@@ -257,9 +352,12 @@ pub enum Layout {
     Plain,
     /// Runs of consecutive columns ([`Runs`], encoded once per call).
     Runs,
-    /// Currently [`Layout::Plain`]: measured on grid kernels (runs of ~7 columns), the
-    /// runs layout saves bandwidth but its per-run overhead and its encoding (~4 steps'
-    /// time per call) ate the gain.
+    /// 16-bit offsets from a per-row base ([`Offsets`]), falling back to plain when a
+    /// row spans more than 65535 columns.
+    Offsets,
+    /// Currently [`Layout::Offsets`] (with its fallback). Measured on grid kernels (runs
+    /// of ~7 columns), the runs layout saves more bandwidth, but its per-run overhead
+    /// and its encoding (~4 steps' time per call) ate the gain.
     Auto,
 }
 
@@ -302,13 +400,18 @@ pub fn value_iteration_with<P: PolicyInt>(
             "output buffers have the wrong size",
         ));
     }
-    let runs = match layout {
-        Layout::Plain => None,
-        _ if h == 0 => None,
-        Layout::Runs => Some(encode_runs(m)),
-        Layout::Auto => None,
+    let dead: Vec<bool> = (0..n)
+        .map(|s| !pb.safe[s] && !pb.target.is_some_and(|t| t[s]))
+        .collect();
+    let cols = match layout {
+        Layout::Plain => Cols::Plain,
+        _ if h == 0 => Cols::Plain,
+        Layout::Runs => Cols::Runs(encode_runs(m)),
+        Layout::Offsets | Layout::Auto => {
+            encode_offsets(m, &dead).map_or(Cols::Plain, Cols::Offsets)
+        }
     };
-    let runs = runs.as_ref();
+    let cols = &cols;
     let term = &mut values[h * n..];
     for s in 0..n {
         term[s] = match pb.target {
@@ -328,7 +431,7 @@ pub fn value_iteration_with<P: PolicyInt>(
             .zip(pol.par_chunks_mut(CHUNK))
             .enumerate()
             .for_each_init(Vec::new, |scratch, (c, (o, p))| {
-                step_chunk(m, runs, pb, c * CHUNK, next, o, p, scratch)
+                step_chunk(m, cols, pb, c * CHUNK, next, o, p, scratch)
             });
     }
     Ok(())
@@ -476,7 +579,7 @@ mod tests {
             .collect();
         let h = 8;
         let mut out = vec![];
-        for lay in [Layout::Plain, Layout::Runs] {
+        for lay in [Layout::Plain, Layout::Runs, Layout::Offsets] {
             let mut v = vec![0.0; (h + 1) * m.n_states];
             let mut p = vec![0u8; h * m.n_states];
             let pb = Problem {
@@ -487,8 +590,10 @@ mod tests {
             value_iteration_with(&r, &pb, lay, &mut v, &mut p, &mut || false).unwrap();
             out.push((v, p));
         }
-        for (a, b) in out[0].0.iter().zip(&out[1].0) {
-            assert!((a - b).abs() < 1e-14);
+        for o in &out[1..] {
+            for (a, b) in out[0].0.iter().zip(&o.0) {
+                assert!((a - b).abs() < 1e-14);
+            }
         }
         assert!(out[0].0.iter().any(|&x| x > 0.01 && x < 0.99));
     }
