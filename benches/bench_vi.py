@@ -61,6 +61,10 @@ def main() -> None:
 
     mdp, safe, t_build = build(args.n, args.dim)
     work = mdp.nnz * h
+    # Rows of unsafe states are never evaluated: count the nonzeros actually multiplied.
+    rg, ip = mdp.row_groups, mdp.indptr
+    per_state = ip[rg[1:]] - ip[rg[:-1]]
+    processed = int(per_state[safe].sum()) * h
     print(
         f"MDP: {args.dim}-D, {args.n}^{args.dim} cells, {mdp.n_states} states, "
         f"{mdp.n_choices} choices, {mdp.nnz:.4g} nonzeros; {os.cpu_count()} cores"
@@ -108,10 +112,16 @@ def main() -> None:
     rows = [(name, statistics.median(ts)) for name, ts in times.items()]
     t_ctabs = rows[0][1]
 
-    print(f"\nhorizon {h}, median of {args.repeat}; nnz/s = nnz × horizon / time")
-    print(f"{'solver':48s} {'median s':>10s} {'nnz/s':>10s} {'ctabs speed-up':>15s}")
+    print(
+        f"\nhorizon {h}, median of {args.repeat}; nnz/s = nnz × horizon / time; "
+        f"evaluated nnz/s counts only the rows of safe states ({processed / work:.0%})"
+    )
+    print(
+        f"{'solver':48s} {'median s':>10s} {'nnz/s':>10s} {'evaluated':>10s} "
+        f"{'ctabs speed-up':>15s}"
+    )
     for name, t in rows:
-        print(f"{name:48s} {t:10.3f} {work / t:10.3g} {t / t_ctabs:14.2f}x")
+        print(f"{name:48s} {t:10.3f} {work / t:10.3g} {processed / t:10.3g} {t / t_ctabs:14.2f}x")
 
 
 if __name__ == "__main__":
