@@ -136,3 +136,41 @@ def test_value_arrays_beyond_the_memory_limit_are_refused():
     mdp = ctabs.FiniteMDP.from_csr([0, 1], [0], [1.0], [0, 1])
     with pytest.raises(ctabs.MemoryLimitError, match="horizon"):
         ctabs.safety(mdp, [True], 10**15)
+
+
+@pytest.mark.parametrize("wide", [False, True])
+def test_column_layouts_agree(wide):
+    """The private layouts (plain u32, runs, 16-bit offsets with fallback) give the same
+    values and policy; `wide` adds a row spanning more than 65535 states, which forces
+    the offsets layout back to plain."""
+    from ctabs import _core
+
+    grid = ctabs.Grid([0.0, 0.0], [3.0, 2.0], counts=[12, 9])
+    inputs = np.array([[0.0, 0.0], [0.3, 0.1], [-0.2, 0.0]])
+    mdp = ctabs.build_mdp(
+        grid, inputs, noise_std=[0.3, 0.2], D_tilde=np.eye(2), w_points=[[0, 0], [0.1, -0.1]]
+    )
+    c = grid.centers()
+    safe = np.append(np.all(np.abs(c - [1.5, 1.0]) < [1.2, 0.8], axis=1), False)
+    target = np.append(np.linalg.norm(c - [1.5, 1.0], axis=1) < 0.4, False)
+    if wide:
+        n = 70_000
+        rg = np.arange(n + 1)
+        ip = np.arange(n + 1) * 2
+        idx = np.stack([np.zeros(n, np.int64), np.full(n, n - 1)], axis=1).ravel()
+        mdp = ctabs.FiniteMDP.from_csr(ip, idx, np.full(2 * n, 0.5), rg)
+        safe = np.ones(n, bool)
+        safe[n // 2] = False
+        target = np.zeros(n, bool)
+        target[n - 1] = True
+    args = (mdp.n_states, mdp.row_groups, mdp.indptr, mdp.indices, mdp.data, mdp.n_internal)
+    for tgt in (None, target):
+        out = {
+            lay: _core.value_iteration(*args, safe, tgt, 9, lay)
+            for lay in ("plain", "runs", "offsets", "auto")
+        }
+        for lay, (v, p) in out.items():
+            np.testing.assert_allclose(v, out["plain"][0], rtol=0, atol=1e-14, err_msg=lay)
+            assert np.array_equal(p, out["plain"][1]), lay
+    V, _ = numpy_value_iteration(mdp, safe, target, 9)
+    np.testing.assert_allclose(out["auto"][0], V, rtol=0, atol=1e-13)
