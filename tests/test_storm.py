@@ -168,4 +168,12 @@ def test_prism_export(tmp_path):
     np.testing.assert_allclose(
         ctabs.safety(mdp, safe, 10).values[0], storm_safety(model, 10), rtol=0, atol=TOL
     )
-    assert sta.read_text().splitlines()[0] == "(s)"
+    sta_lines = sta.read_text().splitlines()
+    assert sta_lines[0] == "(i0,i1)" and len(sta_lines) == mdp.n_states + 1
+    for line in sta_lines[1:]:
+        s, cell = line.split(":")
+        if int(s) == mdp.sink:
+            assert cell == "(-1,-1)"
+        else:
+            m = tuple(int(v) for v in cell.strip("()").split(","))
+            assert grid.flat_index(m) == int(s)

@@ -347,7 +347,9 @@ class FiniteMDP:
         """Write PRISM's explicit files ``prefix.tra``, ``prefix.sta``, ``prefix.lab``.
 
         States are numbered from 0, choices per state from 0. Labels as in
-        :meth:`to_drn`. Returns the three paths.
+        :meth:`to_drn`. For an MDP on a grid, ``.sta`` gives each state its cell
+        multi-index ``(i0, ..., i{dim-1})`` (the sink: all ``-1``); otherwise the state
+        number ``(s)``. Returns the three paths.
         """
         rg, ip, idx, dat = self._arrays()
         labels = self._labels(safe, target, init)
@@ -355,8 +357,19 @@ class FiniteMDP:
         tra, sta, lab = Path(base + ".tra"), Path(base + ".sta"), Path(base + ".lab")
         _core.write_model(str(tra), "tra", self.n_states, rg, ip, idx, dat, [])
         with open(sta, "w") as f:
-            f.write("(s)\n")
-            f.write("".join(f"{s}:({s})\n" for s in range(self.n_states)))
+            g = self.grid
+            if g is not None and self.sink == g.n_cells and self.n_states == g.n_cells + 1:
+                f.write("(" + ",".join(f"i{j}" for j in range(g.dim)) + ")\n")
+                multi = g.multi_index(np.arange(g.n_cells))
+                f.write(
+                    "".join(
+                        f"{s}:({','.join(map(str, row))})\n" for s, row in enumerate(multi.tolist())
+                    )
+                )
+                f.write(f"{g.n_cells}:({','.join(['-1'] * g.dim)})\n")
+            else:
+                f.write("(s)\n")
+                f.write("".join(f"{s}:({s})\n" for s in range(self.n_states)))
         names = list(labels)
         with open(lab, "w") as f:
             f.write(" ".join(f'{i}="{n}"' for i, n in enumerate(names)) + "\n")
