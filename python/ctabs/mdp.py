@@ -317,6 +317,10 @@ class FiniteMDP:
     ) -> Path:
         """Write Storm's explicit DRN format (``stormpy.build_model_from_drn`` reads it).
 
+        With ``n_internal > 1`` every (input, internal input) pair is written as an ordinary
+        choice: the format has no max–min semantics, so Storm's values are then those of a
+        controller that also picks ŵ (an upper bound of ctabs' adversarial values).
+
         Parameters
         ----------
         path : path-like
