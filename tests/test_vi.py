@@ -122,12 +122,12 @@ def test_ctrl_c_interrupts_between_steps():
     grid = ctabs.Grid([0.0, 0.0], [1.0, 1.0], counts=[200, 200])
     mdp = ctabs.build_mdp(grid, np.zeros((8, 2)), noise_std=0.004)
     safe = np.ones(mdp.n_states, bool)
-    # About 10 s of work (8e6 nonzeros per step); the interrupt comes after 0.3 s.
+    # About 5 s of work here (8e6 nonzeros per step); the interrupt comes after 0.3 s.
     t = threading.Timer(0.3, lambda: os.kill(os.getpid(), signal.SIGINT))
     t.start()
     try:
         with pytest.raises(KeyboardInterrupt):
-            ctabs.safety(mdp, safe, 2000)
+            ctabs.safety(mdp, safe, 1000)
     finally:
         t.cancel()
 
