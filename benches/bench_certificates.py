@@ -146,7 +146,7 @@ def monte_carlo_closeness(c, N=100, eps=0.5, horizon=12, runs=20_000, seed=0):
 
 
 def modes_table():
-    """The case study in both modes, side by side (docs/modes.md)."""
+    """The case study in both modes, side by side (README, "Sound mode and paper mode")."""
     r = room()
     net = ctabs.Network.ring(r, 100)
     nu = 9.785e-5

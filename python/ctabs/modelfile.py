@@ -3,7 +3,7 @@
 The file is data only (read with :mod:`tomllib`, nothing in it is executed). Every
 problem is reported as a :class:`~ctabs.exceptions.ModelFileError` whose one-line message
 names the file and the dotted key that is wrong, and says why. The format is documented
-in ``docs/modelfile.md``.
+in the README, section "Model files".
 
 Layout (see the documentation for every key)::
 
