@@ -203,6 +203,7 @@ def child_rooms(R: int, route: str, horizon: int, repeat: int) -> dict:
             t_build=t_build,
             t_synthesis=t_syn,
             v0=float(r.values[0][centre]),
+            engine=r.engine,
         )
     elif route == "compositional":
         # R one-dimensional rooms, D̃ = 0 (decoupled, SPEC §8: the network's abstract
@@ -226,6 +227,7 @@ def child_rooms(R: int, route: str, horizon: int, repeat: int) -> dict:
             t_build=t_build,
             t_synthesis=t_syn,
             v0=float(np.prod([r.values[0][2] for r in rs])),
+            engine=rs[0].engine,
         )
     else:  # the whole compositional pipeline (certificates, bounds, MDPs, synthesis)
         model = _ring_model(R, counts=6)

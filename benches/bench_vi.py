@@ -1,12 +1,14 @@
-"""Bounded safety value iteration on one Gaussian abstraction: ctabs vs Storm vs a
-NumPy/SciPy CSR baseline, in one run, on the same MDP.
+"""Bounded safety value iteration on one Gaussian abstraction: ctabs (both engines,
+forced) vs Storm vs a NumPy/SciPy CSR baseline, in one run, on the same MDP.
 
 Usage: python benches/bench_vi.py [--n 250] [--dim 2] [--horizon 50] [--repeat 3]
 
 Prints the kernel build rate, the median time of each solver (repeats interleaved;
 Storm: model checking only, the model already built), nonzeros processed per second
-(nnz × horizon / time) and the ratios. The values are compared too: a benchmark of
-wrong answers is no benchmark.
+(nnz × horizon / time) and the ratios against ctabs' sparse engine (the stored kernel,
+``engine="sparse"``; ``ctabs.safety``'s default ``engine="auto"`` would pick the
+structured engine on this MDP, timed separately). The values are compared too: a
+benchmark of wrong answers is no benchmark.
 """
 
 from __future__ import annotations
@@ -71,8 +73,15 @@ def main() -> None:
     )
     print(f"kernel build (ctabs.build_mdp): {t_build:.3f} s, {mdp.nnz / t_build:.3g} nnz/s")
 
+    def run(engine: str) -> np.ndarray:
+        r = ctabs.safety(mdp, safe, h, engine=engine)  # type: ignore[arg-type]
+        assert r.engine == engine
+        return r.values[0]
+
+    sparse = 'ctabs safety, engine="sparse"'
     solvers: dict[str, object] = {
-        "ctabs safety (Rust, rayon)": lambda: ctabs.safety(mdp, safe, h).values[0],
+        sparse: lambda: run("sparse"),
+        'ctabs safety, engine="structured"': lambda: run("structured"),
         "NumPy/SciPy CSR baseline": lambda: scipy_safety(mdp, safe, h),
     }
     if not args.no_storm:
@@ -104,10 +113,10 @@ def main() -> None:
             t = time.perf_counter()
             values[name] = f()  # type: ignore[operator]
             times[name].append(time.perf_counter() - t)
-    ref = values["ctabs safety (Rust, rayon)"]
+    ref = values[sparse]
     for name, v in list(values.items())[1:]:
         err = float(np.max(np.abs(v - ref)))
-        print(f"max |ctabs − {name.split(' ')[0]}| over all states: {err:.2e}")
+        print(f"max |ctabs sparse − {name}| over all states: {err:.2e}")
         assert err < 1e-9, f"{name} disagrees with ctabs"
     rows = [(name, statistics.median(ts)) for name, ts in times.items()]
     t_ctabs = rows[0][1]
@@ -118,10 +127,11 @@ def main() -> None:
     )
     print(
         f"{'solver':48s} {'median s':>10s} {'nnz/s':>10s} {'evaluated':>10s} "
-        f"{'ctabs speed-up':>15s}"
+        f"{'sparse speed-up':>15s}"
     )
     for name, t in rows:
         print(f"{name:48s} {t:10.3f} {work / t:10.3g} {processed / t:10.3g} {t / t_ctabs:14.2f}x")
+    print("(structured: nnz/s is the rate the stored kernel would need; it stores none)")
 
 
 if __name__ == "__main__":

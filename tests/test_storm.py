@@ -1,6 +1,7 @@
 """Cross-check against Storm (stormpy): every state's value within 1e-9 on 1-D, 2-D and
-3-D abstractions, Gaussian, mixed and deterministic, safety and reach-avoid; also
-through ctabs' DRN and PRISM exports."""
+3-D abstractions, Gaussian, mixed and deterministic, safety and reach-avoid, for both
+engines (the stored kernel and the structured one, forced explicitly); also through
+ctabs' DRN and PRISM exports."""
 
 from __future__ import annotations
 
@@ -87,6 +88,9 @@ CASES = [
 ]
 
 
+ENGINES = ("sparse", "structured")
+
+
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
 def test_values_equal_storm(case):
     _, lower, upper, counts, inputs, noise = case
@@ -95,14 +99,18 @@ def test_values_equal_storm(case):
     safe, target = masks(grid, 0.8, 0.3)
     model = to_storm(mdp, {"safe": safe, "target": target})
     for h in (1, 7, 25):
-        ours = ctabs.safety(mdp, safe, h).values
-        np.testing.assert_allclose(ours[0], storm_safety(model, h), rtol=0, atol=TOL)
-        ours = ctabs.reach_avoid(mdp, target, safe, h).values
-        np.testing.assert_allclose(ours[0], storm_reach_avoid(model, h), rtol=0, atol=TOL)
+        storm_s, storm_ra = storm_safety(model, h), storm_reach_avoid(model, h)
+        for eng in ENGINES:
+            r = ctabs.safety(mdp, safe, h, engine=eng)
+            assert r.engine == eng
+            np.testing.assert_allclose(r.values[0], storm_s, rtol=0, atol=TOL, err_msg=eng)
+            ours = ctabs.reach_avoid(mdp, target, safe, h, engine=eng).values
+            np.testing.assert_allclose(ours[0], storm_ra, rtol=0, atol=TOL, err_msg=eng)
     # values[k] is the horizon-(h−k) problem, so Storm at h−k checks every row.
-    ours = ctabs.safety(mdp, safe, 7).values
-    for k in range(8):
-        np.testing.assert_allclose(ours[k], storm_safety(model, 7 - k), rtol=0, atol=TOL)
+    for eng in ENGINES:
+        ours = ctabs.safety(mdp, safe, 7, engine=eng).values
+        for k in range(8):
+            np.testing.assert_allclose(ours[k], storm_safety(model, 7 - k), rtol=0, atol=TOL)
 
 
 def test_nontrivial_values_are_compared():
@@ -129,15 +137,19 @@ def test_drn_export_loads_in_storm(tmp_path, case):
     assert model.nr_states == mdp.n_states and model.nr_choices == mdp.n_choices
     assert model.nr_transitions == mdp.nnz
     h = 10
-    np.testing.assert_allclose(
-        ctabs.safety(mdp, safe, h).values[0], storm_safety(model, h), rtol=0, atol=TOL
-    )
-    np.testing.assert_allclose(
-        ctabs.reach_avoid(mdp, target, safe, h).values[0],
-        storm_reach_avoid(model, h),
-        rtol=0,
-        atol=TOL,
-    )
+    for eng in ENGINES:
+        np.testing.assert_allclose(
+            ctabs.safety(mdp, safe, h, engine=eng).values[0],
+            storm_safety(model, h),
+            rtol=0,
+            atol=TOL,
+        )
+        np.testing.assert_allclose(
+            ctabs.reach_avoid(mdp, target, safe, h, engine=eng).values[0],
+            storm_reach_avoid(model, h),
+            rtol=0,
+            atol=TOL,
+        )
 
 
 def test_prism_export(tmp_path):
@@ -166,7 +178,10 @@ def test_prism_export(tmp_path):
     model = stormpy.build_model_from_explicit(str(tmp_path / "s.tra"), str(tmp_path / "s.lab"))
     assert model.nr_states == mdp.n_states and model.nr_transitions == mdp.nnz
     np.testing.assert_allclose(
-        ctabs.safety(mdp, safe, 10).values[0], storm_safety(model, 10), rtol=0, atol=TOL
+        ctabs.safety(mdp, safe, 10, engine="sparse").values[0],
+        storm_safety(model, 10),
+        rtol=0,
+        atol=TOL,
     )
     sta_lines = sta.read_text().splitlines()
     assert sta_lines[0] == "(i0,i1)" and len(sta_lines) == mdp.n_states + 1

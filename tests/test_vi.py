@@ -85,12 +85,19 @@ def test_adversarial_internal_inputs_on_an_abstraction():
     c = grid.centers()
     safe = np.append((np.abs(c[:, 0] - 2) < 1.6) & (np.abs(c[:, 1] - 1.5) < 1.2), False)
     target = np.append(np.linalg.norm(c - [2.0, 1.5], axis=1) < 0.6, False)
-    for tgt in (None, target):
-        r = ctabs.safety(mdp, safe, 12) if tgt is None else ctabs.reach_avoid(mdp, tgt, safe, 12)
-        V, P = numpy_value_iteration(mdp, safe, tgt, 12)
-        np.testing.assert_allclose(r.values, V, rtol=0, atol=1e-13)
-        assert np.array_equal(r.policy, P)
-        assert r.policy.max() < inputs.shape[0]
+    # The structured engine agrees with the kernel to 1e-12 (rounding of shared stencils).
+    for eng, tol in (("sparse", 1e-13), ("structured", 1e-12)):
+        for tgt in (None, target):
+            r = (
+                ctabs.safety(mdp, safe, 12, engine=eng)
+                if tgt is None
+                else ctabs.reach_avoid(mdp, tgt, safe, 12, engine=eng)
+            )
+            assert r.engine == eng
+            V, P = numpy_value_iteration(mdp, safe, tgt, 12)
+            np.testing.assert_allclose(r.values, V, rtol=0, atol=tol)
+            assert np.array_equal(r.policy, P)
+            assert r.policy.max() < inputs.shape[0]
     # The adversary only hurts: more internal inputs cannot raise the value.
     calm = ctabs.build_mdp(grid, inputs, noise_std=[0.3, 0.2], D_tilde=D, w_points=w[1:2])
     assert np.all(ctabs.safety(calm, safe, 12).values >= ctabs.safety(mdp, safe, 12).values)
@@ -127,7 +134,7 @@ def test_ctrl_c_interrupts_between_steps():
     t.start()
     try:
         with pytest.raises(KeyboardInterrupt):
-            ctabs.safety(mdp, safe, 1000)
+            ctabs.safety(mdp, safe, 1000, engine="sparse")
     finally:
         t.cancel()
 
@@ -174,3 +181,70 @@ def test_column_layouts_agree(wide):
             assert np.array_equal(p, out["plain"][1]), lay
     V, _ = numpy_value_iteration(mdp, safe, target, 9)
     np.testing.assert_allclose(out["auto"][0], V, rtol=0, atol=1e-13)
+
+
+def test_auto_picks_the_structured_engine_when_it_applies():
+    grid = ctabs.Grid([0.0, 0.0], [2.0, 1.0], counts=[8, 5])
+    mdp = ctabs.build_mdp(grid, [[0.0, 0.0], [0.25, -0.1]], noise_std=[0.2, 0.1])
+    safe = np.append(np.ones(grid.n_cells, bool), False)
+    safe[3] = False
+    auto = ctabs.safety(mdp, safe, 4)
+    assert auto.engine == "structured" and "structured" in repr(auto)
+    sparse = ctabs.safety(mdp, safe, 4, engine="sparse")
+    np.testing.assert_allclose(auto.values, sparse.values, rtol=0, atol=1e-12)
+    assert np.array_equal(auto.policy, sparse.policy)
+    # No structure (a user's CSR): the stored kernel.
+    user = ctabs.FiniteMDP.from_csr(mdp.indptr, mdp.indices, mdp.data, mdp.row_groups)
+    assert user.structure is None
+    assert ctabs.reach_avoid(user, ~safe, safe, 4).engine == "sparse"
+    with pytest.raises(ctabs.InvalidArgumentError, match="structure"):
+        ctabs.safety(user, safe, 4, engine="structured")
+
+
+def test_auto_falls_back_to_the_kernel_when_structured_buffers_do_not_fit(monkeypatch):
+    import ctabs.mdp
+    from ctabs import _structured
+
+    # 30 internal inputs at irregular offsets: one buffer per stencil class.
+    grid = ctabs.Grid([0.0, 0.0], [3.0, 3.0], counts=[12, 12])
+    w = np.linspace(-0.31, 0.29, 30)[:, None] ** 3
+    mdp = ctabs.build_mdp(
+        grid, [[0.0, 0.0], [0.2, 0.0]], noise_std=[0.3, 0.3], D_tilde=[[1.0], [0.5]], w_points=w
+    )
+    safe = np.append(np.ones(grid.n_cells, bool), False)
+    need = _structured.plan_info(mdp.structure)["working_bytes"]
+    # The structured engine reads its limit from ctabs.mdp; the synthesis check does not.
+    monkeypatch.setattr(ctabs.mdp, "default_memory_limit", lambda: need // 2)
+    r = ctabs.safety(mdp, safe, 3)
+    assert r.engine == "sparse"
+    with pytest.raises(ctabs.MemoryLimitError):
+        ctabs.safety(mdp, safe, 3, engine="structured")
+
+
+@pytest.mark.parametrize("engine", ["sparse", "structured"])
+def test_keep_initial_gives_step_zero_and_the_whole_policy(engine):
+    grid = ctabs.Grid([0.0, 0.0], [3.0, 2.0], counts=[9, 7])
+    inputs = np.array([[0.0, 0.0], [0.3, 0.1], [-0.2, 0.0]])
+    mdp = ctabs.build_mdp(
+        grid, inputs, noise_std=[0.3, 0.2], D_tilde=np.eye(2), w_points=[[0, 0], [0.1, -0.1]]
+    )
+    c = grid.centers()
+    safe = np.append(np.all(np.abs(c - [1.5, 1.0]) < [1.2, 0.8], axis=1), False)
+    target = np.append(np.linalg.norm(c - [1.5, 1.0], axis=1) < 0.4, False)
+    for h in (0, 1, 6, 7):  # both parities: the two value buffers alternate
+        for tgt in (None, target):
+            if tgt is None:
+                full = ctabs.safety(mdp, safe, h, engine=engine)
+                init = ctabs.safety(mdp, safe, h, engine=engine, keep="initial")
+            else:
+                full = ctabs.reach_avoid(mdp, tgt, safe, h, engine=engine)
+                init = ctabs.reach_avoid(mdp, tgt, safe, h, engine=engine, keep="initial")
+            assert (full.keep, init.keep) == ("all", "initial")
+            assert init.engine == engine and init.values.shape == (1, mdp.n_states)
+            np.testing.assert_array_equal(init.values[0], full.values[0])
+            assert init.policy.shape == (h, mdp.n_states)
+            np.testing.assert_array_equal(init.policy, full.policy)
+    assert 0.01 < init.values[0].max() <= 1
+    with pytest.raises(ctabs.InvalidArgumentError) as e:
+        ctabs.safety(mdp, safe, 3, engine=engine, keep="last")
+    assert e.value.argument == "keep"

@@ -55,6 +55,7 @@ def value_iteration(
     target: NDArray[np.bool_] | None,
     horizon: int,
     layout: str = "auto",
+    keep_all: bool = True,
 ) -> tuple[NDArray[np.float64], NDArray[np.unsignedinteger]]: ...
 def write_model(
     path: str,

@@ -17,7 +17,7 @@ counterpart, so both engines agree to 1e-12 (the differences are the few-ulp rou
 the cell centres).
 
 ``ctabs.safety`` / ``ctabs.reach_avoid`` call :func:`applies` and :func:`value_iteration`
-when ``engine="structured"`` (or ``"auto"`` on an MDP built with ``materialize=False``).
+when ``engine="structured"``, and for ``engine="auto"`` whenever :func:`applies` holds.
 """
 
 from __future__ import annotations

@@ -29,6 +29,7 @@ __all__ = ["SynthesisResult", "safety", "reach_avoid", "TIE_TOL"]
 TIE_TOL = 1e-12
 
 Engine = Literal["auto", "sparse", "structured"]
+Keep = Literal["all", "initial"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -37,17 +38,22 @@ class SynthesisResult:
 
     Attributes
     ----------
-    values : ndarray of float64, shape (horizon + 1, n_states)
+    values : ndarray of float64, shape (horizon + 1, n_states), or (1, n_states)
         ``values[k, x]``: the optimal probability from state ``x`` at step ``k``
         (``values[0]`` over the whole horizon, ``values[horizon]`` the terminal indicator).
+        With ``keep == "initial"`` only ``values[0]`` is kept (shape ``(1, n_states)``).
     policy : ndarray of unsigned int, shape (horizon, n_states)
         The input index (the u index; with internal inputs the input group) to apply in
         state ``x`` at step ``k``; 0 where nothing is to be decided (unsafe, target, sink).
+        Always complete, whatever ``keep``.
     engine : str
-        ``"sparse"`` or ``"structured"``.
+        The engine that ran: ``"sparse"`` (stored kernel) or ``"structured"``
+        (shift-invariant separable convolution, no kernel needed).
     horizon : int
     problem : str
         ``"safety"`` or ``"reach_avoid"``.
+    keep : str
+        ``"all"`` (every step's values) or ``"initial"`` (step 0 only).
     """
 
     values: NDArray[np.float64]
@@ -55,11 +61,12 @@ class SynthesisResult:
     engine: str
     horizon: int
     problem: str
+    keep: str = "all"
 
     def __repr__(self) -> str:
         return (
             f"SynthesisResult(problem={self.problem!r}, horizon={self.horizon}, "
-            f"engine={self.engine!r}, n_states={self.values.shape[1]})"
+            f"engine={self.engine!r}, keep={self.keep!r}, n_states={self.values.shape[1]})"
         )
 
 
@@ -71,7 +78,16 @@ def _horizon(horizon: object) -> int:
     return int(horizon)
 
 
+def _structured_applies(mdp: FiniteMDP) -> bool:
+    if mdp.structure is None:
+        return False
+    return bool(importlib.import_module("ctabs._structured").applies(mdp.structure))
+
+
 def _resolve_engine(mdp: FiniteMDP, engine: object) -> str:
+    """``"auto"``: the structured engine whenever it applies (same values to 1e-12 and
+    the same policies as the stored kernel, tested; no kernel pass per step), else the
+    stored kernel."""
     if engine not in ("auto", "sparse", "structured"):
         raise InvalidArgumentError(
             f"engine: need 'auto', 'sparse' or 'structured', got {engine!r}", "engine"
@@ -84,22 +100,20 @@ def _resolve_engine(mdp: FiniteMDP, engine: object) -> str:
                 "engine",
             )
         return "sparse"
+    if _structured_applies(mdp):
+        return "structured"
     if engine == "auto" and mdp.materialized:
-        # The stored kernel is exactly what was cross-checked against Storm.
         return "sparse"
     if mdp.structure is None:
         raise InvalidArgumentError(
             "engine: the structured engine needs an MDP from build_mdp (mdp.structure is None)",
             "engine",
         )
-    structured = importlib.import_module("ctabs._structured")
-    if not structured.applies(mdp.structure):
-        raise InvalidArgumentError(
-            "engine: the structured engine does not apply to this MDP's structure"
-            + ("" if mdp.materialized else " and no kernel is stored"),
-            "engine",
-        )
-    return "structured"
+    raise InvalidArgumentError(
+        "engine: the structured engine does not apply to this MDP's structure"
+        + ("" if mdp.materialized else " and no kernel is stored"),
+        "engine",
+    )
 
 
 def _solve(
@@ -108,20 +122,26 @@ def _solve(
     target: ArrayLike | None,
     horizon: object,
     engine: object,
+    keep: object,
 ) -> SynthesisResult:
     if not isinstance(mdp, FiniteMDP):
         raise InvalidArgumentError(f"mdp: need a ctabs.FiniteMDP, got {type(mdp).__name__}", "mdp")
     h = _horizon(horizon)
+    if keep not in ("all", "initial"):
+        raise InvalidArgumentError(f"keep: need 'all' or 'initial', got {keep!r}", "keep")
+    keep_all = keep == "all"
     s = _mask(safe, mdp.n_states, "safe", mdp.sink)
     t = None if target is None else _mask(target, mdp.n_states, "target", mdp.sink)
     eng = _resolve_engine(mdp, engine)
-    # values (h+1) x n float64 plus the policy, at most 4 bytes per entry.
-    need = (h + 1) * mdp.n_states * 8 + h * mdp.n_states * 4
+    # The kept values (float64) plus the policy (at most 4 bytes per entry); with
+    # keep="initial" the engines hold two value rows.
+    rows = h + 1 if keep_all else 2
+    need = rows * mdp.n_states * 8 + h * mdp.n_states * 4
     limit = default_memory_limit()
     if need > limit:
         raise MemoryLimitError(
             f"horizon: the value and policy arrays for horizon {h} and {mdp.n_states} states "
-            f"need about {need / 2**30:.3g} GiB, above the memory limit of "
+            f"(keep={keep!r}) need about {need / 2**30:.3g} GiB, above the memory limit of "
             f"{limit / 2**30:.3g} GiB",
             need,
             limit,
@@ -129,17 +149,38 @@ def _solve(
     problem = "safety" if t is None else "reach_avoid"
     if eng == "structured":
         structured = importlib.import_module("ctabs._structured")
-        values, policy = structured.value_iteration(mdp.structure, s, t, h)
-    else:
+        try:
+            values, policy = structured.value_iteration(
+                mdp.structure, s, t, h, keep_values="initial" if not keep_all else "all"
+            )
+        except MemoryLimitError:
+            # One buffer per distinct stencil can outgrow a stored kernel (many
+            # internal inputs); "auto" then falls back to the kernel it has.
+            if engine != "auto" or not mdp.materialized:
+                raise
+            eng = "sparse"
+    if eng == "sparse":
         rg, ip, idx, dat = mdp.row_groups, mdp.indptr, mdp.indices, mdp.data
         values, policy = _core.value_iteration(
-            mdp.n_states, rg, ip, idx, dat, mdp.n_internal, s, t, h
+            mdp.n_states, rg, ip, idx, dat, mdp.n_internal, s, t, h, keep_all=keep_all
         )
-    return SynthesisResult(values=values, policy=policy, engine=eng, horizon=h, problem=problem)
+    return SynthesisResult(
+        values=values,
+        policy=policy,
+        engine=eng,
+        horizon=h,
+        problem=problem,
+        keep="all" if keep_all else "initial",
+    )
 
 
 def safety(
-    mdp: FiniteMDP, safe: ArrayLike, horizon: int, *, engine: Engine = "auto"
+    mdp: FiniteMDP,
+    safe: ArrayLike,
+    horizon: int,
+    *,
+    engine: Engine = "auto",
+    keep: Keep = "all",
 ) -> SynthesisResult:
     """Maximal probability of staying in ``safe`` at steps ``0 .. horizon`` (SPEC §8).
 
@@ -155,13 +196,25 @@ def safety(
     horizon : int
         Number of steps T >= 0.
     engine : {"auto", "sparse", "structured"}
-        ``"auto"``: the stored kernel when there is one, else the structured engine.
+        ``"auto"``: the structured engine whenever it applies (an MDP from
+        :func:`ctabs.build_mdp`, whose ``structure`` is set: shift-form kernel, diagonal
+        noise), else the stored kernel (``"sparse"``). Both give the same values within
+        1e-12 and the same policies. Auto also falls back to the stored kernel if the
+        structured engine's buffers would exceed the memory limit. ``"sparse"`` /
+        ``"structured"`` force an engine (an error if it cannot run). The result's
+        ``engine`` says which one ran.
+    keep : {"all", "initial"}
+        ``"all"``: ``values`` of every step, shape ``(horizon + 1, n_states)``.
+        ``"initial"``: only step 0, shape ``(1, n_states)`` — the same numbers as row 0
+        of ``"all"`` — holding two value rows instead of ``horizon + 1`` (10^7 states at
+        horizon 50: 0.16 GB instead of 4.1 GB). The policy is complete either way.
 
     Returns
     -------
     SynthesisResult
-        ``values`` (horizon + 1, n_states) float64, ``values[0]`` the probability at step
-        0; ``policy`` (horizon, n_states), the input index per step and state.
+        ``values`` (horizon + 1, n_states) float64 (``keep="initial"``: (1, n_states)),
+        ``values[0]`` the probability at step 0; ``policy`` (horizon, n_states), the input
+        index per step and state; ``engine``, the engine that ran; ``keep``.
 
     Notes
     -----
@@ -169,7 +222,7 @@ def safety(
     instants only, for trajectories in the compact sets, minus the closeness bound of
     Theorem ``Thm_1a`` (SPEC §8).
     """
-    return _solve(mdp, safe, None, horizon, engine)
+    return _solve(mdp, safe, None, horizon, engine, keep)
 
 
 def reach_avoid(
@@ -179,11 +232,13 @@ def reach_avoid(
     horizon: int,
     *,
     engine: Engine = "auto",
+    keep: Keep = "all",
 ) -> SynthesisResult:
     """Maximal probability of reaching ``target`` within ``horizon`` steps while staying in
     ``safe`` before (Storm's ``Pmax=? ["safe" U<=horizon "target"]``).
 
     ``V_T = 1_G``, ``V_k = 1_G + 1_{S∖G} max_u min_w Σ T V_{k+1}``. Target states count as
-    reached whether or not they are safe. Parameters and result as in :func:`safety`.
+    reached whether or not they are safe. Parameters (``engine``, ``keep``) and result as
+    in :func:`safety`.
     """
-    return _solve(mdp, safe, target, horizon, engine)
+    return _solve(mdp, safe, target, horizon, engine, keep)

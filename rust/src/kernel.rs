@@ -204,7 +204,11 @@ impl KernelSpec<'_> {
                         }
                     }
                     let len = (hi - lo) as u32;
-                    let kept = values[offset as usize..].iter().sum();
+                    // Clamped: a sum of cell probabilities can exceed 1 by an ulp, and
+                    // with every factor in [0, 1] "the row's product of kept masses is
+                    // < 1" is exactly "some axis' kept mass is < 1", which `plan` counts
+                    // per axis.
+                    let kept = values[offset as usize..].iter().sum::<f64>().min(1.0);
                     let inside =
                         interval_prob((g.lower[j] - mean) / sigma, (g.upper[j] - mean) / sigma);
                     AxisRun {
@@ -262,8 +266,75 @@ pub struct Plan<'a> {
     pub stats: KernelStats,
 }
 
+/// The (inside, kept) pairs of one axis and choice that can attain the largest dropped
+/// mass: those not dominated by a pair with inside' >= inside and kept' <= kept.
+fn pareto_front(runs: &[AxisRun]) -> Vec<(f64, f64)> {
+    let mut pairs: Vec<(f64, f64)> = runs.iter().map(|r| (r.inside, r.kept)).collect();
+    // inside descending, then kept ascending: a pair survives iff its kept is below
+    // every kept seen so far.
+    pairs.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.1.total_cmp(&b.1)));
+    let mut front = Vec::new();
+    let mut min_kept = f64::INFINITY;
+    for (inside, kept) in pairs {
+        if kept < min_kept {
+            front.push((inside, kept));
+            min_kept = kept;
+        }
+    }
+    front
+}
+
+/// Exact nonzero count and largest dropped mass of choice `c` over all cells, computed
+/// per axis instead of per row; equal to summing / maximizing [`row_info`] over the rows.
+///
+/// - nonzeros: a row has Π_j len_j grid entries, so the cells contribute
+///   Π_j (Σ_i len_j(i)); a row has a sink entry iff Π_j kept_j < 1, i.e. (kept masses
+///   clamped to [0, 1]) iff some kept_j < 1, so the rows without one number
+///   Π_j #{i : kept_j(i) = 1}.
+/// - dropped mass: a row's value `max(fl(Π inside_j) − fl(Π kept_j), 0)` (the products in
+///   axis order, as in `row_info`) is, in floating point, nondecreasing in every inside_j
+///   and nonincreasing in every kept_j (rounding is monotone and all factors are >= 0).
+///   A row whose axis-j pair is dominated therefore never exceeds the row with the
+///   dominating pair, and the maximum over all rows equals the maximum over the product
+///   of the per-axis Pareto fronts — bit for bit.
+fn choice_counts(tables: &[AxisTable], counts: &[usize], c: usize) -> (u128, f64) {
+    let d = counts.len();
+    let axis_runs = |j: usize| &tables[j].runs[c * counts[j]..(c + 1) * counts[j]];
+    let mut entries: u128 = 1;
+    let mut no_sink: u128 = 1;
+    let mut cells: u128 = 1;
+    let mut fronts = Vec::with_capacity(d);
+    for (j, &n_j) in counts.iter().enumerate() {
+        let runs = axis_runs(j);
+        entries *= runs.iter().map(|r| r.len as u128).sum::<u128>();
+        no_sink *= runs.iter().filter(|r| r.kept >= 1.0).count() as u128;
+        cells *= n_j as u128;
+        fronts.push(pareto_front(runs));
+    }
+    let mut dropped = 0.0f64;
+    let mut k = [0usize; 16];
+    'odometer: loop {
+        let inside: f64 = (0..d).map(|j| fronts[j][k[j]].0).product();
+        let kept: f64 = (0..d).map(|j| fronts[j][k[j]].1).product();
+        dropped = dropped.max((inside - kept).max(0.0));
+        let mut j = d;
+        loop {
+            if j == 0 {
+                break 'odometer;
+            }
+            j -= 1;
+            k[j] += 1;
+            if k[j] < fronts[j].len() {
+                break;
+            }
+            k[j] = 0;
+        }
+    }
+    (entries + (cells - no_sink), dropped)
+}
+
 /// Plans the kernel: validates, builds the per-axis tables, counts the nonzeros and the
-/// dropped mass exactly (one parallel pass over the rows, no allocation per row).
+/// dropped mass exactly (per axis and choice, see [`choice_counts`]; no pass over rows).
 pub fn plan<'a>(spec: KernelSpec<'a>) -> CoreResult<Plan<'a>> {
     spec.validate()?;
     if spec.dim() > 16 {
@@ -275,20 +346,15 @@ pub fn plan<'a>(spec: KernelSpec<'a>) -> CoreResult<Plan<'a>> {
         .collect();
     let g = spec.grid;
     let nc = spec.choices_per_state();
-    let (nnz_cells, dropped) = (0..g.n_cells)
+    let (nnz_cells, dropped) = (0..nc)
         .into_par_iter()
-        .with_min_len(256)
-        .map(|s| {
-            let mut nnz = 0usize;
-            let mut dropped = 0.0f64;
-            for_each_choice(g, &tables, nc, s, |_, runs| {
-                let (len, sink, drop) = row_info(runs);
-                nnz += len + sink as usize;
-                dropped = dropped.max(drop);
-            });
-            (nnz, dropped)
-        })
+        .map(|c| choice_counts(&tables, &g.counts, c))
         .reduce(|| (0, 0.0), |a, b| (a.0 + b.0, a.1.max(b.1)));
+    let nnz_cells = usize::try_from(nnz_cells).map_err(|_| CoreError::MemoryLimit {
+        estimate_bytes: u64::MAX,
+        limit_bytes: 0,
+        what: format!("the kernel ({nnz_cells} nonzeros)"),
+    })?;
     let n_states = g.n_cells + 1;
     let n_choices = g.n_cells * nc + spec.n_internal;
     let nnz = nnz_cells + spec.n_internal;
@@ -468,4 +534,77 @@ pub fn build(spec: KernelSpec<'_>, memory_limit: u64) -> CoreResult<(SparseMdp, 
         });
     }
     Ok((materialize(&p), p.stats))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    /// The row-by-row count the per-axis one replaces.
+    fn rowwise(p: &Plan<'_>) -> (usize, f64) {
+        let g = p.spec.grid;
+        let nc = p.spec.choices_per_state();
+        let (mut nnz, mut dropped) = (p.spec.n_internal, 0.0f64);
+        for s in 0..g.n_cells {
+            for_each_choice(g, &p.tables, nc, s, |_, runs| {
+                let (len, sink, drop) = row_info(runs);
+                nnz += len + sink as usize;
+                dropped = dropped.max(drop);
+            });
+        }
+        (nnz, dropped)
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(200))]
+        #[test]
+        fn per_axis_counts_equal_the_row_by_row_counts(
+            d in 1usize..4,
+            counts in prop::collection::vec(1usize..9, 3),
+            sig in prop::collection::vec(prop_oneof![Just(0.0), 0.01f64..2.0], 3),
+            sh in prop::collection::vec(-2.0f64..2.0, 12),
+            nc in 1usize..4,
+            cut in prop_oneof![Just(0.0), Just(1e-12), 1e-6f64..0.2],
+        ) {
+            let lower: Vec<f64> = (0..d).map(|j| -0.5 * j as f64).collect();
+            let upper: Vec<f64> = (0..d).map(|j| lower[j] + 0.7 * counts[j] as f64).collect();
+            let g = Grid::new(&lower, &upper, &counts[..d]).unwrap();
+            let shifts = &sh[..nc * d];
+            let spec = KernelSpec {
+                grid: &g,
+                shifts,
+                sigma: &sig[..d],
+                cutoff: cut,
+                n_internal: 1,
+            };
+            let p = plan(spec).unwrap();
+            let (nnz, dropped) = rowwise(&p);
+            prop_assert_eq!(p.stats.nnz, nnz);
+            prop_assert_eq!(p.stats.dropped_mass.to_bits(), dropped.to_bits());
+            let m = materialize(&p);
+            prop_assert_eq!(m.nnz(), nnz);
+        }
+    }
+
+    #[test]
+    fn per_axis_counts_on_a_grid_with_truncation_everywhere() {
+        // Interior rows drop mass on every axis, boundary rows lose mass off the grid.
+        let g = Grid::new(&[0.0, 0.0, 0.0], &[3.0, 2.0, 2.5], &[30, 20, 25]).unwrap();
+        let shifts = [0.0, 0.0, 0.0, 0.13, -0.07, 0.31, -0.4, 0.2, 0.0];
+        for cutoff in [0.0, 1e-12, 1e-4] {
+            let spec = KernelSpec {
+                grid: &g,
+                shifts: &shifts,
+                sigma: &[0.2, 0.0, 0.15],
+                cutoff,
+                n_internal: 3,
+            };
+            let p = plan(spec).unwrap();
+            let (nnz, dropped) = rowwise(&p);
+            assert_eq!(p.stats.nnz, nnz);
+            assert_eq!(p.stats.dropped_mass.to_bits(), dropped.to_bits());
+            assert!(cutoff == 0.0 || dropped > 0.0);
+        }
+    }
 }

@@ -179,9 +179,11 @@ fn run_vi<'py, P: PolicyInt + numpy::Element>(
     m: &MdpRef<'_>,
     pb: &Problem<'_>,
     layout: vi::Layout,
+    keep_all: bool,
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
     let n = m.n_states;
     let h = pb.horizon;
+    let rows = if keep_all { h + 1 } else { 1 };
     // A huge horizon must raise, not abort the interpreter on a failed allocation.
     let too_big = |what: &str| {
         to_pyerr(
@@ -193,10 +195,7 @@ fn run_vi<'py, P: PolicyInt + numpy::Element>(
             },
         )
     };
-    let nv = h
-        .checked_add(1)
-        .and_then(|x| x.checked_mul(n))
-        .ok_or_else(|| too_big("value"))?;
+    let nv = rows.checked_mul(n).ok_or_else(|| too_big("value"))?;
     let mut values: Vec<f64> = Vec::new();
     values.try_reserve_exact(nv).map_err(|_| too_big("value"))?;
     values.resize(nv, 0.0);
@@ -216,23 +215,32 @@ fn run_vi<'py, P: PolicyInt + numpy::Element>(
                 }
             })
         };
-        vi::value_iteration_with(m, pb, layout, &mut values, &mut policy, &mut cancel)
+        vi::value_iteration_keep(
+            m,
+            pb,
+            layout,
+            keep_all,
+            &mut values,
+            &mut policy,
+            &mut cancel,
+        )
     });
     if let Some(e) = pending {
         return Err(e);
     }
     res.map_err(|e| to_pyerr(py, e))?;
-    let v = PyArray1::from_vec(py, values).reshape([h + 1, n])?;
+    let v = PyArray1::from_vec(py, values).reshape([rows, n])?;
     let p = PyArray1::from_vec(py, policy).reshape([h, n])?;
     Ok((v.into_any(), p.into_any()))
 }
 
 /// Finite-horizon safety (`target=None`) or reach-avoid value iteration.
 ///
-/// Returns `(values, policy)`: float64 `(horizon + 1, n_states)` and the smallest of
-/// uint8/uint16/uint32 that holds every input index, `(horizon, n_states)`.
+/// Returns `(values, policy)`: float64 `(horizon + 1, n_states)` (with `keep_all=False`
+/// only step 0, `(1, n_states)`) and the smallest of uint8/uint16/uint32 that holds every
+/// input index, `(horizon, n_states)`.
 #[pyfunction]
-#[pyo3(signature = (n_states, row_groups, indptr, indices, data, n_internal, safe, target, horizon, layout="auto"))]
+#[pyo3(signature = (n_states, row_groups, indptr, indices, data, n_internal, safe, target, horizon, layout="auto", keep_all=true))]
 #[allow(clippy::too_many_arguments)]
 fn value_iteration<'py>(
     py: Python<'py>,
@@ -246,6 +254,7 @@ fn value_iteration<'py>(
     target: Option<PyReadonlyArray1<'py, bool>>,
     horizon: usize,
     layout: &str,
+    keep_all: bool,
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
     let layout = match layout {
         "auto" => vi::Layout::Auto,
@@ -276,11 +285,11 @@ fn value_iteration<'py>(
     // Only sizes the policy type; the structure is validated inside the value iteration.
     let k = vi::max_inputs(&m);
     if k <= 1 << 8 {
-        run_vi::<u8>(py, &m, &pb, layout)
+        run_vi::<u8>(py, &m, &pb, layout, keep_all)
     } else if k <= 1 << 16 {
-        run_vi::<u16>(py, &m, &pb, layout)
+        run_vi::<u16>(py, &m, &pb, layout, keep_all)
     } else {
-        run_vi::<u32>(py, &m, &pb, layout)
+        run_vi::<u32>(py, &m, &pb, layout, keep_all)
     }
 }
 

@@ -736,7 +736,9 @@ fn pass(op: &AxisOp, input: &[f64], in_shape: &[usize], a: usize, out: &mut [f64
     let nr = op.n_rows;
     let outer: usize = in_shape[..a].iter().product();
     let inner: usize = in_shape[a + 1..].iter().product();
-    debug_assert_eq!(out.len(), outer * nr * inner);
+    // A hard check (once per pass, not per element): the raw-pointer writes below rely
+    // on it for staying inside `out`.
+    assert_eq!(out.len(), outer * nr * inner, "pass: output length");
     if op.w == 0 {
         out.fill(0.0);
         return;

@@ -371,6 +371,24 @@ pub fn value_iteration_with<P: PolicyInt>(
     policy: &mut [P],
     cancel: &mut dyn FnMut() -> bool,
 ) -> CoreResult<()> {
+    value_iteration_keep(m, pb, layout, true, values, policy, cancel)
+}
+
+/// [`value_iteration_with`] that keeps either every step's values (`keep_all`: `values`
+/// has `(horizon + 1) × n_states` entries) or only step 0 (`values` has `n_states`
+/// entries; one extra `n_states` buffer is allocated for the alternating steps, so the
+/// values need 2 × n_states instead of (horizon + 1) × n_states). The policy is always
+/// complete; step 0's values are bit-identical either way.
+#[allow(clippy::too_many_arguments)]
+pub fn value_iteration_keep<P: PolicyInt>(
+    m: &MdpRef<'_>,
+    pb: &Problem<'_>,
+    layout: Layout,
+    keep_all: bool,
+    values: &mut [f64],
+    policy: &mut [P],
+    cancel: &mut dyn FnMut() -> bool,
+) -> CoreResult<()> {
     check_structure(m)?;
     let n = m.n_states;
     if pb.safe.len() != n {
@@ -394,7 +412,8 @@ pub fn value_iteration_with<P: PolicyInt>(
         ));
     }
     let h = pb.horizon;
-    if values.len() != (h + 1) * n || policy.len() != h * n {
+    let rows = if keep_all { h + 1 } else { 1 };
+    if values.len() != rows * n || policy.len() != h * n {
         return Err(CoreError::invalid(
             "values",
             "output buffers have the wrong size",
@@ -412,20 +431,44 @@ pub fn value_iteration_with<P: PolicyInt>(
         }
     };
     let cols = &cols;
-    let term = &mut values[h * n..];
-    for s in 0..n {
-        term[s] = match pb.target {
-            Some(t) => t[s] as u8 as f64,
-            None => pb.safe[s] as u8 as f64,
-        };
+    let terminal = |term: &mut [f64]| {
+        for s in 0..n {
+            term[s] = match pb.target {
+                Some(t) => t[s] as u8 as f64,
+                None => pb.safe[s] as u8 as f64,
+            };
+        }
+    };
+    // keep_all = false: steps alternate between `values` and `other`; the terminal step
+    // starts in the buffer that makes step 0 land in `values` (h even: `values`).
+    let mut other: Vec<f64> = Vec::new();
+    if keep_all {
+        terminal(&mut values[h * n..]);
+    } else {
+        other
+            .try_reserve_exact(if h == 0 { 0 } else { n })
+            .map_err(|_| CoreError::MemoryLimit {
+                estimate_bytes: n as u64 * 8,
+                limit_bytes: 0,
+                what: "the second value buffer".into(),
+            })?;
+        if h > 0 {
+            other.resize(n, 0.0);
+        }
+        terminal(if h % 2 == 0 { &mut *values } else { &mut other });
     }
     for k in (0..h).rev() {
         if cancel() {
             return Err(CoreError::Interrupted);
         }
-        let (head, tail) = values.split_at_mut((k + 1) * n);
-        let next = &tail[..n];
-        let out = &mut head[k * n..];
+        let (next, out): (&[f64], &mut [f64]) = if keep_all {
+            let (head, tail) = values.split_at_mut((k + 1) * n);
+            (&tail[..n], &mut head[k * n..])
+        } else if k % 2 == 0 {
+            (&other[..], &mut values[..])
+        } else {
+            (&values[..], &mut other[..])
+        };
         let pol = &mut policy[k * n..(k + 1) * n];
         out.par_chunks_mut(CHUNK)
             .zip(pol.par_chunks_mut(CHUNK))
@@ -596,6 +639,68 @@ mod tests {
             }
         }
         assert!(out[0].0.iter().any(|&x| x > 0.01 && x < 0.99));
+    }
+
+    #[test]
+    fn keeping_step_zero_only_gives_the_same_step_zero_and_policy() {
+        let g = Grid::new(&[0.0, 0.0], &[3.0, 2.0], &[7, 5]).unwrap();
+        let shifts = [0.0, 0.0, 0.4, -0.2, -0.3, 0.1, 0.2, 0.2];
+        let spec = KernelSpec {
+            grid: &g,
+            shifts: &shifts,
+            sigma: &[0.4, 0.3],
+            cutoff: 1e-12,
+            n_internal: 2,
+        };
+        let (m, _) = build(spec, u64::MAX).unwrap();
+        let (rg, ip) = as_ref(&m);
+        let r = MdpRef {
+            n_states: m.n_states,
+            row_groups: &rg,
+            indptr: &ip,
+            indices: &m.indices,
+            data: &m.data,
+            n_internal: 2,
+        };
+        let n = m.n_states;
+        let safe: Vec<bool> = (0..n).map(|s| s % 4 != 1 && s + 1 < n).collect();
+        let target: Vec<bool> = (0..n).map(|s| s % 9 == 3 && s + 1 < n).collect();
+        // Both parities of the horizon (the buffers alternate) and horizon 0.
+        for h in [0usize, 1, 2, 5, 6] {
+            for tgt in [None, Some(&target[..])] {
+                let pb = Problem {
+                    safe: &safe,
+                    target: tgt,
+                    horizon: h,
+                };
+                let mut va = vec![0.0; (h + 1) * n];
+                let mut pa = vec![0u8; h * n];
+                value_iteration_keep(&r, &pb, Layout::Auto, true, &mut va, &mut pa, &mut || false)
+                    .unwrap();
+                let mut v0 = vec![f64::NAN; n];
+                let mut p0 = vec![7u8; h * n];
+                value_iteration_keep(&r, &pb, Layout::Auto, false, &mut v0, &mut p0, &mut || {
+                    false
+                })
+                .unwrap();
+                assert_eq!(&va[..n], &v0[..], "h = {h}");
+                assert_eq!(pa, p0, "h = {h}");
+                if h >= 2 {
+                    assert!(v0.iter().any(|&x| x > 0.01 && x < 0.99));
+                }
+                let mut wrong = vec![0.0; (h + 1) * n];
+                let e = value_iteration_keep(
+                    &r,
+                    &pb,
+                    Layout::Auto,
+                    false,
+                    &mut wrong,
+                    &mut p0,
+                    &mut || false,
+                );
+                assert!(h == 0 || e.is_err());
+            }
+        }
     }
 
     #[test]
