@@ -238,3 +238,23 @@ def test_memory_is_linear_in_states_not_in_nonzeros():
     outputs = values.nbytes + policy.nbytes
     assert grown < outputs + 2 * info["working_bytes"] + 64 * 2**20
     assert 0 < values[0].max() <= 1
+
+
+def test_ctrl_c_interrupts_between_steps():
+    import os
+    import signal
+    import threading
+
+    grid = ctabs.Grid([0.0, 0.0], [1.0, 1.0], counts=[1000, 1000])
+    eta = grid.widths
+    inputs = np.array([[0, 0], [1, 0], [-1, 0], [0, 1], [0, -1]]) * eta
+    mdp = ctabs.build_mdp(grid, inputs, noise_std=0.6 * eta, materialize=False)
+    safe = np.append(np.ones(grid.n_cells, bool), False)
+    # Several seconds of steps (10^6 cells); the interrupt comes after 0.3 s.
+    t = threading.Timer(0.3, lambda: os.kill(os.getpid(), signal.SIGINT))
+    t.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            ctabs.safety(mdp, safe, 500, keep="initial")
+    finally:
+        t.cancel()
