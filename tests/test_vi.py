@@ -248,3 +248,21 @@ def test_keep_initial_gives_step_zero_and_the_whole_policy(engine):
     with pytest.raises(ctabs.InvalidArgumentError) as e:
         ctabs.safety(mdp, safe, 3, engine=engine, keep="last")
     assert e.value.argument == "keep"
+
+
+def test_memory_estimate_uses_the_policy_dtype(monkeypatch):
+    import ctabs.synthesis
+
+    # One state, horizon 1000, keep="initial": two value rows (16 B) + 1000 policy entries.
+    monkeypatch.setattr(ctabs.synthesis, "default_memory_limit", lambda: 2000)
+    one = ctabs.FiniteMDP.from_csr([0, 1], [0], [1.0], [0, 1])
+    r = ctabs.safety(one, [True], 1000, keep="initial")  # uint8: 1016 B
+    assert r.policy.dtype == np.uint8 and r.policy.nbytes + 16 <= 2000
+    n_in = 300
+    wide = ctabs.FiniteMDP.from_csr(
+        np.arange(n_in + 1), np.zeros(n_in, np.int64), np.ones(n_in), [0, n_in]
+    )
+    assert ctabs.safety(wide, [True], 2, keep="initial").policy.dtype == np.uint16
+    with pytest.raises(ctabs.MemoryLimitError) as e:
+        ctabs.safety(wide, [True], 1000, keep="initial")  # uint16: 2016 B
+    assert e.value.estimate_bytes == 2016

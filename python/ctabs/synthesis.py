@@ -116,6 +116,14 @@ def _resolve_engine(mdp: FiniteMDP, engine: object) -> str:
     )
 
 
+def _policy_bytes(mdp: FiniteMDP) -> int:
+    if mdp.structure is not None:
+        n_u = int(mdp.structure.n_inputs)
+    else:
+        n_u = int(mdp.n_inputs.max()) if mdp.n_states else 1
+    return 1 if n_u <= 1 << 8 else 2 if n_u <= 1 << 16 else 4
+
+
 def _solve(
     mdp: FiniteMDP,
     safe: ArrayLike,
@@ -133,10 +141,11 @@ def _solve(
     s = _mask(safe, mdp.n_states, "safe", mdp.sink)
     t = None if target is None else _mask(target, mdp.n_states, "target", mdp.sink)
     eng = _resolve_engine(mdp, engine)
-    # The kept values (float64) plus the policy (at most 4 bytes per entry); with
-    # keep="initial" the engines hold two value rows.
+    # The kept values (float64) plus the policy, stored in the smallest of uint8/16/32
+    # that holds every input index (as both engines do); with keep="initial" the engines
+    # hold two value rows.
     rows = h + 1 if keep_all else 2
-    need = rows * mdp.n_states * 8 + h * mdp.n_states * 4
+    need = rows * mdp.n_states * 8 + h * mdp.n_states * _policy_bytes(mdp)
     limit = default_memory_limit()
     if need > limit:
         raise MemoryLimitError(
