@@ -169,7 +169,7 @@ def test_memory_limit_states_the_estimate():
     with pytest.raises(ctabs.MemoryLimitError) as e:
         ctabs.build_mdp(grid, inputs, noise_std=0.4, memory_limit=need - 1)
     assert e.value.estimate_bytes == need and e.value.limit_bytes == need - 1
-    assert "GiB" in str(e.value)
+    assert f"({need} bytes)" in str(e.value) and f"({need - 1} bytes)" in str(e.value)
     ctabs.build_mdp(grid, inputs, noise_std=0.4, memory_limit=need)
 
 

@@ -42,7 +42,7 @@ def _sigma(noise_std: ArrayLike | None, R_tilde: ArrayLike | None, dim: int) -> 
             i, j = (int(v) for v in bad[0])
             raise InvalidArgumentError(
                 f"R_tilde: the covariance R_tilde R_tilde^T is not diagonal (entry [{i}, {j}] "
-                f"= {cov[i, j]!r}); build_affine_mdp integrates diagonal Gaussians only "
+                f"= {float(cov[i, j])!r}); build_affine_mdp integrates diagonal Gaussians only "
                 "(transform the state coordinates so the noise is uncorrelated)",
                 "R_tilde",
             )
@@ -53,7 +53,7 @@ def _sigma(noise_std: ArrayLike | None, R_tilde: ArrayLike | None, dim: int) -> 
     if np.any(s < 0):
         j = int(np.flatnonzero(s < 0)[0])
         raise InvalidArgumentError(
-            f"noise_std: axis {j} has a negative standard deviation {s[j]!r}", "noise_std"
+            f"noise_std: axis {j} has a negative standard deviation {float(s[j])!r}", "noise_std"
         )
     return s
 

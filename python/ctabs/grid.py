@@ -46,7 +46,7 @@ def as_matrix(x: ArrayLike, name: str, cols: int | None = None) -> NDArray[np.fl
     bad = np.argwhere(~np.isfinite(a))
     if bad.size:
         r, c = (int(v) for v in bad[0])
-        raise InvalidArgumentError(f"{name}: entry [{r}, {c}] is {a[r, c]!r}", name)
+        raise InvalidArgumentError(f"{name}: entry [{r}, {c}] is {float(a[r, c])!r}", name)
     return np.ascontiguousarray(a)
 
 
@@ -96,7 +96,7 @@ class Grid:
         if empty.size:
             j = int(empty[0])
             raise InvalidArgumentError(
-                f"upper: the box is empty on axis {j} (lower = {lo[j]!r}, upper = {up[j]!r})",
+                f"upper: the box is empty on axis {j} (lower = {float(lo[j])!r}, upper = {float(up[j])!r})",
                 "upper",
             )
         if (widths is None) == (counts is None):
@@ -106,7 +106,9 @@ class Grid:
             bad = np.flatnonzero(~(w > 0))
             if bad.size:
                 j = int(bad[0])
-                raise InvalidArgumentError(f"widths: axis {j} has width {w[j]!r} <= 0", "widths")
+                raise InvalidArgumentError(
+                    f"widths: axis {j} has width {float(w[j])!r} <= 0", "widths"
+                )
             ratio = (up - lo) / w
             n = np.rint(ratio)
             tol = _WIDTH_REL_TOL * np.maximum(ratio, 1)
@@ -114,8 +116,8 @@ class Grid:
             if off.size:
                 j = int(off[0])
                 raise InvalidArgumentError(
-                    f"widths: on axis {j} the box length {up[j] - lo[j]!r} is not a whole "
-                    f"number of cells of width {w[j]!r} ({ratio[j]!r}); pass `counts` instead",
+                    f"widths: on axis {j} the box length {float(up[j] - lo[j])!r} is not a whole "
+                    f"number of cells of width {float(w[j])!r} ({float(ratio[j])!r}); pass `counts` instead",
                     "widths",
                 )
             cnt = n.astype(np.int64)

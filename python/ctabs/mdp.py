@@ -505,7 +505,7 @@ def build_mdp(
             i, j = (int(v) for v in bad[0])
             raise InvalidArgumentError(
                 f"R_tilde: the covariance R_tilde R_tilde^T is not diagonal (entry [{i}, {j}] "
-                f"= {cov[i, j]!r}); correlated noise needs rectangle probabilities of a "
+                f"= {float(cov[i, j])!r}); correlated noise needs rectangle probabilities of a "
                 "correlated Gaussian, which ctabs does not compute yet (transform the state "
                 "coordinates so the noise is uncorrelated)",
                 "R_tilde",
@@ -516,7 +516,8 @@ def build_mdp(
         if np.any(sigma < 0):
             j = int(np.flatnonzero(sigma < 0)[0])
             raise InvalidArgumentError(
-                f"noise_std: axis {j} has a negative standard deviation {sigma[j]!r}", "noise_std"
+                f"noise_std: axis {j} has a negative standard deviation {float(sigma[j])!r}",
+                "noise_std",
             )
     else:
         sigma = np.zeros(dim)

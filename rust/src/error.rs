@@ -37,10 +37,10 @@ impl fmt::Display for CoreError {
                 what,
             } => write!(
                 f,
-                "{what} needs an estimated {:.3} GiB, above the memory limit of {:.3} GiB \
+                "{what} needs an estimated {}, above the memory limit of {} \
                  (raise `memory_limit` or use a coarser grid)",
-                *estimate_bytes as f64 / (1u64 << 30) as f64,
-                *limit_bytes as f64 / (1u64 << 30) as f64
+                human_bytes(*estimate_bytes),
+                human_bytes(*limit_bytes)
             ),
             CoreError::Interrupted => write!(f, "interrupted"),
         }
@@ -48,3 +48,32 @@ impl fmt::Display for CoreError {
 }
 
 impl std::error::Error for CoreError {}
+
+/// Bytes in the largest binary unit that keeps the number at or above 1, so small limits
+/// in tests and huge kernels both read clearly.
+fn human_bytes(b: u64) -> String {
+    const UNITS: [&str; 5] = ["bytes", "KiB", "MiB", "GiB", "TiB"];
+    let mut v = b as f64;
+    let mut k = 0;
+    while v >= 1024.0 && k + 1 < UNITS.len() {
+        v /= 1024.0;
+        k += 1;
+    }
+    if k == 0 {
+        format!("{b} bytes")
+    } else {
+        format!("{v:.3} {} ({b} bytes)", UNITS[k])
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::human_bytes;
+
+    #[test]
+    fn byte_counts_read_in_the_right_unit() {
+        assert_eq!(human_bytes(100), "100 bytes");
+        assert_eq!(human_bytes(3 << 20), "3.000 MiB (3145728 bytes)");
+        assert_eq!(human_bytes(5 << 30), "5.000 GiB (5368709120 bytes)");
+    }
+}
