@@ -96,7 +96,8 @@ class Grid:
         if empty.size:
             j = int(empty[0])
             raise InvalidArgumentError(
-                f"upper: the box is empty on axis {j} (lower = {float(lo[j])!r}, upper = {float(up[j])!r})",
+                f"upper: the box is empty on axis {j} "
+                f"(lower = {float(lo[j])!r}, upper = {float(up[j])!r})",
                 "upper",
             )
         if (widths is None) == (counts is None):
@@ -117,7 +118,8 @@ class Grid:
                 j = int(off[0])
                 raise InvalidArgumentError(
                     f"widths: on axis {j} the box length {float(up[j] - lo[j])!r} is not a whole "
-                    f"number of cells of width {float(w[j])!r} ({float(ratio[j])!r}); pass `counts` instead",
+                    f"number of cells of width {float(w[j])!r} ({float(ratio[j])!r}); "
+                    "pass `counts` instead",
                     "widths",
                 )
             cnt = n.astype(np.int64)
