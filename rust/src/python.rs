@@ -1,8 +1,9 @@
 //! The one binding module: converts arrays and errors, releases the GIL around heavy
 //! calls, and contains no numerics of its own.
 
+use numpy::ndarray::Dimension;
 use numpy::{
-    IntoPyArray, PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2,
+    IntoPyArray, PyArray1, PyArrayMethods, PyReadonlyArray, PyReadonlyArray1, PyReadonlyArray2,
     PyUntypedArrayMethods,
 };
 use pyo3::exceptions::PyKeyboardInterrupt;
@@ -11,8 +12,8 @@ use pyo3::types::PyDict;
 
 use crate::error::CoreError;
 use crate::grid::Grid;
-use crate::kernel::{self, KernelSpec};
-use crate::mdp::{self, MdpRef};
+use crate::kernel::{self, KernelSpec, KernelStats};
+use crate::mdp::{self, MdpRef, SparseMdp};
 use crate::vi::{self, PolicyInt, Problem};
 
 /// Maps a core error onto the `ctabs.exceptions` hierarchy.
@@ -39,10 +40,82 @@ fn to_pyerr(py: Python<'_>, err: CoreError) -> PyErr {
     built.unwrap_or_else(|e| e)
 }
 
-fn slice<'a, T: numpy::Element>(a: &'a PyReadonlyArray1<'_, T>, name: &str) -> PyResult<&'a [T]> {
+fn slice<'a, T: numpy::Element, D: Dimension>(
+    a: &'a PyReadonlyArray<'_, T, D>,
+    name: &str,
+) -> PyResult<&'a [T]> {
     a.as_slice().map_err(|_| {
         pyo3::exceptions::PyValueError::new_err(format!("`{name}` must be C-contiguous"))
     })
+}
+
+fn opt_slice<'a, T: numpy::Element>(
+    a: &'a Option<PyReadonlyArray1<'_, T>>,
+    name: &str,
+) -> PyResult<Option<&'a [T]>> {
+    a.as_ref().map(|a| slice(a, name)).transpose()
+}
+
+fn grid_of(
+    py: Python<'_>,
+    lower: &PyReadonlyArray1<'_, f64>,
+    upper: &PyReadonlyArray1<'_, f64>,
+    counts: &PyReadonlyArray1<'_, u64>,
+) -> PyResult<Grid> {
+    let counts: Vec<usize> = slice(counts, "counts")?
+        .iter()
+        .map(|&c| c as usize)
+        .collect();
+    Grid::new(slice(lower, "lower")?, slice(upper, "upper")?, &counts).map_err(|e| to_pyerr(py, e))
+}
+
+/// The dict `build_kernel` / `build_affine_kernel` return: the stats and, when the
+/// kernel was materialized, its CSR arrays.
+fn kernel_dict<'py>(
+    py: Python<'py>,
+    st: &KernelStats,
+    m: Option<SparseMdp>,
+) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("n_states", st.n_states)?;
+    d.set_item("n_choices", st.n_choices)?;
+    d.set_item("nnz", st.nnz)?;
+    d.set_item("dropped_mass", st.dropped_mass)?;
+    d.set_item("bytes", st.bytes)?;
+    if let Some(m) = m {
+        let rg: Vec<i64> = m.row_groups.iter().map(|&x| x as i64).collect();
+        let ip: Vec<i64> = m.indptr.iter().map(|&x| x as i64).collect();
+        d.set_item("row_groups", rg.into_pyarray(py))?;
+        d.set_item("indptr", ip.into_pyarray(py))?;
+        d.set_item("indices", m.indices.into_pyarray(py))?;
+        d.set_item("data", m.data.into_pyarray(py))?;
+    }
+    Ok(d)
+}
+
+/// Runs `f` with the GIL released, handing it a cancel callback that re-attaches to check
+/// for Ctrl-C; a pending Python signal error wins over the core result.
+fn detach_cancellable<F>(py: Python<'_>, f: F) -> PyResult<()>
+where
+    F: Send + FnOnce(&mut dyn FnMut() -> bool) -> Result<(), CoreError>,
+{
+    let mut pending: Option<PyErr> = None;
+    let res = py.detach(|| {
+        let mut cancel = || {
+            Python::attach(|py| match py.check_signals() {
+                Ok(()) => false,
+                Err(e) => {
+                    pending = Some(e);
+                    true
+                }
+            })
+        };
+        f(&mut cancel)
+    });
+    if let Some(e) = pending {
+        return Err(e);
+    }
+    res.map_err(|e| to_pyerr(py, e))
 }
 
 /// True iff the symmetric CSR matrix (lower, upper or full storage) is positive
@@ -82,12 +155,7 @@ fn build_kernel<'py>(
     memory_limit: u64,
     materialize: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let counts: Vec<usize> = slice(&counts, "counts")?
-        .iter()
-        .map(|&c| c as usize)
-        .collect();
-    let grid = Grid::new(slice(&lower, "lower")?, slice(&upper, "upper")?, &counts)
-        .map_err(|e| to_pyerr(py, e))?;
+    let grid = grid_of(py, &lower, &upper, &counts)?;
     if shifts.shape()[1] != grid.dim() {
         return Err(to_pyerr(
             py,
@@ -101,9 +169,7 @@ fn build_kernel<'py>(
             ),
         ));
     }
-    let shifts = shifts
-        .as_slice()
-        .map_err(|_| pyo3::exceptions::PyValueError::new_err("`shifts` must be C-contiguous"))?;
+    let shifts = slice(&shifts, "shifts")?;
     let sigma = slice(&sigma, "sigma")?;
     let spec = KernelSpec {
         grid: &grid,
@@ -123,21 +189,7 @@ fn build_kernel<'py>(
         })
         .map_err(|e| to_pyerr(py, e))?;
     let (m, st) = out;
-    let d = PyDict::new(py);
-    d.set_item("n_states", st.n_states)?;
-    d.set_item("n_choices", st.n_choices)?;
-    d.set_item("nnz", st.nnz)?;
-    d.set_item("dropped_mass", st.dropped_mass)?;
-    d.set_item("bytes", st.bytes)?;
-    if let Some(m) = m {
-        let rg: Vec<i64> = m.row_groups.iter().map(|&x| x as i64).collect();
-        let ip: Vec<i64> = m.indptr.iter().map(|&x| x as i64).collect();
-        d.set_item("row_groups", rg.into_pyarray(py))?;
-        d.set_item("indptr", ip.into_pyarray(py))?;
-        d.set_item("indices", m.indices.into_pyarray(py))?;
-        d.set_item("data", m.data.into_pyarray(py))?;
-    }
-    Ok(d)
+    kernel_dict(py, &st, m)
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -204,31 +256,9 @@ fn run_vi<'py, P: PolicyInt + numpy::Element>(
         .try_reserve_exact(h * n)
         .map_err(|_| too_big("policy"))?;
     policy.resize(h * n, P::default());
-    let mut pending: Option<PyErr> = None;
-    let res = py.detach(|| {
-        let mut cancel = || {
-            Python::attach(|py| match py.check_signals() {
-                Ok(()) => false,
-                Err(e) => {
-                    pending = Some(e);
-                    true
-                }
-            })
-        };
-        vi::value_iteration_keep(
-            m,
-            pb,
-            layout,
-            keep_all,
-            &mut values,
-            &mut policy,
-            &mut cancel,
-        )
-    });
-    if let Some(e) = pending {
-        return Err(e);
-    }
-    res.map_err(|e| to_pyerr(py, e))?;
+    detach_cancellable(py, |cancel| {
+        vi::value_iteration_keep(m, pb, layout, keep_all, &mut values, &mut policy, cancel)
+    })?;
     let v = PyArray1::from_vec(py, values).reshape([rows, n])?;
     let p = PyArray1::from_vec(py, policy).reshape([h, n])?;
     Ok((v.into_any(), p.into_any()))
@@ -273,10 +303,7 @@ fn value_iteration<'py>(
     };
     let m = mdp_ref(n_states, &row_groups, &indptr, &indices, &data, n_internal)?;
     let safe = slice(&safe, "safe")?;
-    let target = match &target {
-        Some(t) => Some(slice(t, "target")?),
-        None => None,
-    };
+    let target = opt_slice(&target, "target")?;
     let pb = Problem {
         safe,
         target,
@@ -351,12 +378,7 @@ fn structured_plan_of(
     cutoff: f64,
     n_internal: usize,
 ) -> PyResult<crate::structured::Plan> {
-    let counts: Vec<usize> = slice(counts, "counts")?
-        .iter()
-        .map(|&c| c as usize)
-        .collect();
-    let grid = Grid::new(slice(lower, "lower")?, slice(upper, "upper")?, &counts)
-        .map_err(|e| to_pyerr(py, e))?;
+    let grid = grid_of(py, lower, upper, counts)?;
     let d = grid.dim();
     let bad = |msg: String| to_pyerr(py, CoreError::invalid("inputs", msg));
     if shifts.shape()[1] != d {
@@ -378,9 +400,7 @@ fn structured_plan_of(
             CoreError::invalid("noise_std", format!("need {d} values, got {}", sigma.len())),
         ));
     }
-    let sh = shifts
-        .as_slice()
-        .map_err(|_| pyo3::exceptions::PyValueError::new_err("`shifts` must be C-contiguous"))?;
+    let sh = slice(shifts, "shifts")?;
     let axes = crate::structured::Axis1d::from_grid(&grid, sigma);
     py.detach(|| crate::structured::Plan::new(axes, sh, n_ch / n_internal, n_internal, cutoff))
         .map_err(|e| to_pyerr(py, e))
@@ -421,17 +441,7 @@ fn run_structured<'py, P: PolicyInt + numpy::Element>(
     let rows = if keep_all { horizon + 1 } else { 1 };
     let mut values = vec![0.0f64; rows * n];
     let mut policy = vec![P::default(); horizon * n];
-    let mut pending: Option<PyErr> = None;
-    let res = py.detach(|| {
-        let mut cancel = || {
-            Python::attach(|py| match py.check_signals() {
-                Ok(()) => false,
-                Err(e) => {
-                    pending = Some(e);
-                    true
-                }
-            })
-        };
+    detach_cancellable(py, |cancel| {
         plan.run(
             safe,
             target,
@@ -439,13 +449,9 @@ fn run_structured<'py, P: PolicyInt + numpy::Element>(
             &mut values,
             keep_all,
             &mut policy,
-            &mut cancel,
+            cancel,
         )
-    });
-    if let Some(e) = pending {
-        return Err(e);
-    }
-    res.map_err(|e| to_pyerr(py, e))?;
+    })?;
     let v = PyArray1::from_vec(py, values).reshape([rows, n])?;
     let p = PyArray1::from_vec(py, policy).reshape([horizon, n])?;
     Ok((v.into_any(), p.into_any()))
@@ -478,10 +484,7 @@ fn structured_value_iteration<'py>(
         py, &lower, &upper, &counts, &shifts, &sigma, cutoff, n_internal,
     )?;
     let safe = slice(&safe, "safe")?;
-    let target = match &target {
-        Some(t) => Some(slice(t, "target")?),
-        None => None,
-    };
+    let target = opt_slice(&target, "target")?;
     let n = plan.n_cells() as u64 + 1;
     let n_u = shifts.shape()[0] / n_internal;
     let pol_bytes: u64 = if n_u <= 1 << 8 {
@@ -533,15 +536,7 @@ fn build_affine_kernel<'py>(
     cutoff: f64,
     memory_limit: u64,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let counts: Vec<usize> = slice(&counts, "counts")?
-        .iter()
-        .map(|&c| c as usize)
-        .collect();
-    let grid = Grid::new(slice(&lower, "lower")?, slice(&upper, "upper")?, &counts)
-        .map_err(|e| to_pyerr(py, e))?;
-    let contiguous = |name: &str| {
-        pyo3::exceptions::PyValueError::new_err(format!("`{name}` must be C-contiguous"))
-    };
+    let grid = grid_of(py, &lower, &upper, &counts)?;
     let m = b_tilde.shape()[1];
     if inputs.shape()[1] != m {
         return Err(to_pyerr(
@@ -554,9 +549,9 @@ fn build_affine_kernel<'py>(
     }
     let spec = crate::affine::AffineSpec {
         grid: &grid,
-        a: a_tilde.as_slice().map_err(|_| contiguous("A_tilde"))?,
-        b: b_tilde.as_slice().map_err(|_| contiguous("B_tilde"))?,
-        inputs: inputs.as_slice().map_err(|_| contiguous("inputs"))?,
+        a: slice(&a_tilde, "A_tilde")?,
+        b: slice(&b_tilde, "B_tilde")?,
+        inputs: slice(&inputs, "inputs")?,
         m,
         c: slice(&c, "c")?,
         sigma: slice(&sigma, "noise_std")?,
@@ -565,17 +560,5 @@ fn build_affine_kernel<'py>(
     let (mdp, st) = py
         .detach(|| crate::affine::build(&spec, memory_limit))
         .map_err(|e| to_pyerr(py, e))?;
-    let d = PyDict::new(py);
-    d.set_item("n_states", st.n_states)?;
-    d.set_item("n_choices", st.n_choices)?;
-    d.set_item("nnz", st.nnz)?;
-    d.set_item("dropped_mass", st.dropped_mass)?;
-    d.set_item("bytes", st.bytes)?;
-    let rg: Vec<i64> = mdp.row_groups.iter().map(|&x| x as i64).collect();
-    let ip: Vec<i64> = mdp.indptr.iter().map(|&x| x as i64).collect();
-    d.set_item("row_groups", rg.into_pyarray(py))?;
-    d.set_item("indptr", ip.into_pyarray(py))?;
-    d.set_item("indices", mdp.indices.into_pyarray(py))?;
-    d.set_item("data", mdp.data.into_pyarray(py))?;
-    Ok(d)
+    kernel_dict(py, &st, Some(mdp))
 }
