@@ -12,7 +12,7 @@
 
 use crate::error::{CoreError, CoreResult};
 use crate::grid::Grid;
-use crate::kernel::{KernelStats, BYTES_PER_NNZ};
+use crate::kernel::{split_state_chunks, KernelStats, BYTES_PER_NNZ};
 use crate::mdp::SparseMdp;
 use crate::normal::interval_prob;
 use crate::structured::{axis_row_at, Axis1d};
@@ -295,27 +295,17 @@ pub fn build(spec: &AffineSpec<'_>, memory_limit: u64) -> CoreResult<(SparseMdp,
     let mut data = vec![0f64; st.nnz];
     let mut indptr = vec![0usize; st.n_choices + 1];
     // Disjoint mutable slices per chunk of states.
-    const CHUNK: usize = 256;
-    let mut chunks = Vec::with_capacity(g.n_cells / CHUNK + 1);
-    {
-        let (mut ir, mut dr, mut pr) = (&mut indices[..], &mut data[..], &mut indptr[1..]);
-        let mut s0 = 0;
-        while s0 < g.n_cells {
-            let s1 = (s0 + CHUNK).min(g.n_cells);
-            let len = state_ptr[s1] - state_ptr[s0];
-            let (a, b) = std::mem::take(&mut ir).split_at_mut(len);
-            let (c, e) = std::mem::take(&mut dr).split_at_mut(len);
-            let (p, q) = std::mem::take(&mut pr).split_at_mut((s1 - s0) * n_u);
-            chunks.push((s0, s1, a, c, p));
-            ir = b;
-            dr = e;
-            pr = q;
-            s0 = s1;
-        }
-        ir[0] = sink;
-        dr[0] = 1.0;
-        pr[0] = state_ptr[g.n_cells] + 1;
-    }
+    let (chunks, (ir, dr, pr)) = split_state_chunks(
+        &state_ptr,
+        n_u,
+        256,
+        &mut indices,
+        &mut data,
+        &mut indptr[1..],
+    );
+    ir[0] = sink;
+    dr[0] = 1.0;
+    pr[0] = state_ptr[g.n_cells] + 1;
     let strides = &g.strides;
     chunks.into_par_iter().for_each(|(s0, s1, idx, val, ptr)| {
         let mut parts = new_parts();

@@ -441,6 +441,43 @@ fn write_state(
     debug_assert_eq!(pos, idx.len());
 }
 
+/// One chunk of states `s0..s1` with its disjoint CSR output slices (indices, data,
+/// row ends `indptr[1..]`).
+pub(crate) type StateChunk<'a> = (usize, usize, &'a mut [u32], &'a mut [f64], &'a mut [usize]);
+
+/// What is left after the cells' chunks: the sink's indices, data and row ends.
+pub(crate) type SinkTail<'a> = (&'a mut [u32], &'a mut [f64], &'a mut [usize]);
+
+/// Splits the CSR buffers into disjoint per-chunk slices of `chunk` cells each, so the
+/// chunks can be filled in parallel; `state_ptr` (length n_cells + 1) is the prefix sum of
+/// the cells' nonzeros and every cell has `rows_per_state` rows.
+pub(crate) fn split_state_chunks<'a>(
+    state_ptr: &[usize],
+    rows_per_state: usize,
+    chunk: usize,
+    indices: &'a mut [u32],
+    data: &'a mut [f64],
+    row_ends: &'a mut [usize],
+) -> (Vec<StateChunk<'a>>, SinkTail<'a>) {
+    let n_cells = state_ptr.len() - 1;
+    let mut chunks = Vec::with_capacity(n_cells / chunk + 1);
+    let (mut ir, mut dr, mut pr) = (indices, data, row_ends);
+    let mut s0 = 0;
+    while s0 < n_cells {
+        let s1 = (s0 + chunk).min(n_cells);
+        let len = state_ptr[s1] - state_ptr[s0];
+        let (a, b) = std::mem::take(&mut ir).split_at_mut(len);
+        let (c, e) = std::mem::take(&mut dr).split_at_mut(len);
+        let (p, q) = std::mem::take(&mut pr).split_at_mut((s1 - s0) * rows_per_state);
+        chunks.push((s0, s1, a, c, p));
+        ir = b;
+        dr = e;
+        pr = q;
+        s0 = s1;
+    }
+    (chunks, (ir, dr, pr))
+}
+
 /// Allocates and fills the kernel (CSR with row groups), in parallel over states.
 pub fn materialize(plan: &Plan<'_>) -> SparseMdp {
     let g = plan.spec.grid;
@@ -468,30 +505,20 @@ pub fn materialize(plan: &Plan<'_>) -> SparseMdp {
     let mut data = vec![0f64; st.nnz];
     let mut indptr = vec![0usize; st.n_choices + 1];
 
-    const CHUNK: usize = 512;
-    let mut chunks = Vec::with_capacity(g.n_cells / CHUNK + 1);
-    {
-        let (mut ir, mut dr, mut pr) = (&mut indices[..], &mut data[..], &mut indptr[1..]);
-        let mut s0 = 0;
-        while s0 < g.n_cells {
-            let s1 = (s0 + CHUNK).min(g.n_cells);
-            let len = state_ptr[s1] - state_ptr[s0];
-            let (a, b) = std::mem::take(&mut ir).split_at_mut(len);
-            let (c, e) = std::mem::take(&mut dr).split_at_mut(len);
-            let (p, q) = std::mem::take(&mut pr).split_at_mut((s1 - s0) * nc);
-            chunks.push((s0, s1, a, c, p));
-            ir = b;
-            dr = e;
-            pr = q;
-            s0 = s1;
-        }
-        // The sink: n_internal self-loops, one input group.
-        let base = state_ptr[g.n_cells];
-        for k in 0..plan.spec.n_internal {
-            ir[k] = g.n_cells as u32;
-            dr[k] = 1.0;
-            pr[k] = base + k + 1;
-        }
+    let (chunks, (ir, dr, pr)) = split_state_chunks(
+        &state_ptr,
+        nc,
+        512,
+        &mut indices,
+        &mut data,
+        &mut indptr[1..],
+    );
+    // The sink: n_internal self-loops, one input group.
+    let base = state_ptr[g.n_cells];
+    for k in 0..plan.spec.n_internal {
+        ir[k] = g.n_cells as u32;
+        dr[k] = 1.0;
+        pr[k] = base + k + 1;
     }
     chunks.into_par_iter().for_each(|(s0, s1, idx, val, ptr)| {
         let mut off = 0;
