@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike
 from ctabs import _core
 from ctabs.exceptions import InvalidArgumentError
 from ctabs.grid import Grid, as_matrix, as_vector
-from ctabs.mdp import FiniteMDP, default_memory_limit
+from ctabs.mdp import FiniteMDP, _memory_limit
 
 __all__ = ["build_affine_mdp"]
 
@@ -130,19 +130,7 @@ def build_affine_mdp(
         raise InvalidArgumentError(f"cutoff: need a number in [0, 1), got {cutoff!r}", "cutoff")
     if not 0.0 <= float(cutoff) < 1.0:
         raise InvalidArgumentError(f"cutoff: {cutoff!r} is outside [0, 1)", "cutoff")
-    if memory_limit is None:
-        limit = default_memory_limit()
-    else:
-        if isinstance(memory_limit, bool) or not isinstance(memory_limit, int | np.integer):
-            raise InvalidArgumentError(
-                f"memory_limit: need an int (bytes), got {memory_limit!r}", "memory_limit"
-            )
-        if memory_limit <= 0:
-            raise InvalidArgumentError(
-                f"memory_limit: need a positive number of bytes, got {memory_limit}",
-                "memory_limit",
-            )
-        limit = int(memory_limit)
+    limit = _memory_limit(memory_limit)
     out = _core.build_affine_kernel(
         np.ascontiguousarray(grid.lower, dtype=float),
         np.ascontiguousarray(grid.upper, dtype=float),

@@ -46,6 +46,22 @@ def default_memory_limit() -> int:
         return 8 << 30
 
 
+def _memory_limit(memory_limit: object) -> int:
+    """``memory_limit`` validated as a positive int of bytes; None -> the default."""
+    if memory_limit is None:
+        return default_memory_limit()
+    if isinstance(memory_limit, bool) or not isinstance(memory_limit, int | np.integer):
+        raise InvalidArgumentError(
+            f"memory_limit: need an int (bytes), got {memory_limit!r}", "memory_limit"
+        )
+    if memory_limit <= 0:
+        raise InvalidArgumentError(
+            f"memory_limit: need a positive number of bytes, got {memory_limit}",
+            "memory_limit",
+        )
+    return int(memory_limit)
+
+
 @dataclass(frozen=True, eq=False)
 class ShiftStructure:
     """The data of a shift-form abstraction ``Π(x + ν̂ + D̃ŵ + R̃ς)`` with diagonal noise.
@@ -544,19 +560,7 @@ def build_mdp(
     cut = float(cutoff)
     if not (0.0 <= cut < 1.0):
         raise InvalidArgumentError(f"cutoff: {cut!r} is outside [0, 1)", "cutoff")
-    if memory_limit is None:
-        limit = default_memory_limit()
-    else:
-        if isinstance(memory_limit, bool) or not isinstance(memory_limit, int | np.integer):
-            raise InvalidArgumentError(
-                f"memory_limit: need an int (bytes), got {memory_limit!r}", "memory_limit"
-            )
-        if memory_limit <= 0:
-            raise InvalidArgumentError(
-                f"memory_limit: need a positive number of bytes, got {memory_limit}",
-                "memory_limit",
-            )
-        limit = int(memory_limit)
+    limit = _memory_limit(memory_limit)
     shifts = _shifts(u, Dt, W)
     if not np.all(np.isfinite(shifts)):
         raise InvalidArgumentError("inputs: ν̂ + D̃ŵ overflows to a non-finite shift", "inputs")
