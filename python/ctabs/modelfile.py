@@ -34,6 +34,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ctabs.exceptions import ModelFileError
+from ctabs.systems import _SubsystemDims
 
 __all__ = [
     "Box",
@@ -174,7 +175,7 @@ class SimulationOptions:
 
 
 @dataclass
-class SubsystemModel:
+class SubsystemModel(_SubsystemDims):
     """One subsystem of the network with everything needed to treat it.
 
     ``key`` is a canonical text of all its data: two subsystems with equal keys are
@@ -201,26 +202,6 @@ class SubsystemModel:
     # the key without x0 / x_hat0: subsystems that differ only in their initial state
     # share certificate, MDP and controller.
     class_key: str = ""
-
-    @property
-    def n(self) -> int:
-        return int(self.A.shape[0])
-
-    @property
-    def m(self) -> int:
-        return int(self.B.shape[1])
-
-    @property
-    def p(self) -> int:
-        return int(self.D.shape[1])
-
-    @property
-    def q1(self) -> int:
-        return int(self.C1.shape[0])
-
-    @property
-    def q2(self) -> int:
-        return int(self.C2.shape[0])
 
 
 @dataclass

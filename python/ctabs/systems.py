@@ -66,7 +66,42 @@ def _as_matrix(name: str, value: Any, rows: int | None, cols: int | None) -> np.
     return _finite(name, arr)
 
 
-class AffineSubsystem:
+class _SubsystemDims:
+    """The dimensions of a subsystem, read off its matrices (shared with the model file)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C1: np.ndarray
+    C2: np.ndarray
+    D: np.ndarray
+
+    @property
+    def n(self) -> int:
+        """State dimension."""
+        return int(self.A.shape[0])
+
+    @property
+    def m(self) -> int:
+        """Control input dimension."""
+        return int(self.B.shape[1])
+
+    @property
+    def p(self) -> int:
+        """Internal input dimension."""
+        return int(self.D.shape[1])
+
+    @property
+    def q1(self) -> int:
+        """External output dimension."""
+        return int(self.C1.shape[0])
+
+    @property
+    def q2(self) -> int:
+        """Internal output dimension."""
+        return int(self.C2.shape[0])
+
+
+class AffineSubsystem(_SubsystemDims):
     """A continuous-time stochastic affine control subsystem (paper eq. ``Eq_5a``).
 
     ``dξ = (A ξ + B ν + D w + b) dt + G dW``, external output ``ζ1 = C1 ξ``, internal
@@ -126,32 +161,7 @@ class AffineSubsystem:
             arr.setflags(write=False)
         self._key: str | None = None
 
-    # dimensions -------------------------------------------------------------------
-    @property
-    def n(self) -> int:
-        """State dimension."""
-        return int(self.A.shape[0])
-
-    @property
-    def m(self) -> int:
-        """Control input dimension."""
-        return int(self.B.shape[1])
-
-    @property
-    def p(self) -> int:
-        """Internal input dimension."""
-        return int(self.D.shape[1])
-
-    @property
-    def q1(self) -> int:
-        """External output dimension."""
-        return int(self.C1.shape[0])
-
-    @property
-    def q2(self) -> int:
-        """Internal output dimension."""
-        return int(self.C2.shape[0])
-
+    # dimensions (n, m, p, q1, q2 from _SubsystemDims) ---------------------------------
     @property
     def r(self) -> int:
         """Number of independent Brownian motions."""
