@@ -11,25 +11,18 @@ from pathlib import Path
 
 import ctabs
 import pytest
+from _models import ROOM
 from ctabs.modelfile import parse_model
 
-SMALL = """
+SMALL = (
+    """
 [model]
 name = "small"
 [options]
 tau = 0.1
-[subsystems.room]
-A = [[-0.105]]
-B = [[0.5]]
-C1 = [[1.0]]
-C2 = [[1.0]]
-D = [[0.05]]
-G = [[0.5]]
-b = [-0.005]
-X = { lower = [20.0], upper = [21.0] }
-X_hat = { lower = [20.0], upper = [21.0] }
-x0 = [20.5]
-[network]
+"""
+    + ROOM
+    + """[network]
 members = [{ template = "room", count = 3 }]
 coupling = { kind = "ring" }
 [abstraction]
@@ -49,6 +42,7 @@ seed = 9
 substeps = 2
 plot_paths = 5
 """
+)
 
 
 def _ctabs(*args: str, cwd: Path) -> subprocess.CompletedProcess:

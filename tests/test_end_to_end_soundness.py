@@ -14,6 +14,7 @@ from pathlib import Path
 import ctabs
 import numpy as np
 import pytest
+from _models import random_network_block, toml_matrix
 from ctabs.exceptions import CtabsError
 from ctabs.modelfile import parse_model
 from ctabs.stats import clopper_pearson
@@ -83,30 +84,10 @@ def _random_model(seed: int) -> str:
     # half the networks are heterogeneous: subsystem 0 gets its own noise (its own class)
     G0 = np.diag(rng.uniform(0.05, 0.3, size=n))
 
-    def mat(M):
-        return "[" + ", ".join("[" + ", ".join(f"{v:.6g}" for v in row) + "]" for row in M) + "]"
-
     return f"""
 [options]
 tau = 0.1
-[subsystems.s]
-A = {mat(A)}
-B = {mat(np.eye(n))}
-C1 = {mat(C)}
-C2 = {mat(C)}
-D = {mat(D)}
-G = {mat(G)}
-b = {[float(v) for v in b]}
-X = {{ lower = {[-30.0] * n}, upper = {[30.0] * n} }}
-X_hat = {{ lower = {[-0.2] * n}, upper = {[0.2] * n} }}
-x0 = {[0.0] * n}
-[network]
-members = [{{ template = "s", count = {N} }}]
-coupling = {{ kind = "{kind}" }}
-[abstraction]
-counts = {[9] * n}
-inputs = {{ max = {[0.05] * n} }}
-{noise}
+{random_network_block(n, N, kind, A, D, G, C, b)}{noise}
 [certificate]
 kappa_tilde = {float(rng.uniform(15, 40)):.4g}
 {F}
@@ -118,7 +99,7 @@ closeness_target = 0.3
 paths = 3000
 seed = {seed}
 substeps = 1
-""" + (f"[[network.override]]\nindex = 0\nG = {mat(G0)}\n" if seed % 2 else "")
+""" + (f"[[network.override]]\nindex = 0\nG = {toml_matrix(G0)}\n" if seed % 2 else "")
 
 
 def test_randomized_small_networks_sound() -> None:

@@ -14,6 +14,7 @@ import ctabs
 import numpy as np
 import pytest
 import scipy.sparse as sp
+from _models import parse_text, random_network_block, toml_matrix
 from ctabs.exceptions import ConditionError, ModelFileError
 from ctabs.modelfile import parse_model
 from ctabs.pipeline import internal_input_values
@@ -56,9 +57,7 @@ substeps = 1
 
 
 def _model(text: str = LINE, **replace: str):
-    for k, v in replace.items():
-        text = text.replace(k, v)
-    return parse_model(tomllib.loads(text), "line.toml")
+    return parse_text(text, "line.toml", **replace)
 
 
 def _rows_set(a: np.ndarray) -> set[tuple[float, ...]]:
@@ -216,30 +215,11 @@ def _random_coupled(seed: int) -> str:
     Dt = rng.uniform(-1, 1, size=(n, 1)) * 4 * eta
     kind = "line" if (N == 2 or rng.random() < 0.5) else "ring"
 
-    def mat(M):
-        return "[" + ", ".join("[" + ", ".join(f"{v:.6g}" for v in row) + "]" for row in M) + "]"
-
     return f"""
 [options]
 tau = 0.1
-[subsystems.s]
-A = {mat(A)}
-B = {mat(np.eye(n))}
-C1 = {mat(C)}
-C2 = {mat(C)}
-D = {mat(D)}
-G = {mat(G)}
-X = {{ lower = {[-30.0] * n}, upper = {[30.0] * n} }}
-X_hat = {{ lower = {[-0.2] * n}, upper = {[0.2] * n} }}
-x0 = {[0.0] * n}
-[network]
-members = [{{ template = "s", count = {N} }}]
-coupling = {{ kind = "{kind}" }}
-[abstraction]
-counts = {[9] * n}
-inputs = {{ max = {[0.05] * n} }}
-noise_std = {[0.03] * n}
-D_tilde = {mat(Dt)}
+{random_network_block(n, N, kind, A, D, G, C)}noise_std = {[0.03] * n}
+D_tilde = {toml_matrix(Dt)}
 W_hat = {{ lower = [-0.5], upper = [0.5] }}
 [certificate]
 kappa_tilde = {float(rng.uniform(15, 40)):.4g}

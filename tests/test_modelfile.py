@@ -8,28 +8,21 @@ from pathlib import Path
 import ctabs
 import numpy as np
 import pytest
+from _models import ROOM
 from ctabs.exceptions import ModelFileError
 from ctabs.modelfile import load_model, parse_model
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = sorted((ROOT / "examples").glob("*.toml"))
 
-BASE = """
+BASE = (
+    """
 [options]
 tau = 0.1
 
-[subsystems.room]
-A = [[-0.105]]
-B = [[0.5]]
-C1 = [[1.0]]
-C2 = [[1.0]]
-D = [[0.05]]
-G = [[0.5]]
-b = [-0.005]
-X = { lower = [20.0], upper = [21.0] }
-X_hat = { lower = [20.0], upper = [21.0] }
-x0 = [20.5]
-
+"""
+    + ROOM
+    + """
 [network]
 members = [{ template = "room", count = 4 }]
 coupling = { kind = "ring" }
@@ -46,6 +39,7 @@ safe = { lower = [20.0], upper = [21.0] }
 horizon = 5
 eps = 0.3
 """
+)
 
 
 def _write(tmp_path: Path, text: str) -> Path:

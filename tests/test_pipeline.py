@@ -2,33 +2,24 @@
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 
 import ctabs
 import numpy as np
 import pytest
-from ctabs.modelfile import parse_model
+from _models import ROOM, parse_text
 from ctabs.pipeline import reachable_input_sup
 from ctabs.stats import clopper_pearson
 
 ROOT = Path(__file__).resolve().parents[1]
 
-ROOMS = """
+ROOMS = (
+    """
 [options]
 tau = 0.1
-[subsystems.room]
-A = [[-0.105]]
-B = [[0.5]]
-C1 = [[1.0]]
-C2 = [[1.0]]
-D = [[0.05]]
-G = [[0.5]]
-b = [-0.005]
-X = { lower = [20.0], upper = [21.0] }
-X_hat = { lower = [20.0], upper = [21.0] }
-x0 = [20.5]
-[network]
+"""
+    + ROOM
+    + """[network]
 members = [{ template = "room", count = 3 }]
 coupling = { kind = "ring" }
 [abstraction]
@@ -47,6 +38,7 @@ paths = 400
 seed = 3
 substeps = 2
 """
+)
 
 NOISY = """
 [options]
@@ -78,9 +70,7 @@ substeps = 1
 
 
 def _model(text: str, **replace: str):
-    for k, v in replace.items():
-        text = text.replace(k, v)
-    return parse_model(tomllib.loads(text), "test.toml")
+    return parse_text(text, "test.toml", **replace)
 
 
 def test_numbers_match_the_public_api() -> None:
