@@ -12,7 +12,7 @@
 
 use crate::error::{CoreError, CoreResult};
 use crate::grid::Grid;
-use crate::kernel::{split_state_chunks, KernelStats, BYTES_PER_NNZ};
+use crate::kernel::{check_sigma_cutoff, split_state_chunks, KernelStats, BYTES_PER_NNZ};
 use crate::mdp::SparseMdp;
 use crate::normal::interval_prob;
 use crate::structured::{axis_row_at, Axis1d};
@@ -96,25 +96,7 @@ impl AffineSpec<'_> {
         finite("B_tilde", self.b)?;
         finite("inputs", self.inputs)?;
         finite("c", self.c)?;
-        if let Some(j) = self
-            .sigma
-            .iter()
-            .position(|s| !(s.is_finite() && *s >= 0.0))
-        {
-            return Err(CoreError::invalid(
-                "noise_std",
-                format!(
-                    "axis {j}: {} is not a finite non-negative standard deviation",
-                    self.sigma[j]
-                ),
-            ));
-        }
-        if !(self.cutoff >= 0.0 && self.cutoff < 1.0) {
-            return Err(CoreError::invalid(
-                "cutoff",
-                format!("{} is outside [0, 1)", self.cutoff),
-            ));
-        }
+        check_sigma_cutoff(self.sigma, self.cutoff)?;
         if self.grid.n_cells >= u32::MAX as usize {
             return Err(CoreError::invalid(
                 "grid",

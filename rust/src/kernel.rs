@@ -101,25 +101,7 @@ impl KernelSpec<'_> {
                 ),
             ));
         }
-        if let Some(j) = self
-            .sigma
-            .iter()
-            .position(|s| !(s.is_finite() && *s >= 0.0))
-        {
-            return Err(CoreError::invalid(
-                "noise_std",
-                format!(
-                    "axis {j}: {} is not a finite non-negative standard deviation",
-                    self.sigma[j]
-                ),
-            ));
-        }
-        if !(self.cutoff >= 0.0 && self.cutoff < 1.0) {
-            return Err(CoreError::invalid(
-                "cutoff",
-                format!("{} is outside [0, 1)", self.cutoff),
-            ));
-        }
+        check_sigma_cutoff(self.sigma, self.cutoff)?;
         if self.n_internal == 0 || self.choices_per_state() % self.n_internal != 0 {
             return Err(CoreError::invalid(
                 "w_points",
@@ -439,6 +421,27 @@ fn write_state(
         },
     );
     debug_assert_eq!(pos, idx.len());
+}
+
+/// Per-axis noise standard deviations finite and non-negative, `cutoff` in [0, 1)
+/// (shared by the shift and the affine kernel).
+pub(crate) fn check_sigma_cutoff(sigma: &[f64], cutoff: f64) -> CoreResult<()> {
+    if let Some(j) = sigma.iter().position(|s| !(s.is_finite() && *s >= 0.0)) {
+        return Err(CoreError::invalid(
+            "noise_std",
+            format!(
+                "axis {j}: {} is not a finite non-negative standard deviation",
+                sigma[j]
+            ),
+        ));
+    }
+    if !(0.0..1.0).contains(&cutoff) {
+        return Err(CoreError::invalid(
+            "cutoff",
+            format!("{cutoff} is outside [0, 1)"),
+        ));
+    }
+    Ok(())
 }
 
 /// One chunk of states `s0..s1` with its disjoint CSR output slices (indices, data,
