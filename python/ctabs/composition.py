@@ -107,6 +107,35 @@ class NetworkCertificate:
             total += float(self.mu[i]) * float(e @ c.M_bar @ e)
         return total
 
+    def simulation_function_of_error(self, e: Any) -> float:
+        """``V = Σ μ_i e_iᵀ M̄_i e_i`` for the stacked error ``e = ξ − P ξ̂``."""
+        e = np.asarray(e, dtype=float).reshape(-1)
+        n = np.array([c.subsystem.n for c in self.certificates])
+        off = np.concatenate([[0], np.cumsum(n)])
+        if e.shape[0] != off[-1]:
+            raise InvalidArgumentError(
+                f"e must have Σn_i = {int(off[-1])} entries, got {e.shape[0]}", argument="e0"
+            )
+        mu = np.broadcast_to(np.asarray(self.mu, dtype=float), (len(self.certificates),))
+        total = 0.0
+        for i, c in enumerate(self.certificates):
+            ei = e[off[i] : off[i + 1]]
+            total += float(mu[i]) * float(ei @ c.M_bar @ ei)
+        return total
+
+    @property
+    def error_law(self) -> Any:
+        """The exact law of the sampled error (:class:`ctabs.exact.ErrorLaw`; sound mode)."""
+        from ctabs.closeness import error_law_of
+
+        return error_law_of(self)
+
+    @property
+    def kappa_d(self) -> float:
+        """κ_d of the compositional discrete-time certificate: ``‖Φe‖²_M ≤ κ_d ‖e‖²_M``
+        for the sampled-error operator Φ (docs/exact-law.md; sound mode)."""
+        return float(self.error_law.discrete.kappa_d)
+
     def rho_ext(self, s: Any) -> Any:
         """``ρ_ext(s) = rho_gain · s``."""
         return self.rho_gain * np.asarray(s, dtype=float)

@@ -1,0 +1,841 @@
+"""The exact law of the sampled error, and tight sound closeness bounds from it.
+
+For the paper's class (affine subsystems, Gaussian noise, the interface ``Eq_405a`` with
+``Con_2`` (BQ = AP), ``Con_3`` (D = BH) and ``M̂ = M``) the error
+``e_i(t) = ξ_i(t) − P_i ξ̂_i(k)`` obeys, on each sampling period,
+``de_i = (A_K e_i + B F e_i(kτ) + D (M C2 e(kτ))_i + b) dt + G dW_i`` with
+``A_K = A + BK``: the interface cancels the coupling inside the period. Integrating
+exactly gives the linear recursion (docs/exact-law.md)::
+
+    e(k+1) = Φ e(k) + Γb + u(k) + h(k)
+
+* ``Φ = blockdiag(e^{A_K τ} + Γ_i B_i F_i) + blockdiag(Γ_i D_i) · M · blockdiag(C2_i)``,
+  ``Γ_i = ∫_0^τ e^{A_K s} ds`` (sparse, one block per subsystem);
+* ``u_i(k) = −P_i (ν̂_i(k) + D̃_i ŵ_i(k) + q_i(k))``, bounded (q the quantization error,
+  ``|q_j| ≤ η_j/2``; ν̂ over the inputs the policy applies; ŵ over Ŵ);
+* ``h_i(k) ~ N(0, Σ_h,i)``, ``Σ_h,i = Σ_i + P_i R̃_i R̃_iᵀ P_iᵀ``, independent over i and k,
+  with ``Σ_i = ∫_0^τ e^{A_K s} G Gᵀ e^{A_Kᵀ s} ds`` from the Lyapunov equation
+  ``A_K Σ + Σ A_Kᵀ = e^{A_K τ} G Gᵀ e^{A_Kᵀ τ} − G Gᵀ`` (accurate for stiff gains, unlike
+  Van Loan's block exponential, which holds ``e^{−A_K τ}``).
+
+So ``e(k) = a_k + B_k + G_k``: a deterministic part (exact), a bounded part and a
+Gaussian part ``N(0, S_k)``, ``S_{k+1} = Φ S_k Φᵀ + Σ_h``. The bounds below are unions over
+the sampling instants ``k = 1..T`` (k = 0 is given: the error starts at ``e0``) of
+per-instant tail bounds; every one of them is sound for the sampled error of the
+interconnected network while the trajectories stay in the compact sets.
+
+References
+----------
+Nejati & Zamani, *Compositional Construction of Finite MDPs for Continuous-Time
+Stochastic Systems: A Dissipativity Approach*: ``Eq_5a`` (the subsystems),
+``Eq_405a`` (the interface), ``Con_1``–``Con_3``, ``Def_3a``/``Con_1a`` (composition).
+The error law and the bounds are ctabs' own: docs/exact-law.md.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import cvxpy as cp
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+from scipy import special
+
+from ctabs import _lmi
+from ctabs.exceptions import ConditionError, InvalidArgumentError, SolverError
+
+__all__ = [
+    "SubsystemErrorLaw",
+    "ErrorLaw",
+    "DiscreteCertificate",
+    "subsystem_error_law",
+    "error_law",
+    "discrete_certificate",
+]
+
+DENSE_LIMIT = 1500
+"""Largest Σn_i for which the exact covariance S_k and the exact worst case of the
+bounded part are computed densely (small networks)."""
+
+_U = float(np.finfo(float).eps) / 2.0
+
+
+# ----------------------------------------------------------------------------------------
+# one subsystem
+
+
+@dataclass(frozen=True, eq=False)
+class SubsystemErrorLaw:
+    """The exact one-period error map of one subsystem (one certificate).
+
+    Attributes
+    ----------
+    A_K : ndarray (n, n)
+        ``A + B K``.
+    expm : ndarray (n, n)
+        ``e^{A_K τ}``.
+    Gamma : ndarray (n, n)
+        ``Γ = ∫_0^τ e^{A_K s} ds``.
+    Phi : ndarray (n, n)
+        The local block ``e^{A_K τ} + Γ B F``.
+    GammaD : ndarray (n, p)
+        ``Γ D``: the coupling through the sampled internal input.
+    Gamma_b : ndarray (n,)
+        ``Γ b``.
+    Sigma : ndarray (n, n)
+        Covariance of the concrete noise over one period.
+    Sigma_h : ndarray (n, n)
+        ``Σ + P R̃ R̃ᵀ Pᵀ``: with the abstraction's own noise.
+    """
+
+    A_K: np.ndarray
+    expm: np.ndarray
+    Gamma: np.ndarray
+    Phi: np.ndarray
+    GammaD: np.ndarray
+    Gamma_b: np.ndarray
+    Sigma: np.ndarray
+    Sigma_h: np.ndarray
+
+
+def _inflate_psd(S: np.ndarray) -> np.ndarray:
+    """Symmetrize and add a rounding margin on the diagonal: a computed covariance must
+    not come out below the true one (that would make a bound unsound)."""
+    S = _lmi.sym(S)
+    if S.size == 0:
+        return S
+    nrm = float(np.linalg.norm(S, 2))
+    lam_min = float(np.linalg.eigvalsh(S)[0])
+    pad = _lmi.rounding_tol(S.shape[0], nrm) + max(0.0, -lam_min)
+    return S + pad * np.eye(S.shape[0])
+
+
+def subsystem_error_law(cert: Any) -> SubsystemErrorLaw:
+    """Φ_i, Γ_i, Σ_i of one storage certificate (a sound-mode ``StorageCertificate``).
+
+    Raises
+    ------
+    ConditionError
+        ``A + BK`` is not Hurwitz (then the certificate's ``Con_1`` does not hold).
+    """
+    s = cert.subsystem
+    n = s.n
+    tau = float(cert.tau)
+    A_K = s.A + s.B @ cert.K
+    eig = np.linalg.eigvals(A_K)
+    if not np.all(eig.real < 0):
+        raise ConditionError(
+            f"A + BK has an eigenvalue with real part {float(eig.real.max()):.6g} >= 0: the "
+            "certificate's feedback K does not stabilize the subsystem (Con_1)",
+            condition="Con_1",
+        )
+    # e^{[[A_K, I], [0, 0]] τ} = [[e^{A_K τ}, Γ], [0, I]]: no e^{+|A_K|τ} anywhere, so it
+    # stays accurate for stiff gains
+    aug = np.zeros((2 * n, 2 * n))
+    aug[:n, :n] = A_K * tau
+    aug[:n, n:] = np.eye(n) * tau
+    E = sla.expm(aug)
+    Ek, Gamma = E[:n, :n], E[:n, n:]
+    GG = s.G @ s.G.T
+    rhs = Ek @ GG @ Ek.T - GG
+    Sigma = sla.solve_continuous_lyapunov(A_K, rhs)
+    Sigma = _inflate_psd(Sigma)
+    Rt = np.asarray(cert.R_tilde, dtype=float)
+    PR = cert.P @ Rt if Rt.size else np.zeros((n, 0))
+    Sigma_h = _inflate_psd(Sigma + PR @ PR.T)
+    Phi = Ek + Gamma @ s.B @ cert.F
+    return SubsystemErrorLaw(
+        A_K=A_K,
+        expm=Ek,
+        Gamma=Gamma,
+        Phi=Phi,
+        GammaD=Gamma @ s.D,
+        Gamma_b=Gamma @ s.b,
+        Sigma=Sigma,
+        Sigma_h=Sigma_h,
+    )
+
+
+# ----------------------------------------------------------------------------------------
+# the network
+
+
+def _block_diag(
+    blocks: Sequence[np.ndarray],
+    cls: np.ndarray,
+    row_off: np.ndarray,
+    col_off: np.ndarray,
+    shape: tuple[int, int],
+) -> sp.csr_matrix:
+    from ctabs.composition import _block_diag as bd
+
+    return bd(list(blocks), cls, np.ones(cls.size), row_off, col_off, shape)
+
+
+def _stack(vectors: Sequence[np.ndarray], cls: np.ndarray, off: np.ndarray) -> np.ndarray:
+    """Stack per-class vectors by member (vectorized per class)."""
+    from ctabs.composition import _members_of
+
+    out = np.zeros(int(off[-1]))
+    for k, v in enumerate(vectors):
+        members = _members_of(cls, k)
+        if members.size == 0 or v.size == 0:
+            continue
+        idx = (off[:-1][members][:, None] + np.arange(v.size)[None, :]).ravel()
+        out[idx] = np.tile(v, members.size)
+    return out
+
+
+@dataclass(eq=False)
+class ErrorLaw:
+    """The network's sampled-error recursion ``e(k+1) = Φ e(k) + Γb + u(k) + h(k)``.
+
+    Built by :func:`error_law` from a sound ``NetworkCertificate``; identical subsystems
+    share their blocks (``classes``, ``cls``).
+
+    Attributes
+    ----------
+    Phi : scipy.sparse.csr_matrix (Σn, Σn)
+    C1 : scipy.sparse.csr_matrix (Σq1, Σn)
+        ``blockdiag(C1_i)``: ``ζ − ζ̂ = C1 e``.
+    gamma_b : ndarray (Σn,)
+    sigma_h_diag : ndarray (Σn,)
+        ``diag Σ_h``.
+    laws : list of SubsystemErrorLaw
+        Per distinct certificate.
+    cls : ndarray (N,)
+        Each subsystem's certificate class.
+    n_off, q1_off : ndarray (N + 1,)
+        State and external-output offsets.
+    """
+
+    netcert: Any
+    laws: list[SubsystemErrorLaw]
+    cls: np.ndarray
+    n_off: np.ndarray
+    q1_off: np.ndarray
+    Phi: sp.csr_matrix
+    C1: sp.csr_matrix
+    gamma_b: np.ndarray
+    sigma_h_diag: np.ndarray
+    _discrete: Any = field(default=None, repr=False)
+
+    @property
+    def n(self) -> int:
+        """Σn_i."""
+        return int(self.n_off[-1])
+
+    @property
+    def classes(self) -> list[Any]:
+        """The distinct storage certificates."""
+        from ctabs.composition import _classes
+
+        return _classes(self.netcert.certificates)[0]
+
+    def sigma_h_full(self) -> sp.csr_matrix:
+        """``blockdiag(Σ_h,i)`` (sparse)."""
+        n = self.n
+        return _block_diag([lw.Sigma_h for lw in self.laws], self.cls, self.n_off, self.n_off, (n, n))
+
+    def m_norm_weights(self) -> list[np.ndarray]:
+        """Per class ``M̄_i`` (the discrete certificate's μ_i multiplies them)."""
+        return [c.M_bar for c in self.classes]
+
+    @property
+    def discrete(self) -> DiscreteCertificate:
+        """The compositional discrete-time dissipativity certificate (κ_d), computed once."""
+        if self._discrete is None:
+            self._discrete = discrete_certificate(self)
+        return self._discrete
+
+
+def error_law(netcert: Any) -> ErrorLaw:
+    """The sampled-error recursion of a sound network certificate.
+
+    Raises
+    ------
+    InvalidArgumentError
+        A paper-mode certificate: its constants are not a guarantee, so the exact law is
+        not combined with them (use ``method="kushner"``).
+    """
+    from ctabs.composition import NetworkCertificate, _classes
+
+    if not isinstance(netcert, NetworkCertificate):
+        raise InvalidArgumentError(
+            f"network_certificate must be a NetworkCertificate, got {type(netcert).__name__}",
+            argument="network_certificate",
+        )
+    if netcert.mode != "sound":
+        raise InvalidArgumentError(
+            "the exact-law (gaussian) bound needs a sound-mode certificate; paper-mode "
+            "certificates allow only method='kushner'",
+            argument="method",
+        )
+    reps, cls = _classes(netcert.certificates)
+    laws = [subsystem_error_law(c) for c in reps]
+    net = netcert.network
+    n_i = np.array([c.subsystem.n for c in reps], dtype=np.int64)[cls]
+    q1_i = np.array([c.subsystem.q1 for c in reps], dtype=np.int64)[cls]
+    n_off = np.concatenate([[0], np.cumsum(n_i)]).astype(np.int64)
+    q1_off = np.concatenate([[0], np.cumsum(q1_i)]).astype(np.int64)
+    n = int(n_off[-1])
+    P_tot, Q_tot = int(net.p_offsets[-1]), int(net.q2_offsets[-1])
+    Phi = _block_diag([lw.Phi for lw in laws], cls, n_off[:-1], n_off[:-1], (n, n))
+    if P_tot and Q_tot and net.coupling.nnz:
+        GD = _block_diag(
+            [lw.GammaD for lw in laws], cls, n_off[:-1], net.p_offsets[:-1], (n, P_tot)
+        )
+        C2 = _block_diag(
+            [c.subsystem.C2 for c in reps], cls, net.q2_offsets[:-1], n_off[:-1], (Q_tot, n)
+        )
+        Phi = sp.csr_matrix(Phi + GD @ net.coupling @ C2)
+    Phi.sum_duplicates()
+    C1 = _block_diag(
+        [c.subsystem.C1 for c in reps], cls, q1_off[:-1], n_off[:-1], (int(q1_off[-1]), n)
+    )
+    gamma_b = _stack([lw.Gamma_b for lw in laws], cls, n_off)
+    sig = _stack([np.diag(lw.Sigma_h).copy() for lw in laws], cls, n_off)
+    return ErrorLaw(
+        netcert=netcert,
+        laws=laws,
+        cls=cls,
+        n_off=n_off,
+        q1_off=q1_off,
+        Phi=Phi,
+        C1=C1,
+        gamma_b=gamma_b,
+        sigma_h_diag=sig,
+    )
+
+
+# ----------------------------------------------------------------------------------------
+# the compositional discrete-time certificate (κ_d)
+
+
+@dataclass(frozen=True, eq=False)
+class DiscreteCertificate:
+    """``‖Φ e‖²_M ≤ κ_d ‖e‖²_M`` for ``M = blockdiag(μ_i M̄_i)`` (docs/exact-law.md).
+
+    Per subsystem ``‖Φ_i e + Γ_i D_i w‖²_{M̄_i} ≤ κ_d ‖e‖²_{M̄_i} +
+    [w; C2_i e]ᵀ X̄_i [w; C2_i e]`` for all (e, w), and ``Con_1a`` on the ``μ_i X̄_i``
+    with ``w = M C2 e``: the same compositionality condition as the continuous-time
+    certificate (``Def_3a``), here for the sampled error.
+
+    Attributes
+    ----------
+    kappa_d : float
+    mu : ndarray (N,)
+    X_bar : list of ndarray
+        Per distinct certificate, ``[[X̄11, X̄12], [X̄21, X̄22]]`` (w block first).
+    con1a_margin : float
+        Upper bound on the largest eigenvalue of the Con_1a matrix (≤ 0).
+    con1a_method : str
+    c : float
+        ``min_i μ_i λ_min(M̄_i) / λ_max(C1_iᵀ C1_i)``: ``‖C1 e‖² ≤ ‖e‖²_M / c``.
+    """
+
+    kappa_d: float
+    mu: np.ndarray
+    X_bar: list[np.ndarray]
+    con1a_margin: float
+    con1a_method: str
+    c: float
+
+
+def _class_mu(netcert: Any, cls: np.ndarray, reps: list[Any]) -> np.ndarray:
+    """One μ per class: the network certificate's when it is constant on the class,
+    else 1/c_i (the normalization of the continuous-time joint synthesis)."""
+    from ctabs.composition import _members_of
+
+    mu = np.broadcast_to(np.asarray(netcert.mu, dtype=float), cls.shape)
+    out = np.empty(len(reps))
+    for k, c in enumerate(reps):
+        m = mu[_members_of(cls, k)]
+        out[k] = float(m[0]) if m.size and np.ptp(m) == 0 else 1.0 / c.alpha_gain
+    return out
+
+
+def _local_lmi(law: SubsystemErrorLaw, cert: Any, kappa: float, X: np.ndarray) -> np.ndarray:
+    """LHS − RHS of the per-subsystem inequality (must be ⪯ 0), variables (e, w)."""
+    s = cert.subsystem
+    p = s.p
+    V = np.hstack([law.Phi, law.GammaD])
+    lhs = V.T @ cert.M_bar @ V
+    C2 = s.C2
+    X11, X12, X22 = X[:p, :p], X[:p, p:], X[p:, p:]
+    rhs_e = kappa * cert.M_bar + C2.T @ X22 @ C2
+    rhs = np.block([[rhs_e, C2.T @ X12.T], [X12 @ C2, X11]]) if p else rhs_e
+    return _lmi.sym(lhs - rhs)
+
+
+def discrete_certificate(law: ErrorLaw) -> DiscreteCertificate:
+    """Find κ_d and the X̄_i in one SDP (small networks: Con_1a as one LMI; large ones:
+    its Gershgorin rows, an LP), then verify every inequality by eigenvalues.
+
+    μ is fixed per class (see :func:`_class_mu`), so κ_d enters linearly: minimize it.
+
+    Raises
+    ------
+    SolverError
+        The solver's answer fails its a posteriori check.
+    """
+    from ctabs.composition import (
+        JOINT_LIMIT,
+        _con1a_operators,
+        _gershgorin_constraints,
+        check_con_1a,
+    )
+
+    netcert = law.netcert
+    net = netcert.network
+    reps = law.classes
+    cls = law.cls
+    mu_cls = _class_mu(netcert, cls, reps)
+    Qn = int(net.q2_offsets[-1])
+    kap = cp.Variable(nonneg=True)
+    Zs: list[Any] = []
+    cons = []
+    vecs = []
+    scale_ref = 0.0
+    for k, (c, lw) in enumerate(zip(reps, law.laws, strict=True)):
+        s = c.subsystem
+        p, q2, n = s.p, s.q2, s.n
+        d = p + q2
+        Z = cp.Variable((d, d), symmetric=True) if d else None
+        Zs.append(Z)
+        V = np.hstack([lw.Phi, lw.GammaD])
+        lhs = mu_cls[k] * _lmi.sym(V.T @ c.M_bar @ V)
+        sM = mu_cls[k] * float(np.max(np.linalg.eigvalsh(c.M_bar)))
+        scale_ref = max(scale_ref, sM)
+        if Z is None:
+            rhs = kap * (mu_cls[k] * c.M_bar)
+        else:
+            C2 = s.C2
+            rhs_e = kap * (mu_cls[k] * c.M_bar) + C2.T @ Z[p:, p:] @ C2
+            rhs = cp.bmat([[rhs_e, C2.T @ Z[:p, p:].T], [Z[:p, p:] @ C2, Z[:p, :p]]]) if p else rhs_e
+            vecs.append(cp.vec(Z, order="F"))
+        mat = lhs - rhs
+        cons.append(0.5 * (mat + mat.T) << -_lmi.SOLVE_MARGIN * sM * np.eye(n + p))
+    if Qn and vecs:
+        # classes without internal signals (p + q2 = 0) have no X̄ and no Con_1a term
+        ops = [Es for Es in _con1a_operators(net, reps, cls) if Es]
+        if Qn <= JOINT_LIMIT:
+            stacked = [
+                sp.hstack([E.reshape((Qn * Qn, 1), order="F") for E in Es]).tocsr() for Es in ops
+            ]
+            expr = sum(op @ v for op, v in zip(stacked, vecs, strict=True))
+            Mexpr = cp.reshape(expr, (Qn, Qn), order="F")
+            cons.append(0.5 * (Mexpr + Mexpr.T) << -_lmi.SOLVE_MARGIN * scale_ref * np.eye(Qn))
+        else:
+            cons += _gershgorin_constraints(
+                ops, cp.hstack(vecs), Qn, 10 * _lmi.SOLVE_MARGIN * scale_ref
+            )
+    prob = cp.Problem(cp.Minimize(kap), cons)
+    _lmi.solve(prob, "kappa_d", "the discrete-time dissipativity SDP for κ_d")
+    kappa = float(_lmi.value(kap))
+    Xbs = []
+    for k, (c, lw) in enumerate(zip(reps, law.laws, strict=True)):
+        d = c.subsystem.p + c.subsystem.q2
+        Xb = _lmi.sym(_lmi.value(Zs[k])) / mu_cls[k] if d else np.zeros((0, 0))
+        Xbs.append(Xb)
+    # verification: the smallest κ each class's inequality admits for its X̄ (the solver's
+    # κ inflated by its margin), checked by eigenvalues
+    kappa_v = kappa * (1.0 + 1e-6) + 1e-12
+    for k, (c, lw) in enumerate(zip(reps, law.laws, strict=True)):
+        mat = _local_lmi(lw, c, kappa_v, Xbs[k])
+        ref = float(np.linalg.norm(mat)) + kappa_v * float(np.linalg.norm(c.M_bar)) + 1.0
+        _lmi.verify_nsd(mat, "kappa_d", "the discrete-time dissipativity inequality", ref_norm=ref)
+    mu = mu_cls[cls]
+    margin, used = 0.0, "none"
+    if Qn:
+        from ctabs.composition import _block_diag as bd
+
+        po, qo = net.p_offsets[:-1], net.q2_offsets[:-1]
+        P_tot = int(net.p_offsets[-1])
+        p_of = [c.subsystem.p for c in reps]
+        X11 = bd([X[:p, :p] for X, p in zip(Xbs, p_of, strict=True)], cls, mu, po, po, (P_tot, P_tot))
+        X12 = bd([X[:p, p:] for X, p in zip(Xbs, p_of, strict=True)], cls, mu, po, qo, (P_tot, Qn))
+        X22 = bd([X[p:, p:] for X, p in zip(Xbs, p_of, strict=True)], cls, mu, qo, qo, (Qn, Qn))
+        M = net.coupling
+        T = M.T @ X12
+        A = sp.csr_matrix(M.T @ X11 @ M + T + T.T + X22)
+        holds, margin, used = check_con_1a(A, "auto")
+        if not holds:
+            raise SolverError(
+                f"kappa_d: Con_1a fails a posteriori for the discrete certificate's X̄ "
+                f"(largest eigenvalue {margin:.6g} > 0, {used}); the solver's answer is "
+                "inaccurate"
+            )
+    c_vals = []
+    for k, c in enumerate(reps):
+        s = c.subsystem
+        cc = float(np.max(np.linalg.eigvalsh(s.C1.T @ s.C1))) if s.q1 else 0.0
+        lm = float(np.min(np.linalg.eigvalsh(c.M_bar)))
+        c_vals.append(mu_cls[k] * lm / cc if cc > 0 else np.inf)
+    return DiscreteCertificate(
+        kappa_d=kappa_v,
+        mu=mu,
+        X_bar=Xbs,
+        con1a_margin=float(margin),
+        con1a_method=used,
+        c=float(min(c_vals)),
+    )
+
+
+# ----------------------------------------------------------------------------------------
+# the bounded part u and the moments
+
+
+def _per_subsystem(name: str, value: Any, N: int) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise InvalidArgumentError(f"{name} must be a number or an array: {exc}", name) from exc
+    if arr.size == 1:
+        arr = np.full(N, float(arr[0]))
+    if arr.size != N:
+        raise InvalidArgumentError(
+            f"{name} must be one number or one per subsystem ({N}), got {arr.size} values", name
+        )
+    if not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        raise InvalidArgumentError(f"{name} must be finite and >= 0", name)
+    return arr
+
+
+def _stacked(name: str, value: Any, law: ErrorLaw, default: np.ndarray) -> np.ndarray:
+    """A per-state-coordinate vector (Σn,), or one per-axis vector shared by all
+    subsystems of equal dimension, or None → default."""
+    n = law.n
+    if value is None:
+        return default
+    try:
+        arr = np.asarray(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise InvalidArgumentError(f"{name} must be an array of numbers: {exc}", name) from exc
+    dims = np.diff(law.n_off)
+    if arr.size != n:
+        if dims.size and np.all(dims == arr.size):
+            arr = np.tile(arr, dims.size)
+        else:
+            raise InvalidArgumentError(
+                f"{name} must have Σn_i = {n} entries (stacked over the subsystems), got "
+                f"{arr.size}",
+                name,
+            )
+    if not np.all(np.isfinite(arr)):
+        raise InvalidArgumentError(f"{name} must be finite", name)
+    return arr
+
+
+@dataclass(frozen=True)
+class UBound:
+    """Bounds on ``u_i = −P_i(ν̂_i + D̃_i ŵ_i + q_i)``: elementwise (Σn,) and in ``‖·‖_{M̄_i}``
+    (N,), split by source."""
+
+    elem: np.ndarray
+    elem_nu: np.ndarray
+    elem_w: np.ndarray
+    elem_q: np.ndarray
+    mnorm: np.ndarray
+
+
+def u_bound(law: ErrorLaw, nu: np.ndarray, eta: np.ndarray) -> UBound:
+    """Elementwise and M̄-norm bounds on the bounded part, per source.
+
+    ``nu`` (N,): bound on ``‖ν̂_i‖₂``; ``eta`` (Σn,): cell widths (``|q_j| ≤ η_j/2``).
+    """
+    from ctabs.composition import _members_of
+
+    n = law.n
+    e_nu, e_w, e_q = np.zeros(n), np.zeros(n), np.zeros(n)
+    mn = np.zeros(law.cls.size)
+    for k, c in enumerate(law.classes):
+        members = _members_of(law.cls, k)
+        if members.size == 0:
+            continue
+        ni = c.subsystem.n
+        idx = (law.n_off[:-1][members][:, None] + np.arange(ni)[None, :]).ravel()
+        P = np.asarray(c.P, dtype=float)
+        absP = np.abs(P)
+        rown = np.linalg.norm(P, axis=1)
+        sq = sla.sqrtm(c.M_bar).real
+        gP = float(np.linalg.norm(sq @ P, 2))
+        e_nu[idx] = (nu[members][:, None] * rown[None, :]).ravel()
+        qh = 0.5 * np.abs(eta[idx]).reshape(members.size, ni)
+        e_q[idx] = (qh @ absP.T).ravel()
+        Dt = np.asarray(c.D_tilde, dtype=float)
+        w_m = 0.0
+        if Dt.size and np.any(Dt != 0):
+            if c.W_hat is None:
+                raise ConditionError(
+                    "D_tilde != 0 needs W_hat (the box of abstract internal inputs) to bound "
+                    "the P D̃ ŵ term of the sampled error",
+                    condition="W_hat",
+                )
+            wmax = np.maximum(np.abs(c.W_hat[0]), np.abs(c.W_hat[1]))
+            e_w[idx] = np.tile(np.abs(P @ Dt) @ wmax, members.size)
+            w_m = float(np.linalg.norm(sq @ P @ Dt, 2) * np.linalg.norm(wmax))
+        mn[members] = gP * nu[members] + w_m + gP * np.linalg.norm(qh, axis=1)
+    return UBound(elem=e_nu + e_w + e_q, elem_nu=e_nu, elem_w=e_w, elem_q=e_q, mnorm=mn)
+
+
+def _compress(m: np.ndarray, b: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Distinct (|m|, b, s) triples with their counts: identical subsystems give
+    identical rows, so a ring of 10^6 rooms evaluates a handful of tails per ε."""
+    key = np.stack([np.abs(m), b, s], axis=1)
+    if key.shape[0] <= 64:
+        return key[:, 0], key[:, 1], key[:, 2], np.ones(key.shape[0])
+    u, cnt = np.unique(key, axis=0, return_counts=True)
+    return u[:, 0], u[:, 1], u[:, 2], cnt.astype(float)
+
+
+def _two_sided_tail(t: np.ndarray, am: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Upper bound on ``P(|m + X + c| ≥ ε)`` for ``X ~ N(0, s²)`` and any ``|c| ≤ b``,
+    with ``t = ε − b``: ``P(|m + X| ≥ t) = Q((t − |m|)/s) + Q((t + |m|)/s)`` (1 if t ≤ 0)."""
+    out = np.ones_like(t)
+    pos = t > 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        sp_ = np.where(s > 0, s, 1.0)
+        tail = special.ndtr(-(t - am) / sp_) + special.ndtr(-(t + am) / sp_)
+    det = np.where(am >= t, 1.0, 0.0)
+    val = np.where(s > 0, tail, det)
+    out[pos] = val[pos]
+    return np.minimum(out, 1.0)
+
+
+def _chernoff(lam: np.ndarray, mt: np.ndarray, t: float) -> float:
+    """``P(‖m + Y‖ ≥ t)``, Y ~ N(0, diag λ) in its eigenbasis (m → mt): the Chernoff bound
+    ``inf_θ exp(−θt² − ½Σ log(1 − 2θλ) + Σ θ mt²/(1 − 2θλ))``; any θ is sound."""
+    from scipy.optimize import minimize_scalar
+
+    lam = np.clip(lam, 0.0, None)
+    lmax = float(lam.max()) if lam.size else 0.0
+    if t <= 0:
+        return 1.0
+    if lmax <= 0:
+        return 1.0 if float(np.linalg.norm(mt)) >= t else 0.0
+    m2 = mt * mt
+
+    def f(x: float) -> float:
+        th = x / (2.0 * lmax)
+        d = 1.0 - 2.0 * th * lam
+        return float(-th * t * t - 0.5 * np.sum(np.log(d)) + np.sum(th * m2 / d))
+
+    r = minimize_scalar(f, bounds=(0.0, 1.0 - 1e-12), method="bounded", options={"xatol": 1e-10})
+    val = min(f(float(r.x)), 0.0)
+    return float(min(1.0, math.exp(val)))
+
+
+@dataclass
+class Moments:
+    """What the tails need, over k = 0..T (docs/exact-law.md).
+
+    ``m[k]`` = C1 a_k (exact mean of the output error without the bounded part),
+    ``b[k]`` ≥ |C1 B_k| elementwise, ``s[k]`` ≥ sd((C1 G_k)_j); ``dense`` says whether b
+    and s are exact (small networks) or from the elementwise recursions.
+    """
+
+    T: int
+    m: list[np.ndarray]
+    b: list[np.ndarray]
+    s: list[np.ndarray]
+    dense: bool
+    cov: list[np.ndarray] | None
+    a_mnorm: np.ndarray
+    u_mnorm: float
+    lam_h: float
+    compressed: list[tuple[np.ndarray, ...]] = field(default_factory=list)
+
+
+def moments(law: ErrorLaw, T: int, nu: np.ndarray, e0: np.ndarray, eta: np.ndarray) -> Moments:
+    """The deterministic, bounded and Gaussian parts of the output error, k = 0..T."""
+    n = law.n
+    ub = u_bound(law, nu, eta)
+    Phi, C1 = law.Phi, law.C1
+    a = e0.copy()
+    ms, bs, ss = [C1 @ a], [np.zeros(C1.shape[0])], [np.zeros(C1.shape[0])]
+    a_list = [a]
+    dense = n <= DENSE_LIMIT
+    cov: list[np.ndarray] | None = None
+    if dense:
+        Pd = Phi.toarray()
+        C1d = C1.toarray()
+        Sh = law.sigma_h_full().toarray()
+        S = np.zeros((n, n))
+        W = C1d.copy()  # C1 Φ^m
+        bacc = np.zeros(C1.shape[0])
+        cov = [np.zeros((C1.shape[0], C1.shape[0]))]
+        for _ in range(T):
+            a = Pd @ a + law.gamma_b
+            S = Pd @ S @ Pd.T + Sh
+            S = 0.5 * (S + S.T)
+            bacc = bacc + np.abs(W) @ ub.elem
+            W = W @ Pd
+            Cy = C1d @ S @ C1d.T
+            Cy = 0.5 * (Cy + Cy.T)
+            cov.append(Cy)
+            ms.append(C1d @ a)
+            bs.append(bacc.copy())
+            # rounding margin: the computed variance must not fall below the true one
+            dg = np.clip(np.diag(Cy), 0.0, None)
+            ss.append(np.sqrt(dg * (1.0 + 64 * n * _U)))
+            a_list.append(a)
+    else:
+        absPhi = abs(Phi)
+        absC1 = abs(C1)
+        beta = np.zeros(n)
+        sig = np.zeros(n)
+        for _ in range(T):
+            a = Phi @ a + law.gamma_b
+            beta = absPhi @ beta + ub.elem
+            sig = np.sqrt((absPhi @ sig) ** 2 + law.sigma_h_diag) * (1.0 + 8 * _U)
+            ms.append(C1 @ a)
+            bs.append(absC1 @ beta)
+            ss.append((absC1 @ sig) * (1.0 + 8 * _U))
+            a_list.append(a)
+    # M-norm data for the κ_d route
+    from ctabs.composition import _members_of
+
+    a_mn = np.zeros(T + 1)
+    lam_h = 0.0
+    reps = law.classes
+    mu_cls = _class_mu(law.netcert, law.cls, reps)
+    u_m2 = 0.0
+    for k, c in enumerate(reps):
+        members = _members_of(law.cls, k)
+        ni = c.subsystem.n
+        idx = (law.n_off[:-1][members][:, None] + np.arange(ni)[None, :]).ravel()
+        sq = sla.sqrtm(c.M_bar).real
+        lw = law.laws[k]
+        lam_h = max(lam_h, mu_cls[k] * float(np.linalg.eigvalsh(_lmi.sym(sq @ lw.Sigma_h @ sq))[-1]))
+        u_m2 += mu_cls[k] * float(np.sum(ub.mnorm[members] ** 2))
+        for j, av in enumerate(a_list):
+            blk = av[idx].reshape(members.size, ni)
+            a_mn[j] += mu_cls[k] * float(np.einsum("ij,jk,ik->", blk, c.M_bar, blk))
+    return Moments(
+        T=T,
+        m=ms,
+        b=bs,
+        s=ss,
+        dense=dense,
+        cov=cov,
+        a_mnorm=np.sqrt(a_mn),
+        u_mnorm=math.sqrt(u_m2),
+        lam_h=lam_h * (1.0 + 64 * _U),
+    )
+
+
+# ----------------------------------------------------------------------------------------
+# the bounds
+
+
+def _inf_terms(mo: Moments, eps: float) -> np.ndarray:
+    """Per instant k = 0..T: Σ_j P(|(C1 e_k)_j| ≥ ε) bounds (k = 0 is deterministic)."""
+    out = np.zeros(mo.T + 1)
+    if not mo.compressed:
+        mo.compressed = [_compress(mo.m[k], mo.b[k], mo.s[k]) for k in range(mo.T + 1)]
+    for k, (am, b, s, cnt) in enumerate(mo.compressed):
+        tail = _two_sided_tail(eps - b, am, s)
+        out[k] = float(np.sum(cnt * tail))
+    return out
+
+
+def _two_terms_kappa_d(mo: Moments, dc: DiscreteCertificate, n: int, eps: float) -> np.ndarray:
+    """χ² dominance: ``P(χ²_n ≥ (√c ε − ‖a_k‖_M − ‖B_k‖_M)² / s_k)``."""
+    out = np.ones(mo.T + 1)
+    kd = dc.kappa_d
+    rc = math.sqrt(dc.c) if math.isfinite(dc.c) else math.inf
+    for k in range(mo.T + 1):
+        geo = sum(kd**j for j in range(k))
+        geo_half = sum(kd ** (0.5 * j) for j in range(k))
+        sk = mo.lam_h * geo
+        r = rc * eps - mo.a_mnorm[k] - mo.u_mnorm * geo_half
+        if r <= 0:
+            out[k] = 1.0
+        elif sk <= 0:
+            out[k] = 0.0
+        else:
+            out[k] = float(special.gammaincc(0.5 * n, 0.5 * r * r / sk))
+    return out
+
+
+def _two_terms_dense(mo: Moments, eps: float) -> np.ndarray:
+    """Exact covariance: min of ``P(λ_max χ²_q ≥ (ε − ‖b_k‖ − ‖m_k‖)²)`` and the noncentral
+    Chernoff bound at ``t = ε − ‖b_k‖``."""
+    assert mo.cov is not None
+    out = np.ones(mo.T + 1)
+    for k in range(mo.T + 1):
+        bk = float(np.linalg.norm(mo.b[k]))
+        mk = mo.m[k]
+        t = eps - bk
+        if k == 0:
+            out[k] = 1.0 if float(np.linalg.norm(mk)) >= eps else 0.0
+            continue
+        if t <= 0:
+            continue
+        lam, V = np.linalg.eigh(mo.cov[k])
+        pad = _lmi.rounding_tol(lam.size, float(np.abs(lam).max()) if lam.size else 0.0)
+        lam = np.clip(lam, 0.0, None) + pad
+        q = lam.size
+        r = t - float(np.linalg.norm(mk))
+        chi = 1.0 if r <= 0 else float(special.gammaincc(0.5 * q, 0.5 * r * r / lam[-1]))
+        out[k] = min(chi, _chernoff(lam, V.T @ mk, t))
+    return out
+
+
+def gaussian_terms(
+    law: ErrorLaw, mo: Moments, eps: float, norm: str, *, use_kappa_d: bool = True
+) -> np.ndarray:
+    """Per-instant bounds (k = 0..T) of the exact-law method for one norm."""
+    if norm == "inf":
+        return _inf_terms(mo, eps)
+    terms = np.ones(mo.T + 1)
+    if mo.dense and mo.cov is not None:
+        terms = np.minimum(terms, _two_terms_dense(mo, eps))
+    if use_kappa_d:
+        try:
+            dc = law.discrete
+        except (SolverError, ConditionError):
+            dc = None
+        if dc is not None:
+            terms = np.minimum(terms, _two_terms_kappa_d(mo, dc, law.n, eps))
+    return terms
+
+
+def gaussian_bound(law: ErrorLaw, mo: Moments, eps: float, norm: str) -> float:
+    """``P(∃ k ≤ T: ‖ζ(kτ) − ζ̂(k)‖ ≥ ε)`` ≤ the union over k of the per-instant bounds."""
+    return float(min(1.0, np.sum(gaussian_terms(law, mo, eps, norm))))
+
+
+def error_budget(law: ErrorLaw, mo: Moments, nu: np.ndarray, eta: np.ndarray) -> dict[str, Any]:
+    """What the output error is made of, at the worst coordinate and the last instant:
+    noise standard deviations (concrete Σ, abstraction R̃) and the bounded parts (ν̂, ŵ,
+    quantization q, the deterministic a_k from e(0) and b)."""
+    T = mo.T
+    ub = u_bound(law, nu, eta)
+    absPhi, absC1 = abs(law.Phi), abs(law.C1)
+    parts = {}
+    for name, vec in (("nu_hat", ub.elem_nu), ("w_hat", ub.elem_w), ("quantization", ub.elem_q)):
+        beta = np.zeros(law.n)
+        for _ in range(T):
+            beta = absPhi @ beta + vec
+        parts[name] = float((absC1 @ beta).max()) if beta.size else 0.0
+    conc = _stack([np.diag(lw.Sigma).copy() for lw in law.laws], law.cls, law.n_off)
+    sd_c, sd_a = np.zeros(law.n), np.zeros(law.n)
+    abst = np.clip(law.sigma_h_diag - conc, 0.0, None)
+    for _ in range(T):
+        sd_c = np.sqrt((absPhi @ sd_c) ** 2 + conc)
+        sd_a = np.sqrt((absPhi @ sd_a) ** 2 + abst)
+    return {
+        "horizon": T,
+        "noise_sd_concrete": float((absC1 @ sd_c).max()) if T else 0.0,
+        "noise_sd_abstraction": float((absC1 @ sd_a).max()) if T else 0.0,
+        "bounded_nu_hat": parts["nu_hat"],
+        "bounded_w_hat": parts["w_hat"],
+        "bounded_quantization": parts["quantization"],
+        "deterministic_b_and_e0": float(max(np.abs(m).max() if m.size else 0.0 for m in mo.m)),
+    }
