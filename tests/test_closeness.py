@@ -27,7 +27,7 @@ def test_paper_91_percent():
     nc = network_cert("paper")
     psi_hat = nc.rho_gain * NU + nc.psi
     assert psi_hat == pytest.approx(1.957e-3, rel=1e-3)
-    b = ctabs.closeness_bound(nc, 0.5, 12, NU, V0=0.0)
+    b = ctabs.closeness_bound(nc, 0.5, 12, NU, V0=0.0, method="kushner")
     assert round(1 - b, 2) == 0.91
     # α(ε) >= ψ̂/κ: the first branch, in closed form
     assert b == pytest.approx(1 - (1 - psi_hat / 0.25) ** 12, rel=1e-12)
@@ -35,19 +35,19 @@ def test_paper_91_percent():
 
 def test_sound_bound_is_vacuous_at_half():
     nc = network_cert("sound")
-    assert ctabs.closeness_bound(nc, 0.5, 12, NU) == 1.0
+    assert ctabs.closeness_bound(nc, 0.5, 12, NU, method="kushner") == 1.0
 
 
 def test_sound_epsilon_for_91_percent():
     nc = network_cert("sound")
-    eps = ctabs.epsilon_for_confidence(nc, 0.91, 12, NU)
+    eps = ctabs.epsilon_for_confidence(nc, 0.91, 12, NU, method="kushner")
     psi_hat = nc.rho_gain * NU + nc.psi
     # first branch with V0 = 0: 1 − (1 − ψ̂/λ)^T = 0.09  ⇒  λ = ψ̂ / (1 − 0.91^{1/T})
     lam = psi_hat / (1 - 0.91 ** (1 / 12))
     assert eps == pytest.approx(math.sqrt(lam / nc.alpha_gain), rel=1e-8)
     assert round(eps, 1) == 4.1
-    assert 1 - ctabs.closeness_bound(nc, eps, 12, NU) >= 0.91
-    assert 1 - ctabs.closeness_bound(nc, eps * (1 - 1e-6), 12, NU) < 0.91
+    assert 1 - ctabs.closeness_bound(nc, eps, 12, NU, method="kushner") >= 0.91
+    assert 1 - ctabs.closeness_bound(nc, eps * (1 - 1e-6), 12, NU, method="kushner") < 0.91
 
 
 def test_kappa_K_is_one_minus_kappa_in_sound_mode():
@@ -61,24 +61,24 @@ def test_kappa_K_is_one_minus_kappa_in_sound_mode():
         assert lam < psi_hat / kK  # second branch
         q = (1 - kK) ** T
         expected = min(1.0, (V0 / lam) * q + psi_hat / (kK * lam) * (1 - q))
-        assert ctabs.closeness_bound(nc, eps, T, 0.01, V0=V0) == pytest.approx(expected)
+        assert ctabs.closeness_bound(nc, eps, T, 0.01, V0=V0, method="kushner") == pytest.approx(expected)
 
 
 def test_bound_properties():
     nc = network_cert("sound", N=5)
     eps = np.linspace(0.05, 20, 200)
-    vals = np.array([ctabs.closeness_bound(nc, e, 12, 1e-3, V0=0.3) for e in eps])
+    vals = np.array([ctabs.closeness_bound(nc, e, 12, 1e-3, V0=0.3, method="kushner") for e in eps])
     assert np.all((0 <= vals) & (vals <= 1))
     assert np.all(np.diff(vals) <= 1e-15)  # decreasing in ε
-    hs = [ctabs.closeness_bound(nc, 3.0, T, 1e-3) for T in range(0, 30)]
+    hs = [ctabs.closeness_bound(nc, 3.0, T, 1e-3, method="kushner") for T in range(0, 30)]
     assert np.all(np.diff(hs) >= -1e-15)  # increasing in the horizon
-    assert ctabs.closeness_bound(nc, 3.0, 0, 0.0, V0=0.0) == 0.0
+    assert ctabs.closeness_bound(nc, 3.0, 0, 0.0, V0=0.0, method="kushner") == 0.0
     # continuity across the branch boundary λ = ψ̂/κ_K
     kK = 1 - nc.kappa
     psi_hat = nc.psi
     e_star = math.sqrt(psi_hat / kK / nc.alpha_gain)
-    lo = ctabs.closeness_bound(nc, e_star * (1 - 1e-9), 12, 0.0, V0=0.1)
-    hi = ctabs.closeness_bound(nc, e_star * (1 + 1e-9), 12, 0.0, V0=0.1)
+    lo = ctabs.closeness_bound(nc, e_star * (1 - 1e-9), 12, 0.0, V0=0.1, method="kushner")
+    hi = ctabs.closeness_bound(nc, e_star * (1 + 1e-9), 12, 0.0, V0=0.1, method="kushner")
     assert lo == pytest.approx(hi, abs=1e-6)
 
 
@@ -96,8 +96,9 @@ def test_kappa_tilde_for_confidence():
         kappa_bar=0.499,
         kappa_tilde_range=(10.0, 1e6),
         rtol=1e-3,
+        method="kushner",
     )
-    assert ctabs.closeness_bound(res.network_certificate, 0.5, 12, 0.0) <= 0.09
+    assert ctabs.closeness_bound(res.network_certificate, 0.5, 12, 0.0, method="kushner") <= 0.09
     # ψ ≈ 100·0.250025/κ̂ must be below λ(1 − 0.91^{1/12}) with λ = 0.25
     need = 100 * 0.250025 / (0.25 * (1 - 0.91 ** (1 / 12))) + 3
     assert res.kappa_tilde == pytest.approx(need, rel=2e-3)
@@ -121,15 +122,15 @@ def test_kappa_tilde_for_confidence():
 def test_argument_errors():
     nc = network_cert("sound", N=3)
     with pytest.raises(InvalidArgumentError):
-        ctabs.closeness_bound(nc, -1.0, 12, 0.0)
+        ctabs.closeness_bound(nc, -1.0, 12, 0.0, method="kushner")
     with pytest.raises(InvalidArgumentError):
-        ctabs.closeness_bound(nc, 1.0, 1.5, 0.0)
+        ctabs.closeness_bound(nc, 1.0, 1.5, 0.0, method="kushner")
     with pytest.raises(InvalidArgumentError):
-        ctabs.closeness_bound(nc, 1.0, 12, -1.0)
+        ctabs.closeness_bound(nc, 1.0, 12, -1.0, method="kushner")
     with pytest.raises(InvalidArgumentError):
-        ctabs.closeness_bound(nc.certificates[0], 1.0, 12, 0.0)
+        ctabs.closeness_bound(nc.certificates[0], 1.0, 12, 0.0, method="kushner")
     with pytest.raises(InvalidArgumentError):
-        ctabs.epsilon_for_confidence(nc, 1.0, 12, 0.0)
+        ctabs.epsilon_for_confidence(nc, 1.0, 12, 0.0, method="kushner")
 
 
 def mc_ring_closeness(c, N, eps, horizon, runs, seed):
@@ -163,7 +164,7 @@ def test_monte_carlo_respects_the_sound_bound_and_breaks_the_paper_bound():
         c = nc.certificates[0]
         for eps in (0.4, 4.2):
             p_hat, p_lo = mc_ring_closeness(c, N, eps, 12, 20_000, seed=1)
-            bound = ctabs.closeness_bound(nc, eps, 12, 0.0)
+            bound = ctabs.closeness_bound(nc, eps, 12, 0.0, method="kushner")
             if mode == "sound":
                 assert p_lo <= bound
             elif eps == 0.4:

@@ -83,7 +83,7 @@ def test_violating_network_is_rejected_with_its_eigenvalue():
     nc = ctabs.compose(net, c, mu=1.0, raise_on_failure=False)
     assert not nc.holds
     with pytest.raises(ctabs.exceptions.ConditionError):
-        ctabs.closeness_bound(nc, 0.5, 12, 0.0)
+        ctabs.closeness_bound(nc, 0.5, 12, 0.0, method="kushner")
 
 
 def test_joint_sdp_rescues_a_bad_per_subsystem_choice():

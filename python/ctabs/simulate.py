@@ -86,6 +86,7 @@ class SimulationResult:
     method: str
     seed: int
     distance: np.ndarray  # (paths, T+1): ||ζ(kτ) − ζ̂(k)||₂ over the stacked outputs
+    distance_inf: np.ndarray  # (paths, T+1): the largest |coordinate| of ζ(kτ) − ζ̂(k)
     concrete_ok: np.ndarray  # (paths,) bool: concrete specification met (safety/reach-avoid)
     concrete_ok_continuous: np.ndarray  # (paths,) also safe at every sub-step
     abstract_ok: np.ndarray  # (paths,) the abstraction met the deflated specification
@@ -101,6 +102,10 @@ class SimulationResult:
     def close_count(self, eps: float) -> int:
         """Paths with ``sup_k ||ζ(kτ) − ζ̂(k)|| < ε``."""
         return int(np.sum(self.distance.max(axis=1) < eps))
+
+    def close_count_inf(self, eps: float) -> int:
+        """Paths with every output coordinate within ε at every sampling instant."""
+        return int(np.sum(self.distance_inf.max(axis=1) < eps))
 
 
 def exact_discretization(
@@ -303,6 +308,7 @@ def simulate_closed_loop(
     Np = paths
     T = horizon
     distance = np.zeros((Np, T + 1))
+    distance_inf = np.zeros((Np, T + 1))
     in_X = np.ones(Np, dtype=bool)
     abs_sink = np.zeros(Np, dtype=bool)
     # reach-avoid bookkeeping per subsystem: 0 running, 1 reached, -1 failed
@@ -359,11 +365,15 @@ def simulate_closed_loop(
     def record_sample(k: int) -> None:
         nonlocal in_X
         dist2 = np.zeros(Np)
+        dinf = np.zeros(Np)
         for g, (d, grp) in enumerate(zip(G_data, groups, strict=True)):
             diff = _mm(xi[g], grp.subsystem.C1) - _mm(xh[g], d["C1P"])
             dist2 += np.einsum("ijk,ijk->i", diff, diff)
+            if diff.size:
+                dinf = np.maximum(dinf, np.abs(diff).reshape(Np, -1).max(axis=1))
             in_X &= np.all(_in_box(xi[g], grp.X), axis=1)
         distance[:, k] = np.sqrt(dist2)
+        distance_inf[:, k] = dinf
         outputs_check(k, fine=False)
         rec_xh[:, k] = xh[rep_g][:n_rec, rep_local]
 
@@ -501,6 +511,7 @@ def simulate_closed_loop(
         method=method,
         seed=seed,
         distance=distance,
+        distance_inf=distance_inf,
         concrete_ok=success(c_state),
         concrete_ok_continuous=success(c_state_cont) & success(c_state),
         abstract_ok=success(a_state),
