@@ -68,15 +68,28 @@ pub fn write_drn(path: &str, m: &MdpRef<'_>, labels: &[(String, &[bool])]) -> Co
     body.map_err(|e| io_err(path, e))
 }
 
-/// Writes PRISM's explicit `.tra` (header `states choices transitions`, then
-/// `s c s' p` lines).
-pub fn write_prism_tra(path: &str, m: &MdpRef<'_>) -> CoreResult<()> {
+/// The first line of an explicit `.tra` file: the two tools disagree on it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TraHeader {
+    /// PRISM (`prism -importtrans`): `states choices transitions`.
+    PrismCounts,
+    /// Storm (`storm --explicit`, `stormpy.build_model_from_explicit`): the model type
+    /// `mdp`, no counts (Storm refuses a count line: "Unable to find model hint").
+    StormModelType,
+}
+
+/// Writes an explicit `.tra`: the header of `header`, then `s c s' p` lines, states and
+/// their choices in ascending order (both tools' transition-line syntax).
+pub fn write_tra(path: &str, m: &MdpRef<'_>, header: TraHeader) -> CoreResult<()> {
     check_structure(m)?;
     let f = File::create(path).map_err(|e| io_err(path, e))?;
     let mut w = BufWriter::with_capacity(1 << 20, f);
     let n_choices = m.indptr.len() - 1;
     let body = (|| -> std::io::Result<()> {
-        writeln!(w, "{} {} {}", m.n_states, n_choices, m.data.len())?;
+        match header {
+            TraHeader::PrismCounts => writeln!(w, "{} {} {}", m.n_states, n_choices, m.data.len())?,
+            TraHeader::StormModelType => writeln!(w, "mdp")?,
+        }
         for s in 0..m.n_states {
             let (r0, r1) = (m.row_groups[s] as usize, m.row_groups[s + 1] as usize);
             for (a, r) in (r0..r1).enumerate() {
@@ -92,6 +105,37 @@ pub fn write_prism_tra(path: &str, m: &MdpRef<'_>) -> CoreResult<()> {
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
+    #[test]
+    fn tra_headers_differ_only_in_the_first_line() {
+        // two states: 0 has choices {0 -> 1}, {0 -> 0 (0.5), 1 (0.5)}; 1 is absorbing
+        let m = MdpRef {
+            n_states: 2,
+            row_groups: &[0, 2, 3],
+            indptr: &[0, 1, 3, 4],
+            indices: &[1, 0, 1, 1],
+            data: &[1.0, 0.5, 0.5, 1.0],
+            n_internal: 1,
+        };
+        let dir = std::env::temp_dir();
+        let pid = std::process::id();
+        let (p, s) = (
+            dir.join(format!("ctabs-tra-prism-{pid}.tra")),
+            dir.join(format!("ctabs-tra-storm-{pid}.tra")),
+        );
+        write_tra(p.to_str().unwrap(), &m, TraHeader::PrismCounts).unwrap();
+        write_tra(s.to_str().unwrap(), &m, TraHeader::StormModelType).unwrap();
+        let (tp, ts) = (
+            std::fs::read_to_string(&p).unwrap(),
+            std::fs::read_to_string(&s).unwrap(),
+        );
+        let _ = (std::fs::remove_file(&p), std::fs::remove_file(&s));
+        let body = "0 0 1 1.0\n0 1 0 0.5\n0 1 1 0.5\n1 0 1 1.0\n";
+        assert_eq!(tp, format!("2 3 4\n{body}"));
+        assert_eq!(ts, format!("mdp\n{body}"));
+    }
+
     #[test]
     fn debug_formatting_round_trips() {
         for &x in &[

@@ -343,7 +343,12 @@ fn write_model(
     }
     let res = match fmt {
         "drn" => py.detach(|| crate::export::write_drn(path, &m, &lab)),
-        "tra" => py.detach(|| crate::export::write_prism_tra(path, &m)),
+        "tra" => py.detach(|| {
+            crate::export::write_tra(path, &m, crate::export::TraHeader::PrismCounts)
+        }),
+        "tra_storm" => py.detach(|| {
+            crate::export::write_tra(path, &m, crate::export::TraHeader::StormModelType)
+        }),
         _ => Err(CoreError::invalid("fmt", format!("unknown format {fmt:?}"))),
     };
     res.map_err(|e| to_pyerr(py, e))
