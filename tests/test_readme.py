@@ -3,11 +3,16 @@ example is the shipped case study, and its API tour runs."""
 
 from __future__ import annotations
 
+import copy
 import re
 import subprocess
 import sys
 import tomllib
 from pathlib import Path
+
+import pytest
+from ctabs.exceptions import ModelFileError
+from ctabs.modelfile import parse_model
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text(encoding="utf-8")
@@ -43,5 +48,58 @@ def test_api_tour_runs() -> None:
     )
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
-    # the sound closeness bound of the case study is vacuous at ε = 0.5 (SPEC §10)
-    assert lines[1].endswith("1.0")
+    # on the case study Kushner's bound (Thm_1a, sound constants) is vacuous at ε = 0.5
+    # whatever the constants (docs/exact-law.md), while the exact law of the sampled error
+    # makes closeness at ε = 0.5 nearly certain
+    assert lines[1].endswith(" 1.0")
+    assert 0.0 < float(lines[2].rsplit(" ", 1)[1]) < 1e-5
+
+
+def _allowed_keys(data: dict, where: list) -> set[str]:
+    """The keys parse_model accepts at ``where``, read from its unknown-key message."""
+    doc = copy.deepcopy(data)
+    table = doc
+    for k in where:
+        table = table.setdefault(k, {}) if isinstance(k, str) else table[k]
+    table["zzz_not_a_key"] = 1
+    with pytest.raises(ModelFileError, match="unknown key") as exc:
+        parse_model(doc, "m.toml")
+    listed = re.search(r"allowed: ([^)]*)\)", str(exc.value))
+    assert listed is not None, str(exc.value)
+    return set(listed.group(1).split(", "))
+
+
+def test_model_file_reference_documents_every_key() -> None:
+    """docs/model-file.md names, in code font, every key the parser accepts (asked from
+    the parser itself, so a new key without documentation fails here)."""
+    ref = (ROOT / "docs" / "model-file.md").read_text(encoding="utf-8")
+    inline = re.sub(r"```.*?```", "", ref, flags=re.S)
+    spans = re.findall(r"`([^`\n]+)`", inline)
+    documented = {w for span in spans for w in re.findall(r"\w+", span)}
+    data = tomllib.loads((ROOT / "examples" / "rooms100.toml").read_text(encoding="utf-8"))
+    data["network"]["override"] = [{"index": 0}]
+    places: list[list] = [
+        [],
+        ["model"],
+        ["options"],
+        ["subsystems", "room"],
+        ["subsystems", "room", "X"],
+        ["network"],
+        ["network", "coupling"],
+        ["network", "members", 0],
+        ["network", "override", 0],
+        ["abstraction"],
+        ["abstraction", "inputs"],
+        ["certificate"],
+        ["spec"],
+        ["simulation"],
+        ["paper"],
+    ]
+    for where in places:
+        keys = _allowed_keys(data, where)
+        assert keys, where
+        missing = sorted(keys - documented)
+        assert not missing, (where, missing)
+    for where in places[1:]:
+        if len(where) == 1:
+            assert f"## `[{where[0]}]`" in ref, where
