@@ -649,6 +649,17 @@ class Moments:
     u_mnorm: float
     lam_h: float
     compressed: list[tuple[np.ndarray, ...]] = field(default_factory=list)
+    _eig: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+    def eig(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Eigenvalues (padded by their rounding error) and eigenvectors of C1 S_k C1ᵀ."""
+        hit = self._eig.get(k)
+        if hit is None:
+            assert self.cov is not None
+            lam, V = np.linalg.eigh(self.cov[k])
+            pad = _lmi.rounding_tol(lam.size, float(np.abs(lam).max()) if lam.size else 0.0)
+            hit = self._eig[k] = (np.clip(lam, 0.0, None) + pad, V)
+        return hit
 
 
 def moments(law: ErrorLaw, T: int, nu: np.ndarray, e0: np.ndarray, eta: np.ndarray) -> Moments:
@@ -777,9 +788,7 @@ def _two_terms_dense(mo: Moments, eps: float) -> np.ndarray:
             continue
         if t <= 0:
             continue
-        lam, V = np.linalg.eigh(mo.cov[k])
-        pad = _lmi.rounding_tol(lam.size, float(np.abs(lam).max()) if lam.size else 0.0)
-        lam = np.clip(lam, 0.0, None) + pad
+        lam, V = mo.eig(k)
         q = lam.size
         r = t - float(np.linalg.norm(mk))
         chi = 1.0 if r <= 0 else float(special.gammaincc(0.5 * q, 0.5 * r * r / lam[-1]))

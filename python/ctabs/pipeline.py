@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from ctabs._progress import Progress
+from ctabs.closeness import Closeness
 from ctabs.exceptions import CtabsError, InvalidArgumentError
 from ctabs.modelfile import Box, Model, SubsystemModel, load_model
 from ctabs.refine import AbstractController, Interface
@@ -532,18 +533,96 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
-def _closeness(netcert: Any, eps: float, T: int, nu: float, V0: float) -> float:
-    return float(_ctabs().closeness_bound(netcert, eps, T, nu, V0=V0))
+SOUND_METHODS = (
+    ("gaussian_inf", "gaussian", "inf"),
+    ("gaussian_2", "gaussian", "2"),
+    ("kushner", "kushner", "2"),
+)
+"""The sound closeness methods the pipeline reports: (name, method, norm). Every one
+bounds the ∞-norm event (each output coordinate within ε) that ε-deflation needs: the
+2-norm bounds do too, since ‖·‖∞ ≤ ‖·‖₂."""
 
 
-def _smallest_eps(netcert: Any, target: float, T: int, nu: float, V0: float) -> float | None:
+def _smallest_eps(cl: Closeness, target: float, method: str, norm: str) -> float | None:
     """Smallest ε with closeness bound ≤ target (None when no ε reaches it)."""
     try:
-        return float(
-            _ctabs().epsilon_for_confidence(netcert, 1.0 - target, T, nu, V0=V0, rtol=1e-8)
-        )
+        return float(cl.smallest_eps(target, method, norm, rtol=1e-8))
     except CtabsError:
         return None
+
+
+def _stacked_error_data(
+    model: Model, classes: list[_Class], mode: str, x_hat0: list
+) -> tuple[np.ndarray, np.ndarray]:
+    """The stacked initial error ``e0 = ξ(0) − P ξ̂(0)`` and the cell widths η of the
+    quantization (zero where Π moves no reachable point, δ = 0)."""
+    n_of = np.zeros(model.N, dtype=np.int64)
+    for c in classes:
+        n_of[c.members] = c.model.A.shape[0]
+    off = np.concatenate([[0], np.cumsum(n_of)])
+    e0 = np.zeros(int(off[-1]))
+    eta = np.zeros(int(off[-1]))
+    for c in classes:
+        P = c.certificates[mode].P
+        w = np.asarray(c.grid.widths, dtype=float) if c.delta > 0 else np.zeros(P.shape[0])
+        for i in c.members:
+            e0[off[i] : off[i + 1]] = model.subsystems[i].x0 - P @ x_hat0[i]
+            eta[off[i] : off[i + 1]] = w
+    return e0, eta
+
+
+def _method_entry(
+    cl: Closeness, name: str, method: str, norm: str, eps: float, p_abs: float
+) -> dict[str, Any]:
+    try:
+        pc = cl.bound(eps, method, norm)
+    except CtabsError as exc:
+        return {"method": method, "norm": norm, "error": f"{type(exc).__name__}: {exc}"}
+    return {
+        "method": method,
+        "norm": norm,
+        "closeness_bound": pc,
+        "closeness_probability_lower": 1.0 - pc,
+        "end_to_end_lower": max(0.0, p_abs - pc),
+        "eps_for_closeness_0.9": _smallest_eps(cl, 0.1, method, norm),
+    }
+
+
+def _advice(budget: dict[str, Any], eps: float) -> list[str]:
+    """What shrinks the error budget, from the numbers that dominate it."""
+    sd = math.hypot(budget["noise_sd_concrete"], budget["noise_sd_abstraction"])
+    bounded = {
+        "ν̂ (the abstract inputs the policy applies)": budget["bounded_nu_hat"],
+        "ŵ (the abstract internal inputs over Ŵ)": budget["bounded_w_hat"],
+        "quantization (half a cell per axis)": budget["bounded_quantization"],
+        "the drift b and the initial error": budget["deterministic_b_and_e0"],
+    }
+    total_b = sum(bounded.values())
+    out = []
+    if total_b >= eps:
+        big = max(bounded, key=lambda k: bounded[k])
+        out.append(
+            f"the bounded part of the error reaches {total_b:.4g} ≥ ε = {eps:.4g}, mostly "
+            f"from {big} ({bounded[big]:.4g}): shrink it (smaller abstract inputs, a finer "
+            "grid, a smaller Ŵ) or choose a larger ε; a larger κ̃ does not shrink it"
+        )
+    elif sd > 0 and (eps - total_b) < 4.0 * sd:
+        src = (
+            "the concrete noise G (Σ)"
+            if budget["noise_sd_concrete"] >= budget["noise_sd_abstraction"]
+            else "the abstraction's noise R̃"
+        )
+        out.append(
+            f"the noise standard deviation per output coordinate is {sd:.4g} (mostly {src}) "
+            f"against the margin ε − bounded part = {eps - total_b:.4g}: "
+            + (
+                "a stronger feedback (larger κ̃) shrinks Σ"
+                if src.startswith("the concrete")
+                else "a smaller R̃ shrinks it"
+            )
+            + ", or choose a larger ε"
+        )
+    return out
 
 
 def _kappa_tilde_needed(
@@ -552,9 +631,11 @@ def _kappa_tilde_needed(
     network: Any,
     eps: float,
     T: int,
-    nu: float,
+    nu: Any,
     V0: float,
     confidence: float,
+    e0: Any = None,
+    eta: Any = None,
 ) -> float | None:
     """The κ̃ (same for every class) whose sound certificate gives closeness ≥ confidence
     at ε (``kappa_tilde_for_confidence``); None when out of reach or not applicable (a
@@ -588,6 +669,10 @@ def _kappa_tilde_needed(
             kappa_tilde_range=(1.0, 1e7),
             rtol=1e-2,
             build=build,
+            method="best",
+            norm="inf",
+            e0=e0,
+            eta=eta,
         )
     except CtabsError:
         return None
@@ -761,12 +846,19 @@ def run_model(
         )
     )
     V0 = {m: _V0(model, classes, nets[m], m, x_hat0) for m in nets}
+    err_data = {m: _stacked_error_data(model, classes, m, x_hat0) for m in nets}
+    nu_prior_sub = np.zeros(model.N)
+    for c in classes:
+        nu_prior_sub[c.members] = float(np.linalg.norm(c.model.abstraction.inputs, axis=1).max())
+    stated = ("best", "inf") if mode == "sound" else ("kushner", "2")
     if spec.eps is not None:
         eps = float(spec.eps)
         eps_source = "spec.eps"
     else:
         target_p = float(spec.closeness_target or 0.0)
-        e = _smallest_eps(netcert, target_p, T, nu_prior, V0[mode])
+        e0_m, eta_m = err_data[mode]
+        cl_prior = Closeness(netcert, T, nu_prior_sub, V0[mode], e0=e0_m, eta=eta_m)
+        e = _smallest_eps(cl_prior, target_p, *stated)
         if e is None:
             raise CtabsError(
                 f"spec.closeness_target = {spec.closeness_target}: no ε reaches it "
@@ -887,35 +979,62 @@ def run_model(
         p_abs_rule = "product of the subsystems' probabilities (D̃ = 0: they decouple)"
     nu_hat = _network_nu_hat(nu_sub)
 
-    # closeness and end-to-end, both modes
+    # closeness and end-to-end, both modes; every sound method, the smallest stated
     bounds: dict[str, Any] = {}
+    closeness: dict[str, Closeness] = {}
     for m, nc in nets.items():
-        pc = _closeness(nc, eps, T, nu_hat, V0[m])
-        e90 = _smallest_eps(nc, 0.1, T, nu_hat, V0[m])
-        e_any = _smallest_eps(nc, 1.0 - 1e-6, T, nu_hat, V0[m])
+        e0_m, eta_m = err_data[m]
+        cl = closeness[m] = Closeness(nc, T, nu_sub, V0[m], e0=e0_m, eta=eta_m)
+        table = SOUND_METHODS if m == "sound" else (("kushner", "kushner", "2"),)
+        methods = {nm: _method_entry(cl, nm, me, no, eps, p_abs) for nm, me, no in table}
+        ok = {k: v for k, v in methods.items() if "closeness_bound" in v}
+        best = min(ok, key=lambda k: ok[k]["closeness_bound"])
+        pc = ok[best]["closeness_bound"]
         bounds[m] = {
             "mode": m,
             "network": _net_info(nc),
             "V0": V0[m],
             "psi_hat": float(nc.rho_gain * nu_hat + nc.psi),
+            "closeness_method": best,
+            "closeness_norm": "inf",
             "closeness_bound": pc,
             "closeness_probability_lower": 1.0 - pc,
             "end_to_end_lower": max(0.0, p_abs - pc),
             "vacuous": bool(p_abs - pc <= 0.0),
-            "eps_for_closeness_0.9": e90,
-            "eps_for_nonvacuous_closeness": e_any,
+            "eps_for_closeness_0.9": ok[best]["eps_for_closeness_0.9"],
+            "eps_for_nonvacuous_closeness": _smallest_eps(
+                cl, 1.0 - 1e-6, ok[best]["method"], ok[best]["norm"]
+            ),
+            "methods": methods,
         }
-    if bounds.get("sound", {}).get("vacuous"):
+        if m == "sound":
+            try:
+                budget = cl.budget()
+                bounds[m]["error_budget"] = budget
+                bounds[m]["advice"] = _advice(budget, eps) if bounds[m]["vacuous"] else []
+            except CtabsError as exc:
+                bounds[m]["error_budget"] = {"error": f"{type(exc).__name__}: {exc}"}
+                bounds[m]["advice"] = []
+            try:
+                bounds[m]["kappa_d"] = float(nc.kappa_d)
+            except CtabsError as exc:
+                bounds[m]["kappa_d"] = None
+                bounds[m]["kappa_d_error"] = f"{type(exc).__name__}: {exc}"
+    sb = bounds.get("sound", {})
+    if sb.get("vacuous") and any("κ̃" in a for a in sb.get("advice", [])):
         t1 = time.perf_counter()
+        e0_s, eta_s = err_data["sound"]
         with progress.bar("κ̃ a sound 0.9 closeness needs (inverse query)"):
-            bounds["sound"]["kappa_tilde_for_closeness_0.9"] = _kappa_tilde_needed(
-                model, classes, network, eps, T, nu_hat, V0["sound"], 0.9
+            sb["kappa_tilde_for_closeness_0.9"] = _kappa_tilde_needed(
+                model, classes, network, eps, T, nu_sub, V0["sound"], 0.9, e0_s, eta_s
             )
         timings["kappa_tilde_query"] = time.perf_counter() - t1
     paper_ref = None
     if "paper" in nets and model.paper_nu_hat_sup is not None:
         nc = nets["paper"]
-        pc = _closeness(nc, eps, T, model.paper_nu_hat_sup, V0["paper"])
+        cl_ref = Closeness(nc, T, model.paper_nu_hat_sup, V0["paper"])
+        closeness["paper_reference"] = cl_ref
+        pc = cl_ref.bound(eps, "kushner", "2")
         paper_ref = {
             "nu_hat_sup": model.paper_nu_hat_sup,
             "psi_hat": float(nc.rho_gain * model.paper_nu_hat_sup + nc.psi),
@@ -943,6 +1062,8 @@ def run_model(
         "p_abs": p_abs,
         "p_abs_rule": p_abs_rule,
         "closeness_bound": b["closeness_bound"],
+        "closeness_method": b["closeness_method"],
+        "closeness_norm": b["closeness_norm"],
         "end_to_end_lower": b["end_to_end_lower"],
         "vacuous": b["vacuous"],
         "nu_hat_sup": nu_hat,
@@ -1027,13 +1148,9 @@ def run_model(
             )
         timings["simulation"] = time.perf_counter() - t0
         data["monte_carlo"] = _mc_summary(sim, eps, bounds, p_abs, p_abs_sub, classes)
-        curve = _bound_curve(nets, sim, eps, T, nu_hat, V0, model.paper_nu_hat_sup)
+        curve = _bound_curve(closeness, sim, eps)
         data["monte_carlo"]["curve_checks"] = curve_checks(curve)
-        data["bound_curve"] = {
-            k: v
-            for k, v in curve.items()
-            if k in ("eps", "sound", "paper", "paper_reference", "mc", "mc_lo", "mc_hi")
-        }
+        data["bound_curve"] = {k: v for k, v in curve.items() if k in CURVE_KEYS}
     timings["total"] = time.perf_counter() - t_all
     data["timings"] = timings
     return RunResult(data=_jsonable(data), simulation=sim, bound_curve=curve)
@@ -1048,7 +1165,8 @@ def _mc_summary(
     classes: list[_Class],
 ) -> dict[str, Any]:
     n = sim.paths
-    k_close = sim.close_count(eps)
+    k_close = sim.close_count_inf(eps)
+    k_close2 = sim.close_count(eps)
     k_safe = int(sim.concrete_ok.sum())
     k_safe_c = int(sim.concrete_ok_continuous.sum())
     k_abs = int(sim.abstract_ok.sum())
@@ -1068,12 +1186,20 @@ def _mc_summary(
                 b["end_to_end_lower"] <= clopper_pearson(k_safe, n)[1]
             ),
         }
+        for name, e in b.get("methods", {}).items():
+            if "closeness_bound" in e:
+                k = k_close if e["norm"] == "inf" else k_close2
+                checks[m][f"{name}_lower_le_mc_upper"] = bool(
+                    e["closeness_probability_lower"] <= clopper_pearson(k, n)[1]
+                )
     return {
         "paths": n,
         "seed": sim.seed,
         "substeps": sim.substeps,
         "method": sim.method,
         "closeness": est(k_close),
+        "closeness_norm": "inf",
+        "closeness_2": est(k_close2),
         "concrete_spec": est(k_safe),
         "concrete_spec_continuous": est(k_safe_c),
         "abstract_spec": est(k_abs),
@@ -1097,37 +1223,66 @@ def _mc_summary(
     }
 
 
-def _bound_curve(
-    nets: dict[str, Any],
-    sim: SimulationResult,
-    eps: float,
-    T: int,
-    nu: float,
-    V0: dict,
-    paper_nu: float | None = None,
-) -> dict[str, Any]:
-    sup = sim.distance.max(axis=1)
-    hi = max(2.5 * eps, float(np.quantile(sup, 0.999)) * 1.2)
-    for m in nets:
-        e90 = _smallest_eps(nets[m], 0.1, T, nu, V0[m])
+CURVE_KEYS = (
+    "eps",
+    "sound",
+    "sound_inf",
+    "paper",
+    "paper_reference",
+    "methods",
+    "mc",
+    "mc_lo",
+    "mc_hi",
+    "mc_inf",
+    "mc_inf_lo",
+    "mc_inf_hi",
+)
+
+
+def _bound_curve(closeness: dict[str, Closeness], sim: SimulationResult, eps: float) -> dict:
+    """Every bound against ε next to the Monte Carlo estimates of both norms.
+
+    Keys: ``sound`` (the smallest sound 2-norm bound), ``sound_inf`` (the smallest sound
+    ∞-norm bound, the stated one), ``paper`` and ``paper_reference`` (Kushner with the
+    paper's constants, 2-norm), ``methods`` (each sound method), ``mc*`` (2-norm) and
+    ``mc_inf*`` (∞-norm) with pointwise 95 % Clopper–Pearson intervals.
+    """
+    sup2 = sim.distance.max(axis=1)
+    supi = sim.distance_inf.max(axis=1)
+    hi = max(2.5 * eps, float(np.quantile(sup2, 0.999)) * 1.2)
+    for cl in closeness.values():
+        e90 = _smallest_eps(cl, 0.1, "best", "2")
         if e90 is not None and e90 < 50 * eps:
             hi = max(hi, 1.3 * e90)
-    lo = min(eps, max(float(sup.min()), 1e-12)) / 3
+    lo = min(eps, max(float(supi.min()), 1e-12)) / 3
     grid = np.geomspace(lo, hi, 240)
     out: dict[str, Any] = {"eps": grid, "eps_chosen": eps}
-    for m, nc in nets.items():
-        out[m] = np.array([_closeness(nc, e, T, nu, V0[m]) for e in grid])
-    if paper_nu is not None and "paper" in nets:
-        out["paper_reference"] = np.array(
-            [_closeness(nets["paper"], e, T, paper_nu, V0["paper"]) for e in grid]
-        )
-        out["paper_reference_nu"] = paper_nu
-    far = np.array([int(np.sum(sup >= e)) for e in grid])
-    out["mc"] = far / sim.paths
-    ci = np.array([clopper_pearson(int(k), sim.paths) for k in far])
-    out["mc_lo"] = ci[:, 0]
-    out["mc_hi"] = ci[:, 1]
-    out["mc_count"] = far
+    if "sound" in closeness:
+        cl = closeness["sound"]
+        methods = {}
+        for name, me, no in SOUND_METHODS:
+            try:
+                methods[name] = np.array([cl.bound(e, me, no) for e in grid])
+            except CtabsError:
+                continue
+        out["methods"] = methods
+        two = [v for k, v in methods.items() if k != "gaussian_inf"]
+        if two:
+            out["sound"] = np.minimum.reduce(two)
+            out["sound_inf"] = np.minimum.reduce(list(methods.values()))
+    if "paper" in closeness:
+        out["paper"] = np.array([closeness["paper"].bound(e, "kushner", "2") for e in grid])
+    if "paper_reference" in closeness:
+        cl = closeness["paper_reference"]
+        out["paper_reference"] = np.array([cl.bound(e, "kushner", "2") for e in grid])
+        out["paper_reference_nu"] = cl.nu_net
+    for key, sup in (("mc", sup2), ("mc_inf", supi)):
+        far = np.array([int(np.sum(sup >= e)) for e in grid])
+        out[key] = far / sim.paths
+        ci = np.array([clopper_pearson(int(k), sim.paths) for k in far])
+        out[f"{key}_lo"] = ci[:, 0]
+        out[f"{key}_hi"] = ci[:, 1]
+        out[f"{key}_count"] = far
     out["paths"] = sim.paths
     return out
 
@@ -1135,19 +1290,32 @@ def _bound_curve(
 def curve_checks(curve: dict[str, Any]) -> dict[str, Any]:
     """Where along the bound-vs-ε curve the Monte Carlo data contradicts an upper bound.
 
-    Each curve is an upper bound on ``P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε)``; it is
-    contradicted at ε when it lies below the lower end of the pointwise 95 %
-    Clopper–Pearson interval of that probability. A sound bound must never be (up to
-    the 5 % chance per ε of a misleading interval, which only matters where the bound is
-    close to the truth); the paper-mode bounds are, wherever its errors (SPEC §9) bite.
+    Each curve is an upper bound on ``P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε)`` in its norm; it is
+    contradicted at ε when it lies below the lower end of the 95 % Clopper–Pearson
+    interval of that probability, simultaneous over the ε grid (Bonferroni): a sound
+    bound is contradicted somewhere with at most 5 % chance, however tight it is. The
+    paper-mode bounds are, wherever its errors bite (docs/soundness.md).
     """
     eps = np.asarray(curve["eps"], dtype=float)
-    lo = np.asarray(curve["mc_lo"], dtype=float)
+    n = int(curve["paths"])
+    conf = 1.0 - 0.05 / max(eps.size, 1)
+    lows = {}
+    for key in ("mc", "mc_inf"):
+        if f"{key}_count" in curve:
+            lows[key] = np.array(
+                [clopper_pearson(int(k), n, conf)[0] for k in curve[f"{key}_count"]]
+            )
+    named: list[tuple[str, Any, str]] = [
+        (k, curve[k], "mc_inf" if k == "sound_inf" else "mc")
+        for k in ("sound", "sound_inf", "paper", "paper_reference")
+        if k in curve
+    ]
+    for k, v in (curve.get("methods") or {}).items():
+        named.append((k, v, "mc_inf" if k == "gaussian_inf" else "mc"))
     out: dict[str, Any] = {}
-    for name in ("sound", "paper", "paper_reference"):
-        if name not in curve:
-            continue
-        bound = np.asarray(curve[name], dtype=float)
+    for name, values, mc in named:
+        bound = np.asarray(values, dtype=float)
+        lo = lows[mc]
         bad = bound < lo - 1e-12
         ranges: list[list[float]] = []
         idx = np.nonzero(bad)[0]
@@ -1157,17 +1325,19 @@ def curve_checks(curve: dict[str, Any]) -> dict[str, Any]:
                 ranges.append([float(eps[run_[0]]), float(eps[run_[-1]])])
         pick = idx[np.linspace(0, idx.size - 1, min(6, idx.size)).round().astype(int)]
         out[name] = {
+            "norm": "inf" if mc == "mc_inf" else "2",
             "contradicted": bool(idx.size),
             "n_contradicted": int(idx.size),
             "n_eps": int(eps.size),
+            "confidence_simultaneous": conf,
             "eps_ranges": ranges,
             "largest_shortfall": float((lo - bound)[idx].max()) if idx.size else 0.0,
             "examples": [
                 {
                     "eps": float(eps[k]),
                     "bound": float(bound[k]),
-                    "mc_estimate": float(curve["mc"][k]),
-                    "mc_ci95": [float(lo[k]), float(curve["mc_hi"][k])],
+                    "mc_estimate": float(curve[mc][k]),
+                    "mc_ci_simultaneous": [float(lo[k]), float(curve[f"{mc}_hi"][k])],
                 }
                 for k in pick
             ],
