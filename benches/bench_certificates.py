@@ -1,4 +1,4 @@
-"""Benchmarks of the certificate half (issue 3): the joint SDP and the sparse Con_1a check.
+"""Benchmarks of the certificate half: the joint SDP and the sparse Con_1a check.
 
 Run: ``python benches/bench_certificates.py [--quick]``. Prints a Markdown table (median of
 ``--repeat`` runs, wall clock) with ratios against the named baselines of the same run:

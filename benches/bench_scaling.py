@@ -1,4 +1,4 @@
-"""Scaling benchmarks of issue 5 (see benches/README.md, section "Scale").
+"""Scaling benchmarks (see benches/README.md, section "Scale").
 
 Every measurement runs in its own subprocess, so its peak memory (``ru_maxrss``) is its own.
 
@@ -155,7 +155,7 @@ ROOM_G = 0.05
 
 
 def _room_model(R: int, tau: float = 0.1):
-    """R rooms on a ring (SPEC §10 parameters), heaters in rooms 0 and R // 2 with 6 levels
+    """R rooms on a ring (the case study's parameters), heaters in rooms 0 and R // 2 with 6 levels
     each (36 inputs). Mean map: the exact discretization of the drift (e^{Aτ}, ∫e^{As}ds);
     noise: Euler–Maruyama G√τ per axis (diagonal — the exact covariance has correlations
     of relative size ~ητ that build_affine_mdp refuses)."""
@@ -206,7 +206,7 @@ def child_rooms(R: int, route: str, horizon: int, repeat: int) -> dict:
             engine=r.engine,
         )
     elif route == "compositional":
-        # R one-dimensional rooms, D̃ = 0 (decoupled, SPEC §8: the network's abstract
+        # R one-dimensional rooms, D̃ = 0 (decoupled, docs/method.md §7: the network's abstract
         # safety probability is the product), each built and solved separately.
         import ctabs
 

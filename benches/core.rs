@@ -1,5 +1,5 @@
 //! Criterion benches of the core's hot loops: kernel construction and value iteration
-//! steps on a 2-D Gaussian abstraction (the shape of SPEC §3's kernels).
+//! steps on a 2-D Gaussian abstraction (the shape of the kernels of `Eq:1`).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use ctabs::grid::Grid;

@@ -1,4 +1,4 @@
-//! Criterion benches of the "scale" helper's hot loops (issue 5): the structured engine
+//! Criterion benches of the hot loops: the structured engine
 //! (separable passes + max over 27 whole-cell shifts, ±4-cell Gaussian stencil) against the
 //! sparse engine on the same 3-D abstraction, and the general affine kernel build.
 

@@ -1,4 +1,4 @@
-"""General affine kernels x' = Ã x + B̃ u + c + R̃ς (issue 5) against an independent SciPy
+"""General affine kernels x' = Ã x + B̃ u + c + R̃ς against an independent SciPy
 computation, the shift kernel, a factorization identity, and Monte Carlo."""
 
 from __future__ import annotations

@@ -102,7 +102,7 @@ def test_kappa_tilde_for_confidence():
     # ψ ≈ 100·0.250025/κ̂ must be below λ(1 − 0.91^{1/12}) with λ = 0.25
     need = 100 * 0.250025 / (0.25 * (1 - 0.91 ** (1 / 12))) + 3
     assert res.kappa_tilde == pytest.approx(need, rel=2e-3)
-    assert 1e4 < res.kappa_tilde < 2e4  # "κ̃ of order 10^4" (SPEC §10)
+    assert 1e4 < res.kappa_tilde < 2e4  # "κ̃ of order 10^4" (docs/soundness.md)
     # at ‖ν̂‖∞ = 9.785e-5 alone ρ_ext(‖ν̂‖∞) uses up the budget: unreachable
     with pytest.raises(ConditionError):
         ctabs.kappa_tilde_for_confidence(

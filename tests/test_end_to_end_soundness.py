@@ -2,7 +2,7 @@
 of the Monte Carlo 95 % Clopper–Pearson interval of the closed loop — in every example and
 in randomized small networks. A bound above it is a bug, never a tolerance to widen.
 
-The negative control shows the check has power: the paper's printed constants (SPEC §9)
+The negative control shows the check has power: the paper's printed constants (docs/soundness.md)
 are contradicted by the same simulation.
 """
 
@@ -121,7 +121,7 @@ def test_randomized_small_networks_sound() -> None:
 
 def test_paper_constants_are_contradicted() -> None:
     """Negative control: in paper mode the case-study room claims closeness far above what
-    the closed loop achieves at a small ε (SPEC §9.1: the Gronwall step), and the same
+    the closed loop achieves at a small ε (docs/soundness.md, item 1: the Gronwall step), and the same
     check that passes for the sound constants catches it."""
     text = (ROOT / "examples" / "rooms100.toml").read_text()
     text = text.replace("count = 100", "count = 10").replace("eps = 0.5", "eps = 0.12")

@@ -1,4 +1,4 @@
-"""The quantization Π (SPEC §3): cells, centres, δ, the sink index, index round trips."""
+"""The quantization Π (``eq:Pi_delta``): cells, centres, δ, the sink index, index round trips."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The transition kernel of SPEC §3 against an independent computation with SciPy's
+"""The transition kernel of ``Eq:1`` against an independent computation with SciPy's
 normal distribution (cell probabilities as CDF/SF differences, truncation rule applied
 independently), plus deterministic kernels against Grid.index_of."""
 

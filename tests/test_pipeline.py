@@ -112,7 +112,7 @@ def test_numbers_match_the_public_api() -> None:
 
 
 def test_paper_case_study_reproduced() -> None:
-    """SPEC §10: paper mode gives 0.91 with ||ν̂||∞ = 9.785e-5; sound ψ_i ≈ 1.324e-3 and
+    """The case study: paper mode gives 0.91 with ||ν̂||∞ = 9.785e-5; sound ψ_i ≈ 1.324e-3 and
     the sound bound at ε = 0.5 is vacuous."""
     model = ctabs.load_model(ROOT / "examples" / "rooms100.toml")
     d = ctabs.run_model(model, simulate=False).to_dict()

@@ -1,6 +1,6 @@
 """Exact soundness check of the storage certificate's dissipation inequality (eq:V_dec).
 
-Over one sampling period the closed loop under the interface Eq_405a (SPEC §8) is a linear
+Over one sampling period the closed loop under the interface Eq_405a (docs/method.md §8) is a linear
 SDE with constant input, so ξ((k+1)τ) is Gaussian with a closed-form mean (augmented
 matrix exponential) and covariance (Van Loan). The test builds that SDE from the raw model
 matrices and the certificate's controller (K, Q, H, F, P) only, computes
@@ -231,7 +231,7 @@ def _room_cert(mode):
 
 
 def test_paper_constants_violate_the_inequality():
-    """SPEC §9 item 1: zero initial error, ν̂ = 0, w = ŵ: the exact OU second moment after
+    """docs/soundness.md, item 1: zero initial error, ν̂ = 0, w = ŵ: the exact OU second moment after
     one step is 1.303e-3, the paper claims E[S] <= ψ_i = 1.17e-10."""
     room, cert = _room_cert("paper")
     x = np.array([20.5])

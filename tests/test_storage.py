@@ -1,4 +1,4 @@
-"""Storage-function synthesis: the case study's numbers (SPEC §10) in both modes, the LMI
+"""Storage-function synthesis: the case study's numbers (docs/soundness.md) in both modes, the LMI
 solutions checked independently, and the errors that name their condition."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from ctabs.exceptions import ConditionError, InvalidArgumentError
 
-# case study (SPEC §10)
+# case study (the paper's section `case study`)
 ETA, BETA, THETA, T_H, T_E = 0.05, 0.005, 0.01, 50.0, -1.0
 TAU, KT, PI, KBAR = 0.1, 191.8, 1.0, 0.499
 
@@ -332,7 +332,7 @@ def test_pi_auto_minimizes_psi():
     auto = room_cert("sound", pi="auto")
     grid = [room_cert("sound", pi=p).psi for p in (0.1, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0)]
     assert auto.psi <= min(grid) * (1 + 1e-6)
-    # it is close to the exact one-step second moment 1.303e-3 (SPEC §9 item 1)
+    # it is close to the exact one-step second moment 1.303e-3 (docs/soundness.md, item 1)
     assert 1.303e-3 < auto.psi < 1.31e-3
     with pytest.raises(InvalidArgumentError):
         room_cert("paper", pi="auto")

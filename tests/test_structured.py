@@ -1,4 +1,4 @@
-"""The structured engine (issue 5) against the sparse engine and an independent NumPy
+"""The structured engine against the sparse engine and an independent NumPy
 computation: same values to 1e-12, same policies (TIE RULE), on random 1- to 3-D grids,
 on- and off-lattice inputs, deterministic and Gaussian axes, safety and reach-avoid,
 with and without adversarial internal inputs."""

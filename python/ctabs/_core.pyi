@@ -12,7 +12,6 @@ __all__ = [
     "validate_csr",
     "value_iteration",
     "write_model",
-    # the "scale" helper's bindings (issue 5)
     "build_affine_kernel",
     "structured_plan",
     "structured_value_iteration",
@@ -67,8 +66,6 @@ def write_model(
     data: NDArray[np.float64],
     labels: list[tuple[str, NDArray[np.bool_]]],
 ) -> None: ...
-
-# ---- stubs of the "scale" helper (issue 5) below this line ----
 
 def structured_plan(
     lower: NDArray[np.float64],

@@ -1,4 +1,4 @@
-"""The shift-invariant structured value-iteration engine (SPEC §3, §8; issue 5).
+"""The shift-invariant structured value-iteration engine (docs/method.md §2, §7).
 
 For the shift-form abstraction ``Π(x + ν̂ + D̃ŵ + R̃ς)`` (eq. ``Eq:1``) with diagonal
 noise, a kernel row is the tensor product of one 1-D row per axis, and away from the

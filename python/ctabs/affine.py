@@ -1,6 +1,6 @@
-"""Finite MDPs of general affine dynamics ``x' = Ã x + B̃ u + c + R̃ς`` (issue 5).
+"""Finite MDPs of general affine dynamics ``x' = Ã x + B̃ u + c + R̃ς``.
 
-The shift-form abstraction of SPEC §3 (``Π(x + ν̂ + D̃ŵ + R̃ς)``, :func:`ctabs.build_mdp`)
+The shift-form abstraction ``Eq:1`` (``Π(x + ν̂ + D̃ŵ + R̃ς)``, :func:`ctabs.build_mdp`)
 covers the compositional route, where every subsystem is abstracted on its own. A
 monolithic model — several coupled rooms in one subsystem, as the room-temperature
 benchmarks of other tools ship them — has rows that differ per state: the successor's

@@ -99,7 +99,7 @@ def _parser() -> argparse.ArgumentParser:
     epilog = (
         "Exit status: 0 success, 2 malformed model file or bad usage, 1 any other ctabs "
         "error (a condition of the method fails, a solver fails, ...). Model-file format: "
-        'the README, section "Model files".'
+        "docs/model-file.md in the repository."
     )
     p = argparse.ArgumentParser(
         prog="ctabs",

@@ -2,7 +2,7 @@
 
 ``V(x, x̂) = Σ μ_i S_i(x_i, x̂_i)`` is a stochastic simulation function of the network
 (``Def_1b``) if ``Con_1a`` (``[M; I]ᵀ X̄_cmp [M; I] ⪯ 0``, ``Def_3a``), ``Con_2a``
-(``M̂ = M``) and ``Con111`` (``M̂ Π Ŷ2_i ⊆ Π Ŵ_i``) hold. Network constants (SPEC §6,
+(``M̂ = M``) and ``Con111`` (``M̂ Π Ŷ2_i ⊆ Π Ŵ_i``) hold. Network constants (docs/method.md §5,
 sound in both modes, and equal to what the paper prints for its case study):
 ``κ = max κ_i``, ``ρ_ext(s) = ‖(μ_i L_i)‖₂ s``, ``ψ = Σ μ_i ψ_i``,
 ``α(s) = min_i(μ_i c_i) s²``.
@@ -153,7 +153,7 @@ class NetworkCertificate:
             + f"; Con_1a verified by {self.method} (largest eigenvalue <= {self.margin:.3g})"
         )
         if self.mode == "paper":
-            return "PAPER MODE (printed constants, NOT a guarantee, SPEC §9): " + base
+            return "PAPER MODE (printed constants, NOT a guarantee, docs/soundness.md): " + base
         return "sound: " + base
 
     def to_dict(self, include_subsystems: bool = True) -> dict[str, Any]:
@@ -515,7 +515,7 @@ def _joint_sdp(
     nu_hat_sup: float,
     con1a: str = "psd",
 ) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Choose μ and X̄ per distinct certificate in one SDP (SPEC §6): Eq_8a·μ is linear
+    """Choose μ and X̄ per distinct certificate in one SDP (docs/method.md §5): Eq_8a·μ is linear
     in (μ, Z = μX̄), Con_1a is linear in Z; normalize min μ_i c_i ≥ 1, minimize
     Σ μ_i ψ_i + ν̂·‖(μ_i L_i)‖₂. ``con1a="psd"``: Con_1a as one Σq2 × Σq2 LMI;
     ``"gershgorin"``: as the (sufficient) Gershgorin row LP, for networks of any size."""

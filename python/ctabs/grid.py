@@ -1,4 +1,4 @@
-"""The quantization Π of SPEC §3 (eq. ``eq:Pi_delta``): a uniform rectilinear grid."""
+"""The quantization Π of ``Eq:1`` (eq. ``eq:Pi_delta``): a uniform rectilinear grid."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Finite MDPs: the abstraction's transition kernel (SPEC §3, eq. ``Eq:1``) in sparse form.
+"""Finite MDPs: the abstraction's transition kernel (eq. ``Eq:1``) in sparse form.
 
 Rows are choices, grouped by state (CSR with row groups, as in Storm and PRISM); column
 indices are ``uint32`` and probabilities ``float64``. One absorbing sink state collects
@@ -67,7 +67,7 @@ class ShiftStructure:
     """The data of a shift-form abstraction ``Π(x + ν̂ + D̃ŵ + R̃ς)`` with diagonal noise.
 
     Enough to rebuild any kernel row, and all the structured engine needs: the kernel is
-    shift-invariant (SPEC §3), so one stencil per input shift serves every row.
+    shift-invariant (docs/method.md §2), so one stencil per input shift serves every row.
 
     Attributes
     ----------
@@ -124,7 +124,7 @@ def _readonly(a: NDArray[Any]) -> NDArray[Any]:
 class FiniteMDP:
     """A finite MDP with one row per choice, the rows of a state contiguous.
 
-    Build one with :func:`build_mdp` (the abstraction of SPEC §3) or
+    Build one with :func:`build_mdp` (the abstraction ``Eq:1``) or
     :meth:`FiniteMDP.from_csr` (any MDP).
 
     Attributes
@@ -235,6 +235,7 @@ class FiniteMDP:
         data: ArrayLike,
         row_groups: ArrayLike,
         n_internal: int = 1,
+        sink: int | None = None,
     ) -> FiniteMDP:
         """An MDP from CSR arrays with row groups (Storm's / PRISM's layout).
 
@@ -249,6 +250,12 @@ class FiniteMDP:
             State ``s`` owns rows ``row_groups[s]:row_groups[s+1]`` (at least one).
         n_internal : int
             Consecutive rows per input; every state's row count must be a multiple.
+        sink : int, optional
+            An absorbing state that stands for "left the grid" (as ``build_mdp``'s
+            ``grid.n_cells``): never safe and never a target, whatever a mask says. It
+            must be absorbing (every row a self-loop of probability 1), else refused.
+            Pass ``mdp.sink`` to rebuild an MDP from :meth:`to_scipy` with the same
+            values.
 
         Raises
         ------
@@ -285,6 +292,8 @@ class FiniteMDP:
             )
         idx = np.ascontiguousarray(idx64.astype(np.uint32))
         _core.validate_csr(n_states, rg, ip, idx, dat, int(n_internal))
+        if sink is not None:
+            sink = _absorbing_state(sink, rg, ip, idx, dat, n_states)
         return cls(
             n_states=n_states,
             n_choices=ip.shape[0] - 1,
@@ -294,14 +303,39 @@ class FiniteMDP:
             indices=idx,
             data=dat,
             n_internal=int(n_internal),
+            sink=sink,
         )
 
-    def to_scipy(self) -> tuple[sp.csr_matrix, NDArray[np.int64]]:
-        """``(matrix, row_groups)``: a SciPy CSR matrix of shape (n_choices, n_states) and a
-        copy of the row-group starts (length n_states + 1)."""
+    @classmethod
+    def from_scipy(
+        cls,
+        matrix: Any,
+        row_groups: ArrayLike,
+        n_internal: int = 1,
+        sink: int | None = None,
+    ) -> FiniteMDP:
+        """The inverse of :meth:`to_scipy`: an MDP from a sparse (n_choices, n_states)
+        matrix and its row groups (see :meth:`from_csr` for ``n_internal`` and ``sink``).
+        """
+        if not sp.issparse(matrix):
+            raise InvalidArgumentError(
+                f"matrix: need a scipy.sparse matrix or array, got {type(matrix).__name__}",
+                "matrix",
+            )
+        m = sp.csr_array(matrix)
+        m.sort_indices()
+        return cls.from_csr(m.indptr, m.indices, m.data, row_groups, n_internal, sink)
+
+    def to_scipy(self) -> tuple[sp.csr_array, NDArray[np.int64]]:
+        """``(matrix, row_groups)``: a ``scipy.sparse.csr_array`` of shape
+        (n_choices, n_states) and a copy of the row-group starts (length n_states + 1).
+
+        The array does not carry ``sink`` or ``n_internal``; rebuild with
+        ``FiniteMDP.from_scipy(matrix, row_groups, mdp.n_internal, sink=mdp.sink)``.
+        """
         rg, ip, idx, dat = self._arrays()
         itype = np.int32 if max(self.nnz, self.n_states) < 2**31 else np.int64
-        m = sp.csr_matrix(
+        m = sp.csr_array(
             (dat.copy(), idx.astype(itype), ip.astype(itype)),
             shape=(self.n_choices, self.n_states),
         )
@@ -324,18 +358,154 @@ class FiniteMDP:
             labels["target"] = _mask(target, self.n_states, "target", self.sink)
         return labels
 
+    # ------------------------------------------------------------------ export
+
+    def _export_model(
+        self, policy: ArrayLike | None, what: str
+    ) -> tuple[int, tuple[NDArray[Any], ...], int]:
+        """``(n_states, (rg, ip, idx, dat), layers)`` of what an export writes: the MDP
+        itself (``layers = 1``), or with ``policy`` its time-unrolled worst case."""
+        if policy is None:
+            if self.n_internal > 1:
+                raise InvalidArgumentError(
+                    f"policy: this MDP has internal inputs ŵ ({self.n_internal} per input), "
+                    "and its values are max over inputs of min over ŵ. "
+                    f"{what} cannot say that (Storm's DRN reader does not take games, and "
+                    "PRISM's and Storm's explicit MDP files have one player): every "
+                    "(input, ŵ) pair would become a choice that a model checker maximizes, "
+                    "i.e. a controller that also picks ŵ. Pass `policy=` (e.g. a "
+                    "SynthesisResult's policy) to export the worst case over ŵ for that "
+                    "fixed policy instead (check it with Pmin / min over choices)",
+                    "policy",
+                )
+            return self.n_states, self._arrays(), 1
+        n, arrays, T = self._unrolled(policy)
+        return n, arrays, T + 1
+
+    def _unrolled(self, policy: ArrayLike) -> tuple[int, tuple[NDArray[Any], ...], int]:
+        """The time-unrolled MDP of a fixed time-varying policy: state ``k·n + s`` is
+        state ``s`` at step ``k`` (k = 0..T); at ``k < T`` its choices are the internal
+        inputs ŵ of the policy's input ``policy[k, s]`` (rows ``u·n_w .. u·n_w + n_w − 1``
+        of ``s``), leading to step ``k + 1``; at ``k = T`` one self-loop."""
+        rg, ip, idx, dat = self._arrays()
+        pol = np.asarray(policy)
+        n, n_w = self.n_states, self.n_internal
+        if pol.ndim != 2 or pol.shape[1] != n or pol.shape[0] < 1:
+            raise InvalidArgumentError(
+                f"policy: need shape (T, {n}) with T >= 1 (input index per step and "
+                f"state), got {pol.shape}",
+                "policy",
+            )
+        if pol.size and not np.issubdtype(pol.dtype, np.integer):
+            raise InvalidArgumentError(f"policy: need integers, got dtype {pol.dtype}", "policy")
+        T = int(pol.shape[0])
+        u = pol.astype(np.int64)
+        first = rg[:-1][None, :] + u * n_w  # (T, n): first row of the chosen input
+        bad = (u < 0) | (first + n_w > rg[1:][None, :])
+        if np.any(bad):
+            k, st = (int(v) for v in np.argwhere(bad)[0])
+            raise InvalidArgumentError(
+                f"policy: entry [{k}, {st}] = {int(u[k, st])} is not an input of state {st} "
+                f"(it has {int((rg[st + 1] - rg[st]) // n_w)})",
+                "policy",
+            )
+        rows = (first[:, :, None] + np.arange(n_w)).reshape(-1)  # (T·n·n_w,) source rows
+        lens = ip[rows + 1] - ip[rows]
+        nnz = int(lens.sum()) + n  # + the last layer's self-loops
+        need = nnz * 12 + (rows.size + n + 1) * 8 + (T + 1) * n * 8
+        if need > default_memory_limit():
+            from ctabs.exceptions import MemoryLimitError
+
+            raise MemoryLimitError(
+                f"policy: the time-unrolled MDP ({T + 1} steps × {n} states, {nnz} "
+                f"transitions) needs about {need} bytes",
+                need,
+                default_memory_limit(),
+            )
+        starts = np.repeat(ip[rows], lens)
+        offs = np.arange(int(lens.sum())) - np.repeat(np.cumsum(lens) - lens, lens)
+        src = starts + offs
+        layer = np.repeat(np.repeat(np.arange(T, dtype=np.int64), n * n_w), lens)
+        indices = np.concatenate(
+            [idx[src].astype(np.int64) + (layer + 1) * n, T * n + np.arange(n)]
+        )
+        data = np.concatenate([dat[src], np.ones(n)])
+        indptr = np.concatenate([[0], np.cumsum(np.concatenate([lens, np.ones(n, np.int64)]))])
+        row_groups = np.concatenate(
+            [np.arange(T * n + 1, dtype=np.int64) * n_w, T * n * n_w + 1 + np.arange(n)]
+        )
+        if (T + 1) * n >= 2**32:
+            raise InvalidArgumentError(
+                f"policy: the time-unrolled MDP has {(T + 1) * n} states, beyond 2**32 - 1",
+                "policy",
+            )
+        arrays = (
+            np.ascontiguousarray(row_groups, dtype=np.int64),
+            np.ascontiguousarray(indptr, dtype=np.int64),
+            np.ascontiguousarray(indices.astype(np.uint32)),
+            np.ascontiguousarray(data, dtype=np.float64),
+        )
+        return (T + 1) * n, arrays, T
+
+    def unrolled_for_policy(self, policy: ArrayLike) -> FiniteMDP:
+        """The worst case over ŵ of a fixed time-varying policy, as an ordinary MDP.
+
+        State ``k * n_states + s`` is state ``s`` at step ``k`` (``k = 0..T``). At
+        ``k < T`` its choices are the internal inputs ŵ of the input ``policy[k, s]``
+        (one choice when ``n_internal == 1``) and lead to step ``k + 1``; the states of
+        step ``T`` are absorbing. Its *minimum* over choices (Storm's ``Pmin``) of
+        "safe for T steps" from ``(0, s)`` is the value of ``s`` under that policy
+        against the worst ŵ; for the policy of :func:`ctabs.safety` it equals
+        ``values[0]``. (Its maximum is a controller that also picks ŵ: not ctabs'
+        semantics.) This is what the exporters write for ``policy=``.
+
+        Parameters
+        ----------
+        policy : array_like of int, shape (T, n_states)
+            Input index per step and state, as :attr:`SynthesisResult.policy`.
+
+        Returns
+        -------
+        FiniteMDP
+            ``(T + 1) * n_states`` states, ``n_internal = 1``; its ``sink`` is None (the
+            sink of every step is a separate state ``k * n_states + sink``).
+        """
+        n, (rg, ip, idx, dat), _ = self._unrolled(policy)
+        return FiniteMDP(
+            n_states=n,
+            n_choices=ip.shape[0] - 1,
+            nnz=dat.shape[0],
+            row_groups=rg,
+            indptr=ip,
+            indices=idx,
+            data=dat,
+        )
+
+    def _export_labels(
+        self,
+        safe: ArrayLike | None,
+        target: ArrayLike | None,
+        init: ArrayLike | None,
+        layers: int,
+    ) -> dict[str, NDArray[np.bool_]]:
+        labels = self._labels(safe, target, init)
+        if layers == 1:
+            return labels
+        out = {k: np.tile(v, layers) for k, v in labels.items()}
+        out["init"][self.n_states :] = False  # the unrolled model starts at step 0
+        return out
+
     def to_drn(
         self,
         path: str | os.PathLike[str],
         safe: ArrayLike | None = None,
         target: ArrayLike | None = None,
         init: ArrayLike | None = None,
+        *,
+        policy: ArrayLike | None = None,
     ) -> Path:
-        """Write Storm's explicit DRN format (``stormpy.build_model_from_drn`` reads it).
-
-        With ``n_internal > 1`` every (input, internal input) pair is written as an ordinary
-        choice: the format has no max–min semantics, so Storm's values are then those of a
-        controller that also picks ŵ (an upper bound of ctabs' adversarial values).
+        """Write Storm's DRN format (``stormpy.build_model_from_drn``, ``storm
+        --explicit-drn``).
 
         Parameters
         ----------
@@ -346,15 +516,26 @@ class FiniteMDP:
         init : array_like of bool, shape (n_states,), optional
             States labelled ``"init"``; default all, so Storm keeps (and reports) every
             state.
+        policy : array_like of int, shape (T, n_states), optional
+            Write :meth:`unrolled_for_policy` instead (labels repeated on every step,
+            ``init`` on step 0 only). Required when ``n_internal > 1``: DRN has no
+            max–min semantics (Storm's DRN reader refuses games), and writing every
+            (input, ŵ) pair as a choice would silently let the model checker pick ŵ.
 
         Returns
         -------
         pathlib.Path
+
+        Raises
+        ------
+        InvalidArgumentError
+            ``n_internal > 1`` without ``policy`` (argument ``"policy"``), a malformed
+            mask or policy.
         """
-        rg, ip, idx, dat = self._arrays()
-        labels = self._labels(safe, target, init)
+        n, (rg, ip, idx, dat), layers = self._export_model(policy, "DRN")
+        labels = self._export_labels(safe, target, init, layers)
         p = Path(path)
-        _core.write_model(str(p), "drn", self.n_states, rg, ip, idx, dat, list(labels.items()))
+        _core.write_model(str(p), "drn", n, rg, ip, idx, dat, list(labels.items()))
         return p
 
     def to_prism(
@@ -363,41 +544,139 @@ class FiniteMDP:
         safe: ArrayLike | None = None,
         target: ArrayLike | None = None,
         init: ArrayLike | None = None,
+        *,
+        policy: ArrayLike | None = None,
     ) -> tuple[Path, Path, Path]:
         """Write PRISM's explicit files ``prefix.tra``, ``prefix.sta``, ``prefix.lab``.
 
-        States are numbered from 0, choices per state from 0. Labels as in
-        :meth:`to_drn`. For an MDP on a grid, ``.sta`` gives each state its cell
-        multi-index ``(i0, ..., i{dim-1})`` (the sink: all ``-1``); otherwise the state
-        number ``(s)``. Returns the three paths.
+        What ``prism -importtrans prefix.tra -importlabels prefix.lab -mdp`` (or
+        ``-importmodel prefix.tra,sta,lab``) reads:
+
+        - ``.tra``: the header ``states choices transitions``, then one line
+          ``s c s' p`` per transition, states and their choices numbered from 0.
+        - ``.lab``: ``0="init" 1="safe" ...``, then ``s: i j ...`` for every state with a
+          label (labels as in :meth:`to_drn`).
+        - ``.sta``: for an MDP on a grid, the header ``(i0,...,i{dim-1})`` and per state
+          its cell multi-index ``s:(i0,...)`` (the sink: all ``-1``), followed by the
+          cell centre, ``s:(i0,...) centre (x0,...)`` (``sink`` for the sink); PRISM
+          reads the integers in parentheses and ignores the rest of the line (its
+          state variables are integers). Otherwise ``(s)`` and ``s:(s)``. With
+          ``policy`` a leading variable ``k`` (the step) is added.
+
+        Storm reads PRISM's ``.tra`` only without the count header: use
+        :meth:`to_storm` for Storm. ``policy`` as in :meth:`to_drn` (required when
+        ``n_internal > 1``). Returns the three paths.
         """
-        rg, ip, idx, dat = self._arrays()
-        labels = self._labels(safe, target, init)
+        n, (rg, ip, idx, dat), layers = self._export_model(policy, "PRISM's explicit format")
+        labels = self._export_labels(safe, target, init, layers)
         base = str(prefix)
         tra, sta, lab = Path(base + ".tra"), Path(base + ".sta"), Path(base + ".lab")
-        _core.write_model(str(tra), "tra", self.n_states, rg, ip, idx, dat, [])
-        with open(sta, "w") as f:
-            g = self.grid
-            if g is not None and self.sink == g.n_cells and self.n_states == g.n_cells + 1:
-                f.write("(" + ",".join(f"i{j}" for j in range(g.dim)) + ")\n")
-                multi = g.multi_index(np.arange(g.n_cells))
-                f.write(
-                    "".join(
-                        f"{s}:({','.join(map(str, row))})\n" for s, row in enumerate(multi.tolist())
-                    )
-                )
-                f.write(f"{g.n_cells}:({','.join(['-1'] * g.dim)})\n")
-            else:
-                f.write("(s)\n")
-                f.write("".join(f"{s}:({s})\n" for s in range(self.n_states)))
+        _core.write_model(str(tra), "tra", n, rg, ip, idx, dat, [])
+        self._write_sta(sta, layers)
         names = list(labels)
         with open(lab, "w") as f:
-            f.write(" ".join(f'{i}="{n}"' for i, n in enumerate(names)) + "\n")
-            for s in range(self.n_states):
-                ids = [str(i) for i, n in enumerate(names) if labels[n][s]]
-                if ids:
-                    f.write(f"{s}: {' '.join(ids)}\n")
+            f.write(" ".join(f'{i}="{nm}"' for i, nm in enumerate(names)) + "\n")
+            f.write(_label_lines(labels, names, lambda ids: ": " + " ".join(ids)))
         return tra, sta, lab
+
+    def to_storm(
+        self,
+        prefix: str | os.PathLike[str],
+        safe: ArrayLike | None = None,
+        target: ArrayLike | None = None,
+        init: ArrayLike | None = None,
+        *,
+        policy: ArrayLike | None = None,
+    ) -> tuple[Path, Path]:
+        """Write Storm's explicit format, ``prefix.tra`` and ``prefix.lab``.
+
+        What ``stormpy.build_model_from_explicit(prefix.tra, prefix.lab)`` and ``storm
+        --explicit prefix.tra prefix.lab`` read as they are: ``.tra`` starts with the
+        model type ``mdp`` (no count header, which Storm refuses), then ``s c s' p``
+        lines as PRISM's; ``.lab`` is ``#DECLARATION`` / the label names / ``#END``,
+        then ``s name ...`` per labelled state. Labels and ``policy`` as in
+        :meth:`to_drn`. Returns the two paths.
+        """
+        n, (rg, ip, idx, dat), layers = self._export_model(policy, "Storm's explicit format")
+        labels = self._export_labels(safe, target, init, layers)
+        base = str(prefix)
+        tra, lab = Path(base + ".tra"), Path(base + ".lab")
+        _core.write_model(str(tra), "tra_storm", n, rg, ip, idx, dat, [])
+        names = list(labels)
+        with open(lab, "w") as f:
+            f.write("#DECLARATION\n" + " ".join(names) + "\n#END\n")
+            f.write(_label_lines(labels, names, lambda ids: " " + " ".join(ids), by_name=True))
+        return tra, lab
+
+    def _write_sta(self, path: Path, layers: int) -> None:
+        g = self.grid
+        on_grid = g is not None and self.sink == g.n_cells and self.n_states == g.n_cells + 1
+        k_var = ["k"] if layers > 1 else []
+        with open(path, "w") as f:
+            if g is None or not on_grid:
+                f.write("(" + ",".join([*k_var, "s"]) + ")\n")
+                for k in range(layers):
+                    pre = f"{k}," if k_var else ""
+                    off = k * self.n_states
+                    f.write("".join(f"{off + s}:({pre}{s})\n" for s in range(self.n_states)))
+                return
+            f.write("(" + ",".join([*k_var, *(f"i{j}" for j in range(g.dim))]) + ")\n")
+            cells = np.arange(g.n_cells)
+            multi = np.asarray(g.multi_index(cells)).tolist()
+            centres = np.asarray(g.center_of(cells), dtype=float).tolist()
+            body = [
+                f"({','.join(map(str, m))}) centre ({','.join(repr(float(x)) for x in c)})"
+                for m, c in zip(multi, centres, strict=True)
+            ]
+            body.append(f"({','.join(['-1'] * g.dim)}) sink (outside the grid)")
+            for k in range(layers):
+                pre = f"{k}," if k_var else ""
+                off = k * self.n_states
+                f.write("".join(f"{off + s}:({pre}{t[1:]}\n" for s, t in enumerate(body)))
+
+
+def _label_lines(
+    labels: dict[str, NDArray[np.bool_]],
+    names: list[str],
+    fmt: Any,
+    by_name: bool = False,
+) -> str:
+    """One line per state with at least one label, ``s`` followed by ``fmt(ids)``."""
+    if not names:
+        return ""
+    stack = np.stack([labels[nm] for nm in names])
+    keys = names if by_name else [str(i) for i in range(len(names))]
+    out = []
+    for s in np.flatnonzero(stack.any(axis=0)).tolist():
+        out.append(f"{s}{fmt([keys[i] for i in np.flatnonzero(stack[:, s]).tolist()])}\n")
+    return "".join(out)
+
+
+def _absorbing_state(
+    sink: object,
+    rg: NDArray[np.int64],
+    ip: NDArray[np.int64],
+    idx: NDArray[np.uint32],
+    dat: NDArray[np.float64],
+    n_states: int,
+) -> int:
+    """``sink`` checked to be a state whose every row is a self-loop of probability 1."""
+    if isinstance(sink, bool) or not isinstance(sink, int | np.integer):
+        raise InvalidArgumentError(f"sink: need a state index (int), got {sink!r}", "sink")
+    s = int(sink)
+    if not 0 <= s < n_states:
+        raise InvalidArgumentError(f"sink: {s} is not a state (n_states = {n_states})", "sink")
+    for r in range(int(rg[s]), int(rg[s + 1])):
+        cols, vals = idx[ip[r] : ip[r + 1]], dat[ip[r] : ip[r + 1]]
+        # validate_csr already checked the row sums to 1: all of it must stay on s
+        nz = vals != 0
+        if not np.all(cols[nz] == s):
+            raise InvalidArgumentError(
+                f"sink: state {s} is not absorbing (its choice {r - int(rg[s])} leads to "
+                f"states {sorted(set(cols[nz].tolist()) - {s})[:5]})",
+                "sink",
+            )
+    return s
 
 
 def _int_array(x: ArrayLike, name: str) -> NDArray[np.int64]:
@@ -455,7 +734,7 @@ def build_mdp(
     memory_limit: int | None = None,
     materialize: bool = True,
 ) -> FiniteMDP:
-    """The finite abstraction ``x̂' = Π(x̂ + ν̂ + D̃ŵ + R̃ς)`` (SPEC §3, eq. ``Eq:1``).
+    """The finite abstraction ``x̂' = Π(x̂ + ν̂ + D̃ŵ + R̃ς)`` (eq. ``Eq:1``).
 
     States ``0 .. n_cells-1`` are the grid's cells (flat index), state ``n_cells`` the
     absorbing sink. The choices of a state are ``n_u × n_w``, u-major

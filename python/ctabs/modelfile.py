@@ -3,7 +3,7 @@
 The file is data only (read with :mod:`tomllib`, nothing in it is executed). Every
 problem is reported as a :class:`~ctabs.exceptions.ModelFileError` whose one-line message
 names the file and the dotted key that is wrong, and says why. The format is documented
-in the README, section "Model files".
+in docs/model-file.md.
 
 Layout (see the documentation for every key)::
 
@@ -125,7 +125,7 @@ class Box:
 
 @dataclass
 class AbstractionOptions:
-    """How the finite MDP of one subsystem is built (SPEC §3)."""
+    """How the finite MDP of one subsystem is built (eq. ``Eq:1``)."""
 
     widths: np.ndarray | None
     counts: np.ndarray | None
@@ -141,7 +141,7 @@ class AbstractionOptions:
 
 @dataclass
 class CertificateOptions:
-    """Options of the storage-function synthesis (SPEC §4)."""
+    """Options of the storage-function synthesis (``Con_1``–``Con_3``, ``Eq_8a``)."""
 
     kappa_tilde: float | None = None
     k_max: float | None = None

@@ -1,4 +1,4 @@
-"""The whole method, end to end (SPEC §1 and §8).
+"""The whole method, end to end (docs/method.md).
 
 ``run_model`` takes a validated :class:`~ctabs.modelfile.Model` and
 
@@ -16,11 +16,12 @@
    loop (Monte Carlo with Clopper–Pearson intervals).
 
 Every guarantee holds at the sampling instants only, for trajectories inside the compact
-sets X and X̂, in the stated mode (paper mode is not a guarantee, SPEC §9).
+sets X and X̂, in the stated mode (paper mode is not a guarantee, docs/soundness.md).
 """
 
 from __future__ import annotations
 
+import logging
 import math
 import time
 from dataclasses import dataclass, field
@@ -37,9 +38,11 @@ from ctabs.refine import AbstractController, Interface
 from ctabs.simulate import GroupSpec, SimulationResult, simulate_closed_loop
 from ctabs.stats import clopper_pearson
 
-__all__ = ["RunResult", "run", "run_model", "check_model", "export_prism"]
+__all__ = ["RunResult", "run", "run_model", "check_model", "export_model", "export_prism"]
 
 CONFIDENCE = 0.95
+
+_log = logging.getLogger("ctabs")
 
 
 # --------------------------------------------------------------------------- helpers
@@ -1051,7 +1054,7 @@ def run_model(
         "H, F and the synthesized abstract policies"
     )
     if mode == "paper":
-        assumptions = "PAPER MODE — NOT A GUARANTEE (SPEC §9). " + assumptions
+        assumptions = "PAPER MODE — NOT A GUARANTEE (docs/soundness.md). " + assumptions
     b = bounds[mode]
     guarantee = {
         "mode": mode,
@@ -1408,13 +1411,41 @@ def check_model(model: Model, *, quiet: bool = True) -> dict[str, Any]:
     )
 
 
-def export_prism(model: Model, directory: str | Path, *, eps: float | None = None) -> list[str]:
-    """Write each distinct subsystem's finite MDP in PRISM's explicit format.
+EXPORT_FORMATS = ("prism", "storm", "drn")
 
-    Files ``DIR/class<c>.tra/.sta/.lab``; the label ``safe`` marks the ε-deflated safe
-    states (ε from the spec; with a closeness target, the undeflated box unless ``eps``
-    is given).
+
+def export_model(
+    model: Model,
+    directory: str | Path,
+    *,
+    format: str = "prism",
+    eps: float | None = None,
+) -> list[str]:
+    """Write each distinct subsystem's finite MDP for an established model checker.
+
+    ``format``:
+
+    - ``"prism"``: ``DIR/class<c>.tra, .sta, .lab`` in PRISM's explicit format
+      (``prism -importtrans class0.tra -importlabels class0.lab -mdp``); ``.sta`` gives
+      each state's cell multi-index and centre.
+    - ``"storm"``: ``DIR/class<c>.tra, .lab`` in Storm's explicit format
+      (``stormpy.build_model_from_explicit``, ``storm --explicit``).
+    - ``"drn"``: ``DIR/class<c>.drn`` (``stormpy.build_model_from_drn``, ``storm
+      --explicit-drn``).
+
+    Labels: ``safe`` marks the ε-deflated safe states (ε from the spec; with a
+    closeness target, the undeflated box unless ``eps`` is given), ``target`` the
+    deflated target (reach-avoid), ``init`` the members' initial states.
+
+    A class with internal inputs (D̃ ≠ 0) has max–min values that none of these
+    formats expresses; its file is the worst case over ŵ of the controller ctabs
+    synthesizes on it (horizon T_d, the same labels), time-unrolled
+    (:meth:`FiniteMDP.unrolled_for_policy`): check it with ``Pmin`` over choices.
     """
+    if format not in EXPORT_FORMATS:
+        raise InvalidArgumentError(
+            f"format: {format!r} is not one of {', '.join(EXPORT_FORMATS)}", "format"
+        )
     ct = _ctabs()
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
@@ -1439,7 +1470,32 @@ def export_prism(model: Model, directory: str | Path, *, eps: float | None = Non
         init = np.zeros(mdp.n_states, dtype=bool)
         starts = _x_hat0_batch([model.subsystems[i] for i in c.members], c.grid)
         init[np.asarray(c.grid.index_of(starts), dtype=np.int64)] = True
+        policy = None
+        if mdp.n_internal > 1:
+            T = model.spec.horizon
+            if model.spec.kind == "safety":
+                vi = ct.safety(mdp, safe_mask, T)
+            else:
+                vi = ct.reach_avoid(mdp, tmask, safe_mask, T)
+            policy = np.asarray(vi.policy)
+            _log.info(
+                "class %d has internal inputs: exporting the worst case over ŵ of its "
+                "synthesized controller, time-unrolled over %d steps (check with Pmin)",
+                c.index,
+                T,
+            )
         prefix = directory / f"class{c.index}"
-        files = mdp.to_prism(str(prefix), safe=safe_mask, target=tmask, init=init)
+        lab = {"safe": safe_mask, "target": tmask, "init": init, "policy": policy}
+        if format == "prism":
+            files: Any = mdp.to_prism(str(prefix), **lab)
+        elif format == "storm":
+            files = mdp.to_storm(str(prefix), **lab)
+        else:
+            files = [mdp.to_drn(str(prefix) + ".drn", **lab)]
         written.extend(str(f) for f in files)
     return written
+
+
+def export_prism(model: Model, directory: str | Path, *, eps: float | None = None) -> list[str]:
+    """``export_model(model, directory, format="prism", eps=eps)`` (the older name)."""
+    return export_model(model, directory, format="prism", eps=eps)

@@ -3,7 +3,7 @@
 The abstract controller of a subsystem is the time-varying policy synthesized on its
 finite MDP: at step ``k`` in abstract state ``ξ̂(k)`` it applies the abstract input
 ``ν̂(k)``. The concrete subsystem follows the abstract one through the interface of the
-paper's appendix (``Eq_405a``), with the feedback ``F`` on the sampled error of SPEC §8::
+paper's appendix (``Eq_405a``), with the feedback ``F`` on the sampled error (docs/method.md §8)::
 
     ν(t) = K(ξ(t) − Pξ̂(k)) − Qξ̂(k) + F(ξ(kτ) − Pξ̂(k)) + H(w(kτ) − ŵ(k)) − H w(t),
 
@@ -32,7 +32,7 @@ class AbstractController:
     grid : ctabs.Grid
         The quantization Π of ``X̂`` (cell centres are the abstract states).
     inputs : ndarray, (n_u, n)
-        Abstract input shifts ν̂ (state dimension, SPEC §3).
+        Abstract input shifts ν̂ (state dimension, ``time-discretized``).
     policy : ndarray of int, (T, n_cells + 1)
         Input index per step and state (the sink is the last state).
     noise_std : ndarray, (n,), optional
@@ -89,7 +89,7 @@ class AbstractController:
 
 @dataclass
 class Interface:
-    """The interface map ``Eq_405a`` of one subsystem (with the feedback F of SPEC §8).
+    """The interface map ``Eq_405a`` of one subsystem (with the feedback F, docs/method.md §8).
 
     Parameters
     ----------

@@ -380,7 +380,7 @@ def render_report(d: dict[str, Any]) -> str:
                 f"network {spec_words} at every sampling instant kτ, k = 0..{g['horizon']}."
             )
     else:
-        add(f"Paper-mode number (NOT a guarantee, SPEC §9): P_abs − P_close = {_p(e2e)}.")
+        add(f"Paper-mode number (NOT a guarantee, docs/soundness.md): P_abs − P_close = {_p(e2e)}.")
     add("")
     add(f"- P_abs (abstraction, ε-deflated spec) = {_p(g['p_abs'])}: {g['p_abs_rule']}.")
     add(
@@ -448,7 +448,7 @@ def render_report(d: dict[str, Any]) -> str:
             add(f"- class {i}: {x} mode certificate failed: {err}")
     add(
         f"Paper mode uses the paper's printed formulas (Gronwall factor τe^(−κ̃τ), κ̃ in "
-        f"place of κ̂, κ_K = κ in Kushner's bound); SPEC §9 shows they are not sound. "
+        f"place of κ̂, κ_K = κ in Kushner's bound); docs/soundness.md shows they are not sound. "
         f"The {other} column is for comparison only."
     )
     add("")

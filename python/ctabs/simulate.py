@@ -1,7 +1,7 @@
 """Closed-loop Monte Carlo simulation of the concrete network with refined controllers.
 
 Every subsystem's abstraction runs its synthesized policy (``Eq:1``); the concrete
-subsystem is driven by the interface ``Eq_405a`` (SPEC §8) and the concrete network is
+subsystem is driven by the interface ``Eq_405a`` (docs/method.md §8) and the concrete network is
 the interconnected SDE ``dξ = (Aξ + Bν + Dw + b) dt + G dW`` with ``w = M ζ2``.
 
 Over a sampling period the interface freezes ``ξ̂(k), ŵ(k), ξ(kτ), w(kτ)``, so the

@@ -1,16 +1,16 @@
-"""Storage-function synthesis for one subsystem (paper section 5, SPEC §4–§5).
+"""Storage-function synthesis for one subsystem (paper section 5; docs/soundness.md).
 
 The storage function is ``S(x, x̂) = (x − P x̂)ᵀ M̄ (x − P x̂)`` (``Eq_7a``). Synthesis
 solves ``Con_1`` (an LMI for M̄ and the feedback K), ``Con_2`` and ``Con_3`` (linear
 equations for Q and H) and ``Eq_8a`` (an LMI for the supply-rate matrix X̄), then
 computes the constants of Theorem ``Thm_3a``:
 
-* ``mode="sound"`` (default): the constants that hold (SPEC §5): the Gronwall factor
+* ``mode="sound"`` (default): the constants that hold (docs/soundness.md): the Gronwall factor
   ``φ = (1 − e^{−κ̂τ})/κ̂``, the decay rate ``κ̂ = κ̃ − j/π`` left by Young's inequality,
   and ``ψ`` with the linear ``γ(s) = L s``.
 * ``mode="paper"``: the constants exactly as the paper prints them (``τ e^{−κ̃τ}`` in
   place of φ, κ̃ in place of κ̂, its printed ρ_ext and ψ). They are *not* guarantees
-  (SPEC §9); use them to compare with the paper.
+  (docs/soundness.md); use them to compare with the paper.
 """
 
 from __future__ import annotations
@@ -118,7 +118,7 @@ class StorageCertificate:
     and ``alpha_gain·‖C1 ξ − Ĉ1 ξ̂‖² ≤ S`` (``eq:V_dec1``). Only sampling instants are
     covered; the bound assumes the trajectories stay in the compact sets X, X̂ (and Ŵ).
     In ``mode="paper"`` the constants are the paper's printed ones, which are not sound
-    (SPEC §9).
+    (docs/soundness.md).
 
     Attributes
     ----------
@@ -252,7 +252,7 @@ class StorageCertificate:
             )
         if self.mode == "paper":
             return (
-                "PAPER MODE: the paper's printed constants, NOT a guarantee (SPEC §9: "
+                "PAPER MODE: the paper's printed constants, NOT a guarantee (docs/soundness.md: "
                 "Gronwall factor, dropped Young terms); " + base
             )
         return "sound: " + base
@@ -354,7 +354,7 @@ def _kappa_tilde_of(A: np.ndarray, B: np.ndarray, K: np.ndarray, M_bar: np.ndarr
 def _con1_free(
     A: np.ndarray, B: np.ndarray, kappa_tilde: float, k_max: float | None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Solve Con_1 as the LMI in W = M̄⁻¹, Y = K W (SPEC §4).
+    """Solve Con_1 as the LMI in W = M̄⁻¹, Y = K W (docs/method.md §3).
 
     The LMI is divided by c0 = ‖A‖ + κ̃ + 1 and Y = (c0/‖B‖)·Ỹ, so that all entries are
     O(1) whatever κ̃ (gains of order κ̃/‖B‖ otherwise make the solver inaccurate)."""
@@ -705,7 +705,7 @@ def _paper_X_bar(
 
 
 def _lipschitz(M_bar: np.ndarray, P: np.ndarray, X: np.ndarray, X_hat: np.ndarray) -> float:
-    """L = ‖√M̄P‖₂ · sup_{x∈X, x',x''∈X̂} ‖√M̄(2x − Px' − Px'')‖₂ (SPEC §5).
+    """L = ‖√M̄P‖₂ · sup_{x∈X, x',x''∈X̂} ‖√M̄(2x − Px' − Px'')‖₂ (``ASM: 1``).
 
     Since x' + x'' ranges over 2X̂, the sup is 2·sup_{x∈X, y∈X̂} ‖√M̄(x − P y)‖, a convex
     function over a box: exact at the 2^{2n} vertices for small n, else bounded by the
@@ -807,8 +807,8 @@ def synthesize_storage(
         Compact boxes of concrete and abstract states on which the constants hold
         (scalars allowed for n = 1).
     mode : {"sound", "paper"}
-        ``"sound"``: SPEC §5 constants; ``"paper"``: the paper's printed formulas (not a
-        guarantee, SPEC §9).
+        ``"sound"``: docs/soundness.md; ``"paper"``: the paper's printed formulas (not a
+        guarantee, docs/soundness.md).
     kappa_tilde : float, optional
         Decay rate κ̃ of ``Con_1``. If omitted: the largest under ``‖K‖ <= k_max``
         (bisection), or the one the given ``M_bar`` and ``K`` achieve.

@@ -1,4 +1,4 @@
-"""Safety and reach-avoid controllers on finite MDPs (SPEC §8): finite-horizon dynamic
+"""Safety and reach-avoid controllers on finite MDPs (docs/method.md §7): finite-horizon dynamic
 programming with a time-varying optimal policy.
 
 Safety over horizon T: ``V_T = 1_S``, ``V_k(x) = 1_S(x) · max_u min_w Σ_x' T(x'|x,u,w)
@@ -7,7 +7,7 @@ The sink is never safe and never a target. Tie rule (both engines): the value is
 max; the policy is the smallest input whose value is ``>= max − 1e-12``.
 
 Infinite horizon is not offered: a value iteration that stops on small successive
-differences bounds nothing, and the guarantees of SPEC §7 are finite-horizon anyway.
+differences bounds nothing, and the guarantees (``Thm_1a``) are finite-horizon anyway.
 """
 
 from __future__ import annotations
@@ -191,7 +191,7 @@ def safety(
     engine: Engine = "auto",
     keep: Keep = "all",
 ) -> SynthesisResult:
-    """Maximal probability of staying in ``safe`` at steps ``0 .. horizon`` (SPEC §8).
+    """Maximal probability of staying in ``safe`` at steps ``0 .. horizon`` (docs/method.md §7).
 
     ``V_T = 1_S``, ``V_k(x) = 1_S(x) max_u min_w Σ T(x'|x,u,w) V_{k+1}(x')``; equals
     Storm's ``1 − Pmin=? [F<=horizon !"safe"]``. Finite horizon only (no infinite-horizon
@@ -229,7 +229,7 @@ def safety(
     -----
     The guarantee is for the finite MDP; for the concrete system it holds at the sampling
     instants only, for trajectories in the compact sets, minus the closeness bound of
-    Theorem ``Thm_1a`` (SPEC §8).
+    Theorem ``Thm_1a`` (docs/method.md §7).
     """
     return _solve(mdp, safe, None, horizon, engine, keep)
 

@@ -1,4 +1,4 @@
-//! General affine kernels `x' = Ã x + B̃ u + c + R̃ς` on a grid (issue 5), for monolithic
+//! General affine kernels `x' = Ã x + B̃ u + c + R̃ς` on a grid, for monolithic
 //! models (several rooms in one subsystem) where rows differ per state, so no stencil is
 //! shared. Diagonal noise only (σ_j per axis; 0 = deterministic on that axis).
 //!

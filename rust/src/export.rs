@@ -1,4 +1,4 @@
-//! Fast writers of Storm's DRN and PRISM's explicit formats (SPEC §3 "Export"), so any
+//! Fast writers of Storm's DRN and PRISM's explicit formats (docs/method.md §2), so any
 //! kernel can be checked in an established model checker. Probabilities are written
 //! with Rust's shortest round-trip formatting, so the reader recovers every bit.
 

@@ -1,4 +1,4 @@
-//! The quantization Π of SPEC §3: a uniform rectilinear grid on a box, flat index in
+//! The quantization Π of `Eq:1`: a uniform rectilinear grid on a box, flat index in
 //! row-major (C) order with the last axis fastest, cell centres as representatives.
 
 use crate::error::{CoreError, CoreResult};

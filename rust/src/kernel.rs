@@ -1,5 +1,5 @@
-//! Transition kernels of the finite abstraction `x̂' = Π(x̂ + ν̂ + D̃ŵ + R̃ς)` (SPEC §3,
-//! eq. `Eq:1`) with a diagonal covariance: the cell probability factors over the axes.
+//! Transition kernels of the finite abstraction `x̂' = Π(x̂ + ν̂ + D̃ŵ + R̃ς)` (eq.
+//! `Eq:1`) with a diagonal covariance: the cell probability factors over the axes.
 //!
 //! Truncation rule (shared with the structured engine): on each axis the 1-D cell
 //! probabilities `p_j(i)` below `cutoff` (or exactly 0) are dropped; the row's entries are

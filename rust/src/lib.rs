@@ -17,4 +17,3 @@ mod python;
 
 pub use error::{CoreError, CoreResult};
 
-// ---- modules of the "scale" helper (issue 5) below this line ----

@@ -10,7 +10,7 @@ pub const ROW_SUM_TOL: f64 = 1e-9;
 
 /// A finite MDP. State `s` owns rows `row_groups[s] .. row_groups[s+1]`; with
 /// `n_internal > 1` they are grouped further into inputs of `n_internal` consecutive
-/// rows each (one row per internal input, SPEC §8: max over inputs of min over internal
+/// rows each (one row per internal input, docs/method.md §7: max over inputs of min over internal
 /// inputs).
 #[derive(Debug, Clone, PartialEq)]
 pub struct SparseMdp {

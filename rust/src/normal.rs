@@ -1,6 +1,6 @@
 //! Exact 1-D Gaussian interval probabilities, accurate in both tails.
 //!
-//! The transition kernel of SPEC §3 with a diagonal covariance is a product over axes of
+//! The transition kernel of `Eq:1` with a diagonal covariance is a product over axes of
 //! `Φ((hi − m)/σ) − Φ((lo − m)/σ)`. Written as a difference of CDFs this loses every
 //! digit in the tails (both terms round to 1); written with `erfc` of the side the
 //! interval lies on, both terms are small and the difference keeps its relative accuracy.

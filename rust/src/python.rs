@@ -363,14 +363,13 @@ fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(validate_csr, m)?)?;
     m.add_function(wrap_pyfunction!(value_iteration, m)?)?;
     m.add_function(wrap_pyfunction!(write_model, m)?)?;
-    // ---- bindings of the "scale" helper (issue 5) below this line ----
     m.add_function(wrap_pyfunction!(structured_plan, m)?)?;
     m.add_function(wrap_pyfunction!(structured_value_iteration, m)?)?;
     m.add_function(wrap_pyfunction!(build_affine_kernel, m)?)?;
     Ok(())
 }
 
-// ==== bindings of the "scale" helper (issue 5): structured engine, affine kernels ====
+// ==== bindings of the structured engine and the affine kernels ====
 
 #[allow(clippy::too_many_arguments)]
 fn structured_plan_of(

@@ -1,4 +1,4 @@
-//! Shift-invariant structured value iteration (SPEC §3 "Structure worth exploiting", §8).
+//! Shift-invariant structured value iteration (docs/method.md §2, §7).
 //!
 //! For the shift-form abstraction Π(x + u + D̃w + R̃ς) with diagonal noise the kernel row
 //! of (x, u, w) is the tensor product of one 1-D row per axis (TRUNCATION RULE: 1-D

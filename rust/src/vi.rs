@@ -1,4 +1,4 @@
-//! Finite-horizon safety and reach-avoid value iteration on a [`MdpRef`] (SPEC §8).
+//! Finite-horizon safety and reach-avoid value iteration on a [`MdpRef`] (docs/method.md §7).
 //!
 //! One step is a sparse matrix–vector product followed by a min over the internal inputs
 //! and a max over the inputs of each state. The step is memory bound: the CSR arrays
