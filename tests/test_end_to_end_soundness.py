@@ -121,8 +121,8 @@ def test_randomized_small_networks_sound() -> None:
 
 def test_paper_constants_are_contradicted() -> None:
     """Negative control: in paper mode the case-study room claims closeness far above what
-    the closed loop achieves at a small ε (docs/soundness.md, item 1: the Gronwall step), and the same
-    check that passes for the sound constants catches it."""
+    the closed loop achieves at a small ε (docs/soundness.md, item 1: the Gronwall step), and
+    the same check that passes for the sound constants catches it."""
     text = (ROOT / "examples" / "rooms100.toml").read_text()
     text = text.replace("count = 100", "count = 10").replace("eps = 0.5", "eps = 0.12")
     text = text.replace("paths = 10000", "paths = 4000")

@@ -57,8 +57,8 @@ def _fixed_controller(lower, upper, counts, T):
 
 
 def test_room_one_step_second_moment() -> None:
-    """docs/soundness.md, item 1: one step of the case-study room from zero error, ν̂ = 0, w = ŵ: the
-    exact Ornstein–Uhlenbeck second moment is E[S] = 1.303e-3."""
+    """docs/soundness.md, item 1: one step of the case-study room from zero error, ν̂ = 0,
+    w = ŵ: the exact Ornstein–Uhlenbeck second moment is E[S] = 1.303e-3."""
     room = ctabs.AffineSubsystem(-0.105, 0.5, 1, 1, 0.05, 0.5, -0.005)
     cert = ctabs.synthesize_storage(
         room,

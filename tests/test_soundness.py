@@ -231,8 +231,8 @@ def _room_cert(mode):
 
 
 def test_paper_constants_violate_the_inequality():
-    """docs/soundness.md, item 1: zero initial error, ν̂ = 0, w = ŵ: the exact OU second moment after
-    one step is 1.303e-3, the paper claims E[S] <= ψ_i = 1.17e-10."""
+    """docs/soundness.md, item 1: zero initial error, ν̂ = 0, w = ŵ: the exact OU second moment
+    after one step is 1.303e-3, the paper claims E[S] <= ψ_i = 1.17e-10."""
     room, cert = _room_cert("paper")
     x = np.array([20.5])
     w = np.array([20.5])
