@@ -4,8 +4,14 @@
     the whole pipeline; writes results.json, report.md and figures into DIR.
 ``ctabs check FILE``
     validate the model file and print the certificate summary (no MDPs).
-``ctabs export-prism FILE DIR``
-    write every distinct subsystem's finite MDP in PRISM's explicit format.
+``ctabs export FILE DIR [--format prism|storm|drn]``
+    write every distinct subsystem's finite MDP for PRISM or Storm (``export-prism`` is
+    the older name, with PRISM's format by default).
+``ctabs --version``
+    the version of ctabs.
+
+``-v`` / ``-q`` (before or after the command) raise or lower the log level of the
+``ctabs`` logger (diagnostics on stderr); ``-q`` also hides progress bars.
 
 Exit status: 0 on success, 2 for a malformed model file or bad usage, 1 for any other
 ctabs error (a condition of the method that fails, a solver failure, ...).
@@ -15,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from collections.abc import Sequence
 
@@ -48,7 +55,8 @@ def _summary(res: dict) -> str:
     for m in ("sound", "paper"):
         if m in b:
             lines.append(
-                f"  {m:5s}: closeness bound {_p(b[m]['closeness_bound'])}, "
+                f"  {m:5s}: closeness bound {_p(b[m]['closeness_bound'])} "
+                f"({b[m].get('closeness_method', 'kushner')}), "
                 f"P_abs − P_close = {_p(b[m]['end_to_end_lower'])}"
                 + ("  (vacuous)" if b[m]["vacuous"] else "")
                 + ("" if m == "sound" else "  [not a guarantee]")
@@ -79,9 +87,9 @@ def _summary(res: dict) -> str:
     cc = (mc or {}).get("curve_checks") or {}
     for m, chk in cc.items():
         if not chk["contradicted"]:
-            if m == "sound":
+            if m == "sound_inf":
                 lines.append(
-                    f"  sound bound above the Monte Carlo interval at all {chk['n_eps']} ε "
+                    f"  sound bounds above the Monte Carlo interval at all {chk['n_eps']} ε "
                     "of the bound-vs-ε curve"
                 )
             continue
@@ -89,7 +97,7 @@ def _summary(res: dict) -> str:
         who = {"paper": "paper-mode bound", "paper_reference": "paper bound ([paper] ||ν̂||∞)"}
         lines.append(
             f"  {who.get(m, m)} CONTRADICTED by the Monte Carlo interval at ε ∈ {rng}"
-            + ("  — A BUG, please report" if m == "sound" else "  (not a guarantee)")
+            + ("  (not a guarantee)" if m in who else "  — A BUG, please report")
         )
     lines.append(f"  ({g['assumptions']})")
     return "\n".join(lines)
@@ -108,6 +116,10 @@ def _parser() -> argparse.ArgumentParser:
         "sound constants by default).",
         epilog="Example: ctabs run examples/rooms100.toml --out out/rooms100. " + epilog,
     )
+    from ctabs import __version__
+
+    p.add_argument("--version", action="version", version=f"ctabs {__version__}")
+    _verbosity(p, argparse.SUPPRESS)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     r = sub.add_parser(
         "run",
@@ -142,23 +154,81 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("file", help="the TOML model file")
     c.add_argument("--json", action="store_true", help="print the full JSON summary")
     c.add_argument("--quiet", action="store_true", help="no progress output")
-    e = sub.add_parser(
-        "export-prism",
-        help="write the finite MDPs in PRISM's explicit format",
-        description="Write each distinct subsystem's finite MDP as DIR/class<c>.tra, .sta, "
-        ".lab (label 'safe': the ε-deflated safe states; 'init': the initial states), for "
-        "cross-checks with Storm or PRISM.",
-        epilog=epilog,
+    formats = (
+        "Formats: 'prism' writes DIR/class<c>.tra, .sta, .lab in PRISM's explicit format "
+        "(prism -importtrans class0.tra -importlabels class0.lab -mdp; .sta gives each "
+        "state's cell indices and, after them, its cell centre); 'storm' writes "
+        "DIR/class<c>.tra, .lab in Storm's explicit format (a model-type line 'mdp' instead "
+        "of PRISM's count header: stormpy.build_model_from_explicit, storm --explicit); "
+        "'drn' writes DIR/class<c>.drn (stormpy.build_model_from_drn, storm "
+        "--explicit-drn). Labels: 'safe' (the ε-deflated safe states), 'target' "
+        "(reach-avoid), 'init' (the initial states). A subsystem with internal inputs "
+        "(D_tilde) is written as the worst case over ŵ of its synthesized controller, "
+        "unrolled over the horizon: check it with Pmin, not Pmax."
     )
-    e.add_argument("file", help="the TOML model file")
-    e.add_argument("dir", help="output directory (created if missing)")
-    e.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    for name, fmt_default, hlp in (
+        ("export", "prism", "write the finite MDPs for PRISM or Storm"),
+        ("export-prism", "prism", "the older name of `export` (PRISM's format by default)"),
+    ):
+        e = sub.add_parser(
+            name,
+            help=hlp,
+            description="Write each distinct subsystem's finite MDP for cross-checks in "
+            "PRISM or Storm. " + formats,
+            epilog=epilog,
+        )
+        e.add_argument("file", help="the TOML model file")
+        e.add_argument("dir", help="output directory (created if missing)")
+        e.add_argument(
+            "--format",
+            choices=("prism", "storm", "drn"),
+            default=fmt_default,
+            help=f"the file format (default {fmt_default})",
+        )
+        e.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    for sp_ in (r, c, *[sub.choices[n] for n in ("export", "export-prism")]):
+        _verbosity(sp_, argparse.SUPPRESS)
     return p
+
+
+def _verbosity(p: argparse.ArgumentParser, default: object) -> None:
+    """``-v`` / ``-q`` on the main parser and on each command (either place works; the
+    default SUPPRESS keeps a command's parser from resetting the main parser's count)."""
+    p.add_argument(
+        "-v",
+        "--verbose",
+        action="count",
+        default=default,
+        help="debug diagnostics on stderr (the default level is info)",
+    )
+    p.add_argument(
+        "-q",
+        dest="quietness",
+        action="count",
+        default=default,
+        help="fewer diagnostics: warnings only, no progress bars (-qq: errors only)",
+    )
+
+
+def _setup_logging(verbose: int, quietness: int) -> None:
+    level = {-2: logging.ERROR, -1: logging.WARNING, 0: logging.INFO}.get(
+        verbose - quietness, logging.DEBUG if verbose > quietness else logging.ERROR
+    )
+    log = logging.getLogger("ctabs")
+    log.setLevel(level)
+    if not any(getattr(h, "_ctabs_cli", False) for h in log.handlers):
+        h = logging.StreamHandler(sys.stderr)
+        h.setFormatter(logging.Formatter("ctabs: %(levelname)s: %(message)s"))
+        h._ctabs_cli = True  # type: ignore[attr-defined]
+        log.addHandler(h)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ctabs`` command; returns the exit status."""
     args = _parser().parse_args(argv)
+    _setup_logging(getattr(args, "verbose", 0), getattr(args, "quietness", 0))
+    if getattr(args, "quietness", 0) > 0:
+        args.quiet = True
     from ctabs.modelfile import load_model
 
     try:
@@ -180,7 +250,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 seed=args.seed,
             )
             print(_summary(res.to_dict()))
-            print(f"  wrote {out}/results.json, {out}/report.md and figures")
+            figs = "figures" if res.simulation is not None else "no figures (--no-simulation)"
+            print(f"  wrote {out}/results.json, {out}/report.md, {out}/controllers/ and {figs}")
         elif args.command == "check":
             from ctabs.pipeline import check_model
 
@@ -215,9 +286,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                             f"values, the MDP ranges over {w['n_points']} ({w['source']})"
                         )
         else:
-            from ctabs.pipeline import export_prism
+            from ctabs.pipeline import export_model
 
-            files = export_prism(model, args.dir)
+            files = export_model(model, args.dir, format=args.format)
             if not args.quiet:
                 for f in files:
                     print(f)

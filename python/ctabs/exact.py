@@ -90,6 +90,8 @@ class SubsystemErrorLaw:
         Covariance of the concrete noise over one period.
     Sigma_h : ndarray (n, n)
         ``Σ + P R̃ R̃ᵀ Pᵀ``: with the abstraction's own noise.
+    Sigma_abs : ndarray (n, n)
+        ``P R̃ R̃ᵀ Pᵀ`` alone.
     """
 
     A_K: np.ndarray
@@ -100,6 +102,7 @@ class SubsystemErrorLaw:
     Gamma_b: np.ndarray
     Sigma: np.ndarray
     Sigma_h: np.ndarray
+    Sigma_abs: np.ndarray
 
 
 def _inflate_psd(S: np.ndarray) -> np.ndarray:
@@ -157,6 +160,7 @@ def subsystem_error_law(cert: Any) -> SubsystemErrorLaw:
         Gamma_b=Gamma @ s.b,
         Sigma=Sigma,
         Sigma_h=Sigma_h,
+        Sigma_abs=PR @ PR.T,
     )
 
 
@@ -835,7 +839,7 @@ def error_budget(law: ErrorLaw, mo: Moments, nu: np.ndarray, eta: np.ndarray) ->
         parts[name] = float((absC1 @ beta).max()) if beta.size else 0.0
     conc = _stack([np.diag(lw.Sigma).copy() for lw in law.laws], law.cls, law.n_off)
     sd_c, sd_a = np.zeros(law.n), np.zeros(law.n)
-    abst = np.clip(law.sigma_h_diag - conc, 0.0, None)
+    abst = _stack([np.diag(lw.Sigma_abs).copy() for lw in law.laws], law.cls, law.n_off)
     for _ in range(T):
         sd_c = np.sqrt((absPhi @ sd_c) ** 2 + conc)
         sd_a = np.sqrt((absPhi @ sd_a) ** 2 + abst)

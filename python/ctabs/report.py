@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from ctabs.stats import clopper_pearson
+
 __all__ = ["write_outputs", "render_report", "write_figures"]
 
 FIGURES = {
@@ -147,52 +149,49 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
     # closeness bound as a function of ε
     cv = result.bound_curve
     if cv is not None:
-        fig, ax = plt.subplots(figsize=(9.5, 4.0))
-        for m, style in (("sound", "-"), ("paper", "--")):
-            if m in cv:
-                ax.plot(cv["eps"], cv[m], style, label=f"{m}-mode bound (Thm_1a)")
+        fig, ax = plt.subplots(figsize=(9.5, 4.4))
+        floor = 1e-12
+        e_ax = np.asarray(cv["eps"])
+
+        def show(y: Any) -> np.ndarray:
+            return np.clip(np.asarray(y, dtype=float), floor, 1.0)
+
+        styles = {
+            "gaussian_inf": ("-", "tab:blue", "exact law, ∞-norm (sound)"),
+            "gaussian_2": ("-", "tab:green", "exact law, 2-norm (sound)"),
+            "kushner": ("-.", "tab:purple", "Kushner Thm_1a, corrected (sound, 2-norm)"),
+        }
+        for name, y in (cv.get("methods") or {}).items():
+            ls, col, lab = styles.get(name, ("-", None, name))
+            ax.plot(e_ax, show(y), ls, color=col, label=lab)
+        if "paper" in cv:
+            ax.plot(e_ax, show(cv["paper"]), "--", color="tab:orange", label="paper mode (not sound)")
         if "paper_reference" in cv:
             ax.plot(
-                cv["eps"],
-                cv["paper_reference"],
+                e_ax,
+                show(cv["paper_reference"]),
                 ":",
                 color="tab:orange",
                 label=f"paper mode, ||ν̂||∞ = {cv['paper_reference_nu']:.4g} ([paper])",
             )
-        ax.fill_between(
-            cv["eps"],
-            cv["mc_lo"],
-            cv["mc_hi"],
-            color="0.6",
-            alpha=0.35,
-            lw=0,
-            label="Monte Carlo 95 % CI",
-        )
-        ax.plot(cv["eps"], cv["mc"], color="k", lw=1.2, label="Monte Carlo estimate")
-        # where an upper bound lies below the interval, the simulation contradicts it
-        labelled = False
-        for m in ("sound", "paper", "paper_reference"):
-            if m in cv:
-                bad = np.nonzero(np.asarray(cv[m]) < np.asarray(cv["mc_lo"]) - 1e-12)[0]
-                bad = bad[:: max(1, bad.size // 25)]  # a readable density
-                if bad.size:
-                    ax.plot(
-                        np.asarray(cv["eps"])[bad],
-                        np.asarray(cv[m])[bad],
-                        "x",
-                        ms=4,
-                        mew=1.0,
-                        color="tab:red",
-                        label=None if labelled else "bound below the MC interval (contradicted)",
-                    )
-                    labelled = True
+        for key, col, lab in (("mc_inf", "k", "∞-norm"), ("mc", "0.45", "2-norm")):
+            if key not in cv:
+                continue
+            ax.fill_between(
+                e_ax, show(cv[f"{key}_lo"]), show(cv[f"{key}_hi"]), color=col, alpha=0.15, lw=0
+            )
+            ax.plot(e_ax, show(cv[key]), color=col, lw=1.2, label=f"Monte Carlo, {lab} (95 % CI)")
         ax.axvline(eps, color="r", ls="--", lw=1, label=f"chosen ε = {eps:.4g}")
         ax.set_xlabel("ε (log scale)")
-        ax.set_ylabel("P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε)")
-        ax.set_ylim(-0.02, 1.02)
+        ax.set_ylabel("P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε) (log scale)")
         ax.set_xscale("log")
-        _log_ticks(ax, float(np.min(cv["eps"])), float(np.max(cv["eps"])))
-        ax.set_title("closeness: formal upper bounds vs Monte Carlo")
+        ax.set_yscale("log")
+        ax.set_ylim(floor, 1.5)
+        _log_ticks(ax, float(np.min(e_ax)), float(np.max(e_ax)))
+        ax.set_title(
+            f"closeness: formal upper bounds vs Monte Carlo ({cv.get('paths', '?')} paths; "
+            f"values below {floor:g} drawn at {floor:g})"
+        )
         ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
         fig.tight_layout()
         fig.savefig(directory / FIGURES["bound_vs_eps"], dpi=110)
@@ -255,7 +254,11 @@ def _ci(e: dict[str, Any]) -> str:
 
 
 _CURVE_NAMES = {
-    "sound": "sound-mode closeness bound",
+    "sound": "smallest sound closeness bound, 2-norm",
+    "sound_inf": "smallest sound closeness bound, ∞-norm (the stated one)",
+    "gaussian_inf": "exact-law bound, ∞-norm",
+    "gaussian_2": "exact-law bound, 2-norm",
+    "kushner": "Kushner's bound (Thm_1a, corrected)",
     "paper": "paper-mode closeness bound (synthesized ||ν̂||∞)",
     "paper_reference": "paper-mode closeness bound with the [paper] ||ν̂||∞",
 }
@@ -273,9 +276,10 @@ def _curve_section(add: Any, cc: dict[str, Any], curve: dict[str, Any]) -> None:
     add("### Bounds along the ε curve (fig_bound_vs_eps.png)")
     add("")
     add(
-        "Each curve is an upper bound on P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε); the Monte Carlo "
-        "data contradicts it at ε when it lies below the lower end of the (pointwise) 95 % "
-        "Clopper–Pearson interval of that probability."
+        "Each curve is an upper bound on P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε) in its norm; the "
+        "Monte Carlo data contradicts it at ε when it lies below the lower end of the 95 % "
+        "Clopper–Pearson interval of that probability, simultaneous over the ε grid "
+        "(Bonferroni), so a sound bound is contradicted anywhere with at most 5 % chance."
     )
     add("")
     for name, chk in cc.items():
@@ -283,7 +287,7 @@ def _curve_section(add: Any, cc: dict[str, Any], curve: dict[str, Any]) -> None:
         if not chk["contradicted"]:
             add(f"- {what}: never contradicted (at all {chk['n_eps']} ε values{span}).")
             continue
-        if name == "sound":
+        if name not in ("paper", "paper_reference"):
             lead = f"- **{what}: CONTRADICTED — a bug, please report it**"
         else:
             lead = f"- **{what} is NOT a guarantee**: contradicted"
@@ -292,17 +296,93 @@ def _curve_section(add: Any, cc: dict[str, Any], curve: dict[str, Any]) -> None:
             f"{_ranges(chk['eps_ranges'])} (largest shortfall below the interval "
             f"{_f(chk['largest_shortfall'])})."
         )
-    rows = [(n, e) for n, chk in cc.items() if n != "sound" for e in chk["examples"]]
+    rows = [
+        (n, e) for n, chk in cc.items() if n in ("paper", "paper_reference") for e in chk["examples"]
+    ]
     if rows:
         add("")
-        add("| bound | ε | bound on P(far) | Monte Carlo P(far) | 95 % CI |")
+        add("| bound | ε | bound on P(far) | Monte Carlo P(far) | simultaneous 95 % CI |")
         add("|---|---|---|---|---|")
         for n, e in rows:
-            lo, hi = e["mc_ci95"]
+            lo, hi = e["mc_ci_simultaneous"]
             add(
                 f"| {n} | {_f(e['eps'])} | {_f(e['bound'])} | {_f(e['mc_estimate'])} | "
                 f"[{_f(lo)}, {_f(hi)}] |"
             )
+
+
+_STATED = {"sound": "sound_inf"}
+"""The curve of each mode's stated closeness bound."""
+
+_METHOD_WORDS = {
+    "gaussian_inf": "exact law of the sampled error, ∞-norm (docs/exact-law.md)",
+    "gaussian_2": "exact law of the sampled error, 2-norm (docs/exact-law.md)",
+    "kushner": "Kushner's bound of Theorem Thm_1a, corrected (κ_K = 1 − κ)",
+}
+
+
+def _closeness_section(add: Any, d: dict[str, Any]) -> None:
+    """Every closeness bound at the chosen ε side by side with the Monte Carlo estimate,
+    and the exact law's error budget."""
+    g = d["guarantee"]
+    b = d["bounds"]
+    mc = d.get("monte_carlo") or {}
+    add(f"## Closeness at ε = {_f(g['eps'])}, side by side")
+    add("")
+    add(
+        "Each row bounds P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε) over k = 0..T_d in its norm; a 2-norm "
+        "bound also bounds the ∞-norm event. Only sound rows are guarantees."
+    )
+    add("")
+    add("| method | norm | bound | P_abs − bound | ε for closeness ≥ 0.9 | status |")
+    add("|---|---|---|---|---|---|")
+    for name, e in (b.get("sound") or {}).get("methods", {}).items():
+        if "closeness_bound" not in e:
+            add(f"| {_METHOD_WORDS.get(name, name)} | {e['norm']} | — | — | — | {e['error']} |")
+            continue
+        add(
+            f"| {_METHOD_WORDS.get(name, name)} | {e['norm']} | {_p(e['closeness_bound'])} | "
+            f"{_p(e['end_to_end_lower'])} | {_f(e['eps_for_closeness_0.9'])} | sound |"
+        )
+    if "paper" in b:
+        e = b["paper"]
+        add(
+            f"| the paper's bound (Thm_1a with its printed constants) | 2 | "
+            f"{_p(e['closeness_bound'])} | {_p(e['end_to_end_lower'])} | "
+            f"{_f(e['eps_for_closeness_0.9'])} | NOT a guarantee |"
+        )
+    pr = d.get("paper_reference")
+    if pr:
+        add(
+            f"| the paper's bound with its ||ν̂||∞ = {_f(pr['nu_hat_sup'])} | 2 | "
+            f"{_p(pr['closeness_bound'])} | — | — | NOT a guarantee |"
+        )
+    for key, norm in (("closeness", "inf"), ("closeness_2", "2")):
+        est = mc.get(key)
+        if est:
+            far = est["paths"] - est["successes"]
+            lo, hi = clopper_pearson(far, est["paths"])
+            add(
+                f"| Monte Carlo of the closed loop ({est['paths']} paths) | {norm} | "
+                f"{_f(far / est['paths'])} [{_f(lo)}, {_f(hi)}] (95 % CI) | — | — | estimate |"
+            )
+    add("")
+    bud = (b.get("sound") or {}).get("error_budget")
+    if bud and "error" not in bud:
+        add("Error budget of the exact law (largest output coordinate, after T_d steps):")
+        add("")
+        add("| source | size |")
+        add("|---|---|")
+        add(f"| noise standard deviation, concrete G (Σ) | {_f(bud['noise_sd_concrete'])} |")
+        add(f"| noise standard deviation, abstraction R̃ | {_f(bud['noise_sd_abstraction'])} |")
+        add(f"| bounded: abstract inputs ν̂ | {_f(bud['bounded_nu_hat'])} |")
+        add(f"| bounded: internal inputs ŵ over Ŵ | {_f(bud['bounded_w_hat'])} |")
+        add(f"| bounded: quantization (η/2 per axis) | {_f(bud['bounded_quantization'])} |")
+        add(f"| deterministic: drift b and initial error | {_f(bud['deterministic_b_and_e0'])} |")
+        kd = b["sound"].get("kappa_d")
+        if kd is not None:
+            add(f"| κ_d (discrete-time contraction of the sampled error, 2-norm) | {_f(kd)} |")
+        add("")
 
 
 def render_report(d: dict[str, Any]) -> str:
@@ -348,49 +428,39 @@ def render_report(d: dict[str, Any]) -> str:
             add("")
             add(
                 f"The smallest ε with a non-trivial sound closeness bound (< 1) is "
-                f"{_f(e_any)}; P(sup_k ||ζ(kτ) − ζ̂(k)|| < ε) ≥ 0.9 needs ε ≥ {_f(e90)} "
-                f"(with the synthesized ||ν̂||∞ = {_f(g['nu_hat_sup'])})."
+                f"{_f(e_any)}; P(every output coordinate within ε at every kτ) ≥ 0.9 needs "
+                f"ε ≥ {_f(e90)} (with the synthesized ||ν̂||∞ = {_f(g['nu_hat_sup'])})."
             )
+            for a in b["sound"].get("advice") or []:
+                add(f"- What dominates: {a}.")
             kt = b["sound"].get("kappa_tilde_for_closeness_0.9")
             if kt is not None:
                 add(
-                    f"At ε = {_f(g['eps'])} a sound closeness probability ≥ 0.9 needs "
-                    f"κ̃ ≈ {_f(kt)} (inverse query; the gain K grows with κ̃)."
+                    f"- At ε = {_f(g['eps'])} a sound closeness probability ≥ 0.9 needs "
+                    f"κ̃ ≈ {_f(kt)} (inverse query, checked; the gain K grows with κ̃)."
                 )
-            if e_any is not None:
-                width = min(
-                    float(
-                        np.min(
-                            np.subtract(c["safe_abstract"]["upper"], c["safe_abstract"]["lower"])
-                        )
-                    )
-                    + 2 * g["eps"]
-                    for c in d["classes"]
-                )
-                if 2 * e_any >= width:
-                    add(
-                        f"No ε helps here: ε ≥ {_f(e_any)} empties the ε-deflated safe set "
-                        f"(narrowest safe box width {_f(width)}), so the abstraction cannot be "
-                        f"safe; only a larger κ̃ (or a smaller ψ) can make the guarantee "
-                        f"meaningful."
-                    )
         else:
             add(
                 f"With probability at least **{_p(e2e)}** every subsystem of the concrete "
                 f"network {spec_words} at every sampling instant kτ, k = 0..{g['horizon']}."
             )
     else:
-        add(f"Paper-mode number (NOT a guarantee, docs/soundness.md): P_abs − P_close = {_p(e2e)}.")
+        add(
+            f"Paper-mode number (NOT a guarantee, docs/soundness.md): P_abs − P_close = "
+            f"{_p(e2e)}."
+        )
     add("")
     add(f"- P_abs (abstraction, ε-deflated spec) = {_p(g['p_abs'])}: {g['p_abs_rule']}.")
+    meth = g.get("closeness_method", "kushner")
     add(
-        f"- P_close = P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε) ≤ {_p(g['closeness_bound'])} "
-        f"(Theorem Thm_1a, {mode} constants, ||ν̂||∞ = {_f(g['nu_hat_sup'])})."
+        f"- P_close = P(sup_k ||ζ(kτ) − ζ̂(k)||∞ ≥ ε) ≤ {_p(g['closeness_bound'])} "
+        f"({_METHOD_WORDS.get(meth, meth)}, {mode} constants, "
+        f"||ν̂||∞ = {_f(g['nu_hat_sup'])})."
     )
     add(f"- ||ν̂||∞ = {g['nu_hat_sup_rule']}.")
     add(f"- Assumptions: {g['assumptions']}.")
     add("")
-
+    _closeness_section(add, d)
     add("## Sound and paper numbers side by side")
     add("")
     modes = [x for x in ("sound", "paper") if x in b]
@@ -429,7 +499,9 @@ def render_report(d: dict[str, Any]) -> str:
     if cc:
         row(
             "closeness bound contradicted by Monte Carlo at ε ∈",
-            lambda x: _ranges(cc[x]["eps_ranges"]) if cc[x]["contradicted"] else "never",
+            lambda x: _ranges(cc[_STATED.get(x, x)]["eps_ranges"])
+            if cc[_STATED.get(x, x)]["contradicted"]
+            else "never",
         )
     add("")
     pr = d.get("paper_reference")
@@ -491,7 +563,9 @@ def render_report(d: dict[str, Any]) -> str:
             f"{mc['substeps']} sub-steps per period, refined controllers (Eq_405a)."
         )
         add("")
-        add(f"- P(sup_k ||ζ(kτ) − ζ̂(k)|| < ε) ≈ {_ci(mc['closeness'])}")
+        add(f"- P(sup_k ||ζ(kτ) − ζ̂(k)||∞ < ε) ≈ {_ci(mc['closeness'])}")
+        if mc.get("closeness_2"):
+            add(f"- P(sup_k ||ζ(kτ) − ζ̂(k)||₂ < ε) ≈ {_ci(mc['closeness_2'])}")
         for x in modes:
             add(f"  - formal lower bound ({x}): {_p(b[x]['closeness_probability_lower'])}")
         add(f"- P(concrete network meets the spec at every kτ) ≈ {_ci(mc['concrete_spec'])}")
@@ -545,8 +619,8 @@ def render_report(d: dict[str, Any]) -> str:
             "trajectories": "closed-loop trajectories of a representative subsystem with the "
             "safe band (cf. the paper's Fig. 2)",
             "closeness": "realizations of ||ζ(kτ) − ζ̂(k)|| against ε (cf. Fig. 3)",
-            "bound_vs_eps": "closeness bound as a function of ε, sound and paper, with the "
-            "Monte Carlo estimate",
+            "bound_vs_eps": "closeness bounds as functions of ε (every sound method and the "
+            "paper's), with the Monte Carlo estimates of both norms, log axes",
         }
         for k, f in figs.items():
             add(f"![{cap.get(k, k)}]({f})")
