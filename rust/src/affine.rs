@@ -10,9 +10,11 @@
 
 #![allow(clippy::needless_range_loop)] // index loops mirror the multi-index math
 
-use crate::error::{CoreError, CoreResult};
+use crate::error::{try_filled, try_with_capacity, CoreError, CoreResult};
 use crate::grid::Grid;
-use crate::kernel::{check_sigma_cutoff, split_state_chunks, KernelStats, BYTES_PER_NNZ};
+use crate::kernel::{
+    check_kernel_lower_bound, check_sigma_cutoff, kernel_bytes, split_state_chunks, KernelStats,
+};
 use crate::mdp::SparseMdp;
 use crate::normal::interval_prob;
 use crate::structured::{axis_row_at, Axis1d};
@@ -180,11 +182,35 @@ fn new_parts() -> RowParts {
     }
 }
 
-/// Counts the kernel exactly (nonzeros, dropped mass) without allocating it.
-pub fn plan(spec: &AffineSpec<'_>) -> CoreResult<KernelStats> {
+/// Bytes of the per-cell counts `count` keeps (a nonzero count and a mass per cell).
+const COUNT_BYTES_PER_CELL: u64 = 16;
+
+/// Refuses from the sizes alone, before the per-cell counts are allocated: those, and the
+/// kernel's lower bound (one entry per row), must fit in `memory_limit`.
+fn check_sizes(spec: &AffineSpec<'_>, memory_limit: u64) -> CoreResult<()> {
+    let n = spec.grid.n_cells as u64;
+    CoreError::check_limit(n.saturating_mul(COUNT_BYTES_PER_CELL), memory_limit, || {
+        format!("the affine kernel's per-cell counts ({n} cells)")
+    })?;
+    check_kernel_lower_bound(
+        spec.grid.n_cells,
+        spec.n_u(),
+        1,
+        memory_limit,
+        "the affine kernel",
+    )
+}
+
+/// Counts the kernel exactly (nonzeros, dropped mass) without allocating it; the count's
+/// own per-cell buffer must fit in `memory_limit`.
+pub fn plan(spec: &AffineSpec<'_>, memory_limit: u64) -> CoreResult<KernelStats> {
     spec.validate()?;
+    let n = spec.grid.n_cells as u64;
+    CoreError::check_limit(n.saturating_mul(COUNT_BYTES_PER_CELL), memory_limit, || {
+        format!("the affine kernel's per-cell counts ({n} cells)")
+    })?;
     let ctx = context(spec);
-    Ok(count(&ctx).0)
+    Ok(count(&ctx)?.0)
 }
 
 fn context<'a>(spec: &'a AffineSpec<'a>) -> Ctx<'a> {
@@ -207,11 +233,12 @@ fn context<'a>(spec: &'a AffineSpec<'a>) -> Ctx<'a> {
     }
 }
 
-fn count(ctx: &Ctx<'_>) -> (KernelStats, Vec<usize>) {
+fn count(ctx: &Ctx<'_>) -> CoreResult<(KernelStats, Vec<usize>)> {
     let g = ctx.spec.grid;
     let d = g.dim();
     let n_u = ctx.spec.n_u();
-    let per_state: Vec<(usize, f64)> = (0..g.n_cells)
+    let mut per_state: Vec<(usize, f64)> = try_with_capacity(g.n_cells, "the per-cell counts")?;
+    (0..g.n_cells)
         .into_par_iter()
         .with_min_len(64)
         .map_init(
@@ -229,15 +256,22 @@ fn count(ctx: &Ctx<'_>) -> (KernelStats, Vec<usize>) {
                 (nnz, drop)
             },
         )
-        .collect();
-    let nnz_cells: usize = per_state.iter().map(|p| p.0).sum();
+        .collect_into_vec(&mut per_state);
+    let nnz_cells = per_state
+        .iter()
+        .try_fold(0usize, |a, p| a.checked_add(p.0))
+        .ok_or_else(|| CoreError::MemoryLimit {
+            estimate_bytes: u64::MAX,
+            limit_bytes: 0,
+            what: "the affine kernel (its nonzeros overflow the address space)".into(),
+        })?;
     let dropped = per_state.iter().fold(0.0f64, |a, p| a.max(p.1));
     let n_states = g.n_cells + 1;
     let n_choices = g.n_cells * n_u + 1;
     let nnz = nnz_cells + 1;
     // the same estimate as kernel.rs (index arrays twice: usize in Rust, int64 copies)
-    let bytes = nnz as u64 * BYTES_PER_NNZ + 2 * (n_choices as u64 + n_states as u64 + 2) * 8;
-    (
+    let bytes = kernel_bytes(nnz as u64, n_choices as u64, n_states as u64);
+    Ok((
         KernelStats {
             n_states,
             n_choices,
@@ -246,36 +280,34 @@ fn count(ctx: &Ctx<'_>) -> (KernelStats, Vec<usize>) {
             bytes,
         },
         per_state.into_iter().map(|p| p.0).collect(),
-    )
+    ))
 }
 
 /// Plans, checks the estimate against `memory_limit` (bytes), then builds the kernel in
 /// parallel over cells.
 pub fn build(spec: &AffineSpec<'_>, memory_limit: u64) -> CoreResult<(SparseMdp, KernelStats)> {
     spec.validate()?;
+    check_sizes(spec, memory_limit)?;
     let ctx = context(spec);
-    let (st, per_state) = count(&ctx);
-    if st.bytes > memory_limit {
-        return Err(CoreError::MemoryLimit {
-            estimate_bytes: st.bytes,
-            limit_bytes: memory_limit,
-            what: format!(
-                "the affine kernel ({} nonzeros, {} choices)",
-                st.nnz, st.n_choices
-            ),
-        });
-    }
+    let (st, per_state) = count(&ctx)?;
+    CoreError::check_limit(st.bytes, memory_limit, || {
+        format!(
+            "the affine kernel ({} nonzeros, {} choices)",
+            st.nnz, st.n_choices
+        )
+    })?;
     let g = spec.grid;
     let d = g.dim();
     let n_u = spec.n_u();
     let sink = g.n_cells as u32;
-    let mut state_ptr = vec![0usize; g.n_cells + 1];
+    let what = "the affine kernel";
+    let mut state_ptr = try_filled(g.n_cells + 1, 0usize, what)?;
     for s in 0..g.n_cells {
         state_ptr[s + 1] = state_ptr[s] + per_state[s];
     }
-    let mut indices = vec![0u32; st.nnz];
-    let mut data = vec![0f64; st.nnz];
-    let mut indptr = vec![0usize; st.n_choices + 1];
+    let mut indices = try_filled(st.nnz, 0u32, what)?;
+    let mut data = try_filled(st.nnz, 0f64, what)?;
+    let mut indptr = try_filled(st.n_choices + 1, 0usize, what)?;
     // Disjoint mutable slices per chunk of states.
     let (chunks, (ir, dr, pr)) = split_state_chunks(
         &state_ptr,
@@ -347,7 +379,8 @@ pub fn build(spec: &AffineSpec<'_>, memory_limit: u64) -> CoreResult<(SparseMdp,
         }
         debug_assert_eq!(pos, idx.len());
     });
-    let mut row_groups: Vec<usize> = (0..=g.n_cells).map(|s| s * n_u).collect();
+    let mut row_groups: Vec<usize> = try_with_capacity(g.n_cells + 2, what)?;
+    row_groups.extend((0..=g.n_cells).map(|s| s * n_u));
     row_groups.push(g.n_cells * n_u + 1);
     Ok((
         SparseMdp {
@@ -366,6 +399,35 @@ pub fn build(spec: &AffineSpec<'_>, memory_limit: u64) -> CoreResult<(SparseMdp,
 mod tests {
     use super::*;
     use crate::kernel::{self, KernelSpec};
+
+    #[test]
+    fn huge_grids_are_refused_before_the_count() {
+        // 4e9 cells: counting alone would take 64 GB and minutes; the sizes refuse it.
+        let g = Grid::new(&[0.0], &[1.0], &[4_000_000_000]).unwrap();
+        let spec = AffineSpec {
+            grid: &g,
+            a: &[1.0],
+            b: &[1.0],
+            inputs: &[-1e-9, 0.0, 1e-9],
+            m: 1,
+            c: &[0.0],
+            sigma: &[0.0],
+            cutoff: 0.0,
+        };
+        let t = std::time::Instant::now();
+        for limit in [64 << 30, 1_000_000_000] {
+            let e = build(&spec, limit).unwrap_err();
+            assert!(
+                matches!(e, CoreError::MemoryLimit { limit_bytes, .. } if limit_bytes == limit),
+                "{e:?}"
+            );
+        }
+        assert!(matches!(
+            plan(&spec, 1_000_000_000),
+            Err(CoreError::MemoryLimit { .. })
+        ));
+        assert!(t.elapsed().as_millis() < 500, "{:?}", t.elapsed());
+    }
 
     /// With Ã = I, B̃ = I, c = 0 the affine kernel is the shift kernel: identical arrays.
     #[test]
@@ -419,6 +481,7 @@ mod tests {
             assert!((s - 1.0).abs() < 1e-12, "row {r}: {s}");
         }
         assert!(build(&spec, 10).is_err());
+        assert_eq!(plan(&spec, u64::MAX).unwrap(), st);
         let bad = AffineSpec {
             sigma: &[0.05, -1.0, 0.0],
             ..spec.clone()

@@ -12,6 +12,9 @@ pub enum CoreError {
         limit_bytes: u64,
         what: String,
     },
+    /// The allocator refused a buffer that the estimate admitted (the machine has less
+    /// free memory than the limit assumes).
+    AllocationFailed { bytes: u64, what: String },
     /// The user interrupted a long computation (Ctrl-C).
     Interrupted,
 }
@@ -25,6 +28,57 @@ impl CoreError {
             reason: reason.into(),
         }
     }
+
+    /// `Err(MemoryLimit)` when `estimate_bytes > limit_bytes`.
+    pub fn check_limit(
+        estimate_bytes: u64,
+        limit_bytes: u64,
+        what: impl FnOnce() -> String,
+    ) -> CoreResult<()> {
+        if estimate_bytes > limit_bytes {
+            return Err(CoreError::MemoryLimit {
+                estimate_bytes,
+                limit_bytes,
+                what: what(),
+            });
+        }
+        Ok(())
+    }
+}
+
+/// A vector of `n` copies of `v`, or `AllocationFailed` instead of an abort when the
+/// allocator refuses (or `n` elements overflow the address space).
+pub fn try_filled<T: Clone>(n: usize, v: T, what: &str) -> CoreResult<Vec<T>> {
+    let mut out = try_with_capacity(n, what)?;
+    out.resize(n, v);
+    Ok(out)
+}
+
+/// An empty vector with room for `n` elements, or `AllocationFailed`.
+pub fn try_with_capacity<T>(n: usize, what: &str) -> CoreResult<Vec<T>> {
+    let mut out: Vec<T> = Vec::new();
+    out.try_reserve_exact(n)
+        .map_err(|_| CoreError::AllocationFailed {
+            bytes: (n as u64).saturating_mul(std::mem::size_of::<T>() as u64),
+            what: what.to_string(),
+        })?;
+    Ok(out)
+}
+
+/// Pushes onto `v`, growing it fallibly (doubling), so a huge table fails with
+/// `AllocationFailed` rather than aborting.
+#[inline]
+pub fn try_push<T>(v: &mut Vec<T>, x: T, what: &str) -> CoreResult<()> {
+    if v.len() == v.capacity() {
+        let extra = v.len().max(16);
+        v.try_reserve(extra)
+            .map_err(|_| CoreError::AllocationFailed {
+                bytes: ((v.len() + extra) as u64).saturating_mul(std::mem::size_of::<T>() as u64),
+                what: what.to_string(),
+            })?;
+    }
+    v.push(x);
+    Ok(())
 }
 
 impl fmt::Display for CoreError {
@@ -41,6 +95,12 @@ impl fmt::Display for CoreError {
                  (raise `memory_limit` or use a coarser grid)",
                 human_bytes(*estimate_bytes),
                 human_bytes(*limit_bytes)
+            ),
+            CoreError::AllocationFailed { bytes, what } => write!(
+                f,
+                "could not allocate {} for {what}: the machine has less free memory than \
+                 that (lower `memory_limit` to what is free, or use a coarser grid)",
+                human_bytes(*bytes)
             ),
             CoreError::Interrupted => write!(f, "interrupted"),
         }
@@ -68,12 +128,29 @@ fn human_bytes(b: u64) -> String {
 
 #[cfg(test)]
 mod tests {
-    use super::human_bytes;
+    use super::*;
 
     #[test]
     fn byte_counts_read_in_the_right_unit() {
         assert_eq!(human_bytes(100), "100 bytes");
         assert_eq!(human_bytes(3 << 20), "3.000 MiB (3145728 bytes)");
         assert_eq!(human_bytes(5 << 30), "5.000 GiB (5368709120 bytes)");
+    }
+
+    #[test]
+    fn impossible_allocations_are_errors_not_aborts() {
+        // 2^61 f64 = 2^64 bytes: beyond any address space, so the allocator must refuse.
+        let e = try_filled(1usize << 61, 0.0f64, "a test buffer").unwrap_err();
+        assert!(matches!(e, CoreError::AllocationFailed { bytes, .. } if bytes == u64::MAX));
+        assert!(e.to_string().contains("a test buffer"));
+        let e = try_with_capacity::<u64>(usize::MAX, "x").unwrap_err();
+        assert!(matches!(e, CoreError::AllocationFailed { .. }));
+        let mut v = Vec::new();
+        for k in 0..100 {
+            try_push(&mut v, k, "v").unwrap();
+        }
+        assert_eq!(v, (0..100).collect::<Vec<_>>());
+        assert!(CoreError::check_limit(11, 10, || "w".into()).is_err());
+        assert!(CoreError::check_limit(10, 10, || "w".into()).is_ok());
     }
 }

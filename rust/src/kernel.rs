@@ -6,14 +6,54 @@
 //! the products of the kept per-axis values; `1 − Σ kept` goes to the sink, never
 //! renormalized, so every safety probability computed on the kernel stays a lower bound.
 
-use crate::error::{CoreError, CoreResult};
+use crate::error::{try_filled, try_push, try_with_capacity, CoreError, CoreResult};
 use crate::grid::Grid;
 use crate::mdp::SparseMdp;
 use crate::normal::{cell_prob, interval_prob};
 use rayon::prelude::*;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 /// Bytes per stored nonzero: a `u32` column index and an `f64` probability.
 pub const BYTES_PER_NNZ: u64 = 12;
+
+/// Bytes of a stored kernel with `nnz` nonzeros, `n_choices` rows and `n_states` states:
+/// the nonzeros plus indptr and row groups held twice for a moment (usize, then the int64
+/// copy handed to NumPy). Saturating, so absurd sizes compare as huge, never wrap.
+pub fn kernel_bytes(nnz: u64, n_choices: u64, n_states: u64) -> u64 {
+    nnz.saturating_mul(BYTES_PER_NNZ).saturating_add(
+        n_choices
+            .saturating_add(n_states)
+            .saturating_add(2)
+            .saturating_mul(16),
+    )
+}
+
+/// `(n_states, n_choices)` of a grid kernel with `per_cell` rows per cell and
+/// `sink_rows` rows for the sink, in u64 without overflow (saturating).
+pub fn kernel_shape(n_cells: usize, per_cell: usize, sink_rows: usize) -> (u64, u64) {
+    let n_choices = (n_cells as u64)
+        .saturating_mul(per_cell as u64)
+        .saturating_add(sink_rows as u64);
+    ((n_cells as u64).saturating_add(1), n_choices)
+}
+
+/// Refuses a kernel from its sizes alone, before anything proportional to the grid is
+/// allocated: every row stores at least one entry (its cells or the sink), so
+/// `nnz >= n_choices` gives a lower bound of the exact estimate.
+pub fn check_kernel_lower_bound(
+    n_cells: usize,
+    per_cell: usize,
+    sink_rows: usize,
+    memory_limit: u64,
+    what: &str,
+) -> CoreResult<()> {
+    let (n_states, n_choices) = kernel_shape(n_cells, per_cell, sink_rows);
+    CoreError::check_limit(
+        kernel_bytes(n_choices, n_choices, n_states),
+        memory_limit,
+        || format!("{what} (at least {n_choices} nonzeros, {n_choices} choices)"),
+    )
+}
 
 /// The kept 1-D cell probabilities on one axis for one (cell, choice).
 #[derive(Debug, Clone, Copy, Default)]
@@ -122,12 +162,15 @@ impl KernelSpec<'_> {
         Ok(())
     }
 
-    fn axis_table(&self, j: usize) -> AxisTable {
+    /// The runs and values of axis `j`; `budget` holds the bytes the tables may still
+    /// take (shared by the axes), so a wide noise stencil is refused while it grows.
+    fn axis_table(&self, j: usize, budget: &AtomicU64, limit: u64) -> CoreResult<AxisTable> {
         let g = self.grid;
         let (n, nc, d) = (g.counts[j], self.choices_per_state(), self.dim());
         let sigma = self.sigma[j];
-        let mut runs = Vec::with_capacity(n * nc);
-        let mut values = Vec::new();
+        let mut runs = try_with_capacity(n * nc, "the per-axis kernel tables")?;
+        let mut values: Vec<f64> = Vec::new();
+        let what = "the per-axis kernel tables";
         for c in 0..nc {
             for i in 0..n {
                 let mean = g.axis_center(j, i) + self.shifts[c * d + j];
@@ -135,7 +178,7 @@ impl KernelSpec<'_> {
                 let run = if sigma == 0.0 {
                     match g.axis_index(j, mean) {
                         Some(k) => {
-                            values.push(1.0);
+                            try_push(&mut values, 1.0, what)?;
                             AxisRun {
                                 start: k as u32,
                                 offset,
@@ -174,14 +217,16 @@ impl KernelSpec<'_> {
                             buf_left.push(v);
                             lo -= 1;
                         }
-                        values.extend(buf_left.iter().rev());
-                        values.push(pk);
+                        for &v in buf_left.iter().rev() {
+                            try_push(&mut values, v, what)?;
+                        }
+                        try_push(&mut values, pk, what)?;
                         while hi < n {
                             let v = p(hi);
                             if !keep(v) {
                                 break;
                             }
-                            values.push(v);
+                            try_push(&mut values, v, what)?;
                             hi += 1;
                         }
                     }
@@ -201,10 +246,29 @@ impl KernelSpec<'_> {
                         inside,
                     }
                 };
+                let used = 8 * run.len as u64;
+                if budget
+                    .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |b| {
+                        b.checked_sub(used)
+                    })
+                    .is_err()
+                {
+                    return Err(CoreError::MemoryLimit {
+                        estimate_bytes: limit
+                            .saturating_add(used)
+                            .saturating_sub(budget.load(Ordering::Relaxed)),
+                        limit_bytes: limit,
+                        what: format!(
+                            "the per-axis kernel tables (on axis {j} the noise spreads over \
+                             {} cells per row)",
+                            run.len
+                        ),
+                    });
+                }
                 runs.push(run);
             }
         }
-        AxisTable { runs, values }
+        Ok(AxisTable { runs, values })
     }
 }
 
@@ -317,32 +381,53 @@ fn choice_counts(tables: &[AxisTable], counts: &[usize], c: usize) -> (u128, f64
 
 /// Plans the kernel: validates, builds the per-axis tables, counts the nonzeros and the
 /// dropped mass exactly (per axis and choice, see [`choice_counts`]; no pass over rows).
-pub fn plan<'a>(spec: KernelSpec<'a>) -> CoreResult<Plan<'a>> {
+///
+/// The tables (O(Σ_j counts_j × choices)) must fit in `memory_limit` bytes: their run
+/// records are estimated from the sizes before anything is allocated, their values are
+/// counted against the rest of the limit while they grow.
+pub fn plan<'a>(spec: KernelSpec<'a>, memory_limit: u64) -> CoreResult<Plan<'a>> {
     spec.validate()?;
     if spec.dim() > 16 {
         return Err(CoreError::invalid("grid", "at most 16 axes are supported"));
     }
+    let nc = spec.choices_per_state() as u64;
+    let run_bytes = spec
+        .grid
+        .counts
+        .iter()
+        .fold(0u64, |a, &n| {
+            a.saturating_add((n as u64).saturating_mul(nc))
+        })
+        .saturating_mul(std::mem::size_of::<AxisRun>() as u64);
+    CoreError::check_limit(run_bytes, memory_limit, || {
+        format!(
+            "the per-axis kernel tables ({} choices on axes of {:?} cells)",
+            nc, spec.grid.counts
+        )
+    })?;
+    let budget = AtomicU64::new(memory_limit - run_bytes);
     let tables: Vec<AxisTable> = (0..spec.dim())
         .into_par_iter()
-        .map(|j| spec.axis_table(j))
-        .collect();
+        .map(|j| spec.axis_table(j, &budget, memory_limit))
+        .collect::<CoreResult<_>>()?;
     let g = spec.grid;
     let nc = spec.choices_per_state();
     let (nnz_cells, dropped) = (0..nc)
         .into_par_iter()
         .map(|c| choice_counts(&tables, &g.counts, c))
         .reduce(|| (0, 0.0), |a, b| (a.0 + b.0, a.1.max(b.1)));
-    let nnz_cells = usize::try_from(nnz_cells).map_err(|_| CoreError::MemoryLimit {
-        estimate_bytes: u64::MAX,
-        limit_bytes: 0,
-        what: format!("the kernel ({nnz_cells} nonzeros)"),
-    })?;
+    let nnz_cells = usize::try_from(nnz_cells)
+        .ok()
+        .and_then(|n| n.checked_add(spec.n_internal).map(|_| n))
+        .ok_or_else(|| CoreError::MemoryLimit {
+            estimate_bytes: u64::MAX,
+            limit_bytes: 0,
+            what: format!("the kernel ({nnz_cells} nonzeros)"),
+        })?;
     let n_states = g.n_cells + 1;
     let n_choices = g.n_cells * nc + spec.n_internal;
     let nnz = nnz_cells + spec.n_internal;
-    // indptr and row groups are held twice for a moment (usize, then the int64 copy
-    // handed to NumPy).
-    let bytes = nnz as u64 * BYTES_PER_NNZ + 2 * (n_choices as u64 + n_states as u64 + 2) * 8;
+    let bytes = kernel_bytes(nnz as u64, n_choices as u64, n_states as u64);
     Ok(Plan {
         spec,
         tables,
@@ -482,12 +567,13 @@ pub(crate) fn split_state_chunks<'a>(
 }
 
 /// Allocates and fills the kernel (CSR with row groups), in parallel over states.
-pub fn materialize(plan: &Plan<'_>) -> SparseMdp {
+pub fn materialize(plan: &Plan<'_>) -> CoreResult<SparseMdp> {
     let g = plan.spec.grid;
     let nc = plan.spec.choices_per_state();
     let st = plan.stats;
+    let what = "the kernel";
     // Row lengths first: the prefix sum gives every state its disjoint output slice.
-    let mut state_nnz = vec![0usize; g.n_cells + 1];
+    let mut state_nnz = try_filled(g.n_cells + 1, 0usize, what)?;
     state_nnz[1..]
         .par_iter_mut()
         .enumerate()
@@ -504,9 +590,9 @@ pub fn materialize(plan: &Plan<'_>) -> SparseMdp {
         state_nnz[s + 1] += state_nnz[s];
     }
     let state_ptr = state_nnz;
-    let mut indices = vec![0u32; st.nnz];
-    let mut data = vec![0f64; st.nnz];
-    let mut indptr = vec![0usize; st.n_choices + 1];
+    let mut indices = try_filled(st.nnz, 0u32, what)?;
+    let mut data = try_filled(st.nnz, 0f64, what)?;
+    let mut indptr = try_filled(st.n_choices + 1, 0usize, what)?;
 
     let (chunks, (ir, dr, pr)) = split_state_chunks(
         &state_ptr,
@@ -538,32 +624,40 @@ pub fn materialize(plan: &Plan<'_>) -> SparseMdp {
             off += n;
         }
     });
-    let mut row_groups: Vec<usize> = (0..=g.n_cells).map(|s| s * nc).collect();
+    let mut row_groups: Vec<usize> = try_with_capacity(g.n_cells + 2, what)?;
+    row_groups.extend((0..=g.n_cells).map(|s| s * nc));
     row_groups.push(g.n_cells * nc + plan.spec.n_internal);
-    SparseMdp {
+    Ok(SparseMdp {
         n_states: st.n_states,
         row_groups,
         indptr,
         indices,
         data,
         n_internal: plan.spec.n_internal,
-    }
+    })
 }
 
 /// Plans, checks the memory estimate against `memory_limit` (bytes), then builds.
+///
+/// The sizes alone refuse a kernel that cannot fit (see [`check_kernel_lower_bound`])
+/// before the plan allocates its tables.
 pub fn build(spec: KernelSpec<'_>, memory_limit: u64) -> CoreResult<(SparseMdp, KernelStats)> {
-    let p = plan(spec)?;
-    if p.stats.bytes > memory_limit {
-        return Err(CoreError::MemoryLimit {
-            estimate_bytes: p.stats.bytes,
-            limit_bytes: memory_limit,
-            what: format!(
-                "the kernel ({} nonzeros, {} choices)",
-                p.stats.nnz, p.stats.n_choices
-            ),
-        });
-    }
-    Ok((materialize(&p), p.stats))
+    spec.validate()?;
+    check_kernel_lower_bound(
+        spec.grid.n_cells,
+        spec.choices_per_state(),
+        spec.n_internal,
+        memory_limit,
+        "the kernel",
+    )?;
+    let p = plan(spec, memory_limit)?;
+    CoreError::check_limit(p.stats.bytes, memory_limit, || {
+        format!(
+            "the kernel ({} nonzeros, {} choices)",
+            p.stats.nnz, p.stats.n_choices
+        )
+    })?;
+    Ok((materialize(&p)?, p.stats))
 }
 
 #[cfg(test)]
@@ -608,13 +702,76 @@ mod tests {
                 cutoff: cut,
                 n_internal: 1,
             };
-            let p = plan(spec).unwrap();
+            let p = plan(spec, u64::MAX).unwrap();
             let (nnz, dropped) = rowwise(&p);
             prop_assert_eq!(p.stats.nnz, nnz);
             prop_assert_eq!(p.stats.dropped_mass.to_bits(), dropped.to_bits());
-            let m = materialize(&p);
+            let m = materialize(&p).unwrap();
             prop_assert_eq!(m.nnz(), nnz);
         }
+    }
+
+    fn spec_1d<'a>(g: &'a Grid, shifts: &'a [f64], sigma: &'a [f64]) -> KernelSpec<'a> {
+        KernelSpec {
+            grid: g,
+            shifts,
+            sigma,
+            cutoff: 0.0,
+            n_internal: 1,
+        }
+    }
+
+    #[test]
+    fn huge_grids_are_refused_from_their_sizes() {
+        // 4e9 cells x 3 inputs: the lower bound alone is ~336 GB; nothing grid-sized may
+        // be allocated before the refusal (the test would abort or take seconds).
+        let g = Grid::new(&[0.0], &[1.0], &[4_000_000_000]).unwrap();
+        let sh = [-1e-9, 0.0, 1e-9];
+        let t = std::time::Instant::now();
+        let e = build(spec_1d(&g, &sh, &[0.0]), 64 << 30).unwrap_err();
+        let CoreError::MemoryLimit { estimate_bytes, .. } = e else {
+            panic!("{e:?}")
+        };
+        assert!(estimate_bytes >= 12_000_000_000 * 28);
+        // An explicit limit is honoured: 4e8 cells need >= 4e8 * 3 * 28 bytes.
+        let g = Grid::new(&[0.0], &[1.0], &[400_000_000]).unwrap();
+        assert!(matches!(
+            build(spec_1d(&g, &sh, &[0.0]), 1_000_000_000),
+            Err(CoreError::MemoryLimit {
+                limit_bytes: 1_000_000_000,
+                ..
+            })
+        ));
+        // The plan alone (materialize=False) needs its tables: 24 bytes per run.
+        assert!(matches!(
+            plan(spec_1d(&g, &sh, &[0.0]), 1_000_000_000),
+            Err(CoreError::MemoryLimit { .. })
+        ));
+        let g = Grid::new(&[0.0, 0.0], &[1.0, 1.0], &[40_000, 40_000]).unwrap();
+        assert!(matches!(
+            build(spec_1d(&g, &[0.0, 0.0], &[0.0, 0.0]), 8 << 30),
+            Err(CoreError::MemoryLimit { .. })
+        ));
+        assert!(t.elapsed().as_millis() < 500, "{:?}", t.elapsed());
+    }
+
+    #[test]
+    fn a_wide_stencil_is_refused_while_the_tables_grow() {
+        // sigma = 100 box widths with cutoff 0: every row keeps all 20000 cells, so the
+        // value tables alone need 20000^2 * 8 = 3.2 GB.
+        let g = Grid::new(&[0.0], &[1.0], &[20_000]).unwrap();
+        let sh = [0.0];
+        let e = plan(spec_1d(&g, &sh, &[100.0]), 64 << 20).err().unwrap();
+        assert!(
+            matches!(e, CoreError::MemoryLimit { limit_bytes, estimate_bytes, .. }
+                if limit_bytes == 64 << 20 && estimate_bytes > limit_bytes),
+            "{e:?}"
+        );
+        // The same kernel on a small grid passes and its exact estimate covers the tables'
+        // run records.
+        let g = Grid::new(&[0.0], &[1.0], &[50]).unwrap();
+        let p = plan(spec_1d(&g, &sh, &[100.0]), 1 << 20).unwrap();
+        assert_eq!(p.stats.nnz, 50 * 50 + 50 + 1);
     }
 
     #[test]
@@ -630,7 +787,7 @@ mod tests {
                 cutoff,
                 n_internal: 3,
             };
-            let p = plan(spec).unwrap();
+            let p = plan(spec, u64::MAX).unwrap();
             let (nnz, dropped) = rowwise(&p);
             assert_eq!(p.stats.nnz, nnz);
             assert_eq!(p.stats.dropped_mass.to_bits(), dropped.to_bits());

@@ -16,4 +16,3 @@ pub mod vi;
 mod python;
 
 pub use error::{CoreError, CoreResult};
-

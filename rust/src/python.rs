@@ -10,7 +10,7 @@ use pyo3::exceptions::PyKeyboardInterrupt;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use crate::error::CoreError;
+use crate::error::{try_filled, try_with_capacity, CoreError};
 use crate::grid::Grid;
 use crate::kernel::{self, KernelSpec, KernelStats};
 use crate::mdp::{self, MdpRef, SparseMdp};
@@ -33,6 +33,10 @@ fn to_pyerr(py: Python<'_>, err: CoreError) -> PyErr {
             } => {
                 let cls = exc.getattr("MemoryLimitError")?;
                 PyErr::from_value(cls.call1((msg.clone(), estimate_bytes, limit_bytes))?)
+            }
+            CoreError::AllocationFailed { bytes, .. } => {
+                let cls = exc.getattr("MemoryLimitError")?;
+                PyErr::from_value(cls.call1((msg.clone(), bytes, 0u64))?)
             }
             CoreError::Interrupted => PyKeyboardInterrupt::new_err(msg.clone()),
         })
@@ -83,8 +87,13 @@ fn kernel_dict<'py>(
     d.set_item("dropped_mass", st.dropped_mass)?;
     d.set_item("bytes", st.bytes)?;
     if let Some(m) = m {
-        let rg: Vec<i64> = m.row_groups.iter().map(|&x| x as i64).collect();
-        let ip: Vec<i64> = m.indptr.iter().map(|&x| x as i64).collect();
+        let as_i64 = |v: &[usize], what: &str| -> PyResult<Vec<i64>> {
+            let mut out = try_with_capacity(v.len(), what).map_err(|e| to_pyerr(py, e))?;
+            out.extend(v.iter().map(|&x| x as i64));
+            Ok(out)
+        };
+        let rg = as_i64(&m.row_groups, "the kernel's row groups")?;
+        let ip = as_i64(&m.indptr, "the kernel's row pointers")?;
         d.set_item("row_groups", rg.into_pyarray(py))?;
         d.set_item("indptr", ip.into_pyarray(py))?;
         d.set_item("indices", m.indices.into_pyarray(py))?;
@@ -184,7 +193,7 @@ fn build_kernel<'py>(
                 let (m, st) = kernel::build(spec, memory_limit)?;
                 Ok((Some(m), st))
             } else {
-                Ok((None, kernel::plan(spec)?.stats))
+                Ok((None, kernel::plan(spec, memory_limit)?.stats))
             }
         })
         .map_err(|e| to_pyerr(py, e))?;
@@ -240,9 +249,8 @@ fn run_vi<'py, P: PolicyInt + numpy::Element>(
     let too_big = |what: &str| {
         to_pyerr(
             py,
-            CoreError::MemoryLimit {
-                estimate_bytes: ((h as u64).saturating_add(1)).saturating_mul(n as u64 * 8),
-                limit_bytes: 0,
+            CoreError::AllocationFailed {
+                bytes: ((h as u64).saturating_add(1)).saturating_mul((n as u64).saturating_mul(8)),
                 what: format!("the {what} array for `horizon` = {h}"),
             },
         )
@@ -252,10 +260,11 @@ fn run_vi<'py, P: PolicyInt + numpy::Element>(
     values.try_reserve_exact(nv).map_err(|_| too_big("value"))?;
     values.resize(nv, 0.0);
     let mut policy: Vec<P> = Vec::new();
+    let np_ = h.checked_mul(n).ok_or_else(|| too_big("policy"))?;
     policy
-        .try_reserve_exact(h * n)
+        .try_reserve_exact(np_)
         .map_err(|_| too_big("policy"))?;
-    policy.resize(h * n, P::default());
+    policy.resize(np_, P::default());
     detach_cancellable(py, |cancel| {
         vi::value_iteration_keep(m, pb, layout, keep_all, &mut values, &mut policy, cancel)
     })?;
@@ -343,9 +352,9 @@ fn write_model(
     }
     let res = match fmt {
         "drn" => py.detach(|| crate::export::write_drn(path, &m, &lab)),
-        "tra" => py.detach(|| {
-            crate::export::write_tra(path, &m, crate::export::TraHeader::PrismCounts)
-        }),
+        "tra" => {
+            py.detach(|| crate::export::write_tra(path, &m, crate::export::TraHeader::PrismCounts))
+        }
         "tra_storm" => py.detach(|| {
             crate::export::write_tra(path, &m, crate::export::TraHeader::StormModelType)
         }),
@@ -443,8 +452,22 @@ fn run_structured<'py, P: PolicyInt + numpy::Element>(
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
     let n = plan.n_cells() + 1;
     let rows = if keep_all { horizon + 1 } else { 1 };
-    let mut values = vec![0.0f64; rows * n];
-    let mut policy = vec![P::default(); horizon * n];
+    let what = "the structured value iteration's outputs";
+    let err = |e| to_pyerr(py, e);
+    let too_big = || {
+        err(CoreError::AllocationFailed {
+            bytes: u64::MAX,
+            what: what.into(),
+        })
+    };
+    let mut values =
+        try_filled(rows.checked_mul(n).ok_or_else(too_big)?, 0.0f64, what).map_err(err)?;
+    let mut policy = try_filled(
+        horizon.checked_mul(n).ok_or_else(too_big)?,
+        P::default(),
+        what,
+    )
+    .map_err(err)?;
     detach_cancellable(py, |cancel| {
         plan.run(
             safe,
@@ -484,13 +507,14 @@ fn structured_value_iteration<'py>(
     keep_all: bool,
     memory_limit: u64,
 ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-    let plan = structured_plan_of(
-        py, &lower, &upper, &counts, &shifts, &sigma, cutoff, n_internal,
-    )?;
-    let safe = slice(&safe, "safe")?;
-    let target = opt_slice(&target, "target")?;
-    let n = plan.n_cells() as u64 + 1;
-    let n_u = shifts.shape()[0] / n_internal;
+    // The outputs' size is known from the arguments: refuse before the plan allocates its
+    // operators (each about the size of an axis times the stencil).
+    let n = counts
+        .as_slice()
+        .map(|c| c.iter().fold(1u64, |a, &k| a.saturating_mul(k)))
+        .unwrap_or(0)
+        .saturating_add(1);
+    let n_u = shifts.shape()[0] / n_internal.max(1);
     let pol_bytes: u64 = if n_u <= 1 << 8 {
         1
     } else if n_u <= 1 << 16 {
@@ -498,8 +522,27 @@ fn structured_value_iteration<'py>(
     } else {
         4
     };
-    let rows = if keep_all { horizon as u64 + 1 } else { 1 };
-    let need = plan.working_bytes() + rows * n * 8 + horizon as u64 * n * pol_bytes;
+    let rows = if keep_all {
+        (horizon as u64).saturating_add(1)
+    } else {
+        1
+    };
+    let outputs = rows
+        .saturating_mul(n)
+        .saturating_mul(8)
+        .saturating_add((horizon as u64).saturating_mul(n).saturating_mul(pol_bytes));
+    // One class array of the grid's size at least.
+    let lower_bound = outputs.saturating_add(n.saturating_mul(8));
+    CoreError::check_limit(lower_bound, memory_limit, || {
+        format!("structured value iteration (horizon {horizon}, {n} states)")
+    })
+    .map_err(|e| to_pyerr(py, e))?;
+    let plan = structured_plan_of(
+        py, &lower, &upper, &counts, &shifts, &sigma, cutoff, n_internal,
+    )?;
+    let safe = slice(&safe, "safe")?;
+    let target = opt_slice(&target, "target")?;
+    let need = plan.working_bytes().saturating_add(outputs);
     if need > memory_limit {
         return Err(to_pyerr(
             py,

@@ -21,7 +21,7 @@
 
 #![allow(clippy::needless_range_loop)] // index loops mirror the multi-index math
 
-use crate::error::{CoreError, CoreResult};
+use crate::error::{try_filled, try_with_capacity, CoreError, CoreResult};
 use crate::grid::Grid;
 use crate::normal::cell_prob;
 use rayon::prelude::*;
@@ -175,9 +175,10 @@ struct AxisOp {
 }
 
 impl AxisOp {
-    fn build(ax: &Axis1d, s: f64, row_lo: isize, row_hi: isize, cutoff: f64) -> Self {
+    fn build(ax: &Axis1d, s: f64, row_lo: isize, row_hi: isize, cutoff: f64) -> CoreResult<Self> {
         let n_rows = (row_hi - row_lo + 1) as usize;
-        let mut rows = Vec::with_capacity(n_rows);
+        let what = "the structured engine's axis operators";
+        let mut rows = try_with_capacity(n_rows, what)?;
         let mut buf = Vec::new();
         let (mut cmin, mut cmax) = (isize::MAX, isize::MIN);
         for r in 0..n_rows {
@@ -190,16 +191,16 @@ impl AxisOp {
             rows.push(buf.clone());
         }
         if cmin > cmax {
-            return AxisOp {
+            return Ok(AxisOp {
                 row0: row_lo,
                 n_rows,
                 c: 0,
                 w: 0,
                 coef: Vec::new(),
-            };
+            });
         }
         let w = (cmax - cmin + 1) as usize;
-        let mut coef = vec![0.0; w * n_rows];
+        let mut coef = try_filled(w.saturating_mul(n_rows), 0.0, what)?;
         for (r, row) in rows.iter().enumerate() {
             let i = row_lo + r as isize;
             for &(k, p) in row {
@@ -207,13 +208,13 @@ impl AxisOp {
                 coef[t * n_rows + r] = p;
             }
         }
-        AxisOp {
+        Ok(AxisOp {
             row0: row_lo,
             n_rows,
             c: cmin,
             w,
             coef,
-        }
+        })
     }
 }
 
@@ -348,7 +349,7 @@ impl Plan {
                 .map(|&(s, kmin, kmax)| {
                     AxisOp::build(ax, s, kmin, ax.count as isize - 1 + kmax, cutoff)
                 })
-                .collect();
+                .collect::<CoreResult<_>>()?;
             for c in 0..n_ch {
                 ch_op[c * d + j] = assign[&shifts[c * d + j].to_bits()];
             }
@@ -501,22 +502,26 @@ impl Plan {
         }
         let d = self.axes.len();
         let counts: Vec<usize> = self.axes.iter().map(|a| a.count).collect();
+        let what = "the structured engine's buffers";
         let mut class_arrays: Vec<Vec<f64>> = (0..self.classes.len())
-            .map(|cl| vec![0.0; shape_len(&self.class_shape(cl))])
-            .collect();
+            .map(|cl| try_filled(shape_len(&self.class_shape(cl)), 0.0, what))
+            .collect::<CoreResult<_>>()?;
         let mut bufs: Vec<Vec<f64>> = (0..d.saturating_sub(1))
             .map(|level| {
                 let m = (0..self.classes.len())
                     .map(|cl| shape_len(&self.level_shape(cl, level)))
                     .max()
                     .unwrap_or(0);
-                vec![0.0; m]
+                try_filled(m, 0.0, what)
             })
-            .collect();
+            .collect::<CoreResult<_>>()?;
         let mut scratch_vals: Vec<Vec<f64>> = if keep_all {
             Vec::new()
         } else {
-            vec![vec![0.0; n_states], vec![0.0; n_states]]
+            vec![
+                try_filled(n_states, 0.0, what)?,
+                try_filled(n_states, 0.0, what)?,
+            ]
         };
 
         // terminal values
