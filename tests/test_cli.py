@@ -180,8 +180,9 @@ def test_check_and_export_prism(tmp_path: Path) -> None:
 
 
 def test_internal_inputs_through_the_command(tmp_path: Path) -> None:
-    """D̃ ≠ 0: `check` reports the enumerated ŵ set, `export-prism` writes an MDP with a
-    choice per (input, ŵ), and given w_points that miss a value exit with status 2."""
+    """D̃ ≠ 0: `check` reports the enumerated ŵ set, `export-prism` writes the worst case
+    over ŵ of the synthesized controller (time-unrolled, a choice per ŵ), and given
+    w_points that miss a value exit with status 2."""
     text = SMALL.replace(
         "noise_std = [0.02]",
         "noise_std = [0.02]\nD_tilde = [[0.01]]\nW_hat = { lower = [40.0], upper = [42.0] }",
@@ -197,7 +198,8 @@ def test_internal_inputs_through_the_command(tmp_path: Path) -> None:
     n_states, n_choices, _ = (
         int(x) for x in (tmp_path / "prism" / "class0.tra").read_text().splitlines()[0].split()
     )
-    assert n_states == 22 and n_choices >= 21 * 5 * 41
+    # horizon 5: steps 0..5 of 22 states; one choice per ŵ below the last step
+    assert n_states == 6 * 22 and n_choices == 5 * 22 * 41 + 22
     bad = tmp_path / "bad.toml"
     bad.write_text(text.replace("D_tilde = [[0.01]]", "D_tilde = [[0.01]]\nw_points = [41.0]"))
     r = _ctabs("run", str(bad), "--out", str(tmp_path / "o"), cwd=tmp_path)
