@@ -34,7 +34,7 @@ from ctabs._progress import Progress
 from ctabs.closeness import Closeness
 from ctabs.exceptions import CtabsError, InvalidArgumentError
 from ctabs.modelfile import Box, Model, SubsystemModel, load_model
-from ctabs.refine import AbstractController, Interface
+from ctabs.refine import AbstractController, Controller, Interface
 from ctabs.simulate import GroupSpec, SimulationResult, simulate_closed_loop
 from ctabs.stats import clopper_pearson
 
@@ -507,9 +507,45 @@ class RunResult:
     data: dict[str, Any]
     simulation: SimulationResult | None = None
     bound_curve: dict[str, Any] | None = None
+    controllers: list[Controller] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return self.data
+
+    def __repr__(self) -> str:
+        m = self.data.get("model", {})
+        g = self.data.get("guarantee", {})
+
+        def num(x: Any) -> str:
+            return f"{x:.4g}" if isinstance(x, int | float) else repr(x)
+
+        return (
+            f"RunResult(model={m.get('name')!r}, N={m.get('N')}, mode={g.get('mode')!r}, "
+            f"eps={num(g.get('eps'))}, p_abs={num(g.get('p_abs'))}, "
+            f"end_to_end_lower={num(g.get('end_to_end_lower'))}, "
+            f"classes={len(self.controllers)}, simulated={self.simulation is not None})"
+        )
+
+    def controller(self, index: int = 0) -> Controller:
+        """The refined controller of class ``index`` (classes of identical subsystems, in
+        the order of ``to_dict()["classes"]``; ``.members`` lists its subsystems)."""
+        if isinstance(index, bool) or not isinstance(index, int | np.integer):
+            raise InvalidArgumentError(f"index: need a class index, got {index!r}", "index")
+        if not 0 <= int(index) < len(self.controllers):
+            raise InvalidArgumentError(
+                f"index: class {index} does not exist ({len(self.controllers)} classes)",
+                "index",
+            )
+        return self.controllers[int(index)]
+
+    def controller_of(self, subsystem: int) -> Controller:
+        """The refined controller that drives subsystem ``subsystem`` of the network."""
+        for c in self.controllers:
+            if int(subsystem) in c.members:
+                return c
+        raise InvalidArgumentError(
+            f"subsystem: {subsystem!r} is not a subsystem of the network", "subsystem"
+        )
 
     def __getitem__(self, key: str) -> Any:
         return self.data[key]
@@ -878,6 +914,7 @@ def run_model(
     w_sets = _internal_inputs(model, classes, mode)
     timings["internal_inputs"] = time.perf_counter() - t0
     controllers: list[AbstractController] = []
+    refined: list[Controller] = []
     p_abs_sub = np.zeros(model.N)
     nu_sub = np.zeros(model.N)
     with progress.bar("MDPs + controllers", total=len(classes), unit="class") as bar:
@@ -921,6 +958,21 @@ def run_model(
                     policy=policy,
                     noise_std=ab.noise_std if kw.get("noise_std") is not None else None,
                     D_tilde=ab.D_tilde,
+                )
+            )
+            refined.append(
+                Controller(
+                    abstract=controllers[-1],
+                    interface=Interface(K=cert.K, P=cert.P, Q=cert.Q, H=cert.H, F=cert.F),
+                    members=c.members.copy(),
+                    tau=float(model.tau),
+                    info={
+                        "model": model.name,
+                        "class": c.index,
+                        "mode": mode,
+                        "spec": spec.kind,
+                        "eps": float(eps),
+                    },
                 )
             )
             c.info = {
@@ -1156,7 +1208,44 @@ def run_model(
         data["bound_curve"] = {k: v for k, v in curve.items() if k in CURVE_KEYS}
     timings["total"] = time.perf_counter() - t_all
     data["timings"] = timings
-    return RunResult(data=_jsonable(data), simulation=sim, bound_curve=curve)
+    data["provenance"] = provenance(
+        model, None if not simulate else (model.simulation.seed if seed is None else seed)
+    )
+    return RunResult(data=_jsonable(data), simulation=sim, bound_curve=curve, controllers=refined)
+
+
+def provenance(model: Model, seed: int | None) -> dict[str, Any]:
+    """What produced a result: versions, platform, the seed and the model file's hash."""
+    import hashlib
+    import importlib.metadata as md
+    import platform
+    import sys
+
+    def version(dist: str) -> str | None:
+        try:
+            return md.version(dist)
+        except md.PackageNotFoundError:
+            return None
+
+    sha = None
+    try:
+        p = Path(model.path)
+        if p.is_file():
+            sha = hashlib.sha256(p.read_bytes()).hexdigest()
+    except (OSError, ValueError):
+        pass
+    return {
+        "ctabs": _ctabs().__version__,
+        "python": sys.version.split()[0],
+        "dependencies": {
+            d: version(d) for d in ("numpy", "scipy", "cvxpy", "clarabel", "matplotlib")
+        },
+        "platform": platform.platform(),
+        "machine": platform.machine(),
+        "seed": seed,
+        "model_file": model.path,
+        "model_sha256": sha,
+    }
 
 
 def _mc_summary(

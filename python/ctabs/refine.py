@@ -13,14 +13,20 @@ neighbours' abstract states (``Ĉ2 = C2 P``, ``M̂ = M`` by ``Con_2a``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ctabs.exceptions import InvalidArgumentError
 
-__all__ = ["AbstractController", "Interface"]
+__all__ = ["AbstractController", "Controller", "Interface", "load_controller", "load_controllers"]
+
+#: Version of the controller files written by :meth:`Controller.save`.
+CONTROLLER_FORMAT = 1
 
 
 @dataclass
@@ -152,3 +158,299 @@ class Interface:
         if self.H.shape[1]:
             out = out - w @ self.H.T
         return out
+
+
+@dataclass
+class Controller:
+    """The refined controller of one class of identical subsystems, ready to deploy.
+
+    It maps the step ``k``, the sampled concrete state ``ξ(kτ)`` and the abstract state
+    ``ξ̂(k)`` to the concrete input ``ν`` of the interface ``Eq_405a``, and runs the
+    abstraction alongside (:meth:`abstract_successor`). The guarantee of the run that
+    synthesized it holds at the sampling instants ``kτ``, ``k = 0..horizon``, while the
+    concrete and abstract states stay in X and X̂, and only when the whole network runs
+    these controllers (see docs/guarantees.md).
+
+    Attributes
+    ----------
+    abstract : AbstractController
+        Grid, abstract inputs ν̂, the time-varying policy (T, n_cells + 1).
+    interface : Interface
+        K, P, Q, H, F of the certificate.
+    members : ndarray of int
+        The subsystems of the network this class controls.
+    tau : float
+        The sampling time τ.
+    info : dict
+        Provenance (mode, model name, ...), written to the JSON as is.
+    """
+
+    abstract: AbstractController
+    interface: Interface
+    members: np.ndarray
+    tau: float
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def horizon(self) -> int:
+        return self.abstract.horizon
+
+    @property
+    def n(self) -> int:
+        return self.abstract.n
+
+    def __repr__(self) -> str:
+        g = self.abstract.grid
+        return (
+            f"Controller(n={self.n}, m={self.interface.K.shape[0]}, horizon={self.horizon}, "
+            f"cells={int(g.n_cells)}, inputs={int(self.abstract.inputs.shape[0])}, "
+            f"members={int(len(self.members))}, tau={self.tau:g})"
+        )
+
+    def _points(self, x: Any, name: str) -> np.ndarray:
+        a = np.asarray(x, dtype=float)
+        if a.ndim == 0 or a.shape[-1] != self.n:
+            raise InvalidArgumentError(
+                f"{name}: need the state dimension {self.n} on the last axis, got shape {a.shape}",
+                name,
+            )
+        return a
+
+    def abstract_state(self, x_hat: Any) -> np.ndarray:
+        """Flat cell index of ``ξ̂`` (``n_cells`` = the sink: outside X̂)."""
+        return self.abstract.state_index(self._points(x_hat, "x_hat"))
+
+    def abstract_input(self, k: int, x_hat: Any) -> np.ndarray:
+        """``ν̂(k)`` of the policy in the cell of ``ξ̂`` (leading axes kept)."""
+        return self.abstract.abstract_input(int(k), self.abstract_state(x_hat))
+
+    def __call__(
+        self,
+        k: int,
+        xi_k: Any,
+        x_hat: Any,
+        *,
+        xi: Any = None,
+        w: Any = None,
+        w_k: Any = None,
+        w_hat: Any = None,
+    ) -> np.ndarray:
+        """The concrete input ν of ``Eq_405a`` (vectorized over leading axes).
+
+        Parameters
+        ----------
+        k : int
+            The step (``kτ ≤ t < (k+1)τ``). It selects nothing here (ν does not depend
+            on the policy); it is checked against the horizon so that a deployment
+            beyond it is noticed.
+        xi_k : array_like, (..., n)
+            ξ(kτ), the concrete state at the last sampling instant.
+        x_hat : array_like, (..., n)
+            ξ̂(k), the abstract state (a cell centre).
+        xi : array_like, (..., n), optional
+            ξ(t) at the current time; default ``xi_k`` (t = kτ).
+        w, w_k, w_hat : array_like, (..., p), optional
+            The internal input w(t), w(kτ) and the abstract ŵ(k) = M̂ [Ĉ2_j ξ̂_j(k)]_j;
+            zeros by default (no internal input, or D = BH so that they cancel).
+
+        Returns
+        -------
+        ndarray, (..., m)
+        """
+        if not 0 <= int(k) <= self.horizon:
+            raise InvalidArgumentError(
+                f"k: step {k} is outside 0..{self.horizon}, the horizon the controller was "
+                "synthesized for",
+                "k",
+            )
+        xk = self._points(xi_k, "xi_k")
+        xh = self._points(x_hat, "x_hat")
+        x = xk if xi is None else self._points(xi, "xi")
+        p = self.interface.H.shape[1]
+        lead = np.broadcast_shapes(xk.shape[:-1], xh.shape[:-1], x.shape[:-1])
+
+        def internal(v: Any, name: str) -> np.ndarray:
+            if v is None:
+                return np.zeros((*lead, p))
+            a = np.asarray(v, dtype=float)
+            if a.ndim == 0 or a.shape[-1] != p:
+                raise InvalidArgumentError(
+                    f"{name}: need {p} internal inputs on the last axis, got shape {a.shape}",
+                    name,
+                )
+            return a
+
+        return self.interface(
+            x, xk, xh, internal(w, "w"), internal(w_k, "w_k"), internal(w_hat, "w_hat")
+        )
+
+    def abstract_successor(
+        self,
+        k: int,
+        x_hat: Any,
+        *,
+        w_hat: Any = None,
+        rng: np.random.Generator | None = None,
+    ) -> np.ndarray:
+        """ξ̂(k+1) = Π(ξ̂ + ν̂(k) + D̃ŵ + R̃ς) (``Eq:1``); outside X̂ the point is kept
+        unquantized (the abstraction is in its sink). ``rng`` draws ς when the
+        abstraction has noise (required then)."""
+        xh = self._points(x_hat, "x_hat")
+        nxt = xh + self.abstract_input(k, xh)
+        a = self.abstract
+        if a.D_tilde is not None and w_hat is not None:
+            nxt = nxt + np.asarray(w_hat, dtype=float) @ a.D_tilde.T
+        if a.noise_std is not None and np.any(a.noise_std > 0):
+            if rng is None:
+                raise InvalidArgumentError(
+                    "rng: the abstraction has noise (R̃ ≠ 0): pass a numpy Generator", "rng"
+                )
+            nxt = nxt + rng.standard_normal(nxt.shape) * a.noise_std
+        return a.quantize(nxt)[0]
+
+    # ------------------------------------------------------------------ files
+
+    def save(self, directory: str | os.PathLike[str], name: str) -> tuple[Path, Path]:
+        """Write ``directory/name.json`` (grid, inputs, interface K, P, Q, H, F, members,
+        τ, horizon, info) and ``directory/name.npz`` (the policy and the same arrays,
+        exactly). :func:`load_controller` reads either back."""
+        d = Path(directory)
+        a, itf, g = self.abstract, self.interface, self.abstract.grid
+        arrays = {
+            "policy": np.asarray(a.policy),
+            "inputs": np.asarray(a.inputs, dtype=float),
+            "lower": np.asarray(g.lower, dtype=float),
+            "upper": np.asarray(g.upper, dtype=float),
+            "counts": np.asarray(g.counts, dtype=np.int64),
+            "members": np.asarray(self.members, dtype=np.int64),
+            **{k: np.asarray(getattr(itf, k), dtype=float) for k in ("K", "P", "Q", "H", "F")},
+        }
+        if a.noise_std is not None:
+            arrays["noise_std"] = np.asarray(a.noise_std, dtype=float)
+        if a.D_tilde is not None:
+            arrays["D_tilde"] = np.asarray(a.D_tilde, dtype=float)
+        npz = d / f"{name}.npz"
+        np.savez_compressed(npz, **arrays)
+        doc = {
+            "format": "ctabs-controller",
+            "version": CONTROLLER_FORMAT,
+            "policy_file": npz.name,
+            "tau": float(self.tau),
+            "horizon": int(self.horizon),
+            "members": arrays["members"].tolist(),
+            "grid": {
+                "lower": arrays["lower"].tolist(),
+                "upper": arrays["upper"].tolist(),
+                "counts": arrays["counts"].tolist(),
+                "widths": np.asarray(g.widths, dtype=float).tolist(),
+                "sink": int(g.n_cells),
+            },
+            "inputs": arrays["inputs"].tolist(),
+            "noise_std": None if a.noise_std is None else arrays["noise_std"].tolist(),
+            "D_tilde": None if a.D_tilde is None else arrays["D_tilde"].tolist(),
+            "interface": {k: arrays[k].tolist() for k in ("K", "P", "Q", "H", "F")},
+            "interface_law": (
+                "nu(t) = K (xi(t) - P x_hat(k)) - Q x_hat(k) + F (xi(k tau) - P x_hat(k)) "
+                "+ H (w(k tau) - w_hat(k)) - H w(t), for k tau <= t < (k+1) tau (Eq_405a)"
+            ),
+            "policy": (
+                f"{npz.name}['policy'][k, s] is the index into inputs of nu_hat(k) in cell "
+                f"s (flat index, last axis fastest; s = {int(g.n_cells)} is the sink)"
+            ),
+            "info": self.info,
+        }
+        js = d / f"{name}.json"
+        js.write_text(json.dumps(doc, indent=2, ensure_ascii=False) + "\n", encoding="utf-8")
+        return js, npz
+
+
+def _controller_from(js: Path) -> Controller:
+    from ctabs.grid import Grid
+
+    try:
+        doc = json.loads(js.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as e:
+        raise InvalidArgumentError(f"path: cannot read {js}: {e}", "path") from None
+    if not isinstance(doc, dict) or doc.get("format") != "ctabs-controller":
+        raise InvalidArgumentError(f"path: {js} is not a ctabs controller file", "path")
+    if doc.get("version") != CONTROLLER_FORMAT:
+        raise InvalidArgumentError(
+            f"path: {js} has controller format version {doc.get('version')!r}; this ctabs "
+            f"reads version {CONTROLLER_FORMAT}",
+            "path",
+        )
+    npz = js.parent / str(doc.get("policy_file", ""))
+    try:
+        with np.load(npz, allow_pickle=False) as z:
+            arr = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as e:
+        raise InvalidArgumentError(
+            f"path: cannot read the policy file {npz}: {e}", "path"
+        ) from None
+    grid = Grid(arr["lower"], arr["upper"], counts=arr["counts"])
+    abstract = AbstractController(
+        grid=grid,
+        inputs=arr["inputs"],
+        policy=arr["policy"],
+        noise_std=arr.get("noise_std"),
+        D_tilde=arr.get("D_tilde"),
+    )
+    if abstract.policy.ndim != 2 or abstract.policy.shape[1] != grid.n_cells + 1:
+        raise InvalidArgumentError(
+            f"path: the policy in {npz} has shape {abstract.policy.shape}, the grid "
+            f"{grid.n_cells} cells + the sink",
+            "path",
+        )
+    itf = Interface(**{k: arr[k] for k in ("K", "P", "Q", "H", "F")})
+    return Controller(
+        abstract=abstract,
+        interface=itf,
+        members=arr["members"],
+        tau=float(doc["tau"]),
+        info=dict(doc.get("info") or {}),
+    )
+
+
+def load_controllers(path: str | os.PathLike[str]) -> list[Controller]:
+    """Every class's controller in a ``controllers/`` directory written by ``ctabs run``
+    (its ``index.json`` gives the order), or the one of a ``class<c>.json`` file."""
+    p = Path(path)
+    if p.is_dir():
+        idx = p / "index.json"
+        try:
+            names = json.loads(idx.read_text(encoding="utf-8"))["classes"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise InvalidArgumentError(
+                f"path: {p} has no readable index.json of a ctabs controllers directory ({e})",
+                "path",
+            ) from None
+        return [_controller_from(p / str(n)) for n in names]
+    if p.suffix == ".npz":
+        p = p.with_suffix(".json")
+    return [_controller_from(p)]
+
+
+def load_controller(path: str | os.PathLike[str]) -> Controller:
+    """The controller saved at ``path``: a ``class<c>.json`` (or its ``.npz``) written by
+    :meth:`Controller.save`, or a ``controllers/`` directory holding exactly one class.
+
+    Returns
+    -------
+    Controller
+        Maps ``(k, ξ(kτ), ξ̂(k))`` to the concrete input ν (``controller(k, xi_k,
+        x_hat)``); ``abstract_input`` and ``abstract_successor`` run the abstraction.
+
+    Raises
+    ------
+    InvalidArgumentError
+        ``path`` is not a controller file, or a directory with several classes (then
+        load ``class<c>.json``, or all with :func:`load_controllers`).
+    """
+    out = load_controllers(path)
+    if len(out) != 1:
+        raise InvalidArgumentError(
+            f"path: {path} holds the controllers of {len(out)} classes; load one "
+            "class<c>.json, or all with ctabs.load_controllers",
+            "path",
+        )
+    return out[0]

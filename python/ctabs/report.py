@@ -17,7 +17,7 @@ import numpy as np
 
 from ctabs.stats import clopper_pearson
 
-__all__ = ["write_outputs", "render_report", "write_figures"]
+__all__ = ["write_outputs", "render_report", "write_figures", "write_controllers"]
 
 FIGURES = {
     "trajectories": "fig_trajectories.png",
@@ -41,6 +41,7 @@ def write_outputs(result: Any, model: Any, out: str | Path) -> Path:
         figs = write_figures(result, model, tmp)
         data = dict(result.to_dict())
         data["figures"] = figs
+        data["controllers"] = write_controllers(result, tmp / "controllers")
         with open(tmp / "results.json", "w", encoding="utf-8") as fh:
             json.dump(data, fh, indent=2, ensure_ascii=False, allow_nan=False)
             fh.write("\n")
@@ -56,6 +57,25 @@ def write_outputs(result: Any, model: Any, out: str | Path) -> Path:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out
+
+
+def write_controllers(result: Any, directory: Path) -> dict[str, Any]:
+    """Each class's refined controller as ``directory/class<c>.json`` + ``.npz`` (see
+    :meth:`ctabs.Controller.save`) and an ``index.json`` listing them in class order;
+    ``ctabs.load_controller`` reads them back. Returns what results.json records."""
+    ctrls = list(getattr(result, "controllers", None) or [])
+    if not ctrls:
+        return {}
+    directory.mkdir(parents=True, exist_ok=True)
+    names = []
+    for i, c in enumerate(ctrls):
+        js, _ = c.save(directory, f"class{i}")
+        names.append(js.name)
+    (directory / "index.json").write_text(
+        json.dumps({"format": "ctabs-controllers", "classes": names}, indent=2) + "\n",
+        encoding="utf-8",
+    )
+    return {"directory": directory.name, "classes": [f"{directory.name}/{n}" for n in names]}
 
 
 # --------------------------------------------------------------------------- figures
