@@ -12,6 +12,10 @@ The policy (stated once, used everywhere):
   the assembly's rounding, so an accepted inequality holds for the floating-point data up
   to rounding and nothing else.
 * A solver status other than ``optimal`` (including ``optimal_inaccurate``) is an error.
+* Data the solver cannot represent faithfully never reach it: every constant of the
+  problem must be finite and at most ``DATA_LIMIT`` in magnitude (checked before the
+  solve), and a failure inside the solver (an exception or a Rust panic) becomes a
+  :class:`SolverError` naming the condition.
 """
 
 from __future__ import annotations
@@ -31,6 +35,42 @@ ROUNDING_FACTOR = 64.0
 """Multiplier of n·u·‖terms‖ in the verification tolerance."""
 
 UNIT_ROUNDOFF = float(np.finfo(float).eps) / 2.0
+
+DATA_LIMIT = 1e12
+"""Largest magnitude of an LMI's data handed to Clarabel. Its feasibility tolerance is
+1e-8 relative to the data's scale; beyond ~1e12 (with entries of order 1 beside them) the
+interior-point iterates lose every significant digit of the small entries, and 1e308
+overflows inside its PSD cone."""
+
+
+def check_data(problem: cp.Problem, condition: str, what: str) -> None:
+    """Refuse a problem whose constants are non-finite or larger than ``DATA_LIMIT``.
+
+    Raises
+    ------
+    SolverError
+        Naming the condition, the largest magnitude found and the remedy.
+    """
+    worst = 0.0
+    for c in problem.constants():
+        v = c.value
+        if v is None:
+            continue
+        data = v.data if hasattr(v, "tocoo") else np.asarray(v, dtype=float)
+        if data.size == 0:
+            continue
+        if not np.all(np.isfinite(data)):
+            raise SolverError(
+                f"{condition}: the data of {what} contain NaN or infinite values (the "
+                "model's matrices or bounds overflow in floating point); rescale the model"
+            )
+        worst = max(worst, float(np.max(np.abs(data))))
+    if worst > DATA_LIMIT:
+        raise SolverError(
+            f"{condition}: the data of {what} reach a magnitude of {worst:.3g}, beyond "
+            f"{DATA_LIMIT:.0e}, where Clarabel's tolerances are meaningless; rescale the "
+            "model's units (state, input, time) so its matrices and bounds are moderate"
+        )
 
 
 def rounding_tol(n: int, ref_norm: float) -> float:
@@ -54,13 +94,19 @@ def solve(problem: cp.Problem, condition: str, what: str) -> None:
     SolverError
         Any other non-optimal status, or the solver failed.
     """
+    check_data(problem, condition, what)
     try:
         with warnings.catch_warnings():
             # an inaccurate answer is rejected below by its status; no need to warn too
             warnings.simplefilter("ignore", UserWarning)
             problem.solve(solver=cp.CLARABEL)
-    except cp.error.SolverError as exc:
-        raise SolverError(f"{condition}: Clarabel failed while solving {what}: {exc}") from exc
+    except (KeyboardInterrupt, SystemExit, GeneratorExit):
+        raise
+    except BaseException as exc:  # noqa: BLE001 - a Rust panic in Clarabel is a BaseException
+        raise SolverError(
+            f"{condition}: Clarabel failed while solving {what}: {type(exc).__name__}: "
+            f"{str(exc)[:200]}"
+        ) from exc
     status = problem.status
     if status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
         raise InfeasibleError(

@@ -20,6 +20,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from ctabs import _lmi
+from ctabs import _validation as _v
 from ctabs.exceptions import (
     CompositionError,
     InfeasibleError,
@@ -652,6 +653,17 @@ def compose(
     """
     if not isinstance(network, Network):
         raise InvalidArgumentError("network must be a ctabs.Network", "network")
+    method = _v.choice(method, "method", ("auto", "eigh", "gershgorin", "cholesky", "sparse"))
+    nu_hat_sup = _v.real(nu_hat_sup, "nu_hat_sup", lo=0.0)
+    if not isinstance(raise_on_failure, bool | np.bool_):
+        raise InvalidArgumentError(
+            f"raise_on_failure: need True or False, got {raise_on_failure!r}", "raise_on_failure"
+        )
+    if joint_synthesis is not None and not isinstance(joint_synthesis, bool | np.bool_):
+        raise InvalidArgumentError(
+            f"joint_synthesis: need None, True or False, got {joint_synthesis!r}",
+            "joint_synthesis",
+        )
     N = network.n_subsystems
     if isinstance(certificates, StorageCertificate):
         certs = [certificates] * N
@@ -688,8 +700,14 @@ def compose(
             "certificates",
         )
     tau = float(taus[0])
-    if nu_hat_sup < 0 or not math.isfinite(nu_hat_sup):
-        raise InvalidArgumentError(f"nu_hat_sup must be >= 0, got {nu_hat_sup}", "nu_hat_sup")
+    for c in reps:
+        # μ_i = 1/c_i and the network's α are undefined for a zero (or underflowed) c_i.
+        if not (math.isfinite(c.alpha_gain) and c.alpha_gain > 0):
+            raise SolverError(
+                f"certificates: the storage function's lower gain alpha_gain = {c.alpha_gain!r} "
+                "is not a positive finite number (the LMI data are badly scaled); composition "
+                "needs c_i > 0"
+            )
 
     # Con_2a
     if M_hat is not None:
@@ -729,9 +747,15 @@ def compose(
                 reps, mu_arr = _run_joint(network, reps, cls, nu_hat_sup, "gershgorin")
                 joint = True
     else:
-        mu_arr = np.array(np.broadcast_to(np.asarray(mu, dtype=float), (N,)))
-        if not np.all(np.isfinite(mu_arr)) or np.any(mu_arr <= 0):
-            raise InvalidArgumentError("every mu_i must be > 0 and finite", "mu")
+        if np.ndim(mu) == 0:
+            mu_arr = np.full(N, _v.positive(mu, "mu"))
+        else:
+            mu_arr = _v.as_vector(mu, "mu", N)
+        if np.any(mu_arr <= 0):
+            k = int(np.flatnonzero(mu_arr <= 0)[0])
+            raise InvalidArgumentError(
+                f"mu: every mu_i must be > 0, entry {k} is {float(mu_arr[k])!r}", "mu"
+            )
     certs_out = [reps[k] for k in cls] if joint else certs
 
     con111 = _con111(network, reps, cls)

@@ -5,49 +5,14 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ctabs import _validation as v
+from ctabs._validation import as_matrix, as_vector
 from ctabs.exceptions import InvalidArgumentError
 
-__all__ = ["Grid"]
+__all__ = ["Grid", "as_matrix", "as_vector"]
 
-
-def as_vector(x: ArrayLike, name: str, dim: int | None = None) -> NDArray[np.float64]:
-    """A finite float64 vector (a scalar counts as length 1 unless ``dim`` is given)."""
-    try:
-        a = np.array(x, dtype=np.float64)
-    except (TypeError, ValueError) as e:
-        raise InvalidArgumentError(f"{name}: not an array of numbers ({e})", name) from None
-    if a.ndim == 0:
-        a = np.full(dim if dim is not None else 1, float(a))
-    if a.ndim != 1 or a.shape[0] == 0 or (dim is not None and a.shape[0] != dim):
-        want = f"({dim},)" if dim is not None else "(n,) with n >= 1"
-        raise InvalidArgumentError(f"{name}: need shape {want}, got {a.shape}", name)
-    bad = np.flatnonzero(~np.isfinite(a))
-    if bad.size:
-        raise InvalidArgumentError(f"{name}: entry {int(bad[0])} is {a[bad[0]]!r}", name)
-    return a
-
-
-def as_matrix(x: ArrayLike, name: str, cols: int | None = None) -> NDArray[np.float64]:
-    """A finite 2-D float64 array with ``cols`` columns (a vector counts as one row)."""
-    try:
-        a = np.array(x, dtype=np.float64)
-    except (TypeError, ValueError) as e:
-        raise InvalidArgumentError(f"{name}: not an array of numbers ({e})", name) from None
-    if a.ndim == 0 and cols in (None, 1):
-        a = a.reshape(1, 1)
-    elif a.ndim == 1 and cols == 1:
-        # One coordinate per point: a flat list is a column of points.
-        a = a[:, None]
-    elif a.ndim == 1 and cols is not None and a.shape[0] == cols:
-        a = a[None, :]
-    if a.ndim != 2 or a.shape[0] == 0 or (cols is not None and a.shape[1] != cols):
-        want = f"(n, {cols})" if cols is not None else "(n, m)"
-        raise InvalidArgumentError(f"{name}: need shape {want}, got {a.shape}", name)
-    bad = np.argwhere(~np.isfinite(a))
-    if bad.size:
-        r, c = (int(v) for v in bad[0])
-        raise InvalidArgumentError(f"{name}: entry [{r}, {c}] is {float(a[r, c])!r}", name)
-    return np.ascontiguousarray(a)
+# Python ints and the Rust core both index states with 32 bits.
+_MAX_CELLS = 2**32 - 2
 
 
 # (upper - lower) / widths must be this close to an integer for `widths` to be accepted.
@@ -110,7 +75,17 @@ class Grid:
                 raise InvalidArgumentError(
                     f"widths: axis {j} has width {float(w[j])!r} <= 0", "widths"
                 )
-            ratio = (up - lo) / w
+            with np.errstate(over="ignore"):
+                ratio = (up - lo) / w
+            huge = np.flatnonzero(~(ratio <= _MAX_CELLS + 0.5))
+            if huge.size:
+                j = int(huge[0])
+                raise InvalidArgumentError(
+                    f"widths: on axis {j} a width of {float(w[j])!r} gives "
+                    f"{float(ratio[j]):.4g} cells, more than the {_MAX_CELLS} states a grid "
+                    "can index",
+                    "widths",
+                )
             n = np.rint(ratio)
             tol = _WIDTH_REL_TOL * np.maximum(ratio, 1)
             off = np.flatnonzero((np.abs(ratio - n) > tol) | (n < 1))
@@ -124,25 +99,15 @@ class Grid:
                 )
             cnt = n.astype(np.int64)
         else:
-            c = np.asarray(counts)
-            if c.ndim == 0:
-                c = np.full(dim, c)
-            if c.shape != (dim,) or not np.issubdtype(c.dtype, np.integer):
-                if c.shape == (dim,) and np.all(np.asarray(c, dtype=float) == np.rint(c)):
-                    c = np.asarray(c, dtype=np.int64)
-                else:
-                    raise InvalidArgumentError(
-                        f"counts: need {dim} integers (one per axis), got {counts!r}", "counts"
-                    )
-            if np.any(c < 1):
-                raise InvalidArgumentError(f"counts: every axis needs >= 1 cell, got {c}", "counts")
-            cnt = c.astype(np.int64)
+            cnt = v.integer_vector(counts, "counts", dim, minimum=1)
         total = 1
         for k in cnt:
             total *= int(k)
-        if total >= 2**32 - 1:
+        if total > _MAX_CELLS:
             raise InvalidArgumentError(
-                f"counts: {total} cells exceed the 32-bit state index range", "counts"
+                f"counts: {total} cells exceed the 32-bit state index range "
+                f"(at most {_MAX_CELLS} cells)",
+                "counts",
             )
         self.lower: NDArray[np.float64] = lo
         self.upper: NDArray[np.float64] = up

@@ -24,6 +24,7 @@ import cvxpy as cp
 import numpy as np
 
 from ctabs import _lmi
+from ctabs import _validation as _v
 from ctabs.exceptions import ConditionError, InfeasibleError, InvalidArgumentError, SolverError
 from ctabs.systems import AffineSubsystem
 
@@ -52,8 +53,8 @@ def _box(name: str, value: Any, dim: int, allow_none: bool = False) -> np.ndarra
         raise InvalidArgumentError(
             f"{name} must be a box (lower, upper), got {value!r}", argument=name
         ) from exc
-    lo = np.atleast_1d(np.asarray(lo, dtype=float)).reshape(-1)
-    hi = np.atleast_1d(np.asarray(hi, dtype=float)).reshape(-1)
+    lo = np.atleast_1d(_v._numeric_array(lo, name)).reshape(-1)
+    hi = np.atleast_1d(_v._numeric_array(hi, name)).reshape(-1)
     if lo.shape[0] == 1 and dim > 1:
         lo = np.full(dim, lo[0])
     if hi.shape[0] == 1 and dim > 1:
@@ -74,7 +75,7 @@ def _box(name: str, value: Any, dim: int, allow_none: bool = False) -> np.ndarra
 
 
 def _matrix(name: str, value: Any, shape: tuple[int, int]) -> np.ndarray:
-    arr = np.array(value, dtype=float)
+    arr = _v._numeric_array(value, name)
     if arr.ndim == 0 and shape == (1, 1):
         arr = arr.reshape(1, 1)
     elif arr.ndim == 0 and shape[0] == shape[1]:
@@ -89,15 +90,7 @@ def _matrix(name: str, value: Any, shape: tuple[int, int]) -> np.ndarray:
 
 
 def _positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise InvalidArgumentError(f"{name} must be a number, got {value!r}", name) from exc
-    if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
-        raise InvalidArgumentError(
-            f"{name} must be {'>= 0' if allow_zero else '> 0'} and finite, got {v}", name
-        )
-    return v
+    return _v.positive(value, name, allow_zero=allow_zero)
 
 
 # ----------------------------------------------------------------------------------------
@@ -865,8 +858,7 @@ def synthesize_storage(
         raise InvalidArgumentError(
             f"subsystem must be an AffineSubsystem, got {type(subsystem).__name__}", "subsystem"
         )
-    if mode not in MODES:
-        raise InvalidArgumentError(f"mode must be 'sound' or 'paper', got {mode!r}", "mode")
+    mode = _v.choice(mode, "mode", MODES)
     sub = subsystem
     n, m, p = sub.n, sub.m, sub.p
     tau = _positive("tau", tau)
@@ -901,7 +893,7 @@ def synthesize_storage(
     if R_tilde is None:
         Rt = np.zeros((n, n))
     else:
-        Rt = np.array(R_tilde, dtype=float)
+        Rt = _v._numeric_array(R_tilde, "R_tilde")
         if Rt.ndim == 0:
             Rt = float(Rt) * np.eye(n)
         elif Rt.ndim == 1:
@@ -912,9 +904,11 @@ def synthesize_storage(
                 "R_tilde",
             )
     Dt = np.zeros((n, p)) if D_tilde is None else _matrix("D_tilde", D_tilde, (n, p))
+    if isinstance(eta_bar, str) or np.ndim(eta_bar) != 1 or len(eta_bar) != 3:
+        raise InvalidArgumentError(
+            f"eta_bar: need three positive numbers (η̄1, η̄2, η̄3), got {eta_bar!r}", "eta_bar"
+        )
     eta = tuple(_positive("eta_bar", e) for e in eta_bar)
-    if len(eta) != 3:
-        raise InvalidArgumentError("eta_bar must have three entries", "eta_bar")
     if np.any(Dt != 0) and Wh is None:
         raise InvalidArgumentError(
             "D_tilde != 0 needs W_hat, the box of abstract internal inputs: ψ contains "

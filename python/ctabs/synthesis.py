@@ -20,6 +20,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ctabs import _core
+from ctabs import _validation as _v
 from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
 from ctabs.mdp import FiniteMDP, _mask, default_memory_limit
 
@@ -71,11 +72,7 @@ class SynthesisResult:
 
 
 def _horizon(horizon: object) -> int:
-    if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer):
-        raise InvalidArgumentError(f"horizon: need an int >= 0, got {horizon!r}", "horizon")
-    if horizon < 0:
-        raise InvalidArgumentError(f"horizon: need an int >= 0, got {horizon}", "horizon")
-    return int(horizon)
+    return _v.horizon(horizon)
 
 
 def _structured_applies(mdp: FiniteMDP) -> bool:
@@ -250,4 +247,11 @@ def reach_avoid(
     reached whether or not they are safe. Parameters (``engine``, ``keep``) and result as
     in :func:`safety`.
     """
+    if target is None:
+        # None would silently turn the problem into safety (the engines' convention).
+        raise InvalidArgumentError(
+            "target: need a boolean mask over the states, got None (use ctabs.safety for a "
+            "safety problem)",
+            "target",
+        )
     return _solve(mdp, safe, target, horizon, engine, keep)
