@@ -7,6 +7,7 @@ import math
 import ctabs
 import numpy as np
 import pytest
+from ctabs.closeness import _bound
 from ctabs.exceptions import ConditionError, InvalidArgumentError
 
 KT, TAU, NU = 191.8, 0.1, 9.785e-5
@@ -51,17 +52,31 @@ def test_sound_epsilon_for_91_percent():
 
 
 def test_kappa_K_is_one_minus_kappa_in_sound_mode():
-    # κ = 0.8: Kushner's second branch needs κ_K = 0.2 (sound) versus 0.8 (paper)
-    for mode in ("sound", "paper"):
+    # κ = 0.8: κ_K = 0.2 (sound) versus 0.8 (paper). Each point is chosen so that neither
+    # reading clips to 1 and the two differ by more than 10 %, so the check can tell them
+    # apart. (Soundness of the formula itself: against the worst admissible process in
+    # test_mut_kushner.py.)
+    for mode, lam_over_psi, v0_frac in (("sound", 3.0, 0.2), ("paper", 2.0, 0.1)):
         nc = network_cert(mode, N=3, kappa_bar=0.8)
         kK = 1 - nc.kappa if mode == "sound" else nc.kappa
-        eps, T, V0 = 0.2, 7, 0.01
-        lam = nc.alpha_gain * eps**2
-        psi_hat = nc.psi + nc.rho_gain * 0.01
-        assert lam < psi_hat / kK  # second branch
-        q = (1 - kK) ** T
-        expected = min(1.0, (V0 / lam) * q + psi_hat / (kK * lam) * (1 - q))
-        assert ctabs.closeness_bound(nc, eps, T, 0.01, V0=V0, method="kushner") == pytest.approx(expected)
+        other = nc.kappa if mode == "sound" else 1 - nc.kappa
+        T = 2
+        psi_hat = nc.psi
+        lam = lam_over_psi * psi_hat
+        eps = math.sqrt(lam / nc.alpha_gain)
+        V0 = v0_frac * lam
+        if mode == "sound":
+            assert lam < psi_hat / kK  # Kushner's second branch
+            q = (1 - kK) ** T
+            expected = (V0 / lam) * q + psi_hat / (kK * lam) * (1 - q)
+        else:
+            assert lam >= psi_hat / kK  # first branch
+            expected = 1 - (1 - V0 / lam) * (1 - psi_hat / lam) ** T
+        assert expected < 0.8
+        got = ctabs.closeness_bound(nc, eps, T, 0.0, V0=V0, method="kushner")
+        assert got == pytest.approx(expected, rel=1e-12, abs=0)
+        alt = _bound(other, nc.alpha_gain, psi_hat, eps, T, V0)
+        assert abs(alt - got) > 0.1 * got
 
 
 def test_bound_properties():
@@ -116,27 +131,35 @@ def test_kappa_tilde_for_confidence():
             X_hat=(20, 21),
             kappa_bar=0.499,
             kappa_tilde_range=(10.0, 1e6),
+            method="kushner",
         )
 
 
 def test_argument_errors():
     nc = network_cert("sound", N=3)
-    with pytest.raises(InvalidArgumentError):
-        ctabs.closeness_bound(nc, -1.0, 12, 0.0, method="kushner")
-    with pytest.raises(InvalidArgumentError):
-        ctabs.closeness_bound(nc, 1.0, 1.5, 0.0, method="kushner")
-    with pytest.raises(InvalidArgumentError):
-        ctabs.closeness_bound(nc, 1.0, 12, -1.0, method="kushner")
-    with pytest.raises(InvalidArgumentError):
-        ctabs.closeness_bound(nc.certificates[0], 1.0, 12, 0.0, method="kushner")
-    with pytest.raises(InvalidArgumentError):
-        ctabs.epsilon_for_confidence(nc, 1.0, 12, 0.0, method="kushner")
+    cases = [
+        (lambda: ctabs.closeness_bound(nc, -1.0, 12, 0.0, method="kushner"), "eps"),
+        (lambda: ctabs.closeness_bound(nc, 1.0, 1.5, 0.0, method="kushner"), "horizon"),
+        (lambda: ctabs.closeness_bound(nc, 1.0, 12, -1.0, method="kushner"), "nu_hat_sup"),
+        (
+            lambda: ctabs.closeness_bound(nc.certificates[0], 1.0, 12, 0.0, method="kushner"),
+            "network_certificate",
+        ),
+        (lambda: ctabs.epsilon_for_confidence(nc, 1.0, 12, 0.0, method="kushner"), "confidence"),
+        (lambda: ctabs.closeness_bound(nc, 1.0, 12, 0.0, V0=-1.0, method="kushner"), "V0"),
+        (lambda: ctabs.closeness_bound(nc, 1.0, 12, 0.0, method="markov"), "method"),
+    ]
+    for call, arg in cases:
+        with pytest.raises(InvalidArgumentError) as ei:
+            call()
+        assert ei.value.argument == arg and arg in str(ei.value), (arg, str(ei.value))
 
 
-def mc_ring_closeness(c, N, eps, horizon, runs, seed):
-    """P{sup_{k<=T} ‖ζ(kτ) − ζ̂(k)‖ ≥ ε} for a ring of rooms under the interface Eq_405a
-    with ν̂ = 0, ξ(0) = ξ̂(0): the error obeys, per room, de = ((a + BK)e + BF e(kτ)
-    + D(M e(kτ))_i + b) dt + G dW, discretized exactly (no time-stepping error)."""
+def mc_ring_closeness(c, N, eps, horizon, runs, seed, coupled=True):
+    """P{sup_{k<=T} ‖ζ(kτ) − ζ̂(k)‖ ≥ ε} for a ring of rooms (``coupled=False``: N
+    uncoupled rooms) under the interface Eq_405a with ν̂ = 0, ξ(0) = ξ̂(0): the error
+    obeys, per room, de = ((a + BK)e + BF e(kτ) + D(M e(kτ))_i + b) dt + G dW, discretized
+    exactly (no time-stepping error)."""
     from scipy.stats import beta
 
     s = c.subsystem
@@ -149,7 +172,7 @@ def mc_ring_closeness(c, N, eps, horizon, runs, seed):
     e = np.zeros((runs, N))
     bad = np.zeros(runs, dtype=bool)
     for _ in range(horizon):
-        Me = np.roll(e, 1, axis=1) + np.roll(e, -1, axis=1)
+        Me = np.roll(e, 1, axis=1) + np.roll(e, -1, axis=1) if coupled else 0.0
         e = ph * e + gam * (B * c.F[0, 0] * e + D * Me + b) + sd * rng.standard_normal(e.shape)
         bad |= np.linalg.norm(e, axis=1) >= eps
     k = int(bad.sum())
@@ -157,16 +180,45 @@ def mc_ring_closeness(c, N, eps, horizon, runs, seed):
     return k / runs, lo
 
 
-def test_monte_carlo_respects_the_sound_bound_and_breaks_the_paper_bound():
+def test_monte_carlo_breaks_the_paper_bound_on_the_ring():
+    """Negative control on the case study's ring of 100: the paper's constants promise
+    ~1e-6 at ε = 0.4, the closed loop exceeds 0.4 about half the time. (The sound bound is
+    vacuous wherever this ring's simulation sees a hit, so the sound side is checked on
+    one room, where a point with power exists: the next test.)"""
     N = 100
+    nc = network_cert("paper", N=N)
+    p_hat, p_lo = mc_ring_closeness(nc.certificates[0], N, 0.4, 12, 20_000, seed=1)
+    bound = ctabs.closeness_bound(nc, 0.4, 12, 0.0, method="kushner")
+    assert bound < 1e-4 and p_lo > 0.4
+    sound = network_cert("sound", N=N)
+    assert ctabs.closeness_bound(sound, 0.4, 12, 0.0, method="kushner") == 1.0
+
+
+def test_monte_carlo_check_has_power_for_one_room():
+    """A Monte Carlo check of Kushner's bound that can fail: one room (no coupling), ε where
+    the sound bound is 0.99. 20 000 paths put the lower end of the 99.9 % Clopper–Pearson
+    interval above half the bound, so a bound 2× too small at this point is caught, and
+    the interval is not degenerate (neither end is 0 or 1). Markov's inequality is loose
+    on a Gaussian error, so only ε near the bound's vacuous edge gives a point with
+    power; the constants themselves are checked exactly in test_mut_storage.py and
+    test_mut_kushner.py. Negative control: the paper's constants at the same ε fail."""
+    from ctabs.stats import clopper_pearson
+
+    net = ctabs.Network([room()], np.zeros((1, 1)))
+    certs = {}
     for mode in ("sound", "paper"):
-        nc = network_cert(mode, N=N)
-        c = nc.certificates[0]
-        for eps in (0.4, 4.2):
-            p_hat, p_lo = mc_ring_closeness(c, N, eps, 12, 20_000, seed=1)
-            bound = ctabs.closeness_bound(nc, eps, 12, 0.0, method="kushner")
-            if mode == "sound":
-                assert p_lo <= bound
-            elif eps == 0.4:
-                # the paper's constants promise ~1e-6, the closed loop exceeds 0.4 half the time
-                assert bound < 1e-4 and p_lo > 0.4
+        args = dict(mode=mode, kappa_tilde=KT, M_bar=1.0, kappa_bar=0.499)
+        c = ctabs.synthesize_storage(room(), TAU, X=(20, 21), X_hat=(20, 21), **args)
+        certs[mode] = ctabs.compose(net, c, mu=1.0)
+    nc = certs["sound"]
+    eps = ctabs.epsilon_for_confidence(nc, 0.01, 12, 0.0, method="kushner")
+    bound = ctabs.closeness_bound(nc, eps, 12, 0.0, method="kushner")
+    runs = 20_000
+    p_hat, _ = mc_ring_closeness(nc.certificates[0], 1, eps, 12, runs, seed=3, coupled=False)
+    k = round(p_hat * runs)
+    lo, hi = clopper_pearson(k, runs, 0.999)
+    assert 0 < lo and hi < 1 and bound < 1  # non-degenerate at the compared point
+    assert bound / 2 < lo  # smallest detectable violation: a factor bound/lo < 2
+    assert lo <= bound  # the sound check
+    paper = ctabs.closeness_bound(certs["paper"], eps, 12, 0.0, method="kushner")
+    assert paper < lo  # the same check rejects the paper's constants
