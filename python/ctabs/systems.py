@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from ctabs.exceptions import InvalidArgumentError
+from ctabs import _validation as _v
+from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
 
 __all__ = ["AffineSubsystem", "Network"]
 
@@ -35,10 +36,7 @@ def _finite(name: str, arr: np.ndarray) -> np.ndarray:
 
 def _as_matrix(name: str, value: Any, rows: int | None, cols: int | None) -> np.ndarray:
     """A 2-D float array; scalars and 1-D inputs are accepted where unambiguous."""
-    try:
-        arr = np.array(value, dtype=float)
-    except (TypeError, ValueError) as exc:
-        raise InvalidArgumentError(f"{name} is not a numeric array: {exc}", argument=name) from exc
+    arr = _v._numeric_array(value, name)
     if arr.ndim == 0:
         arr = arr.reshape(1, 1)
     elif arr.ndim == 1:
@@ -196,6 +194,37 @@ class AffineSubsystem(_SubsystemDims):
         return {k: getattr(self, k).tolist() for k in ("A", "B", "C1", "C2", "D", "G", "b")}
 
 
+# Bytes per subsystem of building a ring or line network (the list of N references, the
+# group bookkeeping, and per coupling entry the COO triplets and the CSR copy): the
+# tracemalloc peak of Network.ring at N = 10^6, p = 1 is 100 bytes per subsystem; these
+# constants give 224, so the estimate errs on the side of refusing.
+_NETWORK_BYTES_PER_SUBSYSTEM = 96
+_NETWORK_BYTES_PER_COUPLING_ENTRY = 64
+
+
+def _topology_args(subsystem: Any, n: Any, weight: Any, minimum: int) -> tuple[int, float]:
+    """``n`` an integer >= ``minimum`` whose network fits in memory, ``weight`` finite."""
+    if not isinstance(subsystem, AffineSubsystem):
+        raise InvalidArgumentError(
+            f"subsystem: need an AffineSubsystem, got {type(subsystem).__name__}", "subsystem"
+        )
+    n = _v.integer(n, "n", minimum=minimum)
+    weight = _v.real(weight, "weight")
+    from ctabs.mdp import default_memory_limit
+
+    entries = 2 * n * max(subsystem.p, 1)
+    need = n * _NETWORK_BYTES_PER_SUBSYSTEM + entries * _NETWORK_BYTES_PER_COUPLING_ENTRY
+    limit = default_memory_limit()
+    if need > limit:
+        raise MemoryLimitError(
+            f"n: a network of {n} subsystems needs about {need / 2**30:.3g} GiB to build, "
+            f"above the memory limit of {limit / 2**30:.3g} GiB",
+            need,
+            limit,
+        )
+    return n, weight
+
+
 def _ring_matrix(n: int, weight: float, cyclic: bool) -> sp.csr_matrix:
     i = np.arange(n - 1)
     rows = np.concatenate([i, i + 1])
@@ -311,9 +340,9 @@ class Network:
         This is the case study's coupling (``m_{i,i±1} = m_{1,n} = m_{n,1} = 1``). Needs
         ``p = q2`` (the coupling per edge is ``weight·I``) and ``n ≥ 3``.
         """
-        n = int(n)
-        if n < 3:
-            raise InvalidArgumentError(f"a ring needs n >= 3 subsystems, got {n}", argument="n")
+        if isinstance(n, int | np.integer) and not isinstance(n, bool) and n < 3:
+            raise InvalidArgumentError(f"n: a ring needs n >= 3 subsystems, got {n}", argument="n")
+        n, weight = _topology_args(subsystem, n, weight, 3)
         cls._check_square_coupling(subsystem)
         M = _ring_matrix(n, weight, cyclic=True)
         if subsystem.p > 1:
@@ -324,9 +353,7 @@ class Network:
     def line(cls, subsystem: AffineSubsystem, n: int, weight: float = 1.0) -> Network:
         """``n`` copies of ``subsystem`` on a path: ``w_i = weight·(ζ2_{i-1} + ζ2_{i+1})``
         (missing neighbours at the ends contribute nothing). Needs ``p = q2``."""
-        n = int(n)
-        if n < 1:
-            raise InvalidArgumentError(f"a line needs n >= 1 subsystems, got {n}", argument="n")
+        n, weight = _topology_args(subsystem, n, weight, 1)
         cls._check_square_coupling(subsystem)
         M = _ring_matrix(n, weight, cyclic=False) if n > 1 else sp.csr_matrix((1, 1))
         if subsystem.p > 1:
@@ -352,7 +379,14 @@ class Network:
             ``(p_i, q2_j)`` matrix. Default 1.
         """
         net = cls(subsystems, _zeros_for(subsystems))
-        edges = [(int(i), int(j)) for i, j in edges]
+        try:
+            edges = [(_v.integer(i, "edges"), _v.integer(j, "edges")) for i, j in edges]
+        except (TypeError, ValueError) as e:
+            if isinstance(e, InvalidArgumentError):
+                raise
+            raise InvalidArgumentError(
+                f"edges: need pairs (i, j) of subsystem indices ({e})", "edges"
+            ) from None
         ws = [1.0] * len(edges) if weights is None else list(weights)
         if len(ws) != len(edges):
             raise InvalidArgumentError(
@@ -369,7 +403,11 @@ class Network:
                     argument="edges",
                 )
             pi, qj = net.subsystems[i].p, net.subsystems[j].q2
-            W = np.array(w, dtype=float)
+            W = _v._numeric_array(w, "weights")
+            if not np.all(np.isfinite(W)):
+                raise InvalidArgumentError(
+                    f"weights: the weight of edge {e} is not finite", argument="weights"
+                )
             if W.ndim == 0:
                 if pi != qj:
                     raise InvalidArgumentError(
