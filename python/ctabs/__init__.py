@@ -22,8 +22,14 @@ from ctabs.exceptions import (
 from ctabs.grid import Grid
 from ctabs.mdp import FiniteMDP, ShiftStructure, build_mdp
 from ctabs.modelfile import Model, load_model
-from ctabs.pipeline import RunResult, check_model, export_prism, run, run_model
-from ctabs.refine import AbstractController, Interface
+from ctabs.pipeline import RunResult, check_model, export_model, export_prism, run, run_model
+from ctabs.refine import (
+    AbstractController,
+    Controller,
+    Interface,
+    load_controller,
+    load_controllers,
+)
 from ctabs.simulate import simulate_closed_loop
 from ctabs.stats import clopper_pearson
 from ctabs.storage import StorageCertificate, synthesize_storage
@@ -66,9 +72,13 @@ __all__ = [
     "run",
     "run_model",
     "check_model",
+    "export_model",
     "export_prism",
     "AbstractController",
+    "Controller",
     "Interface",
+    "load_controller",
+    "load_controllers",
     "simulate_closed_loop",
     "clopper_pearson",
 ]
