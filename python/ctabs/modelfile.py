@@ -60,7 +60,7 @@ _TOP_KEYS = {
     "paper",
 }
 _MODEL_KEYS = {"name", "description"}
-_OPTIONS_KEYS = {"mode", "tau", "mu"}
+_OPTIONS_KEYS = {"mode", "tau", "mu", "time_unit"}
 _MATRIX_KEYS = {"A", "B", "C1", "C2", "D", "G", "b"}
 _TEMPLATE_KEYS = _MATRIX_KEYS | {
     "X",
@@ -221,6 +221,15 @@ class Model:
     simulation: SimulationOptions
     paper_nu_hat_sup: float | None
     raw: dict[str, Any] = field(default_factory=dict)
+    time_unit: str | None = None  # the unit of τ and t, for the figures' time axes
+
+    def __repr__(self) -> str:
+        return (
+            f"Model(name={self.name!r}, path={self.path!r}, N={self.N}, "
+            f"classes={len({s.class_key for s in self.subsystems})}, mode={self.mode!r}, "
+            f"tau={self.tau:g}, spec={self.spec.kind!r}, horizon={self.spec.horizon}, "
+            f"coupling={self.coupling_kind!r})"
+        )
 
     @property
     def N(self) -> int:
@@ -733,6 +742,11 @@ def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
     if "tau" not in opts:
         raise ctx.fail("options.tau", "missing (the sampling time)")
     tau = _positive(ctx, opts["tau"], "options.tau")
+    time_unit = opts.get("time_unit")
+    if time_unit is not None and (
+        not isinstance(time_unit, str) or not time_unit.strip() or len(time_unit) > 20
+    ):
+        raise ctx.fail("options.time_unit", "must be a short non-empty string, e.g. \"min\"")
 
     glob: dict[str, Any] = {}
     for sec, allowed in (
@@ -878,6 +892,7 @@ def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
         simulation=sim,
         paper_nu_hat_sup=paper_nu,
         raw=data,
+        time_unit=time_unit,
     )
 
 

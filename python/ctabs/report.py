@@ -21,6 +21,7 @@ __all__ = ["write_outputs", "render_report", "write_figures", "write_controllers
 
 FIGURES = {
     "trajectories": "fig_trajectories.png",
+    "inputs": "fig_inputs.png",
     "closeness": "fig_closeness.png",
     "bound_vs_eps": "fig_bound_vs_eps.png",
 }
@@ -101,6 +102,11 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
     P = _class_of(d, model, rep)
     T = sim.horizon
     tau = sim.tau
+    unit = getattr(model, "time_unit", None)
+    t_label = f"t [{unit}]" if unit else "t (in the unit of τ)"
+    tk_label = f"t = kτ [{unit}]" if unit else "t = kτ (in the unit of τ)"
+    n_plot = int(getattr(getattr(model, "simulation", None), "plot_paths", 20))
+    target = sub.target if g.get("kind") == "reach_avoid" else None
 
     # Fig. 2: closed-loop trajectories of a representative subsystem with the safe band
     y = sim.record_xi @ C1.T  # (paths, fine, q1)
@@ -121,13 +127,21 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
                 if hi - lo >= 2 * eps:
                     ax.axhline(lo + eps, color="tab:green", ls=":", lw=1, label="ε-deflated set")
                     ax.axhline(hi - eps, color="tab:green", ls=":", lw=1)
+                if target is not None:
+                    tlo, thi = target.lower[j], target.upper[j]
+                    ax.axhspan(tlo, thi, color="tab:blue", alpha=0.15, label="target set")
+                    if thi - tlo >= 2 * eps:
+                        ax.axhline(
+                            tlo + eps, color="tab:blue", ls=":", lw=1, label="ε-deflated target"
+                        )
+                        ax.axhline(thi - eps, color="tab:blue", ls=":", lw=1)
             for i in range(y.shape[0]):
                 ax.plot(sim.times_fine, y[i, :, j], lw=0.8, alpha=0.8)
             if y.shape[0]:
                 ax.step(
                     kk, yh[0, :, j], where="post", color="k", lw=1.2, label="abstract ζ̂ (path 1)"
                 )
-            ax.set_xlabel("t")
+            ax.set_xlabel(t_label)
             ax.set_ylabel(f"ζ1[{j}] of subsystem {rep}")
             if col == 0:
                 ax.legend(loc="upper right", fontsize=8)
@@ -142,8 +156,33 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
     plt.close(fig)
     out["trajectories"] = FIGURES["trajectories"]
 
+    # the concrete inputs ν(t) the interface applies along the same paths (Fig. 2 shows
+    # them beside the states)
+    nu = getattr(sim, "record_nu", None)
+    if nu is not None and nu.shape[1] and nu.shape[0]:
+        m_in = nu.shape[-1]
+        fig, axes = plt.subplots(m_in, 1, figsize=(7, 3.0 * m_in), squeeze=False)
+        t_hold = np.append(sim.times_fine[: nu.shape[1]], sim.times_fine[nu.shape[1]])
+        for j in range(m_in):
+            ax = axes[j, 0]
+            for i in range(nu.shape[0]):
+                ax.step(t_hold, np.append(nu[i, :, j], nu[i, -1, j]), where="post", lw=0.8)
+            for kt in kk:
+                ax.axvline(kt, color="0.85", lw=0.5, zorder=0)
+            ax.set_xlabel(t_label)
+            ax.set_ylabel(f"ν[{j}] of subsystem {rep}")
+            ax.set_title(
+                f"concrete inputs of the refined controller ({nu.shape[0]} paths; grey: "
+                "sampling instants kτ)",
+                fontsize=9,
+            )
+        fig.tight_layout()
+        fig.savefig(directory / FIGURES["inputs"], dpi=110)
+        plt.close(fig)
+        out["inputs"] = FIGURES["inputs"]
+
     # Fig. 3: realizations of ||ζ(kτ) − ζ̂(k)|| against ε
-    npl = min(50, sim.distance.shape[0])
+    npl = min(n_plot, sim.distance.shape[0])
     q99 = np.quantile(sim.distance, 0.99, axis=0)
     top = float(sim.distance[:npl].max()) if npl else 0.0
     dzoom = 0 < max(top, float(q99.max())) < 0.2 * eps
@@ -154,7 +193,7 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
         if col == 0:
             ax.axhline(eps, color="r", ls="--", label=f"ε = {eps:.4g}")
         ax.plot(kk, q99, color="k", lw=1.5, label="99 % quantile (all paths)")
-        ax.set_xlabel("t = kτ")
+        ax.set_xlabel(tk_label)
         ax.set_ylabel("||ζ(kτ) − ζ̂(k)||₂")
         if col == 0:
             ax.set_title(f"{npl} realizations of the output distance (network of {model.N})")
@@ -638,6 +677,8 @@ def render_report(d: dict[str, Any]) -> str:
         cap = {
             "trajectories": "closed-loop trajectories of a representative subsystem with the "
             "safe band (cf. the paper's Fig. 2)",
+            "inputs": "the concrete inputs ν(t) of the refined controller along the same "
+            "paths (cf. the paper's Fig. 2)",
             "closeness": "realizations of ||ζ(kτ) − ζ̂(k)|| against ε (cf. Fig. 3)",
             "bound_vs_eps": "closeness bounds as functions of ε (every sound method and the "
             "paper's), with the Monte Carlo estimates of both norms, log axes",

@@ -30,7 +30,8 @@ import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
-from ctabs.exceptions import InvalidArgumentError
+from ctabs import _validation as _v
+from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
 from ctabs.refine import AbstractController, Interface
 
 __all__ = ["GroupSpec", "SimulationResult", "simulate_closed_loop", "exact_discretization"]
@@ -96,6 +97,9 @@ class SimulationResult:
     record_xi: np.ndarray  # (n_record, T*substeps+1, n) representative subsystem
     record_x_hat: np.ndarray  # (n_record, T+1, n)
     record_index: int
+    # (n_record, T*substeps, m): the concrete input ν at the start of every sub-step of
+    # the representative subsystem (held over the sub-step in the figure)
+    record_nu: np.ndarray | None = None
     nu_stats: list[dict[str, Any]] = field(default_factory=list)  # per group
     seconds: float = 0.0
 
@@ -160,6 +164,73 @@ def _in_box(y: np.ndarray, box: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
     return np.all((y >= box[0]) & (y <= box[1]), axis=-1)
 
 
+def monte_carlo_bytes(
+    *,
+    paths: int,
+    horizon: int,
+    substeps: int,
+    n_states: int,
+    n_noise: int,
+    n_coupling: int,
+    n_inputs: int,
+    n_subsystems: int,
+    n_record: int,
+    record_dim: int,
+    nu_sample_paths: int = 200,
+) -> int:
+    """Bytes the closed-loop Monte Carlo of :func:`simulate_closed_loop` holds at its peak.
+
+    Per path: about ten float64 arrays of the network's state (state, abstract state,
+    forcing, next state and their temporaries), three of its noise and two of its coupled
+    outputs, the two distance traces over the horizon and the int8 bookkeeping per
+    subsystem. Besides: the recorded trajectories of the plotted paths (every sub-step)
+    and the kept input samples (float32, every sub-step, kept twice while concatenated).
+    Python ints: no overflow, a huge argument gives a huge estimate.
+
+    Parameters
+    ----------
+    paths, horizon, substeps : int
+    n_states, n_noise, n_coupling, n_inputs : int
+        Σ n_i, Σ r_i, Σ q2_i and Σ m_i over the network.
+    n_subsystems : int
+    n_record, record_dim : int
+        Paths recorded for the figure and the dimension of the recorded subsystem.
+    nu_sample_paths : int
+    """
+    per_path = 8 * (10 * n_states + 3 * n_noise + 2 * n_coupling + 2 * (horizon + 1))
+    per_path += 6 * n_subsystems
+    n_rec = min(n_record, paths)
+    record = 8 * n_rec * ((horizon * substeps + 1) + (horizon + 1)) * record_dim
+    nu = 2 * 4 * min(nu_sample_paths, paths) * horizon * substeps * n_inputs
+    return paths * per_path + record + nu
+
+
+def check_monte_carlo_memory(limit: int | None = None, **sizes: int) -> int:
+    """Refuse a Monte Carlo whose :func:`monte_carlo_bytes` exceeds ``limit`` (default
+    ``ctabs.mdp.default_memory_limit()``); returns the estimate.
+
+    Raises
+    ------
+    MemoryLimitError
+        Naming ``paths`` and ``substeps`` and the estimate.
+    """
+    need = monte_carlo_bytes(**sizes)
+    if limit is None:
+        from ctabs.mdp import default_memory_limit
+
+        limit = default_memory_limit()
+    if need > limit:
+        raise MemoryLimitError(
+            f"paths/substeps: the closed-loop Monte Carlo with paths = {sizes['paths']} and "
+            f"substeps = {sizes['substeps']} over {sizes['horizon']} periods needs about "
+            f"{need / 2**30:.4g} GiB ({need} bytes), above the memory limit of "
+            f"{limit / 2**30:.4g} GiB; lower paths or substeps",
+            need,
+            limit,
+        )
+    return need
+
+
 def simulate_closed_loop(
     groups: Sequence[GroupSpec],
     M: sp.spmatrix,
@@ -212,15 +283,24 @@ def simulate_closed_loop(
     import time
 
     t_start = time.perf_counter()
-    if method not in ("exact", "euler"):
-        raise InvalidArgumentError(f"method must be 'exact' or 'euler', got {method!r}", "method")
-    if kind not in ("safety", "reach_avoid"):
-        raise InvalidArgumentError(f"kind must be 'safety' or 'reach_avoid', got {kind!r}", "kind")
-    if paths < 1 or horizon < 0 or substeps < 1 or tau <= 0:
+    method = _v.choice(method, "method", ("exact", "euler"))
+    kind = _v.choice(kind, "kind", ("safety", "reach_avoid"))
+    paths = _v.integer(paths, "paths", minimum=1)
+    horizon = _v.horizon(horizon)
+    substeps = _v.integer(substeps, "substeps", minimum=1)
+    tau = _v.positive(tau, "tau")
+    seed = _v.seed(seed)
+    n_record = _v.integer(n_record, "n_record", minimum=0)
+    nu_sample_paths = _v.integer(nu_sample_paths, "nu_sample_paths", minimum=0)
+    representative = _v.integer(representative, "representative", minimum=0)
+    if len(x0) != len(x_hat0):
         raise InvalidArgumentError(
-            f"need paths >= 1, horizon >= 0, substeps >= 1, tau > 0 (got {paths}, {horizon}, "
-            f"{substeps}, {tau})",
-            "paths",
+            f"x_hat0: {len(x_hat0)} abstract initial states for {len(x0)} subsystems", "x_hat0"
+        )
+    if representative >= len(x0):
+        raise InvalidArgumentError(
+            f"representative: need a subsystem index below {len(x0)}, got {representative}",
+            "representative",
         )
     rng = np.random.default_rng(seed)
     N = len(x0)
@@ -243,6 +323,20 @@ def simulate_closed_loop(
         )
     has_coupling = M.nnz > 0
 
+    rep_sub = sub_of[representative]
+    check_monte_carlo_memory(
+        paths=paths,
+        horizon=horizon,
+        substeps=substeps,
+        n_states=int(s_off[-1]),
+        n_noise=sum(s.G.shape[1] for s in sub_of),
+        n_coupling=int(q_off[-1]),
+        n_inputs=sum(s.B.shape[1] for s in sub_of),
+        n_subsystems=N,
+        n_record=n_record,
+        record_dim=rep_sub.A.shape[0],
+        nu_sample_paths=nu_sample_paths,
+    )
     h = tau / substeps
     G_data = []
     coupled = False
@@ -321,6 +415,7 @@ def simulate_closed_loop(
     n_rec = min(n_record, Np)
     rec_xi = np.zeros((n_rec, T * substeps + 1, G_data[rep_g]["n"]))
     rec_xh = np.zeros((n_rec, T + 1, G_data[rep_g]["n"]))
+    rec_nu = np.zeros((n_rec, T * substeps, groups[rep_g].subsystem.B.shape[1]))
     n_nu = min(nu_sample_paths, Np)
     nu_min = [np.full(grp.subsystem.B.shape[1], np.inf) for grp in groups]
     nu_max = [np.full(grp.subsystem.B.shape[1], -np.inf) for grp in groups]
@@ -419,6 +514,8 @@ def simulate_closed_loop(
                 if G_data[g]["p"]:
                     nu = nu - _mm(w_t[g], itf.H)
                 nus.append(nu)
+                if g == rep_g:
+                    rec_nu[:, k * substeps + j] = nu[:n_rec, rep_local]
                 nu_min[g] = np.minimum(nu_min[g], nu.min(axis=(0, 1)))
                 nu_max[g] = np.maximum(nu_max[g], nu.max(axis=(0, 1)))
                 nrm = np.abs(nu[..., 0]) if nu.shape[-1] == 1 else np.linalg.norm(nu, axis=-1)
@@ -521,6 +618,7 @@ def simulate_closed_loop(
         record_xi=rec_xi,
         record_x_hat=rec_xh,
         record_index=representative,
+        record_nu=rec_nu,
         nu_stats=nu_stats,
         seconds=time.perf_counter() - t_start,
     )
