@@ -307,6 +307,36 @@ def _p(x: Any, digits: int = 4) -> str:
     return _f(x, digits)
 
 
+def _vec(v: Any) -> str:
+    """A vector as numbers: ``0.5`` for one entry, ``(0.5, 1)`` for several."""
+    xs = [_f(x) for x in np.asarray(v, dtype=float).ravel()]
+    return xs[0] if len(xs) == 1 else "(" + ", ".join(xs) + ")"
+
+
+def _mat(a: Any) -> str:
+    """A matrix as rows separated by semicolons, ``[1, 0; 0, 1]`` (a 1 × 1 as a number)."""
+    m = np.atleast_2d(np.asarray(a, dtype=float))
+    if m.size == 1:
+        return _f(float(m.ravel()[0]))
+    return "[" + "; ".join(", ".join(_f(x) for x in row) for row in m) + "]"
+
+
+def _box(b: dict[str, Any]) -> str:
+    """A box as a product of intervals, ``[20.3, 20.7] × [0, 1]``."""
+    lo = np.asarray(b["lower"], dtype=float).ravel()
+    hi = np.asarray(b["upper"], dtype=float).ravel()
+    return " × ".join(f"[{_f(a)}, {_f(c)}]" for a, c in zip(lo, hi, strict=True))
+
+
+def _vals(v: Any, fmt: Any = None) -> str:
+    """The distinct values a quantity takes over a class's members, as numbers."""
+    fmt = fmt or _f
+    xs = list(np.asarray(v, dtype=float).ravel())
+    if len(xs) == 1:
+        return fmt(xs[0])
+    return f"{fmt(min(xs))} to {fmt(max(xs))} ({len(xs)} values over the members)"
+
+
 def _ci(e: dict[str, Any]) -> str:
     lo, hi = e["ci95"]
     return f"{_p(e['estimate'])} (95 % CI [{_p(lo)}, {_p(hi)}], {e['successes']}/{e['paths']})"
@@ -590,20 +620,24 @@ def render_report(d: dict[str, Any]) -> str:
         gr = c["grid"]
         mdp = c["mdp"]
         add(
-            f"- class {i} ({c['members']} subsystem(s)): grid {gr['counts']} cells on X̂ = "
-            f"[{gr['lower']}, {gr['upper']}], widths {[_f(w) for w in gr['widths']]}; "
+            f"- class {i} ({c['members']} subsystem(s)): grid of "
+            f"{' × '.join(str(int(k)) for k in gr['counts'])} cells on X̂ = "
+            f"{_box({'lower': gr['lower'], 'upper': gr['upper']})}, cell widths "
+            f"{_vec(gr['widths'])}; "
             f"δ used = {_f(c['delta'])} ({c['delta_reason']}); {c['n_inputs']} abstract "
             f"inputs (max norm {_f(c['input_max_norm'])}); R̃ noise std "
-            f"{c['noise_std'] if c['noise_std'] is not None else 0}; MDP {mdp['n_states']} "
+            f"{_vec(c['noise_std']) if c['noise_std'] is not None else 0}; MDP "
+            f"{mdp['n_states']} "
             f"states, {mdp['n_choices']} choices, {mdp['nnz']} nonzeros, largest dropped "
             f"mass {_f(mdp['dropped_mass'])}; deflated safe box "
-            f"{c['safe_abstract']}{' (EMPTY)' if c['safe_abstract_empty'] else ''} "
+            f"{_box(c['safe_abstract'])}{' (EMPTY)' if c['safe_abstract_empty'] else ''} "
             f"({c['n_safe_states']} safe cells); engine {c['engine']}; P_abs,i = "
-            f"{[_p(v) for v in c['p_abs']]}; max ||ν̂_i|| over reachable states = "
-            f"{[_f(v) for v in c['nu_hat_sup']]}; build {_f(c['seconds_build'])} s, "
+            f"{_vals(c['p_abs'], _p)}; max ||ν̂_i|| over reachable states = "
+            f"{_vals(c['nu_hat_sup'])}; build {_f(c['seconds_build'])} s, "
             f"value iteration {_f(c['seconds_value_iteration'])} s."
             + (
-                f" Internal inputs: D̃ = {c['D_tilde']}; the MDP's adversarial ŵ ranges over "
+                f" Internal inputs: D̃ = {_mat(c['D_tilde'])}; the MDP's adversarial ŵ "
+                "ranges over "
                 f"{c['w_hat']['n_points']} points covering all {c['w_hat']['n_reachable']} "
                 f"values ŵ can take (from {_f(c['w_hat']['min'][0])} to "
                 f"{_f(c['w_hat']['max'][0])} on axis 0; {c['w_hat']['source']})."
@@ -663,10 +697,10 @@ def render_report(d: dict[str, Any]) -> str:
         for i, st in enumerate(mc["inputs"]):
             pc = st["percentiles"]
             add(
-                f"- class {i}: min {[_f(v) for v in st['min']]}, max "
-                f"{[_f(v) for v in st['max']]}, max ||ν|| {_f(st['max_norm'])}; percentiles "
-                f"(over {st['percentile_paths']} paths) 1 %: {[_f(v) for v in pc['1']]}, "
-                f"50 %: {[_f(v) for v in pc['50']]}, 99 %: {[_f(v) for v in pc['99']]}"
+                f"- class {i}: min {_vec(st['min'])}, max "
+                f"{_vec(st['max'])}, max ||ν|| {_f(st['max_norm'])}; percentiles "
+                f"(over {st['percentile_paths']} paths) 1 %: {_vec(pc['1'])}, "
+                f"50 %: {_vec(pc['50'])}, 99 %: {_vec(pc['99'])}"
             )
         add("")
 
