@@ -114,7 +114,12 @@ def error_law_of(cert: NetworkCertificate) -> ErrorLaw:
 
 
 def _choice(name: str, value: Any, allowed: tuple[str, ...]) -> str:
-    v = str(value) if isinstance(value, str | int) and not isinstance(value, bool) else None
+    v: str | None = None
+    if isinstance(value, str):
+        v = value
+    elif name == "norm" and not isinstance(value, bool) and isinstance(value, int | float):
+        # the numeric spellings numpy uses for the same norms: 2 and inf
+        v = "2" if value == 2 else "inf" if value == math.inf else None
     if v not in allowed:
         raise InvalidArgumentError(
             f"{name} must be one of {', '.join(repr(a) for a in allowed)}, got {value!r}", name

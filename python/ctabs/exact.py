@@ -611,6 +611,66 @@ def _two_sided_tail(t: np.ndarray, am: np.ndarray, s: np.ndarray) -> np.ndarray:
     return np.minimum(out, 1.0)
 
 
+RUBEN_TERMS = 1 << 14
+"""Terms of the mixture series of a weighted χ² sum (see :func:`_weighted_chi2_tail`)."""
+RUBEN_SPREAD = 500.0
+"""Eigenvalues below λ_max / RUBEN_SPREAD are raised to it (a sound dominance) so the
+series converges within RUBEN_TERMS terms."""
+
+
+def ruben_weights(lam: np.ndarray) -> tuple[np.ndarray, float, int]:
+    """Mixture weights c_k ≥ 0 and scale β of ``Σ_j λ'_j Z_j² =_d β χ²_{d+2K}``, K ~ c
+    (Ruben's representation), for eigenvalues λ'_j ≥ λ_j rounded up onto a geometric
+    grid (ratio 1.01, so equal blocks share one factor): pathwise the weighted sum only
+    grows, so its tail bounds the original one. Returns (c[:RUBEN_TERMS], β, d)."""
+    from scipy.signal import fftconvolve
+
+    lam = np.asarray(lam, dtype=float)
+    lam = lam[lam > 0]
+    d = int(lam.size)
+    if d == 0:
+        return np.zeros(0), 0.0, 0
+    lmax = float(lam.max())
+    lam = np.maximum(lam, lmax / RUBEN_SPREAD)
+    beta = float(lam.min())
+    # round each λ up onto the grid β·1.01^j
+    j = np.ceil(np.log(lam / beta) / math.log(1.01) - 1e-12)
+    j = np.maximum(j, 0)
+    levels, counts = np.unique(j, return_counts=True)
+    K = RUBEN_TERMS
+    k = np.arange(K, dtype=float)
+    logc0 = 0.0
+    c = np.zeros(K)
+    c[0] = 1.0
+    for lv, cnt in zip(levels, counts, strict=True):
+        lam_g = beta * 1.01**lv
+        g = 1.0 - beta / lam_g
+        s_ = 0.5 * cnt
+        logc0 += s_ * math.log(beta / lam_g)
+        if g <= 0:
+            continue
+        # coefficients of (1 − g z)^{−s}: Γ(s + k)/(Γ(s) k!) g^k, in logs
+        la = special.gammaln(s_ + k) - special.gammaln(s_) - special.gammaln(k + 1) + k * math.log(g)
+        a = np.exp(la)
+        c = np.clip(fftconvolve(c, a)[:K], 0.0, None)
+    c = c * math.exp(logc0)
+    return c, beta, d
+
+
+def _weighted_chi2_tail(w: tuple[np.ndarray, float, int], x: float) -> float:
+    """Upper bound on ``P(Σ λ_j Z_j² ≥ x)`` from :func:`ruben_weights`: the series of χ²
+    tails truncated, with the missing weight counted as probability 1."""
+    c, beta, d = w
+    if d == 0:
+        return 0.0 if x > 0 else 1.0
+    if x <= 0:
+        return 1.0
+    k = np.arange(c.size, dtype=float)
+    tails = special.gammaincc(0.5 * d + k, 0.5 * x / beta)
+    rest = max(0.0, 1.0 - float(np.sum(c)))
+    return float(min(1.0, float(np.dot(c, tails)) + rest + 1e-13))
+
+
 def _chernoff(lam: np.ndarray, mt: np.ndarray, t: float) -> float:
     """``P(‖m + Y‖ ≥ t)``, Y ~ N(0, diag λ) in its eigenbasis (m → mt): the Chernoff bound
     ``inf_θ exp(−θt² − ½Σ log(1 − 2θλ) + Σ θ mt²/(1 − 2θλ))``; any θ is sound."""
@@ -654,6 +714,15 @@ class Moments:
     lam_h: float
     compressed: list[tuple[np.ndarray, ...]] = field(default_factory=list)
     _eig: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+
+    _ruben: dict[int, tuple[np.ndarray, float, int]] = field(default_factory=dict)
+
+    def ruben(self, k: int) -> tuple[np.ndarray, float, int]:
+        """The weighted-χ² mixture weights of C1 S_k C1ᵀ (computed once per instant)."""
+        hit = self._ruben.get(k)
+        if hit is None:
+            hit = self._ruben[k] = ruben_weights(self.eig(k)[0])
+        return hit
 
     def eig(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Eigenvalues (padded by their rounding error) and eigenvectors of C1 S_k C1ᵀ."""
@@ -796,6 +865,8 @@ def _two_terms_dense(mo: Moments, eps: float) -> np.ndarray:
         q = lam.size
         r = t - float(np.linalg.norm(mk))
         chi = 1.0 if r <= 0 else float(special.gammaincc(0.5 * q, 0.5 * r * r / lam[-1]))
+        if r > 0 and chi > 1e-12:
+            chi = min(chi, _weighted_chi2_tail(mo.ruben(k), r * r))
         out[k] = min(chi, _chernoff(lam, V.T @ mk, t))
     return out
 
