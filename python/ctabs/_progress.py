@@ -1,7 +1,9 @@
-"""Progress bars for the long steps (tqdm), silenced by ``--quiet``."""
+"""Progress bars for the long steps (``tqdm.auto``: widgets in notebooks, text bars on
+terminals), silenced by ``--quiet``; elsewhere one log line per finished step."""
 
 from __future__ import annotations
 
+import logging
 import sys
 import time
 from collections.abc import Iterator
@@ -22,10 +24,11 @@ class _NullBar:
 class Progress:
     """Factory of progress bars; all are no-ops when ``quiet``.
 
-    Bars go to stderr so that stdout stays the command's result. On a terminal they are
-    tqdm bars that stay as a log of the finished steps; when stderr is not a terminal
-    (a log file, CI) carriage-return animations would only clutter it, so every step
-    prints one line when it is done.
+    Bars go to stderr so that stdout stays the command's result. In a Jupyter notebook
+    they are ``tqdm.auto`` widgets; on a terminal tqdm bars that stay as a log of the
+    finished steps; when stderr is neither (a log file, CI) carriage-return animations
+    would only clutter it, so every step logs one INFO line on the ``ctabs`` logger when
+    it is done (the command's ``-q`` hides them, ``-v`` adds debug diagnostics).
     """
 
     def __init__(self, quiet: bool = False) -> None:
@@ -36,14 +39,15 @@ class Progress:
         if self.quiet:
             yield _NullBar()
             return
-        if not _isatty():
+        notebook = _in_notebook()
+        if not notebook and not _isatty():
             t0 = time.perf_counter()
             yield _NullBar()
-            print(f"ctabs: {desc}: done ({time.perf_counter() - t0:.2f} s)", file=sys.stderr)
+            _log.info("%s: done (%.2f s)", desc, time.perf_counter() - t0)
             return
         import os
 
-        from tqdm import tqdm
+        from tqdm.auto import tqdm
 
         try:
             width = os.get_terminal_size(sys.stderr.fileno()).columns
@@ -58,9 +62,25 @@ class Progress:
             yield b
 
     def note(self, message: str) -> None:
-        """A one-line status message on stderr (nothing when quiet)."""
+        """A one-line status message: an INFO record of the ``ctabs`` logger (nothing
+        when quiet)."""
         if not self.quiet:
-            print(message, file=sys.stderr, flush=True)
+            _log.info("%s", message)
+
+
+_log = logging.getLogger("ctabs")
+
+
+def _in_notebook() -> bool:
+    """Inside a Jupyter kernel (where tqdm.auto draws widgets)."""
+    ip = sys.modules.get("IPython")
+    if ip is None or "ipykernel" not in sys.modules:
+        return False
+    try:
+        shell = ip.get_ipython()
+    except Exception:  # noqa: BLE001 - any failure means: not a notebook
+        return False
+    return shell is not None and type(shell).__name__ == "ZMQInteractiveShell"
 
 
 def _isatty() -> bool:

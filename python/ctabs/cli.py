@@ -226,8 +226,11 @@ def _setup_logging(verbose: int, quietness: int) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ctabs`` command; returns the exit status."""
     args = _parser().parse_args(argv)
-    _setup_logging(getattr(args, "verbose", 0), getattr(args, "quietness", 0))
-    if getattr(args, "quietness", 0) > 0:
+    quietness = getattr(args, "quietness", 0)
+    if getattr(args, "quiet", False):
+        quietness = max(quietness, 1)  # --quiet: warnings and errors only
+    _setup_logging(getattr(args, "verbose", 0), quietness)
+    if quietness > 0:
         args.quiet = True
     from ctabs.modelfile import load_model
 
