@@ -44,7 +44,7 @@ SOUNDNESS = [
     "tests/test_closeness.py",
     "tests/test_composition.py",
 ]
-STORM = ["tests/test_storm.py", "tests/test_mut_storm.py", "tests/test_internal_inputs.py"]
+STORM = ["tests/test_storm.py", "tests/test_mut_storm.py"]
 EXACT = ["tests/test_exact*.py"]
 
 

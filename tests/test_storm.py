@@ -185,10 +185,15 @@ def test_prism_export(tmp_path):
     )
     sta_lines = sta.read_text().splitlines()
     assert sta_lines[0] == "(i0,i1)" and len(sta_lines) == mdp.n_states + 1
+    centres = grid.centers()
     for line in sta_lines[1:]:
-        s, cell = line.split(":")
+        s, rest = line.split(":", 1)
+        cell, _, tail = rest.partition(" ")
         if int(s) == mdp.sink:
-            assert cell == "(-1,-1)"
+            assert cell == "(-1,-1)" and tail.startswith("sink")
         else:
             m = tuple(int(v) for v in cell.strip("()").split(","))
             assert grid.flat_index(m) == int(s)
+            assert tail.startswith("centre (")
+            x = [float(v) for v in tail[len("centre (") : -1].split(",")]
+            np.testing.assert_allclose(x, centres[int(s)], rtol=0, atol=0)
