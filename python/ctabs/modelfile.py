@@ -257,12 +257,32 @@ def _check_keys(ctx: _Ctx, table: Any, allowed: set[str], where: str) -> dict[st
     return table
 
 
+# Largest magnitude of a number in a model file. Its matrices, boxes and constants feed
+# LMIs (Clarabel's tolerances are relative, see ctabs._lmi.DATA_LIMIT) and products such
+# as cell counts and Lipschitz constants; beyond this, float64 loses the small entries
+# or overflows downstream. Rescale the units instead.
+MAX_MAGNITUDE = 1e12
+
+# Deepest list nesting the reader walks (a matrix is 2 levels; the TOML parser itself
+# is recursive, so a file nested thousands deep is refused as too deep).
+_MAX_DEPTH = 32
+
+_INT64_MAX = 2**63 - 1
+
+
 def _number(ctx: _Ctx, value: Any, key: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ctx.fail(key, f"must be a number, got {type(value).__name__}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:
+        raise ctx.fail(key, f"{value} is too large (at most {MAX_MAGNITUDE:g})") from None
     if not math.isfinite(v):
         raise ctx.fail(key, f"must be finite, got {v}")
+    if abs(v) > MAX_MAGNITUDE:
+        raise ctx.fail(
+            key, f"{v:g} is too large in magnitude (at most {MAX_MAGNITUDE:g}; rescale the units)"
+        )
     return v
 
 
@@ -278,20 +298,26 @@ def _integer(ctx: _Ctx, value: Any, key: str, minimum: int | None = None) -> int
         raise ctx.fail(key, f"must be an integer, got {value!r}")
     if minimum is not None and value < minimum:
         raise ctx.fail(key, f"must be >= {minimum}, got {value}")
+    if value > _INT64_MAX:
+        raise ctx.fail(key, f"{value} is beyond the 64-bit integer range")
     return int(value)
 
 
 def _array(ctx: _Ctx, value: Any, key: str) -> np.ndarray:
     """A numeric array from a number or a (nested) list; rectangular and finite."""
 
-    def check(v: Any) -> None:
+    # Iterative, so a deeply nested list is refused by its depth, not by Python's stack.
+    stack: list[tuple[Any, int]] = [(value, 0)]
+    while stack:
+        v, depth = stack.pop()
         if isinstance(v, list):
-            for x in v:
-                check(x)
+            if depth >= _MAX_DEPTH:
+                raise ctx.fail(key, f"lists nested more than {_MAX_DEPTH} deep (a matrix has 2)")
+            stack.extend((x, depth + 1) for x in v)
         elif isinstance(v, bool) or not isinstance(v, int | float):
-            raise ctx.fail(key, f"entries must be numbers, got {v!r}")
-
-    check(value)
+            raise ctx.fail(key, f"entries must be numbers, got {str(v)[:60]!r}")
+        else:
+            _number(ctx, v, key)
     try:
         arr = np.array(value, dtype=float)
     except ValueError:
@@ -406,7 +432,13 @@ def _input_lattice(ctx: _Ctx, t: Any, key: str, n: int, widths: np.ndarray) -> n
             st = widths  # aligned with the state lattice: x + u lands on cell centres
         axes = []
         for j in range(n):
-            k = int(np.floor(mx[j] / st[j] + 1e-9))
+            with np.errstate(over="ignore"):
+                ratio = mx[j] / st[j]
+            if not ratio <= 10_000:
+                raise ctx.fail(
+                    f"{key}.max", f"axis {j}: {float(ratio):.4g} steps per side is too many"
+                )
+            k = int(np.floor(ratio + 1e-9))
             if k > 10_000:
                 raise ctx.fail(f"{key}.max", f"axis {j}: {2 * k + 1} input values is too many")
             axes.append(np.arange(-k, k + 1) * st[j])
@@ -916,11 +948,37 @@ def load_model(path: str | Path) -> Model:
     p = str(path)
     try:
         with open(p, "rb") as fh:
-            data = tomllib.load(fh)
+            raw = fh.read(_MAX_FILE_BYTES + 1)
     except FileNotFoundError:
         raise ModelFileError(f"{p}: no such file", path=p, key="") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ModelFileError(f"{p}: not valid TOML: {exc}", path=p, key="") from None
+    except IsADirectoryError:
+        raise ModelFileError(f"{p}: is a directory, not a model file", path=p, key="") from None
     except OSError as exc:
         raise ModelFileError(f"{p}: cannot read: {exc.strerror}", path=p, key="") from None
+    if len(raw) > _MAX_FILE_BYTES:
+        raise ModelFileError(
+            f"{p}: larger than {_MAX_FILE_BYTES >> 20} MiB; not a model file", path=p, key=""
+        )
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise ModelFileError(
+            f"{p}: not UTF-8 text (byte 0x{raw[exc.start]:02x} on line {line}); TOML files "
+            "are UTF-8",
+            path=p,
+            key="",
+        ) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ModelFileError(f"{p}: not valid TOML: {exc}", path=p, key="") from None
+    except RecursionError:
+        raise ModelFileError(
+            f"{p}: arrays or tables nested too deeply for the TOML reader", path=p, key=""
+        ) from None
     return parse_model(data, p)
+
+
+# A model file is a few KB; a huge one is a mistake (and would be parsed into memory).
+_MAX_FILE_BYTES = 64 << 20
