@@ -126,7 +126,8 @@ MUTANTS = [
         "rho-ext-half",
         "storage.py",
         "        psi = phi * (bterm + noise) + L * (delta + r_term + d_term)\n        rho = L\n",
-        "        psi = phi * (bterm + noise) + L * (delta + r_term + d_term)\n        rho = 0.5 * L\n",
+        "        psi = phi * (bterm + noise) + L * (delta + r_term + d_term)\n"
+        "        rho = 0.5 * L\n",
         what="ρ_ext(s) = L s / 2",
     ),
     M(
@@ -267,7 +268,8 @@ MUTANTS = [
     M(
         "con1a-mu-ignored",
         "composition.py",
-        "    mu = np.broadcast_to(np.asarray(mu, dtype=float), (len(certs),))\n    M = network.coupling",
+        "    mu = np.broadcast_to(np.asarray(mu, dtype=float), (len(certs),))\n"
+        "    M = network.coupling",
         "    mu = np.ones(len(certs))\n    M = network.coupling",
         what="Con_1a assembled without μ",
     ),
@@ -310,8 +312,10 @@ MUTANTS = [
     M(
         "kushner-V0-ignored",
         "closeness.py",
-        "            kushner_kappa(self.cert), self.cert.alpha_gain, psi_hat, e, self.horizon, self.V0\n",
-        "            kushner_kappa(self.cert), self.cert.alpha_gain, psi_hat, e, self.horizon, 0.0\n",
+        "            kushner_kappa(self.cert), self.cert.alpha_gain, psi_hat, e, "
+        "self.horizon, self.V0\n",
+        "            kushner_kappa(self.cert), self.cert.alpha_gain, psi_hat, e, "
+        "self.horizon, 0.0\n",
         what="V0 dropped",
     ),
     # -- finite abstraction (Python side of the kernel) --------------------------------

@@ -70,12 +70,17 @@ def truth_network(nc):
     GD = np.zeros((off[-1], int(net.p_offsets[-1])))
     C2 = np.zeros((int(net.q2_offsets[-1]), off[-1]))
     for i, c in enumerate(certs):
-        GD[off[i] : off[i + 1], net.p_offsets[i] : net.p_offsets[i + 1]] = blocks[i][1] @ c.subsystem.D
+        GD[off[i] : off[i + 1], net.p_offsets[i] : net.p_offsets[i + 1]] = (
+            blocks[i][1] @ c.subsystem.D
+        )
         C2[net.q2_offsets[i] : net.q2_offsets[i + 1], off[i] : off[i + 1]] = c.subsystem.C2
     Phi = Phi + GD @ net.coupling.toarray() @ C2
     gb = np.concatenate([blocks[i][1] @ certs[i].subsystem.b for i in range(N)])
     Sh = sla.block_diag(
-        *[blocks[i][2] + certs[i].P @ certs[i].R_tilde @ certs[i].R_tilde.T @ certs[i].P.T for i in range(N)]
+        *[
+            blocks[i][2] + certs[i].P @ certs[i].R_tilde @ certs[i].R_tilde.T @ certs[i].P.T
+            for i in range(N)
+        ]
     )
     C1 = sla.block_diag(*[c.subsystem.C1 for c in certs])
     return Phi, gb, Sh, C1, off
@@ -118,8 +123,17 @@ def room():
 def case_study(N, mode="sound"):
     box = ([20.0], [21.0])
     cert = ctabs.synthesize_storage(
-        room(), 0.1, X=box, X_hat=box, kappa_tilde=191.8, pi=1.0, kappa_bar=0.499,
-        M_bar=1.0, P=1.0, F=1.0, mode=mode,
+        room(),
+        0.1,
+        X=box,
+        X_hat=box,
+        kappa_tilde=191.8,
+        pi=1.0,
+        kappa_bar=0.499,
+        M_bar=1.0,
+        P=1.0,
+        F=1.0,
+        mode=mode,
     )
     return ctabs.compose(ctabs.Network.ring(room(), N), [cert] * N)
 
@@ -139,15 +153,25 @@ def random_network(name, rng_seed=0, R_tilde=0.0):
     for n in dims:
         A = rng.normal(0, 0.6, (n, n))
         s = ctabs.AffineSubsystem(
-            A=A, B=np.eye(n), C1=np.eye(n), C2=rng.normal(0, 1, (1, n)),
-            D=rng.normal(0, 0.5, (n, 1)), G=rng.normal(0, 0.25, (n, n)), b=rng.normal(0, 0.02, n),
+            A=A,
+            B=np.eye(n),
+            C1=np.eye(n),
+            C2=rng.normal(0, 1, (1, n)),
+            D=rng.normal(0, 0.5, (n, 1)),
+            G=rng.normal(0, 0.25, (n, n)),
+            b=rng.normal(0, 0.02, n),
         )
         subs.append(s)
         box = ([-5.0] * n, [5.0] * n)
         F = np.eye(n) if Fk == "I" else np.zeros((n, n))
         certs.append(
             ctabs.synthesize_storage(
-                s, 0.1, X=box, X_hat=box, kappa_tilde=kt, F=F,
+                s,
+                0.1,
+                X=box,
+                X_hat=box,
+                kappa_tilde=kt,
+                F=F,
                 R_tilde=R_tilde * np.eye(n) if R_tilde else None,
             )
         )
@@ -193,7 +217,9 @@ def test_stiff_gain_sigma_is_accurate():
     (which holds e^{−A_K τ}) loses all accuracy. Scalar closed form:
     Σ = G²(e^{2aτ} − 1)/(2a)."""
     s = ctabs.AffineSubsystem(A=-1.0, B=1.0, C1=1.0, C2=1.0, D=0.0, G=0.7, b=0.0)
-    cert = ctabs.synthesize_storage(s, 0.1, X=([-1], [1]), X_hat=([-1], [1]), K=-14569.0, kappa_tilde=100.0)
+    cert = ctabs.synthesize_storage(
+        s, 0.1, X=([-1], [1]), X_hat=([-1], [1]), K=-14569.0, kappa_tilde=100.0
+    )
     a = -1.0 - 14569.0
     law = exact.subsystem_error_law(cert)
     closed = 0.49 * np.expm1(2 * a * 0.1) / (2 * a)
@@ -260,7 +286,7 @@ QUANTILE = {"inf": 0.9, "2": 0.99}
 end is ≥ 0.097 resp. 0.0089, so a bound at half the truth is caught."""
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _mc(name: str, nu: float, quant: bool) -> tuple:
     """Samples of the recursion of a random network: ν̂_i at its norm bound ν along each
     subsystem's first axis, q uniform in ±η/2 when ``quant``, e0 fixed."""

@@ -43,7 +43,7 @@ def _fmt(x: float | None) -> str:
     return f"{x:.4g}" if 1e-3 <= abs(x) < 1e5 or x == 0 else f"{x:.3e}"
 
 
-def _summary(res: dict) -> str:
+def _summary(res: dict[str, Any]) -> str:
     g = res["guarantee"]
     b = res["bounds"]
     lines = [

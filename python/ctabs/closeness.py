@@ -24,9 +24,9 @@ import numpy as np
 
 from ctabs import exact
 from ctabs.composition import NetworkCertificate, compose
+from ctabs.exact import ErrorLaw
 from ctabs.exceptions import ConditionError, CtabsError, InvalidArgumentError
 from ctabs.storage import synthesize_storage
-from ctabs.exact import ErrorLaw
 from ctabs.systems import Network
 
 __all__ = [

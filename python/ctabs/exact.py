@@ -243,7 +243,9 @@ class ErrorLaw:
     def sigma_h_full(self) -> sp.csr_matrix:
         """``blockdiag(Σ_h,i)`` (sparse)."""
         n = self.n
-        return _block_diag([lw.Sigma_h for lw in self.laws], self.cls, self.n_off, self.n_off, (n, n))
+        return _block_diag(
+            [lw.Sigma_h for lw in self.laws], self.cls, self.n_off, self.n_off, (n, n)
+        )
 
     def m_norm_weights(self) -> list[np.ndarray]:
         """Per class ``M̄_i`` (the discrete certificate's μ_i multiplies them)."""
@@ -420,7 +422,9 @@ def discrete_certificate(law: ErrorLaw) -> DiscreteCertificate:
         else:
             C2 = s.C2
             rhs_e = kap * (mu_cls[k] * c.M_bar) + C2.T @ Z[p:, p:] @ C2
-            rhs = cp.bmat([[rhs_e, C2.T @ Z[:p, p:].T], [Z[:p, p:] @ C2, Z[:p, :p]]]) if p else rhs_e
+            rhs = (
+                cp.bmat([[rhs_e, C2.T @ Z[:p, p:].T], [Z[:p, p:] @ C2, Z[:p, :p]]]) if p else rhs_e
+            )
             vecs.append(cp.vec(Z, order="F"))
         mat = lhs - rhs
         cons.append(0.5 * (mat + mat.T) << -_lmi.SOLVE_MARGIN * sM * np.eye(n + p))
@@ -442,7 +446,7 @@ def discrete_certificate(law: ErrorLaw) -> DiscreteCertificate:
     _lmi.solve(prob, "kappa_d", "the discrete-time dissipativity SDP for κ_d")
     kappa = float(_lmi.value(kap))
     Xbs = []
-    for k, (c, lw) in enumerate(zip(reps, law.laws, strict=True)):
+    for k, (c, _lw) in enumerate(zip(reps, law.laws, strict=True)):
         d = c.subsystem.p + c.subsystem.q2
         Xb = _lmi.sym(_lmi.value(Zs[k])) / mu_cls[k] if d else np.zeros((0, 0))
         Xbs.append(Xb)
@@ -461,7 +465,9 @@ def discrete_certificate(law: ErrorLaw) -> DiscreteCertificate:
         po, qo = net.p_offsets[:-1], net.q2_offsets[:-1]
         P_tot = int(net.p_offsets[-1])
         p_of = [c.subsystem.p for c in reps]
-        X11 = bd([X[:p, :p] for X, p in zip(Xbs, p_of, strict=True)], cls, mu, po, po, (P_tot, P_tot))
+        X11 = bd(
+            [X[:p, :p] for X, p in zip(Xbs, p_of, strict=True)], cls, mu, po, po, (P_tot, P_tot)
+        )
         X12 = bd([X[:p, p:] for X, p in zip(Xbs, p_of, strict=True)], cls, mu, po, qo, (P_tot, Qn))
         X22 = bd([X[p:, p:] for X, p in zip(Xbs, p_of, strict=True)], cls, mu, qo, qo, (Qn, Qn))
         M = net.coupling
@@ -650,7 +656,9 @@ def ruben_weights(lam: np.ndarray) -> tuple[np.ndarray, float, int]:
         if g <= 0:
             continue
         # coefficients of (1 − g z)^{−s}: Γ(s + k)/(Γ(s) k!) g^k, in logs
-        la = special.gammaln(s_ + k) - special.gammaln(s_) - special.gammaln(k + 1) + k * math.log(g)
+        la = (
+            special.gammaln(s_ + k) - special.gammaln(s_) - special.gammaln(k + 1) + k * math.log(g)
+        )
         a = np.exp(la)
         c = np.clip(fftconvolve(c, a)[:K], 0.0, None)
     c = c * math.exp(logc0)
@@ -795,7 +803,9 @@ def moments(law: ErrorLaw, T: int, nu: np.ndarray, e0: np.ndarray, eta: np.ndarr
         idx = (law.n_off[:-1][members][:, None] + np.arange(ni)[None, :]).ravel()
         sq = sla.sqrtm(c.M_bar).real
         lw = law.laws[k]
-        lam_h = max(lam_h, mu_cls[k] * float(np.linalg.eigvalsh(_lmi.sym(sq @ lw.Sigma_h @ sq))[-1]))
+        lam_h = max(
+            lam_h, mu_cls[k] * float(np.linalg.eigvalsh(_lmi.sym(sq @ lw.Sigma_h @ sq))[-1])
+        )
         u_m2 += mu_cls[k] * float(np.sum(ub.mnorm[members] ** 2))
         for j, av in enumerate(a_list):
             blk = av[idx].reshape(members.size, ni)

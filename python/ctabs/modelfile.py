@@ -451,7 +451,9 @@ def _input_lattice(ctx: _Ctx, t: Any, key: str, n: int, widths: np.ndarray) -> n
     return np.ascontiguousarray(pts[order])
 
 
-def _abstraction(ctx: _Ctx, t: dict[str, Any], key: str, n: int, p: int, X_hat: Box):
+def _abstraction(
+    ctx: _Ctx, t: dict[str, Any], key: str, n: int, p: int, X_hat: Box
+) -> AbstractionOptions:
     _check_keys(ctx, t, _ABSTRACTION_KEYS, key)
     widths = counts = None
     if ("widths" in t) == ("counts" in t):

@@ -591,7 +591,7 @@ def _smallest_eps(cl: Closeness, target: float, method: str, norm: str) -> float
 
 
 def _stacked_error_data(
-    model: Model, classes: list[_Class], mode: str, x_hat0: list
+    model: Model, classes: list[_Class], mode: str, x_hat0: list[Any]
 ) -> tuple[np.ndarray, np.ndarray]:
     """The stacked initial error ``e0 = ξ(0) − P ξ̂(0)`` and the cell widths η of the
     quantization (zero where Π moves no reachable point, δ = 0)."""
@@ -784,7 +784,9 @@ def _certify(
     return network, nets, net_errors, timings
 
 
-def _V0(model: Model, classes: list[_Class], netcert: Any, mode: str, x_hat0: list) -> float:
+def _V0(
+    model: Model, classes: list[_Class], netcert: Any, mode: str, x_hat0: list[Any]
+) -> float:
     mu = np.asarray(getattr(netcert, "mu", np.ones(model.N)), dtype=float).reshape(-1)
     if mu.size == 1:
         mu = np.full(model.N, float(mu[0]))
@@ -803,7 +805,7 @@ def _abstract_spec(c: _Class, eps: float, kind: str) -> tuple[Box, Box | None]:
     return safe, target
 
 
-def _masks(c: _Class, P: np.ndarray, safe: Box, target: Box | None) -> tuple:
+def _masks(c: _Class, P: np.ndarray, safe: Box, target: Box | None) -> tuple[Any, ...]:
     centres = np.asarray(c.grid.centers(), dtype=float)
     y = centres @ (c.model.C1 @ P).T
     n_states = c.grid.n_cells + 1
@@ -1331,7 +1333,9 @@ CURVE_KEYS = (
 )
 
 
-def _bound_curve(closeness: dict[str, Closeness], sim: SimulationResult, eps: float) -> dict:
+def _bound_curve(
+    closeness: dict[str, Closeness], sim: SimulationResult, eps: float
+) -> dict[str, Any]:
     """Every bound against ε next to the Monte Carlo estimates of both norms.
 
     Keys: ``sound`` (the smallest sound 2-norm bound), ``sound_inf`` (the smallest sound

@@ -316,7 +316,7 @@ class Controller:
         exactly). :func:`load_controller` reads either back."""
         d = Path(directory)
         a, itf, g = self.abstract, self.interface, self.abstract.grid
-        arrays = {
+        arrays: dict[str, Any] = {
             "policy": np.asarray(a.policy),
             "inputs": np.asarray(a.inputs, dtype=float),
             "lower": np.asarray(g.lower, dtype=float),

@@ -221,10 +221,12 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
             "kushner": ("-.", "tab:purple", "Kushner Thm_1a, corrected (sound, 2-norm)"),
         }
         for name, y in (cv.get("methods") or {}).items():
-            ls, col, lab = styles.get(name, ("-", None, name))
-            ax.plot(e_ax, show(y), ls, color=col, label=lab)
+            ls, color, lab = styles.get(name, ("-", None, name))
+            ax.plot(e_ax, show(y), ls, color=color, label=lab)
         if "paper" in cv:
-            ax.plot(e_ax, show(cv["paper"]), "--", color="tab:orange", label="paper mode (not sound)")
+            ax.plot(
+                e_ax, show(cv["paper"]), "--", color="tab:orange", label="paper mode (not sound)"
+            )
         if "paper_reference" in cv:
             ax.plot(
                 e_ax,
@@ -233,13 +235,13 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
                 color="tab:orange",
                 label=f"paper mode, ||ν̂||∞ = {cv['paper_reference_nu']:.4g} ([paper])",
             )
-        for key, col, lab in (("mc_inf", "k", "∞-norm"), ("mc", "0.45", "2-norm")):
+        for key, color, lab in (("mc_inf", "k", "∞-norm"), ("mc", "0.45", "2-norm")):
             if key not in cv:
                 continue
             ax.fill_between(
-                e_ax, show(cv[f"{key}_lo"]), show(cv[f"{key}_hi"]), color=col, alpha=0.15, lw=0
+                e_ax, show(cv[f"{key}_lo"]), show(cv[f"{key}_hi"]), color=color, alpha=0.15, lw=0
             )
-            ax.plot(e_ax, show(cv[key]), color=col, lw=1.2, label=f"Monte Carlo, {lab} (95 % CI)")
+            ax.plot(e_ax, show(cv[key]), color=color, lw=1.2, label=f"Monte Carlo, {lab} (95 % CI)")
         ax.axvline(eps, color="r", ls="--", lw=1, label=f"chosen ε = {eps:.4g}")
         ax.set_xlabel("ε (log scale)")
         ax.set_ylabel("P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε) (log scale)")
@@ -386,7 +388,10 @@ def _curve_section(add: Any, cc: dict[str, Any], curve: dict[str, Any]) -> None:
             f"{_f(chk['largest_shortfall'])})."
         )
     rows = [
-        (n, e) for n, chk in cc.items() if n in ("paper", "paper_reference") for e in chk["examples"]
+        (n, e)
+        for n, chk in cc.items()
+        if n in ("paper", "paper_reference")
+        for e in chk["examples"]
     ]
     if rows:
         add("")
@@ -534,10 +539,7 @@ def render_report(d: dict[str, Any]) -> str:
                 f"network {spec_words} at every sampling instant kτ, k = 0..{g['horizon']}."
             )
     else:
-        add(
-            f"Paper-mode number (NOT a guarantee, docs/soundness.md): P_abs − P_close = "
-            f"{_p(e2e)}."
-        )
+        add(f"Paper-mode number (NOT a guarantee, docs/soundness.md): P_abs − P_close = {_p(e2e)}.")
     add("")
     add(f"- P_abs (abstraction, ε-deflated spec) = {_p(g['p_abs'])}: {g['p_abs_rule']}.")
     meth = g.get("closeness_method", "kushner")
@@ -588,9 +590,11 @@ def render_report(d: dict[str, Any]) -> str:
     if cc:
         row(
             "closeness bound contradicted by Monte Carlo at ε ∈",
-            lambda x: _ranges(cc[_STATED.get(x, x)]["eps_ranges"])
-            if cc[_STATED.get(x, x)]["contradicted"]
-            else "never",
+            lambda x: (
+                _ranges(cc[_STATED.get(x, x)]["eps_ranges"])
+                if cc[_STATED.get(x, x)]["contradicted"]
+                else "never"
+            ),
         )
     add("")
     pr = d.get("paper_reference")

@@ -85,7 +85,7 @@ class SimulationResult:
     tau: float
     substeps: int
     method: str
-    seed: int
+    seed: int | None
     distance: np.ndarray  # (paths, T+1): ||ζ(kτ) − ζ̂(k)||₂ over the stacked outputs
     distance_inf: np.ndarray  # (paths, T+1): the largest |coordinate| of ζ(kτ) − ζ̂(k)
     concrete_ok: np.ndarray  # (paths,) bool: concrete specification met (safety/reach-avoid)
@@ -240,7 +240,7 @@ def simulate_closed_loop(
     tau: float,
     horizon: int,
     paths: int,
-    seed: int = 0,
+    seed: int | None = 0,
     substeps: int = 1,
     method: str = "exact",
     kind: str = "safety",

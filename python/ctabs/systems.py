@@ -381,11 +381,11 @@ class Network:
         net = cls(subsystems, _zeros_for(subsystems))
         try:
             edges = [(_v.integer(i, "edges"), _v.integer(j, "edges")) for i, j in edges]
-        except (TypeError, ValueError) as e:
-            if isinstance(e, InvalidArgumentError):
+        except (TypeError, ValueError) as exc:
+            if isinstance(exc, InvalidArgumentError):
                 raise
             raise InvalidArgumentError(
-                f"edges: need pairs (i, j) of subsystem indices ({e})", "edges"
+                f"edges: need pairs (i, j) of subsystem indices ({exc})", "edges"
             ) from None
         ws = [1.0] * len(edges) if weights is None else list(weights)
         if len(ws) != len(edges):
