@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import beta
+from scipy.stats import binomtest
 
 from ctabs.exceptions import InvalidArgumentError
 
@@ -26,8 +26,11 @@ def clopper_pearson(successes: int, trials: int, confidence: float = 0.95) -> tu
     -------
     (lower, upper) : tuple of float
         ``lower = Beta⁻¹(α/2; k, n-k+1)`` (0 if k = 0) and
-        ``upper = Beta⁻¹(1-α/2; k+1, n-k)`` (1 if k = n), α = 1 - confidence. The
-        interval covers the true proportion with probability at least ``confidence``.
+        ``upper = Beta⁻¹(1-α/2; k+1, n-k)`` (1 if k = n), α = 1 - confidence, as
+        ``scipy.stats.binomtest(k, n).proportion_ci(method="exact")`` computes them,
+        each moved outwards by its root-finding tolerance (≤ 2.1e-12) so that the
+        interval contains the exact one. It covers the true proportion with probability
+        at least ``confidence``.
     """
     k = int(successes)
     n = int(trials)
@@ -41,7 +44,15 @@ def clopper_pearson(successes: int, trials: int, confidence: float = 0.95) -> tu
         raise InvalidArgumentError(
             f"confidence must be in (0, 1), got {confidence}", argument="confidence"
         )
-    a = 1.0 - confidence
-    lo = 0.0 if k == 0 else float(beta.ppf(a / 2, k, n - k + 1))
-    hi = 1.0 if k == n else float(beta.ppf(1 - a / 2, k + 1, n - k))
+    ci = binomtest(k, n).proportion_ci(confidence_level=float(confidence), method="exact")
+    # SciPy finds the two ends by brentq on the binomial tail (xtol 2e-12, rtol 4 ulp), so
+    # each may sit up to that far on either side of the exact quantile; moving them out
+    # by that much keeps the interval a superset of the exact one (never narrower).
+    lo = 0.0 if k == 0 else float(ci.low) - (_BRENTQ_XTOL + _BRENTQ_RTOL * float(ci.low))
+    hi = 1.0 if k == n else float(ci.high) + (_BRENTQ_XTOL + _BRENTQ_RTOL * float(ci.high))
     return (float(np.clip(lo, 0.0, 1.0)), float(np.clip(hi, 0.0, 1.0)))
+
+
+# scipy.optimize.brentq's default tolerances (what binomtest's exact interval uses)
+_BRENTQ_XTOL = 2e-12
+_BRENTQ_RTOL = 4 * np.finfo(float).eps

@@ -110,17 +110,20 @@ class AffineSubsystem(_SubsystemDims):
     A : array_like, (n, n)
     B : array_like, (n, m)
         Control input matrix.
-    C1 : array_like, (q1, n)
-        External output matrix.
-    C2 : array_like, (q2, n)
-        Internal output matrix (what the neighbours see).
-    D : array_like, (n, p)
-        Internal input matrix. ``p = 0`` (an ``(n, 0)`` array) for no internal input.
+    C1 : array_like, (q1, n), optional
+        External output matrix; default the identity (ζ1 = ξ).
+    C2 : array_like, (q2, n), optional
+        Internal output matrix (what the neighbours see); default none (``q2 = 0``), as
+        in a model file without ``C2``.
+    D : array_like, (n, p), optional
+        Internal input matrix; default none (``p = 0``, an ``(n, 0)`` array), as in a
+        model file without ``D``.
     G : array_like, (n, r)
         Diffusion matrix, ``r`` independent Brownian motions (the paper's ``G ∈ R^n``
-        is ``r = 1``; a 1-D array of length n is taken as that column).
-    b : array_like, (n,)
-        Constant drift.
+        is ``r = 1``; a 1-D array of length n is taken as that column). Required (a
+        keyword after the defaults): pass ``G=0`` for a deterministic subsystem.
+    b : array_like, (n,), optional
+        Constant drift; default 0.
 
     Scalars are accepted everywhere for the scalar (``n = m = 1``) case, as in the
     paper's room model.
@@ -131,11 +134,40 @@ class AffineSubsystem(_SubsystemDims):
         A shape does not fit or an entry is NaN / infinite (the message names the matrix).
     """
 
-    def __init__(self, A: Any, B: Any, C1: Any, C2: Any, D: Any, G: Any, b: Any) -> None:
+    def __init__(
+        self,
+        A: Any,
+        B: Any,
+        C1: Any = None,
+        C2: Any = None,
+        D: Any = None,
+        G: Any = None,
+        b: Any = None,
+    ) -> None:
         A = _as_matrix("A", A, None, None)
         if A.shape[0] != A.shape[1]:
             raise InvalidArgumentError(f"A must be square, got shape {A.shape}", argument="A")
         n = A.shape[0]
+        if G is None:
+            raise InvalidArgumentError(
+                "G: the diffusion matrix is required (G=0 for a deterministic subsystem)",
+                argument="G",
+            )
+        if C1 is None:
+            C1 = np.eye(n)
+        if C2 is None:
+            C2 = np.zeros((0, n))
+        if D is None:
+            D = np.zeros((n, 0))
+        if b is None:
+            b = np.zeros(n)
+        if np.ndim(G) == 0:
+            try:
+                g0: float | None = float(G)
+            except (TypeError, ValueError):
+                g0 = None  # not a number: _as_matrix names G below
+            if g0 == 0.0:
+                G = np.zeros((n, 1))
         self.A = A
         self.B = _as_matrix("B", B, n, None)
         self.C1 = _as_matrix("C1", C1, None, n)
@@ -158,6 +190,70 @@ class AffineSubsystem(_SubsystemDims):
         for arr in (self.A, self.B, self.C1, self.C2, self.D, self.G, self.b):
             arr.setflags(write=False)
         self._key: str | None = None
+
+    @classmethod
+    def from_statespace(
+        cls,
+        sys: Any,
+        *,
+        G: Any,
+        C2: Any = None,
+        D: Any = None,
+        b: Any = None,
+    ) -> AffineSubsystem:
+        """A subsystem from a continuous-time state-space model, e.g. python-control's
+        ``StateSpace`` (any object with ``A``, ``B``, ``C``, ``D`` attributes).
+
+        The mapping: ``sys.A → A``, ``sys.B → B``, ``sys.C → C1`` (the external output
+        ζ1 = C1 ξ). ``sys.D`` is the *feedthrough* of ``y = Cx + Du``, which ctabs'
+        outputs do not have: it must be zero, else refused. It is *not* the internal
+        input matrix ``D`` of ``Eq_5a`` (how the neighbours' outputs enter), which is
+        the argument ``D`` here, like the noise ``G``, the internal output ``C2`` and
+        the drift ``b`` that a state-space model does not carry.
+
+        Parameters
+        ----------
+        sys : object with ``A``, ``B``, ``C``, ``D``
+            A continuous-time model (``sys.dt`` 0 or None when present).
+        G : array_like, (n, r)
+            Diffusion matrix (required; 0 for a deterministic subsystem).
+        C2, D, b : array_like, optional
+            As in :class:`AffineSubsystem` (defaults: no internal output, no internal
+            input, b = 0).
+
+        Raises
+        ------
+        InvalidArgumentError
+            ``sys`` lacks a matrix, is discrete-time, or has a nonzero feedthrough.
+        """
+        mats = {}
+        for k in ("A", "B", "C", "D"):
+            if not hasattr(sys, k):
+                raise InvalidArgumentError(
+                    f"sys: need a state-space model with attributes A, B, C, D (e.g. "
+                    f"control.StateSpace); {type(sys).__name__} has no {k}",
+                    argument="sys",
+                )
+            mats[k] = getattr(sys, k)
+        dt = getattr(sys, "dt", 0)
+        if dt not in (0, None) and dt is not False:
+            raise InvalidArgumentError(
+                f"sys: a discrete-time model (dt = {dt!r}); ctabs takes continuous-time "
+                "subsystems (dt = 0) and samples them itself with τ",
+                argument="sys",
+            )
+        try:
+            feed = np.asarray(mats["D"], dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise InvalidArgumentError(f"sys: D is not numeric: {exc}", argument="sys") from None
+        if feed.size and np.any(feed != 0):
+            raise InvalidArgumentError(
+                "sys: D (the feedthrough of y = Cx + Du) is nonzero; ctabs' outputs are "
+                "ζ1 = C1 ξ without feedthrough. sys.D is not the internal-input matrix D "
+                "of the subsystem (pass that as D=)",
+                argument="sys",
+            )
+        return cls(mats["A"], mats["B"], mats["C"], C2, D, G, b)
 
     # dimensions (n, m, p, q1, q2 from _SubsystemDims) ---------------------------------
     @property
