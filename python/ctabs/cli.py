@@ -24,6 +24,7 @@ import json
 import logging
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 from ctabs.exceptions import CtabsError, ModelFileError
 
