@@ -39,6 +39,7 @@ SOUNDNESS = [
     "tests/test_mut_storage.py",
     "tests/test_mut_kushner.py",
     "tests/test_mut_composition.py",
+    "tests/test_mut_network.py",
     "tests/test_soundness.py",
     "tests/test_storage.py",
     "tests/test_closeness.py",
