@@ -66,7 +66,6 @@ def write_model(
     data: NDArray[np.float64],
     labels: list[tuple[str, NDArray[np.bool_]]],
 ) -> None: ...
-
 def structured_plan(
     lower: NDArray[np.float64],
     upper: NDArray[np.float64],

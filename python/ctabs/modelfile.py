@@ -780,7 +780,7 @@ def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
     if time_unit is not None and (
         not isinstance(time_unit, str) or not time_unit.strip() or len(time_unit) > 20
     ):
-        raise ctx.fail("options.time_unit", "must be a short non-empty string, e.g. \"min\"")
+        raise ctx.fail("options.time_unit", 'must be a short non-empty string, e.g. "min"')
 
     glob: dict[str, Any] = {}
     for sec, allowed in (

@@ -784,9 +784,7 @@ def _certify(
     return network, nets, net_errors, timings
 
 
-def _V0(
-    model: Model, classes: list[_Class], netcert: Any, mode: str, x_hat0: list[Any]
-) -> float:
+def _V0(model: Model, classes: list[_Class], netcert: Any, mode: str, x_hat0: list[Any]) -> float:
     mu = np.asarray(getattr(netcert, "mu", np.ones(model.N)), dtype=float).reshape(-1)
     if mu.size == 1:
         mu = np.full(model.N, float(mu[0]))
