@@ -730,7 +730,10 @@ impl Plan {
 }
 
 struct SyncPtr(*mut f64);
+// SAFETY: the pointer is only written through disjoint per-work-item ranges (the SAFETY
+// comments at each use), and the buffer outlives the parallel loop that shares it.
 unsafe impl Sync for SyncPtr {}
+// SAFETY: as for Sync: no two threads touch the same element.
 unsafe impl Send for SyncPtr {}
 
 /// One 1-D pass along axis `a`: `in_shape[a]` is the grid's count on that axis, the output
