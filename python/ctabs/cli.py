@@ -23,10 +23,12 @@ import argparse
 import json
 import logging
 import sys
+import tempfile
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
-from ctabs.exceptions import CtabsError, ModelFileError
+from ctabs.exceptions import CtabsError, InvalidArgumentError, ModelFileError
 
 __all__ = ["main"]
 
@@ -203,6 +205,12 @@ def _verbosity(p: argparse.ArgumentParser, default: object) -> None:
         help="debug diagnostics on stderr (the default level is info)",
     )
     p.add_argument(
+        "--debug",
+        action="store_true",
+        default=default,
+        help="show the Python traceback of an unexpected error instead of one line",
+    )
+    p.add_argument(
         "-q",
         dest="quietness",
         action="count",
@@ -225,8 +233,55 @@ def _setup_logging(verbose: int, quietness: int) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``ctabs`` command; returns the exit status."""
+    """Entry point of the ``ctabs`` command; returns the exit status.
+
+    Every failure is one line on stderr, ``ctabs: error: …``; an exception ctabs did not
+    foresee too (a bug: ``--debug`` shows its traceback instead).
+    """
     args = _parser().parse_args(argv)
+    try:
+        return _main(args)
+    except (MemoryError, RecursionError) as exc:
+        if getattr(args, "debug", False):
+            raise
+        what = "out of memory" if isinstance(exc, MemoryError) else "nesting too deep"
+        print(f"ctabs: error: {what} ({type(exc).__name__})", file=sys.stderr)
+        return 1
+    except OSError as exc:
+        if getattr(args, "debug", False):
+            raise
+        where = f" {exc.filename}" if exc.filename else ""
+        print(f"ctabs: error: cannot access{where}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
+    except Exception as exc:
+        if getattr(args, "debug", False):
+            raise
+        msg = " ".join(str(exc).split())[:400]
+        print(
+            f"ctabs: error: unexpected {type(exc).__name__}: {msg} (a bug in ctabs: rerun "
+            "with --debug for the traceback and please report it)",
+            file=sys.stderr,
+        )
+        return 1
+
+
+def _writable_dir(path: str) -> int | None:
+    """Create ``path`` (a directory) and probe it with a file; the exit status on failure."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        print(f"ctabs: error: {path} is an existing file, not a directory", file=sys.stderr)
+        return 2
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=p):
+            pass
+    except OSError as exc:
+        print(f"ctabs: error: cannot write to {path}: {exc.strerror or exc}", file=sys.stderr)
+        return 1
+    return None
+
+
+def _main(args: argparse.Namespace) -> int:
     quietness = getattr(args, "quietness", 0)
     if getattr(args, "quiet", False):
         quietness = max(quietness, 1)  # --quiet: warnings and errors only
@@ -243,7 +298,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.paths is not None and args.paths < 1:
                 print("ctabs: error: --paths must be >= 1", file=sys.stderr)
                 return 2
-            out = args.out if args.out is not None else f"out/{model.name}"
+            from ctabs.report import output_name
+
+            out = args.out if args.out is not None else f"out/{output_name(model.name)}"
             res = run(
                 model,
                 out=out,
@@ -292,6 +349,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             from ctabs.pipeline import export_model
 
+            bad = _writable_dir(args.dir)
+            if bad is not None:
+                return bad
             files = export_model(model, args.dir, format=args.format)
             if not args.quiet:
                 for f in files:
@@ -299,6 +359,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ModelFileError as exc:
         print(f"ctabs: error: {exc}", file=sys.stderr)
         return 2
+    except InvalidArgumentError as exc:
+        # bad usage (an option's value, a model value the API refuses), unless the
+        # environment is at fault (an unwritable --out)
+        msg = " ".join(str(exc).split())
+        print(f"ctabs: error: {msg}", file=sys.stderr)
+        return 1 if isinstance(exc.__cause__, OSError) else 2
     except CtabsError as exc:
         msg = " ".join(str(exc).split())
         print(f"ctabs: error: {type(exc).__name__}: {msg}", file=sys.stderr)

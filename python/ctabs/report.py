@@ -7,7 +7,9 @@ into place at the end, so the output directory never holds a half-written result
 from __future__ import annotations
 
 import json
+import logging
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -15,9 +17,19 @@ from typing import Any
 
 import numpy as np
 
+from ctabs.exceptions import InvalidArgumentError
 from ctabs.stats import clopper_pearson
 
-__all__ = ["write_outputs", "render_report", "write_figures", "write_controllers"]
+log = logging.getLogger("ctabs")
+
+__all__ = [
+    "write_outputs",
+    "prepare_output",
+    "output_name",
+    "render_report",
+    "write_figures",
+    "write_controllers",
+]
 
 FIGURES = {
     "trajectories": "fig_trajectories.png",
@@ -27,30 +39,152 @@ FIGURES = {
 }
 
 
+def output_name(name: str) -> str:
+    """``name`` made safe as one path component: letters, digits, ``.``, ``_``, ``-`` kept,
+    anything else (``/``, ``..``, spaces, control characters) replaced by ``_``, no leading
+    dot; ``"model"`` if nothing is left. A model named ``"../escaped"`` stays inside its
+    output folder."""
+    safe = re.sub(r"[^A-Za-z0-9._-]", "_", str(name)).lstrip(".")
+    return safe[:120] or "model"
+
+
+# Free space required in the output's file system before a run starts: results.json,
+# report.md, four PNG figures and the controllers take a few MB on the shipped examples.
+_MIN_FREE_BYTES = 16 << 20
+_RESULTS = "results.json"
+
+
+def _umask() -> int:
+    m = os.umask(0o022)
+    os.umask(m)
+    return m
+
+
+def _stale_siblings(out: Path) -> list[Path]:
+    """Hidden ``.<name>.tmp-<pid>-…`` / ``.old-<pid>-…`` directories next to ``out`` left
+    by a run whose process no longer exists."""
+    stale = []
+    pat = re.compile(rf"^\.{re.escape(out.name)}\.(tmp|old)-(\d+)-")
+    try:
+        entries = list(out.parent.iterdir())
+    except OSError:
+        return []
+    for e in entries:
+        m = pat.match(e.name)
+        if m is None or not e.is_dir():
+            continue
+        pid = int(m.group(2))
+        if pid == os.getpid():
+            continue
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            stale.append(e)
+        except (PermissionError, OverflowError, OSError):
+            pass
+    return stale
+
+
+def _out_error(out: Path, why: str, exc: OSError | None = None) -> InvalidArgumentError:
+    err = InvalidArgumentError(f"out: cannot write the results to {out}: {why}", "out")
+    err.__cause__ = exc
+    return err
+
+
+def prepare_output(out: str | Path) -> Path:
+    """Check, before a run, that ``out`` can receive its results; returns it resolved.
+
+    ``out`` must be a missing path, an empty directory or the directory of an earlier
+    run (it holds ``results.json``); its parent is created (honouring the umask), must
+    be writable and have some free space. Hidden temporary directories left next to
+    ``out`` by an interrupted run are removed.
+
+    Raises
+    ------
+    InvalidArgumentError
+        Naming ``out`` and the reason. When the reason is the environment (permissions,
+        a full disk, a path below a regular file) its ``__cause__`` is the ``OSError``.
+    """
+    out = Path(out).expanduser().resolve()
+    if out.exists() and not out.is_dir():
+        raise _out_error(out, "it is an existing file, not a directory (it is left untouched)")
+    if out.is_dir():
+        try:
+            content = [c.name for c in out.iterdir()]
+        except OSError as exc:
+            raise _out_error(out, exc.strerror or str(exc), exc) from exc
+        if content and _RESULTS not in content:
+            raise _out_error(
+                out,
+                "it is a non-empty directory that does not hold an earlier ctabs result "
+                "(no results.json); choose a new or empty directory",
+            )
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except FileExistsError as exc:
+        raise _out_error(out, "a parent of it is an existing file", exc) from exc
+    except NotADirectoryError as exc:
+        raise _out_error(out, "a parent of it is a regular file", exc) from exc
+    except OSError as exc:
+        raise _out_error(out, exc.strerror or str(exc), exc) from exc
+    for d in _stale_siblings(out):
+        shutil.rmtree(d, ignore_errors=True)
+        log.info("removed %s, left by an interrupted run", d)
+    try:
+        probe = Path(tempfile.mkdtemp(prefix=f".{out.name}.probe-{os.getpid()}-", dir=out.parent))
+        try:
+            with open(probe / "probe", "wb") as fh:
+                fh.write(b"\0" * 4096)
+                fh.flush()
+                os.fsync(fh.fileno())
+        finally:
+            shutil.rmtree(probe, ignore_errors=True)
+        free = shutil.disk_usage(out.parent).free
+    except OSError as exc:
+        raise _out_error(out, exc.strerror or str(exc), exc) from exc
+    if free < _MIN_FREE_BYTES:
+        raise _out_error(
+            out,
+            f"only {free} bytes free on its file system (at least {_MIN_FREE_BYTES} needed)",
+            OSError(28, "No space left on device"),
+        )
+    return out
+
+
 def write_outputs(result: Any, model: Any, out: str | Path) -> Path:
     """Write results.json, report.md and the figures into ``out`` atomically.
+
+    ``out`` is checked first as by :func:`prepare_output` (an existing file is never
+    replaced). Everything goes to a hidden temporary directory next to ``out``, renamed
+    into place at the end; a run interrupted before that leaves the temporary directory
+    behind, and the next run to the same ``out`` removes it. Directories are created with
+    the umask's permissions.
 
     Returns
     -------
     Path
         The output directory.
     """
-    out = Path(out).resolve()
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    out = prepare_output(out)
+    pid = os.getpid()
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-{pid}-", dir=out.parent))
     try:
+        # mkdtemp makes 0700; the result is an ordinary directory for its owner's umask.
+        os.chmod(tmp, 0o777 & ~_umask())
         figs = write_figures(result, model, tmp)
         data = dict(result.to_dict())
         data["figures"] = figs
         data["controllers"] = write_controllers(result, tmp / "controllers")
-        with open(tmp / "results.json", "w", encoding="utf-8") as fh:
+        with open(tmp / _RESULTS, "w", encoding="utf-8") as fh:
             json.dump(data, fh, indent=2, ensure_ascii=False, allow_nan=False)
             fh.write("\n")
         (tmp / "report.md").write_text(render_report(data), encoding="utf-8")
         old = None
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+        if out.is_dir():
+            old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-{pid}-", dir=out.parent))
             os.rename(out, old / "x")
+        elif out.exists():
+            raise _out_error(out, "it became an existing file during the run (left untouched)")
         os.rename(tmp, out)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
