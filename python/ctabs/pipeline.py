@@ -818,6 +818,46 @@ def _masks(c: _Class, P: np.ndarray, safe: Box, target: Box | None) -> tuple[Any
     return safe_mask, tmask
 
 
+def _check_run_args(
+    model: Any, mode: Any, simulate: Any, paths: Any, seed: Any, quiet: Any, engine: Any
+) -> None:
+    """The arguments of :func:`run_model`, and the Monte Carlo's memory, checked before
+    any work."""
+    from ctabs import _validation as v
+    from ctabs.simulate import check_monte_carlo_memory
+
+    if not isinstance(model, Model):
+        raise InvalidArgumentError(
+            f"model: need a ctabs.Model (from ctabs.load_model), got {type(model).__name__}",
+            "model",
+        )
+    if mode is not None:
+        v.choice(mode, "mode", ("sound", "paper"))
+    for name, flag in (("simulate", simulate), ("quiet", quiet)):
+        if not isinstance(flag, bool | np.bool_):
+            raise InvalidArgumentError(f"{name}: need True or False, got {flag!r}", name)
+    if paths is not None:
+        paths = v.integer(paths, "paths", minimum=1)
+    v.seed(seed)
+    v.choice(engine, "engine", ("auto", "sparse", "structured"))
+    if simulate:
+        so = model.simulation
+        subs = model.subsystems
+        rep_sub = subs[min(so.representative, len(subs) - 1)]
+        check_monte_carlo_memory(
+            paths=so.paths if paths is None else paths,
+            horizon=model.spec.horizon,
+            substeps=so.substeps,
+            n_states=sum(s.n for s in subs),
+            n_noise=sum(s.G.shape[1] for s in subs),
+            n_coupling=sum(s.q2 for s in subs),
+            n_inputs=sum(s.m for s in subs),
+            n_subsystems=len(subs),
+            n_record=so.plot_paths,
+            record_dim=rep_sub.n,
+        )
+
+
 def run_model(
     model: Model,
     *,
@@ -851,12 +891,11 @@ def run_model(
     RunResult
         ``to_dict()`` is the content of ``results.json``.
     """
+    _check_run_args(model, mode, simulate, paths, seed, quiet, engine)
     ct = _ctabs()
     progress = Progress(quiet)
     t_all = time.perf_counter()
     mode = mode or model.mode
-    if mode not in ("sound", "paper"):
-        raise InvalidArgumentError(f"mode must be 'sound' or 'paper', got {mode!r}", "mode")
     other = "paper" if mode == "sound" else "sound"
     spec = model.spec
     T = spec.horizon
@@ -1455,7 +1494,18 @@ def run(
     temporary directory next to ``out`` and renamed into place at the end, so ``out``
     never holds a half-written result.
     """
+    if not isinstance(path_or_model, str | Path | Model):
+        raise InvalidArgumentError(
+            "path_or_model: need a model file path or a ctabs.Model, got "
+            f"{type(path_or_model).__name__}",
+            "path_or_model",
+        )
     model = path_or_model if isinstance(path_or_model, Model) else load_model(path_or_model)
+    if out is not None:
+        from ctabs.report import prepare_output
+
+        # An unwritable or unsafe --out must fail now, not after the whole run.
+        prepare_output(out)
     result = run_model(model, mode=mode, quiet=quiet, **kw)
     if out is not None:
         from ctabs.report import write_outputs
