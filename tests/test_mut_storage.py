@@ -234,8 +234,10 @@ def test_d_tilde_term_at_corners_of_w_hat(case):
 
 
 def _d_term(cert):
-    return cert.rho_gain * np.linalg.norm(cert.D_tilde, 2) * np.linalg.norm(
-        np.max(np.abs(cert.W_hat), axis=0)
+    return (
+        cert.rho_gain
+        * np.linalg.norm(cert.D_tilde, 2)
+        * np.linalg.norm(np.max(np.abs(cert.W_hat), axis=0))
     )
 
 
