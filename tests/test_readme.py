@@ -33,6 +33,19 @@ def test_setup_commands_are_what_ci_runs() -> None:
     assert norm.strip() == test_cmd
 
 
+def test_lint_commands_are_what_ci_runs() -> None:
+    """The README's Development section lists exactly the checks dev/lint.sh runs, and the
+    test command (which CI runs) runs dev/lint.sh before the tests."""
+    section = README.split("## Development", 1)[1]
+    listed = re.findall(r"```sh\n(.*?)```", section, flags=re.S)[1].strip().splitlines()
+    script = (ROOT / "dev" / "lint.sh").read_text(encoding="utf-8").splitlines()
+    skip = ("#", "set ", "cd ", "start=", "echo ")
+    run = [line for line in script if line.strip() and not line.startswith(skip)]
+    assert listed == run
+    steps = [step.strip() for step in _blocks("sh")[1].split("&&")]
+    assert steps.index("bash dev/lint.sh") < steps.index("cargo test --release")
+
+
 def test_full_model_example_is_the_shipped_case_study() -> None:
     section = README.split("### Full example", 1)[1]
     block = re.search(r"```toml\n(.*?)```", section, flags=re.S)
