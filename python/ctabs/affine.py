@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ctabs import _core
+from ctabs._validation import _numeric_array
 from ctabs.exceptions import InvalidArgumentError
 from ctabs.grid import Grid, as_matrix, as_vector
 from ctabs.mdp import FiniteMDP, _memory_limit
@@ -113,14 +114,14 @@ def build_affine_mdp(
     A = as_matrix(A_tilde, "A_tilde", dim)
     if A.shape != (dim, dim):
         raise InvalidArgumentError(f"A_tilde: need shape ({dim}, {dim}), got {A.shape}", "A_tilde")
-    Bt = np.asarray(B_tilde, dtype=float)
+    Bt = _numeric_array(B_tilde, "B_tilde")
     if Bt.ndim == 1 and Bt.shape[0] == dim:
         Bt = Bt[:, None]
     B = as_matrix(Bt, "B_tilde")
     if B.shape[0] != dim:
         raise InvalidArgumentError(f"B_tilde: need shape ({dim}, m), got {B.shape}", "B_tilde")
     m = B.shape[1]
-    U = np.asarray(inputs, dtype=float)
+    U = _numeric_array(inputs, "inputs")
     if U.ndim == 1 and m == 1:
         U = U[:, None]
     U = as_matrix(U, "inputs", m)

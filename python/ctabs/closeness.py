@@ -71,23 +71,13 @@ def _bound(
 
 
 def _args(eps: Any, horizon: Any, nu_hat_sup: Any, V0: Any) -> tuple[float, int, float, float]:
-    try:
-        e = float(eps)
-        nu = float(nu_hat_sup)
-        v0 = float(V0)
-    except (TypeError, ValueError) as exc:
-        raise InvalidArgumentError(f"non-numeric argument: {exc}") from exc
-    if not (math.isfinite(e) and e > 0):
-        raise InvalidArgumentError(f"eps must be > 0, got {eps}", argument="eps")
-    if isinstance(horizon, bool) or int(horizon) != horizon or int(horizon) < 0:
-        raise InvalidArgumentError(
-            f"horizon must be an integer >= 0, got {horizon}", argument="horizon"
-        )
-    if not (math.isfinite(nu) and nu >= 0):
-        raise InvalidArgumentError(f"nu_hat_sup must be >= 0, got {nu_hat_sup}", "nu_hat_sup")
-    if not (math.isfinite(v0) and v0 >= 0):
-        raise InvalidArgumentError(f"V0 must be >= 0, got {V0}", argument="V0")
-    return e, int(horizon), nu, v0
+    from ctabs import _validation as v
+
+    e = v.positive(eps, "eps")
+    h = v.horizon(horizon)
+    nu = v.positive(nu_hat_sup, "nu_hat_sup", allow_zero=True)
+    v0 = v.positive(V0, "V0", allow_zero=True)
+    return e, h, nu, v0
 
 
 def kushner_kappa(cert: NetworkCertificate) -> float:

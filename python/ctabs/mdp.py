@@ -18,6 +18,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from ctabs import _core
+from ctabs._validation import _numeric_array
 from ctabs.exceptions import InvalidArgumentError
 from ctabs.grid import Grid, as_matrix, as_vector
 
@@ -271,7 +272,11 @@ class FiniteMDP:
             raise InvalidArgumentError(f"data: not an array of numbers ({e})", "data") from None
         if np.ndim(data) != 1:
             raise InvalidArgumentError(f"data: need a 1-D array, got {np.shape(data)}", "data")
-        if not isinstance(n_internal, int | np.integer) or n_internal < 1:
+        if (
+            isinstance(n_internal, bool)
+            or not isinstance(n_internal, int | np.integer)
+            or n_internal < 1
+        ):
             raise InvalidArgumentError(
                 f"n_internal: need an int >= 1, got {n_internal!r}", "n_internal"
             )
@@ -718,8 +723,10 @@ def _eye_if_scalar(x: ArrayLike, dim: int, name: str) -> ArrayLike:
     if np.ndim(x) != 0:
         return x
     try:
+        if isinstance(x, str | bytes | bool | np.bool_):
+            raise TypeError
         return np.eye(dim) * float(x)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise InvalidArgumentError(f"{name}: not a number or matrix: {x!r}", name) from None
 
 
@@ -824,13 +831,13 @@ def build_mdp(
             f"{missing}: `D_tilde` and `w_points` go together (give both or neither)", missing
         )
     if D_tilde is not None and w_points is not None:
-        Dt = np.asarray(_eye_if_scalar(D_tilde, dim, "D_tilde"), dtype=float)
+        Dt = _numeric_array(_eye_if_scalar(D_tilde, dim, "D_tilde"), "D_tilde")
         if Dt.ndim == 1 and dim == 1:
             Dt = Dt[None, :]
         Dt = as_matrix(Dt, "D_tilde")
         if Dt.shape[0] != dim:
             raise InvalidArgumentError(f"D_tilde: need shape ({dim}, p), got {Dt.shape}", "D_tilde")
-        Wa = np.asarray(w_points, dtype=float)
+        Wa = _numeric_array(w_points, "w_points")
         if Wa.ndim == 1 and Dt.shape[1] == 1:
             Wa = Wa[:, None]
         W = as_matrix(Wa, "w_points", Dt.shape[1])
