@@ -35,10 +35,10 @@ def test_paper_ring_100():
     nc = ctabs.compose(net, c)
     assert nc.holds and nc.mode == "paper"
     assert np.all(nc.mu == 1.0)
-    assert nc.kappa == pytest.approx(c.kappa)
-    assert nc.rho_gain == pytest.approx(20.0)  # ρ_ext(s) = 20 s
+    assert nc.kappa == c.kappa
+    assert nc.rho_gain == pytest.approx(20.0, rel=1e-12, abs=0)  # ρ_ext(s) = 20 s
     assert f"{nc.psi:.2e}" == "1.17e-08"
-    assert nc.alpha_gain == pytest.approx(1.0)
+    assert nc.alpha_gain == pytest.approx(1.0, rel=1e-12, abs=0)
     # Con_1a eigenvalues are X̄11 λ(M)² + X̄22 over the ring's spectrum
     lam = c.X_bar11[0, 0] * ring_eigs(100) ** 2 + c.X_bar22[0, 0]
     assert nc.margin == pytest.approx(lam.max(), rel=1e-9)
@@ -51,10 +51,11 @@ def test_sound_ring_100_joint():
     net = ctabs.Network.ring(room(), 100)
     nc = ctabs.compose(net, c)
     assert nc.holds and nc.joint
-    assert nc.psi == pytest.approx(100 * c.psi, rel=1e-6)  # μ = 1/c = 1 is optimal
+    # μ = 1/c = 1 is optimal; compose rescales the solver's μ to min μ_i c_i = 1 exactly
+    assert nc.psi == pytest.approx(100 * c.psi, rel=1e-12, abs=0)
     assert f"{nc.psi:.4f}" == "0.1324"
-    assert nc.kappa == pytest.approx(0.499, abs=1e-6)
-    assert nc.rho_gain == pytest.approx(20.0, rel=1e-6)
+    assert nc.kappa == c.kappa  # κ̄ + e^{−κ̂τ} = 0.499 + 6e-9
+    assert nc.rho_gain == pytest.approx(20.0, rel=1e-12, abs=0)
     # the X̄ returned satisfies Con_1a: check with the closed-form spectrum
     Xb = nc.certificates[0].X_bar
     mu = nc.mu[0]
@@ -79,6 +80,7 @@ def test_violating_network_is_rejected_with_its_eigenvalue():
     # and the sparse path rejects it too
     with pytest.raises(CompositionError) as ei:
         ctabs.compose(net, c, mu=1.0, method="sparse")
+    # eigsh's estimate of the (positive) eigenvalue is computed with tol = 1e-8
     assert ei.value.max_eigenvalue == pytest.approx(expected, rel=1e-6)
     nc = ctabs.compose(net, c, mu=1.0, raise_on_failure=False)
     assert not nc.holds
@@ -107,14 +109,17 @@ def test_identical_subsystems_equal_per_subsystem_results():
         a = ctabs.compose(net, shared, mu=mu)
         b = ctabs.compose(net, separate, mu=mu)
         for nc in (a, b):
-            assert nc.kappa == pytest.approx(shared.kappa)
-            assert nc.psi == pytest.approx(N * mu * shared.psi, rel=1e-12)
-            assert nc.rho_gain == pytest.approx(math.sqrt(N) * mu * shared.rho_gain)
-            assert nc.alpha_gain == pytest.approx(mu * shared.alpha_gain)
+            assert nc.kappa == shared.kappa
+            assert nc.psi == pytest.approx(N * mu * shared.psi, rel=1e-12, abs=0)
+            rho = math.sqrt(N) * mu * shared.rho_gain
+            assert nc.rho_gain == pytest.approx(rho, rel=1e-12, abs=0)
+            assert nc.alpha_gain == pytest.approx(mu * shared.alpha_gain, rel=1e-12, abs=0)
         assert a.margin == pytest.approx(b.margin, rel=1e-12)
     ja = ctabs.compose(net, shared)
     jb = ctabs.compose(net, separate)
-    assert ja.psi == pytest.approx(jb.psi, rel=1e-6)
+    # separate objects are separate classes of the joint SDP: their μ agree to the
+    # solver's accuracy (Clarabel, 1e-8 relative), not to rounding
+    assert ja.psi == pytest.approx(jb.psi, rel=1e-6, abs=0)
 
 
 def test_certificate_for_another_subsystem_is_refused():
@@ -134,8 +139,8 @@ def test_sparse_check_large_ring(N):
     net = ctabs.Network.ring(room(), N)
     nc = ctabs.compose(net, c)  # beyond the joint-SDP size: μ = 1/c and a sparse check
     assert nc.holds and not nc.joint
-    assert nc.psi == pytest.approx(N * c.psi)
-    assert nc.rho_gain == pytest.approx(math.sqrt(N) * 2.0)
+    assert nc.psi == pytest.approx(N * c.psi, rel=1e-12, abs=0)
+    assert nc.rho_gain == pytest.approx(math.sqrt(N) * 2.0, rel=1e-12, abs=0)
     lam_max = c.X_bar11[0, 0] * 4 + c.X_bar22[0, 0]
     assert nc.margin >= lam_max * (1 + 1e-9)  # a sound upper bound of λ_max
     ch = ctabs.compose(net, c, method="cholesky")
@@ -215,7 +220,7 @@ def test_network_certificate_to_dict():
     d = nc.to_dict()
     json.dumps(d)
     assert d["certificates"][0]["members"] == "all"
-    assert d["mu"] == pytest.approx(1.0)
+    assert d["mu"] == pytest.approx(1.0, rel=1e-12, abs=0)
 
 
 def test_joint_sdp_with_matrix_blocks():
@@ -249,7 +254,7 @@ def test_joint_sdp_with_matrix_blocks():
     # the returned X̄ still satisfy Eq_8a (with_X_bar re-verifies)
     for c in nc.classes:
         c.with_X_bar(c.X_bar)
-    assert nc.alpha_gain >= 1 - 1e-6
+    assert nc.alpha_gain >= 1 - 1e-12  # μ is rescaled to min μ_i c_i = 1
 
 
 def sla_block(mats):
@@ -278,7 +283,9 @@ def test_simulation_function_value():
     nc = ctabs.compose(ctabs.Network.ring(room(), 4), cert("sound"), mu=2.0)
     x = np.array([20.1, 20.5, 20.9, 20.0])
     xh = np.array([20.0, 20.5, 21.0, 20.2])
-    assert nc.simulation_function(x, xh) == pytest.approx(2.0 * np.sum((x - xh) ** 2))
+    assert nc.simulation_function(x, xh) == pytest.approx(
+        2.0 * np.sum((x - xh) ** 2), rel=1e-12, abs=0
+    )
     with pytest.raises(InvalidArgumentError):
         nc.simulation_function(x[:3], xh)
 
@@ -295,4 +302,4 @@ def test_gershgorin_joint_synthesis_rescues_large_networks(kind):
     Xb = nc.classes[0].X_bar
     # independent check: Gershgorin rows of z11 MᵀM + z12(M + Mᵀ) + z22 I (interior rows)
     assert 4 * abs(Xb[0, 0]) + 4 * abs(Xb[0, 1]) + Xb[1, 1] <= 0
-    assert nc.psi == pytest.approx(N * c.psi, rel=1e-6)  # μ = 1/c stays optimal
+    assert nc.psi == pytest.approx(N * c.psi, rel=1e-12, abs=0)  # μ = 1/c stays optimal

@@ -238,8 +238,9 @@ def test_paper_constants_violate_the_inequality():
     w = np.array([20.5])
     lhs, mean = exact_expected_storage(room, cert, x, x, x, w, w)
     rhs = certificate_rhs(cert, x, x, np.zeros(1), w, w)
-    assert lhs == pytest.approx(1.303e-3, rel=1e-3)
-    assert rhs == pytest.approx(1.17e-10, rel=1e-2)
+    # against the printed values, given to 4 and 3 significant digits
+    assert lhs == pytest.approx(1.303e-3, rel=1e-3, abs=0)
+    assert rhs == pytest.approx(1.17e-10, rel=1e-2, abs=0)
     assert lhs > 1e6 * rhs
 
 
@@ -285,8 +286,12 @@ def test_ou_moments_match_scalar_closed_form():
     mean, cov = one_period_moments(
         np.array([[a]]), np.array([u]), np.array([[g]]), np.array([x0]), tau
     )
-    assert mean[0] == pytest.approx(math.exp(a * tau) * x0 + u * (math.exp(a * tau) - 1) / a)
-    assert cov[0, 0] == pytest.approx(g * g * (math.exp(2 * a * tau) - 1) / (2 * a))
+    assert mean[0] == pytest.approx(
+        math.exp(a * tau) * x0 + u * (math.exp(a * tau) - 1) / a, rel=1e-12, abs=0
+    )
+    assert cov[0, 0] == pytest.approx(
+        g * g * (math.exp(2 * a * tau) - 1) / (2 * a), rel=1e-12, abs=0
+    )
 
 
 # network level ---------------------------------------------------------------------------

@@ -30,9 +30,9 @@ def room_cert(mode, **kw):
 
 def test_room_model_matches_spec():
     r = room()
-    assert r.A[0, 0] == pytest.approx(-0.105)
-    assert r.B[0, 0] == pytest.approx(0.5)
-    assert r.b[0] == pytest.approx(-0.005)
+    assert r.A[0, 0] == pytest.approx(-0.105, rel=1e-12, abs=0)
+    assert r.B[0, 0] == pytest.approx(0.5, rel=1e-12, abs=0)
+    assert r.b[0] == pytest.approx(-0.005, rel=1e-12, abs=0)
     assert (r.n, r.m, r.p, r.q1, r.q2, r.r) == (1, 1, 1, 1, 1, 1)
 
 
@@ -45,10 +45,13 @@ def test_paper_mode_case_study_numbers():
     assert round(c.kappa, 2) == 0.5  # printed κ_i = 0.5
     assert c.rho_gain == pytest.approx(2.0, rel=1e-12)  # ρ_ext,i(s) = 2s
     assert f"{c.psi:.2e}" == "1.17e-10"
-    assert c.alpha_gain == pytest.approx(1.0)
+    assert c.alpha_gain == pytest.approx(1.0, rel=1e-12, abs=0)
     # Eq_22
-    assert c.X_bar11[0, 0] == pytest.approx(decay * TAU * ETA**2, rel=1e-12)
-    assert c.X_bar22[0, 0] == pytest.approx(-PI * decay * TAU * THETA**2 * T_H**2, rel=1e-12)
+    # X̄11 ≈ 1.2e-12: abs=0, or the default absolute tolerance (1e-12) would pass 0
+    assert c.X_bar11[0, 0] == pytest.approx(decay * TAU * ETA**2, rel=1e-12, abs=0)
+    assert c.X_bar22[0, 0] == pytest.approx(
+        -PI * decay * TAU * THETA**2 * T_H**2, rel=1e-12, abs=0
+    )
     assert c.X_bar12[0, 0] == 0.0 and c.X_bar21[0, 0] == 0.0
     assert c.kappa_hat == KT  # the paper keeps the full κ̃
     assert c.mode == "paper" and "NOT a guarantee" in c.assumptions()
@@ -57,16 +60,17 @@ def test_paper_mode_case_study_numbers():
 def test_sound_mode_case_study_numbers():
     c = room_cert("sound")
     assert c.j == 3  # B F, D and b are all nonzero
-    assert c.kappa_hat == pytest.approx(KT - 3.0)  # 188.8
+    assert c.kappa_hat == pytest.approx(KT - 3.0, rel=1e-12, abs=0)  # 188.8
     kh = KT - 3.0
     phi = (1 - math.exp(-kh * TAU)) / kh
-    assert c.phi == pytest.approx(phi, rel=1e-12)
+    assert c.phi == pytest.approx(phi, rel=1e-12, abs=0)
     expected_psi = phi * (0.5**2 + PI * 0.005**2)
-    assert c.psi == pytest.approx(expected_psi, rel=1e-12)
+    assert c.psi == pytest.approx(expected_psi, rel=1e-12, abs=0)
     assert f"{c.psi:.3e}" == "1.324e-03"
-    assert c.kappa == pytest.approx(0.499, abs=1e-6)
-    assert c.rho_gain == pytest.approx(2.0)
-    assert c.Q[0, 0] == pytest.approx(-0.21) and c.H[0, 0] == pytest.approx(0.1)
+    assert c.kappa == pytest.approx(KBAR + math.exp(-kh * TAU), rel=1e-12, abs=0)
+    assert c.rho_gain == pytest.approx(2.0, rel=1e-12, abs=0)
+    assert c.Q[0, 0] == pytest.approx(-0.21, rel=1e-12, abs=0)
+    assert c.H[0, 0] == pytest.approx(0.1, rel=1e-12, abs=0)
     assert c.mode == "sound" and c.assumptions().startswith("sound")
 
 
@@ -132,6 +136,8 @@ def test_k_max_gives_the_largest_kappa_tilde_scalar():
     sub = ctabs.AffineSubsystem(a, b, 1, 1, 0.05, 0.5, -0.005)
     c = ctabs.synthesize_storage(sub, 0.1, X=(20, 21), X_hat=(20, 21), k_max=k)
     assert abs(c.K[0, 0]) <= k
+    # the bisection stops at a relative width of 1e-6 and every candidate LMI is solved
+    # tightened by SOLVE_MARGIN (1e-7, times 10 on ‖Y‖): 1e-4 covers both
     assert c.kappa_tilde == pytest.approx(-2 * a + 2 * abs(b) * k, rel=1e-4)
 
 
@@ -199,11 +205,11 @@ def test_paper_mode_general_formulas_with_delta():
     c0 = room_cert("paper")
     c1 = room_cert("paper", delta=0.01, eta_bar=(0.5, 1.0, 1.0))
     # after Thm_3a: ρ = γ((1 + 1/η̄)(1 + η̄')(1 + η̄'') s), ψ gains γ((1 + η̄)δ)
-    assert c1.rho_gain == pytest.approx(2.0 * 3 * 2 * 2)
-    assert c1.psi == pytest.approx(c0.psi + 2.0 * 1.5 * 0.01)
+    assert c1.rho_gain == pytest.approx(2.0 * 3 * 2 * 2, rel=1e-12, abs=0)
+    assert c1.psi == pytest.approx(c0.psi + 2.0 * 1.5 * 0.01, rel=1e-12, abs=0)
     s1 = room_cert("sound", delta=0.01)
-    assert s1.psi == pytest.approx(room_cert("sound").psi + 2.0 * 0.01)
-    assert s1.rho_gain == pytest.approx(2.0)
+    assert s1.psi == pytest.approx(room_cert("sound").psi + 2.0 * 0.01, rel=1e-12, abs=0)
+    assert s1.rho_gain == pytest.approx(2.0, rel=1e-12, abs=0)
 
 
 # errors ------------------------------------------------------------------------------
@@ -331,6 +337,7 @@ def test_bad_arguments():
 def test_pi_auto_minimizes_psi():
     auto = room_cert("sound", pi="auto")
     grid = [room_cert("sound", pi=p).psi for p in (0.1, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0)]
+    # the bounded scalar search stops at xatol = 1e-6 in log π
     assert auto.psi <= min(grid) * (1 + 1e-6)
     # it is close to the exact one-step second moment 1.303e-3 (docs/soundness.md, item 1)
     assert 1.303e-3 < auto.psi < 1.31e-3
