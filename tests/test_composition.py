@@ -4,6 +4,7 @@ identical subsystems, the sparse checks against dense eigenvalues, Con111 and Co
 from __future__ import annotations
 
 import math
+import re
 
 import ctabs
 import numpy as np
@@ -12,6 +13,12 @@ import scipy.sparse as sp
 from ctabs.exceptions import CompositionError, InvalidArgumentError
 
 KT, TAU = 191.8, 0.1
+
+
+def names(ei, arg):
+    """The error names the argument, as an attribute and in its message."""
+    assert ei.value.argument == arg, (ei.value.argument, arg)
+    assert re.search(rf"(?<!\w){re.escape(arg)}(?!\w)", str(ei.value)), (arg, str(ei.value))
 
 
 def room():
@@ -125,12 +132,15 @@ def test_identical_subsystems_equal_per_subsystem_results():
 def test_certificate_for_another_subsystem_is_refused():
     other = ctabs.AffineSubsystem(-0.2, 0.5, 1.0, 1.0, 0.05, 0.5, -0.005)
     c = ctabs.synthesize_storage(other, TAU, X=(20, 21), X_hat=(20, 21), kappa_tilde=KT)
-    with pytest.raises(InvalidArgumentError):
+    with pytest.raises(InvalidArgumentError) as ei:
         ctabs.compose(ctabs.Network.ring(room(), 5), c)
-    with pytest.raises(InvalidArgumentError):
+    names(ei, "certificates")
+    with pytest.raises(InvalidArgumentError) as ei:
         ctabs.compose(ctabs.Network.ring(room(), 5), [cert()] * 4)
-    with pytest.raises(InvalidArgumentError):
+    names(ei, "certificates")
+    with pytest.raises(InvalidArgumentError) as ei:
         ctabs.compose(ctabs.Network.ring(room(), 3), [cert(), cert("paper"), cert()])
+    names(ei, "certificates")
 
 
 @pytest.mark.parametrize("N", [1000, 5000, 200_000])
@@ -286,8 +296,9 @@ def test_simulation_function_value():
     assert nc.simulation_function(x, xh) == pytest.approx(
         2.0 * np.sum((x - xh) ** 2), rel=1e-12, abs=0
     )
-    with pytest.raises(InvalidArgumentError):
+    with pytest.raises(InvalidArgumentError) as ei:
         nc.simulation_function(x[:3], xh)
+    names(ei, "x")
 
 
 @pytest.mark.parametrize("kind", ["ring", "line"])

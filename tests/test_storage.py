@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 
 import ctabs
 import numpy as np
@@ -14,6 +15,12 @@ from ctabs.exceptions import ConditionError, InvalidArgumentError
 # case study (the paper's section `case study`)
 ETA, BETA, THETA, T_H, T_E = 0.05, 0.005, 0.01, 50.0, -1.0
 TAU, KT, PI, KBAR = 0.1, 191.8, 1.0, 0.499
+
+
+def names(ei, arg):
+    """The error names the argument, as an attribute and in its message."""
+    assert ei.value.argument == arg, (ei.value.argument, arg)
+    assert re.search(rf"(?<!\w){re.escape(arg)}(?!\w)", str(ei.value)), (arg, str(ei.value))
 
 
 def room():
@@ -49,9 +56,7 @@ def test_paper_mode_case_study_numbers():
     # Eq_22
     # X̄11 ≈ 1.2e-12: abs=0, or the default absolute tolerance (1e-12) would pass 0
     assert c.X_bar11[0, 0] == pytest.approx(decay * TAU * ETA**2, rel=1e-12, abs=0)
-    assert c.X_bar22[0, 0] == pytest.approx(
-        -PI * decay * TAU * THETA**2 * T_H**2, rel=1e-12, abs=0
-    )
+    assert c.X_bar22[0, 0] == pytest.approx(-PI * decay * TAU * THETA**2 * T_H**2, rel=1e-12, abs=0)
     assert c.X_bar12[0, 0] == 0.0 and c.X_bar21[0, 0] == 0.0
     assert c.kappa_hat == KT  # the paper keeps the full κ̃
     assert c.mode == "paper" and "NOT a guarantee" in c.assumptions()
@@ -308,30 +313,33 @@ def test_bad_arguments():
             np.eye(2),
             [0, 0],
         )
-    assert ei.value.argument == "A"
+    names(ei, "A")
     with pytest.raises(InvalidArgumentError) as ei:
         ctabs.AffineSubsystem(
             np.eye(2), np.eye(3), np.eye(2), np.eye(2), np.zeros((2, 0)), np.eye(2), [0, 0]
         )
-    assert ei.value.argument == "B"
+    names(ei, "B")
     with pytest.raises(InvalidArgumentError) as ei:
         ctabs.AffineSubsystem(
             np.eye(2), np.eye(2), np.eye(2), np.eye(2), np.zeros((2, 0)), np.eye(2), [0, 0, 0]
         )
-    assert ei.value.argument == "b"
+    names(ei, "b")
     with pytest.raises(InvalidArgumentError) as ei:
         room_cert("sound", X=(21, 20))
-    assert ei.value.argument == "X"
+    names(ei, "X")
     with pytest.raises(InvalidArgumentError) as ei:
         room_cert("wrong")
+    names(ei, "mode")
     with pytest.raises(InvalidArgumentError) as ei:
         room_cert("sound", D_tilde=0.1)
-    assert ei.value.argument == "W_hat"
-    with pytest.raises(InvalidArgumentError):
+    names(ei, "W_hat")
+    with pytest.raises(InvalidArgumentError) as ei:
         ctabs.synthesize_storage(room(), 0.1, X=(20, 21), X_hat=(20, 21))
+    names(ei, "kappa_tilde")
     with pytest.raises(InvalidArgumentError) as ei:
         ctabs.synthesize_storage(room(), -1.0, X=(20, 21), X_hat=(20, 21), kappa_tilde=KT)
-    assert ei.value.argument == "tau"
+    names(ei, "tau")
+    assert "tau" in str(ei.value)
 
 
 def test_pi_auto_minimizes_psi():
@@ -341,5 +349,6 @@ def test_pi_auto_minimizes_psi():
     assert auto.psi <= min(grid) * (1 + 1e-6)
     # it is close to the exact one-step second moment 1.303e-3 (docs/soundness.md, item 1)
     assert 1.303e-3 < auto.psi < 1.31e-3
-    with pytest.raises(InvalidArgumentError):
+    with pytest.raises(InvalidArgumentError) as ei:
         room_cert("paper", pi="auto")
+    names(ei, "pi")

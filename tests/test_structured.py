@@ -6,6 +6,7 @@ with and without adversarial internal inputs."""
 from __future__ import annotations
 
 import itertools
+import re
 
 import ctabs
 import numpy as np
@@ -13,6 +14,12 @@ import pytest
 from ctabs import _structured
 from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
 from scipy.special import ndtr
+
+
+def names(ei, arg):
+    """The error names the argument, as an attribute and in its message."""
+    assert ei.value.argument == arg, (ei.value.argument, arg)
+    assert re.search(rf"(?<!\w){re.escape(arg)}(?!\w)", str(ei.value)), (arg, str(ei.value))
 
 
 def _random_case(seed: int):
@@ -205,19 +212,20 @@ def test_errors_name_the_argument():
     safe = np.ones(mdp.n_states, bool)
     with pytest.raises(InvalidArgumentError) as e:
         _structured.value_iteration(mdp.structure, safe[:-1], None, 3)
-    assert e.value.argument == "safe"
+    names(e, "safe")
     with pytest.raises(InvalidArgumentError) as e:
         _structured.value_iteration(mdp.structure, safe, None, -1)
-    assert e.value.argument == "horizon"
+    names(e, "horizon")
     with pytest.raises(InvalidArgumentError) as e:
         _structured.value_iteration(mdp.structure, safe, None, 3, keep_values="some")
-    assert e.value.argument == "keep_values"
+    names(e, "keep_values")
     with pytest.raises(MemoryLimitError) as e:
         _structured.value_iteration(mdp.structure, safe, None, 3, memory_limit=1000)
     assert e.value.estimate_bytes > 1000
     assert not _structured.applies(None)
-    with pytest.raises(InvalidArgumentError):
+    with pytest.raises(InvalidArgumentError) as e:
         _structured.value_iteration(None, safe, None, 3)
+    names(e, "structure")
 
 
 def test_memory_is_linear_in_states_not_in_nonzeros():

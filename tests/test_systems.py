@@ -2,11 +2,19 @@
 
 from __future__ import annotations
 
+import re
+
 import ctabs
 import numpy as np
 import pytest
 import scipy.sparse as sp
 from ctabs.exceptions import InvalidArgumentError
+
+
+def names(ei, arg):
+    """The error names the argument, as an attribute and in its message."""
+    assert ei.value.argument == arg, (ei.value.argument, arg)
+    assert re.search(rf"(?<!\w){re.escape(arg)}(?!\w)", str(ei.value)), (arg, str(ei.value))
 
 
 def room(b=-0.005):
@@ -55,7 +63,7 @@ def test_shape_and_value_errors(kw, arg):
     base.update(kw)
     with pytest.raises(InvalidArgumentError) as ei:
         ctabs.AffineSubsystem(**base)
-    assert ei.value.argument == arg
+    names(ei, arg)
 
 
 def test_ring_matches_case_study_coupling():
@@ -88,9 +96,10 @@ def test_from_edges_matrix_weights_and_offsets():
     np.testing.assert_array_equal(M, [[0, 2], [0, 3], [4, 0]])
     with pytest.raises(InvalidArgumentError) as ei:
         ctabs.Network.from_edges([a, c], [(0, 1)], [1.0])  # p_0 = 2 != q2_1 = 1
-    assert ei.value.argument == "weights"
-    with pytest.raises(InvalidArgumentError):
+    names(ei, "weights")
+    with pytest.raises(InvalidArgumentError) as ei:
         ctabs.Network.from_edges([a, c], [(0, 5)])
+    names(ei, "edges")
 
 
 def test_identical_subsystems_detected_by_content():
@@ -104,11 +113,13 @@ def test_identical_subsystems_detected_by_content():
 def test_coupling_validation():
     with pytest.raises(InvalidArgumentError) as ei:
         ctabs.Network([room(), room()], np.ones((3, 2)))
-    assert ei.value.argument == "coupling"
-    with pytest.raises(InvalidArgumentError):
+    names(ei, "coupling")
+    with pytest.raises(InvalidArgumentError) as ei:
         ctabs.Network([room(), room()], np.array([[0, np.nan], [1, 0]]))
-    with pytest.raises(InvalidArgumentError):
+    names(ei, "coupling")
+    with pytest.raises(InvalidArgumentError) as ei:
         ctabs.Network.ring(room(), 2)
+    names(ei, "n")
     # arbitrary real entries are fine
     net = ctabs.Network([room(), room()], [[0, -2.5], [1e3, 0]])
     assert net.coupling.nnz == 2

@@ -685,7 +685,7 @@ def compose(
             if network.representatives[g] != c.subsystem:
                 i = int(members[network.group_of[members] == g][0])
                 raise InvalidArgumentError(
-                    f"certificate for subsystem {i} was synthesized for another subsystem "
+                    f"certificates[{i}] was synthesized for another subsystem "
                     f"({c.subsystem!r} vs {network.subsystems[i]!r})",
                     argument="certificates",
                 )

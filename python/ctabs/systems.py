@@ -495,7 +495,7 @@ class Network:
         for e, ((i, j), w) in enumerate(zip(edges, ws, strict=True)):
             if not (0 <= i < N and 0 <= j < N):
                 raise InvalidArgumentError(
-                    f"edge {e} = ({i}, {j}) refers to a subsystem outside 0..{N - 1}",
+                    f"edges[{e}] = ({i}, {j}) refers to a subsystem outside 0..{N - 1}",
                     argument="edges",
                 )
             pi, qj = net.subsystems[i].p, net.subsystems[j].q2
@@ -507,7 +507,7 @@ class Network:
             if W.ndim == 0:
                 if pi != qj:
                     raise InvalidArgumentError(
-                        f"edge {e} = ({i}, {j}) has a scalar weight but p_{i} = {pi} != "
+                        f"weights[{e}] (edge ({i}, {j})) is a scalar but p_{i} = {pi} != "
                         f"q2_{j} = {qj}; give a ({pi}, {qj}) matrix",
                         argument="weights",
                     )
