@@ -43,6 +43,33 @@ interior-point iterates lose every significant digit of the small entries, and 1
 overflows inside its PSD cone."""
 
 
+def check_scale(condition: str, **data: Any) -> None:
+    """Refuse model data (named arrays or numbers, None skipped) larger than
+    ``DATA_LIMIT`` in magnitude before any LMI is formed from them.
+
+    Raises
+    ------
+    SolverError
+        Naming the condition, the offending datum and its magnitude.
+    """
+    for name, value in data.items():
+        if value is None:
+            continue
+        a = np.asarray(value, dtype=float)
+        if a.size == 0:
+            continue
+        if not np.all(np.isfinite(a)):
+            raise SolverError(f"{condition}: {name} has NaN or infinite entries")
+        worst = float(np.max(np.abs(a)))
+        if worst > DATA_LIMIT:
+            raise SolverError(
+                f"{condition}: {name} reaches a magnitude of {worst:.3g}, beyond "
+                f"{DATA_LIMIT:.0e}: the LMIs formed from it would be beyond what Clarabel "
+                "solves reliably (or overflow); rescale the model's units (state, input, "
+                "time) so its matrices and bounds are moderate"
+            )
+
+
 def check_data(problem: cp.Problem, condition: str, what: str) -> None:
     """Refuse a problem whose constants are non-finite or larger than ``DATA_LIMIT``.
 

@@ -724,6 +724,7 @@ def compose(
                 condition="Con_2a",
             )
 
+    _lmi.check_scale("Con_1a", coupling=network.coupling.data)
     Qn = int(network.q2_offsets[-1])
     joint = False
     if mu is None:
@@ -756,6 +757,7 @@ def compose(
             raise InvalidArgumentError(
                 f"mu: every mu_i must be > 0, entry {k} is {float(mu_arr[k])!r}", "mu"
             )
+    _lmi.check_scale("Con_1a", coupling=network.coupling.data, mu=mu_arr)
     certs_out = [reps[k] for k in cls] if joint else certs
 
     con111 = _con111(network, reps, cls)

@@ -909,6 +909,31 @@ def synthesize_storage(
             f"eta_bar: need three positive numbers (η̄1, η̄2, η̄3), got {eta_bar!r}", "eta_bar"
         )
     eta = tuple(_positive("eta_bar", e) for e in eta_bar)
+    _lmi.check_scale(
+        "Con_1",
+        A=sub.A,
+        B=sub.B,
+        C1=sub.C1,
+        C2=sub.C2,
+        D=sub.D,
+        G=sub.G,
+        b=sub.b,
+        X=Xb,
+        X_hat=Xh,
+        W_hat=Wh,
+        delta=delta,
+        tau=tau,
+        kappa_tilde=kappa_tilde,
+        k_max=k_max,
+        P=Pm,
+        F=Fm,
+        M_bar=Mb,
+        K=Km,
+        R_tilde=Rt,
+        D_tilde=Dt,
+        pi=None if isinstance(pi, str) else pi,
+        kappa_bar=None if kappa_bar is None else _positive("kappa_bar", kappa_bar),
+    )
     if np.any(Dt != 0) and Wh is None:
         raise InvalidArgumentError(
             "D_tilde != 0 needs W_hat, the box of abstract internal inputs: ψ contains "
