@@ -6,6 +6,7 @@ from pathlib import Path
 
 import ctabs
 import numpy as np
+import scipy.sparse as sp
 import pytest
 from _models import ROOM, parse_text
 from ctabs.pipeline import reachable_input_sup
@@ -104,8 +105,21 @@ def test_numbers_match_the_public_api() -> None:
     assert g["p_abs"] == pytest.approx(p_i**3, rel=1e-12)
     nu = reachable_input_sup(mdp, np.asarray(vi.policy), inputs, s0)
     assert g["nu_hat_sup"] == pytest.approx(np.sqrt(3) * nu, rel=1e-12)
-    pc = ctabs.closeness_bound(net, 0.3, 6, g["nu_hat_sup"], V0=0.0)
-    assert g["closeness_bound"] == pytest.approx(pc, rel=1e-12)
+    # the stated closeness: the smallest sound ∞-norm bound, with one ν̂ bound per room
+    # and the initial error ξ(0) − Pξ̂(0) = 0 (no quantization: δ = 0 on this lattice)
+    per_room = np.full(3, nu)
+    methods = {
+        (m, n): ctabs.closeness_bound(net, 0.3, 6, per_room, method=m, norm=n, e0=np.zeros(3),
+                                      eta=np.zeros(3))
+        for m, n in (("gaussian", "inf"), ("gaussian", "2"), ("kushner", "2"))
+    }
+    pc = min(methods.values())
+    assert g["closeness_bound"] == pytest.approx(pc, rel=1e-12, abs=0)
+    assert g["closeness_method"] == "gaussian_inf" and g["closeness_norm"] == "inf"
+    ku = d["bounds"]["sound"]["methods"]["kushner"]["closeness_bound"]
+    assert ku == pytest.approx(
+        ctabs.closeness_bound(net, 0.3, 6, g["nu_hat_sup"], V0=0.0, method="kushner"), rel=1e-12
+    )
     assert g["end_to_end_lower"] == pytest.approx(max(0.0, p_i**3 - pc), abs=1e-15)
     assert g["mode"] == "sound" and "sampling instants" in g["assumptions"]
     assert "X̂" in g["assumptions"]
@@ -113,7 +127,8 @@ def test_numbers_match_the_public_api() -> None:
 
 def test_paper_case_study_reproduced() -> None:
     """The case study: paper mode gives 0.91 with ||ν̂||∞ = 9.785e-5; sound ψ_i ≈ 1.324e-3 and
-    the sound bound at ε = 0.5 is vacuous."""
+    the corrected Kushner bound at ε = 0.5 is vacuous, while the exact law guarantees
+    at least 0.9999 (its ∞-norm bound is below 1e-30)."""
     model = ctabs.load_model(ROOT / "examples" / "rooms100.toml")
     d = ctabs.run_model(model, simulate=False).to_dict()
     pr = d["paper_reference"]
@@ -124,8 +139,12 @@ def test_paper_case_study_reproduced() -> None:
     assert sound["psi"] == pytest.approx(1.324e-3, rel=1e-3)
     assert paper["psi"] == pytest.approx(1.17e-10, rel=1e-2)
     assert d["network"]["paper"]["rho_gain"] == pytest.approx(20.0, rel=1e-9)
-    assert d["bounds"]["sound"]["closeness_bound"] == 1.0
-    assert d["guarantee"]["vacuous"]
+    assert d["bounds"]["sound"]["methods"]["kushner"]["closeness_bound"] == 1.0
+    assert d["bounds"]["sound"]["closeness_method"] == "gaussian_inf"
+    assert d["bounds"]["sound"]["closeness_bound"] < 1e-30
+    assert d["bounds"]["sound"]["methods"]["gaussian_2"]["closeness_bound"] < 1.3e-6 * 1.05
+    assert d["guarantee"]["end_to_end_lower"] >= 0.9999
+    assert not d["guarantee"]["vacuous"]
     # the deflated comfort zone [20.5, 20.5] is the single centre 20.5: P_abs = 1
     assert d["guarantee"]["p_abs"] == 1.0
     assert d["classes"][0]["delta"] == 0.0
@@ -153,7 +172,7 @@ def test_reachable_input_sup_against_enumeration() -> None:
     # Gaussian kernel: Monte Carlo runs can only see a subset of the reachable states
     mdp = ctabs.build_mdp(grid, inputs, noise_std=[0.05])
     P, groups = mdp.to_scipy()
-    P = P.tocsr()
+    P = sp.csr_matrix(P)  # row slicing as a matrix (csr_array rows are 1-D)
     got = reachable_input_sup(mdp, policy, inputs, 10)
     seen = 0.0
     for _ in range(300):
