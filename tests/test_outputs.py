@@ -165,6 +165,8 @@ def test_reprs_stay_short(tmp_path):
     res = ctabs.run_model(small, paths=50)
     assert len(repr(res)) < 1024 and "small" in repr(res)
     assert len(repr(res.controller(0))) < 1024
+    assert len(repr(res.simulation)) < 1024 and "paths=50" in repr(res.simulation)
+    assert len(repr(m.subsystems[0])) < 1024
 
 
 # --------------------------------------------------------------------------- conventions

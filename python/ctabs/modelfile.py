@@ -203,6 +203,12 @@ class SubsystemModel(_SubsystemDims):
     # share certificate, MDP and controller.
     class_key: str = ""
 
+    def __repr__(self) -> str:
+        return (
+            f"SubsystemModel(template={self.template!r}, n={self.n}, m={self.m}, p={self.p}, "
+            f"q1={self.q1}, q2={self.q2}, x0={np.array2string(self.x0, threshold=6)})"
+        )
+
 
 @dataclass
 class Model:

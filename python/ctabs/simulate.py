@@ -103,6 +103,14 @@ class SimulationResult:
     nu_stats: list[dict[str, Any]] = field(default_factory=list)  # per group
     seconds: float = 0.0
 
+    def __repr__(self) -> str:
+        return (
+            f"SimulationResult(paths={self.paths}, horizon={self.horizon}, tau={self.tau:g}, "
+            f"substeps={self.substeps}, method={self.method!r}, seed={self.seed}, "
+            f"concrete_ok={int(np.sum(self.concrete_ok))}/{self.paths}, "
+            f"seconds={self.seconds:.3g})"
+        )
+
     def close_count(self, eps: float) -> int:
         """Paths with ``sup_k ||ζ(kτ) − ζ̂(k)|| < ε``."""
         return int(np.sum(self.distance.max(axis=1) < eps))
