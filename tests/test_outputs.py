@@ -153,6 +153,8 @@ def test_version_and_log_levels(tmp_path):
     # the note about internal inputs is an INFO record: shown by default, hidden by -q
     r = _ctabs("export", str(f), str(tmp_path / "a"), cwd=tmp_path)
     assert r.returncode == 0 and "ctabs: INFO: class 0 has internal inputs" in r.stderr
+    r = _ctabs("-v", "export", str(f), str(tmp_path / "c"), cwd=tmp_path)
+    assert r.returncode == 0 and "ctabs: DEBUG: class 0: 22 states" in r.stderr
     for args in (["-q", "export"], ["export", "-q"], ["export", "--quiet"]):
         r = _ctabs(*args, str(f), str(tmp_path / "b"), cwd=tmp_path)
         assert r.returncode == 0 and r.stderr == "", (args, r.stderr)

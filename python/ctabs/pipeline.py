@@ -999,6 +999,17 @@ def run_model(
                     D_tilde=ab.D_tilde,
                 )
             )
+            _log.debug(
+                "class %d: MDP %d states, %d choices, %d nonzeros (build %.3g s); "
+                "%s value iteration %.3g s",
+                c.index,
+                c.mdp.n_states,
+                c.mdp.n_choices,
+                c.mdp.nnz,
+                t_build,
+                getattr(c.vi, "engine", engine),
+                t_vi,
+            )
             refined.append(
                 Controller(
                     abstract=controllers[-1],
@@ -1633,6 +1644,14 @@ def export_model(
             files = mdp.to_storm(str(prefix), **lab)
         else:
             files = [mdp.to_drn(str(prefix) + ".drn", **lab)]
+        _log.debug(
+            "class %d: %d states, %d choices, %d transitions -> %s",
+            c.index,
+            mdp.n_states,
+            mdp.n_choices,
+            mdp.nnz,
+            ", ".join(str(f) for f in files),
+        )
         written.extend(str(f) for f in files)
     return written
 
