@@ -596,11 +596,16 @@ def u_bound(law: ErrorLaw, nu: np.ndarray, eta: np.ndarray) -> UBound:
 def _compress(m: np.ndarray, b: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, ...]:
     """Distinct (|m|, b, s) triples with their counts: identical subsystems give
     identical rows, so a ring of 10^6 rooms evaluates a handful of tails per ε."""
-    key = np.stack([np.abs(m), b, s], axis=1)
-    if key.shape[0] <= 64:
-        return key[:, 0], key[:, 1], key[:, 2], np.ones(key.shape[0])
-    u, cnt = np.unique(key, axis=0, return_counts=True)
-    return u[:, 0], u[:, 1], u[:, 2], cnt.astype(float)
+    am = np.abs(m)
+    if am.size <= 64:
+        return am, b, s, np.ones(am.size)
+    order = np.lexsort((s, b, am))
+    a_, b_, s_ = am[order], b[order], s[order]
+    new = np.ones(am.size, dtype=bool)
+    new[1:] = (a_[1:] != a_[:-1]) | (b_[1:] != b_[:-1]) | (s_[1:] != s_[:-1])
+    starts = np.nonzero(new)[0]
+    cnt = np.diff(np.append(starts, am.size)).astype(float)
+    return a_[starts], b_[starts], s_[starts], cnt
 
 
 def _two_sided_tail(t: np.ndarray, am: np.ndarray, s: np.ndarray) -> np.ndarray:
