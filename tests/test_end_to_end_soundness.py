@@ -8,6 +8,7 @@ are contradicted by the same simulation.
 
 from __future__ import annotations
 
+import re
 import tomllib
 from pathlib import Path
 
@@ -21,14 +22,32 @@ from ctabs.stats import clopper_pearson
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = sorted((ROOT / "examples").glob("*.toml"))
+README = (ROOT / "README.md").read_text(encoding="utf-8")
+
+
+def _readme_claim(stem: str) -> tuple[str, float, str, str]:
+    """The README's row for an example: ε, the stated guarantee, the closeness method and
+    the largest ‖ν̂_i‖ the policy applies, as printed there."""
+    row = re.search(
+        rf"^\| `examples/{stem}\.toml` \|.*\| ([0-9.e-]+) \| ≥ ([0-9.]+) \| `(\w+)` \| "
+        r"([0-9.e-]+) \|$",
+        README,
+        flags=re.M,
+    )
+    assert row is not None, f"README.md states no guarantee for examples/{stem}.toml"
+    return row.group(1), float(row.group(2)), row.group(3), row.group(4)
 
 
 def _check_sound(d: dict) -> None:
     mc = d["monte_carlo"]
     n = mc["paths"]
     b = d["bounds"]["sound"]
-    close_hi = clopper_pearson(mc["closeness"]["successes"], n)[1]
-    spec_hi = clopper_pearson(mc["concrete_spec"]["successes"], n)[1]
+    # 99.9 % intervals: the exact-law bound is nearly tight, so at 95 % per comparison an
+    # exact bound would fail one of this file's ~30 comparisons most of the time (seen:
+    # random6, bound 4.0e-5 on P(far), 2 of 3000 paths far; 2·10^6 samples of the exact
+    # recursion give 2.9e-5, and 3 × 20 000 closed-loop paths gave 1 each)
+    close_hi = clopper_pearson(mc["closeness"]["successes"], n, 0.999)[1]
+    spec_hi = clopper_pearson(mc["concrete_spec"]["successes"], n, 0.999)[1]
     assert b["closeness_probability_lower"] <= close_hi, (b, mc["closeness"])
     assert b["end_to_end_lower"] <= spec_hi, (b, mc["concrete_spec"])
     # the guarantee is for runs inside X: the simulation must stay there to test it
@@ -66,6 +85,18 @@ def test_examples_sound(path: Path) -> None:
     if d["guarantee"]["mode"] == "sound" and not d["guarantee"]["vacuous"]:
         # a meaningful guarantee is also below the point estimate here
         assert d["guarantee"]["end_to_end_lower"] <= d["monte_carlo"]["concrete_spec"]["estimate"]
+    # what the README says of this example is what the run gives
+    eps, lower, method, nu = _readme_claim(path.stem)
+    g = d["guarantee"]
+    assert f"{g['eps']:.3g}" == eps
+    assert g["mode"] == "sound" and g["end_to_end_lower"] >= lower >= 0.9
+    assert d["bounds"]["sound"]["closeness_method"] == method == g["closeness_method"]
+    nus = [v for c in d["classes"] for v in c["nu_hat_sup"]]
+    assert f"{max(nus):.3g}" == nu
+    if float(nu) > 0:
+        # the controller does real work: every subsystem's policy applies a nonzero input
+        # on a state it can reach
+        assert min(nus) > 0
 
 
 def _random_model(seed: int) -> str:
