@@ -271,6 +271,37 @@ def random_network(seed: int):
     return ctabs.compose(net, certs), N, sorted({c.subsystem.n for c in certs})
 
 
+def large_network(seed: int, N: int, n_templates: int = 8):
+    """A large heterogeneous network: ``n_templates`` random subsystems (as in
+    :func:`random_network`) repeated to N members, Σn_i above ``ctabs.exact.DENSE_LIMIT``,
+    so the ∞-norm bound uses the elementwise recursions instead of the exact covariance."""
+    rng = np.random.default_rng(seed)
+    temps, tcerts = [], []
+    while len(temps) < n_templates:
+        n = int(rng.integers(1, 4))
+        A = rng.normal(scale=0.6, size=(n, n)) - 0.3 * np.eye(n)
+        C = np.zeros((1, n))
+        C[0, 0] = 1.0
+        D = rng.normal(scale=0.3, size=(n, 1))
+        G = rng.normal(scale=0.3, size=(n, n)) if n > 1 else rng.uniform(0.1, 0.5, (1, 1))
+        s = ctabs.AffineSubsystem(A=A, B=np.eye(n), C1=C, C2=C, D=D, G=G, b=np.zeros(n))
+        box = (-np.ones(n), np.ones(n))
+        F = np.zeros((n, n)) if rng.random() < 0.5 else np.eye(n)
+        kt = float(rng.uniform(2.0, 30.0))
+        tcerts.append(
+            ctabs.synthesize_storage(s, TAU, X=box, X_hat=box, kappa_tilde=kt, P=np.eye(n), F=F)
+        )
+        temps.append(s)
+    pick = rng.integers(0, n_templates, size=N)
+    w = 0.3 * rng.choice([-1.0, 1.0], size=N)
+    rows = np.concatenate([np.arange(N), np.arange(N)])
+    cols = np.concatenate([(np.arange(N) + 1) % N, (np.arange(N) - 1) % N])
+    M = sp.csr_matrix((np.concatenate([w, w[::-1]]), (rows, cols)), shape=(N, N))
+    net = ctabs.Network([temps[k] for k in pick], M)
+    nc = ctabs.compose(net, [tcerts[k] for k in pick], mu=1.0)
+    return nc, sorted({s.n for s in temps})
+
+
 def case_study(N: int = 100):
     r = room()
     c = room_cert(r)
@@ -297,7 +328,7 @@ def _row(name, norm, eps, sup, nc, T):
     )
 
 
-def bench_tight(paths: int, n_random: int, seed0: int) -> None:
+def bench_tight(paths: int, n_random: int, seed0: int, large_paths: int = 0) -> None:
     T = HORIZON
     print(
         f"\n### Tightness: the exact-law bound against the exact law ({paths:,} samples of the "
@@ -349,6 +380,33 @@ def bench_tight(paths: int, n_random: int, seed0: int) -> None:
                 all_sound &= ok
                 if norm == "inf" and 1e-3 <= p <= 0.1:
                     worst = max(worst, ratio)
+    if large_paths:
+        from ctabs import exact
+
+        for seed in range(seed0 + 50, seed0 + 60):
+            try:
+                nc, dims = large_network(seed, 800)
+            except ctabs.CtabsError as exc:
+                print(f"<!-- large seed {seed}: {type(exc).__name__} -->", file=sys.stderr)
+                continue
+            n = int(sum(c.subsystem.n for c in nc.certificates))
+            if n <= exact.DENSE_LIMIT:
+                continue
+            p_inf, _, _ = sample_sup(nc, T, max(large_paths // 10, 10_000), seed + 10**6)
+            s_inf, _, Phi = sample_sup(nc, T, large_paths, seed, chunk=20_000)
+            diffs.append(law_difference(nc, Phi))
+            name = (
+                f"large random #{seed}: N = 800 (8 distinct), Σn_i = {n}, n_i ∈ {dims}, "
+                f"elementwise recursion"
+            )
+            for q in (1e-1, 1e-2):
+                eps = float(np.quantile(p_inf, 1.0 - q))
+                line, ratio, p, ok = _row(name, "inf", eps, s_inf, nc, T)
+                print(line)
+                all_sound &= ok
+                if 1e-3 <= p <= 0.1:
+                    worst = max(worst, ratio)
+            break
     print(
         f"\nLargest ∞-norm ratio where the exact probability is in [1e-3, 0.1]: {worst:.2f} "
         f"(target ≤ 2.5). Every bound ≥ the lower end of its interval: {all_sound}. "
@@ -369,6 +427,12 @@ def main() -> None:
     ap.add_argument("--paths", type=int, default=None, help="samples of the recursion")
     ap.add_argument("--random", type=int, default=5, help="random networks")
     ap.add_argument("--seed", type=int, default=100)
+    ap.add_argument(
+        "--large-paths",
+        type=int,
+        default=100_000,
+        help="samples for the large network (elementwise recursions); 0 skips it",
+    )
     ap.add_argument("--cost-one", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--repeat", type=int, default=1, help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -380,7 +444,7 @@ def main() -> None:
         bench_cost([10**3, 10**4, 10**5] + ([] if a.quick else [10**6]))
     if a.part in ("tight", "all"):
         paths = a.paths or (10**5 if a.quick else 10**6)
-        bench_tight(paths, a.random, a.seed)
+        bench_tight(paths, a.random, a.seed, a.large_paths)
 
 
 if __name__ == "__main__":
