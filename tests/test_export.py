@@ -238,6 +238,36 @@ def test_prism_files_follow_prisms_format(tmp_path):
     assert values[mdp.sink].tolist() == [-1, -1] and "sink" in extra[mdp.sink]
 
 
+def test_prism_files_of_a_fixed_policy(tmp_path):
+    """With ``policy=`` the PRISM files describe the time-unrolled worst case: a leading
+    state variable k, ``init`` on step 0 only, one choice per ŵ."""
+    grid, mdp = _internal_mdp()
+    safe = np.append(np.abs(grid.centers()[:, 0] - 1.5) <= 1.0, False)
+    T = 3
+    policy = ctabs.safety(mdp, safe, T).policy
+    mdp.to_prism(tmp_path / "u", safe=safe, policy=policy)
+    n, rows, labels, values, extra = parse_prism(tmp_path / "u")
+    ns = mdp.n_states
+    assert n == (T + 1) * ns
+    assert (tmp_path / "u.sta").read_text().splitlines()[0] == "(k,i0)"
+    np.testing.assert_array_equal(values[:, 0], np.arange(n) // ns)
+    np.testing.assert_array_equal(labels["init"], np.arange(n) < ns)
+    np.testing.assert_array_equal(labels["safe"], np.tile(safe, T + 1))
+    A, rg = mdp.to_scipy()
+    for k in range(T):
+        for s in range(ns):
+            r0 = rg[s] + policy[k, s] * mdp.n_internal
+            for w in range(mdp.n_internal):
+                lo, hi = A.indptr[r0 + w], A.indptr[r0 + w + 1]
+                want = {
+                    int(j) + (k + 1) * ns: float(p)
+                    for j, p in zip(A.indices[lo:hi], A.data[lo:hi], strict=True)
+                }
+                assert rows[(k * ns + s, w)] == want
+    for s in range(ns):  # the last step: absorbing
+        assert rows[(T * ns + s, 0)] == {T * ns + s: 1.0}
+
+
 # --------------------------------------------------------------------------- internal inputs
 
 

@@ -152,7 +152,9 @@ def test_drn_export_loads_in_storm(tmp_path, case):
         )
 
 
-def test_prism_export(tmp_path):
+def test_prism_and_storm_exports(tmp_path):
+    """PRISM's files carry its count header; Storm reads its own explicit files as they
+    are (no rewriting), with the same values."""
     _, lower, upper, counts, inputs, noise = CASES[2]
     grid = ctabs.Grid(lower, upper, counts=counts)
     mdp = ctabs.build_mdp(grid, inputs, noise_std=noise, cutoff=1e-8)
@@ -160,23 +162,13 @@ def test_prism_export(tmp_path):
     tra, sta, lab = mdp.to_prism(tmp_path / "m", safe=safe, target=target)
     lines = tra.read_text().splitlines()
     assert lines[0].split() == [str(mdp.n_states), str(mdp.n_choices), str(mdp.nnz)]
-    # Storm reads the PRISM transition lines once the count header is replaced by its
-    # model-type hint; the labels go through Storm's own .lab syntax.
-    (tmp_path / "s.tra").write_text("\n".join(["mdp", *lines[1:]]) + "\n")
-    decl = lab.read_text().splitlines()[0].split()
-    names = {int(d.split("=")[0]): d.split("=")[1].strip('"') for d in decl}
-    state_labels = {
-        int(s): [names[int(i)] for i in ids.split()]
-        for s, ids in (ln.split(":") for ln in lab.read_text().splitlines()[1:])
-    }
-    assert [s for s, ls in state_labels.items() if "safe" in ls] == np.flatnonzero(safe).tolist()
-    assert [s for s, ls in state_labels.items() if "target" in ls] == np.flatnonzero(
-        target
-    ).tolist()
-    body = "\n".join(f"{s} {' '.join(ls)}" for s, ls in state_labels.items())
-    (tmp_path / "s.lab").write_text(f"#DECLARATION\n{' '.join(names.values())}\n#END\n{body}\n")
-    model = stormpy.build_model_from_explicit(str(tmp_path / "s.tra"), str(tmp_path / "s.lab"))
+    s_tra, s_lab = mdp.to_storm(tmp_path / "s", safe=safe, target=target)
+    # the same transition lines; only the first line differs
+    assert s_tra.read_text().splitlines() == ["mdp", *lines[1:]]
+    model = stormpy.build_model_from_explicit(str(s_tra), str(s_lab))
     assert model.nr_states == mdp.n_states and model.nr_transitions == mdp.nnz
+    assert sorted(model.labeling.get_states("safe")) == np.flatnonzero(safe).tolist()
+    assert sorted(model.labeling.get_states("target")) == np.flatnonzero(target).tolist()
     np.testing.assert_allclose(
         ctabs.safety(mdp, safe, 10, engine="sparse").values[0],
         storm_safety(model, 10),
@@ -185,15 +177,11 @@ def test_prism_export(tmp_path):
     )
     sta_lines = sta.read_text().splitlines()
     assert sta_lines[0] == "(i0,i1)" and len(sta_lines) == mdp.n_states + 1
-    centres = grid.centers()
     for line in sta_lines[1:]:
-        s, rest = line.split(":", 1)
-        cell, _, tail = rest.partition(" ")
+        s, rest = line.split(":")
+        cell = rest[: rest.index(")") + 1]  # PRISM reads the tuple; a comment follows
         if int(s) == mdp.sink:
-            assert cell == "(-1,-1)" and tail.startswith("sink")
+            assert cell == "(-1,-1)"
         else:
             m = tuple(int(v) for v in cell.strip("()").split(","))
             assert grid.flat_index(m) == int(s)
-            assert tail.startswith("centre (")
-            x = [float(v) for v in tail[len("centre (") : -1].split(",")]
-            np.testing.assert_allclose(x, centres[int(s)], rtol=0, atol=0)
