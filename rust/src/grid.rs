@@ -87,24 +87,15 @@ impl Grid {
     }
 
     /// Cell index of coordinate `x` on axis `j`, `None` outside `[lower_j, upper_j]` (or NaN).
-    ///
-    /// The same floating-point formula is used by `ctabs.Grid.index_of`, so the Rust
-    /// deterministic kernel and the Python quantizer agree bit for bit.
     #[inline]
     pub fn axis_index(&self, j: usize, x: f64) -> Option<usize> {
-        if !(x >= self.lower[j] && x <= self.upper[j]) {
-            return None;
-        }
-        let n = self.counts[j];
-        let mut i = (((x - self.lower[j]) / self.widths[j]).floor() as usize).min(n - 1);
-        // The division can round across a cell face; correct against the edges so Π agrees
-        // exactly with `axis_edges` (cell i = [edge_i, edge_{i+1})).
-        if i + 1 < n && x >= self.axis_edges(j, i + 1).0 {
-            i += 1;
-        } else if i > 0 && x < self.axis_edges(j, i).0 {
-            i -= 1;
-        }
-        Some(i)
+        axis_cell(
+            self.lower[j],
+            self.upper[j],
+            self.widths[j],
+            self.counts[j],
+            x,
+        )
     }
 
     /// Flat index of Π(x); `n_cells` (the sink) for points outside the closed box.
@@ -158,6 +149,29 @@ impl Grid {
     pub fn delta(&self) -> f64 {
         0.5 * self.widths.iter().map(|w| w * w).sum::<f64>().sqrt()
     }
+}
+
+/// Π on one axis: the cell of `x` among the `count` cells of width `width` on
+/// `[lower, upper]`, `None` outside the closed interval (or for NaN).
+///
+/// Every quantizer of the crate calls this function ([`Grid::axis_index`], the structured
+/// engine's and the affine kernels' axes), and `ctabs.Grid.index_of` repeats its
+/// floating-point steps; `tests/test_quantizer_identity.py` checks the Python and Rust
+/// results are identical, cell faces included.
+#[inline]
+pub fn axis_cell(lower: f64, upper: f64, width: f64, count: usize, x: f64) -> Option<usize> {
+    if !(x >= lower && x <= upper) {
+        return None;
+    }
+    let mut i = (((x - lower) / width).floor() as usize).min(count - 1);
+    // The division can round across a cell face; correct against the faces lower + k·width
+    // (k < count) so Π agrees exactly with `Grid::axis_edges` (cell i = [edge_i, edge_{i+1})).
+    if i + 1 < count && x >= lower + (i + 1) as f64 * width {
+        i += 1;
+    } else if i > 0 && x < lower + i as f64 * width {
+        i -= 1;
+    }
+    Some(i)
 }
 
 #[cfg(test)]

@@ -84,14 +84,11 @@ impl Axis1d {
         (lo, hi)
     }
 
-    /// Π on this axis, as `Grid::axis_index`.
+    /// Π on this axis: the same function as `Grid::axis_index`, so the structured engine,
+    /// the affine kernels and the sparse kernels put a point on a face in the same cell.
     #[inline]
     pub fn cell_of(&self, x: f64) -> Option<usize> {
-        if !(x >= self.lower && x <= self.upper) {
-            return None;
-        }
-        let i = ((x - self.lower) / self.width).floor();
-        Some((i as usize).min(self.count - 1))
+        crate::grid::axis_cell(self.lower, self.upper, self.width, self.count, x)
     }
 }
 
