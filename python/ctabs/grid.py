@@ -164,7 +164,8 @@ class Grid:
 
     def _axis_index(self, j: int, x: NDArray[np.float64]) -> NDArray[np.int64]:
         """Per-axis cell index, -1 outside ``[lower_j, upper_j]``; the same floating-point
-        recipe as the Rust core (``Grid::axis_index``), so both agree bit for bit."""
+        steps as the Rust core's one quantizer (``grid::axis_cell``), so both agree bit for
+        bit (tests/test_quantizer_identity.py)."""
         n = int(self.counts[j])
         lo, w = self.lower[j], self.widths[j]
         inside = (x >= lo) & (x <= self.upper[j])
