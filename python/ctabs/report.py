@@ -122,9 +122,9 @@ def prepare_output(out: str | Path) -> Path:
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
     except FileExistsError as exc:
-        raise _out_error(out, "a parent of it is an existing file", exc) from exc
+        raise _out_error(out, "a parent of it is a regular file, not a directory", exc) from exc
     except NotADirectoryError as exc:
-        raise _out_error(out, "a parent of it is a regular file", exc) from exc
+        raise _out_error(out, "a parent of it is a regular file, not a directory", exc) from exc
     except OSError as exc:
         raise _out_error(out, exc.strerror or str(exc), exc) from exc
     for d in _stale_siblings(out):
