@@ -126,9 +126,7 @@ def test_noisy_rooms_closed_loop_and_sigma_halved():
 
 def test_oscillators_closed_loop_and_bounded_part_dropped():
     model = ctabs.load_model(ROOT / "examples" / "oscillators3.toml")
-    model = dataclasses.replace(
-        model, simulation=dataclasses.replace(model.simulation, paths=4000)
-    )
+    model = dataclasses.replace(model, simulation=dataclasses.replace(model.simulation, paths=4000))
     res, nc, e0, eta, nu = _run(model)
     assert np.all(nu > 0) and np.all(eta > 0)  # the controller acts, Π quantizes
     lows = _check_curves(res)

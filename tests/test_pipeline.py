@@ -6,8 +6,8 @@ from pathlib import Path
 
 import ctabs
 import numpy as np
-import scipy.sparse as sp
 import pytest
+import scipy.sparse as sp
 from _models import ROOM, parse_text
 from ctabs.pipeline import reachable_input_sup
 from ctabs.stats import clopper_pearson
@@ -109,8 +109,9 @@ def test_numbers_match_the_public_api() -> None:
     # and the initial error ξ(0) − Pξ̂(0) = 0 (no quantization: δ = 0 on this lattice)
     per_room = np.full(3, nu)
     methods = {
-        (m, n): ctabs.closeness_bound(net, 0.3, 6, per_room, method=m, norm=n, e0=np.zeros(3),
-                                      eta=np.zeros(3))
+        (m, n): ctabs.closeness_bound(
+            net, 0.3, 6, per_room, method=m, norm=n, e0=np.zeros(3), eta=np.zeros(3)
+        )
         for m, n in (("gaussian", "inf"), ("gaussian", "2"), ("kushner", "2"))
     }
     pc = min(methods.values())

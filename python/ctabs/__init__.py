@@ -1,8 +1,10 @@
 """ctabs: compositional finite abstractions of continuous-time stochastic networks."""
 
+from ctabs import exact
 from ctabs._core import __version__
 from ctabs.affine import build_affine_mdp
 from ctabs.closeness import (
+    Closeness,
     KappaTildeResult,
     closeness_bound,
     epsilon_for_confidence,
@@ -38,6 +40,7 @@ from ctabs.systems import AffineSubsystem, Network
 
 __all__ = [
     "__version__",
+    "exact",
     "CtabsError",
     "InvalidArgumentError",
     "MemoryLimitError",
@@ -62,6 +65,7 @@ __all__ = [
     "compose",
     "con_1a_matrix",
     "check_con_1a",
+    "Closeness",
     "closeness_bound",
     "epsilon_for_confidence",
     "kappa_tilde_for_confidence",
