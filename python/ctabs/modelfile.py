@@ -473,7 +473,13 @@ def _abstraction(
             raise ctx.fail(f"{key}.widths", f"wrong length {widths.shape[0]}, expected {n}")
         if np.any(widths <= 0):
             raise ctx.fail(f"{key}.widths", "must be > 0")
-        cnt = span / widths
+        with np.errstate(over="ignore", invalid="ignore"):
+            cnt = span / widths
+        if not np.all(cnt < 2**32):
+            j = int(np.flatnonzero(~(cnt < 2**32))[0])
+            raise ctx.fail(
+                f"{key}.widths", f"axis {j}: {float(cnt[j]):.4g} cells, more than a grid indexes"
+            )
         if np.any(np.abs(cnt - np.round(cnt)) > 1e-6 * np.maximum(1, cnt)):
             raise ctx.fail(f"{key}.widths", "must divide the X_hat box evenly on every axis")
         eff_widths = widths
