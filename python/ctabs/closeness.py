@@ -183,7 +183,7 @@ class Closeness:
             default_eta = np.zeros(law.n)
             for k, c in enumerate(law.classes):
                 # |q_j| ≤ ‖q‖ ≤ δ: sound on every axis when the widths are not given
-                members = np.nonzero(law.cls == k)[0]
+                members = law.groups.members[k]
                 ni = c.subsystem.n
                 idx = (law.n_off[:-1][members][:, None] + np.arange(ni)[None, :]).ravel()
                 default_eta[idx] = 2.0 * c.delta

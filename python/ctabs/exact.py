@@ -47,6 +47,7 @@ from scipy import special
 
 from ctabs import _lmi
 from ctabs.exceptions import ConditionError, InvalidArgumentError, SolverError
+from ctabs.systems import Classes
 
 __all__ = [
     "SubsystemErrorLaw",
@@ -145,8 +146,13 @@ def subsystem_error_law(cert: Any) -> SubsystemErrorLaw:
     Ek, Gamma = E[:n, :n], E[:n, n:]
     GG = s.G @ s.G.T
     rhs = Ek @ GG @ Ek.T - GG
-    Sigma = sla.solve_continuous_lyapunov(A_K, rhs)
-    Sigma = _inflate_psd(Sigma)
+    Sigma = _lmi.sym(sla.solve_continuous_lyapunov(A_K, rhs))
+    # a posteriori error bound: the error E of Σ solves A_K E + E A_Kᵀ = −R for the
+    # residual R, so −‖R‖Y ⪯ E ⪯ ‖R‖Y with A_K Y + Y A_Kᵀ = −I
+    R = A_K @ Sigma + Sigma @ A_K.T - rhs
+    Y = sla.solve_continuous_lyapunov(A_K, -np.eye(n))
+    err = float(np.linalg.norm(R, 2)) * float(np.linalg.norm(Y, 2)) * (1.0 + 1e-6)
+    Sigma = _inflate_psd(Sigma + err * np.eye(n))
     Rt = np.asarray(cert.R_tilde, dtype=float)
     PR = cert.P @ Rt if Rt.size else np.zeros((n, 0))
     Sigma_h = _inflate_psd(Sigma + PR @ PR.T)
@@ -170,23 +176,21 @@ def subsystem_error_law(cert: Any) -> SubsystemErrorLaw:
 
 def _block_diag(
     blocks: Sequence[np.ndarray],
-    cls: np.ndarray,
+    groups: Classes,
     row_off: np.ndarray,
     col_off: np.ndarray,
     shape: tuple[int, int],
 ) -> sp.csr_matrix:
     from ctabs.composition import _block_diag as bd
 
-    return bd(list(blocks), cls, np.ones(cls.size), row_off, col_off, shape)
+    return bd(list(blocks), groups, np.ones(groups.of.size), row_off, col_off, shape)
 
 
-def _stack(vectors: Sequence[np.ndarray], cls: np.ndarray, off: np.ndarray) -> np.ndarray:
+def _stack(vectors: Sequence[np.ndarray], groups: Classes, off: np.ndarray) -> np.ndarray:
     """Stack per-class vectors by member (vectorized per class)."""
-    from ctabs.composition import _members_of
-
     out = np.zeros(int(off[-1]))
     for k, v in enumerate(vectors):
-        members = _members_of(cls, k)
+        members = groups.members[k]
         if members.size == 0 or v.size == 0:
             continue
         idx = (off[:-1][members][:, None] + np.arange(v.size)[None, :]).ravel()
@@ -199,7 +203,7 @@ class ErrorLaw:
     """The network's sampled-error recursion ``e(k+1) = Φ e(k) + Γb + u(k) + h(k)``.
 
     Built by :func:`error_law` from a sound ``NetworkCertificate``; identical subsystems
-    share their blocks (``classes``, ``cls``).
+    share their blocks (``groups``).
 
     Attributes
     ----------
@@ -211,15 +215,15 @@ class ErrorLaw:
         ``diag Σ_h``.
     laws : list of SubsystemErrorLaw
         Per distinct certificate.
-    cls : ndarray (N,)
-        Each subsystem's certificate class.
+    groups : Classes
+        The distinct certificates (``groups.representatives``) and their members.
     n_off, q1_off : ndarray (N + 1,)
         State and external-output offsets.
     """
 
     netcert: Any
     laws: list[SubsystemErrorLaw]
-    cls: np.ndarray
+    groups: Classes
     n_off: np.ndarray
     q1_off: np.ndarray
     Phi: sp.csr_matrix
@@ -234,17 +238,20 @@ class ErrorLaw:
         return int(self.n_off[-1])
 
     @property
+    def cls(self) -> np.ndarray:
+        """Each subsystem's certificate class."""
+        return self.groups.of
+
+    @property
     def classes(self) -> list[Any]:
         """The distinct storage certificates."""
-        from ctabs.composition import _classes
-
-        return _classes(self.netcert.certificates)[0]
+        return self.groups.representatives
 
     def sigma_h_full(self) -> sp.csr_matrix:
         """``blockdiag(Σ_h,i)`` (sparse)."""
         n = self.n
         return _block_diag(
-            [lw.Sigma_h for lw in self.laws], self.cls, self.n_off, self.n_off, (n, n)
+            [lw.Sigma_h for lw in self.laws], self.groups, self.n_off, self.n_off, (n, n)
         )
 
     def m_norm_weights(self) -> list[np.ndarray]:
@@ -268,7 +275,7 @@ def error_law(netcert: Any) -> ErrorLaw:
         A paper-mode certificate: its constants are not a guarantee, so the exact law is
         not combined with them (use ``method="kushner"``).
     """
-    from ctabs.composition import NetworkCertificate, _classes
+    from ctabs.composition import NetworkCertificate
 
     if not isinstance(netcert, NetworkCertificate):
         raise InvalidArgumentError(
@@ -281,7 +288,8 @@ def error_law(netcert: Any) -> ErrorLaw:
             "certificates allow only method='kushner'",
             argument="method",
         )
-    reps, cls = _classes(netcert.certificates)
+    groups = Classes.of_items(netcert.certificates)
+    reps, cls = groups.representatives, groups.of
     laws = [subsystem_error_law(c) for c in reps]
     net = netcert.network
     n_i = np.array([c.subsystem.n for c in reps], dtype=np.int64)[cls]
@@ -290,25 +298,25 @@ def error_law(netcert: Any) -> ErrorLaw:
     q1_off = np.concatenate([[0], np.cumsum(q1_i)]).astype(np.int64)
     n = int(n_off[-1])
     P_tot, Q_tot = int(net.p_offsets[-1]), int(net.q2_offsets[-1])
-    Phi = _block_diag([lw.Phi for lw in laws], cls, n_off[:-1], n_off[:-1], (n, n))
+    Phi = _block_diag([lw.Phi for lw in laws], groups, n_off[:-1], n_off[:-1], (n, n))
     if P_tot and Q_tot and net.coupling.nnz:
         GD = _block_diag(
-            [lw.GammaD for lw in laws], cls, n_off[:-1], net.p_offsets[:-1], (n, P_tot)
+            [lw.GammaD for lw in laws], groups, n_off[:-1], net.p_offsets[:-1], (n, P_tot)
         )
         C2 = _block_diag(
-            [c.subsystem.C2 for c in reps], cls, net.q2_offsets[:-1], n_off[:-1], (Q_tot, n)
+            [c.subsystem.C2 for c in reps], groups, net.q2_offsets[:-1], n_off[:-1], (Q_tot, n)
         )
         Phi = sp.csr_matrix(Phi + GD @ net.coupling @ C2)
     Phi.sum_duplicates()
     C1 = _block_diag(
-        [c.subsystem.C1 for c in reps], cls, q1_off[:-1], n_off[:-1], (int(q1_off[-1]), n)
+        [c.subsystem.C1 for c in reps], groups, q1_off[:-1], n_off[:-1], (int(q1_off[-1]), n)
     )
-    gamma_b = _stack([lw.Gamma_b for lw in laws], cls, n_off)
-    sig = _stack([np.diag(lw.Sigma_h).copy() for lw in laws], cls, n_off)
+    gamma_b = _stack([lw.Gamma_b for lw in laws], groups, n_off)
+    sig = _stack([np.diag(lw.Sigma_h).copy() for lw in laws], groups, n_off)
     return ErrorLaw(
         netcert=netcert,
         laws=laws,
-        cls=cls,
+        groups=groups,
         n_off=n_off,
         q1_off=q1_off,
         Phi=Phi,
@@ -352,15 +360,13 @@ class DiscreteCertificate:
     c: float
 
 
-def _class_mu(netcert: Any, cls: np.ndarray, reps: list[Any]) -> np.ndarray:
+def _class_mu(netcert: Any, groups: Classes) -> np.ndarray:
     """One μ per class: the network certificate's when it is constant on the class,
     else 1/c_i (the normalization of the continuous-time joint synthesis)."""
-    from ctabs.composition import _members_of
-
-    mu = np.broadcast_to(np.asarray(netcert.mu, dtype=float), cls.shape)
-    out = np.empty(len(reps))
-    for k, c in enumerate(reps):
-        m = mu[_members_of(cls, k)]
+    mu = np.broadcast_to(np.asarray(netcert.mu, dtype=float), groups.of.shape)
+    out = np.empty(len(groups))
+    for k, c in enumerate(groups.representatives):
+        m = mu[groups.members[k]]
         out[k] = float(m[0]) if m.size and np.ptp(m) == 0 else 1.0 / c.alpha_gain
     return out
 
@@ -400,7 +406,7 @@ def discrete_certificate(law: ErrorLaw) -> DiscreteCertificate:
     net = netcert.network
     reps = law.classes
     cls = law.cls
-    mu_cls = _class_mu(netcert, cls, reps)
+    mu_cls = _class_mu(netcert, law.groups)
     Qn = int(net.q2_offsets[-1])
     kap = cp.Variable(nonneg=True)
     Zs: list[Any] = []
@@ -430,7 +436,7 @@ def discrete_certificate(law: ErrorLaw) -> DiscreteCertificate:
         cons.append(0.5 * (mat + mat.T) << -_lmi.SOLVE_MARGIN * sM * np.eye(n + p))
     if Qn and vecs:
         # classes without internal signals (p + q2 = 0) have no X̄ and no Con_1a term
-        ops = [Es for Es in _con1a_operators(net, reps, cls) if Es]
+        ops = [Es for Es in _con1a_operators(net, reps, law.groups) if Es]
         if Qn <= JOINT_LIMIT:
             stacked = [
                 sp.hstack([E.reshape((Qn * Qn, 1), order="F") for E in Es]).tocsr() for Es in ops
@@ -466,10 +472,19 @@ def discrete_certificate(law: ErrorLaw) -> DiscreteCertificate:
         P_tot = int(net.p_offsets[-1])
         p_of = [c.subsystem.p for c in reps]
         X11 = bd(
-            [X[:p, :p] for X, p in zip(Xbs, p_of, strict=True)], cls, mu, po, po, (P_tot, P_tot)
+            [X[:p, :p] for X, p in zip(Xbs, p_of, strict=True)],
+            law.groups,
+            mu,
+            po,
+            po,
+            (P_tot, P_tot),
         )
-        X12 = bd([X[:p, p:] for X, p in zip(Xbs, p_of, strict=True)], cls, mu, po, qo, (P_tot, Qn))
-        X22 = bd([X[p:, p:] for X, p in zip(Xbs, p_of, strict=True)], cls, mu, qo, qo, (Qn, Qn))
+        X12 = bd(
+            [X[:p, p:] for X, p in zip(Xbs, p_of, strict=True)], law.groups, mu, po, qo, (P_tot, Qn)
+        )
+        X22 = bd(
+            [X[p:, p:] for X, p in zip(Xbs, p_of, strict=True)], law.groups, mu, qo, qo, (Qn, Qn)
+        )
         M = net.coupling
         T = M.T @ X12
         A = sp.csr_matrix(M.T @ X11 @ M + T + T.T + X22)
@@ -558,13 +573,11 @@ def u_bound(law: ErrorLaw, nu: np.ndarray, eta: np.ndarray) -> UBound:
 
     ``nu`` (N,): bound on ``‖ν̂_i‖₂``; ``eta`` (Σn,): cell widths (``|q_j| ≤ η_j/2``).
     """
-    from ctabs.composition import _members_of
-
     n = law.n
     e_nu, e_w, e_q = np.zeros(n), np.zeros(n), np.zeros(n)
     mn = np.zeros(law.cls.size)
     for k, c in enumerate(law.classes):
-        members = _members_of(law.cls, k)
+        members = law.groups.members[k]
         if members.size == 0:
             continue
         ni = c.subsystem.n
@@ -795,15 +808,13 @@ def moments(law: ErrorLaw, T: int, nu: np.ndarray, e0: np.ndarray, eta: np.ndarr
             ss.append((absC1 @ sig) * (1.0 + 8 * _U))
             a_list.append(a)
     # M-norm data for the κ_d route
-    from ctabs.composition import _members_of
-
     a_mn = np.zeros(T + 1)
     lam_h = 0.0
     reps = law.classes
-    mu_cls = _class_mu(law.netcert, law.cls, reps)
+    mu_cls = _class_mu(law.netcert, law.groups)
     u_m2 = 0.0
     for k, c in enumerate(reps):
-        members = _members_of(law.cls, k)
+        members = law.groups.members[k]
         ni = c.subsystem.n
         idx = (law.n_off[:-1][members][:, None] + np.arange(ni)[None, :]).ravel()
         sq = sla.sqrtm(c.M_bar).real
@@ -923,9 +934,9 @@ def error_budget(law: ErrorLaw, mo: Moments, nu: np.ndarray, eta: np.ndarray) ->
         for _ in range(T):
             beta = absPhi @ beta + vec
         parts[name] = float((absC1 @ beta).max()) if beta.size else 0.0
-    conc = _stack([np.diag(lw.Sigma).copy() for lw in law.laws], law.cls, law.n_off)
+    conc = _stack([np.diag(lw.Sigma).copy() for lw in law.laws], law.groups, law.n_off)
     sd_c, sd_a = np.zeros(law.n), np.zeros(law.n)
-    abst = _stack([np.diag(lw.Sigma_abs).copy() for lw in law.laws], law.cls, law.n_off)
+    abst = _stack([np.diag(lw.Sigma_abs).copy() for lw in law.laws], law.groups, law.n_off)
     for _ in range(T):
         sd_c = np.sqrt((absPhi @ sd_c) ** 2 + conc)
         sd_a = np.sqrt((absPhi @ sd_a) ** 2 + abst)
