@@ -430,6 +430,12 @@ STORAGE = dict(kappa_tilde=191.8, M_bar=1.0, kappa_bar=0.499, X=(20, 21), X_hat=
             "X",
         ),
         (lambda: ctabs.AffineSubsystem("a", 0.5, 1.0, 1.0, 0.05, 0.5, 0.0), "A"),
+        (lambda: ctabs.Grid([0], [1], counts=[3]).index_of("a"), "points"),
+        (
+            lambda: ctabs.build_mdp(ctabs.Grid([0], [1], counts=[3]), [[0.0]], materialize="no"),
+            "materialize",
+        ),
+        (lambda: ctabs.Network([room()] * 2, [["a", "b"], ["c", "d"]]), "coupling"),
         (
             lambda: ctabs.FiniteMDP.from_csr([0, 1], [0], [1.0], [0, 1], n_internal=True),
             "n_internal",
@@ -580,6 +586,11 @@ def test_validation_refuses_and_names(check, x):
     with pytest.raises(InvalidArgumentError) as ei:
         check(x)
     assert str(ei.value).startswith("k") or ei.value.argument == "seed"
+
+
+def test_a_memory_limit_beyond_64_bits_is_no_limit():
+    g = ctabs.Grid([0], [1], counts=[3])
+    assert ctabs.build_mdp(g, [[0.0]], memory_limit=2**70).nnz == 3 + 1
 
 
 def test_a_thousand_deep_list_is_an_argument_error_not_a_recursion_error():

@@ -189,7 +189,7 @@ class Grid:
         -------
         ndarray of int64, shape (n,) (or a 0-d array for a single point)
         """
-        p = np.asarray(points, dtype=float)
+        p = v._numeric_array(points, "points")
         single = p.ndim == 1
         if single:
             p = p[None, :]

@@ -60,7 +60,8 @@ def _memory_limit(memory_limit: object) -> int:
             f"memory_limit: need a positive number of bytes, got {memory_limit}",
             "memory_limit",
         )
-    return int(memory_limit)
+    # the core counts bytes in 64 bits; a larger limit is no limit
+    return min(int(memory_limit), 2**64 - 1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -847,6 +848,10 @@ def build_mdp(
     if not (0.0 <= cut < 1.0):
         raise InvalidArgumentError(f"cutoff: {cut!r} is outside [0, 1)", "cutoff")
     limit = _memory_limit(memory_limit)
+    if not isinstance(materialize, bool | np.bool_):
+        raise InvalidArgumentError(
+            f"materialize: need True or False, got {materialize!r}", "materialize"
+        )
     shifts = _shifts(u, Dt, W)
     if not np.all(np.isfinite(shifts)):
         raise InvalidArgumentError("inputs: ν̂ + D̃ŵ overflows to a non-finite shift", "inputs")

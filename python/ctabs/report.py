@@ -69,7 +69,12 @@ def _stale_siblings(out: Path) -> list[Path]:
         entries = list(out.parent.iterdir())
     except OSError:
         return []
+    legacy = re.compile(rf"^\.{re.escape(out.name)}\.(tmp|old)-[^\d]")
     for e in entries:
+        if legacy.match(e.name) and e.is_dir():
+            # from a version that did not record its process id: say where it is
+            log.warning("%s was left by an interrupted run; remove it", e)
+            continue
         m = pat.match(e.name)
         if m is None or not e.is_dir():
             continue

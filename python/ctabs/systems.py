@@ -11,7 +11,8 @@ matrix, ``w = M [ζ2_1; …; ζ2_N]`` (Definition ``Concrete interconnection``).
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Hashable, Iterable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -20,7 +21,7 @@ import scipy.sparse as sp
 from ctabs import _validation as _v
 from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
 
-__all__ = ["AffineSubsystem", "Network"]
+__all__ = ["AffineSubsystem", "Classes", "Network"]
 
 
 def _finite(name: str, arr: np.ndarray) -> np.ndarray:
@@ -332,6 +333,66 @@ def _ring_matrix(n: int, weight: float, cyclic: bool) -> sp.csr_matrix:
     return sp.csr_matrix((data, (rows, cols)), shape=(n, n))
 
 
+@dataclass(frozen=True, eq=False)
+class Classes:
+    """A partition of N items into classes of identical ones, numbered in order of first
+    appearance. Identical subsystems share one certificate, one MDP and one controller,
+    so this is the one grouping every stage uses: :attr:`Network.classes` groups the
+    subsystems, ``Classes.of_items(network_certificate.certificates)`` the certificates.
+
+    Attributes
+    ----------
+    representatives : list
+        The first item of each class.
+    of : ndarray of int64, (N,)
+        The class of each item (read-only).
+    members : list of ndarray of int64
+        The items of each class, in increasing order (read-only).
+    """
+
+    representatives: list[Any]
+    of: np.ndarray
+    members: list[np.ndarray]
+
+    @classmethod
+    def of_items(
+        cls, items: Sequence[Any], key: Callable[[Any], Hashable] | None = None
+    ) -> Classes:
+        """Group ``items`` by object identity and, with ``key``, merge distinct objects
+        whose keys are equal. Identity is vectorized over the ids, so 10^6 references to
+        one object cost one sort, and ``key`` is called once per distinct object."""
+        items = list(items)
+        if not items:
+            return cls([], np.zeros(0, dtype=np.int64), [])
+        ids = np.fromiter(map(id, items), dtype=np.int64, count=len(items))
+        _, first, inv = np.unique(ids, return_index=True, return_inverse=True)
+        by_first = np.argsort(first, kind="stable")
+        rank = np.empty_like(by_first)
+        rank[by_first] = np.arange(by_first.size)
+        objects = [items[int(i)] for i in first[by_first]]
+        if key is None:
+            reps = objects
+            class_of_object = np.arange(len(objects), dtype=np.int64)
+        else:
+            by_key: dict[Hashable, int] = {}
+            reps = []
+            class_of_object = np.empty(len(objects), dtype=np.int64)
+            for j, o in enumerate(objects):
+                g = by_key.setdefault(key(o), len(reps))
+                if g == len(reps):
+                    reps.append(o)
+                class_of_object[j] = g
+        of = class_of_object[rank[inv.reshape(-1)]]
+        order = np.argsort(of, kind="stable")
+        members = np.split(order, np.cumsum(np.bincount(of, minlength=len(reps)))[:-1])
+        for a in (of, *members):
+            a.flags.writeable = False
+        return cls(reps, of, members)
+
+    def __len__(self) -> int:
+        return len(self.representatives)
+
+
 class Network:
     """Interconnection of subsystems: ``w = M [ζ2_1; …; ζ2_N]``.
 
@@ -346,11 +407,15 @@ class Network:
     ----------
     subsystems : list of AffineSubsystem
     coupling : scipy.sparse.csr_matrix
+    classes : Classes
+        The groups of identical subsystems (equal objects or equal data); identical
+        subsystems share one certificate and one abstraction.
     group_of : ndarray of int, (N,)
-        Index of each subsystem's group of identical subsystems.
+        ``classes.of``: index of each subsystem's group.
     groups : list of ndarray of int
-        Members of each group; identical subsystems share one certificate and one
-        abstraction.
+        ``classes.members``: the members of each group.
+    representatives : list of AffineSubsystem
+        ``classes.representatives``.
     """
 
     def __init__(self, subsystems: Sequence[AffineSubsystem], coupling: Any) -> None:
@@ -364,28 +429,13 @@ class Network:
                     argument="subsystems",
                 )
         self.subsystems = subsystems
-        # Group identical subsystems: first by object identity (cheap for 10^6 copies of
-        # one room), then by content.
-        by_id: dict[int, int] = {}
-        by_key: dict[str, int] = {}
-        group_of = np.empty(len(subsystems), dtype=np.int64)
-        reps: list[AffineSubsystem] = []
-        for i, s in enumerate(subsystems):
-            g = by_id.get(id(s))
-            if g is None:
-                k = s.key()
-                g = by_key.get(k)
-                if g is None:
-                    g = len(reps)
-                    reps.append(s)
-                    by_key[k] = g
-                by_id[id(s)] = g
-            group_of[i] = g
-        self.group_of = group_of
-        self.representatives = reps
-        order = np.argsort(group_of, kind="stable")
-        counts = np.bincount(group_of, minlength=len(reps))
-        self.groups = np.split(order, np.cumsum(counts)[:-1])
+        # identical subsystems: the same object (cheap for 10^6 copies of one room), or
+        # equal data
+        self.classes = Classes.of_items(subsystems, key=AffineSubsystem.key)
+        self.group_of = self.classes.of
+        self.representatives: list[AffineSubsystem] = self.classes.representatives
+        self.groups = self.classes.members
+        reps, group_of = self.representatives, self.group_of
 
         p = np.array([r.p for r in reps], dtype=np.int64)[group_of]
         q2 = np.array([r.q2 for r in reps], dtype=np.int64)[group_of]
@@ -396,7 +446,7 @@ class Network:
         if sp.issparse(coupling):
             M = sp.csr_matrix(coupling, dtype=float)
         else:
-            arr = np.array(coupling, dtype=float)
+            arr = _v._numeric_array(coupling, "coupling")
             if arr.size == 0:
                 arr = np.zeros(shape)
             if arr.ndim != 2:
