@@ -28,7 +28,7 @@ from ctabs.exceptions import (
     SolverError,
 )
 from ctabs.storage import StorageCertificate, _eq8a_lhs, _verify_eq8a
-from ctabs.systems import Network
+from ctabs.systems import Classes, Network
 
 __all__ = ["NetworkCertificate", "compose", "con_1a_matrix", "check_con_1a"]
 
@@ -178,13 +178,13 @@ class NetworkCertificate:
             "assumptions": self.assumptions(),
         }
         if include_subsystems:
-            certs, cls = _classes(self.certificates)
+            cl = Classes.of_items(self.certificates)
             out["certificates"] = [
                 {
-                    "members": "all" if len(certs) == 1 else _members_of(cls, k).tolist(),
+                    "members": "all" if len(cl) == 1 else cl.members[k].tolist(),
                     **c.to_dict(),
                 }
-                for k, c in enumerate(certs)
+                for k, c in enumerate(cl.representatives)
             ]
         return out
 
@@ -203,48 +203,30 @@ class NetworkCertificate:
 
 def _classes(certs: list[StorageCertificate]) -> tuple[list[StorageCertificate], np.ndarray]:
     """Distinct certificate objects (in order of first appearance) and each subsystem's
-    class index; vectorized over object ids (a ring of 10^6 shares one object)."""
-    if not certs:
-        return [], np.zeros(0, dtype=np.int64)
-    ids = np.fromiter(map(id, certs), dtype=np.int64, count=len(certs))
-    _, first, inv = np.unique(ids, return_index=True, return_inverse=True)
-    order = np.argsort(first, kind="stable")
-    rank = np.empty_like(order)
-    rank[order] = np.arange(order.size)
-    reps = [certs[int(i)] for i in first[order]]
-    return reps, rank[inv.reshape(-1)].astype(np.int64)
-
-
-_MEMBERS_CACHE: dict[int, tuple[np.ndarray, list[np.ndarray]]] = {}
+    class index. Prefer :class:`~ctabs.systems.Classes` (``Classes.of_items(certs)``),
+    which also holds each class's members."""
+    cl = Classes.of_items(certs)
+    return cl.representatives, cl.of
 
 
 def _members_of(cls: np.ndarray, k: int) -> np.ndarray:
-    """Indices with class k; one O(N log N) split per class array instead of a scan per
-    class (many distinct certificates would otherwise cost O(N · classes))."""
-    hit = _MEMBERS_CACHE.get(id(cls))
-    if hit is None or hit[0] is not cls:
-        order = np.argsort(cls, kind="stable")
-        counts = np.bincount(cls, minlength=int(cls.max()) + 1 if cls.size else 0)
-        hit = (cls, np.split(order, np.cumsum(counts)[:-1]))
-        _MEMBERS_CACHE.clear()
-        _MEMBERS_CACHE[id(cls)] = hit
-    groups = hit[1]
-    return groups[k] if k < len(groups) else np.zeros(0, dtype=np.int64)
+    """Indices with class k, O(N) per call; ``Classes.members[k]`` has them precomputed."""
+    return np.flatnonzero(np.asarray(cls) == k)
 
 
 def _block_diag(
     blocks: list[np.ndarray],
-    cls: np.ndarray,
+    classes: Classes,
     scale: np.ndarray,
     row_off: np.ndarray,
     col_off: np.ndarray,
     shape: tuple[int, int],
 ) -> sp.csr_matrix:
-    """Sparse block-diagonal-like matrix with block ``scale[i]·blocks[cls[i]]`` at
+    """Sparse block-diagonal-like matrix with block ``scale[i]·blocks[classes.of[i]]`` at
     ``(row_off[i], col_off[i])``; vectorized per class (fast for 10^6 equal blocks)."""
     rows, cols, data = [], [], []
     for k, B in enumerate(blocks):
-        members = _members_of(cls, k)
+        members = classes.members[k]
         if B.size == 0 or members.size == 0:
             continue
         r, c = np.nonzero(B)
@@ -266,14 +248,15 @@ def con_1a_matrix(
     """The Con_1a matrix ``Mᵀ X11 M + Mᵀ X12 + X21 M + X22`` (sparse, Σq2 × Σq2), with
     ``X_ab = blockdiag(μ_i X̄_i^ab)`` (``Def_3a``)."""
     certs = list(certificates)
-    reps, cls = _classes(certs)
+    classes = Classes.of_items(certs)
+    reps = classes.representatives
     mu = np.broadcast_to(np.asarray(mu, dtype=float), (len(certs),))
     M = network.coupling
     po, qo = network.p_offsets[:-1], network.q2_offsets[:-1]
     P, Q = int(network.p_offsets[-1]), int(network.q2_offsets[-1])
-    X11 = _block_diag([c.X_bar11 for c in reps], cls, mu, po, po, (P, P))
-    X12 = _block_diag([c.X_bar12 for c in reps], cls, mu, po, qo, (P, Q))
-    X22 = _block_diag([c.X_bar22 for c in reps], cls, mu, qo, qo, (Q, Q))
+    X11 = _block_diag([c.X_bar11 for c in reps], classes, mu, po, po, (P, P))
+    X12 = _block_diag([c.X_bar12 for c in reps], classes, mu, po, qo, (P, Q))
+    X22 = _block_diag([c.X_bar22 for c in reps], classes, mu, qo, qo, (Q, Q))
     T = M.T @ X12
     out = (M.T @ X11 @ M) + T + T.T + X22
     out = sp.csr_matrix(out)
@@ -364,16 +347,16 @@ def _llt(B: sp.csr_matrix) -> bool:
     return bool(np.all(lu.U.diagonal() > 0))
 
 
-def _con111(network: Network, reps: list[StorageCertificate], cls: np.ndarray) -> bool | None:
+def _con111(network: Network, reps: list[StorageCertificate], classes: Classes) -> bool | None:
     """Check M Π(C2_i P_i X̂_i) ⊆ Π Ŵ_i by exact interval arithmetic (linear map of a box)."""
     if all(c.W_hat is None for c in reps):
         return None
     N = network.n_subsystems
-    n_off = np.concatenate([[0], np.cumsum([reps[k].subsystem.n for k in cls])])
+    n_off = np.concatenate([[0], np.cumsum(np.array([c.subsystem.n for c in reps])[classes.of])])
     nt = int(n_off[-1])
     T = _block_diag(
         [c.subsystem.C2 @ c.P for c in reps],
-        cls,
+        classes,
         np.ones(N),
         network.q2_offsets[:-1],
         n_off[:-1],
@@ -383,7 +366,7 @@ def _con111(network: Network, reps: list[StorageCertificate], cls: np.ndarray) -
     centers = np.empty(nt)
     radii = np.empty(nt)
     for k, c in enumerate(reps):
-        members = _members_of(cls, k)
+        members = classes.members[k]
         nk = c.subsystem.n
         idx = (n_off[members][:, None] + np.arange(nk)[None, :]).ravel()
         centers[idx] = np.tile(c.X_hat.mean(axis=0), members.size)
@@ -396,7 +379,7 @@ def _con111(network: Network, reps: list[StorageCertificate], cls: np.ndarray) -
     for k, c in enumerate(reps):
         if c.W_hat is None:
             continue
-        members = _members_of(cls, k)
+        members = classes.members[k]
         pk = c.subsystem.p
         idx = (network.p_offsets[:-1][members][:, None] + np.arange(pk)[None, :]).ravel()
         lo_w[idx] = np.tile(c.W_hat[0], members.size)
@@ -416,7 +399,7 @@ def _con111(network: Network, reps: list[StorageCertificate], cls: np.ndarray) -
 
 
 def _con1a_operators(
-    network: Network, reps: list[StorageCertificate], cls: np.ndarray
+    network: Network, reps: list[StorageCertificate], classes: Classes
 ) -> list[list[sp.csr_matrix]]:
     """For each class k and each entry (a, b) of Z_k (column-major), the sparse Σq2 × Σq2
     matrix E with Con_1a(Z) = Σ_k Σ_ab Z_k[a, b] E_kab (linear in Z, Def_3a)."""
@@ -428,7 +411,7 @@ def _con1a_operators(
     for k, c in enumerate(reps):
         p, q2 = c.subsystem.p, c.subsystem.q2
         d = p + q2
-        members = _members_of(cls, k)
+        members = classes.members[k]
         Es = []
         for b in range(d):
             for a in range(d):
@@ -512,7 +495,7 @@ def _gershgorin_constraints(
 def _joint_sdp(
     network: Network,
     reps: list[StorageCertificate],
-    cls: np.ndarray,
+    classes: Classes,
     nu_hat_sup: float,
     con1a: str = "psd",
 ) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -521,7 +504,7 @@ def _joint_sdp(
     Σ μ_i ψ_i + ν̂·‖(μ_i L_i)‖₂. ``con1a="psd"``: Con_1a as one Σq2 × Σq2 LMI;
     ``"gershgorin"``: as the (sufficient) Gershgorin row LP, for networks of any size."""
     Qn = int(network.q2_offsets[-1])
-    counts = np.bincount(cls, minlength=len(reps))
+    counts = np.array([m.size for m in classes.members])
     mus = [cp.Variable(nonneg=True) for _ in reps]
     Zs = []
     cons = []
@@ -550,7 +533,7 @@ def _joint_sdp(
         cc = float(np.max(np.linalg.eigvalsh(C2.T @ C2))) if q2 else 1.0
         s_M = max(s_M, s_e / max(c.alpha_gain, 1e-300) / max(cc, 1e-300))
         vecs.append(cp.vec(Z, order="F"))
-    ops = _con1a_operators(network, reps, cls)
+    ops = _con1a_operators(network, reps, classes)
     if con1a == "psd":
         stacked = [
             sp.hstack([E.reshape((Qn * Qn, 1), order="F") for E in Es]).tocsr() for Es in ops
@@ -588,11 +571,11 @@ def _joint_sdp(
 def _run_joint(
     network: Network,
     reps: list[StorageCertificate],
-    cls: np.ndarray,
+    classes: Classes,
     nu_hat_sup: float,
     con1a: str,
 ) -> tuple[list[StorageCertificate], np.ndarray]:
-    mu_cls, Xbs = _joint_sdp(network, reps, cls, nu_hat_sup, con1a)
+    mu_cls, Xbs = _joint_sdp(network, reps, classes, nu_hat_sup, con1a)
     new_reps = []
     for c, Xb in zip(reps, Xbs, strict=True):
         lam = _verify_eq8a(
@@ -601,7 +584,7 @@ def _run_joint(
         margins = dict(c.margins)
         margins["Eq_8a"] = lam
         new_reps.append(replace(c, X_bar=Xb, margins=margins))
-    return new_reps, mu_cls[cls]
+    return new_reps, mu_cls[classes.of]
 
 
 def compose(
@@ -673,13 +656,14 @@ def compose(
         raise InvalidArgumentError(
             f"{len(certs)} certificates for {N} subsystems", argument="certificates"
         )
-    reps, cls = _classes(certs)
+    classes = Classes.of_items(certs)
+    reps, cls = classes.representatives, classes.of
     for k, c in enumerate(reps):
         if not isinstance(c, StorageCertificate):
             raise InvalidArgumentError(
                 f"certificates contain a {type(c).__name__}", argument="certificates"
             )
-        members = _members_of(cls, k)
+        members = classes.members[k]
         groups = np.unique(network.group_of[members])
         for g in groups:
             if network.representatives[g] != c.subsystem:
@@ -734,7 +718,7 @@ def compose(
         elif Qn == 0 or joint_synthesis is False:
             mu_arr = mu_fixed
         elif Qn <= JOINT_LIMIT:
-            reps, mu_arr = _run_joint(network, reps, cls, nu_hat_sup, "psd")
+            reps, mu_arr = _run_joint(network, reps, classes, nu_hat_sup, "psd")
             joint = True
         else:
             # μ_i = 1/c_i is the joint problem's optimum whenever Con_1a holds with the
@@ -745,7 +729,7 @@ def compose(
             if ok or joint_synthesis is None and nv > GERSHGORIN_MAX_VARS:
                 mu_arr = mu_fixed
             else:
-                reps, mu_arr = _run_joint(network, reps, cls, nu_hat_sup, "gershgorin")
+                reps, mu_arr = _run_joint(network, reps, classes, nu_hat_sup, "gershgorin")
                 joint = True
     else:
         if np.ndim(mu) == 0:
@@ -760,7 +744,7 @@ def compose(
     _lmi.check_scale("Con_1a", coupling=network.coupling.data, mu=mu_arr)
     certs_out = [reps[k] for k in cls] if joint else certs
 
-    con111 = _con111(network, reps, cls)
+    con111 = _con111(network, reps, classes)
     A = con_1a_matrix(network, certs_out, mu_arr)
     holds, bound, used = check_con_1a(A, method)
     if not holds and raise_on_failure:
