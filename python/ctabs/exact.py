@@ -680,7 +680,11 @@ def ruben_weights(lam: np.ndarray) -> tuple[np.ndarray, float, int]:
         a = np.exp(la)
         c = np.clip(fftconvolve(c, a)[:K], 0.0, None)
     c = c * math.exp(logc0)
-    return c, beta, d
+    # drop the tail of the mixture once the weight left is below 1e-15: the dropped
+    # weight is counted as probability 1 in the tail, so this only costs 1e-15
+    cum = np.cumsum(c)
+    cut = int(np.searchsorted(cum, min(1.0, float(cum[-1])) - 1e-15)) + 1
+    return c[: min(cut, K)], beta, d
 
 
 def _weighted_chi2_tail(w: tuple[np.ndarray, float, int], x: float) -> float:
@@ -893,7 +897,11 @@ def _two_terms_dense(mo: Moments, eps: float) -> np.ndarray:
         chi = 1.0 if r <= 0 else float(special.gammaincc(0.5 * q, 0.5 * r * r / lam[-1]))
         if r > 0 and chi > 1e-12:
             chi = min(chi, _weighted_chi2_tail(mo.ruben(k), r * r))
-        out[k] = min(chi, _chernoff(lam, V.T @ mk, t))
+        if chi > 1e-12 and float(np.linalg.norm(mk)) > 0.01 * t:
+            # the noncentral Chernoff bound only pays where the mean is not negligible
+            # (Ruben's series handles the central part nearly exactly)
+            chi = min(chi, _chernoff(lam, V.T @ mk, t))
+        out[k] = chi
     return out
 
 
