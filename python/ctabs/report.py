@@ -389,8 +389,9 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
         ax.set_ylim(floor, 1.5)
         _log_ticks(ax, float(np.min(e_ax)), float(np.max(e_ax)))
         ax.set_title(
-            f"closeness: formal upper bounds vs Monte Carlo ({cv.get('paths', '?')} paths; "
-            f"values below {floor:g} drawn at {floor:g})"
+            f"closeness: formal upper bounds vs Monte Carlo ({cv.get('paths', '?')} paths)\n"
+            f"(values below {floor:g} drawn at {floor:g})",
+            fontsize=10,
         )
         ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
         fig.tight_layout()
