@@ -87,7 +87,8 @@ def check_many_starts(sub, cert, rng, n_starts=12, w_hat_box=None):
             xi_hat_next = rng.uniform(-1, 1, n)
             w = rng.normal(0, 1, p)
         direction = rng.normal(size=n)
-        direction /= np.linalg.norm(direction)
+        nrm = float(np.linalg.norm(direction))
+        direction = direction / nrm if nrm > 0 else np.eye(n)[0]
         # ν̂ such that ξ̂ + ν̂ + D̃ŵ lies δ away from the quantized successor ξ̂(k+1)
         nu_hat = xi_hat_next + cert.delta * direction - xi_hat - cert.D_tilde @ w_hat
         lhs, mean = exact_expected_storage(sub, cert, xi, xi_hat, xi_hat_next, w, w_hat)
@@ -96,13 +97,47 @@ def check_many_starts(sub, cert, rng, n_starts=12, w_hat_box=None):
         rhs = certificate_rhs(cert, xi, xi_hat, nu_hat, w, w_hat)
         checked += 1
         worst = max(worst, lhs - rhs)
-        ratio = max(ratio, lhs / rhs)
         assert lhs <= rhs * (1 + 1e-9) + 1e-12, (lhs, rhs)
+        if rhs > 0:  # rhs = 0 (no noise, no offset, zero error) forces lhs = 0 above
+            ratio = max(ratio, lhs / rhs)
     return checked, ratio
 
 
+class DrawnRng:
+    """The few numpy Generator methods these tests use, with every number drawn by
+    Hypothesis (bounded: normal draws are truncated at ±3 sd), so that a failing example
+    shrinks entry by entry instead of through an opaque seed."""
+
+    def __init__(self, draw):
+        self._draw = draw
+
+    def _unit(self, size, lo, hi):
+        if size is None:
+            return self._draw(st.floats(lo, hi))
+        shape = (size,) if isinstance(size, int | np.integer) else tuple(size)
+        k = int(np.prod(shape))
+        return np.array(self._draw(st.lists(st.floats(lo, hi), min_size=k, max_size=k))).reshape(
+            shape
+        )
+
+    def uniform(self, low=0.0, high=1.0, size=None):
+        low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
+        if size is None and low.ndim:
+            size = low.shape
+        return low + (high - low) * self._unit(size, 0.0, 1.0)
+
+    def normal(self, loc=0.0, scale=1.0, size=None):
+        return loc + scale * self._unit(size, -3.0, 3.0)
+
+    def integers(self, low, high):
+        return self._draw(st.integers(low, high - 1))
+
+    def random(self, size=None):
+        return self._unit(size, 0.0, 1.0)
+
+
 def random_subsystem(draw, n, m_equals_n=True):
-    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    rng = DrawnRng(draw)
     p = draw(st.integers(0, 2))
     r = draw(st.integers(1, 3))
     A = rng.normal(0, 1.0, (n, n))
@@ -113,20 +148,20 @@ def random_subsystem(draw, n, m_equals_n=True):
     C1 = rng.normal(size=(n, n)) + 2 * np.eye(n)
     C2 = rng.normal(size=(n, n)) + 2 * np.eye(n) if p else rng.normal(size=(1, n))
     sub = ctabs.AffineSubsystem(A, B, C1, C2, D, G, b)
-    return sub, rng
+    return sub
 
 
 @st.composite
 def cases(draw):
     n = draw(st.integers(1, 4))
-    sub, rng = random_subsystem(draw, n)
+    sub = random_subsystem(draw, n)
     F = draw(st.sampled_from(["I", "0"]))
     pi = draw(st.one_of(st.floats(0.5, 2.0), st.just("auto")))
     tau = draw(st.floats(0.05, 0.5))
     kt = draw(st.floats(0.3, 8.0)) + 3.0 / (1.0 if pi == "auto" else pi)
     delta = draw(st.sampled_from([0.0, 0.05, 0.2]))
     use_Dt = sub.p > 0 and draw(st.booleans())
-    return sub, rng, F, pi, tau, kt, delta, use_Dt
+    return sub, F, pi, tau, kt, delta, use_Dt
 
 
 @settings(
@@ -134,9 +169,10 @@ def cases(draw):
     deadline=None,
     suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow],
 )
-@given(cases())
-def test_sound_certificate_holds_exactly_random_subsystems(case):
-    sub, rng, F, pi, tau, kt, delta, use_Dt = case
+@given(cases(), st.data())
+def test_sound_certificate_holds_exactly_random_subsystems(case, data):
+    sub, F, pi, tau, kt, delta, use_Dt = case
+    rng = DrawnRng(data.draw)  # D̃ and the starts, drawn (and shrunk) by Hypothesis
     n, m, p = sub.n, sub.m, sub.p
     Fm = np.eye(n) if F == "I" else np.zeros((m, n))
     kw = {}
@@ -337,7 +373,7 @@ def network_exact_expected_V(net, nc, xi, xi_hat, xi_hat_next):
 
 @st.composite
 def networks(draw):
-    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    rng = DrawnRng(draw)
     N = draw(st.integers(2, 4))
     subs = []
     for _ in range(N):
@@ -357,7 +393,7 @@ def networks(draw):
     F = draw(st.sampled_from(["I", "0"]))
     kt = draw(st.floats(4.0, 12.0))
     tau = draw(st.floats(0.05, 0.4))
-    return net, rng, F, kt, tau
+    return net, F, kt, tau
 
 
 @settings(
@@ -365,9 +401,10 @@ def networks(draw):
     deadline=None,
     suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow],
 )
-@given(networks())
-def test_sound_network_certificate_holds_exactly(case):
-    net, rng, F, kt, tau = case
+@given(networks(), st.data())
+def test_sound_network_certificate_holds_exactly(case, data):
+    net, F, kt, tau = case
+    rng = DrawnRng(data.draw)  # the starts, drawn by Hypothesis
     certs = []
     try:
         for s in net.subsystems:
