@@ -102,13 +102,15 @@ def bench_cost(sizes: list[int]) -> None:
     rows = []
     for N in sizes:
         repeat = 3 if N <= 10**5 else 1
-        out = subprocess.run(
+        res = subprocess.run(
             [sys.executable, __file__, "--cost-one", str(N), "--repeat", str(repeat)],
-            check=True,
             capture_output=True,
             text=True,
-        ).stdout
-        rows.append(json.loads(out.strip().splitlines()[-1]))
+            check=False,
+        )
+        if res.returncode != 0:
+            sys.exit(f"N = {N}: the child process failed:\n{res.stderr}")
+        rows.append(json.loads(res.stdout.strip().splitlines()[-1]))
     print("\n### Cost vs N: rings of identical case-study rooms (horizon 12, ε = 0.5, ν̂ = 0)\n")
     print(
         "| N | ring (s) | compose, μ = 1 (s) | ∞-norm bound (s) | 2-norm bound (s) "
