@@ -441,7 +441,20 @@ def main() -> None:
     if a.cost_one is not None:
         print(json.dumps(cost_one(a.cost_one, a.repeat)))
         return
-    print(f"<!-- {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {os.cpu_count()} cores -->")
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            check=False,
+            cwd=os.path.dirname(os.path.abspath(__file__)),
+        ).stdout.strip()
+    except OSError:
+        commit = "?"
+    print(
+        f"<!-- {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {os.cpu_count()} cores, "
+        f"commit {commit or '?'}, load average {os.getloadavg()[0]:.1f} -->"
+    )
     if a.part in ("cost", "all"):
         bench_cost([10**3, 10**4, 10**5] + ([] if a.quick else [10**6]))
     if a.part in ("tight", "all"):
