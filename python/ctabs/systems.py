@@ -363,7 +363,9 @@ class Classes:
         one object cost one sort, and ``key`` is called once per distinct object."""
         items = list(items)
         if not items:
-            return cls([], np.zeros(0, dtype=np.int64), [])
+            none = np.zeros(0, dtype=np.int64)
+            none.flags.writeable = False
+            return cls([], none, [])
         ids = np.fromiter(map(id, items), dtype=np.int64, count=len(items))
         _, first, inv = np.unique(ids, return_index=True, return_inverse=True)
         by_first = np.argsort(first, kind="stable")
