@@ -94,7 +94,7 @@ MUTANTS = [
         "psi = phi * (bterm + noise) + L * (delta + r_term)",
         what="ψ without L‖D̃‖max‖ŵ‖",
     ),
-    # -- SPEC §5: subsystem constants --------------------------------------------------
+    # -- Thm_3a: subsystem constants (docs/soundness.md) -------------------------------
     M(
         "alpha-max-eig",
         "storage.py",
@@ -216,7 +216,7 @@ MUTANTS = [
         "    Lw = 0.5 * pi * phi * _lmi.sym(sub.D.T @ M_bar @ sub.D)",
         what="Eq_8a w-block halved",
     ),
-    # -- SPEC §6: composition --------------------------------------------------------
+    # -- Thm: Comp1: composition -----------------------------------------------------
     M(
         "net-kappa-min",
         "composition.py",
@@ -274,7 +274,7 @@ MUTANTS = [
         "    mu = np.ones(len(certs))\n    M = network.coupling",
         what="Con_1a assembled without μ",
     ),
-    # -- SPEC §7: Kushner's bound ----------------------------------------------------
+    # -- Thm_1a: Kushner's bound ----------------------------------------------------
     M(
         "kushner-lambda-linear",
         "closeness.py",

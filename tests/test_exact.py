@@ -200,7 +200,7 @@ def test_subsystem_law_matches_independent_integrals():
 
 
 def test_case_study_sigma_and_kappa_d():
-    """SPEC reference: Σ_i = 1.3034e-3, κ_d ≈ 4.0e-5 (N = 100)."""
+    """The case study (docs/exact-law.md): Σ_i = 1.3034e-3, κ_d ≈ 4.0e-5 (N = 100)."""
     nc = case_study(100)
     law = nc.error_law
     assert law.laws[0].Sigma[0, 0] == pytest.approx(1.3034e-3, rel=1e-4)

@@ -1,4 +1,4 @@
-"""Thm_1a (Kushner's bound, SPEC §7) against the exact worst case over every process the
+"""Thm_1a (Kushner's bound) against the exact worst case over every process the
 theorem covers, with negative controls.
 
 The theorem bounds P(sup_{0<=k<=T} V_k >= λ) for every nonnegative process with
@@ -115,7 +115,7 @@ def test_closeness_bound_dominates_the_worst_process(case):
         assert bound <= truth + 1e-9, (bound, truth)
 
 
-# Points where κ_K = κ (the paper's reading, SPEC §9 item 3) gives less than the worst case:
+# Points where κ_K = κ (the paper's reading, docs/soundness.md) gives less than the worst case:
 # κ > 1/2, a noticeable ψ̂ and a few steps. The sound bound is < 1 at each (non-degenerate).
 MUTANT_POINTS = [
     # (κ, ψ̂/λ, V0/λ, T)
