@@ -116,3 +116,22 @@ def test_model_file_reference_documents_every_key() -> None:
     for where in places[1:]:
         if len(where) == 1:
             assert f"## `[{where[0]}]`" in ref, where
+
+
+def test_nothing_cites_files_outside_the_repository() -> None:
+    """Docstrings, messages and comments point at docs/ and the paper's labels, never at
+    the specification users of the wheel do not have."""
+    spec = "SP" + "EC"  # spelled apart so this file does not match itself
+    bad = re.compile(rf"{spec} §|{spec}\.md|\.\./shared|shared/{spec}")
+    hits = []
+    for top in ("python", "rust", "tests", "benches", "dev", "examples", "docs"):
+        for path in sorted((ROOT / top).rglob("*")):
+            if path.suffix not in {".py", ".pyi", ".rs", ".md", ".toml", ".sh"}:
+                continue
+            for n, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1):
+                if bad.search(line):
+                    hits.append(f"{path.relative_to(ROOT)}:{n}: {line.strip()}")
+    for name in ("README.md", "pyproject.toml", "Cargo.toml"):
+        text = (ROOT / name).read_text(encoding="utf-8")
+        hits += [f"{name}: {m.group(0)}" for m in bad.finditer(text)]
+    assert not hits, "\n".join(hits)
