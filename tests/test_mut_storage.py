@@ -117,17 +117,18 @@ def kappa_cases(draw):
     a = draw(st.floats(-1.0, 1.0))
     b = draw(st.one_of(st.just(0.0), st.floats(-1.0, 1.0)))
     g = draw(st.floats(0.01, 0.5))
-    pi = draw(st.floats(1.5, 20.0)) / kt  # π κ̃ >= 1.5, so κ̂ = κ̃ − j/π >= κ̃/3
+    pi = draw(st.floats(3.0, 20.0)) / kt  # π κ̃ >= 3, so κ̂ = κ̃ − j/π >= κ̃/3 (j <= 2)
     e0 = draw(st.floats(-W, W))
-    return a, b, g, kt, tau, pi, e0
+    F = draw(st.sampled_from([0.0, 1.0]))  # F = 1: the sampled error feeds back (Young term)
+    return a, b, g, kt, tau, pi, e0, F
 
 
 @settings(max_examples=40, deadline=None)
 @given(kappa_cases())
 def test_kappa_term_large_error_is_sound_and_tight(case):
-    a, b, g, kt, tau, pi, e0 = case
+    a, b, g, kt, tau, pi, e0, F = case
     sub = scalar_subsystem(a, b, g)
-    cert = tight_certificate(sub, kt, tau, pi=pi)
+    cert = tight_certificate(sub, kt, tau, pi=pi, F=np.array([[F]]))
     z = np.zeros(1)
     for e in (e0, 0.0, W, -W):
         xi = np.array([e])
@@ -135,7 +136,7 @@ def test_kappa_term_large_error_is_sound_and_tight(case):
         if not inside(mean):
             continue
         assert_holds(lhs, rhs)
-        if b == 0.0:
+        if b == 0.0 and F == 0.0:
             # j = 0: E[S'] = e^{−κ̃τ}e0² + φ tr(GᵀM̄G) exactly, and the SDP's X̄22 cancels κ̄
             # up to its solve margin (1e-7 relative): the inequality is an equality up to
             # that, so a κ or ψ that is too large fails this floor.
@@ -173,6 +174,21 @@ def test_kappa_bar_cannot_be_dropped():
     sound, unsound = worst_ratio(sub, cert, error_line(), wrong)
     assert 1 - 1e-5 <= sound <= 1 + RTOL
     assert unsound > 2.0
+
+
+def test_feedback_term_of_eq8a_uses_pi():
+    """F = 1: the interface feeds the sampled error back, Young's inequality splits
+    2eᵀM̄BFe0 with weight π, and Eq_8a's e-block carries πφ FᵀBᵀM̄BF. Large errors isolate
+    it (sound and tight to 0.95); the same X̄ sized without π (Eq_8a's e-block φFᵀBᵀM̄BF,
+    π = 3) fails."""
+    sub = scalar_subsystem(0.0, 0.0, 0.05)
+    cert = tight_certificate(sub, 5.0, 0.2, pi=3.0, F=np.eye(1))
+    assert cert.j == 1
+    Le = cert.pi * cert.phi * float(sub.B[0, 0] * cert.F[0, 0]) ** 2  # the e-block's LHS
+    wrong = replace(cert, X_bar=cert.X_bar - Le * (1 - 1 / cert.pi))
+    sound, unsound = worst_ratio(sub, cert, error_line(), wrong)
+    assert 0.95 <= sound <= 1 + RTOL
+    assert unsound > 1.05
 
 
 # ---------------------------------------------------------------------------------------
@@ -252,6 +268,23 @@ def test_psi_without_d_tilde_term_fails():
     assert inside(mean)
     assert_holds(lhs, rhs)
     wrong = replace(cert, psi=cert.psi - _d_term(cert))
+    _, rhs_wrong, _ = one_step(sub, wrong, x0, x0, xn, np.zeros(1), w_hat, w_hat)
+    assert lhs / rhs_wrong > 2.0
+
+
+def test_d_tilde_term_takes_the_farthest_corner_of_w_hat():
+    """An asymmetric Ŵ = [−1, 0.01]: max_{Ŵ}‖ŵ‖ is attained at the lower corner. ψ sized
+    with the upper corner (0.01) fails there; the sound ψ holds."""
+    sub = scalar_subsystem(-0.5, 0.0, 0.05, D=np.zeros((1, 1)))
+    Dt, W_hat = np.array([[0.5]]), (np.array([-1.0]), np.array([0.01]))
+    cert = tight_certificate(sub, 10.0, 0.1, pi=1.0, D_tilde=Dt, W_hat=W_hat)
+    x0, w_hat = np.array([0.25]), np.array([-1.0])
+    xn = x0 + Dt @ w_hat
+    lhs, rhs, mean = one_step(sub, cert, x0, x0, xn, np.zeros(1), w_hat, w_hat)
+    assert inside(mean) and abs(xn[0]) <= W
+    assert_holds(lhs, rhs)
+    upper_only = cert.rho_gain * 0.5 * 0.01
+    wrong = replace(cert, psi=cert.psi - _d_term(cert) + upper_only)
     _, rhs_wrong, _ = one_step(sub, wrong, x0, x0, xn, np.zeros(1), w_hat, w_hat)
     assert lhs / rhs_wrong > 2.0
 
