@@ -46,6 +46,13 @@ SOUNDNESS = [
     "tests/test_composition.py",
 ]
 STORM = ["tests/test_storm.py", "tests/test_mut_storm.py"]
+# the same files, the most specific first (pytest -x stops at the first failure)
+KUSHNER = ["tests/test_mut_kushner.py", "tests/test_closeness.py"] + [
+    t for t in SOUNDNESS if t not in ("tests/test_mut_kushner.py", "tests/test_closeness.py")
+]
+COMPOSITION = ["tests/test_mut_composition.py", "tests/test_mut_network.py"] + [
+    t for t in SOUNDNESS if t not in ("tests/test_mut_composition.py", "tests/test_mut_network.py")
+]
 EXACT = ["tests/test_exact*.py"]
 
 
@@ -71,6 +78,7 @@ MUTANTS = [
         "closeness.py",
         'return 1.0 - cert.kappa if cert.mode == "sound" else cert.kappa',
         "return cert.kappa",
+        tests=KUSHNER,
         what="Thm_1a in sound mode with κ_K = κ instead of 1 − κ",
     ),
     M(
@@ -85,6 +93,7 @@ MUTANTS = [
         "composition.py",
         "out = (M.T @ X11 @ M) + T + T.T + X22",
         "out = (M.T @ X11 @ M) + X22",
+        tests=COMPOSITION,
         what="Con_1a without the X̄12/X̄21 cross terms",
     ),
     M(
@@ -222,6 +231,7 @@ MUTANTS = [
         "composition.py",
         "kappa = float(kap.max())",
         "kappa = float(kap.min())",
+        tests=COMPOSITION,
         what="network κ = min κ_i",
     ),
     M(
@@ -229,6 +239,7 @@ MUTANTS = [
         "composition.py",
         "rho = float(np.linalg.norm(mu_arr * L[cls]))",
         "rho = float(np.max(mu_arr * L[cls]))",
+        tests=COMPOSITION,
         what="network ρ_ext with max instead of the 2-norm",
     ),
     M(
@@ -236,6 +247,7 @@ MUTANTS = [
         "composition.py",
         "psi_net = float(np.sum(mu_arr * psi[cls]))",
         "psi_net = float(np.max(mu_arr * psi[cls]))",
+        tests=COMPOSITION,
         what="network ψ = max μ_i ψ_i",
     ),
     M(
@@ -243,6 +255,7 @@ MUTANTS = [
         "composition.py",
         "alpha = float(np.min(mu_arr * cc[cls]))",
         "alpha = float(np.max(mu_arr * cc[cls]))",
+        tests=COMPOSITION,
         what="network α = max μ_i c_i",
     ),
     M(
@@ -250,6 +263,7 @@ MUTANTS = [
         "composition.py",
         '        return lam <= tol, lam, "eigh"',
         '        return lam <= tol + 1e-3 * norm_inf, lam, "eigh"',
+        tests=COMPOSITION,
         what="Con_1a dense check with a 1e-3 relative slack",
     ),
     M(
@@ -257,6 +271,7 @@ MUTANTS = [
         "composition.py",
         "    g = float(np.max(diag + off))",
         "    g = float(np.max(diag))",
+        tests=COMPOSITION,
         what="Gershgorin bound without the off-diagonal radii",
     ),
     M(
@@ -264,6 +279,7 @@ MUTANTS = [
         "composition.py",
         "    half = abs(MT) @ radii",
         "    half = MT @ radii",
+        tests=COMPOSITION,
         what="Con111 interval radius with signed M",
     ),
     M(
@@ -272,6 +288,7 @@ MUTANTS = [
         "    mu = np.broadcast_to(np.asarray(mu, dtype=float), (len(certs),))\n"
         "    M = network.coupling",
         "    mu = np.ones(len(certs))\n    M = network.coupling",
+        tests=COMPOSITION,
         what="Con_1a assembled without μ",
     ),
     # -- Thm_1a: Kushner's bound ----------------------------------------------------
@@ -280,6 +297,7 @@ MUTANTS = [
         "closeness.py",
         "    lam = alpha_gain * eps * eps\n",
         "    lam = alpha_gain * eps\n",
+        tests=KUSHNER,
         what="λ = α(ε) with α linear",
     ),
     M(
@@ -287,6 +305,7 @@ MUTANTS = [
         "closeness.py",
         "(1.0 - psi_hat / lam) ** horizon",
         "(1.0 - psi_hat / lam) ** max(horizon - 1, 0)",
+        tests=KUSHNER,
         what="first branch with T_d − 1 steps",
     ),
     M(
@@ -294,6 +313,7 @@ MUTANTS = [
         "closeness.py",
         "        q = (1.0 - kappa_K) ** horizon\n",
         "        q = (1.0 - kappa_K) ** max(horizon - 1, 0)\n",
+        tests=KUSHNER,
         what="second branch with T_d − 1 steps",
     ),
     M(
@@ -301,6 +321,7 @@ MUTANTS = [
         "closeness.py",
         "    if lam >= psi_hat / kappa_K:",
         "    if lam >= psi_hat:",
+        tests=KUSHNER,
         what="first branch whenever λ >= ψ̂",
     ),
     M(
@@ -308,6 +329,7 @@ MUTANTS = [
         "closeness.py",
         "        psi_hat = self.cert.rho_gain * self.nu_net + self.cert.psi\n",
         "        psi_hat = self.cert.psi\n",
+        tests=KUSHNER,
         what="ψ̂ without ρ_ext(‖ν̂‖∞)",
     ),
     M(
@@ -317,6 +339,7 @@ MUTANTS = [
         "self.horizon, self.V0\n",
         "            kushner_kappa(self.cert), self.cert.alpha_gain, psi_hat, e, "
         "self.horizon, 0.0\n",
+        tests=KUSHNER,
         what="V0 dropped",
     ),
     # -- finite abstraction (Python side of the kernel) --------------------------------
@@ -421,14 +444,13 @@ def main() -> int:
         count = originals[m.file].count(m.old)
         if count != 1:
             raise SystemExit(f"mutant {m.name}: the pattern occurs {count} times in {m.file}")
-    groups = sorted({m.tests for m in chosen})
+    every = tuple(dict.fromkeys(t for m in chosen for t in m.tests))
     print(f"copy: {tree}")
-    for tests in groups:
-        status, secs, tail = run_tests(tree, tests, args.timeout)
-        print(f"baseline {' '.join(tests)}: {status} ({secs:.0f} s)")
-        if status != "pass":
-            print(tail)
-            return 1
+    status, secs, tail = run_tests(tree, every, args.timeout)
+    print(f"baseline {' '.join(every)}: {status} ({secs:.0f} s)")
+    if status != "pass":
+        print(tail)
+        return 1
     rows = []
     for m in chosen:
         path = pkg / m.file

@@ -259,3 +259,25 @@ def test_internal_inputs_game_against_numpy_and_storm():
         assert np.all(const >= V[0] - TOL)
         best_const = np.minimum(best_const, const)
     assert np.any(best_const[safe] > V[0][safe] + 1e-6)
+
+
+def test_a_wrong_kernel_is_caught():
+    """Negative control: the same comparison with pdf(centre)·width in place of the exact
+    CDF difference (the approximation the method forbids) misses by far more than TOL."""
+    lower, upper, counts, inputs, sigma = CASES[0]
+    grid = ctabs.Grid(lower, upper, counts=counts)
+    A, n, n_u = independent_kernel(lower, upper, counts, np.array(inputs), sigma)
+    width = (upper[0] - lower[0]) / counts[0]
+    centres = lower[0] + width * (np.arange(counts[0]) + 0.5)
+    B = A.toarray()
+    for r in range(counts[0] * n_u):
+        m = centres[r // n_u] + inputs[r % n_u][0]
+        p = norm.pdf(centres, loc=m, scale=sigma[0]) * width
+        B[r, :-1] = p
+        B[r, -1] = max(0.0, 1.0 - p.sum())
+    safe = centred_box(lower, upper, counts, 0.8)
+    wrong = storm_safety(storm_mdp(B, n, n_u, {"safe": safe}), 6)
+    right = storm_safety(storm_mdp(A, n, n_u, {"safe": safe}), 6)
+    got = ctabs.safety(ctabs.build_mdp(grid, inputs, noise_std=sigma, cutoff=0.0), safe, 6)
+    np.testing.assert_allclose(got.values[0], right, rtol=0, atol=TOL)
+    assert np.max(np.abs(got.values[0] - wrong)) > 1e3 * TOL
