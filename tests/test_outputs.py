@@ -216,6 +216,28 @@ def test_affine_subsystem_defaults():
     assert full == ctabs.AffineSubsystem(m.A, m.B, C1=m.C1, C2=m.C2, D=m.D, G=m.G, b=m.b)
 
 
+def test_from_statespace_of_python_control():
+    import control
+
+    A = [[-1.0, 1.0], [0.0, -3.0]]
+    sys_c = control.ss(A, [[0.0], [1.0]], [[1.0, 0.0]], [[0.0]])
+    s = ctabs.AffineSubsystem.from_statespace(sys_c, G=[[0.1], [0.0]])
+    np.testing.assert_array_equal(s.A, sys_c.A)
+    np.testing.assert_array_equal(s.B, sys_c.B)
+    np.testing.assert_array_equal(s.C1, sys_c.C)
+    assert s.p == 0 and s.q2 == 0
+    with pytest.raises(ctabs.InvalidArgumentError, match="discrete-time") as e:
+        ctabs.AffineSubsystem.from_statespace(
+            control.ss(A, [[0.0], [1.0]], [[1.0, 0.0]], [[0.0]], 0.1), G=0
+        )
+    assert e.value.argument == "sys"
+    with pytest.raises(ctabs.InvalidArgumentError, match="feedthrough") as e:
+        ctabs.AffineSubsystem.from_statespace(
+            control.ss(A, [[0.0], [1.0]], [[1.0, 0.0]], [[2.0]]), G=0
+        )
+    assert e.value.argument == "sys"
+
+
 def test_from_statespace():
     A = np.array([[-1.0, 1.0], [0.0, -3.0]])
     B = np.array([[0.0], [1.0]])
