@@ -294,11 +294,18 @@ class Controller:
     ) -> np.ndarray:
         """ξ̂(k+1) = Π(ξ̂ + ν̂(k) + D̃ŵ + R̃ς) (``Eq:1``); outside X̂ the point is kept
         unquantized (the abstraction is in its sink). ``rng`` draws ς when the
-        abstraction has noise (required then)."""
+        abstraction has noise, ``w_hat`` is ŵ(k) when it has internal inputs (each
+        required then)."""
         xh = self._points(x_hat, "x_hat")
         nxt = xh + self.abstract_input(k, xh)
         a = self.abstract
-        if a.D_tilde is not None and w_hat is not None:
+        if a.D_tilde is not None:
+            if w_hat is None:
+                raise InvalidArgumentError(
+                    "w_hat: the abstraction has internal inputs (D̃ ≠ 0): pass ŵ(k) = "
+                    "M̂ [Ĉ2_j ξ̂_j(k)]_j",
+                    "w_hat",
+                )
             nxt = nxt + np.asarray(w_hat, dtype=float) @ a.D_tilde.T
         if a.noise_std is not None and np.any(a.noise_std > 0):
             if rng is None:
