@@ -138,3 +138,54 @@ def test_oscillators_closed_loop_and_bounded_part_dropped():
     idx = _informative(cv, lows["mc_inf"], b0)
     assert idx.size >= 3
     assert np.any(b0[idx] < lows["mc_inf"][idx])
+
+
+ROOMS3 = (
+    "[options]\ntau = 0.1\n"
+    + ROOM
+    + """
+[network]
+members = [{ template = "room", count = 3 }]
+coupling = { kind = "ring", weight = 1.0 }
+[abstraction]
+counts = [COUNTS]
+inputs = { max = [0.1] }
+NOISE
+[certificate]
+kappa_tilde = 191.8
+[spec]
+kind = "safety"
+safe = { lower = [20.0], upper = [21.0] }
+horizon = 6
+eps = EPS
+"""
+)
+
+
+def test_vacuous_noise_dominated_advice_gives_a_kappa_tilde_that_works():
+    """ε below the noise: the advice names the concrete noise, and the κ̃ it reports
+    really gives a sound 0.9 closeness (re-certified through the public API)."""
+    model = parse_text(ROOMS3, "noisy", COUNTS="21", NOISE="", EPS="0.05")
+    d = ctabs.run_model(model, simulate=False).to_dict()
+    b = d["bounds"]["sound"]
+    assert b["vacuous"] and "κ̃" in " ".join(b["advice"])
+    kt = b["kappa_tilde_for_closeness_0.9"]
+    assert kt is not None and kt > 191.8
+    room = ctabs.AffineSubsystem(-0.105, 0.5, 1, 1, 0.05, 0.5, -0.005)
+    cert = ctabs.synthesize_storage(room, 0.1, X=(20, 21), X_hat=(20, 21), kappa_tilde=kt)
+    nc = ctabs.compose(ctabs.Network.ring(room, 3), [cert] * 3)
+    assert ctabs.closeness_bound(nc, 0.05, 6, 0.0, norm="inf", e0=np.zeros(3)) <= 0.1
+
+
+def test_vacuous_quantization_dominated_advice_has_no_kappa_tilde_hint():
+    """Half a cell (0.1) above ε = 0.05: no gain can help, so the advice names the
+    quantization and ctabs gives no κ̃ hint."""
+    model = parse_text(ROOMS3, "coarse", COUNTS="5", NOISE="noise_std = [0.01]", EPS="0.05")
+    d = ctabs.run_model(model, simulate=False).to_dict()
+    b = d["bounds"]["sound"]
+    assert b["vacuous"]
+    assert b["error_budget"]["bounded_quantization"] >= 0.05
+    advice = " ".join(b["advice"])
+    assert "quantization" in advice and "does not shrink it" in advice
+    assert "kappa_tilde_for_closeness_0.9" not in b
+    assert "κ̃ ≈" not in __import__("ctabs.report").report.render_report(d)

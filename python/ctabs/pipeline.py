@@ -627,8 +627,9 @@ def _method_entry(
     }
 
 
-def _advice(budget: dict[str, Any], eps: float) -> list[str]:
-    """What shrinks the error budget, from the numbers that dominate it."""
+def _advice(budget: dict[str, Any], eps: float) -> tuple[list[str], bool]:
+    """What shrinks the error budget, from the numbers that dominate it, and whether a
+    stronger feedback (larger κ̃) is what would help."""
     sd = math.hypot(budget["noise_sd_concrete"], budget["noise_sd_abstraction"])
     bounded = {
         "ν̂ (the abstract inputs the policy applies)": budget["bounded_nu_hat"],
@@ -638,6 +639,7 @@ def _advice(budget: dict[str, Any], eps: float) -> list[str]:
     }
     total_b = sum(bounded.values())
     out = []
+    gain_helps = False
     if total_b >= eps:
         big = max(bounded, key=lambda k: bounded[k])
         out.append(
@@ -646,11 +648,8 @@ def _advice(budget: dict[str, Any], eps: float) -> list[str]:
             "grid, a smaller Ŵ) or choose a larger ε; a larger κ̃ does not shrink it"
         )
     elif sd > 0 and (eps - total_b) < 4.0 * sd:
-        src = (
-            "the concrete noise G (Σ)"
-            if budget["noise_sd_concrete"] >= budget["noise_sd_abstraction"]
-            else "the abstraction's noise R̃"
-        )
+        gain_helps = budget["noise_sd_concrete"] >= budget["noise_sd_abstraction"]
+        src = "the concrete noise G (Σ)" if gain_helps else "the abstraction's noise R̃"
         out.append(
             f"the noise standard deviation per output coordinate is {sd:.4g} (mostly {src}) "
             f"against the margin ε − bounded part = {eps - total_b:.4g}: "
@@ -661,7 +660,7 @@ def _advice(budget: dict[str, Any], eps: float) -> list[str]:
             )
             + ", or choose a larger ε"
         )
-    return out
+    return out, gain_helps
 
 
 def _kappa_tilde_needed(
@@ -1116,7 +1115,9 @@ def run_model(
             try:
                 budget = cl.budget()
                 bounds[m]["error_budget"] = budget
-                bounds[m]["advice"] = _advice(budget, eps) if bounds[m]["vacuous"] else []
+                advice, gain_helps = _advice(budget, eps) if bounds[m]["vacuous"] else ([], False)
+                bounds[m]["advice"] = advice
+                bounds[m]["larger_kappa_tilde_helps"] = gain_helps
             except CtabsError as exc:
                 bounds[m]["error_budget"] = {"error": f"{type(exc).__name__}: {exc}"}
                 bounds[m]["advice"] = []
@@ -1126,7 +1127,7 @@ def run_model(
                 bounds[m]["kappa_d"] = None
                 bounds[m]["kappa_d_error"] = f"{type(exc).__name__}: {exc}"
     sb = bounds.get("sound", {})
-    if sb.get("vacuous") and any("κ̃" in a for a in sb.get("advice", [])):
+    if sb.get("vacuous") and sb.get("larger_kappa_tilde_helps"):
         t1 = time.perf_counter()
         e0_s, eta_s = err_data["sound"]
         with progress.bar("κ̃ a sound 0.9 closeness needs (inverse query)"):
