@@ -165,3 +165,27 @@ def test_controller_maps_state_to_the_interface_input(tmp_path):
     with pytest.raises(ctabs.InvalidArgumentError, match="not a ctabs controller") as e:
         ctabs.load_controller(bad)
     assert e.value.argument == "path"
+
+
+def test_abstract_successor_with_internal_inputs():
+    grid = ctabs.Grid([0.0], [1.0], counts=[10])
+    abstract = ctabs.AbstractController(
+        grid=grid,
+        inputs=np.array([[0.0], [0.1]]),
+        policy=np.ones((2, 11), dtype=np.int64),
+        D_tilde=np.array([[0.5]]),
+    )
+    z = np.zeros((1, 1))
+    ctl = ctabs.Controller(
+        abstract=abstract,
+        interface=ctabs.Interface(K=-np.eye(1), P=np.eye(1), Q=z, H=np.ones((1, 1)), F=z),
+        members=np.array([0]),
+        tau=0.1,
+    )
+    # 0.05 + ν̂ 0.1 + D̃ŵ 0.5·0.4 = 0.35, mid-cell of [0.3, 0.4): its centre 0.35
+    np.testing.assert_allclose(
+        ctl.abstract_successor(0, [[0.05]], w_hat=[[0.4]]), [[0.35]], rtol=0, atol=1e-15
+    )
+    with pytest.raises(ctabs.InvalidArgumentError) as e:
+        ctl.abstract_successor(0, [[0.05]])
+    assert e.value.argument == "w_hat"
