@@ -8,6 +8,7 @@ are contradicted by the same simulation.
 
 from __future__ import annotations
 
+import math
 import re
 import tomllib
 from pathlib import Path
@@ -76,12 +77,30 @@ def _check_curve(d: dict, mode: str) -> None:
     assert eps.size >= 100 and eps.min() < d["guarantee"]["eps"] < eps.max()
 
 
+def _smallest_detectable_violation(d: dict, mode: str = "sound") -> float:
+    """The power of the curve check: the smallest factor by which the bound would have to
+    be too small, at some ε, for the check to fail, over the ε where it is not degenerate
+    (bound < 1 and the simultaneous interval's lower end > 0); inf if there is none."""
+    eps, lo = _curve_lower(d)
+    bound = np.asarray(d["bound_curve"][mode])
+    ok = (bound < 1) & (lo > 0)
+    return float(np.min(bound[ok] / lo[ok])) if ok.any() else math.inf
+
+
+# Examples whose curve check has power: at some ε a bound 2× too small would be caught.
+# coupled_ring4 and oscillators3 have no ε where the sound bound is < 1 and the
+# simulation sees a far path, so their curve check cannot fail (issue 13: to redesign).
+POWERED = {"rooms100"}
+
+
 @pytest.mark.parametrize("path", EXAMPLES, ids=[p.stem for p in EXAMPLES])
 def test_examples_sound(path: Path) -> None:
     model = ctabs.load_model(path)
     d = ctabs.run_model(model).to_dict()
     assert d["monte_carlo"]["paths"] >= 10_000
     _check_sound(d)
+    if path.stem in POWERED:
+        assert _smallest_detectable_violation(d) <= 2.0
     if d["guarantee"]["mode"] == "sound" and not d["guarantee"]["vacuous"]:
         # a meaningful guarantee is also below the point estimate here
         assert d["guarantee"]["end_to_end_lower"] <= d["monte_carlo"]["concrete_spec"]["estimate"]
