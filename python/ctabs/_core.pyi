@@ -11,6 +11,7 @@ __all__ = [
     "sparse_llt_check",
     "validate_csr",
     "value_iteration",
+    "interval_iteration",
     "write_model",
     "build_affine_kernel",
     "structured_plan",
@@ -56,6 +57,20 @@ def value_iteration(
     layout: str = "auto",
     keep_all: bool = True,
 ) -> tuple[NDArray[np.float64], NDArray[np.unsignedinteger]]: ...
+def interval_iteration(
+    n_states: int,
+    row_groups: NDArray[np.int64],
+    indptr: NDArray[np.int64],
+    indices: NDArray[np.uint32],
+    data: NDArray[np.float64],
+    n_internal: int,
+    safe: NDArray[np.bool_],
+    target: NDArray[np.bool_] | None,
+    precision: float,
+    max_iterations: int,
+) -> tuple[
+    NDArray[np.float64], NDArray[np.float64], NDArray[np.unsignedinteger], dict[str, Any]
+]: ...
 def write_model(
     path: str,
     fmt: str,

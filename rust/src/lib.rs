@@ -5,6 +5,7 @@ pub mod affine;
 pub mod error;
 pub mod export;
 pub mod grid;
+pub mod interval;
 pub mod kernel;
 pub mod mdp;
 pub mod normal;

@@ -329,6 +329,92 @@ fn value_iteration<'py>(
     }
 }
 
+/// `(lower, upper, policy, info)` of `interval_iteration`.
+type Bracket<'py> = (
+    Bound<'py, PyAny>,
+    Bound<'py, PyAny>,
+    Bound<'py, PyAny>,
+    Bound<'py, PyDict>,
+);
+
+fn run_interval<'py, P: PolicyInt + numpy::Element>(
+    py: Python<'py>,
+    m: &MdpRef<'_>,
+    pb: &crate::interval::Unbounded<'_>,
+) -> PyResult<Bracket<'py>> {
+    let n = m.n_states;
+    let what = "the unbounded solver's outputs";
+    let mut lower = try_filled(n, 0.0f64, what).map_err(|e| to_pyerr(py, e))?;
+    let mut upper = try_filled(n, 0.0f64, what).map_err(|e| to_pyerr(py, e))?;
+    let mut policy = try_filled(n, P::default(), what).map_err(|e| to_pyerr(py, e))?;
+    let mut outcome = None;
+    detach_cancellable(py, |cancel| {
+        outcome = Some(crate::interval::solve(
+            m,
+            pb,
+            &mut lower,
+            &mut upper,
+            &mut policy,
+            cancel,
+        )?);
+        Ok(())
+    })?;
+    let d = PyDict::new(py);
+    if let Some(o) = outcome {
+        d.set_item("iterations", o.iterations)?;
+        d.set_item("gap", o.gap)?;
+        d.set_item("converged", o.converged)?;
+        d.set_item("stalled", o.stalled)?;
+        d.set_item("n_undecided", o.n_undecided)?;
+        d.set_item("n_mecs", o.n_mecs)?;
+        d.set_item("n_mec_states", o.n_mec_states)?;
+    }
+    let l = PyArray1::from_vec(py, lower).reshape([1, n])?;
+    let u = PyArray1::from_vec(py, upper).reshape([1, n])?;
+    let p = PyArray1::from_vec(py, policy).reshape([1, n])?;
+    Ok((l.into_any(), u.into_any(), p.into_any(), d))
+}
+
+/// Unbounded-horizon safety (`target=None`) or reach-avoid by interval iteration.
+///
+/// Returns `(lower, upper, policy, info)`: float64 `(1, n_states)` bounds, a stationary
+/// policy `(1, n_states)` in the smallest of uint8/uint16/uint32 that holds every input
+/// index, and a dict `iterations, gap, converged, stalled, n_undecided, n_mecs,
+/// n_mec_states`.
+#[pyfunction]
+#[pyo3(signature = (n_states, row_groups, indptr, indices, data, n_internal, safe, target, precision, max_iterations))]
+#[allow(clippy::too_many_arguments)]
+fn interval_iteration<'py>(
+    py: Python<'py>,
+    n_states: usize,
+    row_groups: PyReadonlyArray1<'py, i64>,
+    indptr: PyReadonlyArray1<'py, i64>,
+    indices: PyReadonlyArray1<'py, u32>,
+    data: PyReadonlyArray1<'py, f64>,
+    n_internal: usize,
+    safe: PyReadonlyArray1<'py, bool>,
+    target: Option<PyReadonlyArray1<'py, bool>>,
+    precision: f64,
+    max_iterations: u64,
+) -> PyResult<Bracket<'py>> {
+    let m = mdp_ref(n_states, &row_groups, &indptr, &indices, &data, n_internal)?;
+    let pb = crate::interval::Unbounded {
+        safe: slice(&safe, "safe")?,
+        target: opt_slice(&target, "target")?,
+        precision,
+        max_iterations,
+    };
+    // Only sizes the policy type; the structure is validated inside the solver.
+    let k = vi::max_inputs(&m);
+    if k <= 1 << 8 {
+        run_interval::<u8>(py, &m, &pb)
+    } else if k <= 1 << 16 {
+        run_interval::<u16>(py, &m, &pb)
+    } else {
+        run_interval::<u32>(py, &m, &pb)
+    }
+}
+
 /// Writes Storm's DRN (`fmt="drn"`) or PRISM's `.tra` (`fmt="tra"`); `labels` maps label
 /// names to boolean masks (DRN only).
 #[pyfunction]
@@ -371,6 +457,7 @@ fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(build_kernel, m)?)?;
     m.add_function(wrap_pyfunction!(validate_csr, m)?)?;
     m.add_function(wrap_pyfunction!(value_iteration, m)?)?;
+    m.add_function(wrap_pyfunction!(interval_iteration, m)?)?;
     m.add_function(wrap_pyfunction!(write_model, m)?)?;
     m.add_function(wrap_pyfunction!(structured_plan, m)?)?;
     m.add_function(wrap_pyfunction!(structured_value_iteration, m)?)?;

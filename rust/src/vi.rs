@@ -5,8 +5,9 @@
 //! (12 bytes per nonzero) are streamed once per step, states are processed in parallel
 //! chunks, and nothing is allocated per state.
 //!
-//! Infinite horizon is deliberately not offered: a plain value iteration that stops on
-//! small successive differences gives no bound on its error.
+//! No infinite horizon here: a plain value iteration that stops on small successive
+//! differences gives no bound on its error. The unbounded problems are solved by interval
+//! iteration in `interval.rs`, which reuses this module's row kernels.
 
 use crate::error::{CoreError, CoreResult};
 use crate::mdp::{check_structure, MdpRef};
@@ -54,7 +55,7 @@ pub fn max_inputs(m: &MdpRef<'_>) -> usize {
 }
 
 #[inline]
-fn row_dot(m: &MdpRef<'_>, r: usize, v: &[f64]) -> f64 {
+pub(crate) fn row_dot(m: &MdpRef<'_>, r: usize, v: &[f64]) -> f64 {
     // SAFETY: `check_structure` proved indptr monotone within 0..=nnz and every column
     // index < n_states = v.len().
     unsafe {
@@ -245,7 +246,7 @@ pub fn encode_offsets(m: &MdpRef<'_>, dead: &[bool]) -> Option<Offsets> {
 }
 
 #[inline]
-fn row_dot_offsets(m: &MdpRef<'_>, q: &Offsets, r: usize, v: &[f64]) -> f64 {
+pub(crate) fn row_dot_offsets(m: &MdpRef<'_>, q: &Offsets, r: usize, v: &[f64]) -> f64 {
     // SAFETY: encoded from validated indices: base + off < n_states = v.len() for the
     // first len[r] entries of the row, which lie within indptr[r]..indptr[r+1].
     unsafe {
