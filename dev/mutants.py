@@ -29,6 +29,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -428,6 +429,7 @@ def main() -> int:
     ap.add_argument("--list", action="store_true")
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per mutant")
     ap.add_argument("--keep", action="store_true", help="keep the temporary copy")
+    ap.add_argument("-j", type=int, default=1, help="mutants run in parallel (one copy each)")
     args = ap.parse_args()
     chosen = [m for m in MUTANTS if not args.k or any(w in m.name for w in args.k)]
     if args.list:
@@ -435,36 +437,47 @@ def main() -> int:
             print(f"{m.name:34s} {'unsound' if m.unsound else 'neutral':8s} {m.what}")
         return 0
     tmp = Path(tempfile.mkdtemp(prefix="ctabs-mutants-"))
-    tree = tmp / "repo"
-    copy_tree(tree)
-    check_import(tree)
-    pkg = tree / "python" / "ctabs"
-    originals = {m.file: (pkg / m.file).read_text() for m in chosen}
+    trees = [tmp / f"repo{w}" for w in range(max(1, args.j))]
+    for tree in trees:
+        copy_tree(tree)
+        check_import(tree)
+    originals = {m.file: (trees[0] / "python" / "ctabs" / m.file).read_text() for m in chosen}
     for m in chosen:
         count = originals[m.file].count(m.old)
         if count != 1:
             raise SystemExit(f"mutant {m.name}: the pattern occurs {count} times in {m.file}")
     every = tuple(dict.fromkeys(t for m in chosen for t in m.tests))
-    print(f"copy: {tree}")
-    status, secs, tail = run_tests(tree, every, args.timeout)
-    print(f"baseline {' '.join(every)}: {status} ({secs:.0f} s)")
+    print(f"copies: {tmp}")
+    status, secs, tail = run_tests(trees[0], every, args.timeout)
+    print(f"baseline {' '.join(every)}: {status} ({secs:.0f} s)", flush=True)
     if status != "pass":
         print(tail)
         return 1
+    lock = threading.Lock()
     rows = []
-    for m in chosen:
-        path = pkg / m.file
-        path.write_text(originals[m.file].replace(m.old, m.new, 1))
-        try:
-            status, secs, tail = run_tests(tree, m.tests, args.timeout)
-        finally:
-            path.write_text(originals[m.file])
-        verdict = "survived" if status == "pass" else "killed"
-        rows.append((m, verdict, secs))
-        kind = "unsound" if m.unsound else "neutral"
-        print(f"{verdict:8s} {kind:8s} {m.name:34s} {secs:6.0f} s  {m.what}", flush=True)
-        if verdict == "killed":
-            print("         " + (tail.splitlines()[-1] if tail else status))
+
+    def work(w: int) -> None:
+        tree = trees[w]
+        for m in chosen[w :: len(trees)]:
+            path = tree / "python" / "ctabs" / m.file
+            path.write_text(originals[m.file].replace(m.old, m.new, 1))
+            try:
+                status, secs, tail = run_tests(tree, m.tests, args.timeout)
+            finally:
+                path.write_text(originals[m.file])
+            verdict = "survived" if status == "pass" else "killed"
+            kind = "unsound" if m.unsound else "neutral"
+            with lock:
+                rows.append((m, verdict, secs))
+                print(f"{verdict:8s} {kind:8s} {m.name:34s} {secs:6.0f} s  {m.what}", flush=True)
+                if verdict == "killed":
+                    print("         " + (tail.splitlines()[-1] if tail else status), flush=True)
+
+    threads = [threading.Thread(target=work, args=(w,)) for w in range(len(trees))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
     bad = [m for m, v, _ in rows if v == "survived" and m.unsound]
     neutral = [m for m, v, _ in rows if v == "survived" and not m.unsound]
     n_unsound = sum(1 for m, _, _ in rows if m.unsound)
