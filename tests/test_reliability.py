@@ -114,16 +114,20 @@ def one_line_error(r: subprocess.CompletedProcess, status: int, *fragments: str)
 
 # ---------------------------------------------------------------- aborts on allocation
 
-# The child prints "<class> <argument or limit> <seconds> <peak RSS MiB>" for a ctabs
-# error; anything else (an abort, a traceback) fails the assertions.
+# The child prints "<class> <argument or limit> <seconds> <MiB the peak RSS grew by>" for
+# a ctabs error; anything else (an abort, a traceback) fails the assertions.
 _REFUSAL = """
+def peak():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
 def refused(f):
+    base = peak()
     t = time.perf_counter()
     try:
         f()
     except ctabs.CtabsError as e:
         dt = time.perf_counter() - t
-        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        rss = peak() - base
         extra = getattr(e, "argument", None) or getattr(e, "limit_bytes", None)
         print(type(e).__name__, extra, f"{dt:.4f}", f"{rss:.0f}")
         raise SystemExit(3)
@@ -171,8 +175,8 @@ INPUTS = "[[-1e-9], [0.0], [1e-9]]"
         # a noise spread over every cell: 20000^2 kept values (3.2 GB) in the tables
         (
             "ctabs.build_mdp(ctabs.Grid([0], [1], counts=[20_000]), [[0.0]], noise_std=100.0,"
-            " cutoff=0.0, memory_limit=64 << 20, materialize=False)",
-            64 << 20,
+            " cutoff=0.0, memory_limit=16 << 20, materialize=False)",
+            16 << 20,
         ),
         # 3-D, several internal inputs
         (
@@ -187,10 +191,10 @@ def test_grid_sized_allocations_are_refused_before_they_happen(call, limit):
     assert cls == "MemoryLimitError"
     if limit is not None:
         assert int(extra) == limit  # an explicit memory_limit is the one in force
-    # from the sizes: milliseconds and no grid-sized buffer (the interpreter with NumPy
-    # and ctabs imported is ~100 MB)
+    # from the sizes: milliseconds and no grid-sized buffer (the smallest of these grids
+    # is 3.2 GB of kernel tables; the refusal may grow the peak by a few MB at most)
     assert dt < 1.0, dt
-    assert rss < 400, rss
+    assert rss < 64, rss
 
 
 def test_a_40000_by_40000_grid_is_refused_in_milliseconds():
@@ -199,20 +203,20 @@ def test_a_40000_by_40000_grid_is_refused_in_milliseconds():
         "refused(lambda: ctabs.build_mdp(g, [[0, 0], [0.1, 0]], noise_std=[0.01, 0.01]))"
     )
     assert cls == "MemoryLimitError"
-    assert dt < 0.1 and rss < 400, (dt, rss)
+    assert dt < 0.1 and rss < 64, (dt, rss)
 
 
 def test_structured_outputs_are_refused_before_the_plan():
-    # 10^8 states x horizon 10^6: the outputs alone are ~10^15 bytes
+    # 10^7 states x horizon 10^8: the outputs alone are ~10^16 bytes
     cls, _, dt, rss = _refusal(
         "from ctabs import _structured\n"
-        "g = ctabs.Grid([0, 0], [1, 1], counts=[10_000, 10_000])\n"
+        "g = ctabs.Grid([0, 0], [1, 1], counts=[10_000, 1_000])\n"
         "m = ctabs.build_mdp(g, [[0.0, 0.0]], materialize=False)\n"
         "safe = __import__('numpy').ones(m.n_states, bool)\n"
-        "refused(lambda: _structured.value_iteration(m.structure, safe, None, 10**6,"
+        "refused(lambda: _structured.value_iteration(m.structure, safe, None, 10**8,"
         " memory_limit=10**10))"
     )
-    assert cls == "MemoryLimitError" and dt < 1.0 and rss < 400, (dt, rss)
+    assert cls == "MemoryLimitError" and dt < 1.0 and rss < 64, (dt, rss)
 
 
 def test_network_ring_of_a_billion_is_refused_quickly():
@@ -221,7 +225,7 @@ def test_network_ring_of_a_billion_is_refused_quickly():
         "refused(lambda: ctabs.Network.ring(room, 10**9))"
     )
     assert cls == "MemoryLimitError"
-    assert dt < 0.5 and rss < 400, (dt, rss)
+    assert dt < 0.5 and rss < 64, (dt, rss)
     with pytest.raises(MemoryLimitError, match=r"^n: a network of 1000000000"):
         ctabs.Network.ring(room(), 10**9)
 
