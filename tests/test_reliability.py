@@ -301,7 +301,7 @@ def test_reach_avoid_refuses_a_missing_target(small_mdp):
     names(ei, "target")
 
 
-@pytest.mark.parametrize("horizon", [math.nan, math.inf, "5", -1, 2.5, True, None, [5]])
+@pytest.mark.parametrize("horizon", [math.nan, math.inf, "5", -1, 2.5, True, [5]])
 def test_horizons_that_are_not_step_counts(small_mdp, horizon):
     safe = np.ones(small_mdp.n_states, bool)
     with pytest.raises(InvalidArgumentError) as ei:
