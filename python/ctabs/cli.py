@@ -1,7 +1,9 @@
 """The ``ctabs`` command.
 
 ``ctabs run FILE [--out DIR] [--mode sound|paper] [--paths N] [--quiet]``
-    the whole pipeline; writes results.json, report.md and figures into DIR.
+    the whole pipeline; writes results.json, report.md and figures into DIR. With
+    ``--workers N`` its tasks run on a local Dask cluster of N worker processes, with
+    ``--scheduler ADDRESS`` on an existing one (docs/distributed.md).
 ``ctabs check FILE``
     validate the model file and print the certificate summary (no MDPs).
 ``ctabs export FILE DIR [--format prism|storm|drn]``
@@ -147,6 +149,22 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--seed", type=int, default=None, help="seed (default simulation.seed)")
     r.add_argument("--no-simulation", action="store_true", help="skip the Monte Carlo check")
     r.add_argument("--quiet", action="store_true", help="no progress output")
+    where = r.add_mutually_exclusive_group()
+    where.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="run the tasks on a local Dask cluster of N worker processes (needs "
+        "ctabs[distributed]); the numbers are identical to the in-process run",
+    )
+    where.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDRESS",
+        help="run the tasks on the Dask cluster whose scheduler is at ADDRESS "
+        "(e.g. tcp://scheduler-host:8786)",
+    )
     c = sub.add_parser(
         "check",
         help="validate a model file and print the certificates",
@@ -300,16 +318,35 @@ def _main(args: argparse.Namespace) -> int:
                 return 2
             from ctabs.report import output_name
 
+            if args.workers is not None and args.workers < 1:
+                print("ctabs: error: --workers must be >= 1", file=sys.stderr)
+                return 2
             out = args.out if args.out is not None else f"out/{output_name(model.name)}"
-            res = run(
-                model,
-                out=out,
-                mode=args.mode,
-                quiet=args.quiet,
-                simulate=not args.no_simulation,
-                paths=args.paths,
-                seed=args.seed,
-            )
+            cluster = client = None
+            try:
+                if args.workers is not None:
+                    from ctabs.distributed import local_cluster
+
+                    cluster, client = local_cluster(args.workers)
+                elif args.scheduler is not None:
+                    from ctabs.distributed import connect
+
+                    client = connect(args.scheduler)
+                res = run(
+                    model,
+                    out=out,
+                    mode=args.mode,
+                    quiet=args.quiet,
+                    simulate=not args.no_simulation,
+                    paths=args.paths,
+                    seed=args.seed,
+                    client=client,
+                )
+            finally:
+                if client is not None:
+                    client.close()
+                if cluster is not None:
+                    cluster.close()
             print(_summary(res.to_dict()))
             figs = "figures" if res.simulation is not None else "no figures (--no-simulation)"
             print(f"  wrote {out}/results.json, {out}/report.md, {out}/controllers/ and {figs}")

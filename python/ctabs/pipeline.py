@@ -35,7 +35,7 @@ from ctabs.closeness import Closeness
 from ctabs.exceptions import CtabsError, InvalidArgumentError
 from ctabs.modelfile import Box, Model, SubsystemModel, load_model
 from ctabs.refine import AbstractController, Controller, Interface
-from ctabs.simulate import GroupSpec, SimulationResult, simulate_closed_loop
+from ctabs.simulate import GroupSpec, SimulationResult, plan_monte_carlo, run_monte_carlo
 from ctabs.stats import clopper_pearson
 
 __all__ = ["RunResult", "run", "run_model", "check_model", "export_model", "export_prism"]
@@ -735,9 +735,10 @@ def _net_info(netcert: Any) -> dict[str, Any]:
 
 
 def _certify(
-    model: Model, classes: list[_Class], modes: list[str], progress: Progress
+    model: Model, classes: list[_Class], modes: list[str], progress: Progress, client: Any = None
 ) -> tuple[Any, dict[str, Any], dict[str, str], dict[str, float]]:
-    """Certificates per class and mode, network composition per mode."""
+    """Certificates per class and mode (tasks on ``client`` when given), network
+    composition per mode (here: one small SDP/LP)."""
     ct = _ctabs()
     timings: dict[str, float] = {}
     nets: dict[str, Any] = {}
@@ -755,14 +756,31 @@ def _certify(
     for mode in modes:
         t0 = time.perf_counter()
         with progress.bar(f"certificates ({mode})", total=len(classes), unit="class") as bar:
-            for c in classes:
+            if client is not None:
+                from ctabs.distributed import map_tasks
+
+                got = map_tasks(
+                    client,
+                    _synthesize,
+                    [(c, model, mode) for c in classes],
+                    bar,
+                    f"certificate-{mode}",
+                    errors=CtabsError,
+                )
+            for k, c in enumerate(classes):
                 try:
-                    c.certificates[mode] = _synthesize(c, model, mode)
+                    if client is None:
+                        c.certificates[mode] = _synthesize(c, model, mode)
+                    elif isinstance(got[k], CtabsError):
+                        raise got[k]
+                    else:
+                        c.certificates[mode] = got[k]
                 except CtabsError as exc:
                     if mode == modes[0]:
                         raise
                     c.cert_errors[mode] = f"{type(exc).__name__}: {exc}"
-                bar.update(1)
+                if client is None:
+                    bar.update(1)
         if all(mode in c.certificates for c in classes):
             certs: list[Any] = [None] * model.N
             for c in classes:
@@ -817,8 +835,20 @@ def _masks(c: _Class, P: np.ndarray, safe: Box, target: Box | None) -> tuple[Any
     return safe_mask, tmask
 
 
+#: Paths whose distance traces over time the run keeps for the figures (every path's sup
+#: over time is kept for the statistics).
+TRACE_PATHS = 10_000
+
+
 def _check_run_args(
-    model: Any, mode: Any, simulate: Any, paths: Any, seed: Any, quiet: Any, engine: Any
+    model: Any,
+    mode: Any,
+    simulate: Any,
+    paths: Any,
+    seed: Any,
+    quiet: Any,
+    engine: Any,
+    memory_limit: Any = None,
 ) -> None:
     """The arguments of :func:`run_model`, and the Monte Carlo's memory, checked before
     any work."""
@@ -839,11 +869,17 @@ def _check_run_args(
         paths = v.integer(paths, "paths", minimum=1)
     v.seed(seed)
     v.choice(engine, "engine", ("auto", "sparse", "structured"))
+    if memory_limit is not None:
+        from ctabs.mdp import _memory_limit
+
+        memory_limit = _memory_limit(memory_limit)
     if simulate:
         so = model.simulation
         subs = model.subsystems
         rep_sub = subs[min(so.representative, len(subs) - 1)]
         check_monte_carlo_memory(
+            memory_limit,
+            max(so.plot_paths, TRACE_PATHS),
             paths=so.paths if paths is None else paths,
             horizon=model.spec.horizon,
             substeps=so.substeps,
@@ -857,6 +893,107 @@ def _check_run_args(
         )
 
 
+def _solve_class(
+    c: _Class,
+    mode: str,
+    eps: float,
+    kind: str,
+    T: int,
+    w_set: dict[str, Any] | None,
+    x_hat0_members: np.ndarray,
+    engine: str,
+) -> dict[str, Any]:
+    """One class's MDP build, value iteration and reachable ``||ν̂||`` (a pure task).
+
+    Returns only what the run needs: the policy (T × n_states, the smallest unsigned
+    int holding the input indices), the values at the members' starts, their reachable
+    input sups and the MDP's sizes; the kernel and the value arrays are dropped here.
+    """
+    ct = _ctabs()
+    ab = c.model.abstraction
+    cert = c.certificates[mode]
+    t1 = time.perf_counter()
+    kw: dict[str, Any] = {"cutoff": ab.cutoff}
+    if ab.noise_std is not None and np.any(ab.noise_std > 0):
+        kw["noise_std"] = ab.noise_std
+    if ab.D_tilde is not None:
+        kw["D_tilde"] = ab.D_tilde
+        kw["w_points"] = w_set["points"] if w_set is not None else None
+    # extra (unreachable) given points only lower the min over ŵ: check the reachable
+    _check_face_ties(c, w_set["reachable"] if w_set is not None else None)
+    mdp = ct.build_mdp(c.grid, ab.inputs, **kw)
+    t_build = time.perf_counter() - t1
+    safe, target = _abstract_spec(c, eps, kind)
+    safe_mask, target_mask = _masks(c, cert.P, safe, target)
+    t1 = time.perf_counter()
+    if kind == "safety":
+        vi = ct.safety(mdp, safe_mask, T, engine=engine)
+    else:
+        vi = ct.reach_avoid(mdp, target_mask, safe_mask, T, engine=engine)
+    t_vi = time.perf_counter() - t1
+    policy = np.asarray(vi.policy)
+    values0 = np.asarray(vi.values)[0]
+    s0s = np.asarray(c.grid.index_of(x_hat0_members), dtype=np.int64)
+    nu = np.zeros(len(c.members))
+    for s0 in np.unique(s0s):
+        nu[s0s == s0] = reachable_input_sup(mdp, policy, ab.inputs, int(s0))
+    return {
+        "policy": policy,
+        "p_abs": values0[s0s],
+        "nu_hat_sup": nu,
+        "noisy": "noise_std" in kw,
+        "mdp": {
+            "n_states": int(mdp.n_states),
+            "n_choices": int(mdp.n_choices),
+            "nnz": int(mdp.nnz),
+            "dropped_mass": float(mdp.dropped_mass),
+        },
+        "engine": str(getattr(vi, "engine", engine)),
+        "n_safe_states": int(safe_mask.sum()),
+        "seconds_build": t_build,
+        "seconds_value_iteration": t_vi,
+    }
+
+
+def _solve_classes(
+    classes: list[_Class],
+    mode: str,
+    eps: float,
+    kind: str,
+    T: int,
+    w_sets: dict[int, dict[str, Any]],
+    x_hat0: list[Any],
+    engine: str,
+    progress: Progress,
+    client: Any = None,
+) -> list[dict[str, Any]]:
+    """:func:`_solve_class` for every class: in order here, or as tasks on ``client``."""
+    args = [
+        (
+            c,
+            mode,
+            eps,
+            kind,
+            T,
+            w_sets.get(c.index),
+            np.stack([x_hat0[i] for i in c.members]),
+            engine,
+        )
+        for c in classes
+    ]
+    with progress.bar("MDPs + controllers", total=len(classes), unit="class") as bar:
+        if client is not None:
+            from ctabs.distributed import check_mdp_memory, map_tasks
+
+            check_mdp_memory(client, classes, T, {k: len(w["points"]) for k, w in w_sets.items()})
+            return map_tasks(client, _solve_class, args, bar, "mdp")
+        out = []
+        for a in args:
+            out.append(_solve_class(*a))
+            bar.update(1)
+        return out
+
+
 def run_model(
     model: Model,
     *,
@@ -866,6 +1003,8 @@ def run_model(
     seed: int | None = None,
     quiet: bool = True,
     engine: str = "auto",
+    client: Any = None,
+    memory_limit: int | None = None,
 ) -> RunResult:
     """Run the whole pipeline on a model (see the module docstring).
 
@@ -884,14 +1023,32 @@ def run_model(
         No progress bars.
     engine : str
         Value-iteration engine (``"auto"``, ``"sparse"``, ``"structured"``).
+    client : dask.distributed.Client, optional
+        Run the independent tasks (certificates, each class's MDP and controller, the
+        Monte Carlo chunks) on this Dask cluster (docs/distributed.md). The numbers are
+        identical to the in-process run; a plan whose tasks do not fit the workers'
+        memory is refused before anything runs.
+    memory_limit : int, optional
+        Bytes the Monte Carlo may hold at once (default 80 % of the machine's memory;
+        with ``client``, also at most a worker's limit per thread): sets its chunk size,
+        which changes no number.
 
     Returns
     -------
     RunResult
         ``to_dict()`` is the content of ``results.json``.
+
+    Raises
+    ------
+    MemoryLimitError
+        A Monte Carlo of which not even one chunk fits, or (with ``client``) a task
+        whose estimate exceeds a worker's memory.
     """
-    _check_run_args(model, mode, simulate, paths, seed, quiet, engine)
-    ct = _ctabs()
+    _check_run_args(model, mode, simulate, paths, seed, quiet, engine, memory_limit)
+    if client is not None:
+        from ctabs.distributed import check_plan
+
+        check_plan(client, model, paths=paths, simulate=simulate, memory_limit=memory_limit)
     progress = Progress(quiet)
     t_all = time.perf_counter()
     mode = mode or model.mode
@@ -901,7 +1058,7 @@ def run_model(
     classes = _classes(model)
     timings: dict[str, float] = {}
 
-    network, nets, net_errors, t_cert = _certify(model, classes, [mode, other], progress)
+    network, nets, net_errors, t_cert = _certify(model, classes, [mode, other], progress, client)
     timings.update(t_cert)
     netcert = nets[mode]
 
@@ -955,119 +1112,90 @@ def run_model(
     refined: list[Controller] = []
     p_abs_sub = np.zeros(model.N)
     nu_sub = np.zeros(model.N)
-    with progress.bar("MDPs + controllers", total=len(classes), unit="class") as bar:
-        for c in classes:
-            sm = c.model
-            ab = sm.abstraction
-            cert = c.certificates[mode]
-            t1 = time.perf_counter()
-            kw: dict[str, Any] = {"cutoff": ab.cutoff}
-            if ab.noise_std is not None and np.any(ab.noise_std > 0):
-                kw["noise_std"] = ab.noise_std
-            if ab.D_tilde is not None:
-                kw["D_tilde"] = ab.D_tilde
-                kw["w_points"] = w_sets[c.index]["points"]
-            # extra (unreachable) given points only lower the min over ŵ: check the reachable
-            _check_face_ties(c, w_sets[c.index]["reachable"] if c.index in w_sets else None)
-            c.mdp = ct.build_mdp(c.grid, ab.inputs, **kw)
-            t_build = time.perf_counter() - t1
-            safe, target = _abstract_spec(c, eps, spec.kind)
-            c.safe_mask, c.target_mask = _masks(c, cert.P, safe, target)
-            t1 = time.perf_counter()
-            if spec.kind == "safety":
-                c.vi = ct.safety(c.mdp, c.safe_mask, T, engine=engine)
-            else:
-                c.vi = ct.reach_avoid(c.mdp, c.target_mask, c.safe_mask, T, engine=engine)
-            t_vi = time.perf_counter() - t1
-            policy = np.asarray(c.vi.policy)
-            values0 = np.asarray(c.vi.values)[0]
-            s0s = np.asarray(
-                c.grid.index_of(np.stack([x_hat0[i] for i in c.members])), dtype=np.int64
+    solved = _solve_classes(
+        classes, mode, eps, spec.kind, T, w_sets, x_hat0, engine, progress, client
+    )
+    for c, r in zip(classes, solved, strict=True):
+        ab = c.model.abstraction
+        cert = c.certificates[mode]
+        kw = {"noise_std": ab.noise_std} if r["noisy"] else {}
+        t_build, t_vi = r["seconds_build"], r["seconds_value_iteration"]
+        safe, target = _abstract_spec(c, eps, spec.kind)
+        policy = r["policy"]
+        p_abs_sub[c.members] = r["p_abs"]
+        nu_sub[c.members] = r["nu_hat_sup"]
+        controllers.append(
+            AbstractController(
+                grid=c.grid,
+                inputs=ab.inputs,
+                policy=policy,
+                noise_std=ab.noise_std if kw.get("noise_std") is not None else None,
+                D_tilde=ab.D_tilde,
             )
-            p_abs_sub[c.members] = values0[s0s]
-            for s0 in np.unique(s0s):
-                nu_sub[c.members[s0s == s0]] = reachable_input_sup(
-                    c.mdp, policy, ab.inputs, int(s0)
-                )
-            controllers.append(
-                AbstractController(
-                    grid=c.grid,
-                    inputs=ab.inputs,
-                    policy=policy,
-                    noise_std=ab.noise_std if kw.get("noise_std") is not None else None,
-                    D_tilde=ab.D_tilde,
-                )
-            )
-            _log.debug(
-                "class %d: MDP %d states, %d choices, %d nonzeros (build %.3g s); "
-                "%s value iteration %.3g s",
-                c.index,
-                c.mdp.n_states,
-                c.mdp.n_choices,
-                c.mdp.nnz,
-                t_build,
-                getattr(c.vi, "engine", engine),
-                t_vi,
-            )
-            refined.append(
-                Controller(
-                    abstract=controllers[-1],
-                    interface=Interface(K=cert.K, P=cert.P, Q=cert.Q, H=cert.H, F=cert.F),
-                    members=c.members.copy(),
-                    tau=float(model.tau),
-                    info={
-                        "model": model.name,
-                        "class": c.index,
-                        "mode": mode,
-                        "spec": spec.kind,
-                        "eps": float(eps),
-                    },
-                )
-            )
-            c.info = {
-                "members": int(len(c.members)),
-                "member_indices": c.members.tolist(),
-                "grid": {
-                    "lower": np.asarray(c.grid.lower).tolist(),
-                    "upper": np.asarray(c.grid.upper).tolist(),
-                    "widths": np.asarray(c.grid.widths).tolist(),
-                    "counts": np.asarray(c.grid.counts).tolist(),
-                    "n_cells": int(c.grid.n_cells),
-                    "delta_grid": c.delta_grid,
+        )
+        _log.debug(
+            "class %d: MDP %d states, %d choices, %d nonzeros (build %.3g s); "
+            "%s value iteration %.3g s",
+            c.index,
+            r["mdp"]["n_states"],
+            r["mdp"]["n_choices"],
+            r["mdp"]["nnz"],
+            t_build,
+            r["engine"],
+            t_vi,
+        )
+        refined.append(
+            Controller(
+                abstract=controllers[-1],
+                interface=Interface(K=cert.K, P=cert.P, Q=cert.Q, H=cert.H, F=cert.F),
+                members=c.members.copy(),
+                tau=float(model.tau),
+                info={
+                    "model": model.name,
+                    "class": c.index,
+                    "mode": mode,
+                    "spec": spec.kind,
+                    "eps": float(eps),
                 },
-                "delta": c.delta,
-                "delta_reason": c.delta_reason,
-                "n_inputs": int(ab.inputs.shape[0]),
-                "input_max_norm": float(np.linalg.norm(ab.inputs, axis=1).max()),
-                "noise_std": None if ab.noise_std is None else ab.noise_std.tolist(),
-                "D_tilde": None if ab.D_tilde is None else ab.D_tilde.tolist(),
-                "w_hat": None
-                if c.index not in w_sets
-                else {
-                    "n_points": int(w_sets[c.index]["points"].shape[0]),
-                    "n_reachable": w_sets[c.index]["n_reachable"],
-                    "source": w_sets[c.index]["source"],
-                    "min": w_sets[c.index]["points"].min(axis=0).tolist(),
-                    "max": w_sets[c.index]["points"].max(axis=0).tolist(),
-                },
-                "mdp": {
-                    "n_states": int(c.mdp.n_states),
-                    "n_choices": int(c.mdp.n_choices),
-                    "nnz": int(c.mdp.nnz),
-                    "dropped_mass": float(c.mdp.dropped_mass),
-                    "cutoff": ab.cutoff,
-                },
-                "engine": str(getattr(c.vi, "engine", engine)),
-                "safe_abstract": safe.to_dict(),
-                "safe_abstract_empty": bool(safe.empty),
-                "target_abstract": None if target is None else target.to_dict(),
-                "n_safe_states": int(c.safe_mask.sum()),
-                "p_abs": sorted({float(p_abs_sub[i]) for i in c.members}),
-                "nu_hat_sup": sorted({float(nu_sub[i]) for i in c.members}),
-                "seconds_build": t_build,
-                "seconds_value_iteration": t_vi,
-            }
-            bar.update(1)
+            )
+        )
+        c.info = {
+            "members": int(len(c.members)),
+            "member_indices": c.members.tolist(),
+            "grid": {
+                "lower": np.asarray(c.grid.lower).tolist(),
+                "upper": np.asarray(c.grid.upper).tolist(),
+                "widths": np.asarray(c.grid.widths).tolist(),
+                "counts": np.asarray(c.grid.counts).tolist(),
+                "n_cells": int(c.grid.n_cells),
+                "delta_grid": c.delta_grid,
+            },
+            "delta": c.delta,
+            "delta_reason": c.delta_reason,
+            "n_inputs": int(ab.inputs.shape[0]),
+            "input_max_norm": float(np.linalg.norm(ab.inputs, axis=1).max()),
+            "noise_std": None if ab.noise_std is None else ab.noise_std.tolist(),
+            "D_tilde": None if ab.D_tilde is None else ab.D_tilde.tolist(),
+            "w_hat": None
+            if c.index not in w_sets
+            else {
+                "n_points": int(w_sets[c.index]["points"].shape[0]),
+                "n_reachable": w_sets[c.index]["n_reachable"],
+                "source": w_sets[c.index]["source"],
+                "min": w_sets[c.index]["points"].min(axis=0).tolist(),
+                "max": w_sets[c.index]["points"].max(axis=0).tolist(),
+            },
+            "mdp": {**r["mdp"], "cutoff": ab.cutoff},
+            "engine": r["engine"],
+            "safe_abstract": safe.to_dict(),
+            "safe_abstract_empty": bool(safe.empty),
+            "target_abstract": None if target is None else target.to_dict(),
+            "n_safe_states": r["n_safe_states"],
+            "p_abs": sorted({float(p_abs_sub[i]) for i in c.members}),
+            "nu_hat_sup": sorted({float(nu_sub[i]) for i in c.members}),
+            "seconds_build": t_build,
+            "seconds_value_iteration": t_vi,
+        }
     timings["mdp_and_controllers"] = time.perf_counter() - t0
 
     coupled_abs = any(c.model.abstraction.D_tilde is not None for c in classes)
@@ -1236,22 +1364,38 @@ def run_model(
             )
         so = model.simulation
         n_paths = paths if paths is not None else so.paths
-        with progress.bar("closed-loop Monte Carlo", total=T, unit="step") as bar:
-            sim = simulate_closed_loop(
-                groups,
-                model.M,
-                [s.x0 for s in model.subsystems],
-                x_hat0,
-                tau=model.tau,
-                horizon=T,
-                paths=n_paths,
-                seed=so.seed if seed is None else seed,
-                substeps=so.substeps,
-                kind=spec.kind,
-                n_record=so.plot_paths,
-                representative=so.representative,
-                progress=bar.update,
-            )
+        mc_limit = memory_limit
+        if client is not None:
+            from ctabs.distributed import worker_budget
+
+            mc_limit = worker_budget(client, memory_limit)
+        plan = plan_monte_carlo(
+            groups,
+            model.M,
+            [s.x0 for s in model.subsystems],
+            x_hat0,
+            tau=model.tau,
+            horizon=T,
+            paths=n_paths,
+            seed=so.seed if seed is None else seed,
+            substeps=so.substeps,
+            kind=spec.kind,
+            n_record=so.plot_paths,
+            representative=so.representative,
+            trace_paths=max(so.plot_paths, TRACE_PATHS),
+            memory_limit=mc_limit,
+        )
+        if client is None:
+            with progress.bar(
+                "closed-loop Monte Carlo", total=T * plan.n_chunks, unit="step"
+            ) as bar:
+                sim = run_monte_carlo(plan, progress=bar.update)
+        else:
+            from ctabs.distributed import monte_carlo
+
+            with progress.bar("closed-loop Monte Carlo", total=plan.n_chunks, unit="chunk") as bar:
+                sim = monte_carlo(client, plan, bar)
+        sim.seconds = time.perf_counter() - t0
         timings["simulation"] = time.perf_counter() - t0
         data["monte_carlo"] = _mc_summary(sim, eps, bounds, p_abs, p_abs_sub, classes)
         curve = _bound_curve(closeness, sim, eps)
@@ -1350,11 +1494,9 @@ def _mc_summary(
         "abstract_left_X_hat": est(int(sim.abstract_sink.sum())),
         "stayed_in_X": est(k_in),
         "distance_sup": {
-            "mean": float(sim.distance.max(axis=1).mean()),
-            "max": float(sim.distance.max()),
-            "quantiles": {
-                str(q): float(np.quantile(sim.distance.max(axis=1), q)) for q in (0.5, 0.9, 0.99)
-            },
+            "mean": float(sim.sup("2").mean()),
+            "max": float(sim.sup("2").max()),
+            "quantiles": {str(q): float(np.quantile(sim.sup("2"), q)) for q in (0.5, 0.9, 0.99)},
         },
         "inputs": sim.nu_stats,
         "inputs_warning": (
@@ -1392,8 +1534,8 @@ def _bound_curve(
     paper's constants, 2-norm), ``methods`` (each sound method), ``mc*`` (2-norm) and
     ``mc_inf*`` (∞-norm) with pointwise 95 % Clopper–Pearson intervals.
     """
-    sup2 = sim.distance.max(axis=1)
-    supi = sim.distance_inf.max(axis=1)
+    sup2 = sim.sup("2")
+    supi = sim.sup("inf")
     hi = max(2.5 * eps, float(np.quantile(sup2, 0.999)) * 1.2)
     for cl in closeness.values():
         e90 = _smallest_eps(cl, 0.1, "best", "2")

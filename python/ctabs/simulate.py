@@ -34,9 +34,29 @@ from ctabs import _validation as _v
 from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
 from ctabs.refine import AbstractController, Interface
 
-__all__ = ["GroupSpec", "SimulationResult", "simulate_closed_loop", "exact_discretization"]
+__all__ = [
+    "PATH_BLOCK",
+    "GroupSpec",
+    "MonteCarloPlan",
+    "SimulationResult",
+    "exact_discretization",
+    "merge_chunks",
+    "plan_monte_carlo",
+    "run_chunk",
+    "run_monte_carlo",
+    "simulate_closed_loop",
+]
 
 _DENSE_LIMIT = 2000
+
+#: Paths per block of random streams: block b draws from its own generator, seeded by
+#: ``SeedSequence(seed).spawn(n_blocks)[b]``. Chunks are runs of whole blocks, so every
+#: path sees the same random numbers however the paths are chunked or distributed.
+PATH_BLOCK = 256
+
+#: At most this many blocks per chunk (16384 paths), whatever the memory allows: more
+#: chunks than workers keep a cluster busy, and the chunking changes no number.
+MAX_CHUNK_BLOCKS = 64
 
 
 @dataclass
@@ -86,8 +106,10 @@ class SimulationResult:
     substeps: int
     method: str
     seed: int | None
-    distance: np.ndarray  # (paths, T+1): ||ζ(kτ) − ζ̂(k)||₂ over the stacked outputs
-    distance_inf: np.ndarray  # (paths, T+1): the largest |coordinate| of ζ(kτ) − ζ̂(k)
+    # (n_trace, T+1) for the first n_trace paths (``trace_paths``, default all):
+    # ||ζ(kτ) − ζ̂(k)||₂ over the stacked outputs, and its largest |coordinate|
+    distance: np.ndarray
+    distance_inf: np.ndarray
     concrete_ok: np.ndarray  # (paths,) bool: concrete specification met (safety/reach-avoid)
     concrete_ok_continuous: np.ndarray  # (paths,) also safe at every sub-step
     abstract_ok: np.ndarray  # (paths,) the abstraction met the deflated specification
@@ -102,6 +124,11 @@ class SimulationResult:
     record_nu: np.ndarray | None = None
     nu_stats: list[dict[str, Any]] = field(default_factory=list)  # per group
     seconds: float = 0.0
+    # (paths,): sup_k of the two distances over every path (what the ε curve needs)
+    distance_sup: np.ndarray | None = None
+    distance_inf_sup: np.ndarray | None = None
+    chunks: int = 1  # how many chunks of paths the run was split into (memory)
+    estimate_bytes: int = 0  # the memory estimate of the chunked run's peak
 
     def __repr__(self) -> str:
         return (
@@ -113,11 +140,19 @@ class SimulationResult:
 
     def close_count(self, eps: float) -> int:
         """Paths with ``sup_k ||ζ(kτ) − ζ̂(k)|| < ε``."""
-        return int(np.sum(self.distance.max(axis=1) < eps))
+        return int(np.sum(self.sup("2") < eps))
 
     def close_count_inf(self, eps: float) -> int:
         """Paths with every output coordinate within ε at every sampling instant."""
-        return int(np.sum(self.distance_inf.max(axis=1) < eps))
+        return int(np.sum(self.sup("inf") < eps))
+
+    def sup(self, norm: str = "2") -> np.ndarray:
+        """Per path ``sup_k`` of the distance in ``norm`` (``"2"`` or ``"inf"``), (paths,)."""
+        norm = _v.choice(norm, "norm", ("2", "inf"))
+        sup = self.distance_inf_sup if norm == "inf" else self.distance_sup
+        if sup is None:
+            return (self.distance_inf if norm == "inf" else self.distance).max(axis=1)
+        return sup
 
 
 def exact_discretization(
@@ -213,33 +248,155 @@ def monte_carlo_bytes(
     return paths * per_path + record + nu
 
 
-def check_monte_carlo_memory(limit: int | None = None, **sizes: int) -> int:
-    """Refuse a Monte Carlo whose :func:`monte_carlo_bytes` exceeds ``limit`` (default
-    ``ctabs.mdp.default_memory_limit()``); returns the estimate.
+def _kept_bytes(paths: int, horizon: int, trace_paths: int) -> int:
+    """Bytes of what the run keeps for every path after its chunk is done: the two sup
+    distances (float64), five flags, and the distance traces of the first trace paths."""
+    return paths * (2 * 8 + 5) + 2 * 8 * min(trace_paths, paths) * (horizon + 1)
+
+
+def chunk_sizes(
+    limit: int | None = None, trace_paths: int | None = None, **sizes: int
+) -> tuple[list[int], int]:
+    """Split ``sizes["paths"]`` into chunks of whole :data:`PATH_BLOCK` blocks that fit.
+
+    The chunk is the largest run of blocks whose :func:`monte_carlo_bytes`, plus what the
+    run keeps for every path, stays within ``limit`` (default
+    ``ctabs.mdp.default_memory_limit()``). It depends on the sizes and the limit only.
+
+    Returns
+    -------
+    sizes : list of int
+        Paths per chunk, in order.
+    estimate : int
+        The estimated peak bytes with chunks of the first size.
+
+    Raises
+    ------
+    MemoryLimitError
+        When not even one block of paths fits, naming ``paths`` and ``substeps`` and the
+        estimate.
+    """
+    if limit is None:
+        from ctabs.mdp import default_memory_limit
+
+        limit = default_memory_limit()
+    paths = int(sizes["paths"])
+    horizon = int(sizes["horizon"])
+    kept = _kept_bytes(paths, horizon, paths if trace_paths is None else int(trace_paths))
+
+    def need(n: int) -> int:
+        return monte_carlo_bytes(**{**sizes, "paths": n}) + kept
+
+    n_blocks = -(-paths // PATH_BLOCK)
+    first = min(paths, PATH_BLOCK)
+    if need(first) > limit:
+        est = need(paths) if paths > first else need(first)
+        raise MemoryLimitError(
+            f"paths/substeps: the closed-loop Monte Carlo with paths = {paths} and "
+            f"substeps = {sizes['substeps']} over {horizon} periods needs about "
+            f"{need(first) / 2**30:.4g} GiB ({need(first)} bytes) even in chunks of {first} "
+            f"paths (about {est / 2**30:.4g} GiB in one), above the memory limit of "
+            f"{limit / 2**30:.4g} GiB; lower paths or substeps",
+            need(first),
+            limit,
+        )
+    lo, hi = 1, min(n_blocks, MAX_CHUNK_BLOCKS)  # lo blocks fit; find the most that do
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if need(min(paths, mid * PATH_BLOCK)) <= limit:
+            lo = mid
+        else:
+            hi = mid - 1
+    per = min(paths, lo * PATH_BLOCK)
+    out = [per] * (paths // per)
+    if paths % per:
+        out.append(paths % per)
+    return out, need(per)
+
+
+def check_monte_carlo_memory(
+    limit: int | None = None, trace_paths: int | None = None, **sizes: int
+) -> int:
+    """Refuse a Monte Carlo of which not even one chunk of :data:`PATH_BLOCK` paths fits
+    in ``limit`` (default ``ctabs.mdp.default_memory_limit()``); returns the estimated
+    peak of the chunked run (:func:`chunk_sizes`).
 
     Raises
     ------
     MemoryLimitError
         Naming ``paths`` and ``substeps`` and the estimate.
     """
-    need = monte_carlo_bytes(**sizes)
-    if limit is None:
-        from ctabs.mdp import default_memory_limit
-
-        limit = default_memory_limit()
-    if need > limit:
-        raise MemoryLimitError(
-            f"paths/substeps: the closed-loop Monte Carlo with paths = {sizes['paths']} and "
-            f"substeps = {sizes['substeps']} over {sizes['horizon']} periods needs about "
-            f"{need / 2**30:.4g} GiB ({need} bytes), above the memory limit of "
-            f"{limit / 2**30:.4g} GiB; lower paths or substeps",
-            need,
-            limit,
-        )
-    return need
+    return chunk_sizes(limit, trace_paths, **sizes)[1]
 
 
-def simulate_closed_loop(
+@dataclass
+class MonteCarloPlan:
+    """Everything a chunk of the Monte Carlo needs, fixed before any path runs.
+
+    Picklable, so that chunks can run in other processes (``ctabs.distributed``). The
+    chunk ``c`` covers paths ``starts[c] : starts[c] + sizes[c]`` and draws from the
+    generators of the blocks ``block_seeds[starts[c] // PATH_BLOCK : ...]``.
+    """
+
+    groups: list[GroupSpec]
+    G_data: list[dict[str, Any]]
+    M: Any
+    q_off: np.ndarray
+    s_off: np.ndarray
+    has_coupling: bool
+    coupled: bool
+    net_disc: Any
+    xi0: list[np.ndarray]
+    xh0: list[np.ndarray]
+    paths: int
+    horizon: int
+    tau: float
+    substeps: int
+    method: str
+    kind: str
+    seed: int | None
+    n_record: int
+    nu_sample_paths: int
+    trace_paths: int
+    representative: int
+    rep_g: int
+    rep_local: int
+    sizes: list[int]
+    starts: list[int]
+    block_seeds: list[np.random.SeedSequence]
+    estimate_bytes: int
+    memory_limit: int | None = None
+
+    @property
+    def n_chunks(self) -> int:
+        return len(self.sizes)
+
+
+@dataclass
+class _Chunk:
+    """What one chunk of paths observed (merged by :func:`merge_chunks`)."""
+
+    index: int
+    sup2: np.ndarray
+    supi: np.ndarray
+    trace2: np.ndarray
+    tracei: np.ndarray
+    concrete_ok: np.ndarray
+    concrete_ok_continuous: np.ndarray
+    abstract_ok: np.ndarray
+    abstract_sink: np.ndarray
+    in_X: np.ndarray
+    rec_xi: np.ndarray
+    rec_xh: np.ndarray
+    rec_nu: np.ndarray
+    nu_min: list[np.ndarray]
+    nu_max: list[np.ndarray]
+    nu_norm_max: list[float]
+    nu_samples: list[np.ndarray]
+    seconds: float = 0.0
+
+
+def plan_monte_carlo(
     groups: Sequence[GroupSpec],
     M: sp.spmatrix,
     x0: Sequence[np.ndarray],
@@ -255,42 +412,11 @@ def simulate_closed_loop(
     n_record: int = 20,
     representative: int = 0,
     nu_sample_paths: int = 200,
-    progress: Callable[[int], Any] | None = None,
-) -> SimulationResult:
-    """Simulate the closed-loop network ``paths`` times over ``T_d = horizon`` periods.
-
-    Parameters
-    ----------
-    groups : sequence of GroupSpec
-        One per class of identical subsystems; their ``members`` partition 0..N-1.
-    M : sparse matrix, (Σp_i, Σq2_i)
-        Coupling ``w = M ζ2`` (``M̂ = M``, ``Con_2a``).
-    x0, x_hat0 : sequence of ndarray
-        Initial concrete and abstract states per subsystem (ξ̂(0) must be a cell centre
-        or is quantized by Π).
-    tau, horizon : float, int
-        Sampling time τ and horizon T_d.
-    paths, seed : int
-        Number of Monte Carlo paths and the seed of the generator.
-    substeps : int
-        Sub-intervals per sampling period (exact at every sub-step; Euler–Maruyama step
-        for ``method="euler"``).
-    method : {"exact", "euler"}
-    kind : {"safety", "reach_avoid"}
-    n_record, representative : int
-        How many paths of which subsystem to keep for the trajectory figure.
-    nu_sample_paths : int
-        Paths whose inputs ν(t) are kept for the percentiles (min/max use all paths).
-    progress : callable, optional
-        Called with 1 after each sampling period.
-
-    Returns
-    -------
-    SimulationResult
-    """
-    import time
-
-    t_start = time.perf_counter()
+    trace_paths: int | None = None,
+    memory_limit: int | None = None,
+) -> MonteCarloPlan:
+    """Validate the arguments of :func:`simulate_closed_loop`, discretize the closed
+    loop and split the paths into chunks that fit ``memory_limit``."""
     method = _v.choice(method, "method", ("exact", "euler"))
     kind = _v.choice(kind, "kind", ("safety", "reach_avoid"))
     paths = _v.integer(paths, "paths", minimum=1)
@@ -301,6 +427,13 @@ def simulate_closed_loop(
     n_record = _v.integer(n_record, "n_record", minimum=0)
     nu_sample_paths = _v.integer(nu_sample_paths, "nu_sample_paths", minimum=0)
     representative = _v.integer(representative, "representative", minimum=0)
+    trace_paths = (
+        paths if trace_paths is None else _v.integer(trace_paths, "trace_paths", minimum=0)
+    )
+    if memory_limit is not None:
+        from ctabs.mdp import _memory_limit
+
+        memory_limit = _memory_limit(memory_limit)
     if len(x0) != len(x_hat0):
         raise InvalidArgumentError(
             f"x_hat0: {len(x_hat0)} abstract initial states for {len(x0)} subsystems", "x_hat0"
@@ -310,7 +443,6 @@ def simulate_closed_loop(
             f"representative: need a subsystem index below {len(x0)}, got {representative}",
             "representative",
         )
-    rng = np.random.default_rng(seed)
     N = len(x0)
     owner = np.full(N, -1)
     for g, grp in enumerate(groups):
@@ -332,7 +464,9 @@ def simulate_closed_loop(
     has_coupling = M.nnz > 0
 
     rep_sub = sub_of[representative]
-    check_monte_carlo_memory(
+    sizes, estimate = chunk_sizes(
+        memory_limit,
+        trace_paths,
         paths=paths,
         horizon=horizon,
         substeps=substeps,
@@ -371,6 +505,7 @@ def simulate_closed_loop(
         }
         G_data.append(d)
 
+    net_disc = None
     if method == "exact":
         if coupled:
             if s_off[-1] > _DENSE_LIMIT:
@@ -397,18 +532,85 @@ def simulate_closed_loop(
             for d, grp in zip(G_data, groups, strict=True):
                 d["disc"] = exact_discretization(d["A_cl"], grp.subsystem.G, h)
 
-    # state per group: (paths, N_g, n)
-    xi = []
-    xh = []
+    xi0, xh0 = [], []
     for d, grp in zip(G_data, groups, strict=True):
         x0g = np.stack([np.asarray(x0[i], dtype=float) for i in d["members"]])
         xh0g = np.stack([np.asarray(x_hat0[i], dtype=float) for i in d["members"]])
         q, _, _ = grp.controller.quantize(xh0g)
-        xi.append(np.broadcast_to(x0g, (paths, *x0g.shape)).copy())
-        xh.append(np.broadcast_to(q, (paths, *q.shape)).copy())
+        xi0.append(x0g)
+        xh0.append(np.asarray(q, dtype=float))
+    rep_g = int(owner[representative])
+    rep_local = int(np.nonzero(G_data[rep_g]["members"] == representative)[0][0])
+    # seed None: fresh entropy, drawn once here so that every chunk shares it
+    block_seeds = np.random.SeedSequence(seed).spawn(-(-paths // PATH_BLOCK))
+    return MonteCarloPlan(
+        groups=list(groups),
+        G_data=G_data,
+        M=M,
+        q_off=q_off,
+        s_off=s_off,
+        has_coupling=has_coupling,
+        coupled=coupled,
+        net_disc=net_disc,
+        xi0=xi0,
+        xh0=xh0,
+        paths=paths,
+        horizon=horizon,
+        tau=tau,
+        substeps=substeps,
+        method=method,
+        kind=kind,
+        seed=seed,
+        n_record=n_record,
+        nu_sample_paths=nu_sample_paths,
+        trace_paths=trace_paths,
+        representative=representative,
+        rep_g=rep_g,
+        rep_local=rep_local,
+        sizes=sizes,
+        starts=np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(int).tolist(),
+        block_seeds=block_seeds,
+        estimate_bytes=estimate,
+        memory_limit=memory_limit,
+    )
 
-    Np = paths
-    T = horizon
+
+def run_chunk(
+    plan: MonteCarloPlan, index: int, progress: Callable[[int], Any] | None = None
+) -> _Chunk:
+    """Simulate chunk ``index`` of ``plan``: a pure function of its arguments.
+
+    Parameters
+    ----------
+    plan : MonteCarloPlan
+    index : int
+    progress : callable, optional
+        Called with 1 after each sampling period.
+    """
+    import time
+
+    t_start = time.perf_counter()
+    groups, G_data = plan.groups, plan.G_data
+    start, Np = plan.starts[index], plan.sizes[index]
+    b0 = start // PATH_BLOCK
+    nb = -(-Np // PATH_BLOCK)
+    gens = [np.random.default_rng(s) for s in plan.block_seeds[b0 : b0 + nb]]
+    bsz = [min(PATH_BLOCK, Np - j * PATH_BLOCK) for j in range(nb)]
+
+    def normal(tail: tuple[int, ...]) -> np.ndarray:
+        """Standard normals for the chunk's paths, each block from its own stream."""
+        if nb == 1:
+            return gens[0].standard_normal((Np, *tail))
+        return np.concatenate(
+            [g.standard_normal((k, *tail)) for g, k in zip(gens, bsz, strict=True)]
+        )
+
+    kind, T, substeps, method = plan.kind, plan.horizon, plan.substeps, plan.method
+    M, q_off, s_off = plan.M, plan.q_off, plan.s_off
+    has_coupling = plan.has_coupling
+    xi = [np.broadcast_to(x, (Np, *x.shape)).copy() for x in plan.xi0]
+    xh = [np.broadcast_to(x, (Np, *x.shape)).copy() for x in plan.xh0]
+
     distance = np.zeros((Np, T + 1))
     distance_inf = np.zeros((Np, T + 1))
     in_X = np.ones(Np, dtype=bool)
@@ -418,13 +620,14 @@ def simulate_closed_loop(
     c_state_cont = [np.zeros((Np, len(d["members"])), dtype=np.int8) for d in G_data]
     a_state = [np.zeros((Np, len(d["members"])), dtype=np.int8) for d in G_data]
 
-    rep_g = int(owner[representative])
-    rep_local = int(np.nonzero(G_data[rep_g]["members"] == representative)[0][0])
-    n_rec = min(n_record, Np)
+    rep_g, rep_local = plan.rep_g, plan.rep_local
+    # the first paths of the run (across chunks) are recorded and sampled
+    n_rec = int(np.clip(plan.n_record - start, 0, Np))
+    n_nu = int(np.clip(plan.nu_sample_paths - start, 0, Np))
+    n_tr = int(np.clip(plan.trace_paths - start, 0, Np))
     rec_xi = np.zeros((n_rec, T * substeps + 1, G_data[rep_g]["n"]))
     rec_xh = np.zeros((n_rec, T + 1, G_data[rep_g]["n"]))
     rec_nu = np.zeros((n_rec, T * substeps, groups[rep_g].subsystem.B.shape[1]))
-    n_nu = min(nu_sample_paths, Np)
     nu_min = [np.full(grp.subsystem.B.shape[1], np.inf) for grp in groups]
     nu_max = [np.full(grp.subsystem.B.shape[1], -np.inf) for grp in groups]
     nu_norm_max = [0.0 for _ in groups]
@@ -491,6 +694,7 @@ def simulate_closed_loop(
     record_sample(0)
     outputs_check(0, fine=True)
     rec_xi[:, 0] = xi[rep_g][:n_rec, rep_local]
+    h = plan.tau / substeps
 
     for k in range(T):
         # abstract inputs and internal inputs at step k
@@ -528,24 +732,25 @@ def simulate_closed_loop(
                 nu_max[g] = np.maximum(nu_max[g], nu.max(axis=(0, 1)))
                 nrm = np.abs(nu[..., 0]) if nu.shape[-1] == 1 else np.linalg.norm(nu, axis=-1)
                 nu_norm_max[g] = max(nu_norm_max[g], float(nrm.max()))
-                nu_samples[g].append(nu[:n_nu].reshape(-1, nu.shape[-1]).astype(np.float32))
+                if n_nu:
+                    nu_samples[g].append(nu[:n_nu].reshape(-1, nu.shape[-1]).astype(np.float32))
             if method == "euler":
                 for g, grp in enumerate(groups):
                     s = grp.subsystem
                     drift = _mm(xi[g], s.A) + _mm(nus[g], s.B) + s.b
                     if G_data[g]["p"]:
                         drift = drift + _mm(w_t[g], s.D)
-                    z = rng.standard_normal((Np, xi[g].shape[1], s.G.shape[1]))
+                    z = normal((xi[g].shape[1], s.G.shape[1]))
                     xi[g] = xi[g] + drift * h + np.sqrt(h) * _mm(z, s.G)
-            elif coupled:
-                Phi, Gam, L = net_disc
+            elif plan.coupled:
+                Phi, Gam, L = plan.net_disc
                 flat = np.zeros((Np, int(s_off[-1])))
                 forcing = np.zeros_like(flat)
                 for g, (d, grp) in enumerate(zip(G_data, groups, strict=True)):
                     s = grp.subsystem
                     flat[:, d["sidx"]] = xi[g]
                     forcing[:, d["sidx"]] = _mm(frozen[g], s.B) + s.b
-                z = rng.standard_normal((Np, L.shape[1]))
+                z = normal((L.shape[1],))
                 flat = flat @ Phi.T + forcing @ Gam.T + z @ L.T
                 for g, d in enumerate(G_data):
                     xi[g] = flat[:, d["sidx"]]
@@ -557,7 +762,7 @@ def simulate_closed_loop(
                     if d["p"]:
                         # zero when D = BH exactly; kept frozen at w(kτ) otherwise
                         forcing = forcing + _mm(w_k[g], d["resid"])
-                    z = rng.standard_normal((Np, xi[g].shape[1], L.shape[1]))
+                    z = normal((xi[g].shape[1], L.shape[1]))
                     xi[g] = _mm(xi[g], Phi) + _mm(forcing, Gam) + _mm(z, L)
             rec_xi[:, k * substeps + j + 1] = xi[rep_g][:n_rec, rep_local]
             if j < substeps - 1:
@@ -569,7 +774,7 @@ def simulate_closed_loop(
             if c.D_tilde is not None:
                 nxt = nxt + _mm(w_hat[g], c.D_tilde)
             if c.noise_std is not None and np.any(c.noise_std > 0):
-                nxt = nxt + rng.standard_normal(nxt.shape) * c.noise_std
+                nxt = nxt + normal(nxt.shape[1:]) * c.noise_std
             q, _, inside = c.quantize(nxt)
             # once in the sink the MDP stays there
             sunk[g] |= ~inside
@@ -591,42 +796,199 @@ def simulate_closed_loop(
                 ok &= np.all(st == 0, axis=1)
         return ok
 
+    return _Chunk(
+        index=index,
+        sup2=distance.max(axis=1),
+        supi=distance_inf.max(axis=1),
+        trace2=distance[:n_tr].copy(),
+        tracei=distance_inf[:n_tr].copy(),
+        concrete_ok=success(c_state),
+        concrete_ok_continuous=success(c_state_cont) & success(c_state),
+        abstract_ok=success(a_state),
+        abstract_sink=abs_sink,
+        in_X=in_X,
+        rec_xi=rec_xi,
+        rec_xh=rec_xh,
+        rec_nu=rec_nu,
+        nu_min=nu_min,
+        nu_max=nu_max,
+        nu_norm_max=nu_norm_max,
+        nu_samples=[
+            np.concatenate(v, axis=0) if v else np.zeros((0, grp.subsystem.B.shape[1]), np.float32)
+            for v, grp in zip(nu_samples, groups, strict=True)
+        ],
+        seconds=time.perf_counter() - t_start,
+    )
+
+
+def merge_chunks(
+    plan: MonteCarloPlan, chunks: Sequence[_Chunk], seconds: float = 0.0
+) -> SimulationResult:
+    """Merge the chunks of ``plan`` (in any order) into one :class:`SimulationResult`.
+
+    Exact: per-path arrays are concatenated in path order, minima and maxima reduced;
+    the input percentiles come from the samples of the first ``nu_sample_paths`` paths
+    of the run, whichever chunks hold them.
+    """
+    by = sorted(chunks, key=lambda c: c.index)
+    if [c.index for c in by] != list(range(plan.n_chunks)):
+        raise InvalidArgumentError(
+            f"chunks: need one result for each of the {plan.n_chunks} chunks, got "
+            f"{sorted(c.index for c in by)}",
+            "chunks",
+        )
+
+    def cat(name: str) -> np.ndarray:
+        return np.concatenate([getattr(c, name) for c in by], axis=0)
+
+    groups = plan.groups
+    T, substeps = plan.horizon, plan.substeps
     nu_stats = []
+    n_nu = min(plan.nu_sample_paths, plan.paths)
     for g, grp in enumerate(groups):
-        allnu = np.concatenate(nu_samples[g], axis=0) if nu_samples[g] else np.zeros((0, 1))
+        allnu = np.concatenate([c.nu_samples[g] for c in by], axis=0)
         pct = {}
         for pc in (0.1, 1, 5, 50, 95, 99, 99.9):
             pct[str(pc)] = np.percentile(allnu, pc, axis=0).tolist() if allnu.size else []
         nu_stats.append(
             {
                 "members": int(len(grp.members)),
-                "min": nu_min[g].tolist(),
-                "max": nu_max[g].tolist(),
-                "max_norm": nu_norm_max[g],
+                "min": np.minimum.reduce([c.nu_min[g] for c in by]).tolist(),
+                "max": np.maximum.reduce([c.nu_max[g] for c in by]).tolist(),
+                "max_norm": max(c.nu_norm_max[g] for c in by),
                 "percentiles": pct,
                 "percentile_paths": n_nu,
             }
         )
-
     return SimulationResult(
-        paths=Np,
+        paths=plan.paths,
         horizon=T,
+        tau=plan.tau,
+        substeps=substeps,
+        method=plan.method,
+        seed=plan.seed,
+        distance=cat("trace2"),
+        distance_inf=cat("tracei"),
+        concrete_ok=cat("concrete_ok"),
+        concrete_ok_continuous=cat("concrete_ok_continuous"),
+        abstract_ok=cat("abstract_ok"),
+        abstract_sink=cat("abstract_sink"),
+        in_X=cat("in_X"),
+        times_fine=np.arange(T * substeps + 1) * (plan.tau / substeps),
+        record_xi=cat("rec_xi"),
+        record_x_hat=cat("rec_xh"),
+        record_index=plan.representative,
+        record_nu=cat("rec_nu"),
+        nu_stats=nu_stats,
+        seconds=seconds,
+        distance_sup=cat("sup2"),
+        distance_inf_sup=cat("supi"),
+        chunks=plan.n_chunks,
+        estimate_bytes=plan.estimate_bytes,
+    )
+
+
+def run_monte_carlo(
+    plan: MonteCarloPlan, progress: Callable[[int], Any] | None = None
+) -> SimulationResult:
+    """Run the chunks of ``plan`` one after the other in this process and merge them."""
+    import time
+
+    t0 = time.perf_counter()
+    chunks = [run_chunk(plan, c, progress) for c in range(plan.n_chunks)]
+    return merge_chunks(plan, chunks, time.perf_counter() - t0)
+
+
+def simulate_closed_loop(
+    groups: Sequence[GroupSpec],
+    M: sp.spmatrix,
+    x0: Sequence[np.ndarray],
+    x_hat0: Sequence[np.ndarray],
+    *,
+    tau: float,
+    horizon: int,
+    paths: int,
+    seed: int | None = 0,
+    substeps: int = 1,
+    method: str = "exact",
+    kind: str = "safety",
+    n_record: int = 20,
+    representative: int = 0,
+    nu_sample_paths: int = 200,
+    trace_paths: int | None = None,
+    memory_limit: int | None = None,
+    progress: Callable[[int], Any] | None = None,
+) -> SimulationResult:
+    """Simulate the closed-loop network ``paths`` times over ``T_d = horizon`` periods.
+
+    The paths run in chunks that fit ``memory_limit``, in order; each block of
+    :data:`PATH_BLOCK` paths draws from its own generator (``SeedSequence(seed).spawn``),
+    so the result depends on ``paths`` and ``seed`` only, not on the chunking.
+
+    Parameters
+    ----------
+    groups : sequence of GroupSpec
+        One per class of identical subsystems; their ``members`` partition 0..N-1.
+    M : sparse matrix, (Σp_i, Σq2_i)
+        Coupling ``w = M ζ2`` (``M̂ = M``, ``Con_2a``).
+    x0, x_hat0 : sequence of ndarray
+        Initial concrete and abstract states per subsystem (ξ̂(0) must be a cell centre
+        or is quantized by Π).
+    tau, horizon : float, int
+        Sampling time τ and horizon T_d.
+    paths, seed : int
+        Number of Monte Carlo paths and the seed of the generators.
+    substeps : int
+        Sub-intervals per sampling period (exact at every sub-step; Euler–Maruyama step
+        for ``method="euler"``).
+    method : {"exact", "euler"}
+    kind : {"safety", "reach_avoid"}
+    n_record, representative : int
+        How many paths (the first ones) of which subsystem to keep for the trajectory
+        figure.
+    nu_sample_paths : int
+        Paths (the first ones) whose inputs ν(t) are kept for the percentiles (min/max
+        use all paths).
+    trace_paths : int, optional
+        Paths (the first ones) whose distance traces over time are kept in
+        ``distance``/``distance_inf``; default all. The sup over time of every path is
+        kept in ``distance_sup``/``distance_inf_sup`` either way.
+    memory_limit : int, optional
+        Bytes the run may hold (default ``ctabs.mdp.default_memory_limit()``): sets the
+        chunk size.
+    progress : callable, optional
+        Called with 1 after each sampling period of each chunk.
+
+    Returns
+    -------
+    SimulationResult
+
+    Raises
+    ------
+    MemoryLimitError
+        When not even one block of paths fits in ``memory_limit``.
+    """
+    import time
+
+    t0 = time.perf_counter()
+    plan = plan_monte_carlo(
+        groups,
+        M,
+        x0,
+        x_hat0,
         tau=tau,
+        horizon=horizon,
+        paths=paths,
+        seed=seed,
         substeps=substeps,
         method=method,
-        seed=seed,
-        distance=distance,
-        distance_inf=distance_inf,
-        concrete_ok=success(c_state),
-        concrete_ok_continuous=success(c_state_cont) & success(c_state),
-        abstract_ok=success(a_state),
-        abstract_sink=abs_sink,
-        in_X=in_X,
-        times_fine=np.arange(T * substeps + 1) * h,
-        record_xi=rec_xi,
-        record_x_hat=rec_xh,
-        record_index=representative,
-        record_nu=rec_nu,
-        nu_stats=nu_stats,
-        seconds=time.perf_counter() - t_start,
+        kind=kind,
+        n_record=n_record,
+        representative=representative,
+        nu_sample_paths=nu_sample_paths,
+        trace_paths=trace_paths,
+        memory_limit=memory_limit,
     )
+    res = run_monte_carlo(plan, progress)
+    res.seconds = time.perf_counter() - t0
+    return res

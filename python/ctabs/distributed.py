@@ -1,0 +1,317 @@
+"""Run the pipeline's independent tasks on a Dask cluster (docs/distributed.md).
+
+Only imported when a ``dask.distributed.Client`` is given (``ctabs.run_model(model,
+client=...)``, ``ctabs run FILE --workers N`` or ``--scheduler ADDRESS``): the in-process
+run never imports Dask.
+
+Tasks are what is independent: the certificate of each distinct subsystem per mode, each
+distinct subsystem's MDP build + value iteration + reachable ``||ν̂||``, and the Monte
+Carlo's chunks of paths. The composition stays one step in the client. Every task is a
+pure function of its arguments under a key fixed by the run, submitted with
+``retries=2``: a task whose worker dies is run again elsewhere and gives the same result.
+
+What comes back to the client is only what the run needs: per class the policy (T ×
+n_states in the smallest unsigned int that holds the input indices, 1 byte for up to 256
+inputs) and a few numbers; the MDP kernels and value arrays stay on the workers and are
+dropped with their task. Per Monte Carlo chunk: two float64 and five flags per path,
+the distance traces of the first paths, the recorded paths and input samples.
+"""
+
+from __future__ import annotations
+
+import math
+import uuid
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import numpy as np
+
+from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
+
+__all__ = [
+    "check_mdp_memory",
+    "check_plan",
+    "connect",
+    "local_cluster",
+    "map_tasks",
+    "mdp_task_bytes",
+    "monte_carlo",
+    "worker_budget",
+]
+
+#: Times a task is retried when its worker dies (Dask's ``retries``).
+RETRIES = 2
+
+
+def _require() -> Any:
+    try:
+        import dask.distributed as dd
+    except ImportError as exc:  # pragma: no cover - the test extra installs it
+        raise InvalidArgumentError(
+            "client: distributed runs need Dask: pip install 'ctabs[distributed]'", "client"
+        ) from exc
+    return dd
+
+
+def local_cluster(n_workers: int) -> tuple[Any, Any]:
+    """A ``LocalCluster`` of ``n_workers`` worker processes (one thread each) and its
+    client; close both when done (client first)."""
+    if isinstance(n_workers, bool) or not isinstance(n_workers, int) or n_workers < 1:
+        raise InvalidArgumentError(f"workers: need an int >= 1, got {n_workers!r}", "workers")
+    dd = _require()
+    cluster = dd.LocalCluster(
+        n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None
+    )
+    return cluster, dd.Client(cluster)
+
+
+def connect(address: str) -> Any:
+    """A client of the running Dask scheduler at ``address`` (e.g. ``tcp://host:8786``)."""
+    dd = _require()
+    try:
+        return dd.Client(address, timeout=30)
+    except (OSError, TimeoutError) as exc:
+        raise InvalidArgumentError(
+            f"scheduler: cannot reach a Dask scheduler at {address!r} ({exc})", "scheduler"
+        ) from exc
+
+
+def _workers(client: Any) -> dict[str, Any]:
+    workers = client.scheduler_info().get("workers", {})
+    if not workers:
+        client.wait_for_workers(1, timeout=60)
+        workers = client.scheduler_info().get("workers", {})
+    if not workers:
+        raise InvalidArgumentError("client: the Dask cluster has no workers", "client")
+    return workers
+
+
+def worker_budget(client: Any, memory_limit: int | None = None) -> int:
+    """Bytes one task may use: the smallest worker memory limit divided by its threads
+    (tasks on one worker run side by side), at most ``memory_limit``. A worker without
+    a limit counts as 80 % of this machine's memory."""
+    from ctabs.mdp import default_memory_limit
+
+    per = []
+    for w in _workers(client).values():
+        limit = int(w.get("memory_limit") or 0) or default_memory_limit()
+        per.append(limit // max(1, int(w.get("nthreads") or 1)))
+    budget = min(per)
+    return budget if memory_limit is None else min(budget, int(memory_limit))
+
+
+def mdp_task_bytes(
+    counts: Sequence[int],
+    widths: Sequence[float],
+    n_inputs: int,
+    n_internal: int,
+    noise_std: Sequence[float] | None,
+    cutoff: float,
+    horizon: int,
+) -> int:
+    """Estimated peak bytes of one class's MDP task (build, value iteration, reachable
+    ``||ν̂||``).
+
+    The kernel stores per nonzero a float64 probability and a u32 column, per choice a
+    u64 row offset; a choice's successors span, per axis, the cells within the Gaussian
+    tail the cutoff keeps (``σ sqrt(2 ln(2/cutoff))`` either side, the whole axis without
+    a cutoff) plus one, and one cell on an axis without noise. The reachability pass
+    holds a SciPy copy of the kernel (int64 indices: 16 bytes per nonzero); the value
+    iteration keeps ``T + 1`` float64 value rows and ``T`` policy rows. An upper estimate
+    for a dense kernel, not a measurement.
+    """
+    counts = [int(c) for c in counts]
+    n_cells = math.prod(counts)
+    sigma = [0.0] * len(counts) if noise_std is None else [float(s) for s in noise_std]
+    support = 1
+    for c, w, s in zip(counts, widths, sigma, strict=True):
+        if s > 0 and cutoff > 0:
+            k = math.sqrt(2.0 * math.log(2.0 / cutoff))
+            support *= min(c, 2 * math.ceil(k * s / float(w)) + 2)
+        elif s > 0:
+            support *= c
+    n_choices = n_cells * int(n_inputs) * int(n_internal) + 1
+    nnz = n_choices * (support + 1)
+    kernel = 12 * nnz + 8 * (n_choices + n_cells + 2)
+    scipy_copy = 16 * nnz + 8 * n_choices
+    n_states = n_cells + 1
+    policy = 1 if n_inputs <= 1 << 8 else 2 if n_inputs <= 1 << 16 else 4
+    vi = 8 * (horizon + 1) * n_states + policy * horizon * n_states
+    return kernel + scipy_copy + vi
+
+
+def _class_estimate(c: Any, horizon: int, n_internal: int) -> int:
+    from ctabs.pipeline import _make_grid
+
+    ab = c.model.abstraction
+    grid = c.grid if c.grid is not None else _make_grid(c.model)
+    return mdp_task_bytes(
+        np.asarray(grid.counts).tolist(),
+        np.asarray(grid.widths, dtype=float).tolist(),
+        int(ab.inputs.shape[0]),
+        n_internal,
+        None if ab.noise_std is None else np.asarray(ab.noise_std).tolist(),
+        float(ab.cutoff),
+        horizon,
+    )
+
+
+def check_mdp_memory(
+    client: Any,
+    classes: Sequence[Any],
+    horizon: int,
+    n_internal: dict[int, int] | None = None,
+    memory_limit: int | None = None,
+) -> int:
+    """Refuse a plan whose largest MDP task exceeds :func:`worker_budget`; returns the
+    largest estimate (:func:`mdp_task_bytes`).
+
+    Raises
+    ------
+    MemoryLimitError
+        Naming the class, the estimate and the worker's budget.
+    """
+    budget = worker_budget(client, memory_limit)
+    worst, which = 0, None
+    for c in classes:
+        ab = c.model.abstraction
+        n_w = (n_internal or {}).get(c.index)
+        if n_w is None:
+            n_w = 1 if ab.w_points is None else int(np.asarray(ab.w_points).shape[0])
+        need = _class_estimate(c, horizon, n_w)
+        if need > worst:
+            worst, which = need, c
+    if which is not None and worst > budget:
+        raise MemoryLimitError(
+            f"client: the MDP task of class {which.index} (build, value iteration over "
+            f"{horizon} steps, reachability) needs about {worst / 2**30:.4g} GiB "
+            f"({worst} bytes), above the {budget / 2**30:.4g} GiB a worker has per task; "
+            "use workers with more memory, fewer threads per worker or a coarser grid",
+            worst,
+            budget,
+        )
+    return worst
+
+
+def check_plan(
+    client: Any,
+    model: Any,
+    *,
+    paths: int | None = None,
+    simulate: bool = True,
+    memory_limit: int | None = None,
+) -> dict[str, int]:
+    """The memory per task of a distributed run, checked before anything runs.
+
+    Returns ``{"worker_budget", "mdp_task", "monte_carlo_chunk"}`` in bytes.
+
+    Raises
+    ------
+    MemoryLimitError
+        When an MDP task or one Monte Carlo chunk of the smallest size would not fit a
+        worker (the message names the estimate).
+    """
+    from ctabs.pipeline import TRACE_PATHS, _classes
+    from ctabs.simulate import chunk_sizes
+
+    budget = worker_budget(client, memory_limit)
+    classes = _classes(model)
+    T = model.spec.horizon
+    out = {"worker_budget": budget, "mdp_task": check_mdp_memory(client, classes, T, None, budget)}
+    out["monte_carlo_chunk"] = 0
+    if simulate:
+        so = model.simulation
+        subs = model.subsystems
+        rep = subs[min(so.representative, len(subs) - 1)]
+        out["monte_carlo_chunk"] = chunk_sizes(
+            budget,
+            max(so.plot_paths, TRACE_PATHS),
+            paths=so.paths if paths is None else int(paths),
+            horizon=T,
+            substeps=so.substeps,
+            n_states=sum(s.n for s in subs),
+            n_noise=sum(s.G.shape[1] for s in subs),
+            n_coupling=sum(s.q2 for s in subs),
+            n_inputs=sum(s.m for s in subs),
+            n_subsystems=len(subs),
+            n_record=so.plot_paths,
+            record_dim=rep.n,
+        )[1]
+    return out
+
+
+def _call(fn: Callable[..., Any], errors: Any, *args: Any) -> Any:
+    """``fn(*args)``, returning an exception of the types ``errors`` instead of raising
+    it (a deterministic failure: retrying it would fail the same way)."""
+    if errors is None:
+        return fn(*args)
+    try:
+        return fn(*args)
+    except errors as exc:
+        return exc
+
+
+def map_tasks(
+    client: Any,
+    fn: Callable[..., Any],
+    args: Sequence[tuple[Any, ...]],
+    bar: Any,
+    name: str,
+    errors: Any = None,
+) -> list[Any]:
+    """``[fn(*a) for a in args]`` as tasks on ``client``, in order.
+
+    Arguments shared by every task (the same object) are scattered to every worker once.
+    Each task has the key ``ctabs-<name>-<k>-<run>`` and ``retries=2``; ``bar`` counts
+    the finished tasks. With ``errors`` (exception types) a task that raises one returns
+    it instead. Ctrl-C cancels the tasks and re-raises.
+    """
+    dd = _require()
+    if not args:
+        return []
+    run = uuid.uuid4().hex[:12]
+    shared = {
+        k
+        for k, a in enumerate(args[0])
+        if not isinstance(a, int | float | str | bool | type(None))
+        and all(len(t) > k and t[k] is a for t in args)
+    }
+    scattered = {k: client.scatter(args[0][k], broadcast=True, hash=False) for k in sorted(shared)}
+    futures: list[Any] = []
+    try:
+        for i, a in enumerate(args):
+            call = [scattered.get(k, v) for k, v in enumerate(a)]
+            futures.append(
+                client.submit(
+                    _call, fn, errors, *call, key=f"ctabs-{name}-{i}-{run}", retries=RETRIES
+                )
+            )
+        for _ in dd.as_completed(futures):
+            bar.update(1)
+        return list(client.gather(futures))
+    except KeyboardInterrupt:
+        client.cancel(futures + list(scattered.values()), force=True)
+        raise
+
+
+def monte_carlo(client: Any, plan: Any, bar: Any) -> Any:
+    """The chunks of a :class:`~ctabs.simulate.MonteCarloPlan` as tasks, merged exactly
+    (:func:`~ctabs.simulate.merge_chunks`): the same result as in this process."""
+    from ctabs.simulate import merge_chunks, run_chunk
+
+    dd = _require()
+    run = uuid.uuid4().hex[:12]
+    plan_f = client.scatter(plan, broadcast=True, hash=False)
+    futures: list[Any] = []
+    try:
+        futures = [
+            client.submit(run_chunk, plan_f, c, key=f"ctabs-mc-{c}-{run}", retries=RETRIES)
+            for c in range(plan.n_chunks)
+        ]
+        for _ in dd.as_completed(futures):
+            bar.update(1)
+        chunks = client.gather(futures)
+    except KeyboardInterrupt:
+        client.cancel([*futures, plan_f], force=True)
+        raise
+    return merge_chunks(plan, chunks)

@@ -1,0 +1,210 @@
+"""Distributed runs on a Dask LocalCluster of two worker processes give exactly the numbers
+of the in-process run, also when a worker dies mid-run; the chunked Monte Carlo gives the
+numbers of one chunk; a plan that cannot fit is refused before it starts."""
+
+from __future__ import annotations
+
+import os
+import signal
+import threading
+import time
+
+import ctabs
+import numpy as np
+import pytest
+from _models import ROOM, parse_text
+from ctabs.distributed import check_plan, mdp_task_bytes, worker_budget
+from ctabs.simulate import PATH_BLOCK, chunk_sizes
+from dask.distributed import Client, LocalCluster
+
+N_CLASSES = 20
+
+
+def _hetero_text(n: int = N_CLASSES, paths: int = 600, counts: int = 21) -> str:
+    """n rooms on a ring, each with its own noise gain G: n distinct classes."""
+    overrides = "".join(
+        f"[[network.override]]\nindex = {i}\nG = [[{0.40 + 0.01 * i:.2f}]]\n" for i in range(n)
+    )
+    return (
+        '\n[model]\nname = "hetero"\n[options]\ntau = 0.1\n'
+        + ROOM
+        + f'[network]\nmembers = [{{ template = "room", count = {n} }}]\n'
+        + 'coupling = { kind = "ring" }\n'
+        + overrides
+        + f"[abstraction]\ncounts = [{counts}]\n"
+        + """inputs = { max = [0.1] }
+noise_std = [0.02]
+[certificate]
+kappa_tilde = 191.8
+kappa_bar = 0.499
+[spec]
+safe = { lower = [20.0], upper = [21.0] }
+horizon = 5
+eps = 0.3
+[simulation]
+"""
+        + f"paths = {paths}\nseed = 9\nsubsteps = 2\nplot_paths = 5\n"
+    )
+
+
+def _numbers(d: dict) -> dict:
+    """results.json without what may differ between identical runs: timings and the
+    provenance's host fields."""
+    d = dict(d)
+    d.pop("timings")
+    d.pop("provenance")
+    if "monte_carlo" in d:
+        d["monte_carlo"] = {k: v for k, v in d["monte_carlo"].items() if k != "seconds"}
+    d["classes"] = [
+        {k: v for k, v in c.items() if k not in ("seconds_build", "seconds_value_iteration")}
+        for c in d["classes"]
+    ]
+    return d
+
+
+def _same_simulation(a: ctabs.SimulationResult, b: ctabs.SimulationResult) -> None:
+    for name in (
+        "distance",
+        "distance_inf",
+        "distance_sup",
+        "distance_inf_sup",
+        "concrete_ok",
+        "concrete_ok_continuous",
+        "abstract_ok",
+        "abstract_sink",
+        "in_X",
+        "record_xi",
+        "record_x_hat",
+        "record_nu",
+    ):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert a.nu_stats == b.nu_stats
+
+
+@pytest.fixture(scope="module")
+def client():
+    cluster = LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+    )
+    c = Client(cluster)
+    yield c
+    c.close()
+    cluster.close()
+
+
+@pytest.fixture(scope="module")
+def hetero():
+    model = parse_text(_hetero_text(), "hetero.toml")
+    return model, ctabs.run_model(model)
+
+
+def test_heterogeneous_network_identical_on_two_workers(client, hetero):
+    model, ref = hetero
+    assert ref["model"]["classes"] == N_CLASSES
+    res = ctabs.run_model(model, client=client)
+    assert _numbers(res.to_dict()) == _numbers(ref.to_dict())
+    _same_simulation(res.simulation, ref.simulation)
+    for a, b in zip(res.controllers, ref.controllers, strict=True):
+        np.testing.assert_array_equal(a.abstract.policy, b.abstract.policy)
+
+
+@pytest.mark.parametrize("name", ["coupled_ring4", "oscillators3", "rooms100"])
+def test_shipped_examples_identical_on_two_workers(client, name):
+    here = os.path.dirname(__file__)
+    model = ctabs.load_model(os.path.join(here, "..", "examples", f"{name}.toml"))
+    ref = ctabs.run_model(model, paths=300)
+    res = ctabs.run_model(model, paths=300, client=client)
+    assert _numbers(res.to_dict()) == _numbers(ref.to_dict())
+    _same_simulation(res.simulation, ref.simulation)
+
+
+def test_many_chunks_give_the_numbers_of_one_chunk(hetero):
+    model, ref = hetero
+    assert ref.simulation.chunks == 1
+    sizes = dict(
+        paths=model.simulation.paths,
+        horizon=model.spec.horizon,
+        substeps=model.simulation.substeps,
+        n_states=N_CLASSES,
+        n_noise=N_CLASSES,
+        n_coupling=N_CLASSES,
+        n_inputs=N_CLASSES,
+        n_subsystems=N_CLASSES,
+        n_record=model.simulation.plot_paths,
+        record_dim=1,
+    )
+    # the smallest budget that holds one block of paths: one block per chunk
+    lo, hi = 1, 1 << 30
+    while lo < hi:
+        mid = (lo + hi) // 2
+        try:
+            chunk_sizes(mid, 10_000, **sizes)
+            hi = mid
+        except ctabs.MemoryLimitError:
+            lo = mid + 1
+    got, _ = chunk_sizes(lo, 10_000, **sizes)
+    assert got == [PATH_BLOCK, PATH_BLOCK, 600 - 2 * PATH_BLOCK]
+    res = ctabs.run_model(model, memory_limit=lo)
+    assert res.simulation.chunks == 3
+    assert _numbers(res.to_dict()) == _numbers(ref.to_dict())
+    _same_simulation(res.simulation, ref.simulation)
+    # one byte less and not even one block fits: refused, naming the estimate
+    with pytest.raises(ctabs.MemoryLimitError, match=r"^paths/substeps: .*\((\d+) bytes\)") as ei:
+        ctabs.run_model(model, memory_limit=lo - 1)
+    assert ei.value.estimate_bytes == lo and str(lo) in str(ei.value)
+
+
+def test_the_mdp_estimate_bounds_the_kernel_it_builds():
+    # the estimate must not undercount what build_mdp stores (12 bytes per nonzero)
+    for counts, sigma, cutoff in (([21], [0.02], 1e-12), ([40, 30], [0.05, 0.0], 1e-9)):
+        lower, upper = [0.0] * len(counts), [1.0] * len(counts)
+        g = ctabs.Grid(lower, upper, counts=counts)
+        w = np.asarray(g.widths)
+        inputs = np.array([[k * w[0]] + [0.0] * (len(counts) - 1) for k in (-2, 0, 2)])
+        mdp = ctabs.build_mdp(g, inputs, noise_std=sigma, cutoff=cutoff)
+        est = mdp_task_bytes(counts, w.tolist(), len(inputs), 1, sigma, cutoff, 10)
+        assert est >= 12 * mdp.nnz + 8 * mdp.n_choices + (8 * 11 + 10) * mdp.n_states
+
+
+def test_a_plan_that_cannot_fit_is_refused_before_it_starts(client, hetero):
+    model, _ = hetero
+    plan = check_plan(client, model)
+    assert plan["worker_budget"] == worker_budget(client)
+    assert 0 < plan["mdp_task"] <= plan["worker_budget"]
+    assert 0 < plan["monte_carlo_chunk"] <= plan["worker_budget"]
+    # a grid of 20000 cells with σ/η = 400 and 4001 lattice inputs: terabytes per MDP
+    fine = parse_text(_hetero_text(counts=20_000), "fine.toml")
+    t = time.perf_counter()
+    with pytest.raises(ctabs.MemoryLimitError, match=r"^client: the MDP task of class 0") as ei:
+        ctabs.run_model(fine, client=client)
+    assert ei.value.limit_bytes == plan["worker_budget"] < 10**12 < ei.value.estimate_bytes
+    assert f"({ei.value.estimate_bytes} bytes)" in str(ei.value)
+    # refused from the sizes, before any certificate (seconds of SDPs)
+    assert time.perf_counter() - t < 1.0
+    assert not any(str(k).startswith("ctabs-") for k in client.who_has())
+
+
+def test_a_killed_worker_is_retried_and_the_numbers_stay(client, hetero):
+    model, ref = hetero
+    pids = client.run(os.getpid)  # worker address -> pid
+    killed: list[int] = []
+
+    def kill_one_mid_task() -> None:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and not killed:
+            for addr, keys in client.processing().items():
+                if any(str(k).startswith("ctabs-certificate-") for k in keys) and addr in pids:
+                    os.kill(pids[addr], signal.SIGKILL)
+                    killed.append(pids[addr])
+                    return
+            time.sleep(0.01)
+
+    th = threading.Thread(target=kill_one_mid_task, daemon=True)
+    th.start()
+    res = ctabs.run_model(model, client=client)
+    th.join()
+    assert killed, "no worker was killed during the run"
+    client.wait_for_workers(2, timeout=60)  # the nanny restarts it
+    assert killed[0] not in client.run(os.getpid).values()  # it really died
+    assert _numbers(res.to_dict()) == _numbers(ref.to_dict())
+    _same_simulation(res.simulation, ref.simulation)
