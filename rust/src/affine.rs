@@ -480,7 +480,10 @@ mod tests {
             let s: f64 = m.data[m.indptr[r]..m.indptr[r + 1]].iter().sum();
             assert!((s - 1.0).abs() < 1e-12, "row {r}: {s}");
         }
-        assert!(build(&spec, 10).is_err());
+        assert!(matches!(
+            build(&spec, 10),
+            Err(CoreError::MemoryLimit { limit_bytes: 10, estimate_bytes, .. }) if estimate_bytes > 10
+        ));
         assert_eq!(plan(&spec, u64::MAX).unwrap(), st);
         let bad = AffineSpec {
             sigma: &[0.05, -1.0, 0.0],

@@ -150,7 +150,14 @@ mod tests {
             try_push(&mut v, k, "v").unwrap();
         }
         assert_eq!(v, (0..100).collect::<Vec<_>>());
-        assert!(CoreError::check_limit(11, 10, || "w".into()).is_err());
+        assert_eq!(
+            CoreError::check_limit(11, 10, || "w".into()),
+            Err(CoreError::MemoryLimit {
+                estimate_bytes: 11,
+                limit_bytes: 10,
+                what: "w".into()
+            })
+        );
         assert!(CoreError::check_limit(10, 10, || "w".into()).is_ok());
     }
 }

@@ -231,9 +231,14 @@ mod tests {
 
     #[test]
     fn rejects_bad_boxes() {
-        assert!(Grid::new(&[0.0], &[0.0], &[1]).is_err());
-        assert!(Grid::new(&[0.0], &[f64::NAN], &[1]).is_err());
-        assert!(Grid::new(&[0.0], &[1.0], &[0]).is_err());
-        assert!(Grid::new(&[0.0, 1.0], &[1.0], &[1]).is_err());
+        let arg = |r: CoreResult<Grid>| match r {
+            Err(CoreError::InvalidArgument { arg, .. }) => arg,
+            other => panic!("expected InvalidArgument, got {other:?}"),
+        };
+        assert_eq!(arg(Grid::new(&[0.0], &[0.0], &[1])), "upper");
+        assert_eq!(arg(Grid::new(&[0.0], &[f64::NAN], &[1])), "lower");
+        assert_eq!(arg(Grid::new(&[0.0], &[1.0], &[0])), "counts");
+        assert_eq!(arg(Grid::new(&[0.0, 1.0], &[1.0], &[1])), "upper");
+        assert_eq!(arg(Grid::new(&[], &[], &[])), "lower");
     }
 }

@@ -180,10 +180,25 @@ mod tests {
         assert!(!sparse_llt_check(n, &p, &i, &d).unwrap());
     }
 
+    /// The argument an `InvalidArgument` error names (panics on anything else).
+    fn invalid_arg<T: std::fmt::Debug>(r: CoreResult<T>) -> String {
+        match r {
+            Err(CoreError::InvalidArgument { arg, reason }) => {
+                assert!(!reason.is_empty());
+                arg
+            }
+            other => panic!("expected InvalidArgument, got {other:?}"),
+        }
+    }
+
     #[test]
     fn rejects_bad_input() {
-        assert!(sparse_llt_check(2, &[0, 1], &[0], &[1.0]).is_err());
-        assert!(sparse_llt_check(2, &[0, 1, 2], &[0, 5], &[1.0, 1.0]).is_err());
-        assert!(sparse_llt_check(2, &[0, 1, 2], &[0, 1], &[1.0, f64::NAN]).is_err());
+        let e = invalid_arg(sparse_llt_check(2, &[0, 1], &[0], &[1.0]));
+        assert_eq!(e, "indptr");
+        let e = invalid_arg(sparse_llt_check(2, &[0, 1, 2], &[0, 5], &[1.0, 1.0]));
+        assert_eq!(e, "indices");
+        let e = invalid_arg(sparse_llt_check(2, &[0, 1, 2], &[0, 1], &[1.0, f64::NAN]));
+        assert_eq!(e, "data");
+        assert_eq!(invalid_arg(sparse_llt_check(0, &[0], &[], &[])), "n");
     }
 }

@@ -699,7 +699,12 @@ mod tests {
                     &mut p0,
                     &mut || false,
                 );
-                assert!(h == 0 || e.is_err());
+                if h > 0 {
+                    assert!(
+                        matches!(&e, Err(CoreError::InvalidArgument { arg, .. }) if arg == "values"),
+                        "{e:?}"
+                    );
+                }
             }
         }
     }
