@@ -4,18 +4,23 @@ numbers of one chunk; a plan that cannot fit is refused before it starts."""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
+from pathlib import Path
 
 import ctabs
 import numpy as np
 import pytest
 from _models import ROOM, parse_text
 from ctabs.distributed import check_plan, mdp_task_bytes, worker_budget
-from ctabs.simulate import PATH_BLOCK, chunk_sizes
+from ctabs.simulate import PATH_BLOCK, GroupSpec, chunk_sizes, simulate_closed_loop
 from dask.distributed import Client, LocalCluster
+from test_cli import _ctabs
 
 N_CLASSES = 20
 
@@ -84,7 +89,7 @@ def _same_simulation(a: ctabs.SimulationResult, b: ctabs.SimulationResult) -> No
 @pytest.fixture(scope="module")
 def client():
     cluster = LocalCluster(
-        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=None
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
     )
     c = Client(cluster)
     yield c
@@ -118,19 +123,41 @@ def test_shipped_examples_identical_on_two_workers(client, name):
     _same_simulation(res.simulation, ref.simulation)
 
 
+def _groups(model, res):
+    """The run's refined controllers as the simulator's groups."""
+    d = res.to_dict()
+    groups = []
+    for i, c in enumerate(res.controllers):
+        sm = model.subsystems[int(c.members[0])]
+        safe_abs = d["classes"][i]["safe_abstract"]
+        groups.append(
+            GroupSpec(
+                subsystem=ctabs.AffineSubsystem(sm.A, sm.B, sm.C1, sm.C2, sm.D, sm.G, sm.b),
+                interface=c.interface,
+                controller=c.abstract,
+                members=c.members,
+                safe=sm.safe.as_tuple(),
+                X=sm.X.as_tuple(),
+                safe_abs=(np.asarray(safe_abs["lower"]), np.asarray(safe_abs["upper"])),
+            )
+        )
+    return groups
+
+
 def test_many_chunks_give_the_numbers_of_one_chunk(hetero):
     model, ref = hetero
+    so = model.simulation
     assert ref.simulation.chunks == 1
     sizes = dict(
-        paths=model.simulation.paths,
+        paths=so.paths,
         horizon=model.spec.horizon,
-        substeps=model.simulation.substeps,
+        substeps=so.substeps,
         n_states=N_CLASSES,
         n_noise=N_CLASSES,
         n_coupling=N_CLASSES,
         n_inputs=N_CLASSES,
         n_subsystems=N_CLASSES,
-        n_record=model.simulation.plot_paths,
+        n_record=so.plot_paths,
         record_dim=1,
     )
     # the smallest budget that holds one block of paths: one block per chunk
@@ -143,15 +170,30 @@ def test_many_chunks_give_the_numbers_of_one_chunk(hetero):
         except ctabs.MemoryLimitError:
             lo = mid + 1
     got, _ = chunk_sizes(lo, 10_000, **sizes)
-    assert got == [PATH_BLOCK, PATH_BLOCK, 600 - 2 * PATH_BLOCK]
-    res = ctabs.run_model(model, memory_limit=lo)
-    assert res.simulation.chunks == 3
-    assert _numbers(res.to_dict()) == _numbers(ref.to_dict())
-    _same_simulation(res.simulation, ref.simulation)
-    # one byte less and not even one block fits: refused, naming the estimate
-    with pytest.raises(ctabs.MemoryLimitError, match=r"^paths/substeps: .*\((\d+) bytes\)") as ei:
+    assert got == [PATH_BLOCK, PATH_BLOCK, so.paths - 2 * PATH_BLOCK]
+    kw = dict(
+        tau=model.tau,
+        horizon=model.spec.horizon,
+        paths=so.paths,
+        seed=so.seed,
+        substeps=so.substeps,
+        n_record=so.plot_paths,
+        trace_paths=10_000,
+    )
+    args = (_groups(model, ref), model.M, [s.x0 for s in model.subsystems])
+    x_hat0 = [s.x0 for s in model.subsystems]
+    one = simulate_closed_loop(*args, x_hat0, **kw)
+    many = simulate_closed_loop(*args, x_hat0, memory_limit=lo, **kw)
+    assert (one.chunks, many.chunks) == (1, 3)
+    _same_simulation(one, ref.simulation)  # the pipeline's own Monte Carlo
+    _same_simulation(many, one)
+    # one byte less and not even one block fits: the run is refused up front, naming
+    # the estimate
+    t = time.perf_counter()
+    with pytest.raises(ctabs.MemoryLimitError, match=r"^paths/substeps: ") as ei:
         ctabs.run_model(model, memory_limit=lo - 1)
-    assert ei.value.estimate_bytes == lo and str(lo) in str(ei.value)
+    assert ei.value.estimate_bytes == lo and f"({lo} bytes)" in str(ei.value)
+    assert time.perf_counter() - t < 1.0
 
 
 def test_the_mdp_estimate_bounds_the_kernel_it_builds():
@@ -208,3 +250,63 @@ def test_a_killed_worker_is_retried_and_the_numbers_stay(client, hetero):
     assert killed[0] not in client.run(os.getpid).values()  # it really died
     assert _numbers(res.to_dict()) == _numbers(ref.to_dict())
     _same_simulation(res.simulation, ref.simulation)
+
+
+def test_cli_runs_on_a_scheduler_and_refuses_bad_worker_counts(client, tmp_path):
+    f = tmp_path / "small.toml"
+    f.write_text(_hetero_text(n=3))
+    ref = ctabs.run_model(ctabs.load_model(str(f)), simulate=False)
+    address = client.scheduler.address
+    r = _ctabs(
+        "run",
+        str(f),
+        "--out",
+        str(tmp_path / "o"),
+        "--no-simulation",
+        "--quiet",
+        "--scheduler",
+        address,
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stderr
+    got = json.loads((tmp_path / "o" / "results.json").read_text())
+    # what `ctabs run` adds to results.json: the files it wrote
+    assert sorted(set(got) - set(ref.to_dict())) == ["controllers", "figures"]
+    got = {k: v for k, v in got.items() if k not in ("controllers", "figures")}
+    assert _numbers(got) == _numbers(ref.to_dict())
+    r = _ctabs("run", str(f), "--workers", "0", cwd=tmp_path)
+    assert r.returncode == 2 and "--workers must be >= 1" in r.stderr
+    r = _ctabs("run", str(f), "--workers", "2", "--scheduler", address, cwd=tmp_path)
+    assert r.returncode == 2 and "not allowed with argument" in r.stderr
+
+
+def test_ctrl_c_cancels_the_run_and_exits_130(tmp_path):
+    f = tmp_path / "h.toml"
+    f.write_text(_hetero_text())
+    env = dict(os.environ, PYTHONPATH=str(Path(ctabs.__file__).resolve().parents[1]))
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "ctabs",
+            "run",
+            str(f),
+            "--out",
+            str(tmp_path / "o"),
+            "--workers",
+            "1",
+        ],
+        cwd=tmp_path,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    # stderr is not a terminal: one log line per finished step
+    for line in p.stderr:
+        if "certificates (sound): done" in line:
+            break
+    p.send_signal(signal.SIGINT)
+    rest = p.communicate(timeout=120)[1]
+    assert p.returncode == 130, rest
+    assert "ctabs: interrupted" in rest
+    assert not (tmp_path / "o").exists()

@@ -59,8 +59,10 @@ def local_cluster(n_workers: int) -> tuple[Any, Any]:
     if isinstance(n_workers, bool) or not isinstance(n_workers, int) or n_workers < 1:
         raise InvalidArgumentError(f"workers: need an int >= 1, got {n_workers!r}", "workers")
     dd = _require()
+    # ":0": the scheduler's HTTP server on a free port (None still binds 8787, which a
+    # second cluster on the machine would find taken)
     cluster = dd.LocalCluster(
-        n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=None
+        n_workers=n_workers, threads_per_worker=1, processes=True, dashboard_address=":0"
     )
     return cluster, dd.Client(cluster)
 
