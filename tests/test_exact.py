@@ -440,3 +440,40 @@ def test_bad_input_names_the_argument(kwargs, argument):
 def test_certificate_without_the_needed_data():
     with pytest.raises(CtabsError, match="NetworkCertificate"):
         ctabs.closeness_bound(object(), 0.5, 12, 0.0, method="gaussian")
+
+
+def test_block_recursion_is_exact_within_rotating_subsystems(monkeypatch):
+    """Large networks use block recursions: within a subsystem whose closed loop rotates,
+    the elementwise triangle inequality compounds (|Φ_ii| has row sums above 1) while
+    the block covariance bound stays exact up to the weak coupling."""
+    w = 12.0
+    subs, certs = [], []
+    for _ in range(6):
+        s = ctabs.AffineSubsystem(
+            A=[[0.0, w], [-w, 0.0]],
+            B=np.eye(2),
+            C1=np.eye(2),
+            C2=[[1.0, 0.0]],
+            D=[[0.01], [0.0]],
+            G=0.2 * np.eye(2),
+            b=[0.0, 0.0],
+        )
+        subs.append(s)
+        box = ([-5.0, -5.0], [5.0, 5.0])
+        certs.append(ctabs.synthesize_storage(s, 0.1, X=box, X_hat=box, kappa_tilde=4.0))
+    M = np.roll(np.eye(6), 1, axis=1) * 0.1
+    nc = ctabs.compose(ctabs.Network(subs, M), certs)
+    law = nc.error_law
+    T = 10
+    nu, eta, e0 = np.zeros(6), np.zeros(12), np.zeros(12)
+    dense = exact.moments(law, T, nu, e0, eta)
+    monkeypatch.setattr(exact, "DENSE_LIMIT", 0)
+    large = exact.moments(law, T, nu, e0, eta)
+    absPhi = abs(law.Phi)
+    sig = np.zeros(law.n)
+    for _ in range(T):
+        sig = np.sqrt((absPhi @ sig) ** 2 + law.sigma_h_diag)
+    elementwise = abs(law.C1) @ sig
+    assert np.all(large.s[T] >= dense.s[T] * (1 - 1e-12))  # sound
+    assert np.all(large.s[T] <= 1.05 * dense.s[T])  # and tight
+    assert np.all(elementwise >= 1.5 * dense.s[T])  # where the entrywise bound is not

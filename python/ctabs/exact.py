@@ -765,6 +765,98 @@ class Moments:
         return hit
 
 
+class _BlockRecursion:
+    """Block-level recursions for large networks, exact within each subsystem.
+
+    The elementwise recursions apply the triangle inequality to every entry of Φ, which
+    compounds within a subsystem whose own dynamics rotate (|Φ_ii| can exceed 1 while Φ_ii
+    contracts). Here each subsystem keeps a full covariance bound S̄_i ⪰ Cov(G_{k,i}), and
+    the sum over the blocks of row i, Φ_ii G_i + Σ_j Φ_ij G_j (correlated), is bounded by
+    ``Cov(Σ_j X_j) ⪯ Σ_j Cov(X_j)/p_j`` for any p_j > 0 with Σ p_j = 1 (Cauchy–Schwarz on
+    every direction; p_j ∝ the square root of each term's trace). The bounded part is
+    tracked as a norm per subsystem, ``‖B_{k,i}‖_{M̄_i}``, through the induced norms of the
+    blocks of Φ. Cost O(T · (N + number of coupled pairs) · n_max³).
+    """
+
+    def __init__(self, law: ErrorLaw, ub: UBound) -> None:
+        N = law.cls.size
+        dims = np.diff(law.n_off)
+        self.nmax = nm = int(dims.max()) if N else 0
+        blk = np.repeat(np.arange(N), dims)
+        loc = np.arange(law.n) - law.n_off[blk]
+        C = law.Phi.tocoo()
+        r, c, v = C.row, C.col, C.data
+        same = blk[r] == blk[c]
+        self.Dg = np.zeros((N, nm, nm))
+        np.add.at(self.Dg, (blk[r[same]], loc[r[same]], loc[c[same]]), v[same])
+        pr, pc = blk[r[~same]], blk[c[~same]]
+        key = pr * max(N, 1) + pc
+        ukey, pidx = np.unique(key, return_inverse=True)
+        self.pi, self.pj = ukey // max(N, 1), ukey % max(N, 1)
+        self.Op = np.zeros((ukey.size, nm, nm))
+        np.add.at(self.Op, (pidx.reshape(-1), loc[r[~same]], loc[c[~same]]), v[~same])
+        self.Sh = np.zeros((N, nm, nm))
+        Mh = np.zeros((N, nm, nm))
+        Mhi = np.zeros((N, nm, nm))
+        for k, (cert, lw) in enumerate(zip(law.classes, law.laws, strict=True)):
+            m = law.groups.members[k]
+            ni = cert.subsystem.n
+            sq = sla.sqrtm(cert.M_bar).real
+            self.Sh[m, :ni, :ni] = lw.Sigma_h
+            Mh[m, :ni, :ni] = sq
+            Mhi[m, :ni, :ni] = np.linalg.inv(sq)
+        self.S = np.zeros((N, nm, nm))
+        self.b = np.zeros(N)
+        self.u = ub.mnorm
+        # induced norms ‖M̄_i^{1/2} Φ_ij M̄_j^{-1/2}‖₂ of the blocks
+        self.nd = _norm2(np.einsum("iab,ibc,icd->iad", Mh, self.Dg, Mhi))
+        self.npair = _norm2(np.einsum("pab,pbc,pcd->pad", Mh[self.pi], self.Op, Mhi[self.pj]))
+        Co = law.C1.tocoo()
+        ob = blk[Co.col]
+        self.q = law.C1.shape[0]
+        self.C1p = np.zeros((self.q, nm))
+        np.add.at(self.C1p, (Co.row, loc[Co.col]), Co.data)
+        self.out_blk = np.zeros(self.q, dtype=np.int64)
+        self.out_blk[Co.row] = ob
+        self.g = np.linalg.norm(np.einsum("la,lab->lb", self.C1p, Mhi[self.out_blk]), axis=1)
+
+    def step(self) -> None:
+        N = self.S.shape[0]
+        D = np.einsum("iab,ibc,idc->iad", self.Dg, self.S, self.Dg)
+        A = np.einsum("pab,pbc,pdc->pad", self.Op, self.S[self.pj], self.Op)
+        s0 = np.sqrt(np.clip(np.trace(D, axis1=1, axis2=2), 0.0, None))
+        sp_ = np.sqrt(np.clip(np.trace(A, axis1=1, axis2=2), 0.0, None))
+        tot = s0 + np.bincount(self.pi, weights=sp_, minlength=N)
+        new = self.Sh.copy()
+        ok = s0 > 0
+        new[ok] += (tot[ok] / s0[ok])[:, None, None] * D[ok]
+        okp = sp_ > 0
+        np.add.at(new, self.pi[okp], (tot[self.pi[okp]] / sp_[okp])[:, None, None] * A[okp])
+        self.S = 0.5 * (new + np.transpose(new, (0, 2, 1))) * (1.0 + 16 * _U)
+        self.b = (
+            self.nd * self.b
+            + np.bincount(self.pi, weights=self.npair * self.b[self.pj], minlength=N)
+            + self.u
+        ) * (1.0 + 8 * _U)
+
+    def sd_out(self) -> np.ndarray:
+        S = self.S[self.out_blk]
+        v = np.einsum("la,lab,lb->l", self.C1p, S, self.C1p)
+        return np.sqrt(np.clip(v, 0.0, None))
+
+    def bounded_out(self) -> np.ndarray:
+        return self.g * self.b[self.out_blk]
+
+
+def _norm2(A: np.ndarray) -> np.ndarray:
+    """Spectral norms of a stack of small matrices (with a rounding margin)."""
+    if A.shape[0] == 0:
+        return np.zeros(0)
+    if A.shape[1] == 1 and A.shape[2] == 1:
+        return np.abs(A[:, 0, 0]) * (1.0 + 4 * _U)
+    return np.linalg.norm(A, ord=2, axis=(1, 2)) * (1.0 + 64 * A.shape[1] * _U)
+
+
 def moments(law: ErrorLaw, T: int, nu: np.ndarray, e0: np.ndarray, eta: np.ndarray) -> Moments:
     """The deterministic, bounded and Gaussian parts of the output error, k = 0..T."""
     n = law.n
@@ -783,7 +875,11 @@ def moments(law: ErrorLaw, T: int, nu: np.ndarray, e0: np.ndarray, eta: np.ndarr
         W = C1d.copy()  # C1 Φ^m
         bacc = np.zeros(C1.shape[0])
         cov = [np.zeros((C1.shape[0], C1.shape[0]))]
+        # the worst case over the box ū is exact for that box; the block norms bound the
+        # same u through ‖u_i‖_{M̄_i} (a different outer set): both hold, take the smaller
+        blocks_d = _BlockRecursion(law, ub)
         for _ in range(T):
+            blocks_d.step()
             a = Pd @ a + law.gamma_b
             S = Pd @ S @ Pd.T + Sh
             S = 0.5 * (S + S.T)
@@ -793,7 +889,7 @@ def moments(law: ErrorLaw, T: int, nu: np.ndarray, e0: np.ndarray, eta: np.ndarr
             Cy = 0.5 * (Cy + Cy.T)
             cov.append(Cy)
             ms.append(C1d @ a)
-            bs.append(bacc.copy())
+            bs.append(np.minimum(bacc, blocks_d.bounded_out()))
             # rounding margin: the computed variance must not fall below the true one
             dg = np.clip(np.diag(Cy), 0.0, None)
             ss.append(np.sqrt(dg * (1.0 + 64 * n * _U)))
@@ -803,13 +899,16 @@ def moments(law: ErrorLaw, T: int, nu: np.ndarray, e0: np.ndarray, eta: np.ndarr
         absC1 = abs(C1)
         beta = np.zeros(n)
         sig = np.zeros(n)
+        blocks = _BlockRecursion(law, ub)
         for _ in range(T):
             a = Phi @ a + law.gamma_b
             beta = absPhi @ beta + ub.elem
             sig = np.sqrt((absPhi @ sig) ** 2 + law.sigma_h_diag) * (1.0 + 8 * _U)
+            blocks.step()
             ms.append(C1 @ a)
-            bs.append(absC1 @ beta)
-            ss.append((absC1 @ sig) * (1.0 + 8 * _U))
+            # both recursions are sound: take the smaller per output coordinate
+            bs.append(np.minimum(absC1 @ beta, blocks.bounded_out()))
+            ss.append(np.minimum(absC1 @ sig, blocks.sd_out()) * (1.0 + 8 * _U))
             a_list.append(a)
     # M-norm data for the κ_d route
     a_mn = np.zeros(T + 1)
