@@ -17,7 +17,10 @@ is used. ``method="euler"`` instead integrates the network SDE literally with
 Euler–Maruyama, evaluating ``ν(t)`` and ``w(t) = M ζ2(t)`` at every step: an
 independent implementation, used in the tests to check the exact one.
 
-All randomness comes from one seeded :class:`numpy.random.Generator`.
+The paths run in chunks that fit a memory budget (:func:`chunk_sizes`); every block of
+:data:`PATH_BLOCK` paths draws its randomness from its own generator, seeded by
+``numpy.random.SeedSequence(seed).spawn``, so the result depends on ``paths`` and
+``seed`` only, however the paths are chunked or distributed (docs/distributed.md).
 """
 
 from __future__ import annotations
