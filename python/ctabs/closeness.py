@@ -161,7 +161,7 @@ class Closeness:
 
     @property
     def e0(self) -> np.ndarray:
-        law_n = int(sum(c.subsystem.n for c in self.cert.certificates))
+        law_n = self.law.n
         if self._e0_raw is None:
             return np.zeros(law_n)
         try:
