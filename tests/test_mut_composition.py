@@ -142,3 +142,29 @@ def test_joint_synthesis_on_an_asymmetric_ring_is_verified_densely():
     assert lam <= 0
     for c in nc.classes:
         c.with_X_bar(c.X_bar)  # Eq_8a re-verified for the returned X̄
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_con_1a_verdict_at_the_boundary(seed):
+    """The checks' only slack is rounding: a matrix whose largest eigenvalue is +1e-9·‖A‖∞
+    is rejected by every method, one at −1e-9·‖A‖∞ is accepted by the dense check (the
+    sparse Cholesky keeps its stated 1e-8 margin and may refuse it). A tolerance that
+    accepts a positive eigenvalue 1e6× above rounding fails here."""
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(seed)
+    n = 40
+    S = sp.random(n, n, density=0.1, random_state=rng, data_rvs=rng.standard_normal)
+    S = (S + S.T).toarray()
+    norm_inf = np.abs(S).sum(axis=1).max()
+    top = np.linalg.eigvalsh(S)[-1]
+    for sign, holds in ((1.0, False), (-1.0, True)):
+        A = sp.csr_matrix(S - (top - sign * 1e-9 * norm_inf) * np.eye(n))
+        lam = np.linalg.eigvalsh(A.toarray())[-1]
+        assert np.sign(lam) == sign
+        ok, bound, _ = ctabs.check_con_1a(A, "eigh")
+        # λ = ±1e-9‖A‖∞ and LAPACK's error is ~n·u·‖A‖ ≈ 1e-14‖A‖: 1e-4 relative covers it
+        assert ok == holds and bound == pytest.approx(lam, rel=1e-4, abs=0)
+        if not holds:
+            for method in ("cholesky", "gershgorin", "auto"):
+                assert not ctabs.check_con_1a(A, method)[0], method
