@@ -315,7 +315,7 @@ GAUSS = [c for c in CASES if "det" not in c[0]]
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c[0] for c in CASES])
-def test_reach_avoid_against_storm_and_lp(case):
+def test_reach_avoid_against_storm_and_the_exact_optimum(case):
     mdp, grid = grid_mdp(case)
     safe, target = masks(grid, 0.8, 0.3)
     exact = exact_optimum(mdp, safe, target)
