@@ -189,11 +189,19 @@ def test_many_chunks_give_the_numbers_of_one_chunk(hetero):
     _same_simulation(many, one)
     # one byte less and not even one block fits: the run is refused up front, naming
     # the estimate
-    t = time.perf_counter()
-    with pytest.raises(ctabs.MemoryLimitError, match=r"^paths/substeps: ") as ei:
-        ctabs.run_model(model, memory_limit=lo - 1)
+    import ctabs.pipeline as pipeline
+
+    def no_work(*a: object, **k: object) -> None:
+        raise AssertionError("the pipeline started (certificates) before refusing")
+
+    certify = pipeline._certify
+    pipeline._certify = no_work  # type: ignore[assignment]
+    try:
+        with pytest.raises(ctabs.MemoryLimitError, match=r"^paths/substeps: ") as ei:
+            ctabs.run_model(model, memory_limit=lo - 1)
+    finally:
+        pipeline._certify = certify
     assert ei.value.estimate_bytes == lo and f"({lo} bytes)" in str(ei.value)
-    assert time.perf_counter() - t < 1.0
 
 
 def test_the_mdp_estimate_bounds_the_kernel_it_builds():
@@ -216,13 +224,11 @@ def test_a_plan_that_cannot_fit_is_refused_before_it_starts(client, hetero):
     assert 0 < plan["monte_carlo_chunk"] <= plan["worker_budget"]
     # a grid of 20000 cells with σ/η = 400 and 4001 lattice inputs: terabytes per MDP
     fine = parse_text(_hetero_text(counts=20_000), "fine.toml")
-    t = time.perf_counter()
     with pytest.raises(ctabs.MemoryLimitError, match=r"^client: the MDP task of class 0") as ei:
         ctabs.run_model(fine, client=client)
     assert ei.value.limit_bytes == plan["worker_budget"] < 10**12 < ei.value.estimate_bytes
     assert f"({ei.value.estimate_bytes} bytes)" in str(ei.value)
-    # refused from the sizes, before any certificate (seconds of SDPs)
-    assert time.perf_counter() - t < 1.0
+    # refused from the sizes, before any task was submitted
     assert not any(str(k).startswith("ctabs-") for k in client.who_has())
 
 

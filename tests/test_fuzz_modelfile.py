@@ -17,7 +17,6 @@ import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import ctabs
@@ -162,7 +161,6 @@ def test_mutated_model_files_give_a_ctabs_error_or_a_valid_check(tmp_path, capsy
     sources = [p.read_bytes() for p in EXAMPLES]
     refused: list[Path] = []
     accepted: list[Path] = []
-    t0 = time.perf_counter()
     for case in range(N_CASES):
         k = rng.randrange(len(sources))
         data, kinds = mutate(sources[k], rng)
@@ -212,4 +210,3 @@ def test_mutated_model_files_give_a_ctabs_error_or_a_valid_check(tmp_path, capsy
         assert r.returncode == 2, (path.name, r.returncode, r.stderr[-1000:])  # no signal
         lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
         assert len(lines) == 1 and lines[0].startswith("ctabs: error: "), (path.name, lines)
-    assert time.perf_counter() - t0 < 120

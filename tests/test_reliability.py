@@ -16,7 +16,6 @@ import stat
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import ctabs
@@ -191,19 +190,19 @@ def test_grid_sized_allocations_are_refused_before_they_happen(call, limit):
     assert cls == "MemoryLimitError"
     if limit is not None:
         assert int(extra) == limit  # an explicit memory_limit is the one in force
-    # from the sizes: milliseconds and no grid-sized buffer (the smallest of these grids
-    # is 3.2 GB of kernel tables; the refusal may grow the peak by a few MB at most)
-    assert dt < 1.0, dt
-    assert rss < 64, rss
+    # from the sizes: no grid-sized buffer (the smallest of these grids is 3.2 GB of
+    # kernel tables; the refusal may grow the peak by a few MB at most). Speed is not
+    # asserted here (benches/, never a timed test): the peak memory is the evidence.
+    assert rss < 64, (dt, rss)
 
 
-def test_a_40000_by_40000_grid_is_refused_in_milliseconds():
+def test_a_40000_by_40000_grid_is_refused_from_the_arithmetic():
     cls, _, dt, rss = _refusal(
         "g = ctabs.Grid([0, 0], [1, 1], counts=[40_000, 40_000])\n"
         "refused(lambda: ctabs.build_mdp(g, [[0, 0], [0.1, 0]], noise_std=[0.01, 0.01]))"
     )
     assert cls == "MemoryLimitError"
-    assert dt < 0.1 and rss < 64, (dt, rss)
+    assert rss < 64, (dt, rss)
 
 
 def test_structured_outputs_are_refused_before_the_plan():
@@ -216,16 +215,16 @@ def test_structured_outputs_are_refused_before_the_plan():
         "refused(lambda: _structured.value_iteration(m.structure, safe, None, 10**8,"
         " memory_limit=10**10))"
     )
-    assert cls == "MemoryLimitError" and dt < 1.0 and rss < 64, (dt, rss)
+    assert cls == "MemoryLimitError" and rss < 64, (dt, rss)
 
 
-def test_network_ring_of_a_billion_is_refused_quickly():
+def test_network_ring_of_a_billion_is_refused_from_the_arithmetic():
     cls, extra, dt, rss = _refusal(
         "room = ctabs.AffineSubsystem(-0.105, 0.5, 1.0, 1.0, 0.05, 0.5, -0.005)\n"
         "refused(lambda: ctabs.Network.ring(room, 10**9))"
     )
     assert cls == "MemoryLimitError"
-    assert dt < 0.5 and rss < 64, (dt, rss)
+    assert rss < 64, (dt, rss)
     with pytest.raises(MemoryLimitError, match=r"^n: a network of 1000000000"):
         ctabs.Network.ring(room(), 10**9)
 
@@ -494,15 +493,19 @@ def small_model(tmp_path_factory):
         (dict(simulate="yes"), "simulate"),
     ],
 )
-def test_run_model_checks_arguments_before_any_work(small_model, kw, arg):
-    t = time.perf_counter()
+def test_run_model_checks_arguments_before_any_work(small_model, kw, arg, monkeypatch):
+    monkeypatch.setattr(ctabs.pipeline, "_certify", _no_work)  # refused up front
     with pytest.raises(InvalidArgumentError) as ei:
         ctabs.run_model(small_model, **kw)
     names(ei, arg)
-    assert time.perf_counter() - t < 1.0  # refused up front, not after certificates
 
 
-def test_run_model_refuses_a_terabyte_monte_carlo_up_front(small_model):
+def _no_work(*args: object, **kwargs: object) -> None:
+    raise AssertionError("the pipeline started (certificates) before refusing")
+
+
+def test_run_model_refuses_a_terabyte_monte_carlo_up_front(small_model, monkeypatch):
+    monkeypatch.setattr(ctabs.pipeline, "_certify", _no_work)
     for kw, name in ((dict(paths=10**13), "paths = 10000000000000"), (dict(), "substeps")):
         m = small_model
         if not kw:
@@ -510,12 +513,10 @@ def test_run_model_refuses_a_terabyte_monte_carlo_up_front(small_model):
                 small_model,
                 simulation=dataclasses.replace(small_model.simulation, substeps=10**11),
             )
-        t = time.perf_counter()
         with pytest.raises(MemoryLimitError, match=r"^paths/substeps: ") as ei:
             ctabs.run_model(m, **kw)
         assert name in str(ei.value)
         assert ei.value.estimate_bytes > 10**12
-        assert time.perf_counter() - t < 1.0
 
 
 def test_monte_carlo_estimate_counts_what_the_simulation_holds():
@@ -690,10 +691,8 @@ def _write(tmp_path: Path, name: str, data: bytes | str) -> Path:
 )
 def test_cli_check_gives_one_line_for_unreadable_model_files(tmp_path, mutate, fragment):
     f = _write(tmp_path, "m.toml", mutate(SMALL))
-    t = time.perf_counter()
-    r = cli("check", str(f), cwd=tmp_path)
+    r = cli("check", str(f), cwd=tmp_path, timeout=120)  # a hang fails by timeout
     one_line_error(r, 2, fragment)
-    assert time.perf_counter() - t < 60
 
 
 def test_cli_refuses_a_terabyte_monte_carlo_before_the_pipeline(tmp_path):
