@@ -168,3 +168,20 @@ def test_con_1a_verdict_at_the_boundary(seed):
         if not holds:
             for method in ("cholesky", "gershgorin", "auto"):
                 assert not ctabs.check_con_1a(A, method)[0], method
+
+
+def test_con111_with_negative_couplings():
+    """ŵ_i = −x̂_j: the image of X̂ = [20, 21] is [−21, −20]. Ŵ = [−21, −20] holds; a box
+    0.1 short must be refused (an interval radius taken with signed M would accept it)."""
+    M = np.array([[0.0, -1.0], [-1.0, 0.0]])
+    net = ctabs.Network([room(), room()], M)
+
+    def cert(W):
+        return ctabs.synthesize_storage(
+            room(), TAU, X=(20, 21), X_hat=(20, 21), kappa_tilde=KT, M_bar=1.0, W_hat=W
+        )
+
+    assert ctabs.compose(net, cert((-21.0, -20.0)), mu=1.0).con111 is True
+    with pytest.raises(CompositionError) as ei:
+        ctabs.compose(net, cert((-20.9, -20.0)), mu=1.0)
+    assert ei.value.condition == "Con111"

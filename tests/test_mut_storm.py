@@ -201,6 +201,10 @@ def test_ctabs_equals_storm_on_an_independent_kernel(case):
         for engine in ("sparse", "structured"):
             got = ctabs.safety(mdp, safe, h, engine=engine).values[0]
             np.testing.assert_allclose(got, truth, rtol=0, atol=TOL, err_msg=engine)
+        # the same noise given as R̃ = diag σ (R̃ς with ς ~ N(0, I))
+        via_R = ctabs.build_mdp(grid, inputs, R_tilde=np.diag(sigma), cutoff=0.0)
+        got = ctabs.safety(via_R, safe, h, engine="sparse").values[0]
+        np.testing.assert_allclose(got, truth, rtol=0, atol=TOL, err_msg="R_tilde")
 
 
 def test_unique_optimal_policies_and_their_value_in_storm():
