@@ -37,6 +37,7 @@ from ctabs.modelfile import Box, Model, SubsystemModel, load_model
 from ctabs.refine import AbstractController, Controller, Interface
 from ctabs.simulate import GroupSpec, SimulationResult, plan_monte_carlo, run_monte_carlo
 from ctabs.stats import clopper_pearson
+from ctabs.systems import Classes
 
 __all__ = ["RunResult", "run", "run_model", "check_model", "export_model", "export_prism"]
 
@@ -76,19 +77,12 @@ class _Class:
 
 
 def _classes(model: Model) -> list[_Class]:
-    order: dict[str, int] = {}
-    members: list[list[int]] = []
-    reps: list[SubsystemModel] = []
-    for i, s in enumerate(model.subsystems):
-        c = order.get(s.class_key)
-        if c is None:
-            c = order[s.class_key] = len(reps)
-            reps.append(s)
-            members.append([])
-        members[c].append(i)
+    """The classes of identical subsystems (equal data up to the initial state): the one
+    grouping of :class:`ctabs.systems.Classes`, keyed by the model file's class key."""
+    groups = Classes.of_items(model.subsystems, key=lambda s: s.class_key)
     return [
-        _Class(index=c, model=reps[c], members=np.array(members[c], dtype=np.int64))
-        for c in range(len(reps))
+        _Class(index=c, model=rep, members=np.array(groups.members[c], dtype=np.int64))
+        for c, rep in enumerate(groups.representatives)
     ]
 
 
