@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.optimize import brentq
 
 from ctabs import exact
 from ctabs.composition import NetworkCertificate, compose
@@ -84,6 +85,8 @@ def kushner_kappa(cert: NetworkCertificate) -> float:
     """κ_K of Kushner's bound: ``1 − κ`` (sound), ``κ`` (paper)."""
     return 1.0 - cert.kappa if cert.mode == "sound" else cert.kappa
 
+
+_EPS = float(np.finfo(float).eps)
 
 METHODS = ("best", "gaussian", "kushner")
 """Closeness methods: the exact law of the sampled error (``"gaussian"``), Kushner's
@@ -250,12 +253,16 @@ class Closeness:
         lo = hi / 2.0
         while lo > 1e-300 and f(lo) <= target:
             lo /= 2.0
-        while hi - lo > rtol * hi:
-            mid = 0.5 * (lo + hi)
-            if f(mid) <= target:
-                hi = mid
-            else:
-                lo = mid
+        if lo <= 1e-300:
+            return lo
+        # f decreases in ε: brentq on f − target in [lo, hi], then the root is moved up
+        # until it meets the target (rounded up, never down)
+        tol = rtol * hi
+        root = float(brentq(lambda e: f(e) - target, lo, hi, xtol=tol, rtol=4 * _EPS))
+        for _ in range(64):
+            if f(root) <= target:
+                return min(root, hi)
+            root += tol
         return hi
 
     def budget(self) -> dict[str, Any]:
