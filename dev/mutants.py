@@ -360,6 +360,135 @@ MUTANTS = [
         tests=STORM,
         what="R̃: variance used as standard deviation",
     ),
+    # -- the exact law of the sampled error (ctabs.exact, docs/exact-law.md) -------------
+    M(
+        "exact-drop-Gamma-b-dense",
+        "exact.py",
+        "            a = Pd @ a + law.gamma_b\n",
+        "            a = Pd @ a\n",
+        tests=EXACT,
+        what="mean recursion without Γb (dense path)",
+    ),
+    M(
+        "exact-drop-Gamma-b-sparse",
+        "exact.py",
+        "            a = Phi @ a + law.gamma_b\n",
+        "            a = Phi @ a\n",
+        tests=EXACT,
+        what="mean recursion without Γb (elementwise path, Σn_i > DENSE_LIMIT)",
+    ),
+    M(
+        "exact-Sigma-h-no-R-tilde",
+        "exact.py",
+        "    Sigma_h = _inflate_psd(Sigma + PR @ PR.T)\n",
+        "    Sigma_h = _inflate_psd(Sigma)\n",
+        tests=EXACT,
+        what="Σ_h without P R̃ R̃ᵀ Pᵀ",
+    ),
+    M(
+        "exact-abs-Phi-signed",
+        "exact.py",
+        "        absPhi = abs(Phi)\n",
+        "        absPhi = Phi\n",
+        tests=EXACT,
+        what="elementwise recursions with Φ instead of |Φ|",
+    ),
+    M(
+        "exact-Sigma-half",
+        "exact.py",
+        "    Sigma = _inflate_psd(Sigma + err * np.eye(n))\n",
+        "    Sigma = 0.5 * _inflate_psd(Sigma + err * np.eye(n))\n",
+        tests=EXACT,
+        what="one-period noise covariance Σ halved",
+    ),
+    M(
+        "exact-kappa-d-power",
+        "exact.py",
+        "        geo = sum(kd**j for j in range(k))\n",
+        "        geo = kd**k\n",
+        tests=EXACT,
+        what="s_k with κ_d^k instead of Σ_{j<k} κ_d^j",
+    ),
+    M(
+        "exact-bounded-one-step",
+        "exact.py",
+        "        geo_half = sum(kd ** (0.5 * j) for j in range(k))\n",
+        "        geo_half = min(k, 1)\n",
+        tests=EXACT,
+        what="‖B_k‖_M from one step only",
+    ),
+    M(
+        "exact-bounded-no-accumulation",
+        "exact.py",
+        "            bacc = bacc + np.abs(W) @ ub.elem\n",
+        "            bacc = np.abs(W) @ ub.elem\n",
+        tests=EXACT,
+        what="bounded part B_k without the sum over past steps",
+    ),
+    M(
+        "exact-Phi-drop-F",
+        "exact.py",
+        "    Phi = Ek + Gamma @ s.B @ cert.F\n",
+        "    Phi = Ek\n",
+        tests=EXACT,
+        what="Φ without Γ B F",
+    ),
+    M(
+        "exact-union-max",
+        "exact.py",
+        "    return float(min(1.0, np.sum(gaussian_terms(law, mo, eps, norm))))\n",
+        "    return float(min(1.0, np.max(gaussian_terms(law, mo, eps, norm))))\n",
+        tests=EXACT,
+        what="max over instants instead of the union bound",
+    ),
+    M(
+        "exact-drop-D-tilde-w",
+        "exact.py",
+        "            e_w[idx] = np.tile(np.abs(P @ Dt) @ wmax, members.size)\n",
+        "            e_w[idx] = 0.0\n",
+        tests=EXACT,
+        what="bounded part without P D̃ ŵ (elementwise)",
+    ),
+    M(
+        "exact-quantization-quarter",
+        "exact.py",
+        "        qh = 0.5 * np.abs(eta[idx]).reshape(members.size, ni)\n",
+        "        qh = 0.25 * np.abs(eta[idx]).reshape(members.size, ni)\n",
+        tests=EXACT,
+        what="|q_j| <= η_j/4 instead of η_j/2",
+    ),
+    M(
+        "exact-chi2-one-dof-less",
+        "exact.py",
+        "            out[k] = float(special.gammaincc(0.5 * n, 0.5 * r * r / sk))\n",
+        "            out[k] = float(special.gammaincc(0.5 * max(n - 1, 1), 0.5 * r * r / sk))\n",
+        tests=EXACT,
+        what="χ² tail with n − 1 degrees of freedom",
+    ),
+    M(
+        "exact-one-sided-tail",
+        "exact.py",
+        "        tail = special.ndtr(-(t - am) / sp_) + special.ndtr(-(t + am) / sp_)\n",
+        "        tail = special.ndtr(-(t - am) / sp_)\n",
+        tests=EXACT,
+        what="∞-norm tail one-sided (drops Q((t + |m|)/s))",
+    ),
+    M(
+        "exact-w-upper-corner",
+        "exact.py",
+        "            wmax = np.maximum(np.abs(c.W_hat[0]), np.abs(c.W_hat[1]))\n",
+        "            wmax = np.abs(c.W_hat[1])\n",
+        tests=EXACT,
+        what="|ŵ| bound from the upper corner of Ŵ only",
+    ),
+    M(
+        "exact-drop-nu",
+        "exact.py",
+        "        e_nu[idx] = (nu[members][:, None] * rown[None, :]).ravel()\n",
+        "        e_nu[idx] = 0.0\n",
+        tests=EXACT,
+        what="bounded part without P ν̂ (elementwise)",
+    ),
     # -- looser but valid (neutral) --------------------------------------------------
     M(
         "psi-double",
@@ -465,7 +594,7 @@ def main() -> int:
                 status, secs, tail = run_tests(tree, m.tests, args.timeout)
             finally:
                 path.write_text(originals[m.file])
-            verdict = "survived" if status == "pass" else "killed"
+            verdict = {"pass": "survived", "fail": "killed"}.get(status, status)
             kind = "unsound" if m.unsound else "neutral"
             with lock:
                 rows.append((m, verdict, secs))
@@ -478,6 +607,9 @@ def main() -> int:
         t.start()
     for t in threads:
         t.join()
+    undecided = [m.name for m, v, _ in rows if v not in ("survived", "killed")]
+    if undecided:
+        print(f"timed out or no tests (neither killed nor survived): {undecided}")
     bad = [m for m, v, _ in rows if v == "survived" and m.unsound]
     neutral = [m for m, v, _ in rows if v == "survived" and not m.unsound]
     n_unsound = sum(1 for m, _, _ in rows if m.unsound)
