@@ -180,4 +180,4 @@ def test_tail_probabilities_keep_relative_accuracy():
     A, _ = mdp.to_scipy()
     row = A[0].toarray().ravel()  # mean 0.5, cell 10 = [10, 11) is 19σ..21σ away
     ref = norm.sf(10.0, 0.5, 0.5) - norm.sf(11.0, 0.5, 0.5)
-    assert ref > 0 and row[10] == pytest.approx(ref, rel=1e-12)
+    assert ref > 0 and row[10] == pytest.approx(ref, rel=1e-12, abs=0)
