@@ -477,3 +477,65 @@ def test_block_recursion_is_exact_within_rotating_subsystems(monkeypatch):
     assert np.all(large.s[T] >= dense.s[T] * (1 - 1e-12))  # sound
     assert np.all(large.s[T] <= 1.05 * dense.s[T])  # and tight
     assert np.all(elementwise >= 1.5 * dense.s[T])  # where the entrywise bound is not
+
+
+# ------------------------------------------------------------- term-isolating checks
+#
+# A scalar subsystem with slow, positive Φ (κ̃τ ≈ 0.4) and one bounded source at a time,
+# realized at its worst case (constant, sign-aligned): there the bound of every route is
+# nearly exact, so each term of the bounded part and the drift is necessary — the same
+# check with that term dropped must fail. Power: 10^5 samples, ε at the 0.9 quantile
+# (interval ends ≈ 0.098/0.102), the dropped-term bound falls below 0.098.
+
+SOURCES = {
+    # name: (b, ν bound, η (cell width), D̃, Ŵ corner)
+    "drift b": (0.6, 0.0, 0.0, 0.0),
+    "input nu_hat": (0.0, 0.08, 0.0, 0.0),
+    "quantization q": (0.0, 0.0, 0.16, 0.0),
+    "internal w_hat": (0.0, 0.0, 0.0, 0.08),
+}
+
+
+def _scalar(b: float, dt: float):
+    s = ctabs.AffineSubsystem(A=-0.5, B=1.0, C1=1.0, C2=1.0, D=0.0, G=0.3, b=b)
+    box = ([-10.0], [10.0])
+    kw = {"D_tilde": [[dt]], "W_hat": ([-1.0], [1.0])} if dt else {}
+    cert = ctabs.synthesize_storage(
+        s, 0.1, X=box, X_hat=box, K=-1.5, kappa_tilde=3.0, F=0.0, **kw
+    )
+    return ctabs.compose(ctabs.Network([s], np.zeros((1, 1))), cert)
+
+
+@pytest.mark.parametrize("source", list(SOURCES))
+@pytest.mark.parametrize("route", ["dense", "large"])
+@pytest.mark.parametrize("norm", ["inf", "2"])
+def test_each_bounded_term_is_needed(source, route, norm, monkeypatch):
+    b, nu, eta, dt = SOURCES[source]
+    nc = _scalar(b, dt)
+    T = 10
+    # worst case: every source pushes the error up by its full size, every step
+    u = np.array([nu + eta / 2 + dt * 1.0])
+    sup_inf, sup_2 = sample_sup(nc, T, np.zeros(1), u, seed=11)
+    sup = sup_inf if norm == "inf" else sup_2
+    eps = float(np.quantile(sup, 0.9))
+    lo, hi = cp_interval(int(np.sum(sup >= eps)), SAMPLES)
+    assert 0.05 < lo and hi < 0.2
+    if route == "large":
+        monkeypatch.setattr(exact, "DENSE_LIMIT", 0)
+    cl = Closeness(nc, T, nu, e0=np.zeros(1), eta=np.full(1, eta))
+    law = cl.law
+    mo = exact.moments(law, T, cl.nu_sub, cl.e0, np.full(1, eta))
+    assert lo <= exact.gaussian_bound(law, mo, eps, norm) < 1
+    # the same bound with this source dropped
+    if source == "drift b":
+        bad = dataclasses.replace(law, gamma_b=np.zeros(1), _discrete=None)
+        mo0 = exact.moments(bad, T, cl.nu_sub, cl.e0, np.full(1, eta))
+        b0 = exact.gaussian_bound(bad, mo0, eps, norm)
+    elif source == "internal w_hat":
+        nc0 = _scalar(b, 0.0)
+        b0 = Closeness(nc0, T, nu, e0=np.zeros(1), eta=np.full(1, eta)).bound(
+            eps, "gaussian", norm
+        )
+    else:
+        b0 = Closeness(nc, T, 0.0, e0=np.zeros(1), eta=np.zeros(1)).bound(eps, "gaussian", norm)
+    assert b0 < lo
