@@ -35,8 +35,11 @@ def test_every_point_of_a_cell_maps_to_the_cell(g, k, frac):
     assert g.index_of(x) == flat
     c = g.centers()[flat]
     np.testing.assert_allclose(c, [(edges[j][m[j]] + edges[j][m[j] + 1]) / 2 for j in range(g.dim)])
-    # δ up to the rounding of coordinates of this magnitude (a few ulps of |x|).
-    assert np.linalg.norm(x - c) <= g.delta + 8 * np.finfo(float).eps * np.abs(x).max()
+    # δ up to rounding: a few ulps of the coordinates and of the norms themselves (at the
+    # lower corner ‖x − c‖ and δ = ½‖η‖ are equal in exact arithmetic and are computed
+    # differently; seen: x = 0, a difference of one ulp of δ)
+    tol = 8 * np.finfo(float).eps * max(float(np.abs(x).max()), g.delta)
+    assert np.linalg.norm(x - c) <= g.delta + tol
 
 
 @given(grids(), st.integers(0, 2**31))
