@@ -332,16 +332,19 @@ def _main(args: argparse.Namespace) -> int:
                     from ctabs.distributed import connect
 
                     client = connect(args.scheduler)
-                res = run(
-                    model,
-                    out=out,
-                    mode=args.mode,
-                    quiet=args.quiet,
-                    simulate=not args.no_simulation,
-                    paths=args.paths,
-                    seed=args.seed,
-                    client=client,
-                )
+                from ctabs._interrupt import sigint_guard
+
+                with sigint_guard():
+                    res = run(
+                        model,
+                        out=out,
+                        mode=args.mode,
+                        quiet=args.quiet,
+                        simulate=not args.no_simulation,
+                        paths=args.paths,
+                        seed=args.seed,
+                        client=client,
+                    )
             finally:
                 if client is not None:
                     client.close()

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from ctabs import _interrupt
 from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
 
 __all__ = [
@@ -290,6 +291,7 @@ def map_tasks(
             )
         for _ in dd.as_completed(futures):
             bar.update(1)
+            _interrupt.check()
         return list(client.gather(futures))
     except KeyboardInterrupt:
         client.cancel(futures + list(scattered.values()), force=True)
@@ -312,6 +314,7 @@ def monte_carlo(client: Any, plan: Any, bar: Any) -> Any:
         ]
         for _ in dd.as_completed(futures):
             bar.update(1)
+            _interrupt.check()
         chunks = client.gather(futures)
     except KeyboardInterrupt:
         client.cancel([*futures, plan_f], force=True)

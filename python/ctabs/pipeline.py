@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from ctabs import _interrupt
 from ctabs._progress import Progress
 from ctabs.closeness import Closeness
 from ctabs.exceptions import CtabsError, InvalidArgumentError
@@ -1655,6 +1656,7 @@ def run(
         # An unwritable or unsafe --out must fail now, not after the whole run.
         prepare_output(out)
     result = run_model(model, mode=mode, quiet=quiet, **kw)
+    _interrupt.check()  # a Ctrl-C the run could not see: write nothing
     if out is not None:
         from ctabs.report import write_outputs
 
