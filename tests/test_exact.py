@@ -500,9 +500,7 @@ def _scalar(b: float, dt: float):
     s = ctabs.AffineSubsystem(A=-0.5, B=1.0, C1=1.0, C2=1.0, D=0.0, G=0.3, b=b)
     box = ([-10.0], [10.0])
     kw = {"D_tilde": [[dt]], "W_hat": ([-1.0], [1.0])} if dt else {}
-    cert = ctabs.synthesize_storage(
-        s, 0.1, X=box, X_hat=box, K=-1.5, kappa_tilde=3.0, F=0.0, **kw
-    )
+    cert = ctabs.synthesize_storage(s, 0.1, X=box, X_hat=box, K=-1.5, kappa_tilde=3.0, F=0.0, **kw)
     return ctabs.compose(ctabs.Network([s], np.zeros((1, 1))), cert)
 
 
@@ -533,9 +531,7 @@ def test_each_bounded_term_is_needed(source, route, norm, monkeypatch):
         b0 = exact.gaussian_bound(bad, mo0, eps, norm)
     elif source == "internal w_hat":
         nc0 = _scalar(b, 0.0)
-        b0 = Closeness(nc0, T, nu, e0=np.zeros(1), eta=np.full(1, eta)).bound(
-            eps, "gaussian", norm
-        )
+        b0 = Closeness(nc0, T, nu, e0=np.zeros(1), eta=np.full(1, eta)).bound(eps, "gaussian", norm)
     else:
         b0 = Closeness(nc, T, 0.0, e0=np.zeros(1), eta=np.zeros(1)).bound(eps, "gaussian", norm)
     assert b0 < lo
