@@ -56,3 +56,35 @@ def parse_text(text: str, path: str, **replace: str) -> Model:
     for k, v in replace.items():
         text = text.replace(k, v)
     return parse_model(tomllib.loads(text), path)
+
+
+# A three-room ring with a stochastic abstraction, small enough for CLI round trips.
+SMALL = (
+    """
+[model]
+name = "small"
+[options]
+tau = 0.1
+"""
+    + ROOM
+    + """[network]
+members = [{ template = "room", count = 3 }]
+coupling = { kind = "ring" }
+[abstraction]
+counts = [21]
+inputs = { max = [0.1] }
+noise_std = [0.02]
+[certificate]
+kappa_tilde = 191.8
+kappa_bar = 0.499
+[spec]
+safe = { lower = [20.0], upper = [21.0] }
+horizon = 5
+eps = 0.3
+[simulation]
+paths = 300
+seed = 9
+substeps = 2
+plot_paths = 5
+"""
+)

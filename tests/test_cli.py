@@ -11,38 +11,8 @@ from pathlib import Path
 
 import ctabs
 import pytest
-from _models import ROOM
+from _models import SMALL
 from ctabs.modelfile import parse_model
-
-SMALL = (
-    """
-[model]
-name = "small"
-[options]
-tau = 0.1
-"""
-    + ROOM
-    + """[network]
-members = [{ template = "room", count = 3 }]
-coupling = { kind = "ring" }
-[abstraction]
-counts = [21]
-inputs = { max = [0.1] }
-noise_std = [0.02]
-[certificate]
-kappa_tilde = 191.8
-kappa_bar = 0.499
-[spec]
-safe = { lower = [20.0], upper = [21.0] }
-horizon = 5
-eps = 0.3
-[simulation]
-paths = 300
-seed = 9
-substeps = 2
-plot_paths = 5
-"""
-)
 
 
 def _ctabs(*args: str, cwd: Path) -> subprocess.CompletedProcess:

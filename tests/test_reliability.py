@@ -21,7 +21,7 @@ from pathlib import Path
 import ctabs
 import numpy as np
 import pytest
-from _models import ROOM
+from _models import SMALL
 from ctabs import _validation as v
 from ctabs.cli import main as cli_main
 from ctabs.exceptions import (
@@ -35,35 +35,6 @@ SRC = str(Path(ctabs.__file__).resolve().parents[1])
 ENV = dict(os.environ, PYTHONPATH=SRC)
 
 # A small, fast model (three rooms on a ring, 21 cells) for the CLI cases.
-SMALL = (
-    """
-[model]
-name = "small"
-[options]
-tau = 0.1
-"""
-    + ROOM
-    + """[network]
-members = [{ template = "room", count = 3 }]
-coupling = { kind = "ring" }
-[abstraction]
-counts = [21]
-inputs = { max = [0.1] }
-noise_std = [0.02]
-[certificate]
-kappa_tilde = 191.8
-kappa_bar = 0.499
-[spec]
-safe = { lower = [20.0], upper = [21.0] }
-horizon = 5
-eps = 0.3
-[simulation]
-paths = 300
-seed = 9
-substeps = 2
-plot_paths = 5
-"""
-)
 
 
 def names(ei: pytest.ExceptionInfo, arg: str) -> None:
