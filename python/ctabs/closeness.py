@@ -183,12 +183,12 @@ class Closeness:
     def moments(self) -> exact.Moments:
         if self._mo is None:
             law = self.law
-            default_eta = np.zeros(law.n)
+            default_eta = np.zeros(law.n_hat)
             for k, c in enumerate(law.classes):
                 # |q_j| ≤ ‖q‖ ≤ δ: sound on every axis when the widths are not given
                 members = law.groups.members[k]
-                ni = c.subsystem.n
-                idx = (law.n_off[:-1][members][:, None] + np.arange(ni)[None, :]).ravel()
+                ni = c.n_hat
+                idx = (law.abstract_off[:-1][members][:, None] + np.arange(ni)[None, :]).ravel()
                 default_eta[idx] = 2.0 * c.delta
             eta = exact._stacked("eta", self._eta_raw, law, default_eta)
             self._mo = exact.moments(law, self.horizon, self.nu_sub, self.e0, eta)
@@ -309,8 +309,9 @@ def closeness_bound(
     e0 : array_like (Σn_i,), optional
         The initial error ``ξ(0) − P ξ̂(0)`` stacked over the subsystems; default zero.
     eta : array_like, optional
-        Cell widths η (stacked (Σn_i,), or one per-axis vector for subsystems of equal
-        dimension): the quantization error is ``|q_j| ≤ η_j/2``. Default: ``δ`` on every
+        Cell widths η (stacked (Σn̂_i,) over the abstract states, n̂_i = n_i unless P_i is
+        rectangular, or one per-axis vector for subsystems of equal abstract dimension): the
+        quantization error is ``|q_j| ≤ η_j/2``. Default: ``δ`` on every
         axis (sound, looser for n > 1); zeros where Π moves no reachable point.
 
     Returns

@@ -96,15 +96,17 @@ class NetworkCertificate:
         xh = np.asarray(x_hat, dtype=float).reshape(-1)
         n = np.array([c.subsystem.n for c in self.certificates])
         off = np.concatenate([[0], np.cumsum(n)])
-        if x.shape[0] != off[-1] or xh.shape[0] != off[-1]:
+        # x̂_i ∈ R^n̂_i (P_i is n_i × n̂_i; n̂_i = n_i unless the abstraction is reduced)
+        offh = np.concatenate([[0], np.cumsum([c.P.shape[1] for c in self.certificates])])
+        if x.shape[0] != off[-1] or xh.shape[0] != offh[-1]:
             raise InvalidArgumentError(
-                f"x and x_hat must have Σn_i = {int(off[-1])} entries, got {x.shape[0]} and "
-                f"{xh.shape[0]}",
+                f"x and x_hat must have Σn_i = {int(off[-1])} and Σn̂_i = {int(offh[-1])} "
+                f"entries, got {x.shape[0]} and {xh.shape[0]}",
                 argument="x",
             )
         total = 0.0
         for i, c in enumerate(self.certificates):
-            e = x[off[i] : off[i + 1]] - c.P @ xh[off[i] : off[i + 1]]
+            e = x[off[i] : off[i + 1]] - c.P @ xh[offh[i] : offh[i + 1]]
             total += float(self.mu[i]) * float(e @ c.M_bar @ e)
         return total
 
@@ -352,7 +354,8 @@ def _con111(network: Network, reps: list[StorageCertificate], classes: Classes) 
     if all(c.W_hat is None for c in reps):
         return None
     N = network.n_subsystems
-    n_off = np.concatenate([[0], np.cumsum(np.array([c.subsystem.n for c in reps])[classes.of])])
+    # over the abstract states: n̂_i = P_i's columns
+    n_off = np.concatenate([[0], np.cumsum(np.array([c.P.shape[1] for c in reps])[classes.of])])
     nt = int(n_off[-1])
     T = _block_diag(
         [c.subsystem.C2 @ c.P for c in reps],
@@ -367,7 +370,7 @@ def _con111(network: Network, reps: list[StorageCertificate], classes: Classes) 
     radii = np.empty(nt)
     for k, c in enumerate(reps):
         members = classes.members[k]
-        nk = c.subsystem.n
+        nk = c.P.shape[1]
         idx = (n_off[members][:, None] + np.arange(nk)[None, :]).ravel()
         centers[idx] = np.tile(c.X_hat.mean(axis=0), members.size)
         radii[idx] = np.tile(0.5 * (c.X_hat[1] - c.X_hat[0]), members.size)

@@ -231,11 +231,22 @@ class ErrorLaw:
     gamma_b: np.ndarray
     sigma_h_diag: np.ndarray
     _discrete: Any = field(default=None, repr=False)
+    nh_off: np.ndarray | None = None
 
     @property
     def n(self) -> int:
         """Σn_i."""
         return int(self.n_off[-1])
+
+    @property
+    def abstract_off(self) -> np.ndarray:
+        """Offsets of the stacked abstract states (n̂_i each: P_i is n_i × n̂_i)."""
+        return self.n_off if self.nh_off is None else self.nh_off
+
+    @property
+    def n_hat(self) -> int:
+        """Σn̂_i (= Σn_i unless some abstraction is of reduced order)."""
+        return int(self.abstract_off[-1])
 
     @property
     def cls(self) -> np.ndarray:
@@ -296,6 +307,8 @@ def error_law(netcert: Any) -> ErrorLaw:
     q1_i = np.array([c.subsystem.q1 for c in reps], dtype=np.int64)[cls]
     n_off = np.concatenate([[0], np.cumsum(n_i)]).astype(np.int64)
     q1_off = np.concatenate([[0], np.cumsum(q1_i)]).astype(np.int64)
+    nh_i = np.array([np.shape(c.P)[1] for c in reps], dtype=np.int64)[cls]
+    nh_off = np.concatenate([[0], np.cumsum(nh_i)]).astype(np.int64)
     n = int(n_off[-1])
     P_tot, Q_tot = int(net.p_offsets[-1]), int(net.q2_offsets[-1])
     Phi = _block_diag([lw.Phi for lw in laws], groups, n_off[:-1], n_off[:-1], (n, n))
@@ -323,6 +336,7 @@ def error_law(netcert: Any) -> ErrorLaw:
         C1=C1,
         gamma_b=gamma_b,
         sigma_h_diag=sig,
+        nh_off=nh_off,
     )
 
 
@@ -532,22 +546,23 @@ def _per_subsystem(name: str, value: Any, N: int) -> np.ndarray:
 
 
 def _stacked(name: str, value: Any, law: ErrorLaw, default: np.ndarray) -> np.ndarray:
-    """A per-state-coordinate vector (Σn,), or one per-axis vector shared by all
-    subsystems of equal dimension, or None → default."""
-    n = law.n
+    """A per-abstract-coordinate vector (Σn̂,), or one per-axis vector shared by all
+    subsystems of equal abstract dimension, or None → default."""
+    n = law.n_hat
     if value is None:
         return default
     try:
         arr = np.asarray(value, dtype=float).reshape(-1)
     except (TypeError, ValueError) as exc:
         raise InvalidArgumentError(f"{name} must be an array of numbers: {exc}", name) from exc
-    dims = np.diff(law.n_off)
+    dims = np.diff(law.abstract_off)
     if arr.size != n:
         if dims.size and np.all(dims == arr.size):
             arr = np.tile(arr, dims.size)
         else:
+            what = "Σn_i" if law.n_hat == law.n else "Σn̂_i (the abstract dimensions)"
             raise InvalidArgumentError(
-                f"{name} must have Σn_i = {n} entries (stacked over the subsystems), got "
+                f"{name} must have {what} = {n} entries (stacked over the subsystems), got "
                 f"{arr.size}",
                 name,
             )
@@ -571,7 +586,8 @@ class UBound:
 def u_bound(law: ErrorLaw, nu: np.ndarray, eta: np.ndarray) -> UBound:
     """Elementwise and M̄-norm bounds on the bounded part, per source.
 
-    ``nu`` (N,): bound on ``‖ν̂_i‖₂``; ``eta`` (Σn,): cell widths (``|q_j| ≤ η_j/2``).
+    ``nu`` (N,): bound on ``‖ν̂_i‖₂``; ``eta`` (Σn̂,): cell widths (``|q_j| ≤ η_j/2``), stacked
+    over the abstract states (``law.abstract_off``; n̂_i = n_i unless P_i is rectangular).
     """
     n = law.n
     e_nu, e_w, e_q = np.zeros(n), np.zeros(n), np.zeros(n)
@@ -583,12 +599,14 @@ def u_bound(law: ErrorLaw, nu: np.ndarray, eta: np.ndarray) -> UBound:
         ni = c.subsystem.n
         idx = (law.n_off[:-1][members][:, None] + np.arange(ni)[None, :]).ravel()
         P = np.asarray(c.P, dtype=float)
+        nhi = P.shape[1]
+        idh = (law.abstract_off[:-1][members][:, None] + np.arange(nhi)[None, :]).ravel()
         absP = np.abs(P)
         rown = np.linalg.norm(P, axis=1)
         sq = sla.sqrtm(c.M_bar).real
         gP = float(np.linalg.norm(sq @ P, 2))
         e_nu[idx] = (nu[members][:, None] * rown[None, :]).ravel()
-        qh = 0.5 * np.abs(eta[idx]).reshape(members.size, ni)
+        qh = 0.5 * np.abs(eta[idh]).reshape(members.size, nhi)
         e_q[idx] = (qh @ absP.T).ravel()
         Dt = np.asarray(c.D_tilde, dtype=float)
         w_m = 0.0

@@ -9,7 +9,7 @@ Layout (see the documentation for every key)::
 
     [model]           name, description
     [options]         mode, tau, mu
-    [subsystems.NAME] A, B, C1, C2, D, G, b, X, X_hat, x0, x_hat0 (+ per-template
+    [subsystems.NAME] A, B, C1, C2, D, G, b, X, X_hat, x0, x_hat0, states (+ per-template
                       [subsystems.NAME.abstraction], .certificate, .spec overrides)
     [network]         members, coupling, [[network.override]]
     [abstraction]     widths | counts, inputs, noise_std | R_tilde, D_tilde, W_hat,
@@ -67,6 +67,7 @@ _TEMPLATE_KEYS = _MATRIX_KEYS | {
     "X_hat",
     "x0",
     "x_hat0",
+    "states",
     "abstraction",
     "certificate",
     "spec",
@@ -149,8 +150,9 @@ class CertificateOptions:
     kappa_bar: float | None = None
     M_bar: np.ndarray | None = None
     K: np.ndarray | None = None
-    P: np.ndarray | None = None
+    P: np.ndarray | None = None  # n × n̂ (resolved at load time when the file says "auto")
     F: np.ndarray | None = None
+    P_auto: bool = False  # the file says P = "auto" (ctabs.storage.con2_basis)
 
 
 @dataclass
@@ -202,6 +204,12 @@ class SubsystemModel(_SubsystemDims):
     # the key without x0 / x_hat0: subsystems that differ only in their initial state
     # share certificate, MDP and controller.
     class_key: str = ""
+    state_names: list[str] | None = None  # the template's optional `states`, for reports
+
+    @property
+    def n_hat(self) -> int:
+        """The abstraction's dimension n̂ (P is n × n̂; n̂ = n unless reduced order)."""
+        return self.X_hat.dim
 
     def __repr__(self) -> str:
         return (
@@ -557,7 +565,36 @@ def _abstraction(
     )
 
 
-def _certificate(ctx: _Ctx, t: dict[str, Any], key: str, n: int, m: int) -> CertificateOptions:
+def _P(ctx: _Ctx, value: Any, key: str, A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, bool]:
+    """certificate.P: "auto" (resolved here: the largest P with Con_2), or an n × n̂ matrix
+    with 1 ≤ n̂ ≤ n (a list of n numbers is one column, n̂ = 1)."""
+    from ctabs.storage import _con2_remedy, con2_basis
+
+    n = A.shape[0]
+    if isinstance(value, str):
+        if value != "auto":
+            raise ctx.fail(key, f'must be "auto" or an n × n̂ matrix (n = {n}), got {value!r}')
+        Pm, _ = con2_basis(A, B)
+        if Pm.shape[1] == 0:
+            raise ctx.fail(key, '"auto": ' + _con2_remedy(A, B))
+        return Pm, True
+    arr = _array(ctx, value, key)
+    if arr.ndim == 1 and arr.shape[0] == n:
+        arr = arr.reshape(n, 1) if n > 1 else arr.reshape(1, 1)
+    if arr.ndim != 2 or arr.shape[0] != n or not 1 <= arr.shape[1] <= n:
+        raise ctx.fail(
+            key,
+            f"wrong shape {arr.shape}, expected (n, n̂) = ({n}, n̂) with 1 <= n̂ <= {n} "
+            '(n rows: the state dimension), or "auto"',
+        )
+    if arr.shape[1] < n and np.linalg.matrix_rank(arr) < arr.shape[1]:
+        raise ctx.fail(key, f"the {arr.shape[1]} columns must be independent")
+    return arr, False
+
+
+def _certificate(
+    ctx: _Ctx, t: dict[str, Any], key: str, n: int, m: int, A: np.ndarray, B: np.ndarray
+) -> CertificateOptions:
     _check_keys(ctx, t, _CERT_KEYS, key)
     o = CertificateOptions()
     if "kappa_tilde" in t and "k_max" in t:
@@ -583,7 +620,7 @@ def _certificate(ctx: _Ctx, t: dict[str, Any], key: str, n: int, m: int) -> Cert
         if o.M_bar is None:
             raise ctx.fail(f"{key}.M_bar", "missing (needed with a given K)")
     if "P" in t:
-        o.P = _matrix(ctx, t["P"], f"{key}.P", n, n)
+        o.P, o.P_auto = _P(ctx, t["P"], f"{key}.P", A, B)
     if "F" in t:
         f = t["F"]
         if isinstance(f, int | float) and not isinstance(f, bool) and float(f) == 0.0:
@@ -618,7 +655,22 @@ def _subsystem(
     G = _matrix(ctx, raw["G"], f"{key}.G", n, None) if "G" in raw else np.zeros((n, 1))
     b = _vector(ctx, raw["b"], f"{key}.b", n) if "b" in raw else np.zeros(n)
     X = _box(ctx, raw["X"], f"{key}.X", n)
-    X_hat = _box(ctx, raw["X_hat"], f"{key}.X_hat", n)
+    names = None
+    if "states" in raw:
+        names = raw["states"]
+        if (
+            not isinstance(names, list)
+            or len(names) != n
+            or not all(isinstance(v, str) and v.strip() and len(v) <= 40 for v in names)
+        ):
+            raise ctx.fail(f"{key}.states", f"must be a list of {n} short state names")
+    # the certificate first: its P (n × n̂) fixes the abstraction's dimension n̂
+    cert_raw = _merge(glob.get("certificate", {}), raw.get("certificate", {}))
+    cert_key = f"{key}.certificate" if "certificate" in raw else "certificate"
+    certificate = _certificate(ctx, cert_raw, cert_key, n, m, A, B)
+    nh = n if certificate.P is None else certificate.P.shape[1]
+    reduced = nh < n
+    X_hat = _box(ctx, raw["X_hat"], f"{key}.X_hat", nh)
     if np.any(X_hat.upper <= X_hat.lower):
         raise ctx.fail(f"{key}.X_hat", "must have positive width on every axis")
     x0 = _vector(ctx, raw["x0"], f"{key}.x0", n)
@@ -626,18 +678,35 @@ def _subsystem(
         raise ctx.fail(f"{key}.x0", f"must lie in X, got {x0.tolist()}")
     x_hat0 = None
     if "x_hat0" in raw:
-        x_hat0 = _vector(ctx, raw["x_hat0"], f"{key}.x_hat0", n)
+        x_hat0 = _vector(ctx, raw["x_hat0"], f"{key}.x_hat0", nh)
         if not np.all(X_hat.contains(x_hat0)):
             raise ctx.fail(f"{key}.x_hat0", f"must lie in X_hat, got {x_hat0.tolist()}")
+    elif reduced:
+        # reduced order: the default ξ̂(0) is the abstract point P⁺ξ(0) nearest to ξ(0)
+        assert certificate.P is not None
+        x_hat0 = np.linalg.pinv(certificate.P) @ x0
+        if not np.all(X_hat.contains(x_hat0)):
+            raise ctx.fail(
+                f"{key}.x0",
+                f"its abstract coordinates P⁺x0 = {x_hat0.tolist()} lie outside X_hat: give "
+                "x_hat0 explicitly",
+            )
     elif not np.all(X_hat.contains(x0)):
         raise ctx.fail(f"{key}.x0", "lies outside X_hat: give x_hat0 explicitly")
 
     abs_raw = _merge(glob.get("abstraction", {}), raw.get("abstraction", {}))
     abs_key = f"{key}.abstraction" if "abstraction" in raw else "abstraction"
-    abstraction = _abstraction(ctx, abs_raw, abs_key, n, D.shape[1], X_hat)
-    cert_raw = _merge(glob.get("certificate", {}), raw.get("certificate", {}))
-    cert_key = f"{key}.certificate" if "certificate" in raw else "certificate"
-    certificate = _certificate(ctx, cert_raw, cert_key, n, m)
+    try:
+        abstraction = _abstraction(ctx, abs_raw, abs_key, nh, D.shape[1], X_hat)
+    except ModelFileError as exc:
+        if not reduced:
+            raise
+        raise ModelFileError(
+            f"{exc} (reduced order: the abstraction lives in R^{nh}, P being {n} × {nh}; "
+            "its widths, inputs, noise and D_tilde have n̂ entries per point or row)",
+            path=exc.path,
+            key=exc.key,
+        ) from None
 
     spec_raw = _merge(
         {k: v for k, v in glob.get("spec", {}).items() if k in _SPEC_LOCAL_KEYS},
@@ -670,6 +739,7 @@ def _subsystem(
         certificate=certificate,
         safe=safe,
         target=target,
+        state_names=None if names is None else [str(v) for v in names],
     )
     fields = {
         k: getattr(sub, k)

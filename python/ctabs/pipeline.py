@@ -156,7 +156,7 @@ def _synthesize(cls: _Class, model: Model, mode: str, kappa_tilde: float | None 
         "k_max": co.k_max if kappa_tilde is None else None,
         "M_bar": co.M_bar,
         "K": co.K,
-        "P": co.P,
+        "P": "auto" if co.P_auto else co.P,
         "F": co.F,
         "pi": co.pi,
         "kappa_bar": co.kappa_bar,
@@ -468,7 +468,8 @@ def _check_face_ties(c: _Class, w_points: np.ndarray | None) -> None:
     from ctabs.exceptions import ConditionError
 
     ab = c.model.abstraction
-    sigma = np.zeros(c.model.n) if ab.noise_std is None else np.asarray(ab.noise_std)
+    # the abstraction's axes: n̂ of them (P is n × n̂)
+    sigma = np.zeros(ab.inputs.shape[1]) if ab.noise_std is None else np.asarray(ab.noise_std)
     det = np.nonzero(sigma == 0)[0]
     if det.size == 0:
         return
@@ -585,23 +586,44 @@ def _smallest_eps(cl: Closeness, target: float, method: str, norm: str) -> float
         return None
 
 
+def _reduced_order_info(c: _Class, cert: Any) -> dict[str, Any]:
+    """n, n̂, where P came from and the directions the abstraction leaves out, in words
+    (the model file's ``states`` names when given, else vectors)."""
+    from ctabs.storage import abstracted_directions
+
+    comp = cert.abstracted_away()
+    names = c.model.state_names
+    return {
+        "n": int(cert.P.shape[0]),
+        "n_hat": int(cert.n_hat),
+        "P_source": cert.P_source,
+        "abstracted_away": abstracted_directions(comp, names),
+        "abstracted_away_vectors": comp.T.tolist(),
+        "abstract_coordinates": abstracted_directions(cert.P, names),
+    }
+
+
 def _stacked_error_data(
     model: Model, classes: list[_Class], mode: str, x_hat0: list[Any]
 ) -> tuple[np.ndarray, np.ndarray]:
     """The stacked initial error ``e0 = ξ(0) − P ξ̂(0)`` and the cell widths η of the
-    quantization (zero where Π moves no reachable point, δ = 0)."""
+    quantization (zero where Π moves no reachable point, δ = 0); η is stacked over the
+    abstract states (n̂_i each, P_i being n_i × n̂_i)."""
     n_of = np.zeros(model.N, dtype=np.int64)
+    nh_of = np.zeros(model.N, dtype=np.int64)
     for c in classes:
         n_of[c.members] = c.model.A.shape[0]
+        nh_of[c.members] = c.certificates[mode].P.shape[1]
     off = np.concatenate([[0], np.cumsum(n_of)])
+    offh = np.concatenate([[0], np.cumsum(nh_of)])
     e0 = np.zeros(int(off[-1]))
-    eta = np.zeros(int(off[-1]))
+    eta = np.zeros(int(offh[-1]))
     for c in classes:
         P = c.certificates[mode].P
-        w = np.asarray(c.grid.widths, dtype=float) if c.delta > 0 else np.zeros(P.shape[0])
+        w = np.asarray(c.grid.widths, dtype=float) if c.delta > 0 else np.zeros(P.shape[1])
         for i in c.members:
             e0[off[i] : off[i + 1]] = model.subsystems[i].x0 - P @ x_hat0[i]
-            eta[off[i] : off[i + 1]] = w
+            eta[offh[i] : offh[i + 1]] = w
     return e0, eta
 
 
@@ -1157,6 +1179,7 @@ def run_model(
         c.info = {
             "members": int(len(c.members)),
             "member_indices": c.members.tolist(),
+            "reduced_order": _reduced_order_info(c, cert),
             "grid": {
                 "lower": np.asarray(c.grid.lower).tolist(),
                 "upper": np.asarray(c.grid.upper).tolist(),

@@ -37,8 +37,8 @@ class AbstractController:
     ----------
     grid : ctabs.Grid
         The quantization Π of ``X̂`` (cell centres are the abstract states).
-    inputs : ndarray, (n_u, n)
-        Abstract input shifts ν̂ (state dimension, ``time-discretized``).
+    inputs : ndarray, (n_u, n̂)
+        Abstract input shifts ν̂ (the abstract state dimension n̂, ``time-discretized``).
     policy : ndarray of int, (T, n_cells + 1)
         Input index per step and state (the sink is the last state).
     noise_std : ndarray, (n,), optional
@@ -101,9 +101,9 @@ class Interface:
     ----------
     K : ndarray, (m, n)
         Feedback gain of ``Con_1``.
-    P : ndarray, (n, n)
-        Storage-function matrix of ``Eq_7a``.
-    Q : ndarray, (m, n)
+    P : ndarray, (n, n̂)
+        Storage-function matrix of ``Eq_7a`` (n̂ < n: a reduced-order abstraction).
+    Q : ndarray, (m, n̂)
         Solution of ``Con_2``: ``BQ = AP``.
     H : ndarray, (m, p)
         Solution of ``Con_3``: ``D = BH``.
@@ -119,9 +119,10 @@ class Interface:
 
     def __post_init__(self) -> None:
         m, n = self.K.shape
+        nh = self.P.shape[1] if self.P.ndim == 2 and 1 <= self.P.shape[1] <= n else n
         for name, arr, shape in (
-            ("P", self.P, (n, n)),
-            ("Q", self.Q, (m, n)),
+            ("P", self.P, (n, nh)),
+            ("Q", self.Q, (m, nh)),
             ("F", self.F, (m, n)),
         ):
             if arr.shape != shape:
@@ -197,28 +198,37 @@ class Controller:
 
     @property
     def n(self) -> int:
+        """The concrete state dimension n."""
+        return int(self.interface.K.shape[1])
+
+    @property
+    def n_hat(self) -> int:
+        """The abstract state dimension n̂ (= n unless the abstraction is of reduced order)."""
         return self.abstract.n
 
     def __repr__(self) -> str:
         g = self.abstract.grid
+        nh = "" if self.n_hat == self.n else f", n_hat={self.n_hat}"
         return (
-            f"Controller(n={self.n}, m={self.interface.K.shape[0]}, horizon={self.horizon}, "
+            f"Controller(n={self.n}{nh}, m={self.interface.K.shape[0]}, horizon={self.horizon}, "
             f"cells={int(g.n_cells)}, inputs={int(self.abstract.inputs.shape[0])}, "
             f"members={int(len(self.members))}, tau={self.tau:g})"
         )
 
-    def _points(self, x: Any, name: str) -> np.ndarray:
+    def _points(self, x: Any, name: str, abstract: bool = False) -> np.ndarray:
         a = np.asarray(x, dtype=float)
-        if a.ndim == 0 or a.shape[-1] != self.n:
+        dim = self.n_hat if abstract else self.n
+        if a.ndim == 0 or a.shape[-1] != dim:
+            what = "abstract state dimension n̂" if abstract and dim != self.n else "state dimension"
             raise InvalidArgumentError(
-                f"{name}: need the state dimension {self.n} on the last axis, got shape {a.shape}",
+                f"{name}: need the {what} {dim} on the last axis, got shape {a.shape}",
                 name,
             )
         return a
 
     def abstract_state(self, x_hat: Any) -> np.ndarray:
         """Flat cell index of ``ξ̂`` (``n_cells`` = the sink: outside X̂)."""
-        return self.abstract.state_index(self._points(x_hat, "x_hat"))
+        return self.abstract.state_index(self._points(x_hat, "x_hat", abstract=True))
 
     def abstract_input(self, k: int, x_hat: Any) -> np.ndarray:
         """``ν̂(k)`` of the policy in the cell of ``ξ̂`` (leading axes kept)."""
@@ -245,8 +255,8 @@ class Controller:
             beyond it is noticed.
         xi_k : array_like, (..., n)
             ξ(kτ), the concrete state at the last sampling instant.
-        x_hat : array_like, (..., n)
-            ξ̂(k), the abstract state (a cell centre).
+        x_hat : array_like, (..., n̂)
+            ξ̂(k), the abstract state (a cell centre; n̂ = n unless P is rectangular).
         xi : array_like, (..., n), optional
             ξ(t) at the current time; default ``xi_k`` (t = kτ).
         w, w_k, w_hat : array_like, (..., p), optional
@@ -264,7 +274,7 @@ class Controller:
                 "k",
             )
         xk = self._points(xi_k, "xi_k")
-        xh = self._points(x_hat, "x_hat")
+        xh = self._points(x_hat, "x_hat", abstract=True)
         x = xk if xi is None else self._points(xi, "xi")
         p = self.interface.H.shape[1]
         lead = np.broadcast_shapes(xk.shape[:-1], xh.shape[:-1], x.shape[:-1])
@@ -296,7 +306,7 @@ class Controller:
         unquantized (the abstraction is in its sink). ``rng`` draws ς when the
         abstraction has noise, ``w_hat`` is ŵ(k) when it has internal inputs (each
         required then)."""
-        xh = self._points(x_hat, "x_hat")
+        xh = self._points(x_hat, "x_hat", abstract=True)
         nxt = xh + self.abstract_input(k, xh)
         a = self.abstract
         if a.D_tilde is not None:

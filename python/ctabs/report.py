@@ -780,6 +780,15 @@ def render_report(d: dict[str, Any]) -> str:
             f"{_vals(c['nu_hat_sup'])}; build {_f(c['seconds_build'])} s, "
             f"value iteration {_f(c['seconds_value_iteration'])} s."
             + (
+                f" Reduced-order abstraction ({ro['P_source']} P, "
+                f"{ro['n']} × {ro['n_hat']}): the abstract state ξ̂ ∈ R^{ro['n_hat']} holds "
+                f"{', '.join(ro['abstract_coordinates'])}; abstracted away: "
+                f"{', '.join(ro['abstracted_away'])} (carried by the error ξ − Pξ̂, which the "
+                "closeness bound covers)."
+                if (ro := c.get("reduced_order")) and ro["n_hat"] < ro["n"]
+                else ""
+            )
+            + (
                 f" Internal inputs: D̃ = {_mat(c['D_tilde'])}; the MDP's adversarial ŵ "
                 "ranges over "
                 f"{c['w_hat']['n_points']} points covering all {c['w_hat']['n_reachable']} "

@@ -629,7 +629,7 @@ def run_chunk(
     n_nu = int(np.clip(plan.nu_sample_paths - start, 0, Np))
     n_tr = int(np.clip(plan.trace_paths - start, 0, Np))
     rec_xi = np.zeros((n_rec, T * substeps + 1, G_data[rep_g]["n"]))
-    rec_xh = np.zeros((n_rec, T + 1, G_data[rep_g]["n"]))
+    rec_xh = np.zeros((n_rec, T + 1, plan.xh0[rep_g].shape[-1]))  # n̂: P may be rectangular
     rec_nu = np.zeros((n_rec, T * substeps, groups[rep_g].subsystem.B.shape[1]))
     nu_min = [np.full(grp.subsystem.B.shape[1], np.inf) for grp in groups]
     nu_max = [np.full(grp.subsystem.B.shape[1], -np.inf) for grp in groups]

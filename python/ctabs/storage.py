@@ -17,22 +17,28 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import cvxpy as cp
 import numpy as np
+import scipy.linalg as sla
 
 from ctabs import _lmi
 from ctabs import _validation as _v
 from ctabs.exceptions import ConditionError, InfeasibleError, InvalidArgumentError, SolverError
 from ctabs.systems import AffineSubsystem
 
-__all__ = ["StorageCertificate", "synthesize_storage"]
+__all__ = ["StorageCertificate", "abstracted_directions", "con2_basis", "synthesize_storage"]
 
 MODES = ("sound", "paper")
 CON23_RTOL = 1e-9
 """Relative least-squares residual below which Con_2 / Con_3 count as solved."""
+RANK_RTOL = 1e-10
+"""Rank tolerance of ``P="auto"``: singular values of ``(I − BB⁺)A`` at most
+``RANK_RTOL·‖A‖₂`` (and those of B at most ``RANK_RTOL·‖B‖₂``) count as zero. It lies below
+CON23_RTOL, so a direction counted as free passes Con_2's residual check."""
 VERTEX_LIMIT = 12
 """Enumerate the vertices of X × X̂ (2^{2n} points) for the Lipschitz constant up to this 2n."""
 
@@ -117,8 +123,9 @@ class StorageCertificate:
     ----------
     subsystem : AffineSubsystem
     M_bar, K, P, Q, H, F : ndarray
-        Storage matrix, feedback of ``Con_1``, abstraction map, ``Con_2``/``Con_3``
-        solutions, interface feedback on the sampled error.
+        Storage matrix, feedback of ``Con_1``, abstraction map (n × n̂; n̂ < n for a
+        reduced-order abstraction), ``Con_2``/``Con_3`` solutions (Q is m × n̂), interface
+        feedback on the sampled error.
     X_bar : ndarray, (p + q2, p + q2)
         ``[[X̄11, X̄12], [X̄21, X̄22]]`` of ``Eq_8a``; the first ``p`` rows belong to
         ``w − ŵ``.
@@ -135,7 +142,7 @@ class StorageCertificate:
         Number of nonzero terms among ``B F``, ``D``, ``b`` (Young splits).
     tau : float
     mode : str
-    X, X_hat : ndarray, (2, n)
+    X, X_hat : ndarray, (2, n) and (2, n̂)
         The compact state boxes ``[lower, upper]`` the constants hold on.
     delta : float
     R_tilde, D_tilde : ndarray
@@ -143,6 +150,8 @@ class StorageCertificate:
     margins : dict
         The a posteriori eigenvalue checks: for each condition the largest eigenvalue of
         its (scaled) matrix, which must be ≤ 0 (``Con_1``: the verified κ̃).
+    P_source : {"identity", "given", "auto"}
+        Where P came from (``"auto"``: :func:`con2_basis`, the largest P with ``Con_2``).
     """
 
     subsystem: AffineSubsystem
@@ -173,6 +182,22 @@ class StorageCertificate:
     W_hat: np.ndarray | None
     margins: dict[str, float] = field(default_factory=dict)
     eta_bar: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    P_source: str = "identity"
+
+    @property
+    def n_hat(self) -> int:
+        """n̂, the abstraction's dimension (P is n × n̂; n̂ < n: a reduced-order abstraction)."""
+        return int(self.P.shape[1])
+
+    def abstracted_away(self) -> np.ndarray:
+        """Orthonormal basis (n × (n − n̂)) of the directions the abstraction leaves out:
+        the orthogonal complement of span(P), empty for a square invertible P."""
+        n = self.P.shape[0]
+        if self.n_hat == n:
+            return np.zeros((n, 0))
+        U, sv, _ = np.linalg.svd(self.P)
+        r = int(np.sum(sv > RANK_RTOL * sv[0]))
+        return _readable_basis(U[:, r:])
 
     # blocks of X̄ -------------------------------------------------------------------
     @property
@@ -237,6 +262,13 @@ class StorageCertificate:
             + (", ŵ ∈ Ŵ" if self.W_hat is not None else "")
             + f", interface Eq_405a with the certificate's K, Q, H, F; δ = {self.delta:g}"
         )
+        if self.n_hat < self.P.shape[0]:
+            base += (
+                f"; reduced-order abstraction: ξ̂ ∈ R^{self.n_hat}, P is "
+                f"{self.P.shape[0]} × {self.n_hat} (the directions "
+                f"{', '.join(abstracted_directions(self.abstracted_away()))} are abstracted "
+                "away: the error e = ξ − Pξ̂ carries them)"
+            )
         if np.any(self.R_tilde != 0):
             base += (
                 "; with R̃ != 0 the abstraction's successor can leave X̂ (the sink): the "
@@ -284,6 +316,10 @@ class StorageCertificate:
             "W_hat": arr(self.W_hat),
             "margins": {k: float(v) for k, v in self.margins.items()},
             "eta_bar": [float(v) for v in self.eta_bar],
+            "P_source": self.P_source,
+            "n": int(self.P.shape[0]),
+            "n_hat": self.n_hat,
+            "abstracted_away": arr(self.abstracted_away().T),
             "assumptions": self.assumptions(),
         }
 
@@ -560,7 +596,162 @@ def _bisect_kappa_tilde(
 # Con_2, Con_3
 
 
-def _lstsq_condition(B: np.ndarray, rhs: np.ndarray, condition: str, words: str) -> np.ndarray:
+def _range_basis(B: np.ndarray) -> np.ndarray:
+    """Orthonormal basis of im(B) (singular values above ``RANK_RTOL·‖B‖₂``)."""
+    if B.size == 0:
+        return np.zeros((B.shape[0], 0))
+    U, sv, _ = np.linalg.svd(B, full_matrices=False)
+    r = int(np.sum(sv > RANK_RTOL * sv[0])) if sv[0] > 0 else 0
+    return U[:, :r]
+
+
+def _readable_basis(N: np.ndarray) -> np.ndarray:
+    """The orthonormal basis of span(N) in ctabs' convention: pivoted QR of Nᵀ picks for
+    each column j a pivot state s_j; column j is the unit vector of the span with a
+    positive entry at s_j and zeros at the earlier pivots s_1..s_{j−1}. When the span
+    contains state axes, the columns are those axes (a double integrator's P = [1; 0])."""
+    if N.shape[1] == 0:
+        return N
+    Qf, R, _ = sla.qr(N.T, pivoting=True)
+    Pm = N @ Qf
+    d = np.diag(R)
+    Pm = Pm * np.where(d < 0, -1.0, 1.0)[None, :]
+    # entries that are zero but for rounding (the pivoting puts exact zeros there in
+    # exact arithmetic): snapping them keeps P readable and moves Con_2 by ~1e-15
+    Pm[np.abs(Pm) < 64 * np.finfo(float).eps] = 0.0
+    return Pm
+
+
+def con2_basis(A: Any, B: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The largest P satisfying ``Con_2`` (``B Q = A P``) and the directions it leaves out.
+
+    ``Con_2`` asks ``im(AP) ⊆ im(B)``: P's columns must lie in the null space of
+    ``(I − BB⁺)A``. Its orthonormal basis comes from an SVD of that matrix, singular
+    values at most ``RANK_RTOL·‖A‖₂`` counting as zero.
+
+    Parameters
+    ----------
+    A : array_like, (n, n)
+    B : array_like, (n, m)
+
+    Returns
+    -------
+    P : ndarray, (n, n̂)
+        Orthonormal columns spanning that null space in ctabs' convention (column j has a
+        positive entry at its pivot state and zeros at the pivots of the columns before
+        it; state axes in the span are returned as axes). The identity when the null space
+        is all of R^n (fully actuated drift). n̂ = 0 when no nonzero P satisfies ``Con_2``.
+    complement : ndarray, (n, n − n̂)
+        Orthonormal basis of the orthogonal complement of span(P), same convention: the
+        directions a reduced-order abstraction abstracts away.
+    """
+    A = np.asarray(A, dtype=float)
+    B = np.asarray(B, dtype=float)
+    n = A.shape[0]
+    Ur = _range_basis(B)
+    Rm = A - Ur @ (Ur.T @ A)
+    _, sv, Vt = np.linalg.svd(Rm)
+    tol = RANK_RTOL * max(float(np.linalg.norm(A, 2)), np.finfo(float).tiny)
+    rank = int(np.sum(sv > tol))
+    if rank == 0:
+        return np.eye(n), np.zeros((n, 0))
+    return _readable_basis(Vt[rank:].T), _readable_basis(Vt[:rank].T)
+
+
+def abstracted_directions(complement: Any, names: Any = None) -> list[str]:
+    """The directions of ``complement``'s columns in words: a state's name (or its axis
+    ``[0, 1]``) when a column is a state axis, else a combination (``0.71·position −
+    0.71·velocity``, or the vector when no names are given)."""
+    Cm = np.asarray(complement, dtype=float)
+    out = []
+    for v in Cm.T:
+        nz = np.flatnonzero(np.abs(v) > 1e-12)
+        if names is not None and nz.size == 1:
+            out.append(str(names[int(nz[0])]))
+        elif names is not None:
+            terms = [f"{abs(v[j]):.3g}·{names[j]}" for j in nz]
+            signs = ["−" if v[j] < 0 else "+" for j in nz]
+            text = ("−" if signs[0] == "−" else "") + terms[0]
+            for sg, t in zip(signs[1:], terms[1:], strict=True):
+                text += f" {sg} {t}"
+            out.append(text)
+        else:
+            out.append("[" + ", ".join(f"{x:.3g}" if x != 0 else "0" for x in v) + "]")
+    return out
+
+
+def _con2_remedy(A: np.ndarray, B: np.ndarray) -> str:
+    """What makes Con_2 hold, for its error message."""
+    N, _ = con2_basis(A, B)
+    if N.shape[1] == 0:
+        return (
+            "no nonzero P satisfies Con_2: (I − BB⁺)A has full rank, so the drift moves every "
+            "state direction outside im(B); actuate more states (enlarge im(B))"
+        )
+    span = ", ".join(abstracted_directions(N))
+    return (
+        f"a P with range in span{{{span}}} satisfies Con_2 (n̂ = {N.shape[1]} abstract "
+        "coordinates, a reduced-order abstraction); try P='auto'"
+    )
+
+
+def _con3_remedy(B: np.ndarray, D: np.ndarray) -> str:
+    Ur = _range_basis(B)
+    out = D - Ur @ (Ur.T @ D)
+    j = int(np.argmax(np.linalg.norm(out, axis=0)))
+    vec = ", ".join(f"{x:.3g}" for x in out[:, j])
+    return (
+        f"D's columns must lie in im(B), so that the interface's −H w(t) cancels the "
+        f"coupling; column {j} of D has the component [{vec}] outside im(B). No choice of P "
+        "fixes this: let the coupling enter through the actuated channels, or actuate the "
+        "coupled states (add inputs whose columns of B reach them)"
+    )
+
+
+def _parse_P(value: Any, A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, str]:
+    """P as an (n, n̂) array with 1 ≤ n̂ ≤ n, and where it came from."""
+    n = A.shape[0]
+    if value is None:
+        return np.eye(n), "identity"
+    if isinstance(value, str):
+        if value != "auto":
+            raise InvalidArgumentError(
+                f"P must be an (n, n̂) matrix with 1 <= n̂ <= n = {n}, or 'auto', got {value!r}",
+                "P",
+            )
+        N, _ = con2_basis(A, B)
+        if N.shape[1] == 0:
+            raise ConditionError(
+                "P='auto': Con_2 (B Q = A P) holds for no nonzero P: " + _con2_remedy(A, B),
+                condition="Con_2",
+            )
+        return N, "auto"
+    arr = _v._numeric_array(value, "P")
+    if arr.ndim == 1 and arr.shape[0] == n and n > 1:
+        arr = arr.reshape(n, 1)
+    if arr.ndim == 2 and arr.shape[0] == n and 1 <= arr.shape[1] < n:
+        if not np.all(np.isfinite(arr)):
+            raise InvalidArgumentError("P has NaN or infinite entries", argument="P")
+        if np.linalg.matrix_rank(arr) < arr.shape[1]:
+            raise InvalidArgumentError(
+                f"P (shape {arr.shape}) must have independent columns: drop the dependent ones",
+                "P",
+            )
+        return arr, "given"
+    if arr.ndim == 2 and arr.shape[0] == n and arr.shape[1] > n:
+        raise InvalidArgumentError(
+            f"P has shape {arr.shape}, expected (n, n̂) with 1 <= n̂ <= n = {n}", argument="P"
+        )
+    return _matrix("P", value, (n, n)), "given"
+
+
+def _lstsq_condition(
+    B: np.ndarray,
+    rhs: np.ndarray,
+    condition: str,
+    words: str,
+    remedy: Callable[[], str] | None = None,
+) -> np.ndarray:
     m = B.shape[1]
     if rhs.size == 0:
         return np.zeros((m, rhs.shape[1]))
@@ -573,7 +764,8 @@ def _lstsq_condition(B: np.ndarray, rhs: np.ndarray, condition: str, words: str)
     if res > CON23_RTOL * ref and res > 0:
         raise ConditionError(
             f"{condition} fails: {words}; the least-squares residual is {res:.6g} "
-            f"(relative {res / ref:.3g} > {CON23_RTOL:g})",
+            f"(relative {res / ref:.3g} > {CON23_RTOL:g})"
+            + ("" if remedy is None else f"; {remedy()}"),
             condition=condition,
         )
     return sol
@@ -701,16 +893,16 @@ def _lipschitz(M_bar: np.ndarray, P: np.ndarray, X: np.ndarray, X_hat: np.ndarra
     """L = ‖√M̄P‖₂ · sup_{x∈X, x',x''∈X̂} ‖√M̄(2x − Px' − Px'')‖₂ (``ASM: 1``).
 
     Since x' + x'' ranges over 2X̂, the sup is 2·sup_{x∈X, y∈X̂} ‖√M̄(x − P y)‖, a convex
-    function over a box: exact at the 2^{2n} vertices for small n, else bounded by the
+    function over a box: exact at the 2^{n+n̂} vertices for small n, else bounded by the
     triangle inequality over the zonotope's generators (sound, not tight).
     """
-    n = M_bar.shape[0]
+    n, nh = P.shape
     R = np.linalg.cholesky(_lmi.sym(M_bar)).T  # M̄ = RᵀR, ‖√M̄ v‖ = ‖R v‖
     first = float(np.linalg.norm(R @ P, 2))
     cx, rx = X.mean(axis=0), 0.5 * (X[1] - X[0])
     cy, ry = X_hat.mean(axis=0), 0.5 * (X_hat[1] - X_hat[0])
-    if 2 * n <= VERTEX_LIMIT:
-        signs = np.array(list(itertools.product((-1.0, 1.0), repeat=2 * n)))
+    if n + nh <= VERTEX_LIMIT:
+        signs = np.array(list(itertools.product((-1.0, 1.0), repeat=n + nh)))
         x = cx + signs[:, :n] * rx
         y = cy + signs[:, n:] * ry
         v = (x - y @ P.T) @ R.T
@@ -797,8 +989,8 @@ def synthesize_storage(
     tau : float
         Sampling time τ > 0.
     X, X_hat : (lower, upper)
-        Compact boxes of concrete and abstract states on which the constants hold
-        (scalars allowed for n = 1).
+        Compact boxes of concrete (dimension n) and abstract (dimension n̂) states on
+        which the constants hold (scalars allowed for dimension 1).
     mode : {"sound", "paper"}
         ``"sound"``: docs/soundness.md; ``"paper"``: the paper's printed formulas (not a
         guarantee, docs/soundness.md).
@@ -810,8 +1002,14 @@ def synthesize_storage(
         ``‖Y‖ <= k_max``, ``W ⪰ I``).
     M_bar, K : array_like, optional
         Given storage matrix and/or feedback; given ones are checked against ``Con_1``.
-    P : array_like, optional
-        The square abstraction map of ``Eq_7a``; default the identity.
+    P : array_like or "auto", optional
+        The abstraction map of ``Eq_7a``, n × n̂ with 1 ≤ n̂ ≤ n; default the identity.
+        With n̂ < n the abstraction is of reduced order: ``X_hat``, ``R_tilde``,
+        ``D_tilde`` (and the grid, the abstract inputs ν̂) live in R^n̂. ``"auto"``: the
+        maximal-rank P satisfying ``Con_2`` (:func:`con2_basis`: orthonormal columns, the
+        identity for a fully actuated drift, ``[1; 0]`` (the position) for a double
+        integrator). Paper mode runs the same formulas with a rectangular P (the paper
+        assumes P square; nothing in its derivation needs it).
     F : array_like, optional
         Interface feedback (m × n) on the sampled error ``ξ(kτ) − Pξ̂(k)``; default I
         when m = n, else 0. ``F = 0`` only removes a penalty from ``Eq_8a``.
@@ -825,7 +1023,7 @@ def synthesize_storage(
     delta : float
         Quantization bound δ = sup‖Π(x) − x‖ of the finite abstraction (0 for Σ̃).
     R_tilde, D_tilde : array_like, optional
-        The abstraction's noise (n × r̃) and internal-input (n × p) matrices; default 0.
+        The abstraction's noise (n̂ × r̃) and internal-input (n̂ × p) matrices; default 0.
     W_hat : (lower, upper), optional
         Box of abstract internal inputs Ŵ; needed when ``D_tilde != 0`` (and for the
         ``Con111`` check).
@@ -862,8 +1060,10 @@ def synthesize_storage(
     sub = subsystem
     n, m, p = sub.n, sub.m, sub.p
     tau = _positive("tau", tau)
+    Pm, P_source = _parse_P(P, sub.A, sub.B)
+    nh = Pm.shape[1]
     Xb = _box("X", X, n)
-    Xh = _box("X_hat", X_hat, n)
+    Xh = _box("X_hat", X_hat, nh)
     assert Xb is not None and Xh is not None
     Wh = _box("W_hat", W_hat, p, allow_none=True)
     delta = _positive("delta", delta, allow_zero=True)
@@ -883,27 +1083,29 @@ def synthesize_storage(
             )
     else:
         pi = 1.0 if pi is None else _positive("pi", pi)
-    Pm = np.eye(n) if P is None else _matrix("P", P, (n, n))
     if F is None:
         Fm = np.eye(n) if m == n else np.zeros((m, n))
     else:
         Fm = _matrix("F", F, (m, n))
     Mb = None if M_bar is None else _matrix("M_bar", M_bar, (n, n))
     Km = None if K is None else _matrix("K", K, (m, n))
+    # the abstraction lives in R^n̂ (n̂ = P's columns): its noise and internal-input
+    # matrices have n̂ rows
     if R_tilde is None:
-        Rt = np.zeros((n, n))
+        Rt = np.zeros((nh, nh))
     else:
         Rt = _v._numeric_array(R_tilde, "R_tilde")
         if Rt.ndim == 0:
-            Rt = float(Rt) * np.eye(n)
+            Rt = float(Rt) * np.eye(nh)
         elif Rt.ndim == 1:
-            Rt = Rt.reshape(n, -1) if Rt.shape[0] == n else Rt
-        if Rt.ndim != 2 or Rt.shape[0] != n or not np.all(np.isfinite(Rt)):
+            Rt = Rt.reshape(nh, -1) if Rt.shape[0] == nh else Rt
+        if Rt.ndim != 2 or Rt.shape[0] != nh or not np.all(np.isfinite(Rt)):
+            what = f"n = {n}" if nh == n else f"n̂ = {nh} (P's columns)"
             raise InvalidArgumentError(
-                f"R_tilde must be a finite (n, r) matrix with n = {n}, got shape {Rt.shape}",
+                f"R_tilde must be a finite (n̂, r) matrix with {what}, got shape {Rt.shape}",
                 "R_tilde",
             )
-    Dt = np.zeros((n, p)) if D_tilde is None else _matrix("D_tilde", D_tilde, (n, p))
+    Dt = np.zeros((nh, p)) if D_tilde is None else _matrix("D_tilde", D_tilde, (nh, p))
     if isinstance(eta_bar, str) or np.ndim(eta_bar) != 1 or len(eta_bar) != 3:
         raise InvalidArgumentError(
             f"eta_bar: need three positive numbers (η̄1, η̄2, η̄3), got {eta_bar!r}", "eta_bar"
@@ -944,8 +1146,20 @@ def synthesize_storage(
     # Con_1
     M_out, K_out, kt, kt_verified = _solve_con1(sub, kappa_tilde, k_max, Mb, Km)
     # Con_2, Con_3
-    Q = _lstsq_condition(sub.B, sub.A @ Pm, "Con_2", "im(AP) ⊄ im(B): no Q with BQ = AP")
-    H = _lstsq_condition(sub.B, sub.D, "Con_3", "im(D) ⊄ im(B): no H with D = BH")
+    Q = _lstsq_condition(
+        sub.B,
+        sub.A @ Pm,
+        "Con_2",
+        "B Q = A P needs im(AP) ⊆ im(B), and im(AP) is not inside im(B) (no Q solves it)",
+        lambda: _con2_remedy(sub.A, sub.B),
+    )
+    H = _lstsq_condition(
+        sub.B,
+        sub.D,
+        "Con_3",
+        "D = B H needs im(D) ⊆ im(B), and im(D) is not inside im(B) (no H solves it)",
+        lambda: _con3_remedy(sub.B, sub.D),
+    )
 
     # Eq_8a
     j = _count_young_terms(sub, Fm)
@@ -1087,4 +1301,5 @@ def synthesize_storage(
         W_hat=Wh,
         margins={"Con_1_kappa_tilde_verified": kt_verified, "Eq_8a": lam8},
         eta_bar=(float(eta[0]), float(eta[1]), float(eta[2])),
+        P_source=P_source,
     )
