@@ -16,6 +16,8 @@ Layout (see the documentation for every key)::
                       w_points, cutoff
     [certificate]     kappa_tilde | k_max, pi, kappa_bar, M_bar, K, P, F
     [spec]            kind, safe, target, horizon, eps | closeness_target
+                      (kind = "automaton": propositions, states, initial, accepting,
+                      transitions)
     [simulation]      paths, seed, substeps, plot_paths, representative
     [paper]           nu_hat_sup
 """
@@ -25,6 +27,7 @@ from __future__ import annotations
 import copy
 import json
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -86,12 +89,18 @@ _ABSTRACTION_KEYS = {
 _INPUTS_KEYS = {"step", "max", "points"}
 _CERT_KEYS = {"kappa_tilde", "k_max", "pi", "kappa_bar", "M_bar", "K", "P", "F"}
 _SPEC_KEYS = {"kind", "safe", "target", "horizon", "eps", "closeness_target"}
-_SPEC_LOCAL_KEYS = {"safe", "target"}
+# kind = "automaton" (docs/model-file.md#automaton-specifications); "formula" is refused
+# with the reason (no LTLf translator from PyPI alone)
+_AUTOMATON_KEYS = {"propositions", "states", "initial", "accepting", "transitions", "formula"}
+_SPEC_KEYS |= _AUTOMATON_KEYS
+_SPEC_LOCAL_KEYS = {"safe", "target", "propositions"}
+_TRANSITION_KEYS = {"from", "guard", "to"}
 _SIM_KEYS = {"paths", "seed", "substeps", "plot_paths", "representative"}
 _PAPER_KEYS = {"nu_hat_sup"}
 _NETWORK_KEYS = {"members", "coupling", "override"}
 _COUPLING_KEYS = {"kind", "weight", "shape", "entries"}
 _COUPLING_KINDS = {"none", "ring", "line", "grid", "entries"}
+_IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
 
 
 @dataclass(frozen=True)
@@ -156,8 +165,19 @@ class CertificateOptions:
 
 
 @dataclass
+class AutomatonOptions:
+    """The automaton of ``kind = "automaton"`` (its propositions are per subsystem, in
+    :attr:`SubsystemModel.propositions`)."""
+
+    states: list[str]
+    initial: str
+    accepting: list[str]
+    transitions: list[tuple[str, str, str]]  # (from, guard, to)
+
+
+@dataclass
 class SpecOptions:
-    """The specification: safety or reach-avoid on the external outputs ζ1."""
+    """The specification: safety, reach-avoid or an automaton on the external outputs ζ1."""
 
     kind: str
     safe: Box
@@ -165,6 +185,7 @@ class SpecOptions:
     horizon: int
     eps: float | None
     closeness_target: float | None
+    automaton: AutomatonOptions | None = None
 
 
 @dataclass
@@ -204,6 +225,8 @@ class SubsystemModel(_SubsystemDims):
     # the key without x0 / x_hat0: subsystems that differ only in their initial state
     # share certificate, MDP and controller.
     class_key: str = ""
+    # kind = "automaton": the propositions' boxes on this subsystem's ζ1, in file order
+    propositions: dict[str, Box] | None = None
     state_names: list[str] | None = None  # the template's optional `states`, for reports
 
     @property
@@ -670,7 +693,23 @@ def _subsystem(
     certificate = _certificate(ctx, cert_raw, cert_key, n, m, A, B)
     nh = n if certificate.P is None else certificate.P.shape[1]
     reduced = nh < n
-    X_hat = _box(ctx, raw["X_hat"], f"{key}.X_hat", nh)
+
+    def in_abstract_space(exc: ModelFileError) -> ModelFileError:
+        """The error with the reason the expected length is n̂, not n."""
+        return ModelFileError(
+            f"{exc} (reduced order: the abstraction lives in R^{nh}, P being {n} × {nh}; "
+            "its X_hat, x_hat0, widths, inputs, noise and D_tilde have n̂ entries per point "
+            "or row)",
+            path=exc.path,
+            key=exc.key,
+        )
+
+    try:
+        X_hat = _box(ctx, raw["X_hat"], f"{key}.X_hat", nh)
+    except ModelFileError as exc:
+        if not reduced:
+            raise
+        raise in_abstract_space(exc) from None
     if np.any(X_hat.upper <= X_hat.lower):
         raise ctx.fail(f"{key}.X_hat", "must have positive width on every axis")
     x0 = _vector(ctx, raw["x0"], f"{key}.x0", n)
@@ -678,7 +717,12 @@ def _subsystem(
         raise ctx.fail(f"{key}.x0", f"must lie in X, got {x0.tolist()}")
     x_hat0 = None
     if "x_hat0" in raw:
-        x_hat0 = _vector(ctx, raw["x_hat0"], f"{key}.x_hat0", nh)
+        try:
+            x_hat0 = _vector(ctx, raw["x_hat0"], f"{key}.x_hat0", nh)
+        except ModelFileError as exc:
+            if not reduced:
+                raise
+            raise in_abstract_space(exc) from None
         if not np.all(X_hat.contains(x_hat0)):
             raise ctx.fail(f"{key}.x_hat0", f"must lie in X_hat, got {x_hat0.tolist()}")
     elif reduced:
@@ -701,12 +745,7 @@ def _subsystem(
     except ModelFileError as exc:
         if not reduced:
             raise
-        raise ModelFileError(
-            f"{exc} (reduced order: the abstraction lives in R^{nh}, P being {n} × {nh}; "
-            "its widths, inputs, noise and D_tilde have n̂ entries per point or row)",
-            path=exc.path,
-            key=exc.key,
-        ) from None
+        raise in_abstract_space(exc) from None
 
     spec_raw = _merge(
         {k: v for k, v in glob.get("spec", {}).items() if k in _SPEC_LOCAL_KEYS},
@@ -716,6 +755,14 @@ def _subsystem(
         _check_keys(ctx, raw["spec"], _SPEC_LOCAL_KEYS, f"{key}.spec")
     spec_key = f"{key}.spec" if "spec" in raw else "spec"
     q1 = C1.shape[0]
+    automaton_kind = glob.get("spec", {}).get("kind") == "automaton"
+    props = None
+    if automaton_kind:
+        props = _propositions(ctx, raw, glob, key, q1)
+        if "safe" not in spec_raw:
+            # no safe set: the output box of X, used by the figures only
+            lo, hi = _output_box(C1, X)
+            spec_raw["safe"] = {"lower": lo.tolist(), "upper": hi.tolist()}
     if "safe" not in spec_raw:
         raise ctx.fail(f"{spec_key}.safe", "missing")
     safe = _box(ctx, spec_raw["safe"], f"{spec_key}.safe", q1)
@@ -741,15 +788,125 @@ def _subsystem(
         target=target,
         state_names=None if names is None else [str(v) for v in names],
     )
+    sub.propositions = props
     fields = {
         k: getattr(sub, k)
         for k in ("A", "B", "C1", "C2", "D", "G", "b", "X", "X_hat", "safe", "target")
     }
+    if props is not None:
+        fields["propositions"] = props
     fields["abstraction"] = abstraction
     fields["certificate"] = certificate
     sub.class_key = _canonical(fields)
     sub.key = _canonical({"class": sub.class_key, "x0": x0, "x_hat0": x_hat0})
     return sub
+
+
+def _output_box(C1: np.ndarray, X: Box) -> tuple[np.ndarray, np.ndarray]:
+    """The smallest box holding C1 X (interval arithmetic, exact for a box X)."""
+    mid, rad = (X.lower + X.upper) / 2, (X.upper - X.lower) / 2
+    c, r = C1 @ mid, np.abs(C1) @ rad
+    return c - r, c + r
+
+
+def _propositions(
+    ctx: _Ctx, raw: dict[str, Any], glob: dict[str, Any], key: str, q1: int
+) -> dict[str, Box]:
+    """The propositions' boxes of one subsystem: ``spec.propositions`` overridden name by
+    name by ``<template>.spec.propositions``."""
+    g = glob.get("spec", {}).get("propositions", {})
+    spec_loc = raw.get("spec", {})
+    loc = spec_loc.get("propositions", {}) if isinstance(spec_loc, dict) else {}
+    for where, t in (("spec.propositions", g), (f"{key}.spec.propositions", loc)):
+        if not isinstance(t, dict):
+            raise ctx.fail(where, "must be a table of NAME = { lower = [...], upper = [...] }")
+    if not g and not loc:
+        raise ctx.fail("spec.propositions", "missing (kind = 'automaton' needs propositions)")
+    out: dict[str, Box] = {}
+    for name in list(g) + [n for n in loc if n not in g]:
+        where = f"{key}.spec.propositions.{name}" if name in loc else f"spec.propositions.{name}"
+        val = _merge(g.get(name, {}), loc[name]) if name in loc else g[name]
+        if not _IDENT.match(name) or name in ("true", "false"):
+            raise ctx.fail(
+                where,
+                "a proposition name must be an identifier (letters, digits, _; not "
+                "true/false): the guards refer to it",
+            )
+        if isinstance(val, dict) and isinstance(val.get("lower"), list):
+            d = len(val["lower"])
+            if q1 and d > q1 and d % q1 == 0:
+                raise ctx.fail(
+                    where,
+                    f"a box of dimension {d} spans the outputs of {d // q1} subsystems "
+                    f"(each has q1 = {q1}); a proposition is a box on one subsystem's "
+                    "outputs ζ1: the network's specification is the conjunction of the "
+                    "subsystems' (exact for D_tilde = 0, docs/guarantees.md)",
+                )
+        out[name] = _box(ctx, val, where, q1)
+    return out
+
+
+def _automaton(ctx: _Ctx, spec_t: dict[str, Any]) -> AutomatonOptions:
+    if "formula" in spec_t:
+        raise ctx.fail(
+            "spec.formula",
+            "LTLf formulas are not accepted: no well-kept LTLf-to-automaton translator "
+            "installs from PyPI alone (docs/model-file.md#automaton-specifications); give "
+            "the automaton as states, initial, accepting and transitions",
+        )
+    for k in ("states", "initial", "accepting", "transitions"):
+        if k not in spec_t:
+            raise ctx.fail(f"spec.{k}", "missing (needed for kind = 'automaton')")
+    states = spec_t["states"]
+    if (
+        not isinstance(states, list)
+        or not states
+        or not all(isinstance(s, str) and s for s in states)
+    ):
+        raise ctx.fail("spec.states", "must be a non-empty list of state names (strings)")
+    if len(states) > 1000:
+        raise ctx.fail("spec.states", f"{len(states)} states is too many (at most 1000)")
+    initial = spec_t["initial"]
+    if not isinstance(initial, str):
+        raise ctx.fail("spec.initial", "must be a state name (a string)")
+    acc = spec_t["accepting"]
+    if not isinstance(acc, list) or not all(isinstance(s, str) for s in acc):
+        raise ctx.fail("spec.accepting", "must be a list of state names (strings)")
+    tr = spec_t["transitions"]
+    if not isinstance(tr, list) or not tr:
+        raise ctx.fail("spec.transitions", "must be a non-empty array of tables {from, guard, to}")
+    trans: list[tuple[str, str, str]] = []
+    for i, t in enumerate(tr):
+        k = f"spec.transitions[{i}]"
+        t = _check_keys(ctx, t, _TRANSITION_KEYS, k)
+        for f in ("from", "guard", "to"):
+            if f not in t:
+                raise ctx.fail(f"{k}.{f}", "missing")
+            if not isinstance(t[f], str):
+                raise ctx.fail(f"{k}.{f}", f"must be a string, got {t[f]!r}")
+        trans.append((t["from"], t["guard"], t["to"]))
+    return AutomatonOptions(
+        states=list(states), initial=initial, accepting=list(acc), transitions=trans
+    )
+
+
+def _check_automaton(ctx: _Ctx, aut: AutomatonOptions, sub: SubsystemModel) -> None:
+    """Build the automaton once per class (determinism and completeness are checked
+    there) and turn its complaints into model-file errors that name the key."""
+    from ctabs.automaton import dfa_of
+    from ctabs.exceptions import InvalidArgumentError
+
+    try:
+        dfa_of(aut, sub.propositions or {})
+    except InvalidArgumentError as exc:
+        msg = str(exc)
+        m = re.match(r"transitions\[(\d+)\]( guard)?", msg)
+        if m:
+            key = f"spec.transitions[{m.group(1)}]" + (".guard" if m.group(2) else "")
+        else:
+            keys = {"states": "spec.states", "initial": "spec.initial"}
+            key = keys.get(exc.argument or "", "spec." + (exc.argument or "transitions"))
+        raise ctx.fail(key, msg) from None
 
 
 def _coupling(ctx: _Ctx, t: Any, subs: list[SubsystemModel]) -> tuple[sp.csr_matrix, str]:
@@ -874,8 +1031,15 @@ def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
 
     spec_t = glob["spec"]
     kind = spec_t.get("kind", "safety")
-    if kind not in ("safety", "reach_avoid"):
-        raise ctx.fail("spec.kind", f"must be 'safety' or 'reach_avoid', got {kind!r}")
+    if kind not in ("safety", "reach_avoid", "automaton"):
+        raise ctx.fail("spec.kind", f"must be 'safety', 'reach_avoid' or 'automaton', got {kind!r}")
+    automaton = None
+    if kind == "automaton":
+        automaton = _automaton(ctx, spec_t)
+    else:
+        for k in sorted(_AUTOMATON_KEYS):
+            if k in spec_t:
+                raise ctx.fail(f"spec.{k}", "only used with kind = 'automaton'")
     if "horizon" not in spec_t:
         raise ctx.fail("spec.horizon", "missing (the horizon T_d in sampling steps)")
     horizon = _integer(ctx, spec_t["horizon"], "spec.horizon", 1)
@@ -985,6 +1149,16 @@ def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
         raise ctx.fail("spec.target", "missing (needed for kind = 'reach_avoid')")
     if kind == "safety" and any(s.target is not None for s in subs):
         raise ctx.fail("spec.target", "only meaningful for kind = 'reach_avoid'")
+    if automaton is not None:
+        if any(s.target is not None for s in subs):
+            raise ctx.fail(
+                "spec.target", "not used with kind = 'automaton' (give a proposition instead)"
+            )
+        seen: set[str] = set()
+        for s in subs:
+            if s.class_key not in seen:
+                seen.add(s.class_key)
+                _check_automaton(ctx, automaton, s)
 
     spec = SpecOptions(
         kind=kind,
@@ -993,6 +1167,7 @@ def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
         horizon=horizon,
         eps=eps,
         closeness_target=closeness_target,
+        automaton=automaton,
     )
     return Model(
         path=path,

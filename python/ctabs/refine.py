@@ -84,10 +84,20 @@ class AbstractController:
             out[inside] = self.centres(idx[inside])
         return out, idx, inside
 
-    def abstract_input(self, k: int, index: np.ndarray) -> np.ndarray:
-        """ν̂(k) for states ``index`` (any shape); beyond the horizon the smallest input."""
+    def abstract_input(self, k: int, index: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:
+        """ν̂(k) for states ``index`` (any shape); beyond the horizon the smallest input.
+
+        A policy of an automaton specification has shape (T, n_cells + 1, n_q) and needs
+        ``q``, the automaton state of each entry of ``index`` (ctabs.automaton).
+        """
         if k >= self.horizon:
             u = np.zeros(index.shape, dtype=np.int64)
+        elif self.policy.ndim == 3:
+            if q is None:
+                raise InvalidArgumentError(
+                    "q: this policy depends on the automaton state; pass q", "q"
+                )
+            u = np.asarray(self.policy[k], dtype=np.int64)[index, q]
         else:
             u = np.asarray(self.policy[k], dtype=np.int64)[index]
         return self.inputs[u]

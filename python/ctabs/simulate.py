@@ -82,6 +82,10 @@ class GroupSpec:
         The ε-deflated safe box the abstract controller was synthesized for (on Ĉ1 ξ̂).
     target, target_abs : (lower, upper) or None
         Reach-avoid target (concrete and deflated).
+    monitor : ctabs.automaton.SpecMonitor, optional
+        ``kind = "automaton"``: carries the automaton state along each subsystem's run,
+        driven by the concrete outputs (the policy is applied at that state), and the set
+        of states the abstraction's robust labels allow.
     """
 
     subsystem: Any
@@ -93,6 +97,7 @@ class GroupSpec:
     safe_abs: tuple[np.ndarray, np.ndarray]
     target: tuple[np.ndarray, np.ndarray] | None = None
     target_abs: tuple[np.ndarray, np.ndarray] | None = None
+    monitor: Any = None
 
 
 @dataclass
@@ -421,7 +426,11 @@ def plan_monte_carlo(
     """Validate the arguments of :func:`simulate_closed_loop`, discretize the closed
     loop and split the paths into chunks that fit ``memory_limit``."""
     method = _v.choice(method, "method", ("exact", "euler"))
-    kind = _v.choice(kind, "kind", ("safety", "reach_avoid"))
+    kind = _v.choice(kind, "kind", ("safety", "reach_avoid", "automaton"))
+    if kind == "automaton" and any(g.monitor is None for g in groups):
+        raise InvalidArgumentError(
+            "groups: kind 'automaton' needs a specification monitor in every group", "groups"
+        )
     paths = _v.integer(paths, "paths", minimum=1)
     horizon = _v.horizon(horizon)
     substeps = _v.integer(substeps, "substeps", minimum=1)
@@ -622,6 +631,12 @@ def run_chunk(
     c_state = [np.zeros((Np, len(d["members"])), dtype=np.int8) for d in G_data]
     c_state_cont = [np.zeros((Np, len(d["members"])), dtype=np.int8) for d in G_data]
     a_state = [np.zeros((Np, len(d["members"])), dtype=np.int8) for d in G_data]
+    # kind "automaton": the concrete automaton state per subsystem (read at every kτ),
+    # the valuations the abstraction's robust labels allow at the current instant, and
+    # whether they allowed the concrete valuation at every instant so far
+    q_conc: list[Any] = [None] * len(groups)
+    cons_abs: list[Any] = [None] * len(groups)
+    q_abs: list[Any] = [None] * len(groups)
 
     rep_g, rep_local = plan.rep_g, plan.rep_local
     # the first paths of the run (across chunks) are recorded and sampled
@@ -649,6 +664,16 @@ def run_chunk(
 
     def outputs_check(k: int, fine: bool) -> None:
         """Update the specification bookkeeping with the current states."""
+        if kind == "automaton":
+            # labels are read at the sampling instants only (what the guarantee covers)
+            for g, grp in enumerate(groups):
+                if not fine:
+                    y = _mm(xi[g], grp.subsystem.C1)
+                    mon = grp.monitor
+                    q_conc[g] = mon.start(y) if k == 0 else mon.step(q_conc[g], y)
+                    v = mon.dfa.valuation(y)
+                    q_abs[g] &= np.take_along_axis(cons_abs[g], v[..., None], axis=-1)[..., 0]
+            return
         for g, grp in enumerate(groups):
             y = _mm(xi[g], grp.subsystem.C1)
             st = c_state_cont[g] if fine else c_state[g]
@@ -663,6 +688,11 @@ def run_chunk(
         d, grp = G_data[g], groups[g]
         st = a_state[g]
         y = _mm(xh[g], d["C1P"])
+        if kind == "automaton":
+            cons_abs[g] = grp.monitor.abstract_consistent(y, inside)
+            if q_abs[g] is None:
+                q_abs[g] = np.ones(y.shape[:-1], dtype=bool)
+            return
         running = st == 0
         ok_safe = _in_box(y, grp.safe_abs) & inside
         if kind == "reach_avoid" and grp.target_abs is not None:
@@ -707,7 +737,11 @@ def run_chunk(
             ix = grp.controller.state_index(xh[g])
             ix[sunk[g]] = grp.controller.grid.n_cells
             idx.append(ix)
-            nu_hat.append(grp.controller.abstract_input(k, ix))
+            nu_hat.append(
+                grp.controller.abstract_input(k, ix, q_conc[g])
+                if kind == "automaton"
+                else grp.controller.abstract_input(k, ix)
+            )
         w_hat = coupling_in([_mm(xh[g], d["C2P"]) for g, d in enumerate(G_data)])
         w_k = coupling_in([_mm(xi[g], groups[g].subsystem.C2) for g in range(len(groups))])
         xi_k = [x.copy() for x in xi]
@@ -792,6 +826,15 @@ def run_chunk(
 
     def success(states: list[np.ndarray]) -> np.ndarray:
         ok = np.ones(Np, dtype=bool)
+        if kind == "automaton":
+            # concrete: the automaton run on the concrete outputs accepts; abstract: it
+            # accepts and the abstraction's robust labels allowed it at every instant
+            for g, grp in enumerate(groups):
+                acc = grp.monitor.accepted(q_conc[g])
+                if states is a_state:
+                    acc = acc & q_abs[g]
+                ok &= np.all(acc, axis=1)
+            return ok
         for st in states:
             if kind == "reach_avoid":
                 ok &= np.all(st == 1, axis=1)
@@ -945,7 +988,8 @@ def simulate_closed_loop(
         Sub-intervals per sampling period (exact at every sub-step; Euler–Maruyama step
         for ``method="euler"``).
     method : {"exact", "euler"}
-    kind : {"safety", "reach_avoid"}
+    kind : {"safety", "reach_avoid", "automaton"}
+        ``"automaton"``: every group carries a ``monitor`` (ctabs.automaton.SpecMonitor).
     n_record, representative : int
         How many paths (the first ones) of which subsystem to keep for the trajectory
         figure.
