@@ -900,12 +900,19 @@ def _check_automaton(ctx: _Ctx, aut: AutomatonOptions, sub: SubsystemModel) -> N
         dfa_of(aut, sub.propositions or {})
     except InvalidArgumentError as exc:
         msg = str(exc)
-        m = re.match(r"transitions\[(\d+)\]( guard)?", msg)
+        m = re.match(r"transitions\[(\d+)\]( guard)?: ((source|target) )?", msg)
         if m:
-            key = f"spec.transitions[{m.group(1)}]" + (".guard" if m.group(2) else "")
+            field = (
+                ".guard"
+                if m.group(2)
+                else {"source": ".from", "target": ".to"}.get(m.group(4) or "", "")
+            )
+            key = f"spec.transitions[{m.group(1)}]{field}"
+            msg = msg[m.end() - len(m.group(3) or "") :]
         else:
             keys = {"states": "spec.states", "initial": "spec.initial"}
             key = keys.get(exc.argument or "", "spec." + (exc.argument or "transitions"))
+            msg = msg.split(": ", 1)[-1] if msg.startswith(exc.argument or "\0") else msg
         raise ctx.fail(key, msg) from None
 
 
