@@ -352,6 +352,16 @@ def _internal_inputs(
     ct_classes = [c for c in classes if c.model.abstraction.D_tilde is not None]
     if not ct_classes:
         return {}
+    if model.spec.kind == "automaton" and model.M.nnz:
+        raise ConditionError(
+            "an automaton specification with D_tilde != 0 on a coupled network is not "
+            "supported: a subsystem whose automaton has accepted may leave X̂ (the sink) "
+            "while its neighbours still run, and their internal inputs ŵ are then not "
+            "covered by the MDP's adversarial choices; use D_tilde = 0 (the abstractions "
+            "decouple and the network's specification is the conjunction of the "
+            "subsystems', docs/guarantees.md)",
+            condition="w_hat_enumeration",
+        )
     if model.spec.kind == "reach_avoid" and model.M.nnz:
         raise ConditionError(
             "reach-avoid with D_tilde != 0 on a coupled network is not supported: a "
@@ -910,6 +920,16 @@ def _check_run_args(
         )
 
 
+def _spec_monitor(spec: Any, c: _Class, eps: float) -> Any:
+    """The simulation's automaton monitor of a class (None unless ``kind = "automaton"``)."""
+    if spec.automaton is None:
+        return None
+    from ctabs.automaton import SpecMonitor, dfa_of
+
+    dfa = dfa_of(spec.automaton, c.model.propositions or {})
+    return SpecMonitor(dfa, float(eps))
+
+
 def _solve_class(
     c: _Class,
     mode: str,
@@ -919,8 +939,13 @@ def _solve_class(
     w_set: dict[str, Any] | None,
     x_hat0_members: np.ndarray,
     engine: str,
+    model_automaton: Any = None,
 ) -> dict[str, Any]:
     """One class's MDP build, value iteration and reachable ``||ν̂||`` (a pure task).
+
+    ``model_automaton`` (``kind = "automaton"``): the model's
+    :class:`~ctabs.modelfile.AutomatonOptions`; the policy then depends on the automaton
+    state too (T × n_states × n_q).
 
     Returns only what the run needs: the policy (T × n_states, the smallest unsigned
     int holding the input indices), the values at the members' starts, their reachable
@@ -943,18 +968,35 @@ def _solve_class(
     safe, target = _abstract_spec(c, eps, kind)
     safe_mask, target_mask = _masks(c, cert.P, safe, target)
     t1 = time.perf_counter()
-    if kind == "safety":
+    aut_info = None
+    if kind == "automaton":
+        # product with the automaton, robust labels at ε (docs/guarantees.md)
+        from ctabs.automaton import solve_model_class
+
+        y = np.asarray(c.grid.centers(), dtype=float) @ (c.model.C1 @ cert.P).T
+        assert c.model.propositions is not None and model_automaton is not None
+        vi, values0, nu_of, aut_info = solve_model_class(
+            mdp, y, model_automaton, c.model.propositions, eps, T, ab.inputs
+        )
+    elif kind == "safety":
         vi = ct.safety(mdp, safe_mask, T, engine=engine)
     else:
         vi = ct.reach_avoid(mdp, target_mask, safe_mask, T, engine=engine)
     t_vi = time.perf_counter() - t1
     policy = np.asarray(vi.policy)
-    values0 = np.asarray(vi.values)[0]
+    if aut_info is None:
+        values0 = np.asarray(vi.values)[0]
     s0s = np.asarray(c.grid.index_of(x_hat0_members), dtype=np.int64)
     nu = np.zeros(len(c.members))
     for s0 in np.unique(s0s):
-        nu[s0s == s0] = reachable_input_sup(mdp, policy, ab.inputs, int(s0))
+        nu[s0s == s0] = (
+            reachable_input_sup(mdp, policy, ab.inputs, int(s0))
+            if aut_info is None
+            else nu_of(int(s0))
+        )
+    extra = {} if aut_info is None else {"automaton": aut_info}
     return {
+        **extra,
         "policy": policy,
         "p_abs": values0[s0s],
         "nu_hat_sup": nu,
@@ -983,6 +1025,7 @@ def _solve_classes(
     engine: str,
     progress: Progress,
     client: Any = None,
+    automaton: Any = None,
 ) -> list[dict[str, Any]]:
     """:func:`_solve_class` for every class: in order here, or as tasks on ``client``."""
     args = [
@@ -995,6 +1038,7 @@ def _solve_classes(
             w_sets.get(c.index),
             np.stack([x_hat0[i] for i in c.members]),
             engine,
+            automaton,
         )
         for c in classes
     ]
@@ -1130,7 +1174,17 @@ def run_model(
     p_abs_sub = np.zeros(model.N)
     nu_sub = np.zeros(model.N)
     solved = _solve_classes(
-        classes, mode, eps, spec.kind, T, w_sets, x_hat0, engine, progress, client
+        classes,
+        mode,
+        eps,
+        spec.kind,
+        T,
+        w_sets,
+        x_hat0,
+        engine,
+        progress,
+        client,
+        automaton=spec.automaton,
     )
     for c, r in zip(classes, solved, strict=True):
         ab = c.model.abstraction
@@ -1214,6 +1268,8 @@ def run_model(
             "seconds_build": t_build,
             "seconds_value_iteration": t_vi,
         }
+        if "automaton" in r:
+            c.info["automaton"] = r["automaton"]
     timings["mdp_and_controllers"] = time.perf_counter() - t0
 
     coupled_abs = any(c.model.abstraction.D_tilde is not None for c in classes)
@@ -1305,6 +1361,23 @@ def run_model(
     if mode == "paper":
         assumptions = "PAPER MODE — NOT A GUARANTEE (docs/soundness.md). " + assumptions
     b = bounds[mode]
+    aut_keys: dict[str, Any] = {}
+    if spec.automaton is not None:
+        assumptions += (
+            f"; automaton labels robust at ε = {eps:g} (∞-norm) and read at the sampling "
+            "instants; the network's specification is the conjunction of the subsystems' "
+            "automata"
+        )
+        aut_keys = {
+            "automaton_rule": (
+                "P(network accepted) ≥ Π_i P_i − P_close: each P_i is the worst case over "
+                "the valuations the robust labels at ε allow (∞-norm; the sink UNKNOWN), "
+                "the policy runs on the automaton state of the concrete outputs, which on "
+                "the closeness event is one the labels allow; the product over subsystems "
+                "is exact for D̃ = 0, where the abstractions decouple"
+            ),
+            "automaton_labels": "robust, ∞-norm, at ε",
+        }
     guarantee = {
         "mode": mode,
         "eps": eps,
@@ -1321,6 +1394,7 @@ def run_model(
         "nu_hat_sup": nu_hat,
         "nu_hat_sup_rule": "sqrt(Σ_i (max ||ν̂_i|| over the states reachable under the policy)²)",
         "assumptions": assumptions,
+        **aut_keys,
     }
 
     data: dict[str, Any] = {
@@ -1342,6 +1416,21 @@ def run_model(
                 "target": None
                 if classes[0].model.target is None
                 else classes[0].model.target.to_dict(),
+                **(
+                    {}
+                    if spec.automaton is None
+                    else {
+                        "automaton": {
+                            "states": spec.automaton.states,
+                            "initial": spec.automaton.initial,
+                            "accepting": spec.automaton.accepting,
+                            "transitions": [
+                                {"from": a, "guard": g_, "to": b_}
+                                for a, g_, b_ in spec.automaton.transitions
+                            ],
+                        }
+                    }
+                ),
             },
         },
         "mode": mode,
@@ -1378,6 +1467,7 @@ def run_model(
                     safe_abs=safe.as_tuple(),
                     target=None if c.model.target is None else c.model.target.as_tuple(),
                     target_abs=None if target is None else target.as_tuple(),
+                    monitor=_spec_monitor(spec, c, eps),
                 )
             )
         so = model.simulation
@@ -1764,6 +1854,13 @@ def export_model(
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     written: list[str] = []
+    if model.spec.automaton is not None:
+        raise InvalidArgumentError(
+            "model: exporting a model with kind = 'automaton' is not supported (the files "
+            "label safe/target states); build the product with ctabs.automaton.product_mdp "
+            "and export that",
+            "model",
+        )
     e = eps if eps is not None else (model.spec.eps or 0.0)
     classes = _classes(model)
     for c in classes:
