@@ -8,7 +8,6 @@ loop with Clopper–Pearson intervals for the closeness and end-to-end bounds.
 
 from __future__ import annotations
 
-import math
 import tomllib
 from pathlib import Path
 
@@ -55,9 +54,7 @@ def test_auto_P_of_double_integrators_is_the_position():
     # Con_2 in closed form: A P = [0; −0.4] = B Q with Q = −0.4; Con_3: H = 0.2
     assert cert.Q == pytest.approx(np.array([[-0.4]]), abs=1e-15)
     assert cert.H == pytest.approx(np.array([[0.2]]), abs=1e-15)
-    assert abstracted_directions(cert.abstracted_away(), ["position", "velocity"]) == [
-        "velocity"
-    ]
+    assert abstracted_directions(cert.abstracted_away(), ["position", "velocity"]) == ["velocity"]
     assert "R^1" in cert.assumptions() and "[0, 1]" in cert.assumptions()
 
 
@@ -88,7 +85,11 @@ def test_auto_P_of_fully_actuated_systems_is_the_identity(seed):
         assert np.array_equal(P, np.eye(n)) and comp.shape == (n, 0)
     sub = ctabs.AffineSubsystem(A=A - 3 * np.eye(n), B=np.eye(n), G=0.1 * np.eye(n))
     cert = ctabs.synthesize_storage(
-        sub, 0.1, X=(-np.ones(n), np.ones(n)), X_hat=(-np.ones(n), np.ones(n)), P="auto",
+        sub,
+        0.1,
+        X=(-np.ones(n), np.ones(n)),
+        X_hat=(-np.ones(n), np.ones(n)),
+        P="auto",
         kappa_tilde=3.0,
     )
     assert np.array_equal(cert.P, np.eye(n)) and cert.P_source == "auto"
@@ -135,16 +136,14 @@ def test_auto_P_of_random_underactuated_systems_is_maximal(seed):
     for _ in range(5):
         v = comp @ rng.standard_normal(comp.shape[1])
         v /= np.linalg.norm(v)
-        assert np.linalg.norm(proj @ A @ v) >= 0.1 * np.linalg.svd(proj @ A, compute_uv=False)[
-            r - 1
-        ]
+        assert (
+            np.linalg.norm(proj @ A @ v) >= 0.1 * np.linalg.svd(proj @ A, compute_uv=False)[r - 1]
+        )
     # the convention: distinct pivot states s_j with P[s_j, j] > 0 and P[s_j, k] = 0 for
     # k > j (pivoted QR: P's pivot rows form a lower-triangular matrix)
     used: set[int] = set()
     for j in reversed(range(nh)):
-        cand = [
-            i for i in range(n) if i not in used and P[i, j] > 0 and np.all(P[i, j + 1 :] == 0)
-        ]
+        cand = [i for i in range(n) if i not in used and P[i, j] > 0 and np.all(P[i, j + 1 :] == 0)]
         assert cand, (P, j)
         used.add(cand[0])
 
@@ -218,8 +217,12 @@ def test_dependent_columns_are_refused():
     sub = ctabs.AffineSubsystem(A=-np.eye(3), B=np.eye(3), G=np.eye(3))
     with pytest.raises(InvalidArgumentError, match="independent columns") as ei:
         ctabs.synthesize_storage(
-            sub, 0.1, X=(-np.ones(3), np.ones(3)), X_hat=([-1, -1], [1, 1]),
-            P=[[1.0, 2.0], [1.0, 2.0], [0.0, 0.0]], kappa_tilde=0.5,
+            sub,
+            0.1,
+            X=(-np.ones(3), np.ones(3)),
+            X_hat=([-1, -1], [1, 1]),
+            P=[[1.0, 2.0], [1.0, 2.0], [0.0, 0.0]],
+            kappa_tilde=0.5,
         )
     assert ei.value.argument == "P"
 
@@ -322,8 +325,11 @@ def test_model_file_errors_name_the_key_and_the_shape(kw, key, words):
 
 def test_con2_failure_from_a_model_file_names_the_remedy():
     # P = I (square, the default) on the carts: Con_2 fails when the pipeline synthesizes
-    m = model(P="[[1.0, 0.0], [0.0, 1.0]]", X_hat="{ lower = [-1.0, -2.0], upper = [1.0, 2.0] }",
-              counts="[20, 20]")
+    m = model(
+        P="[[1.0, 0.0], [0.0, 1.0]]",
+        X_hat="{ lower = [-1.0, -2.0], upper = [1.0, 2.0] }",
+        counts="[20, 20]",
+    )
     with pytest.raises(ConditionError) as ei:
         ctabs.run_model(m, simulate=False)
     assert "Con_2" in str(ei.value) and "try P='auto'" in str(ei.value)
@@ -382,9 +388,7 @@ def test_example_guarantee_against_monte_carlo():
     }
     # the abstraction needs its controller: inputs are applied
     assert max(d["classes"][0]["nu_hat_sup"]) > 0
-    assert math.isclose(
-        d["classes"][0]["certificates"]["sound"]["n_hat"], 1, rel_tol=0, abs_tol=0
-    )
+    assert d["classes"][0]["certificates"]["sound"]["n_hat"] == 1
 
 
 def test_controller_with_rectangular_P_round_trips(tmp_path):

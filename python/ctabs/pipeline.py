@@ -1358,6 +1358,17 @@ def run_model(
         + "; the refined controller is the interface Eq_405a with the certificate's K, P, Q, "
         "H, F and the synthesized abstract policies"
     )
+    reduced = [c for c in classes if c.certificates[mode].n_hat < c.model.n]
+    if reduced:
+        assumptions += (
+            "; reduced-order abstractions (P is n × n̂, n̂ < n) in "
+            + ", ".join(
+                f"class {c.index} (n̂ = {c.certificates[mode].n_hat} of n = {c.model.n})"
+                for c in reduced
+            )
+            + ": the abstracted-away directions are part of the error ξ − Pξ̂ that the "
+            "closeness bound covers"
+        )
     if mode == "paper":
         assumptions = "PAPER MODE — NOT A GUARANTEE (docs/soundness.md). " + assumptions
     b = bounds[mode]
