@@ -368,6 +368,12 @@ def _main(args: argparse.Namespace) -> int:
                             f"{_fmt(cert['kappa_tilde'])}, κ = {_fmt(cert['kappa'])}, ψ = "
                             f"{_fmt(cert['psi'])}, ρ gain = {_fmt(cert['rho_gain'])}, α gain = "
                             f"{_fmt(cert['alpha_gain'])}, δ = {_fmt(c['delta'])}"
+                            + (
+                                f", reduced order: n̂ = {cert['n_hat']} of n = {cert['n']} "
+                                f"({cert['P_source']} P)"
+                                if cert.get("n_hat", 0) < cert.get("n", 0)
+                                else ""
+                            )
                         )
                     for m, err in c["certificate_errors"].items():
                         print(f"  class {i} {m}: {err}")
