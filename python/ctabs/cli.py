@@ -54,7 +54,9 @@ def _summary(res: dict[str, Any]) -> str:
     lines = [
         f"{res['model']['name']}: N = {res['model']['N']}, ε = {_fmt(g['eps'])}, "
         f"T_d = {g['horizon']}, mode = {g['mode']}",
-        f"  P_abs (abstraction, ε-deflated spec) = {_p(g['p_abs'])}, "
+        f"  P_abs (abstraction, "
+        f"{'robust labels at ε' if g.get('kind') == 'automaton' else 'ε-deflated spec'}) = "
+        f"{_p(g['p_abs'])}, "
         f"||ν̂||∞ = {_fmt(g['nu_hat_sup'])}",
     ]
     for m in ("sound", "paper"):

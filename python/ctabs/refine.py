@@ -240,9 +240,11 @@ class Controller:
         """Flat cell index of ``ξ̂`` (``n_cells`` = the sink: outside X̂)."""
         return self.abstract.state_index(self._points(x_hat, "x_hat", abstract=True))
 
-    def abstract_input(self, k: int, x_hat: Any) -> np.ndarray:
-        """``ν̂(k)`` of the policy in the cell of ``ξ̂`` (leading axes kept)."""
-        return self.abstract.abstract_input(int(k), self.abstract_state(x_hat))
+    def abstract_input(self, k: int, x_hat: Any, q: Any = None) -> np.ndarray:
+        """``ν̂(k)`` of the policy in the cell of ``ξ̂`` (leading axes kept); ``q`` the
+        automaton state for an automaton specification (ctabs.automaton.SpecMonitor)."""
+        qq = None if q is None else np.asarray(q, dtype=np.int64)
+        return self.abstract.abstract_input(int(k), self.abstract_state(x_hat), qq)
 
     def __call__(
         self,
@@ -422,7 +424,8 @@ def _controller_from(js: Path) -> Controller:
         noise_std=arr.get("noise_std"),
         D_tilde=arr.get("D_tilde"),
     )
-    if abstract.policy.ndim != 2 or abstract.policy.shape[1] != grid.n_cells + 1:
+    # ndim 3: an automaton specification's policy, the last axis the automaton state
+    if abstract.policy.ndim not in (2, 3) or abstract.policy.shape[1] != grid.n_cells + 1:
         raise InvalidArgumentError(
             f"path: the policy in {npz} has shape {abstract.policy.shape}, the grid "
             f"{grid.n_cells} cells + the sink",

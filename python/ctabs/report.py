@@ -647,6 +647,8 @@ def render_report(d: dict[str, Any]) -> str:
     spec_words = (
         "stays in its safe set"
         if g["kind"] == "safety"
+        else "is accepted by its automaton (labels read at the sampling instants)"
+        if g["kind"] == "automaton"
         else "reaches its target while staying in its safe set"
     )
     if mode == "sound":
@@ -681,7 +683,10 @@ def render_report(d: dict[str, Any]) -> str:
     else:
         add(f"Paper-mode number (NOT a guarantee, docs/soundness.md): P_abs − P_close = {_p(e2e)}.")
     add("")
-    add(f"- P_abs (abstraction, ε-deflated spec) = {_p(g['p_abs'])}: {g['p_abs_rule']}.")
+    what = "robust labels at ε" if g["kind"] == "automaton" else "ε-deflated spec"
+    add(f"- P_abs (abstraction, {what}) = {_p(g['p_abs'])}: {g['p_abs_rule']}.")
+    if g.get("automaton_rule"):
+        add(f"- Automaton: {g['automaton_rule']}.")
     meth = g.get("closeness_method", "kushner")
     add(
         f"- P_close = P(sup_k ||ζ(kτ) − ζ̂(k)||∞ ≥ ε) ≤ {_p(g['closeness_bound'])} "
@@ -822,8 +827,14 @@ def render_report(d: dict[str, Any]) -> str:
                 f"- also at every sub-step (between samples, not covered by the guarantee): "
                 f"{_ci(mc['concrete_spec_continuous'])}"
             )
+        abs_words = (
+            "the abstraction's robust labels allowed the concrete automaton run, which "
+            "accepted"
+            if g["kind"] == "automaton"
+            else "abstraction meets the deflated spec"
+        )
         add(
-            f"- abstraction meets the deflated spec: {_ci(mc['abstract_spec'])}; value "
+            f"- {abs_words}: {_ci(mc['abstract_spec'])}; value "
             f"iteration says {_p(mc['abstract_spec_formal'])}"
         )
         add(f"- some abstraction left X̂: {_ci(mc['abstract_left_X_hat'])}")
