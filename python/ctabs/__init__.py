@@ -1,6 +1,6 @@
 """ctabs: compositional finite abstractions of continuous-time stochastic networks."""
 
-from ctabs import exact
+from ctabs import automaton, exact
 from ctabs._core import __version__
 from ctabs.affine import build_affine_mdp
 from ctabs.closeness import (
@@ -41,6 +41,7 @@ from ctabs.systems import AffineSubsystem, Network
 __all__ = [
     "__version__",
     "exact",
+    "automaton",
     "CtabsError",
     "InvalidArgumentError",
     "MemoryLimitError",
