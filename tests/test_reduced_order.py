@@ -405,3 +405,62 @@ def test_controller_with_rectangular_P_round_trips(tmp_path):
     with pytest.raises(InvalidArgumentError, match="abstract state dimension") as ei:
         back(0, xi_k, np.array([0.5, 0.0]))
     assert ei.value.argument == "x_hat"
+
+
+def _independent_law(cert):
+    """Φ_i = e^{A_K τ} + Γ B F, Γ = ∫₀^τ e^{A_K s} ds and Σ_i = ∫₀^τ e^{A_K s}GGᵀe^{A_Kᵀs} ds,
+    by quadrature (independent of ctabs.exact)."""
+    from scipy.integrate import quad_vec
+    from scipy.linalg import expm
+
+    s = cert.subsystem
+    A_K = s.A + s.B @ cert.K
+    tau = cert.tau
+    Gam = quad_vec(lambda t: expm(A_K * t), 0.0, tau, epsabs=1e-14, epsrel=1e-12)[0]
+    GG = s.G @ s.G.T
+    Sig = quad_vec(
+        lambda t: expm(A_K * t) @ GG @ expm(A_K * t).T, 0.0, tau, epsabs=1e-14, epsrel=1e-12
+    )[0]
+    return expm(A_K * tau) + Gam @ s.B @ cert.F, Gam, Sig
+
+
+def test_closeness_api_with_rectangular_P_against_the_error_recursion():
+    """closeness_bound on two coupled carts with P = [1; 0]: η is stacked over the n̂_i = 1
+    abstract coordinates; the ∞-norm bound is above the Clopper–Pearson lower end of
+    samples of the error recursion e(k+1) = Φe(k) − P(ν̂ + q) + h, built here from
+    quadrature (Φ with the coupling Γ D M C2, Σ_h = Σ + P R̃R̃ᵀPᵀ) with the worst constant
+    ν̂ and uniform quantization errors q."""
+    R = 0.02
+    cert = cert_of(cart(), R_tilde=[[R]], delta=0.01)
+    net = ctabs.Network.line(cart(), 2)
+    nc = ctabs.compose(net, [cert, cert])
+    T, nu, eta = 8, 0.04, 0.02
+    Phi_i, Gam, Sig = _independent_law(cert)
+    Phi = np.kron(np.eye(2), Phi_i) + np.kron(
+        net.coupling.toarray(), Gam @ cert.subsystem.D @ cert.subsystem.C2
+    )
+    P = cert.P
+    Sh = np.kron(np.eye(2), Sig + P @ P.T * R**2)
+    L = np.linalg.cholesky(Sh)
+    rng = np.random.default_rng(7)
+    n_s = 40_000
+    e = np.zeros((n_s, 4))
+    sup = np.zeros(n_s)
+    for _ in range(T):
+        q = rng.uniform(-eta / 2, eta / 2, size=(n_s, 2))
+        u = -(nu + q)[:, :, None] * P[None, :, 0][:, None, :]  # −P(ν̂ + q) per cart
+        e = e @ Phi.T + u.reshape(n_s, 4) + rng.standard_normal((n_s, 4)) @ L.T
+        sup = np.maximum(sup, np.abs(e[:, [0, 2]]).max(axis=1))  # C1 e: the positions
+    checked = 0
+    for eps in np.quantile(sup, [0.5, 0.9, 0.99]):
+        b = ctabs.closeness_bound(
+            nc, eps, T, nu, e0=np.zeros(4), eta=[eta], method="gaussian", norm="inf"
+        )
+        far = int(np.sum(sup >= eps))
+        lo = clopper_pearson(far, n_s, 0.999)[0]
+        assert b >= lo, (eps, b, lo)
+        checked += b < 1
+    assert checked >= 1  # the bound is informative somewhere on the range
+    with pytest.raises(InvalidArgumentError, match="Σn̂_i") as ei:
+        ctabs.closeness_bound(nc, 0.3, T, nu, e0=np.zeros(4), eta=[eta] * 4, method="gaussian")
+    assert ei.value.argument == "eta"
