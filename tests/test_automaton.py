@@ -580,3 +580,62 @@ def test_robust_labels_lower_the_value_on_the_example(sequencing_run):
         v[e] = synthesize(mdp, dfa, lab, m.spec.horizon, keep="initial").initial_values()
     assert np.all(v[0.0] >= v[eps] - 1e-12)
     assert np.max(v[0.0] - v[eps]) > 0.5
+
+
+def _corridor(paths: int) -> ctabs.Model:
+    """One point mass that must run along the thin corridor K (|y| <= 0.004) to B at its
+    end: the abstraction's y is deterministic (noise on x only) and stays at 0, but the
+    concrete y wanders by its noise (G = 0.03) around it, well within any closeness ε and
+    often outside K."""
+    d = _example()
+    d["network"] = {"members": [{"template": "mass", "count": 1}]}
+    d["subsystems"]["mass"]["x0"] = [-0.8, 0.0]
+    d["abstraction"]["noise_std"] = [0.02, 0.0]
+    d["simulation"]["paths"] = paths
+    d["spec"].update(
+        horizon=20,
+        states=["run", "done", "bad"],
+        initial="run",
+        accepting=["done"],
+        transitions=[
+            {"from": "run", "guard": "B", "to": "done"},
+            {"from": "run", "guard": "!B & K", "to": "run"},
+            {"from": "run", "guard": "!B & !K", "to": "bad"},
+            {"from": "done", "guard": "true", "to": "done"},
+            {"from": "bad", "guard": "true", "to": "bad"},
+        ],
+        propositions={
+            "K": {"lower": [-1.0, -0.004], "upper": [1.0, 0.004]},
+            "B": {"lower": [0.6, -0.004], "upper": [1.0, 0.004]},
+        },
+    )
+    return ctabs.modelfile.parse_model(d, "corridor.toml")
+
+
+def test_negative_control_exact_labels_overclaim(monkeypatch):
+    """Sized negative control: the same pipeline with the labels taken exactly on the
+    abstraction (ε = 0 instead of the closeness ε) claims P_abs − P_close ≈ 1 on the
+    corridor, and the closed-loop Monte Carlo (2000 paths) contradicts it by far (the
+    concrete run stays in K about 3 % of the time). With the robust labels the claim is 0
+    (K is thinner than 2ε: never robustly TRUE), which the Monte Carlo does not contradict."""
+    m = _corridor(2000)
+    robust = ctabs.run_model(m, paths=2000, seed=3).data
+    g, mc = robust["guarantee"], robust["monte_carlo"]
+    assert g["p_abs"] == 0.0 and g["end_to_end_lower"] == 0.0
+    assert mc["concrete_spec"]["ci95"][0] >= g["end_to_end_lower"]
+
+    import ctabs.automaton as aut
+
+    original = aut.solve_model_class
+
+    def exact_labels(mdp, y, automaton, props, eps, T, inputs):
+        return original(mdp, y, automaton, props, 0.0, T, inputs)
+
+    monkeypatch.setattr(aut, "solve_model_class", exact_labels)
+    naive = ctabs.run_model(m, paths=2000, seed=3).data
+    g, mc = naive["guarantee"], naive["monte_carlo"]
+    assert g["eps"] == robust["guarantee"]["eps"]
+    assert g["end_to_end_lower"] > 0.99
+    # the concrete outputs stay ε-close on every path: the closeness bound is not the issue
+    assert mc["closeness"]["successes"] == mc["paths"]
+    assert mc["concrete_spec"]["ci95"][1] < 0.1 < g["end_to_end_lower"]
