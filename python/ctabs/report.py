@@ -828,8 +828,7 @@ def render_report(d: dict[str, Any]) -> str:
                 f"{_ci(mc['concrete_spec_continuous'])}"
             )
         abs_words = (
-            "the abstraction's robust labels allowed the concrete automaton run, which "
-            "accepted"
+            "the abstraction's robust labels allowed the concrete automaton run, which accepted"
             if g["kind"] == "automaton"
             else "abstraction meets the deflated spec"
         )
