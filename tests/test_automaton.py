@@ -639,3 +639,32 @@ def test_negative_control_exact_labels_overclaim(monkeypatch):
     # the concrete outputs stay ε-close on every path: the closeness bound is not the issue
     assert mc["closeness"]["successes"] == mc["paths"]
     assert mc["concrete_spec"]["ci95"][1] < 0.1 < g["end_to_end_lower"]
+
+
+def test_cli_runs_an_automaton_model(tmp_path, capsys):
+    from ctabs.cli import main
+
+    out = tmp_path / "seq"
+    rc = main(["run", str(EXAMPLE), "--out", str(out), "--paths", "300", "--quiet"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "robust labels at ε" in text and "automaton labels robust at ε" in text
+    import json
+
+    d = json.loads((out / "results.json").read_text())
+    assert d["guarantee"]["kind"] == "automaton"
+    report = (out / "report.md").read_text()
+    assert "is accepted by its automaton" in report
+    # the saved controllers load back with their automaton-state policies
+    ctrl = ctabs.load_controllers(out / "controllers")[0]
+    assert ctrl.abstract.policy.shape == (40, 41 * 41 + 1, 4)
+    with pytest.raises(ctabs.InvalidArgumentError) as e:
+        ctrl.abstract_input(0, np.array([0.0, -0.8]))
+    assert e.value.argument == "q"
+    assert ctrl.abstract_input(0, np.array([0.0, -0.8]), 0).shape == (2,)
+
+
+def test_export_refuses_automaton_models(tmp_path):
+    with pytest.raises(ctabs.InvalidArgumentError) as e:
+        ctabs.export_model(ctabs.load_model(EXAMPLE), tmp_path)
+    assert e.value.argument == "model" and "product_mdp" in str(e.value)
