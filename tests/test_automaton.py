@@ -67,6 +67,8 @@ def test_guard_truth_tables(text, truth):
         ("a + b", "unexpected '+'"),
         ("__import__('os')", "at position 11"),
         ("", "end"),
+        ("!" * 5000 + "a", "nested"),  # refused, not a RecursionError
+        ("(" * 150 + "a" + ")" * 150, "nested"),
     ],
 )
 def test_guard_errors_name_the_guard(text, why):

@@ -254,12 +254,17 @@ def parse_guard(text: str, names: Sequence[str], where: str = "guard") -> Guard:
         kind, s, p = t
         if s == "!":
             i += 1
-            return ("not", unary())
+            depth += 1
+            if depth > 100:
+                raise fail("more than 100 nested negations and parentheses")
+            g = ("not", unary())
+            depth -= 1
+            return g
         if s == "(":
             i += 1
             depth += 1
             if depth > 100:
-                raise fail("parentheses nested deeper than 100")
+                raise fail("more than 100 nested negations and parentheses")
             g = expr()
             t = peek()
             if t is None or t[1] != ")":
@@ -904,10 +909,11 @@ def product_mdp(
     lens = np.diff(ip)
     # rows of (x, q): the rows of x, once per q, x-major
     n_rows_x = np.diff(rg)
-    row_src = np.concatenate([np.tile(np.arange(rg[x], rg[x + 1]), nq) for x in range(n)]).astype(
-        np.int64
-    )
-    q_of_row = np.concatenate([np.repeat(np.arange(nq), n_rows_x[x]) for x in range(n)])
+    per_x = n_rows_x * nq
+    x_of = np.repeat(np.arange(n), per_x)
+    off = np.arange(int(per_x.sum())) - np.repeat(np.cumsum(per_x) - per_x, per_x)
+    q_of_row = off // n_rows_x[x_of]
+    row_src = rg[:-1][x_of] + off % n_rows_x[x_of]
     rlen = lens[row_src]
     starts = np.repeat(ip[row_src], rlen)
     offs = np.arange(int(rlen.sum())) - np.repeat(np.cumsum(rlen) - rlen, rlen)

@@ -875,6 +875,8 @@ def _automaton(ctx: _Ctx, spec_t: dict[str, Any]) -> AutomatonOptions:
     tr = spec_t["transitions"]
     if not isinstance(tr, list) or not tr:
         raise ctx.fail("spec.transitions", "must be a non-empty array of tables {from, guard, to}")
+    if len(tr) > 10_000:
+        raise ctx.fail("spec.transitions", f"{len(tr)} transitions is too many (at most 10000)")
     trans: list[tuple[str, str, str]] = []
     for i, t in enumerate(tr):
         k = f"spec.transitions[{i}]"
