@@ -257,7 +257,7 @@ members = [{ template = "cart", count = 2 }]
 coupling = { kind = "line", weight = 1.0 }
 [abstraction]
 counts = COUNTS
-inputs = { max = [0.04] }
+inputs = { max = [INPUTS] }
 noise_std = [0.02]
 [certificate]
 P = PVALUE
@@ -265,7 +265,7 @@ k_max = 30.0
 F = 0
 [spec]
 safe = { lower = [-1.0], upper = [1.0] }
-horizon = 8
+horizon = HORIZON
 eps = EPS
 [simulation]
 paths = PATHS
@@ -280,6 +280,8 @@ def model_text(
     counts="[101]",
     eps="0.25",
     paths="3000",
+    inputs="0.04",
+    horizon="8",
 ):
     return (
         MODEL.replace("PVALUE", P)
@@ -287,6 +289,8 @@ def model_text(
         .replace("COUNTS", counts)
         .replace("EPS", eps)
         .replace("PATHS", paths)
+        .replace("INPUTS", inputs)
+        .replace("HORIZON", horizon)
     )
 
 
@@ -343,25 +347,34 @@ def _cp_low(successes, n, conf):
 
 
 def test_exact_law_with_rectangular_P_against_the_closed_loop():
-    """The sound closeness bound of the exact law (ε-curve, ∞-norm) is above the lower end
-    of simultaneous Clopper–Pearson intervals of the simulated P(sup ‖ζ − ζ̂‖ ≥ ε), at
-    every ε; and it is not vacuous at the model's ε. A bug in any n̂-dimensional piece
-    (the error's −P(ν̂ + q), Σ_h = Σ + P R̃R̃ᵀPᵀ, e(0) = ξ(0) − Pξ̂(0)) that lowers the
-    bound would show here: the noise and quantization terms dominate."""
-    d = ctabs.run_model(model(paths="4000"), seed=3).to_dict()
-    g = d["guarantee"]
+    """The sound closeness bounds (2-norm and ∞-norm events) along the ε-curve are above the
+    lower ends of simultaneous Clopper–Pearson intervals of the simulated closed loop
+    (simulate.py: exact discretization of the SDE with the interface Eq_405a) at every ε.
+
+    The design makes the check powerful: no abstract inputs, a fine grid (δ = 0.001) and a
+    short horizon, so the error is nearly Gaussian (concrete noise G and the abstraction's
+    R̃ mapped by P) and the union bound over 3 steps is close to the truth. A bug in an
+    n̂-dimensional piece (Σ_h = Σ + P R̃R̃ᵀPᵀ, e(0) = ξ(0) − Pξ̂(0), Ĉ1 = C1 P) that made the
+    bound 2.5× too small would fail here."""
+    d = ctabs.run_model(
+        model(paths="20000", inputs="0.0", horizon="3", counts="[1010]", eps="0.15"), seed=3
+    ).to_dict()
     assert d["classes"][0]["reduced_order"]["n_hat"] == 1
-    assert g["closeness_method"] == "gaussian_inf" and g["closeness_bound"] < 0.5
+    assert d["classes"][0]["delta"] == pytest.approx(0.001, abs=1e-15)
     cv = d["bound_curve"]
     n = d["monte_carlo"]["paths"]
     eps = np.asarray(cv["eps"])
-    k = np.rint(np.asarray(cv["mc"]) * n).astype(int)
-    conf = 1 - 0.05 / eps.size  # Bonferroni over the grid
-    lo = np.array([_cp_low(x, n, conf) for x in k])
-    bound = np.asarray(cv["sound"])
-    assert np.all(bound >= lo), (eps[bound < lo], bound[bound < lo], lo[bound < lo])
-    # the check has power: somewhere on the curve the simulation sees errors above ε
-    assert np.any(lo > 0.05)
+    conf = 1 - 0.05 / (2 * eps.size)  # Bonferroni over the grid and the two events
+    ratios = []
+    for bound_key, mc_key in (("sound", "mc"), ("sound_inf", "mc_inf")):
+        k = np.rint(np.asarray(cv[mc_key]) * n).astype(int)
+        lo = np.array([_cp_low(x, n, conf) for x in k])
+        bound = np.asarray(cv[bound_key])
+        bad = bound < lo
+        assert not bad.any(), (bound_key, eps[bad], bound[bad], lo[bad])
+        ok = (bound < 1) & (lo > 0)
+        ratios.append(float(np.min(bound[ok] / lo[ok])))
+    assert min(ratios) <= 2.5, ratios
 
 
 def test_example_guarantee_against_monte_carlo():
@@ -424,43 +437,62 @@ def _independent_law(cert):
     return expm(A_K * tau) + Gam @ s.B @ cert.F, Gam, Sig
 
 
-def test_closeness_api_with_rectangular_P_against_the_error_recursion():
-    """closeness_bound on two coupled carts with P = [1; 0]: η is stacked over the n̂_i = 1
-    abstract coordinates; the ∞-norm bound is above the Clopper–Pearson lower end of
-    samples of the error recursion e(k+1) = Φe(k) − P(ν̂ + q) + h, built here from
-    quadrature (Φ with the coupling Γ D M C2, Σ_h = Σ + P R̃R̃ᵀPᵀ) with the worst constant
-    ν̂ and uniform quantization errors q."""
-    R = 0.02
-    cert = cert_of(cart(), R_tilde=[[R]], delta=0.01)
-    net = ctabs.Network.line(cart(), 2)
-    nc = ctabs.compose(net, [cert, cert])
-    T, nu, eta = 8, 0.04, 0.02
+def _recursion_sup(cert, net, T, nu, eta, R, n_s, seed):
+    """Samples of sup_k ‖C1 e_k‖∞ of the error recursion e(k+1) = Φe(k) − P(ν̂ + q) + h,
+    built from quadrature (Φ with the coupling Γ D M C2, Σ_h = Σ + P R̃R̃ᵀPᵀ), with the
+    constant ν̂ = nu and uniform quantization errors q ∈ [−η/2, η/2]."""
     Phi_i, Gam, Sig = _independent_law(cert)
-    Phi = np.kron(np.eye(2), Phi_i) + np.kron(
+    N = net.n_subsystems
+    Phi = np.kron(np.eye(N), Phi_i) + np.kron(
         net.coupling.toarray(), Gam @ cert.subsystem.D @ cert.subsystem.C2
     )
     P = cert.P
-    Sh = np.kron(np.eye(2), Sig + P @ P.T * R**2)
-    L = np.linalg.cholesky(Sh)
-    rng = np.random.default_rng(7)
-    n_s = 40_000
-    e = np.zeros((n_s, 4))
+    L = np.linalg.cholesky(np.kron(np.eye(N), Sig + P @ P.T * R**2))
+    rng = np.random.default_rng(seed)
+    e = np.zeros((n_s, 2 * N))
     sup = np.zeros(n_s)
     for _ in range(T):
-        q = rng.uniform(-eta / 2, eta / 2, size=(n_s, 2))
-        u = -(nu + q)[:, :, None] * P[None, :, 0][:, None, :]  # −P(ν̂ + q) per cart
-        e = e @ Phi.T + u.reshape(n_s, 4) + rng.standard_normal((n_s, 4)) @ L.T
-        sup = np.maximum(sup, np.abs(e[:, [0, 2]]).max(axis=1))  # C1 e: the positions
-    checked = 0
+        q = rng.uniform(-eta / 2, eta / 2, size=(n_s, N)) if eta else np.zeros((n_s, N))
+        u = -((nu + q)[:, :, None] * P[:, 0][None, None, :]).reshape(n_s, 2 * N)
+        e = e @ Phi.T + u + rng.standard_normal((n_s, 2 * N)) @ L.T
+        sup = np.maximum(sup, np.abs(e[:, 0::2]).max(axis=1))  # C1 e: the positions
+    return sup
+
+
+def test_closeness_api_with_rectangular_P_against_the_error_recursion():
+    """closeness_bound on two coupled carts with P = [1; 0] against samples of the error
+    recursion built independently (quadrature), with 99.9 % Clopper–Pearson intervals.
+
+    Without ν̂ and quantization the error is Gaussian and the ∞-norm bound is a union over
+    T·N = 4 events, so it lies between the probability and 4 times it: a bound off by a
+    factor beyond that either way fails. With ν̂ and q (η stacked over the n̂_i = 1
+    abstract coordinates) it must stay above the samples."""
+    R = 0.02
+    net = ctabs.Network.line(cart(), 2)
+    cert = cert_of(cart(), R_tilde=[[R]])
+    nc = ctabs.compose(net, [cert, cert])
+    T, n_s = 2, 200_000
+    sup = _recursion_sup(cert, net, T, 0.0, 0.0, R, n_s, seed=7)
+    for eps in np.quantile(sup, [0.9, 0.99, 0.999]):
+        b = ctabs.closeness_bound(
+            nc, eps, T, 0.0, e0=np.zeros(4), eta=[0.0], method="gaussian", norm="inf"
+        )
+        lo, hi = clopper_pearson(int(np.sum(sup >= eps)), n_s, 0.999)
+        assert lo <= b <= 4 * hi, (eps, b, lo, hi)
+
+    cert = cert_of(cart(), R_tilde=[[R]], delta=0.01)
+    nc = ctabs.compose(net, [cert, cert])
+    T, nu, eta, n_s = 8, 0.04, 0.02, 40_000
+    sup = _recursion_sup(cert, net, T, nu, eta, R, n_s, seed=8)
+    informative = 0
     for eps in np.quantile(sup, [0.5, 0.9, 0.99]):
         b = ctabs.closeness_bound(
             nc, eps, T, nu, e0=np.zeros(4), eta=[eta], method="gaussian", norm="inf"
         )
-        far = int(np.sum(sup >= eps))
-        lo = clopper_pearson(far, n_s, 0.999)[0]
+        lo = clopper_pearson(int(np.sum(sup >= eps)), n_s, 0.999)[0]
         assert b >= lo, (eps, b, lo)
-        checked += b < 1
-    assert checked >= 1  # the bound is informative somewhere on the range
+        informative += b < 1
+    assert informative >= 1
     with pytest.raises(InvalidArgumentError, match="Σn̂_i") as ei:
         ctabs.closeness_bound(nc, 0.3, T, nu, e0=np.zeros(4), eta=[eta] * 4, method="gaussian")
     assert ei.value.argument == "eta"
