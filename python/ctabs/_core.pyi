@@ -16,6 +16,9 @@ __all__ = [
     "build_affine_kernel",
     "structured_plan",
     "structured_value_iteration",
+    "build_correlated_kernel",
+    "correlated_structured_plan",
+    "correlated_value_iteration",
 ]
 __version__: str
 
@@ -116,3 +119,37 @@ def build_affine_kernel(
     cutoff: float,
     memory_limit: int,
 ) -> dict[str, Any]: ...
+def build_correlated_kernel(
+    lower: NDArray[np.float64],
+    upper: NDArray[np.float64],
+    counts: NDArray[np.uint64],
+    shifts: NDArray[np.float64],
+    cov: NDArray[np.float64],
+    cutoff: float,
+    n_internal: int,
+    memory_limit: int,
+    materialize: bool,
+) -> dict[str, Any]: ...
+def correlated_structured_plan(
+    lower: NDArray[np.float64],
+    upper: NDArray[np.float64],
+    counts: NDArray[np.uint64],
+    shifts: NDArray[np.float64],
+    cov: NDArray[np.float64],
+    cutoff: float,
+    n_internal: int,
+) -> dict[str, int]: ...
+def correlated_value_iteration(
+    lower: NDArray[np.float64],
+    upper: NDArray[np.float64],
+    counts: NDArray[np.uint64],
+    shifts: NDArray[np.float64],
+    cov: NDArray[np.float64],
+    cutoff: float,
+    n_internal: int,
+    safe: NDArray[np.bool_],
+    target: NDArray[np.bool_] | None,
+    horizon: int,
+    keep_all: bool = True,
+    memory_limit: int = ...,
+) -> tuple[NDArray[np.float64], NDArray[np.unsignedinteger]]: ...

@@ -16,6 +16,12 @@ sharing is accepted only after checking every real row against its directly comp
 counterpart, so both engines agree to 1e-12 (the differences are the few-ulp rounding of
 the cell centres).
 
+With correlated noise (``structure.noise_cov`` set) the stencil is not separable: a
+Bellman step is one dense d-dimensional stencil correlation per distinct fractional
+offset (the stencils of ``build_mdp``'s kernel, computed once per call), then the same
+max over inputs; the values agree with the stored kernel's to 1e-12 and the policies
+are identical.
+
 ``ctabs.safety`` / ``ctabs.reach_avoid`` call :func:`applies` and :func:`value_iteration`
 when ``engine="structured"``, and for ``engine="auto"`` whenever :func:`applies` holds.
 """
@@ -49,6 +55,10 @@ def applies(structure: Any) -> bool:
         return False
     if grid is None or shifts.ndim != 2 or shifts.shape[1] != grid.dim:
         return False
+    cov = getattr(structure, "noise_cov", None)
+    if cov is not None:
+        c = np.asarray(cov, dtype=float)
+        return bool(c.shape == (grid.dim, grid.dim) and np.all(np.isfinite(c)))
     return bool(sigma.shape == (grid.dim,) and np.all(np.isfinite(sigma)) and np.all(sigma >= 0))
 
 
@@ -82,10 +92,23 @@ def _args(structure: Any) -> _Args:
     )
 
 
+def _noise(args: _Args, structure: Any) -> tuple[Any, ...]:
+    """The core's arguments with the covariance in place of ``noise_std`` when the noise
+    is correlated."""
+    cov = getattr(structure, "noise_cov", None)
+    if cov is None:
+        return args
+    return (*args[:4], np.ascontiguousarray(cov, dtype=float), *args[5:])
+
+
 def plan_info(structure: Any) -> dict[str, int]:
-    """The engine's plan: ``n_classes`` (distinct separable stencils after whole-cell
-    sharing), ``working_bytes`` (memory besides the outputs), ``n_cells``."""
-    return dict(_core.structured_plan(*_args(structure)))
+    """The engine's plan: ``n_classes`` (distinct stencils: separable ones after
+    whole-cell sharing, or the correlated ones), ``working_bytes`` (memory besides the
+    outputs), ``n_cells``."""
+    args = _args(structure)
+    if getattr(structure, "noise_cov", None) is not None:
+        return dict(_core.correlated_structured_plan(*_noise(args, structure)))
+    return dict(_core.structured_plan(*args))
 
 
 def _mask(m: Any, n_states: int, name: str) -> NDArray[np.bool_]:
@@ -156,7 +179,17 @@ def value_iteration(
         limit = int(default_memory_limit())
     else:
         limit = int(memory_limit)
-    values, policy = _core.structured_value_iteration(
-        *args, s, t, int(horizon), keep_all=keep_values == "all", memory_limit=limit
+    run = (
+        _core.structured_value_iteration
+        if getattr(structure, "noise_cov", None) is None
+        else _core.correlated_value_iteration
+    )
+    values, policy = run(
+        *_noise(args, structure),
+        s,
+        t,
+        int(horizon),
+        keep_all=keep_values == "all",
+        memory_limit=limit,
     )
     return values, policy

@@ -66,7 +66,7 @@ def _memory_limit(memory_limit: object) -> int:
 
 @dataclass(frozen=True, eq=False)
 class ShiftStructure:
-    """The data of a shift-form abstraction ``Π(x + ν̂ + D̃ŵ + R̃ς)`` with diagonal noise.
+    """The data of a shift-form abstraction ``Π(x + ν̂ + D̃ŵ + R̃ς)``.
 
     Enough to rebuild any kernel row, and all the structured engine needs: the kernel is
     shift-invariant (docs/method.md §2), so one stencil per input shift serves every row.
@@ -83,6 +83,9 @@ class ShiftStructure:
         Internal inputs ŵ (adversarial: max over ν̂ of min over ŵ).
     cutoff : float
         Truncation threshold on each axis's 1-D cell probabilities.
+    noise_cov : ndarray, shape (dim, dim), or None
+        The covariance ``R̃R̃ᵀ`` when it is not diagonal (correlated noise: the kernel's
+        stencil is non-separable, docs/method.md "Correlated noise"); None otherwise.
     """
 
     grid: Grid
@@ -91,6 +94,7 @@ class ShiftStructure:
     D_tilde: NDArray[np.float64] | None
     w_points: NDArray[np.float64] | None
     cutoff: float
+    noise_cov: NDArray[np.float64] | None = None
 
     @property
     def n_inputs(self) -> int:
@@ -763,8 +767,11 @@ def build_mdp(
     noise_std : float or array_like, shape (dim,), optional
         Per-axis standard deviation of ``R̃ς``; 0 on an axis = deterministic there.
     R_tilde : array_like, shape (dim, r), optional
-        Alternative to ``noise_std``. ``R̃R̃ᵀ`` must be diagonal (a correlated Gaussian's
-        rectangle probabilities are not supported: refused).
+        Alternative to ``noise_std``. A non-diagonal ``R̃R̃ᵀ`` (correlated noise) is
+        integrated as rectangle probabilities of a correlated Gaussian, each a lower
+        bound (its stated error, at most about 1e-14, subtracted; the rest of the row
+        goes to the sink), for blocks of at most 3 mutually correlated axes; a larger
+        block is refused. See docs/method.md "Correlated noise".
     D_tilde : array_like, shape (dim, p), optional
     w_points : array_like, shape (n_w, p), optional
         Internal inputs ŵ, adversarial (max over ν̂ of min over ŵ). Give both or neither.
@@ -794,6 +801,7 @@ def build_mdp(
     u = as_matrix(inputs, "inputs", dim)
     if noise_std is not None and R_tilde is not None:
         raise InvalidArgumentError("give at most one of `noise_std` and `R_tilde`", "R_tilde")
+    noise_cov: NDArray[np.float64] | None = None
     if R_tilde is not None:
         # A scalar r means R̃ = r·I.
         R = as_matrix(_eye_if_scalar(R_tilde, dim, "R_tilde"), "R_tilde")
@@ -803,16 +811,10 @@ def build_mdp(
         d = np.sqrt(np.diag(cov))
         off = np.abs(cov - np.diag(np.diag(cov)))
         scale = np.outer(d, d)
-        bad = np.argwhere(off > _CORRELATION_TOL * scale)
-        if bad.size:
-            i, j = (int(v) for v in bad[0])
-            raise InvalidArgumentError(
-                f"R_tilde: the covariance R_tilde R_tilde^T is not diagonal (entry [{i}, {j}] "
-                f"= {float(cov[i, j])!r}); correlated noise needs rectangle probabilities of a "
-                "correlated Gaussian, which ctabs does not compute yet (transform the state "
-                "coordinates so the noise is uncorrelated)",
-                "R_tilde",
-            )
+        if not np.all(np.isfinite(cov)):
+            raise InvalidArgumentError("R_tilde: R_tilde R_tilde^T is not finite", "R_tilde")
+        if np.any(off > _CORRELATION_TOL * scale):
+            noise_cov = np.ascontiguousarray((cov + cov.T) / 2)
         sigma = d
     elif noise_std is not None:
         sigma = as_vector(noise_std, "noise_std", dim)
@@ -856,17 +858,30 @@ def build_mdp(
     if not np.all(np.isfinite(shifts)):
         raise InvalidArgumentError("inputs: ν̂ + D̃ŵ overflows to a non-finite shift", "inputs")
     n_w = 1 if W is None else W.shape[0]
-    out = _core.build_kernel(
-        np.ascontiguousarray(grid.lower),
-        np.ascontiguousarray(grid.upper),
-        np.ascontiguousarray(grid.counts, dtype=np.uint64),
-        shifts,
-        np.ascontiguousarray(sigma),
-        cut,
-        n_w,
-        limit,
-        bool(materialize),
-    )
+    if noise_cov is not None:
+        out = _core.build_correlated_kernel(
+            np.ascontiguousarray(grid.lower),
+            np.ascontiguousarray(grid.upper),
+            np.ascontiguousarray(grid.counts, dtype=np.uint64),
+            shifts,
+            noise_cov,
+            cut,
+            n_w,
+            limit,
+            bool(materialize),
+        )
+    else:
+        out = _core.build_kernel(
+            np.ascontiguousarray(grid.lower),
+            np.ascontiguousarray(grid.upper),
+            np.ascontiguousarray(grid.counts, dtype=np.uint64),
+            shifts,
+            np.ascontiguousarray(sigma),
+            cut,
+            n_w,
+            limit,
+            bool(materialize),
+        )
     structure = ShiftStructure(
         grid=grid,
         inputs=_readonly(u.copy()),
@@ -874,6 +889,7 @@ def build_mdp(
         D_tilde=None if Dt is None else _readonly(Dt.copy()),
         w_points=None if W is None else _readonly(W.copy()),
         cutoff=cut,
+        noise_cov=None if noise_cov is None else _readonly(noise_cov.copy()),
     )
     return FiniteMDP(
         n_states=out["n_states"],

@@ -8,8 +8,10 @@ pub mod grid;
 pub mod interval;
 pub mod kernel;
 pub mod mdp;
+pub mod mvn;
 pub mod normal;
 pub mod sparse;
+pub mod stencil;
 pub mod structured;
 pub mod vi;
 

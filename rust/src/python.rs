@@ -462,6 +462,7 @@ fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(structured_plan, m)?)?;
     m.add_function(wrap_pyfunction!(structured_value_iteration, m)?)?;
     m.add_function(wrap_pyfunction!(build_affine_kernel, m)?)?;
+    add_correlated(m)?;
     Ok(())
 }
 
@@ -695,4 +696,236 @@ fn build_affine_kernel<'py>(
         .detach(|| crate::affine::build(&spec, memory_limit))
         .map_err(|e| to_pyerr(py, e))?;
     kernel_dict(py, &st, Some(mdp))
+}
+
+// ==== correlated noise (stencil.rs) ====
+
+#[allow(clippy::too_many_arguments)]
+fn corr_plan_of(
+    py: Python<'_>,
+    lower: &PyReadonlyArray1<'_, f64>,
+    upper: &PyReadonlyArray1<'_, f64>,
+    counts: &PyReadonlyArray1<'_, u64>,
+    shifts: &PyReadonlyArray2<'_, f64>,
+    cov: &PyReadonlyArray2<'_, f64>,
+    cutoff: f64,
+    n_internal: usize,
+    memory_limit: u64,
+) -> PyResult<crate::stencil::CorrPlan> {
+    let grid = grid_of(py, lower, upper, counts)?;
+    let d = grid.dim();
+    if shifts.shape()[1] != d {
+        return Err(to_pyerr(
+            py,
+            CoreError::invalid(
+                "inputs",
+                format!(
+                    "shifts have {} coordinates, the grid {d}",
+                    shifts.shape()[1]
+                ),
+            ),
+        ));
+    }
+    if cov.shape() != [d, d] {
+        return Err(to_pyerr(
+            py,
+            CoreError::invalid("R_tilde", format!("need a {d} x {d} covariance")),
+        ));
+    }
+    let spec = crate::stencil::CorrSpec {
+        grid: &grid,
+        shifts: slice(shifts, "shifts")?,
+        cov: slice(cov, "R_tilde")?,
+        cutoff,
+        n_internal,
+    };
+    py.detach(|| crate::stencil::CorrPlan::new(&spec, memory_limit))
+        .map_err(|e| to_pyerr(py, e))
+}
+
+/// Builds (or, with `materialize=False`, only plans) the correlated-noise kernel; `cov`
+/// is `R̃R̃ᵀ` (dim × dim). Returns a dict like `build_kernel`.
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn build_correlated_kernel<'py>(
+    py: Python<'py>,
+    lower: PyReadonlyArray1<'py, f64>,
+    upper: PyReadonlyArray1<'py, f64>,
+    counts: PyReadonlyArray1<'py, u64>,
+    shifts: PyReadonlyArray2<'py, f64>,
+    cov: PyReadonlyArray2<'py, f64>,
+    cutoff: f64,
+    n_internal: usize,
+    memory_limit: u64,
+    materialize: bool,
+) -> PyResult<Bound<'py, PyDict>> {
+    let plan = corr_plan_of(
+        py,
+        &lower,
+        &upper,
+        &counts,
+        &shifts,
+        &cov,
+        cutoff,
+        n_internal,
+        memory_limit,
+    )?;
+    let m = if materialize {
+        Some(
+            py.detach(|| plan.materialize(memory_limit))
+                .map_err(|e| to_pyerr(py, e))?,
+        )
+    } else {
+        None
+    };
+    kernel_dict(py, &plan.stats, m)
+}
+
+/// Plans the correlated structured engine: `{n_classes, working_bytes, n_cells}`.
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn correlated_structured_plan<'py>(
+    py: Python<'py>,
+    lower: PyReadonlyArray1<'py, f64>,
+    upper: PyReadonlyArray1<'py, f64>,
+    counts: PyReadonlyArray1<'py, u64>,
+    shifts: PyReadonlyArray2<'py, f64>,
+    cov: PyReadonlyArray2<'py, f64>,
+    cutoff: f64,
+    n_internal: usize,
+) -> PyResult<Bound<'py, PyDict>> {
+    let plan = corr_plan_of(
+        py,
+        &lower,
+        &upper,
+        &counts,
+        &shifts,
+        &cov,
+        cutoff,
+        n_internal,
+        u64::MAX,
+    )?;
+    let d = PyDict::new(py);
+    d.set_item("n_classes", plan.stencils.len())?;
+    d.set_item("working_bytes", plan.working_bytes())?;
+    d.set_item("n_cells", plan.n_cells)?;
+    Ok(d)
+}
+
+fn run_correlated<'py, P: PolicyInt + numpy::Element>(
+    py: Python<'py>,
+    plan: &crate::stencil::CorrPlan,
+    safe: &[bool],
+    target: Option<&[bool]>,
+    horizon: usize,
+    keep_all: bool,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let n = plan.n_cells + 1;
+    let rows = if keep_all { horizon + 1 } else { 1 };
+    let what = "the structured value iteration's outputs";
+    let err = |e| to_pyerr(py, e);
+    let too_big = || {
+        err(CoreError::AllocationFailed {
+            bytes: u64::MAX,
+            what: what.into(),
+        })
+    };
+    let mut values =
+        try_filled(rows.checked_mul(n).ok_or_else(too_big)?, 0.0f64, what).map_err(err)?;
+    let mut policy = try_filled(
+        horizon.checked_mul(n).ok_or_else(too_big)?,
+        P::default(),
+        what,
+    )
+    .map_err(err)?;
+    detach_cancellable(py, |cancel| {
+        plan.run(
+            safe,
+            target,
+            horizon,
+            &mut values,
+            keep_all,
+            &mut policy,
+            cancel,
+        )
+    })?;
+    let v = PyArray1::from_vec(py, values).reshape([rows, n])?;
+    let p = PyArray1::from_vec(py, policy).reshape([horizon, n])?;
+    Ok((v.into_any(), p.into_any()))
+}
+
+/// Structured value iteration with correlated noise (dense non-separable stencils, no
+/// stored kernel). Arguments and results as `structured_value_iteration`, with `cov`
+/// (`R̃R̃ᵀ`, dim × dim) in place of `sigma`.
+#[pyfunction]
+#[pyo3(signature = (lower, upper, counts, shifts, cov, cutoff, n_internal, safe, target, horizon, keep_all=true, memory_limit=u64::MAX))]
+#[allow(clippy::too_many_arguments)]
+fn correlated_value_iteration<'py>(
+    py: Python<'py>,
+    lower: PyReadonlyArray1<'py, f64>,
+    upper: PyReadonlyArray1<'py, f64>,
+    counts: PyReadonlyArray1<'py, u64>,
+    shifts: PyReadonlyArray2<'py, f64>,
+    cov: PyReadonlyArray2<'py, f64>,
+    cutoff: f64,
+    n_internal: usize,
+    safe: PyReadonlyArray1<'py, bool>,
+    target: Option<PyReadonlyArray1<'py, bool>>,
+    horizon: usize,
+    keep_all: bool,
+    memory_limit: u64,
+) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+    let plan = corr_plan_of(
+        py,
+        &lower,
+        &upper,
+        &counts,
+        &shifts,
+        &cov,
+        cutoff,
+        n_internal,
+        memory_limit,
+    )?;
+    let n = plan.n_cells as u64 + 1;
+    let n_u = plan.n_choices / plan.n_internal;
+    let pol_bytes: u64 = if n_u <= 1 << 8 {
+        1
+    } else if n_u <= 1 << 16 {
+        2
+    } else {
+        4
+    };
+    let rows = if keep_all {
+        (horizon as u64).saturating_add(1)
+    } else {
+        1
+    };
+    let need = rows
+        .saturating_mul(n)
+        .saturating_mul(8)
+        .saturating_add((horizon as u64).saturating_mul(n).saturating_mul(pol_bytes))
+        .saturating_add(plan.working_bytes());
+    CoreError::check_limit(need, memory_limit, || {
+        format!(
+            "structured value iteration with correlated noise ({} stencils, horizon {horizon})",
+            plan.stencils.len()
+        )
+    })
+    .map_err(|e| to_pyerr(py, e))?;
+    let safe = slice(&safe, "safe")?;
+    let target = opt_slice(&target, "target")?;
+    if n_u <= 1 << 8 {
+        run_correlated::<u8>(py, &plan, safe, target, horizon, keep_all)
+    } else if n_u <= 1 << 16 {
+        run_correlated::<u16>(py, &plan, safe, target, horizon, keep_all)
+    } else {
+        run_correlated::<u32>(py, &plan, safe, target, horizon, keep_all)
+    }
+}
+
+fn add_correlated(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_function(wrap_pyfunction!(build_correlated_kernel, m)?)?;
+    m.add_function(wrap_pyfunction!(correlated_structured_plan, m)?)?;
+    m.add_function(wrap_pyfunction!(correlated_value_iteration, m)?)?;
+    Ok(())
 }
