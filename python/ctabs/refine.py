@@ -313,13 +313,15 @@ class Controller:
         *,
         w_hat: Any = None,
         rng: np.random.Generator | None = None,
+        q: Any = None,
     ) -> np.ndarray:
         """ξ̂(k+1) = Π(ξ̂ + ν̂(k) + D̃ŵ + R̃ς) (``Eq:1``); outside X̂ the point is kept
         unquantized (the abstraction is in its sink). ``rng`` draws ς when the
         abstraction has noise, ``w_hat`` is ŵ(k) when it has internal inputs (each
-        required then)."""
+        required then); ``q`` is the automaton state for an automaton specification (the
+        state the concrete outputs drive, ctabs.automaton.SpecMonitor)."""
         xh = self._points(x_hat, "x_hat", abstract=True)
-        nxt = xh + self.abstract_input(k, xh)
+        nxt = xh + self.abstract_input(k, xh, q)
         a = self.abstract
         if a.D_tilde is not None:
             if w_hat is None:
