@@ -93,6 +93,7 @@ def test_auto_P_of_fully_actuated_systems_is_the_identity(seed):
         kappa_tilde=3.0,
     )
     assert np.array_equal(cert.P, np.eye(n)) and cert.P_source == "auto"
+    assert cert.abstracted_away().shape == (n, 0) and "reduced-order" not in cert.assumptions()
 
 
 def _known_null_space(rng, n, m, r):
@@ -159,10 +160,19 @@ def test_given_rectangular_P_equals_auto():
 
 
 def test_square_P_keeps_working():
-    # the square singular P = diag(1, 0) of the existing tests is still a square P
+    # the square singular P = diag(1, 0) of the existing tests is still a square P (its
+    # null direction, the velocity, is left out all the same)
     c = cert_of(cart(), P=np.diag([1.0, 0.0]), X_hat=([-1.0, -1.0], [1.0, 1.0]))
-    assert c.P.shape == (2, 2) and c.n_hat == 2 and c.abstracted_away().shape == (2, 0)
-    assert c.to_dict()["n_hat"] == 2
+    assert c.P.shape == (2, 2) and c.n_hat == 2 and c.to_dict()["n_hat"] == 2
+    assert np.array_equal(c.abstracted_away(), [[0.0], [1.0]])
+
+
+def test_directions_in_words():
+    v = np.array([[1.0], [-1.0]]) / np.sqrt(2.0)
+    assert abstracted_directions(v, ["x", "y"]) == ["0.707·x − 0.707·y"]
+    assert abstracted_directions(-v, ["x", "y"]) == ["−0.707·x + 0.707·y"]
+    assert abstracted_directions(v) == ["[0.707, -0.707]"]
+    assert abstracted_directions(np.eye(3)[:, [2]], ["a", "b", "c"]) == ["c"]
 
 
 def test_paper_mode_runs_the_same_formulas_with_a_rectangular_P():

@@ -190,13 +190,11 @@ class StorageCertificate:
         return int(self.P.shape[1])
 
     def abstracted_away(self) -> np.ndarray:
-        """Orthonormal basis (n × (n − n̂)) of the directions the abstraction leaves out:
-        the orthogonal complement of span(P), empty for a square invertible P."""
-        n = self.P.shape[0]
-        if self.n_hat == n:
-            return np.zeros((n, 0))
+        """Orthonormal basis (n × (n − rank P)) of the directions the abstraction leaves
+        out: the orthogonal complement of span(P) (empty for a square invertible P; a
+        square singular P such as diag(1, 0) leaves out its null directions too)."""
         U, sv, _ = np.linalg.svd(self.P)
-        r = int(np.sum(sv > RANK_RTOL * sv[0]))
+        r = int(np.sum(sv > RANK_RTOL * sv[0])) if sv.size and sv[0] > 0 else 0
         return _readable_basis(U[:, r:])
 
     # blocks of X̄ -------------------------------------------------------------------
