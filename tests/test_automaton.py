@@ -487,6 +487,11 @@ TRANS = ["spec", "transitions"]
             "identifier",
         ),
         (_set(["spec", "formula"], "F (A & F B)"), "spec.formula", "LTLf"),
+        (
+            _set(["spec", "safe"], {"lower": [-1, -1], "upper": [1, 1]}),
+            "spec.safe",
+            "not used with kind = 'automaton'",
+        ),
         (_set(["spec", "kind"], "ltl"), "spec.kind", "'automaton'"),
         (
             lambda d: d["spec"].update(kind="safety", safe={"lower": [-1, -1], "upper": [1, 1]}),

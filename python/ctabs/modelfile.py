@@ -759,10 +759,15 @@ def _subsystem(
     props = None
     if automaton_kind:
         props = _propositions(ctx, raw, glob, key, q1)
-        if "safe" not in spec_raw:
-            # no safe set: the output box of X, used by the figures only
-            lo, hi = _output_box(C1, X)
-            spec_raw["safe"] = {"lower": lo.tolist(), "upper": hi.tolist()}
+        if "safe" in spec_raw:
+            raise ctx.fail(
+                f"{spec_key}.safe",
+                "not used with kind = 'automaton': give the safe set as a proposition and "
+                "guard the transitions with it",
+            )
+        # no safe set: the output box of X, used by the figures only
+        lo, hi = _output_box(C1, X)
+        spec_raw["safe"] = {"lower": lo.tolist(), "upper": hi.tolist()}
     if "safe" not in spec_raw:
         raise ctx.fail(f"{spec_key}.safe", "missing")
     safe = _box(ctx, spec_raw["safe"], f"{spec_key}.safe", q1)
