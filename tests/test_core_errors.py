@@ -57,7 +57,7 @@ def test_grid_arguments(kwargs, argument):
         ({"noise_std": [0.1, -0.1]}, "noise_std"),
         ({"noise_std": [0.1, np.inf]}, "noise_std"),
         ({"noise_std": [0.1, 0.1, 0.1]}, "noise_std"),
-        ({"R_tilde": [[1.0, 0.0], [0.5, 1.0]]}, "R_tilde"),
+        ({"R_tilde": [[1.0, np.nan], [0.5, 1.0]]}, "R_tilde"),
         ({"R_tilde": [[1.0, 0.0, 0.0]]}, "R_tilde"),
         ({"R_tilde": np.eye(2), "noise_std": 0.1}, "R_tilde"),
         ({"D_tilde": np.eye(2)}, "w_points"),
@@ -82,9 +82,10 @@ def test_build_mdp_needs_a_grid():
         ctabs.build_mdp("grid", U)
 
 
-def test_non_diagonal_covariance_message_names_R_tilde():
-    with pytest.raises(ctabs.InvalidArgumentError, match="not diagonal") as e:
-        ctabs.build_mdp(G, U, R_tilde=[[1.0, 0.2], [0.0, 1.0]])
+def test_correlated_noise_beyond_three_axes_names_R_tilde():
+    g4 = ctabs.Grid([0.0] * 4, [1.0] * 4, counts=[2] * 4)
+    with pytest.raises(ctabs.InvalidArgumentError, match="correlates 4 axes") as e:
+        ctabs.build_mdp(g4, [[0.0] * 4], R_tilde=np.tril(np.full((4, 4), 0.1)))
     assert e.value.argument == "R_tilde"
 
 

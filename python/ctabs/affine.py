@@ -43,8 +43,10 @@ def _sigma(noise_std: ArrayLike | None, R_tilde: ArrayLike | None, dim: int) -> 
             i, j = (int(v) for v in bad[0])
             raise InvalidArgumentError(
                 f"R_tilde: the covariance R_tilde R_tilde^T is not diagonal (entry [{i}, {j}] "
-                f"= {float(cov[i, j])!r}); build_affine_mdp integrates diagonal Gaussians only "
-                "(transform the state coordinates so the noise is uncorrelated)",
+                f"= {float(cov[i, j])!r}); build_affine_mdp integrates diagonal Gaussians only: "
+                "its kernel is not shift-invariant, so a correlated one would need a "
+                "non-separable stencil per row (build_mdp supports correlated noise; or "
+                "transform the state coordinates so the noise is uncorrelated)",
                 "R_tilde",
             )
         return d
@@ -99,7 +101,8 @@ def build_affine_mdp(
         first; above the limit a :class:`MemoryLimitError` states the estimate.
     R_tilde : array_like, shape (dim, r), optional (keyword)
         Instead of ``noise_std``: R̃ with a diagonal covariance R̃R̃ᵀ; a correlated one is
-        refused with an :class:`InvalidArgumentError`.
+        refused with an :class:`InvalidArgumentError` (the affine kernel is not
+        shift-invariant; ``build_mdp`` integrates correlated noise).
 
     Returns
     -------
