@@ -662,6 +662,7 @@ def test_cli_runs_an_automaton_model(tmp_path, capsys):
     assert d["guarantee"]["kind"] == "automaton"
     report = (out / "report.md").read_text()
     assert "is accepted by its automaton" in report
+    assert (out / "fig_automaton_plane.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     # the saved controllers load back with their automaton-state policies
     ctrl = ctabs.load_controllers(out / "controllers")[0]
     assert ctrl.abstract.policy.shape == (40, 41 * 41 + 1, 4)

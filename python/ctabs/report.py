@@ -6,6 +6,7 @@ into place at the end, so the output directory never holds a half-written result
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import os
@@ -36,7 +37,10 @@ FIGURES = {
     "inputs": "fig_inputs.png",
     "closeness": "fig_closeness.png",
     "bound_vs_eps": "fig_bound_vs_eps.png",
+    "automaton_plane": "fig_automaton_plane.png",  # automaton specs on planar outputs only
 }
+
+_BOX_COLOURS = ("tab:green", "tab:blue", "tab:red", "tab:orange", "tab:purple", "tab:olive")
 
 
 def output_name(name: str) -> str:
@@ -261,7 +265,10 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
         for col in range(ncol):
             ax = axes[j, col]
             lo, hi = sub.safe.lower[j], sub.safe.upper[j]
-            if col == 0:
+            if col == 0 and g.get("kind") == "automaton":
+                # no safe set: the automaton's propositions are boxes in the plane of ζ1
+                ax.axhspan(lo, hi, color="tab:gray", alpha=0.08, label="C1 X")
+            elif col == 0:
                 ax.axhspan(lo, hi, color="tab:green", alpha=0.12, label="safe set")
                 if hi - lo >= 2 * eps:
                     ax.axhline(lo + eps, color="tab:green", ls=":", lw=1, label="ε-deflated set")
@@ -294,6 +301,32 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
     fig.savefig(directory / FIGURES["trajectories"], dpi=110)
     plt.close(fig)
     out["trajectories"] = FIGURES["trajectories"]
+
+    props = getattr(sub, "propositions", None)
+    if g.get("kind") == "automaton" and props and q1 == 2:
+        # an automaton on planar outputs: the propositions' boxes and the paths in the plane
+        fig, ax = plt.subplots(figsize=(6, 6))
+        for c, (name, box) in zip(itertools.cycle(_BOX_COLOURS), props.items(), strict=False):
+            (x0, y0), (x1, y1) = box.lower, box.upper
+            ax.add_patch(plt.Rectangle((x0, y0), x1 - x0, y1 - y0, color=c, alpha=0.2))
+            ax.text((x0 + x1) / 2, (y0 + y1) / 2, name, ha="center", va="center", fontsize=12)
+        for i in range(y.shape[0]):
+            ax.plot(y[i, :, 0], y[i, :, 1], lw=0.8, alpha=0.8)
+        if y.shape[0]:
+            ax.plot(yh[0, :, 0], yh[0, :, 1], "k.-", lw=1, ms=3, label="abstract ζ̂ (path 1)")
+            ax.legend(loc="upper right", fontsize=8)
+        ax.set_xlabel(f"ζ1[0] of subsystem {rep}")
+        ax.set_ylabel(f"ζ1[1] of subsystem {rep}")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(
+            f"{y.shape[0]} closed-loop paths and the automaton's propositions\n"
+            f"(labels robust at ε = {eps:.3g} on the abstraction)",
+            fontsize=9,
+        )
+        fig.tight_layout()
+        fig.savefig(directory / FIGURES["automaton_plane"], dpi=110)
+        plt.close(fig)
+        out["automaton_plane"] = FIGURES["automaton_plane"]
 
     # the concrete inputs ν(t) the interface applies along the same paths (Fig. 2 shows
     # them beside the states)
