@@ -24,6 +24,8 @@ from ctabs.automaton import (
 )
 from ctabs.automaton import _evaluate as evaluate_guard
 from ctabs.automaton import _valuation_bits as valuation_bits
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "sequencing.toml"
@@ -76,6 +78,30 @@ def test_guard_errors_name_the_guard(text, why):
         parse_guard(text, ["a", "b", "c"], "transitions[2] guard")
     assert e.value.argument == "transitions[2] guard"
     assert "transitions[2] guard" in str(e.value) and why in str(e.value)
+
+
+_TOKENS = ["a", "b", "c", "!", "&", "|", "(", ")", "true", "false", " "]
+_PYTHON = {"!": " not ", "&": " and ", "|": " or ", "true": " True ", "false": " False "}
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.lists(st.sampled_from(_TOKENS), min_size=1, max_size=14))
+def test_guard_parser_against_python_on_random_strings(tokens):
+    """Random token strings: the parser either refuses with InvalidArgumentError or gives
+    the truth table of the same formula read by Python's own parser (``!``, ``&``, ``|``
+    have the precedence of ``not``, ``and``, ``or``). The oracle only: ctabs never
+    evaluates guard text as code."""
+    text = " ".join(tokens)
+    try:
+        g = parse_guard(text, ["a", "b", "c"])
+    except ctabs.InvalidArgumentError:
+        return
+    py = " ".join(_PYTHON.get(t, t) for t in tokens).strip()
+    code = compile(py, "<guard>", "eval")  # the token alphabet holds no other names
+    bits = valuation_bits(3)
+    env = [dict(zip("abc", map(bool, r), strict=True)) for r in bits]
+    want = [bool(eval(code, {"__builtins__": {}}, e)) for e in env]
+    assert evaluate_guard(g, bits).tolist() == want
 
 
 # ----------------------------------------------------------------------- DFA
