@@ -308,3 +308,82 @@ def test_perfectly_correlated_pair_is_integrated():
         ref = max(0.0, ndtr(zb) - ndtr(za))
         assert p <= ref and p == pytest.approx(ref, abs=2 * EPS2)
     del cov
+
+
+NOISY2 = """
+[options]
+tau = 0.1
+[subsystems.s]
+A = [[-1.0, 0.0], [0.0, -1.0]]
+B = [[1.0, 0.0], [0.0, 1.0]]
+C1 = [[1.0, 0.0], [0.0, 1.0]]
+G = [[0.1, 0.0], [0.0, 0.1]]
+X = { lower = [-1.5, -1.5], upper = [1.5, 1.5] }
+X_hat = { lower = [-1.0, -1.0], upper = [1.0, 1.0] }
+x0 = [0.0, 0.0]
+[abstraction]
+counts = [11, 11]
+inputs = { max = [0.2, 0.2] }
+R_tilde = [[0.4, 0.0], [0.38, 0.125]]
+[certificate]
+kappa_tilde = 20.0
+F = 0
+[spec]
+safe = { lower = [-1.0, -0.6], upper = [1.0, 0.6] }
+horizon = 6
+eps = 0.05
+[simulation]
+paths = 4000
+seed = 5
+substeps = 1
+"""
+
+
+def test_model_file_with_correlated_noise_runs_and_matches_monte_carlo():
+    """The model file's correlated R_tilde reaches the kernel and the abstract simulator
+    (which draws ς through R̃): the simulated abstract runs meet the deflated spec with
+    the probability value iteration computes (Clopper–Pearson, 99.9 %)."""
+    import tomllib
+
+    from ctabs.modelfile import parse_model
+    from ctabs.stats import clopper_pearson
+
+    res = ctabs.run_model(parse_model(tomllib.loads(NOISY2), "corr.toml"))
+    d = res.to_dict()
+    p_abs = d["guarantee"]["p_abs"]
+    assert 0.05 < p_abs < 0.95, p_abs
+    mc = d["monte_carlo"]["abstract_spec"]
+    lo, hi = clopper_pearson(mc["successes"], mc["paths"], 0.999)
+    assert lo <= p_abs <= hi
+    # negative control: the same model with the correlation dropped (marginals kept)
+    # has a value outside that interval, so the check sees the correlation
+    sd = float(np.hypot(0.38, 0.125))
+    diag = NOISY2.replace("R_tilde = [[0.4, 0.0], [0.38, 0.125]]", f"noise_std = [0.4, {sd!r}]")
+    d0 = ctabs.run_model(parse_model(tomllib.loads(diag), "diag.toml")).to_dict()
+    assert not lo <= d0["guarantee"]["p_abs"] <= hi
+
+
+def test_model_file_refuses_four_correlated_axes():
+    import tomllib
+
+    from ctabs.modelfile import parse_model
+
+    text = NOISY2
+    g = "[[0.1, 0, 0, 0], [0.05, 0.1, 0, 0], [0.05, 0.05, 0.1, 0], [0.05, 0.05, 0.05, 0.1]]"
+    eye = "[[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]"
+    text = (
+        text.replace("[[-1.0, 0.0], [0.0, -1.0]]", "[[-1.0, 0, 0, 0], [0, -1.0, 0, 0], [0, 0, -1.0, 0], [0, 0, 0, -1.0]]")
+        .replace("B = [[1.0, 0.0], [0.0, 1.0]]", f"B = {eye}")
+        .replace("C1 = [[1.0, 0.0], [0.0, 1.0]]", f"C1 = {eye}")
+        .replace("G = [[0.1, 0.0], [0.0, 0.1]]", f"G = {eye}")
+        .replace("[-1.5, -1.5]", "[-1.5, -1.5, -1.5, -1.5]")
+        .replace("[1.5, 1.5]", "[1.5, 1.5, 1.5, 1.5]")
+        .replace("[-1.0, -1.0]", "[-1.0, -1.0, -1.0, -1.0]")
+        .replace("[1.0, 1.0] }\nx0", "[1.0, 1.0, 1.0, 1.0] }\nx0")
+        .replace("x0 = [0.0, 0.0]", "x0 = [0.0, 0.0, 0.0, 0.0]")
+        .replace("counts = [11, 11]", "counts = [3, 3, 3, 3]")
+        .replace("max = [0.2, 0.2]", "max = [0.2, 0.2, 0.2, 0.2]")
+        .replace("R_tilde = [[0.4, 0.0], [0.38, 0.125]]", f"R_tilde = {g}")
+    )
+    with pytest.raises(ctabs.ModelFileError, match="abstraction.R_tilde.*at most 3"):
+        parse_model(tomllib.loads(text), "four.toml")

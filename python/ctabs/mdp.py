@@ -723,6 +723,33 @@ def _mask(
     return a
 
 
+def correlation_blocks(cov: ArrayLike) -> list[list[int]]:
+    """The blocks of mutually correlated noisy axes of a covariance ``R̃R̃ᵀ``: connected
+    components of the nonzero correlations (relative to ``σ_i σ_j``, tolerance
+    ``_CORRELATION_TOL`` as in ``build_mdp``), each sorted; axes without noise are in no
+    block. ``build_mdp`` integrates blocks of at most 3 axes."""
+    c = np.asarray(cov, dtype=float)
+    sd = np.sqrt(np.maximum(np.diag(c), 0.0))
+    noisy = [j for j in range(c.shape[0]) if sd[j] > 0]
+    linked = np.abs(c) > _CORRELATION_TOL * np.outer(sd, sd)
+    blocks: list[list[int]] = []
+    seen: set[int] = set()
+    for j in noisy:
+        if j in seen:
+            continue
+        stack, comp = [j], []
+        seen.add(j)
+        while stack:
+            a = stack.pop()
+            comp.append(a)
+            for b in noisy:
+                if b not in seen and linked[a, b]:
+                    seen.add(b)
+                    stack.append(b)
+        blocks.append(sorted(comp))
+    return blocks
+
+
 def _eye_if_scalar(x: ArrayLike, dim: int, name: str) -> ArrayLike:
     """A scalar ``r`` stands for ``r·I`` (dim × dim)."""
     if np.ndim(x) != 0:

@@ -140,7 +140,7 @@ class AbstractionOptions:
     widths: np.ndarray | None
     counts: np.ndarray | None
     inputs: np.ndarray  # (n_u, n), sorted by increasing 2-norm
-    noise_std: np.ndarray | None  # per axis (diagonal R̃)
+    noise_std: np.ndarray | None  # per axis: the marginal σ_j = √(R̃R̃ᵀ)_jj
     R_tilde: np.ndarray | None
     D_tilde: np.ndarray | None
     W_hat: Box | None
@@ -538,12 +538,15 @@ def _abstraction(
         R_tilde = np.diag(noise_std)
     elif "R_tilde" in t:
         R_tilde = _matrix(ctx, t["R_tilde"], f"{key}.R_tilde", n, None)
+        from ctabs.mdp import correlation_blocks
+
         cov = R_tilde @ R_tilde.T
-        if np.any(np.abs(cov - np.diag(np.diag(cov))) > 0):
+        big = [b for b in correlation_blocks(cov) if len(b) > 3]
+        if big:
             raise ctx.fail(
                 f"{key}.R_tilde",
-                "R_tilde R_tilde^T must be diagonal (correlated abstraction noise is "
-                "not supported)",
+                f"the noise correlates {len(big[0])} axes {big[0]}; correlated abstraction "
+                "noise is integrated for blocks of at most 3 mutually correlated axes",
             )
         noise_std = np.sqrt(np.diag(cov))
     D_tilde = W_hat = w_points = None

@@ -841,6 +841,19 @@ def _V0(model: Model, classes: list[_Class], netcert: Any, mode: str, x_hat0: li
     return v
 
 
+def _noise_kw(ab: Any) -> dict[str, Any]:
+    """``build_mdp``'s noise argument for the abstraction options: ``R_tilde`` when R̃R̃ᵀ
+    is not diagonal (correlated noise), ``noise_std`` when there is noise, else none."""
+    if ab.noise_std is None or not np.any(ab.noise_std > 0):
+        return {}
+    if ab.R_tilde is not None:
+        from ctabs.mdp import correlation_blocks
+
+        if any(len(b) > 1 for b in correlation_blocks(ab.R_tilde @ ab.R_tilde.T)):
+            return {"R_tilde": ab.R_tilde}
+    return {"noise_std": ab.noise_std}
+
+
 def _abstract_spec(c: _Class, eps: float, kind: str) -> tuple[Box, Box | None]:
     safe = c.model.safe.shrink(eps)
     target = c.model.target.shrink(eps) if (kind == "reach_avoid" and c.model.target) else None
@@ -956,8 +969,7 @@ def _solve_class(
     cert = c.certificates[mode]
     t1 = time.perf_counter()
     kw: dict[str, Any] = {"cutoff": ab.cutoff}
-    if ab.noise_std is not None and np.any(ab.noise_std > 0):
-        kw["noise_std"] = ab.noise_std
+    kw.update(_noise_kw(ab))
     if ab.D_tilde is not None:
         kw["D_tilde"] = ab.D_tilde
         kw["w_points"] = w_set["points"] if w_set is not None else None
@@ -1000,7 +1012,7 @@ def _solve_class(
         "policy": policy,
         "p_abs": values0[s0s],
         "nu_hat_sup": nu,
-        "noisy": "noise_std" in kw,
+        "noisy": "noise_std" in kw or "R_tilde" in kw,
         "mdp": {
             "n_states": int(mdp.n_states),
             "n_choices": int(mdp.n_choices),
@@ -1201,6 +1213,7 @@ def run_model(
                 inputs=ab.inputs,
                 policy=policy,
                 noise_std=ab.noise_std if kw.get("noise_std") is not None else None,
+                R_tilde=_noise_kw(ab).get("R_tilde"),
                 D_tilde=ab.D_tilde,
             )
         )
@@ -1880,8 +1893,7 @@ def export_model(
     for c in classes:
         ab = c.model.abstraction
         kw: dict[str, Any] = {"cutoff": ab.cutoff}
-        if ab.noise_std is not None and np.any(ab.noise_std > 0):
-            kw["noise_std"] = ab.noise_std
+        kw.update(_noise_kw(ab))
         if ab.D_tilde is not None:
             kw["D_tilde"] = ab.D_tilde
             kw["w_points"] = w_sets[c.index]["points"]

@@ -45,6 +45,10 @@ class AbstractController:
         Per-axis standard deviation of ``R̃ς`` (diagonal ``R̃``); None for R̃ = 0.
     D_tilde : ndarray, (n, p), optional
         Internal-input matrix of the abstraction; None for D̃ = 0.
+    R_tilde : ndarray, (n, r), optional
+        The abstraction's noise matrix when its covariance R̃R̃ᵀ is not diagonal
+        (correlated noise); then ``noise_std`` holds only the marginal σ_j and ς is drawn
+        through R̃.
     """
 
     grid: Any
@@ -52,6 +56,7 @@ class AbstractController:
     policy: np.ndarray
     noise_std: np.ndarray | None = None
     D_tilde: np.ndarray | None = None
+    R_tilde: np.ndarray | None = None
 
     @property
     def horizon(self) -> int:
@@ -336,7 +341,11 @@ class Controller:
                 raise InvalidArgumentError(
                     "rng: the abstraction has noise (R̃ ≠ 0): pass a numpy Generator", "rng"
                 )
-            nxt = nxt + rng.standard_normal(nxt.shape) * a.noise_std
+            if a.R_tilde is not None:
+                R = np.asarray(a.R_tilde, dtype=float)
+                nxt = nxt + rng.standard_normal((*nxt.shape[:-1], R.shape[1])) @ R.T
+            else:
+                nxt = nxt + rng.standard_normal(nxt.shape) * a.noise_std
         return a.quantize(nxt)[0]
 
     # ------------------------------------------------------------------ files
@@ -360,6 +369,8 @@ class Controller:
             arrays["noise_std"] = np.asarray(a.noise_std, dtype=float)
         if a.D_tilde is not None:
             arrays["D_tilde"] = np.asarray(a.D_tilde, dtype=float)
+        if a.R_tilde is not None:
+            arrays["R_tilde"] = np.asarray(a.R_tilde, dtype=float)
         npz = d / f"{name}.npz"
         np.savez_compressed(npz, **arrays)
         doc = {
@@ -379,6 +390,7 @@ class Controller:
             "inputs": arrays["inputs"].tolist(),
             "noise_std": None if a.noise_std is None else arrays["noise_std"].tolist(),
             "D_tilde": None if a.D_tilde is None else arrays["D_tilde"].tolist(),
+            "R_tilde": None if a.R_tilde is None else arrays["R_tilde"].tolist(),
             "interface": {k: arrays[k].tolist() for k in ("K", "P", "Q", "H", "F")},
             "interface_law": (
                 "nu(t) = K (xi(t) - P x_hat(k)) - Q x_hat(k) + F (xi(k tau) - P x_hat(k)) "
@@ -425,6 +437,7 @@ def _controller_from(js: Path) -> Controller:
         policy=arr["policy"],
         noise_std=arr.get("noise_std"),
         D_tilde=arr.get("D_tilde"),
+        R_tilde=arr.get("R_tilde"),
     )
     # ndim 3: an automaton specification's policy, the last axis the automaton state
     if abstract.policy.ndim not in (2, 3) or abstract.policy.shape[1] != grid.n_cells + 1:

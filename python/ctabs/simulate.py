@@ -810,7 +810,10 @@ def run_chunk(
             nxt = xh[g] + nu_hat[g]
             if c.D_tilde is not None:
                 nxt = nxt + _mm(w_hat[g], c.D_tilde)
-            if c.noise_std is not None and np.any(c.noise_std > 0):
+            if c.R_tilde is not None:
+                # correlated abstraction noise: ς through R̃ itself
+                nxt = nxt + _mm(normal((*nxt.shape[1:-1], c.R_tilde.shape[1])), c.R_tilde)
+            elif c.noise_std is not None and np.any(c.noise_std > 0):
                 nxt = nxt + normal(nxt.shape[1:]) * c.noise_std
             q, _, inside = c.quantize(nxt)
             # once in the sink the MDP stays there
