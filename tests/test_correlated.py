@@ -25,10 +25,8 @@ EPS3 = 1.2e-14
 def _cells(mdp: ctabs.FiniteMDP, cell: int, choice: int) -> dict[int, float]:
     A, rg = mdp.to_scipy()
     r = int(rg[cell]) + choice
-    return {
-        int(k): float(v)
-        for k, v in zip(A.indices[A.indptr[r] : A.indptr[r + 1]], A.data[A.indptr[r] : A.indptr[r + 1]])
-    }
+    sl = slice(A.indptr[r], A.indptr[r + 1])
+    return {int(k): float(v) for k, v in zip(A.indices[sl], A.data[sl], strict=True)}
 
 
 def _box(grid: ctabs.Grid, flat: int) -> tuple[np.ndarray, np.ndarray]:
@@ -372,7 +370,10 @@ def test_model_file_refuses_four_correlated_axes():
     g = "[[0.1, 0, 0, 0], [0.05, 0.1, 0, 0], [0.05, 0.05, 0.1, 0], [0.05, 0.05, 0.05, 0.1]]"
     eye = "[[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]]"
     text = (
-        text.replace("[[-1.0, 0.0], [0.0, -1.0]]", "[[-1.0, 0, 0, 0], [0, -1.0, 0, 0], [0, 0, -1.0, 0], [0, 0, 0, -1.0]]")
+        text.replace(
+            "[[-1.0, 0.0], [0.0, -1.0]]",
+            "[[-1.0, 0, 0, 0], [0, -1.0, 0, 0], [0, 0, -1.0, 0], [0, 0, 0, -1.0]]",
+        )
         .replace("B = [[1.0, 0.0], [0.0, 1.0]]", f"B = {eye}")
         .replace("C1 = [[1.0, 0.0], [0.0, 1.0]]", f"C1 = {eye}")
         .replace("G = [[0.1, 0.0], [0.0, 0.1]]", f"G = {eye}")
@@ -387,3 +388,62 @@ def test_model_file_refuses_four_correlated_axes():
     )
     with pytest.raises(ctabs.ModelFileError, match="abstraction.R_tilde.*at most 3"):
         parse_model(tomllib.loads(text), "four.toml")
+
+
+def _correlated_network(scale: float):
+    """A ring of 2-D/3-D/2-D subsystems whose abstraction noise R̃_i is correlated
+    (lower-triangular with off-diagonal entries as large as the diagonal ones)."""
+    rng = np.random.default_rng(11)
+    subs, certs = [], []
+    for n in (2, 3, 2):
+        s = ctabs.AffineSubsystem(
+            A=rng.normal(0, 0.6, (n, n)),
+            B=np.eye(n),
+            C1=np.eye(n),
+            C2=rng.normal(0, 1, (1, n)),
+            D=rng.normal(0, 0.5, (n, 1)),
+            G=rng.normal(0, 0.1, (n, n)),
+            b=rng.normal(0, 0.02, n),
+        )
+        subs.append(s)
+        R = np.tril(rng.uniform(0.5, 1.0, (n, n))) * scale
+        box = ([-5.0] * n, [5.0] * n)
+        certs.append(
+            ctabs.synthesize_storage(
+                s, 0.1, X=box, X_hat=box, kappa_tilde=8.0, F=np.eye(n), R_tilde=R if scale else None
+            )
+        )
+    M = np.zeros((3, 3))
+    for i in range(3):
+        M[i, (i + 1) % 3] = 0.4
+        M[i, (i - 1) % 3] = -0.2
+    return ctabs.compose(ctabs.Network(subs, M), certs)
+
+
+@pytest.mark.parametrize("norm", ["inf", "2"])
+def test_exact_law_bound_with_correlated_noise_against_monte_carlo(norm):
+    """Σ_h = Σ + P R̃R̃ᵀ Pᵀ with a correlated R̃: the exact-law closeness bound is at least
+    the lower end of the 99.9 % Clopper–Pearson interval of 10^5 samples of the error
+    recursion (sampled with the full Σ_h, built without ctabs.exact); dropping R̃ from
+    the law gives a bound below that end, so the samples see R̃'s contribution."""
+    from ctabs.closeness import Closeness
+    from test_exact import cp_interval, sample_sup
+
+    nc = _correlated_network(0.03)
+    assert any(
+        np.abs(np.triu(c.R_tilde @ c.R_tilde.T, 1)).max() > 0.3 * np.abs(c.R_tilde).max() ** 2
+        for c in nc.certificates
+    )
+    T = 10
+    n = nc.error_law.n
+    e0 = np.zeros(n)
+    sup_inf, sup_2 = sample_sup(nc, T, e0, np.zeros(n), seed=4)
+    sup = sup_inf if norm == "inf" else sup_2
+    eps = float(np.quantile(sup, 0.9))
+    lo, hi = cp_interval(int(np.sum(sup >= eps)), sup.size)
+    assert 0 < lo and hi < 1
+    cl = Closeness(nc, T, np.zeros(3), e0=e0, eta=np.zeros(n))
+    b = cl.bound(eps, "gaussian", norm)
+    assert lo <= b < 1
+    cl0 = Closeness(_correlated_network(0.0), T, np.zeros(3), e0=e0, eta=np.zeros(n))
+    assert cl0.bound(eps, "gaussian", norm) < lo

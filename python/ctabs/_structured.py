@@ -92,13 +92,14 @@ def _args(structure: Any) -> _Args:
     )
 
 
-def _noise(args: _Args, structure: Any) -> tuple[Any, ...]:
+def _noise(args: _Args, structure: Any) -> _Args:
     """The core's arguments with the covariance in place of ``noise_std`` when the noise
     is correlated."""
     cov = getattr(structure, "noise_cov", None)
     if cov is None:
         return args
-    return (*args[:4], np.ascontiguousarray(cov, dtype=float), *args[5:])
+    c = np.ascontiguousarray(cov, dtype=float)
+    return (args[0], args[1], args[2], args[3], c, args[5], args[6])
 
 
 def plan_info(structure: Any) -> dict[str, int]:
