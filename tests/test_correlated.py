@@ -97,8 +97,9 @@ def test_2d_cells_match_scipy(rho):
     checked = 0
     for cell, choice in [(44, 0), (44, 1), (0, 2), (79, 3), (13, 2)]:
         for p, ref in _row_truth_scipy(G2, mdp, cov, U2, cell, choice, 1e-12).values():
-            # scipy's bivariate path has abseps 1e-12 here (Genz's deterministic rule);
-            # 2e-12 is above it plus the core's stated EPS2.
+            # scipy integrates by randomized quasi-Monte Carlo (Genz's transformation; in
+            # 2-D the integrand is one-dimensional and reaches abseps = 1e-12 here); 2e-12
+            # is above that error plus the core's stated EPS2.
             assert p == pytest.approx(ref, abs=2e-12)
             checked += 1
     assert checked > 50
