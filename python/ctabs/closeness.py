@@ -27,6 +27,7 @@ from ctabs import exact
 from ctabs.composition import NetworkCertificate, compose
 from ctabs.exact import ErrorLaw
 from ctabs.exceptions import ConditionError, CtabsError, InvalidArgumentError
+from ctabs.modes import mode_of
 from ctabs.storage import synthesize_storage
 from ctabs.systems import Network
 
@@ -83,7 +84,7 @@ def _args(eps: Any, horizon: Any, nu_hat_sup: Any, V0: Any) -> tuple[float, int,
 
 def kushner_kappa(cert: NetworkCertificate) -> float:
     """κ_K of Kushner's bound: ``1 − κ`` (sound), ``κ`` (paper)."""
-    return 1.0 - cert.kappa if cert.mode == "sound" else cert.kappa
+    return mode_of(cert.mode).kushner_kappa(cert.kappa)
 
 
 _EPS = float(np.finfo(float).eps)
@@ -152,7 +153,7 @@ class Closeness:
         self._law: ErrorLaw | None = None
         self._mo: exact.Moments | None = None
         self.e0_given = e0 is not None
-        if self.e0_given and cert.mode == "sound":
+        if self.e0_given and mode_of(cert.mode).guarantee:
             self.V0 = max(v0, cert.simulation_function_of_error(self.e0))
 
     # -- the exact law --------------------------------------------------------------
@@ -197,7 +198,7 @@ class Closeness:
 
     def gaussian_available(self) -> str | None:
         """None, or why the exact-law method does not apply."""
-        if self.cert.mode != "sound":
+        if not mode_of(self.cert.mode).exact_law:
             return "paper-mode certificates allow only method='kushner'"
         if self.V0 > 0 and not self.e0_given:
             return "V0 > 0 without e0: the exact law needs the initial error e0 itself"

@@ -27,6 +27,7 @@ from ctabs.exceptions import (
     InvalidArgumentError,
     SolverError,
 )
+from ctabs.modes import mode_of
 from ctabs.storage import StorageCertificate, _eq8a_lhs, _verify_eq8a
 from ctabs.systems import Classes, Network
 
@@ -155,9 +156,7 @@ class NetworkCertificate:
             + (", ŵ_i ∈ Ŵ_i" if self.con111 else "")
             + f"; Con_1a verified by {self.method} (largest eigenvalue <= {self.margin:.3g})"
         )
-        if self.mode == "paper":
-            return "PAPER MODE (printed constants, NOT a guarantee, docs/soundness.md): " + base
-        return "sound: " + base
+        return mode_of(self.mode).network_words + base
 
     def to_dict(self, include_subsystems: bool = True) -> dict[str, Any]:
         """Plain floats and lists; per distinct certificate once, with its members."""
@@ -716,7 +715,7 @@ def compose(
     joint = False
     if mu is None:
         mu_fixed = np.array([1.0 / c.alpha_gain for c in reps])[cls]
-        if mode == "paper":
+        if mode_of(mode).unit_mu:
             mu_arr = np.ones(N)
         elif Qn == 0 or joint_synthesis is False:
             mu_arr = mu_fixed

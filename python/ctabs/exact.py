@@ -47,6 +47,7 @@ from scipy import special
 
 from ctabs import _lmi
 from ctabs.exceptions import ConditionError, InvalidArgumentError, SolverError
+from ctabs.modes import mode_of
 from ctabs.systems import Classes
 
 __all__ = [
@@ -293,7 +294,7 @@ def error_law(netcert: Any) -> ErrorLaw:
             f"network_certificate must be a NetworkCertificate, got {type(netcert).__name__}",
             argument="network_certificate",
         )
-    if netcert.mode != "sound":
+    if not mode_of(netcert.mode).exact_law:
         raise InvalidArgumentError(
             "the exact-law (gaussian) bound needs a sound-mode certificate; paper-mode "
             "certificates allow only method='kushner'",

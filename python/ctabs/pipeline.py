@@ -35,6 +35,7 @@ from ctabs._progress import Progress
 from ctabs.closeness import Closeness
 from ctabs.exceptions import CtabsError, InvalidArgumentError
 from ctabs.modelfile import Box, Model, SubsystemModel, load_model
+from ctabs.modes import mode_of
 from ctabs.refine import AbstractController, Controller, Interface
 from ctabs.simulate import GroupSpec, SimulationResult, plan_monte_carlo, run_monte_carlo
 from ctabs.stats import clopper_pearson
@@ -1125,7 +1126,7 @@ def run_model(
     progress = Progress(quiet)
     t_all = time.perf_counter()
     mode = mode or model.mode
-    other = "paper" if mode == "sound" else "sound"
+    other = mode_of(mode).other.name
     spec = model.spec
     T = spec.horizon
     classes = _classes(model)
@@ -1157,7 +1158,7 @@ def run_model(
     nu_prior_sub = np.zeros(model.N)
     for c in classes:
         nu_prior_sub[c.members] = float(np.linalg.norm(c.model.abstraction.inputs, axis=1).max())
-    stated = ("best", "inf") if mode == "sound" else ("kushner", "2")
+    stated = mode_of(mode).stated_closeness
     if spec.eps is not None:
         eps = float(spec.eps)
         eps_source = "spec.eps"
@@ -1304,7 +1305,7 @@ def run_model(
     for m, nc in nets.items():
         e0_m, eta_m = err_data[m]
         cl = closeness[m] = Closeness(nc, T, nu_sub, V0[m], e0=e0_m, eta=eta_m)
-        table = SOUND_METHODS if m == "sound" else (("kushner", "kushner", "2"),)
+        table = SOUND_METHODS if mode_of(m).exact_law else (("kushner", "kushner", "2"),)
         methods = {nm: _method_entry(cl, nm, me, no, eps, p_abs) for nm, me, no in table}
         ok = {k: v for k, v in methods.items() if "closeness_bound" in v}
         best = min(ok, key=lambda k: ok[k]["closeness_bound"])
@@ -1382,8 +1383,7 @@ def run_model(
             + ": the abstracted-away directions are part of the error ξ − Pξ̂ that the "
             "closeness bound covers"
         )
-    if mode == "paper":
-        assumptions = "PAPER MODE — NOT A GUARANTEE (docs/soundness.md). " + assumptions
+    assumptions = mode_of(mode).guarantee_words + assumptions
     b = bounds[mode]
     aut_keys: dict[str, Any] = {}
     if spec.automaton is not None:
@@ -1807,7 +1807,7 @@ def check_model(model: Model, *, quiet: bool = True) -> dict[str, Any]:
     classes = _classes(model)
     progress = Progress(quiet)
     _, nets, net_errors, timings = _certify(
-        model, classes, [model.mode, "paper" if model.mode == "sound" else "sound"], progress
+        model, classes, [model.mode, mode_of(model.mode).other.name], progress
     )
     # the internal inputs ŵ the MDPs would range over (refusals surface here already)
     w_sets = _internal_inputs(model, classes, model.mode)

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from ctabs.exceptions import InvalidArgumentError
+from ctabs.modes import mode_of
 from ctabs.stats import clopper_pearson
 
 log = logging.getLogger("ctabs")
@@ -657,7 +658,7 @@ def render_report(d: dict[str, Any]) -> str:
     m = d["model"]
     g = d["guarantee"]
     mode = d["mode"]
-    other = "paper" if mode == "sound" else "sound"
+    other = mode_of(mode).other.name
     b = d["bounds"]
     L: list[str] = []
     add = L.append
@@ -684,7 +685,7 @@ def render_report(d: dict[str, Any]) -> str:
         if g["kind"] == "automaton"
         else "reaches its target while staying in its safe set"
     )
-    if mode == "sound":
+    if mode_of(mode).guarantee:
         if g["vacuous"]:
             add(
                 f"**The sound end-to-end guarantee is vacuous at ε = {_f(g['eps'])}**: "

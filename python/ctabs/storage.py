@@ -28,11 +28,12 @@ import scipy.linalg as sla
 from ctabs import _lmi
 from ctabs import _validation as _v
 from ctabs.exceptions import ConditionError, InfeasibleError, InvalidArgumentError, SolverError
+from ctabs.modes import MODE_NAMES, mode_of
 from ctabs.systems import AffineSubsystem
 
 __all__ = ["StorageCertificate", "abstracted_directions", "con2_basis", "synthesize_storage"]
 
-MODES = ("sound", "paper")
+MODES = MODE_NAMES
 CON23_RTOL = 1e-9
 """Relative least-squares residual below which Con_2 / Con_3 count as solved."""
 RANK_RTOL = 1e-10
@@ -273,12 +274,7 @@ class StorageCertificate:
                 "inequality holds for the process stopped there (S := 0 in the sink), which "
                 "is what the end-to-end guarantee uses, the sink being unsafe"
             )
-        if self.mode == "paper":
-            return (
-                "PAPER MODE: the paper's printed constants, NOT a guarantee (docs/soundness.md: "
-                "Gronwall factor, dropped Young terms); " + base
-            )
-        return "sound: " + base
+        return mode_of(self.mode).storage_words + base
 
     def to_dict(self) -> dict[str, Any]:
         """Plain floats and lists (for results.json)."""
@@ -1054,7 +1050,8 @@ def synthesize_storage(
         raise InvalidArgumentError(
             f"subsystem must be an AffineSubsystem, got {type(subsystem).__name__}", "subsystem"
         )
-    mode = _v.choice(mode, "mode", MODES)
+    md = mode_of(mode)
+    mode = md.name
     sub = subsystem
     n, m, p = sub.n, sub.m, sub.p
     tau = _positive("tau", tau)
@@ -1073,7 +1070,7 @@ def synthesize_storage(
     if pi_auto:
         if pi != "auto":
             raise InvalidArgumentError(f"pi must be a number or 'auto', got {pi!r}", "pi")
-        if mode != "sound":
+        if not md.pi_auto:
             raise InvalidArgumentError(
                 "pi='auto' minimizes the sound ψ over π; paper mode has no such trade-off "
                 "(its ψ decreases to 0 with π, another symptom of the dropped Young terms)",
@@ -1164,20 +1161,9 @@ def synthesize_storage(
     if pi_auto:
         pi = _best_pi(sub, M_out, Fm, kt, tau, j)
     assert not isinstance(pi, str)
-    if mode == "sound":
-        kh = kt - j / pi
-        if kh <= 0:
-            raise ConditionError(
-                f"κ̂ = κ̃ − j/π = {kt:.6g} − {j}/{pi:.6g} = {kh:.6g} must be > 0 (Young's "
-                f"inequality leaves j/π of the decay rate); raise kappa_tilde or pi",
-                condition="kappa_hat>0",
-            )
-        phi = -math.expm1(-kh * tau) / kh
-        decay = math.exp(-kh * tau)
-    else:
-        kh = kt
-        phi = tau * math.exp(-kt * tau)
-        decay = math.exp(-kt * tau)
+    kh = md.kappa_hat(kt, j, pi)
+    phi = md.gronwall_factor(kh, tau)
+    decay = math.exp(-kh * tau)
     room = -math.expm1(-kh * tau)  # 1 − e^{−κ̂τ}
     if kappa_bar is None:
         # the middle of the range Eq_8a leaves with X̄22 = 0: κ̄ must cover the e-block's
@@ -1214,7 +1200,7 @@ def synthesize_storage(
             )
     elif X_bar is None:
         invertible_c2 = sub.q2 == n and abs(np.linalg.det(sub.C2)) > 0
-        choice = "paper" if (mode == "paper" and invertible_c2) else "sdp"
+        choice = md.default_X_bar(bool(invertible_c2))
     else:
         choice = "given"
     if choice == "paper":
@@ -1244,29 +1230,16 @@ def synthesize_storage(
     w_sup = 0.0 if Wh is None else float(np.linalg.norm(np.max(np.abs(Wh), axis=0)))
     r_term = math.sqrt(float(np.trace(Rt.T @ Rt)))
     d_term = float(np.linalg.norm(Dt, 2)) * w_sup if Dt.size else 0.0
-    if mode == "sound":
-        psi = phi * (bterm + noise) + L * (delta + r_term + d_term)
-        rho = L
-    else:
-        e1, e2, e3 = eta
-        base = phi * (noise + bterm)
-        if delta == 0 and r_term == 0 and d_term == 0:
-            # Remark Non-stochastic: ρ_ext = γ, ψ = e^{−κ̃τ}τ(GᵀM̄G + π‖√M̄b‖²).
-            rho = L
-            psi = base
-        elif delta == 0:
-            # Remark Non-stochastic, the discrete-time system Σ̃.
-            rho = L * (1 + e1) * (1 + e2)
-            psi = base + L * (1 + 1 / e1) * r_term + L * (1 + e1) * (1 + 1 / e2) * d_term
-        else:
-            # after Thm_3a (with e^{−κ̃τ}: the printed e^{−κ̄τ} contradicts its own proof)
-            rho = L * (1 + 1 / e1) * (1 + e2) * (1 + e3)
-            psi = (
-                base
-                + L * (1 + e1) * delta
-                + L * (1 + 1 / e1) * (1 + 1 / e2) * r_term
-                + L * (1 + 1 / e1) * (1 + e2) * (1 + 1 / e3) * d_term
-            )
+    rho, psi = md.rho_psi(
+        L=L,
+        phi=phi,
+        noise=noise,
+        bterm=bterm,
+        delta=delta,
+        r_term=r_term,
+        d_term=d_term,
+        eta=(eta[0], eta[1], eta[2]),
+    )
     for name, val in (("psi", psi), ("rho_gain", rho), ("alpha_gain", alpha_gain)):
         if not math.isfinite(val):
             raise SolverError(f"{name} is not finite ({val})")
