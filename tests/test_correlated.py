@@ -217,6 +217,8 @@ CASES = [
     ("2d-w", G2, U2, R2, {"D_tilde": np.eye(2), "w_points": [[0.0, 0.0], [0.07, -0.05]]}),
     ("3d", G3, U3, R3, {}),
     ("2d-lattice", G2, [[0.0, 0.0], [0.2, 0.0], [0.0, -0.2], [-0.2, 0.2]], R2, {}),
+    # axis 1 deterministic, axes 0 and 2 correlated
+    ("3d-mixed", G3, U3, np.array([[0.1, 0, 0], [0, 0, 0], [0.05, 0, 0.08]]), {}),
 ]
 
 

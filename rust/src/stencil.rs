@@ -941,6 +941,73 @@ mod tests {
         }
     }
 
+    proptest::proptest! {
+        #![proptest_config(proptest::prelude::ProptestConfig::with_cases(40))]
+        #[test]
+        fn random_kernels_are_substochastic_and_engines_agree(
+            d in 1usize..4,
+            counts in proptest::collection::vec(1usize..7, 3),
+            l in proptest::collection::vec(-0.3f64..0.3, 9),
+            sh in proptest::collection::vec(-0.5f64..0.5, 9),
+            n_u in 1usize..4,
+            cutoff in proptest::prop_oneof![proptest::strategy::Just(0.0), 1e-12f64..1e-3],
+        ) {
+            let lower = vec![0.0; d];
+            let upper: Vec<f64> = (0..d).map(|j| 0.25 * counts[j] as f64).collect();
+            let g = Grid::new(&lower, &upper, &counts[..d]).unwrap();
+            // Σ = L Lᵀ + 1e-3 I, L lower triangular: positive definite, correlated
+            let mut cov = vec![0.0; d * d];
+            for i in 0..d {
+                for j in 0..d {
+                    let mut v = if i == j { 1e-3 } else { 0.0 };
+                    for k in 0..=i.min(j) {
+                        v += l[i * 3 + k] * l[j * 3 + k];
+                    }
+                    cov[i * d + j] = v;
+                }
+            }
+            let s = CorrSpec { grid: &g, shifts: &sh[..n_u * d], cov: &cov, cutoff, n_internal: 1 };
+            let plan = match CorrPlan::new(&s, u64::MAX) {
+                Ok(p) => p,
+                // a degenerate 3-D block is refused, never mis-integrated
+                Err(CoreError::InvalidArgument { arg, .. }) => {
+                    proptest::prop_assert_eq!(arg, "R_tilde");
+                    return Ok(());
+                }
+                Err(e) => panic!("{e:?}"),
+            };
+            let m = plan.materialize(u64::MAX).unwrap();
+            proptest::prop_assert_eq!(m.nnz(), plan.stats.nnz);
+            for r in 0..m.n_choices() {
+                let row = &m.data[m.indptr[r]..m.indptr[r + 1]];
+                let cells: f64 = row[..row.len() - 1].iter().sum();
+                proptest::prop_assert!(cells <= 1.0 && row.iter().all(|&p| p >= 0.0));
+            }
+            let ns = g.n_cells + 1;
+            let safe: Vec<bool> = (0..ns).map(|s| s < g.n_cells && s % 5 != 2).collect();
+            let h = 4;
+            let rg: Vec<i64> = m.row_groups.iter().map(|&x| x as i64).collect();
+            let ip: Vec<i64> = m.indptr.iter().map(|&x| x as i64).collect();
+            let mr = MdpRef {
+                n_states: ns,
+                row_groups: &rg,
+                indptr: &ip,
+                indices: &m.indices,
+                data: &m.data,
+                n_internal: 1,
+            };
+            let pb = Problem { safe: &safe, target: None, horizon: h };
+            let (mut v1, mut p1) = (vec![0.0; (h + 1) * ns], vec![0u8; h * ns]);
+            value_iteration(&mr, &pb, &mut v1, &mut p1, &mut || false).unwrap();
+            let (mut v2, mut p2) = (vec![0.0; (h + 1) * ns], vec![0u8; h * ns]);
+            plan.run(&safe, None, h, &mut v2, true, &mut p2, &mut || false).unwrap();
+            for (a, b) in v1.iter().zip(&v2) {
+                proptest::prop_assert!((a - b).abs() <= 1e-12);
+            }
+            proptest::prop_assert_eq!(p1, p2);
+        }
+    }
+
     #[test]
     fn four_correlated_axes_are_refused() {
         let g = Grid::new(&[0.0; 4], &[1.0; 4], &[2; 4]).unwrap();
