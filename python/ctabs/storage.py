@@ -28,7 +28,7 @@ import scipy.linalg as sla
 from ctabs import _lmi
 from ctabs import _validation as _v
 from ctabs.exceptions import ConditionError, InfeasibleError, InvalidArgumentError, SolverError
-from ctabs.modes import MODE_NAMES, mode_of
+from ctabs.modes import MODE_NAMES, Mode, mode_of
 from ctabs.systems import AffineSubsystem
 
 __all__ = ["StorageCertificate", "abstracted_directions", "con2_basis", "synthesize_storage"]
@@ -1046,12 +1046,141 @@ def synthesize_storage(
     InvalidArgumentError
         Shapes or values that do not fit.
     """
+    a = _check_storage_arguments(
+        subsystem,
+        tau,
+        X=X,
+        X_hat=X_hat,
+        mode=mode,
+        kappa_tilde=kappa_tilde,
+        k_max=k_max,
+        M_bar=M_bar,
+        K=K,
+        P=P,
+        F=F,
+        pi=pi,
+        kappa_bar=kappa_bar,
+        delta=delta,
+        R_tilde=R_tilde,
+        D_tilde=D_tilde,
+        W_hat=W_hat,
+        eta_bar=eta_bar,
+    )
+    sub, md, tau = a.subsystem, a.mode, a.tau
+    M_out, K_out, kt, kt_verified = _solve_con1(sub, a.kappa_tilde, a.k_max, a.M_bar, a.K)
+    Q, H = _solve_con2_con3(sub, a.P)
+    # Young's inequality and the Gronwall factor: the mode's constant set
+    j = _count_young_terms(sub, a.F)
+    pi_v = _best_pi(sub, M_out, a.F, kt, tau, j) if a.pi is None else a.pi
+    kh = md.kappa_hat(kt, j, pi_v)
+    phi = md.gronwall_factor(kh, tau)
+    decay = math.exp(-kh * tau)
+    kb = _choose_kappa_bar(sub, M_out, a.F, pi_v, phi, kh, tau, decay, a.kappa_bar)
+    Xbar, lam8 = _choose_X_bar(sub, md, X_bar, M_out, a.F, pi_v, phi, kb)
+    alpha_gain, kappa, rho, psi = _storage_constants(a, M_out, pi_v, phi, kb, decay)
+    return StorageCertificate(
+        subsystem=sub,
+        M_bar=M_out,
+        K=K_out,
+        P=a.P,
+        Q=Q,
+        H=H,
+        F=a.F,
+        X_bar=Xbar,
+        kappa=float(kappa),
+        psi=float(psi),
+        alpha_gain=float(alpha_gain),
+        rho_gain=float(rho),
+        kappa_tilde=float(kt),
+        kappa_hat=float(kh),
+        kappa_bar=float(kb),
+        pi=float(pi_v),
+        phi=float(phi),
+        j=j,
+        tau=float(tau),
+        mode=md.name,
+        X=a.X,
+        X_hat=a.X_hat,
+        delta=float(a.delta),
+        R_tilde=a.R_tilde,
+        D_tilde=a.D_tilde,
+        W_hat=a.W_hat,
+        margins={"Con_1_kappa_tilde_verified": kt_verified, "Eq_8a": lam8},
+        eta_bar=(float(a.eta[0]), float(a.eta[1]), float(a.eta[2])),
+        P_source=a.P_source,
+    )
+
+
+# ----------------------------------------------------------------------------------------
+# the steps of synthesize_storage
+
+
+@dataclass(frozen=True, eq=False)
+class _StorageArguments:
+    """The checked arguments of :func:`synthesize_storage` (arrays in their final shapes;
+    ``pi is None`` stands for ``pi="auto"``)."""
+
+    subsystem: AffineSubsystem
+    mode: Mode
+    tau: float
+    P: np.ndarray
+    P_source: str
+    X: np.ndarray
+    X_hat: np.ndarray
+    W_hat: np.ndarray | None
+    delta: float
+    kappa_tilde: float | None
+    k_max: float | None
+    pi: float | None
+    F: np.ndarray
+    M_bar: np.ndarray | None
+    K: np.ndarray | None
+    R_tilde: np.ndarray
+    D_tilde: np.ndarray
+    eta: tuple[float, float, float]
+    kappa_bar: float | None
+
+
+def _check_storage_arguments(
+    subsystem: Any,
+    tau: Any,
+    *,
+    X: Any,
+    X_hat: Any,
+    mode: Any,
+    kappa_tilde: Any,
+    k_max: Any,
+    M_bar: Any,
+    K: Any,
+    P: Any,
+    F: Any,
+    pi: Any,
+    kappa_bar: Any,
+    delta: Any,
+    R_tilde: Any,
+    D_tilde: Any,
+    W_hat: Any,
+    eta_bar: Any,
+) -> _StorageArguments:
+    """Check and coerce the arguments of :func:`synthesize_storage`, in the order of its
+    signature, before any LMI is solved.
+
+    Returns
+    -------
+    _StorageArguments
+
+    Raises
+    ------
+    InvalidArgumentError
+        A shape or value that does not fit, naming the argument.
+    ConditionError
+        ``P="auto"`` and no nonzero P satisfies ``Con_2``.
+    """
     if not isinstance(subsystem, AffineSubsystem):
         raise InvalidArgumentError(
             f"subsystem must be an AffineSubsystem, got {type(subsystem).__name__}", "subsystem"
         )
     md = mode_of(mode)
-    mode = md.name
     sub = subsystem
     n, m, p = sub.n, sub.m, sub.p
     tau = _positive("tau", tau)
@@ -1066,46 +1195,14 @@ def synthesize_storage(
         kappa_tilde = _positive("kappa_tilde", kappa_tilde)
     if k_max is not None:
         k_max = _positive("k_max", k_max)
-    pi_auto = isinstance(pi, str)
-    if pi_auto:
-        if pi != "auto":
-            raise InvalidArgumentError(f"pi must be a number or 'auto', got {pi!r}", "pi")
-        if not md.pi_auto:
-            raise InvalidArgumentError(
-                "pi='auto' minimizes the sound ψ over π; paper mode has no such trade-off "
-                "(its ψ decreases to 0 with π, another symptom of the dropped Young terms)",
-                "pi",
-            )
-    else:
-        pi = 1.0 if pi is None else _positive("pi", pi)
-    if F is None:
-        Fm = np.eye(n) if m == n else np.zeros((m, n))
-    else:
-        Fm = _matrix("F", F, (m, n))
+    pi_v = _parse_pi(pi, md)
+    Fm = (np.eye(n) if m == n else np.zeros((m, n))) if F is None else _matrix("F", F, (m, n))
     Mb = None if M_bar is None else _matrix("M_bar", M_bar, (n, n))
     Km = None if K is None else _matrix("K", K, (m, n))
-    # the abstraction lives in R^n̂ (n̂ = P's columns): its noise and internal-input
-    # matrices have n̂ rows
-    if R_tilde is None:
-        Rt = np.zeros((nh, nh))
-    else:
-        Rt = _v._numeric_array(R_tilde, "R_tilde")
-        if Rt.ndim == 0:
-            Rt = float(Rt) * np.eye(nh)
-        elif Rt.ndim == 1:
-            Rt = Rt.reshape(nh, -1) if Rt.shape[0] == nh else Rt
-        if Rt.ndim != 2 or Rt.shape[0] != nh or not np.all(np.isfinite(Rt)):
-            what = f"n = {n}" if nh == n else f"n̂ = {nh} (P's columns)"
-            raise InvalidArgumentError(
-                f"R_tilde must be a finite (n̂, r) matrix with {what}, got shape {Rt.shape}",
-                "R_tilde",
-            )
+    Rt = _parse_R_tilde(R_tilde, n, nh)
     Dt = np.zeros((nh, p)) if D_tilde is None else _matrix("D_tilde", D_tilde, (nh, p))
-    if isinstance(eta_bar, str) or np.ndim(eta_bar) != 1 or len(eta_bar) != 3:
-        raise InvalidArgumentError(
-            f"eta_bar: need three positive numbers (η̄1, η̄2, η̄3), got {eta_bar!r}", "eta_bar"
-        )
-    eta = tuple(_positive("eta_bar", e) for e in eta_bar)
+    eta = _parse_eta_bar(eta_bar)
+    kb = None if kappa_bar is None else _positive("kappa_bar", kappa_bar)
     _lmi.check_scale(
         "Con_1",
         A=sub.A,
@@ -1128,8 +1225,8 @@ def synthesize_storage(
         K=Km,
         R_tilde=Rt,
         D_tilde=Dt,
-        pi=None if isinstance(pi, str) else pi,
-        kappa_bar=None if kappa_bar is None else _positive("kappa_bar", kappa_bar),
+        pi=pi_v,
+        kappa_bar=kb,
     )
     if np.any(Dt != 0) and Wh is None:
         raise InvalidArgumentError(
@@ -1137,13 +1234,86 @@ def synthesize_storage(
             "‖D̃‖·max_{ŵ∈Ŵ}‖ŵ‖",
             "W_hat",
         )
+    return _StorageArguments(
+        subsystem=sub,
+        mode=md,
+        tau=tau,
+        P=Pm,
+        P_source=P_source,
+        X=Xb,
+        X_hat=Xh,
+        W_hat=Wh,
+        delta=delta,
+        kappa_tilde=kappa_tilde,
+        k_max=k_max,
+        pi=pi_v,
+        F=Fm,
+        M_bar=Mb,
+        K=Km,
+        R_tilde=Rt,
+        D_tilde=Dt,
+        eta=eta,
+        kappa_bar=kb,
+    )
 
-    # Con_1
-    M_out, K_out, kt, kt_verified = _solve_con1(sub, kappa_tilde, k_max, Mb, Km)
-    # Con_2, Con_3
+
+def _parse_pi(pi: Any, mode: Mode) -> float | None:
+    """Young's-inequality weight π: a positive number (default 1), or None for ``"auto"``
+    (only where the mode has the trade-off, see :attr:`ctabs.modes.Mode.pi_auto`)."""
+    if isinstance(pi, str):
+        if pi != "auto":
+            raise InvalidArgumentError(f"pi must be a number or 'auto', got {pi!r}", "pi")
+        if not mode.pi_auto:
+            raise InvalidArgumentError(
+                "pi='auto' minimizes the sound ψ over π; paper mode has no such trade-off "
+                "(its ψ decreases to 0 with π, another symptom of the dropped Young terms)",
+                "pi",
+            )
+        return None
+    return 1.0 if pi is None else _positive("pi", pi)
+
+
+def _parse_R_tilde(R_tilde: Any, n: int, nh: int) -> np.ndarray:
+    """R̃ as an (n̂, r̃) matrix: the abstraction lives in R^n̂ (n̂ = P's columns), so its
+    noise matrix has n̂ rows; a scalar is a multiple of the identity; default 0."""
+    if R_tilde is None:
+        return np.zeros((nh, nh))
+    Rt = _v._numeric_array(R_tilde, "R_tilde")
+    if Rt.ndim == 0:
+        Rt = float(Rt) * np.eye(nh)
+    elif Rt.ndim == 1:
+        Rt = Rt.reshape(nh, -1) if Rt.shape[0] == nh else Rt
+    if Rt.ndim != 2 or Rt.shape[0] != nh or not np.all(np.isfinite(Rt)):
+        what = f"n = {n}" if nh == n else f"n̂ = {nh} (P's columns)"
+        raise InvalidArgumentError(
+            f"R_tilde must be a finite (n̂, r) matrix with {what}, got shape {Rt.shape}",
+            "R_tilde",
+        )
+    return Rt
+
+
+def _parse_eta_bar(eta_bar: Any) -> tuple[float, float, float]:
+    """The paper's splitting constants (η̄, η̄', η̄''), each > 0."""
+    if isinstance(eta_bar, str) or np.ndim(eta_bar) != 1 or len(eta_bar) != 3:
+        raise InvalidArgumentError(
+            f"eta_bar: need three positive numbers (η̄1, η̄2, η̄3), got {eta_bar!r}", "eta_bar"
+        )
+    e1, e2, e3 = (_positive("eta_bar", e) for e in eta_bar)
+    return e1, e2, e3
+
+
+def _solve_con2_con3(sub: AffineSubsystem, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Q of ``Con_2`` (``B Q = A P``) and H of ``Con_3`` (``D = B H``), by least squares
+    with a residual check.
+
+    Raises
+    ------
+    ConditionError
+        ``condition="Con_2"`` or ``"Con_3"``, with the remedy in the message.
+    """
     Q = _lstsq_condition(
         sub.B,
-        sub.A @ Pm,
+        sub.A @ P,
         "Con_2",
         "B Q = A P needs im(AP) ⊆ im(B), and im(AP) is not inside im(B) (no Q solves it)",
         lambda: _con2_remedy(sub.A, sub.B),
@@ -1155,26 +1325,40 @@ def synthesize_storage(
         "D = B H needs im(D) ⊆ im(B), and im(D) is not inside im(B) (no H solves it)",
         lambda: _con3_remedy(sub.B, sub.D),
     )
+    return Q, H
 
-    # Eq_8a
-    j = _count_young_terms(sub, Fm)
-    if pi_auto:
-        pi = _best_pi(sub, M_out, Fm, kt, tau, j)
-    assert not isinstance(pi, str)
-    kh = md.kappa_hat(kt, j, pi)
-    phi = md.gronwall_factor(kh, tau)
-    decay = math.exp(-kh * tau)
-    room = -math.expm1(-kh * tau)  # 1 − e^{−κ̂τ}
+
+def _choose_kappa_bar(
+    sub: AffineSubsystem,
+    M_bar: np.ndarray,
+    F: np.ndarray,
+    pi: float,
+    phi: float,
+    kappa_hat: float,
+    tau: float,
+    decay: float,
+    kappa_bar: float | None,
+) -> float:
+    """κ̄ of ``Eq_8a``, checked against ``κ = κ̄ + e^{−κ̂τ} < 1``.
+
+    Default: the middle of the range ``Eq_8a`` leaves with X̄22 = 0, between the least
+    value its e-block needs (``λ_max(πφ FᵀBᵀM̄BF, M̄)``) and ``1 − e^{−κ̂τ}``.
+
+    Raises
+    ------
+    ConditionError
+        ``"Eq_8a"`` (no κ̄ fits) or ``"kappa<1"``.
+    """
+    room = -math.expm1(-kappa_hat * tau)  # 1 − e^{−κ̂τ}
     if kappa_bar is None:
-        # the middle of the range Eq_8a leaves with X̄22 = 0: κ̄ must cover the e-block's
-        # LHS, and the rest is slack for a negative X̄22
-        Le, _ = _eq8a_lhs(sub, M_out, Fm, pi, phi)
-        Lm = np.linalg.cholesky(M_out)
+        # κ̄ must cover the e-block's LHS; the rest is slack for a negative X̄22
+        Le, _ = _eq8a_lhs(sub, M_bar, F, pi, phi)
+        Lm = np.linalg.cholesky(M_bar)
         Li = np.linalg.inv(Lm)
         need = max(_lmi.max_eig(Li @ Le @ Li.T), 0.0)
         if need < room:
             kb = 0.5 * (need + room)
-        elif sub.q2 and np.linalg.matrix_rank(sub.C2) == n:
+        elif sub.q2 and np.linalg.matrix_rank(sub.C2) == sub.n:
             kb = 0.5 * room  # only a positive X̄22 can help; let the SDP decide
         else:
             raise ConditionError(
@@ -1185,13 +1369,39 @@ def synthesize_storage(
                 condition="Eq_8a",
             )
     else:
-        kb = _positive("kappa_bar", kappa_bar)
+        kb = kappa_bar
     if not kb < room:
         raise ConditionError(
             f"κ = κ̄ + e^{{−κ̂τ}} = {kb:.6g} + {decay:.6g} = {kb + decay:.6g} must be < 1 "
             f"(κ̄ < 1 − e^{{−κ̂τ}} = {room:.6g})",
             condition="kappa<1",
         )
+    return kb
+
+
+def _choose_X_bar(
+    sub: AffineSubsystem,
+    mode: Mode,
+    X_bar: Any,
+    M_bar: np.ndarray,
+    F: np.ndarray,
+    pi: float,
+    phi: float,
+    kappa_bar: float,
+) -> tuple[np.ndarray, float]:
+    """X̄ of ``Eq_8a`` (given, ``"sdp"`` or the case study's ``"paper"``, ``Eq_22``; the
+    default is the mode's) and its verified margin, the largest eigenvalue of Eq_8a's
+    scaled LHS − RHS.
+
+    Raises
+    ------
+    InvalidArgumentError
+        ``X_bar`` is neither an array nor ``"sdp"``/``"paper"``, or ``"paper"`` without an
+        invertible C2.
+    ConditionError
+        ``Eq_8a`` fails for a given X̄.
+    """
+    n, p = sub.n, sub.p
     if isinstance(X_bar, str):
         choice = X_bar
         if choice not in ("sdp", "paper"):
@@ -1200,77 +1410,71 @@ def synthesize_storage(
             )
     elif X_bar is None:
         invertible_c2 = sub.q2 == n and abs(np.linalg.det(sub.C2)) > 0
-        choice = md.default_X_bar(bool(invertible_c2))
+        choice = mode.default_X_bar(bool(invertible_c2))
     else:
         choice = "given"
     if choice == "paper":
         if sub.q2 != n or np.linalg.matrix_rank(sub.C2) < n:
             raise InvalidArgumentError("X_bar='paper' needs an invertible C2 (q2 = n)", "X_bar")
-        Xbar = _paper_X_bar(sub, M_out, Fm, pi, phi)
+        Xbar = _paper_X_bar(sub, M_bar, F, pi, phi)
         from_solver = False
     elif choice == "sdp":
-        Xbar = _solve_eq8a(sub, M_out, Fm, pi, phi, kb)
+        Xbar = _solve_eq8a(sub, M_bar, F, pi, phi, kappa_bar)
         from_solver = True
     else:
         Xbar = _lmi.sym(_matrix("X_bar", X_bar, (p + sub.q2, p + sub.q2)))
         from_solver = False
-    lam8 = _verify_eq8a(sub, M_out, Fm, pi, phi, kb, Xbar, from_solver=from_solver)
+    lam8 = _verify_eq8a(sub, M_bar, F, pi, phi, kappa_bar, Xbar, from_solver=from_solver)
+    return Xbar, lam8
 
-    # constants (Thm_3a)
+
+def _alpha_gain(sub: AffineSubsystem, M_bar: np.ndarray) -> float:
+    """c of ``α(s) = c s²`` (``eq:V_dec1``): ``λ_min(M̄)/λ_max(C1ᵀC1)``."""
     c1 = float(np.max(np.linalg.eigvalsh(sub.C1.T @ sub.C1)))
     if c1 <= 0:
         raise InvalidArgumentError("C1 is zero: α(s) = c s² is undefined", "C1")
-    alpha_gain = float(np.min(np.linalg.eigvalsh(M_out))) / c1
-    L = _lipschitz(M_out, Pm, Xb, Xh)
-    kappa = kb + decay
+    return float(np.min(np.linalg.eigvalsh(M_bar))) / c1
+
+
+def _storage_constants(
+    a: _StorageArguments,
+    M_bar: np.ndarray,
+    pi: float,
+    phi: float,
+    kappa_bar: float,
+    decay: float,
+) -> tuple[float, float, float, float]:
+    """The constants of ``Thm_3a``: ``(alpha_gain, κ, rho_gain, ψ)``, ρ_ext and ψ in the
+    mode's formulas (:meth:`ctabs.modes.Mode.rho_psi`).
+
+    Raises
+    ------
+    InvalidArgumentError
+        C1 = 0 (α undefined).
+    ConditionError
+        ``κ = κ̄ + e^{−κ̂τ} >= 1``.
+    SolverError
+        A constant is not finite.
+    """
+    sub = a.subsystem
+    alpha_gain = _alpha_gain(sub, M_bar)
+    L = _lipschitz(M_bar, a.P, a.X, a.X_hat)
+    kappa = kappa_bar + decay
     if not kappa < 1:
         raise ConditionError(f"κ = {kappa:.9g} must be < 1", condition="kappa<1")
-    noise = float(np.trace(sub.G.T @ M_out @ sub.G))
-    bterm = pi * float(sub.b @ M_out @ sub.b)
+    Wh, Rt, Dt = a.W_hat, a.R_tilde, a.D_tilde
     w_sup = 0.0 if Wh is None else float(np.linalg.norm(np.max(np.abs(Wh), axis=0)))
-    r_term = math.sqrt(float(np.trace(Rt.T @ Rt)))
-    d_term = float(np.linalg.norm(Dt, 2)) * w_sup if Dt.size else 0.0
-    rho, psi = md.rho_psi(
+    rho, psi = a.mode.rho_psi(
         L=L,
         phi=phi,
-        noise=noise,
-        bterm=bterm,
-        delta=delta,
-        r_term=r_term,
-        d_term=d_term,
-        eta=(eta[0], eta[1], eta[2]),
+        noise=float(np.trace(sub.G.T @ M_bar @ sub.G)),
+        bterm=pi * float(sub.b @ M_bar @ sub.b),
+        delta=a.delta,
+        r_term=math.sqrt(float(np.trace(Rt.T @ Rt))),
+        d_term=float(np.linalg.norm(Dt, 2)) * w_sup if Dt.size else 0.0,
+        eta=a.eta,
     )
     for name, val in (("psi", psi), ("rho_gain", rho), ("alpha_gain", alpha_gain)):
         if not math.isfinite(val):
             raise SolverError(f"{name} is not finite ({val})")
-    return StorageCertificate(
-        subsystem=sub,
-        M_bar=M_out,
-        K=K_out,
-        P=Pm,
-        Q=Q,
-        H=H,
-        F=Fm,
-        X_bar=Xbar,
-        kappa=float(kappa),
-        psi=float(psi),
-        alpha_gain=float(alpha_gain),
-        rho_gain=float(rho),
-        kappa_tilde=float(kt),
-        kappa_hat=float(kh),
-        kappa_bar=float(kb),
-        pi=float(pi),
-        phi=float(phi),
-        j=j,
-        tau=float(tau),
-        mode=mode,
-        X=Xb,
-        X_hat=Xh,
-        delta=float(delta),
-        R_tilde=Rt,
-        D_tilde=Dt,
-        W_hat=Wh,
-        margins={"Con_1_kappa_tilde_verified": kt_verified, "Eq_8a": lam8},
-        eta_bar=(float(eta[0]), float(eta[1]), float(eta[2])),
-        P_source=P_source,
-    )
+    return alpha_gain, kappa, rho, psi
