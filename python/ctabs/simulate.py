@@ -34,6 +34,9 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 
 from ctabs import _validation as _v
+from ctabs._closed_loop import NetworkLayout
+from ctabs._closed_loop import in_box as _in_box
+from ctabs._closed_loop import mm as _mm
 from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
 from ctabs.refine import AbstractController, Interface
 
@@ -202,19 +205,6 @@ def exact_discretization(
     return Phi, Gamma, L
 
 
-def _mm(x: np.ndarray, A: np.ndarray) -> np.ndarray:
-    """``x @ A.T`` over the last axis; fast for the tiny matrices of subsystems."""
-    if A.shape == (1, 1):
-        return x * A[0, 0]
-    lead = x.shape[:-1]
-    return (x.reshape(-1, x.shape[-1]) @ A.T).reshape(*lead, A.shape[0])
-
-
-def _in_box(y: np.ndarray, box: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    """All coordinates of all subsystems in the box: (paths, N_g, q) -> (paths, N_g)."""
-    return np.all((y >= box[0]) & (y <= box[1]), axis=-1)
-
-
 def monte_carlo_bytes(
     *,
     paths: int,
@@ -347,13 +337,9 @@ class MonteCarloPlan:
     """
 
     groups: list[GroupSpec]
-    G_data: list[dict[str, Any]]
-    M: Any
-    q_off: np.ndarray
-    s_off: np.ndarray
-    has_coupling: bool
-    coupled: bool
+    layout: NetworkLayout
     net_disc: Any
+    disc: list[Any]
     xi0: list[np.ndarray]
     xh0: list[np.ndarray]
     paths: int
@@ -378,6 +364,16 @@ class MonteCarloPlan:
     @property
     def n_chunks(self) -> int:
         return len(self.sizes)
+
+    @property
+    def M(self) -> Any:
+        """The coupling ``w = M ζ2`` (CSR)."""
+        return self.layout.M
+
+    @property
+    def coupled(self) -> bool:
+        """``D ≠ BH`` under a nonzero coupling: one network exponential."""
+        return self.layout.coupled
 
 
 @dataclass
@@ -455,115 +451,56 @@ def plan_monte_carlo(
             f"representative: need a subsystem index below {len(x0)}, got {representative}",
             "representative",
         )
-    N = len(x0)
-    owner = np.full(N, -1)
-    for g, grp in enumerate(groups):
-        owner[grp.members] = g
-    if np.any(owner < 0):
-        raise InvalidArgumentError("groups do not cover every subsystem", "groups")
-    sub_of = [groups[owner[i]].subsystem for i in range(N)]
-    n_i = np.array([s.A.shape[0] for s in sub_of])
-    p_i = np.array([s.D.shape[1] for s in sub_of])
-    q2_i = np.array([s.C2.shape[0] for s in sub_of])
-    s_off = np.concatenate([[0], np.cumsum(n_i)])
-    p_off = np.concatenate([[0], np.cumsum(p_i)])
-    q_off = np.concatenate([[0], np.cumsum(q2_i)])
-    M = sp.csr_matrix(M)
-    if M.shape != (int(p_off[-1]), int(q_off[-1])):
-        raise InvalidArgumentError(
-            f"M has shape {M.shape}, expected {(int(p_off[-1]), int(q_off[-1]))}", "M"
-        )
-    has_coupling = M.nnz > 0
-
-    rep_sub = sub_of[representative]
+    layout = NetworkLayout.build(groups, M, len(x0))
     sizes, estimate = chunk_sizes(
         memory_limit,
         trace_paths,
         paths=paths,
         horizon=horizon,
         substeps=substeps,
-        n_states=int(s_off[-1]),
-        n_noise=sum(s.G.shape[1] for s in sub_of),
-        n_coupling=int(q_off[-1]),
-        n_inputs=sum(s.B.shape[1] for s in sub_of),
-        n_subsystems=N,
+        n_states=layout.n_states,
+        n_noise=layout.n_noise,
+        n_coupling=layout.n_coupling,
+        n_inputs=layout.n_inputs,
+        n_subsystems=layout.n_subsystems,
         n_record=n_record,
-        record_dim=rep_sub.A.shape[0],
+        record_dim=layout.subsystems[representative].A.shape[0],
         nu_sample_paths=nu_sample_paths,
     )
     h = tau / substeps
-    G_data = []
-    coupled = False
-    for grp in groups:
-        s, itf = grp.subsystem, grp.interface
-        n, p = s.A.shape[0], s.D.shape[1]
-        members = np.asarray(grp.members, dtype=np.int64)
-        resid = s.D - s.B @ itf.H if p else np.zeros((n, 0))
-        if p and has_coupling and np.abs(resid).max() > 1e-10 * max(1.0, np.abs(s.D).max()):
-            coupled = True
-        d = {
-            "members": members,
-            "n": n,
-            "p": p,
-            "q2": s.C2.shape[0],
-            "sidx": s_off[members][:, None] + np.arange(n),
-            "pidx": p_off[members][:, None] + np.arange(p),
-            "qidx": q_off[members][:, None] + np.arange(s.C2.shape[0]),
-            "A_cl": s.A + s.B @ itf.K,
-            "resid": resid,
-            "C2P": s.C2 @ itf.P,
-            "C1P": s.C1 @ itf.P,
-            "r": s.G.shape[1],
-        }
-        G_data.append(d)
-
     net_disc = None
+    disc: list[Any] = []
     if method == "exact":
-        if coupled:
-            if s_off[-1] > _DENSE_LIMIT:
+        if layout.coupled:
+            if layout.n_states > _DENSE_LIMIT:
                 raise InvalidArgumentError(
-                    f"D != BH (Con_3 residual) couples the closed loop of {int(s_off[-1])} "
+                    f"D != BH (Con_3 residual) couples the closed loop of {layout.n_states} "
                     f"states; the exact network exponential is limited to {_DENSE_LIMIT}",
                     "groups",
                 )
-            Acl = np.zeros((s_off[-1], s_off[-1]))
-            Gn = np.zeros((s_off[-1], sum(sub_of[i].G.shape[1] for i in range(N))))
-            C2b = sp.block_diag([sub_of[i].C2 for i in range(N)], format="csr")
-            Rb = sp.block_diag([G_data[owner[i]]["resid"] for i in range(N)], format="csr")
-            r_off = 0
-            for i in range(N):
-                d = G_data[owner[i]]
-                sl = slice(s_off[i], s_off[i + 1])
-                Acl[sl, sl] = d["A_cl"]
-                r = sub_of[i].G.shape[1]
-                Gn[sl, r_off : r_off + r] = sub_of[i].G
-                r_off += r
-            Acl += (Rb @ M @ C2b).toarray()
-            net_disc = exact_discretization(Acl, Gn, h)
+            net_disc = exact_discretization(*layout.network_closed_loop(), h)
         else:
-            for d, grp in zip(G_data, groups, strict=True):
-                d["disc"] = exact_discretization(d["A_cl"], grp.subsystem.G, h)
+            disc = [
+                exact_discretization(d.A_cl, grp.subsystem.G, h)
+                for d, grp in zip(layout.groups, groups, strict=True)
+            ]
 
     xi0, xh0 = [], []
-    for d, grp in zip(G_data, groups, strict=True):
-        x0g = np.stack([np.asarray(x0[i], dtype=float) for i in d["members"]])
-        xh0g = np.stack([np.asarray(x_hat0[i], dtype=float) for i in d["members"]])
+    for d, grp in zip(layout.groups, groups, strict=True):
+        x0g = np.stack([np.asarray(x0[i], dtype=float) for i in d.members])
+        xh0g = np.stack([np.asarray(x_hat0[i], dtype=float) for i in d.members])
         q, _, _ = grp.controller.quantize(xh0g)
         xi0.append(x0g)
         xh0.append(np.asarray(q, dtype=float))
-    rep_g = int(owner[representative])
-    rep_local = int(np.nonzero(G_data[rep_g]["members"] == representative)[0][0])
+    rep_g = int(layout.owner[representative])
+    rep_local = int(np.nonzero(layout.groups[rep_g].members == representative)[0][0])
     # seed None: fresh entropy, drawn once here so that every chunk shares it
     block_seeds = np.random.SeedSequence(seed).spawn(-(-paths // PATH_BLOCK))
     return MonteCarloPlan(
         groups=list(groups),
-        G_data=G_data,
-        M=M,
-        q_off=q_off,
-        s_off=s_off,
-        has_coupling=has_coupling,
-        coupled=coupled,
+        layout=layout,
         net_disc=net_disc,
+        disc=disc,
         xi0=xi0,
         xh0=xh0,
         paths=paths,
@@ -602,7 +539,8 @@ def run_chunk(
     import time
 
     t_start = time.perf_counter()
-    groups, G_data = plan.groups, plan.G_data
+    groups, layout = plan.groups, plan.layout
+    G_data = layout.groups
     start, Np = plan.starts[index], plan.sizes[index]
     b0 = start // PATH_BLOCK
     nb = -(-Np // PATH_BLOCK)
@@ -618,8 +556,6 @@ def run_chunk(
         )
 
     kind, T, substeps, method = plan.kind, plan.horizon, plan.substeps, plan.method
-    M, q_off, s_off = plan.M, plan.q_off, plan.s_off
-    has_coupling = plan.has_coupling
     xi = [np.broadcast_to(x, (Np, *x.shape)).copy() for x in plan.xi0]
     xh = [np.broadcast_to(x, (Np, *x.shape)).copy() for x in plan.xh0]
 
@@ -628,9 +564,9 @@ def run_chunk(
     in_X = np.ones(Np, dtype=bool)
     abs_sink = np.zeros(Np, dtype=bool)
     # reach-avoid bookkeeping per subsystem: 0 running, 1 reached, -1 failed
-    c_state = [np.zeros((Np, len(d["members"])), dtype=np.int8) for d in G_data]
-    c_state_cont = [np.zeros((Np, len(d["members"])), dtype=np.int8) for d in G_data]
-    a_state = [np.zeros((Np, len(d["members"])), dtype=np.int8) for d in G_data]
+    c_state = [np.zeros((Np, len(d.members)), dtype=np.int8) for d in G_data]
+    c_state_cont = [np.zeros((Np, len(d.members)), dtype=np.int8) for d in G_data]
+    a_state = [np.zeros((Np, len(d.members)), dtype=np.int8) for d in G_data]
     # kind "automaton": the concrete automaton state per subsystem (read at every kτ),
     # the valuations the abstraction's robust labels allow at the current instant, and
     # whether they allowed the concrete valuation at every instant so far
@@ -643,7 +579,7 @@ def run_chunk(
     n_rec = int(np.clip(plan.n_record - start, 0, Np))
     n_nu = int(np.clip(plan.nu_sample_paths - start, 0, Np))
     n_tr = int(np.clip(plan.trace_paths - start, 0, Np))
-    rec_xi = np.zeros((n_rec, T * substeps + 1, G_data[rep_g]["n"]))
+    rec_xi = np.zeros((n_rec, T * substeps + 1, G_data[rep_g].n))
     rec_xh = np.zeros((n_rec, T + 1, plan.xh0[rep_g].shape[-1]))  # n̂: P may be rectangular
     rec_nu = np.zeros((n_rec, T * substeps, groups[rep_g].subsystem.B.shape[1]))
     nu_min = [np.full(grp.subsystem.B.shape[1], np.inf) for grp in groups]
@@ -652,15 +588,7 @@ def run_chunk(
     nu_samples: list[list[np.ndarray]] = [[] for _ in groups]
 
     def coupling_in(parts: list[np.ndarray]) -> list[np.ndarray]:
-        """Stack per-group internal outputs, apply M, split back per group."""
-        if not has_coupling:
-            return [np.zeros((Np, len(d["members"]), d["p"])) for d in G_data]
-        z = np.zeros((Np, int(q_off[-1])))
-        for d, part in zip(G_data, parts, strict=True):
-            if d["q2"]:
-                z[:, d["qidx"]] = part
-        w = (M @ z.T).T
-        return [w[:, d["pidx"]] for d in G_data]
+        return layout.coupling(parts, Np)
 
     def outputs_check(k: int, fine: bool) -> None:
         """Update the specification bookkeeping with the current states."""
@@ -687,7 +615,7 @@ def run_chunk(
     def abstract_check(g: int, inside: np.ndarray) -> None:
         d, grp = G_data[g], groups[g]
         st = a_state[g]
-        y = _mm(xh[g], d["C1P"])
+        y = _mm(xh[g], d.C1P)
         if kind == "automaton":
             cons_abs[g] = grp.monitor.abstract_consistent(y, inside)
             if q_abs[g] is None:
@@ -706,7 +634,7 @@ def run_chunk(
         dist2 = np.zeros(Np)
         dinf = np.zeros(Np)
         for g, (d, grp) in enumerate(zip(G_data, groups, strict=True)):
-            diff = _mm(xi[g], grp.subsystem.C1) - _mm(xh[g], d["C1P"])
+            diff = _mm(xi[g], grp.subsystem.C1) - _mm(xh[g], d.C1P)
             dist2 += np.einsum("ijk,ijk->i", diff, diff)
             if diff.size:
                 dinf = np.maximum(dinf, np.abs(diff).reshape(Np, -1).max(axis=1))
@@ -742,7 +670,7 @@ def run_chunk(
                 if kind == "automaton"
                 else grp.controller.abstract_input(k, ix)
             )
-        w_hat = coupling_in([_mm(xh[g], d["C2P"]) for g, d in enumerate(G_data)])
+        w_hat = coupling_in([_mm(xh[g], d.C2P) for g, d in enumerate(G_data)])
         w_k = coupling_in([_mm(xi[g], groups[g].subsystem.C2) for g in range(len(groups))])
         xi_k = [x.copy() for x in xi]
         frozen = [
@@ -760,7 +688,7 @@ def run_chunk(
             for g, grp in enumerate(groups):
                 itf = grp.interface
                 nu = _mm(xi[g], itf.K) + frozen[g]
-                if G_data[g]["p"]:
+                if G_data[g].p:
                     nu = nu - _mm(w_t[g], itf.H)
                 nus.append(nu)
                 if g == rep_g:
@@ -775,30 +703,30 @@ def run_chunk(
                 for g, grp in enumerate(groups):
                     s = grp.subsystem
                     drift = _mm(xi[g], s.A) + _mm(nus[g], s.B) + s.b
-                    if G_data[g]["p"]:
+                    if G_data[g].p:
                         drift = drift + _mm(w_t[g], s.D)
                     z = normal((xi[g].shape[1], s.G.shape[1]))
                     xi[g] = xi[g] + drift * h + np.sqrt(h) * _mm(z, s.G)
             elif plan.coupled:
                 Phi, Gam, L = plan.net_disc
-                flat = np.zeros((Np, int(s_off[-1])))
+                flat = np.zeros((Np, layout.n_states))
                 forcing = np.zeros_like(flat)
                 for g, (d, grp) in enumerate(zip(G_data, groups, strict=True)):
                     s = grp.subsystem
-                    flat[:, d["sidx"]] = xi[g]
-                    forcing[:, d["sidx"]] = _mm(frozen[g], s.B) + s.b
+                    flat[:, d.sidx] = xi[g]
+                    forcing[:, d.sidx] = _mm(frozen[g], s.B) + s.b
                 z = normal((L.shape[1],))
                 flat = flat @ Phi.T + forcing @ Gam.T + z @ L.T
                 for g, d in enumerate(G_data):
-                    xi[g] = flat[:, d["sidx"]]
+                    xi[g] = flat[:, d.sidx]
             else:
                 for g, (d, grp) in enumerate(zip(G_data, groups, strict=True)):
                     s = grp.subsystem
-                    Phi, Gam, L = d["disc"]
+                    Phi, Gam, L = plan.disc[g]
                     forcing = _mm(frozen[g], s.B) + s.b
-                    if d["p"]:
+                    if d.p:
                         # zero when D = BH exactly; kept frozen at w(kτ) otherwise
-                        forcing = forcing + _mm(w_k[g], d["resid"])
+                        forcing = forcing + _mm(w_k[g], d.resid)
                     z = normal((xi[g].shape[1], L.shape[1]))
                     xi[g] = _mm(xi[g], Phi) + _mm(forcing, Gam) + _mm(z, L)
             rec_xi[:, k * substeps + j + 1] = xi[rep_g][:n_rec, rep_local]
