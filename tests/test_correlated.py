@@ -450,3 +450,15 @@ def test_exact_law_bound_with_correlated_noise_against_monte_carlo(norm):
     assert lo <= b < 1
     cl0 = Closeness(_correlated_network(0.0), T, np.zeros(3), e0=e0, eta=np.zeros(n))
     assert cl0.bound(eps, "gaussian", norm) < lo
+
+
+@pytest.mark.parametrize("rho", [0.29, 0.31, 0.74, 0.76, 0.924, 0.926, 0.999, -0.93])
+def test_lower_bounds_across_the_bivariate_rules_branches(rho):
+    """Genz's rule switches at |ρ| = 0.3, 0.75 (Gauss–Legendre order) and 0.925 (the
+    near-singular expansion): on both sides of each switch the cells stay within
+    [truth − 2 EPS2, truth] of the 30-digit reference."""
+    R = np.array([[0.05, 0.0], [0.4 * rho, 0.4 * np.sqrt(1 - rho**2)]])
+    mdp = ctabs.build_mdp(G2, U2, R_tilde=R)
+    above, low, n = _violations(G2, mdp, R @ R.T, U2, [(44, 1)], 30, 2 * EPS2)
+    assert n == 6
+    assert above == [] and low == []
