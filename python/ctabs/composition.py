@@ -27,7 +27,7 @@ from ctabs.exceptions import (
     InvalidArgumentError,
     SolverError,
 )
-from ctabs.modes import mode_of
+from ctabs.modes import Mode, mode_of
 from ctabs.storage import StorageCertificate, _eq8a_lhs, _verify_eq8a
 from ctabs.systems import Classes, Network
 
@@ -636,6 +636,63 @@ def compose(
     InvalidArgumentError
         Certificates that do not belong to the network's subsystems, mixed modes or τ.
     """
+    method, nu_hat_sup = _check_compose_options(
+        network, method, nu_hat_sup, raise_on_failure, joint_synthesis
+    )
+    certs = _certificate_list(network, certificates)
+    classes = Classes.of_items(certs)
+    mode, tau = _check_certificates(network, classes)
+    _check_con_2a(network, M_hat)
+    _lmi.check_scale("Con_1a", coupling=network.coupling.data)
+    if mu is None:
+        reps, mu_arr, joint = _default_weights(
+            network, certs, classes, mode_of(mode), nu_hat_sup, joint_synthesis
+        )
+    else:
+        reps, mu_arr, joint = classes.representatives, _given_weights(mu, len(certs)), False
+    _lmi.check_scale("Con_1a", coupling=network.coupling.data, mu=mu_arr)
+    certs_out = [reps[k] for k in classes.of] if joint else certs
+
+    con111 = _con111(network, reps, classes)
+    holds, bound, used = _verify_con_1a(network, certs_out, mu_arr, method, raise_on_failure)
+    kappa, psi, rho, alpha = _network_constants(reps, classes.of, mu_arr)
+    return NetworkCertificate(
+        network=network,
+        certificates=certs_out,
+        mu=mu_arr,
+        kappa=kappa,
+        psi=psi,
+        rho_gain=rho,
+        alpha_gain=alpha,
+        holds=bool(holds),
+        margin=float(bound),
+        method=used,
+        con111=con111,
+        mode=mode,
+        tau=tau,
+        joint=joint,
+        classes=reps,
+    )
+
+
+# ----------------------------------------------------------------------------------------
+# the steps of compose
+
+
+def _check_compose_options(
+    network: Any,
+    method: Any,
+    nu_hat_sup: Any,
+    raise_on_failure: Any,
+    joint_synthesis: Any,
+) -> tuple[str, float]:
+    """Check :func:`compose`'s network and options; return ``(method, nu_hat_sup)``.
+
+    Raises
+    ------
+    InvalidArgumentError
+        Naming the argument.
+    """
     if not isinstance(network, Network):
         raise InvalidArgumentError("network must be a ctabs.Network", "network")
     method = _v.choice(method, "method", ("auto", "eigh", "gershgorin", "cholesky", "sparse"))
@@ -649,6 +706,13 @@ def compose(
             f"joint_synthesis: need None, True or False, got {joint_synthesis!r}",
             "joint_synthesis",
         )
+    return method, nu_hat_sup
+
+
+def _certificate_list(
+    network: Network, certificates: StorageCertificate | Sequence[StorageCertificate]
+) -> list[StorageCertificate]:
+    """One certificate per subsystem (a single certificate stands for every subsystem)."""
     N = network.n_subsystems
     if isinstance(certificates, StorageCertificate):
         certs = [certificates] * N
@@ -658,8 +722,21 @@ def compose(
         raise InvalidArgumentError(
             f"{len(certs)} certificates for {N} subsystems", argument="certificates"
         )
-    classes = Classes.of_items(certs)
-    reps, cls = classes.representatives, classes.of
+    return certs
+
+
+def _check_certificates(network: Network, classes: Classes) -> tuple[str, float]:
+    """Check that each distinct certificate belongs to its members' subsystems, that all
+    share one mode and one τ, and that every c_i > 0; return ``(mode, tau)``.
+
+    Raises
+    ------
+    InvalidArgumentError
+        A certificate for another subsystem, mixed modes or sampling times.
+    SolverError
+        A certificate's ``alpha_gain`` is not a positive finite number.
+    """
+    reps = classes.representatives
     for k, c in enumerate(reps):
         if not isinstance(c, StorageCertificate):
             raise InvalidArgumentError(
@@ -685,7 +762,6 @@ def compose(
             f"certificates have different sampling times {sorted(set(taus.tolist()))}",
             "certificates",
         )
-    tau = float(taus[0])
     for c in reps:
         # μ_i = 1/c_i and the network's α are undefined for a zero (or underflowed) c_i.
         if not (math.isfinite(c.alpha_gain) and c.alpha_gain > 0):
@@ -694,69 +770,128 @@ def compose(
                 "is not a positive finite number (the LMI data are badly scaled); composition "
                 "needs c_i > 0"
             )
+    return mode, float(taus[0])
 
-    # Con_2a
-    if M_hat is not None:
-        Mh = sp.csr_matrix(M_hat, dtype=float)
-        if Mh.shape != network.coupling.shape or abs(Mh - network.coupling).max() > 0:
-            diff = (
-                float(abs(Mh - network.coupling).max())
-                if Mh.shape == network.coupling.shape
-                else float("inf")
-            )
-            raise CompositionError(
-                f"Con_2a fails: M_hat differs from M (largest entry difference {diff:.6g}, "
-                f"shapes {Mh.shape} vs {network.coupling.shape})",
-                condition="Con_2a",
-            )
 
-    _lmi.check_scale("Con_1a", coupling=network.coupling.data)
+def _check_con_2a(network: Network, M_hat: Any) -> None:
+    """``Con_2a``: the abstract coupling M̂ equals M (nothing to check when not given).
+
+    Raises
+    ------
+    CompositionError
+        ``condition="Con_2a"``, with the largest entry difference.
+    """
+    if M_hat is None:
+        return
+    Mh = sp.csr_matrix(M_hat, dtype=float)
+    if Mh.shape != network.coupling.shape or abs(Mh - network.coupling).max() > 0:
+        diff = (
+            float(abs(Mh - network.coupling).max())
+            if Mh.shape == network.coupling.shape
+            else float("inf")
+        )
+        raise CompositionError(
+            f"Con_2a fails: M_hat differs from M (largest entry difference {diff:.6g}, "
+            f"shapes {Mh.shape} vs {network.coupling.shape})",
+            condition="Con_2a",
+        )
+
+
+def _default_weights(
+    network: Network,
+    certs: list[StorageCertificate],
+    classes: Classes,
+    mode: Mode,
+    nu_hat_sup: float,
+    joint_synthesis: bool | None,
+) -> tuple[list[StorageCertificate], np.ndarray, bool]:
+    """μ when none is given: the mode's (paper: μ_i = 1, the case study's), or in sound
+    mode μ and X̄ chosen jointly (docs/method.md §5), or μ_i = 1/c_i with the certificates'
+    X̄ when that already satisfies ``Con_1a`` or a joint problem would be too large.
+
+    Returns
+    -------
+    reps : list of StorageCertificate
+        The distinct certificates, with the jointly chosen X̄ when ``joint``.
+    mu : ndarray, (N,)
+    joint : bool
+        Whether μ and X̄ come from a joint synthesis.
+    """
+    reps, cls = classes.representatives, classes.of
     Qn = int(network.q2_offsets[-1])
-    joint = False
-    if mu is None:
-        mu_fixed = np.array([1.0 / c.alpha_gain for c in reps])[cls]
-        if mode_of(mode).unit_mu:
-            mu_arr = np.ones(N)
-        elif Qn == 0 or joint_synthesis is False:
-            mu_arr = mu_fixed
-        elif Qn <= JOINT_LIMIT:
-            reps, mu_arr = _run_joint(network, reps, classes, nu_hat_sup, "psd")
-            joint = True
-        else:
-            # μ_i = 1/c_i is the joint problem's optimum whenever Con_1a holds with the
-            # certificates' X̄ (the objective only grows with μ); try that cheap check first
-            A0 = con_1a_matrix(network, certs, mu_fixed)
-            ok, _, _ = check_con_1a(A0, "sparse", estimate=False)
-            nv = sum((c.subsystem.p + c.subsystem.q2) ** 2 for c in reps)
-            if ok or joint_synthesis is None and nv > GERSHGORIN_MAX_VARS:
-                mu_arr = mu_fixed
-            else:
-                reps, mu_arr = _run_joint(network, reps, classes, nu_hat_sup, "gershgorin")
-                joint = True
-    else:
-        if np.ndim(mu) == 0:
-            mu_arr = np.full(N, _v.positive(mu, "mu"))
-        else:
-            mu_arr = _v.as_vector(mu, "mu", N)
-        if np.any(mu_arr <= 0):
-            k = int(np.flatnonzero(mu_arr <= 0)[0])
-            raise InvalidArgumentError(
-                f"mu: every mu_i must be > 0, entry {k} is {float(mu_arr[k])!r}", "mu"
-            )
-    _lmi.check_scale("Con_1a", coupling=network.coupling.data, mu=mu_arr)
-    certs_out = [reps[k] for k in cls] if joint else certs
+    mu_fixed = np.array([1.0 / c.alpha_gain for c in reps])[cls]
+    if mode.unit_mu:
+        return reps, np.ones(network.n_subsystems), False
+    if Qn == 0 or joint_synthesis is False:
+        return reps, mu_fixed, False
+    if Qn <= JOINT_LIMIT:
+        new_reps, mu_arr = _run_joint(network, reps, classes, nu_hat_sup, "psd")
+        return new_reps, mu_arr, True
+    # μ_i = 1/c_i is the joint problem's optimum whenever Con_1a holds with the
+    # certificates' X̄ (the objective only grows with μ); try that cheap check first
+    A0 = con_1a_matrix(network, certs, mu_fixed)
+    ok, _, _ = check_con_1a(A0, "sparse", estimate=False)
+    nv = sum((c.subsystem.p + c.subsystem.q2) ** 2 for c in reps)
+    if ok or joint_synthesis is None and nv > GERSHGORIN_MAX_VARS:
+        return reps, mu_fixed, False
+    new_reps, mu_arr = _run_joint(network, reps, classes, nu_hat_sup, "gershgorin")
+    return new_reps, mu_arr, True
 
-    con111 = _con111(network, reps, classes)
-    A = con_1a_matrix(network, certs_out, mu_arr)
+
+def _given_weights(mu: Any, N: int) -> np.ndarray:
+    """The given μ as an (N,) array of positive numbers (a scalar for every subsystem)."""
+    if np.ndim(mu) == 0:
+        mu_arr = np.full(N, _v.positive(mu, "mu"))
+    else:
+        mu_arr = _v.as_vector(mu, "mu", N)
+    if np.any(mu_arr <= 0):
+        k = int(np.flatnonzero(mu_arr <= 0)[0])
+        raise InvalidArgumentError(
+            f"mu: every mu_i must be > 0, entry {k} is {float(mu_arr[k])!r}", "mu"
+        )
+    return mu_arr
+
+
+def _verify_con_1a(
+    network: Network,
+    certs: list[StorageCertificate],
+    mu: np.ndarray,
+    method: str,
+    raise_on_failure: bool,
+) -> tuple[bool, float, str]:
+    """``Con_1a`` (``[M; I]ᵀ X̄_cmp [M; I] ⪯ 0``, ``Def_3a``) by :func:`check_con_1a`.
+
+    Raises
+    ------
+    CompositionError
+        ``condition="Con_1a"`` when it fails and ``raise_on_failure``.
+    """
+    A = con_1a_matrix(network, certs, mu)
     holds, bound, used = check_con_1a(A, method)
     if not holds and raise_on_failure:
         raise CompositionError(
             f"Con_1a fails: the largest eigenvalue of [M; I]ᵀ X̄_cmp [M; I] is "
-            f"{bound:.6g} > 0 ({used}; Σq2 = {Qn}); it must be <= 0",
+            f"{bound:.6g} > 0 ({used}; Σq2 = {int(network.q2_offsets[-1])}); it must be <= 0",
             condition="Con_1a",
             max_eigenvalue=bound,
         )
+    return holds, bound, used
 
+
+def _network_constants(
+    reps: list[StorageCertificate], cls: np.ndarray, mu: np.ndarray
+) -> tuple[float, float, float, float]:
+    """The network constants of ``Thm: Comp1`` (sound in both modes): ``(κ, ψ, rho_gain,
+    alpha_gain)`` with ``κ = max κ_i``, ``ψ = Σ μ_i ψ_i``, ``ρ_ext(s) = ‖(μ_i L_i)‖₂ s``,
+    ``α(s) = min_i(μ_i c_i) s²``.
+
+    Raises
+    ------
+    CompositionError
+        ``κ >= 1``.
+    SolverError
+        A constant is not finite.
+    """
     kap = np.array([c.kappa for c in reps])
     psi = np.array([c.psi for c in reps])
     L = np.array([c.rho_gain for c in reps])
@@ -764,26 +899,10 @@ def compose(
     kappa = float(kap.max())
     if not kappa < 1:
         raise CompositionError(f"κ = max κ_i = {kappa} must be < 1", condition="kappa<1")
-    psi_net = float(np.sum(mu_arr * psi[cls]))
-    rho = float(np.linalg.norm(mu_arr * L[cls]))
-    alpha = float(np.min(mu_arr * cc[cls]))
+    psi_net = float(np.sum(mu * psi[cls]))
+    rho = float(np.linalg.norm(mu * L[cls]))
+    alpha = float(np.min(mu * cc[cls]))
     for name, v in (("psi", psi_net), ("rho_gain", rho), ("alpha_gain", alpha)):
         if not math.isfinite(v):
             raise SolverError(f"network {name} is not finite ({v})")
-    return NetworkCertificate(
-        network=network,
-        certificates=certs_out,
-        mu=mu_arr,
-        kappa=kappa,
-        psi=psi_net,
-        rho_gain=rho,
-        alpha_gain=alpha,
-        holds=bool(holds),
-        margin=float(bound),
-        method=used,
-        con111=con111,
-        mode=mode,
-        tau=tau,
-        joint=joint,
-        classes=reps,
-    )
+    return kappa, psi_net, rho, alpha
