@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import numbers
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import numpy as np
@@ -36,6 +36,16 @@ __all__ = [
     "probability",
     "real",
     "seed",
+    "MAX_DEPTH",
+    "MAX_MAGNITUDE",
+    "toml_array",
+    "toml_box",
+    "toml_integer",
+    "toml_matrix",
+    "toml_number",
+    "toml_per_axis",
+    "toml_positive",
+    "toml_vector",
 ]
 
 INT64_MAX = 2**63 - 1
@@ -274,3 +284,140 @@ def names(x: Iterable[Any], name: str) -> list[str]:
         if not isinstance(v, str):
             raise _fail(name, f"entry {k} is {_show(v)}, not a string")
     return out
+
+
+# ----------------------------------------------------------------------------------------
+# Values read from a data file (the model file's TOML).
+#
+# A file is held to a stricter and differently worded standard than a Python argument:
+# TOML has integers, so an integral float is not an integer here; its numbers feed LMIs
+# and cell counts, so their magnitude is bounded; and the messages say "must be ...",
+# naming the dotted key. Each check takes ``fail(key, why)``, which builds the exception
+# (ctabs.modelfile passes one that adds the file's path and raises ModelFileError);
+# :func:`_fail` gives an InvalidArgumentError.
+
+Fail = Callable[[str, str], Exception]
+
+# Largest magnitude of a number in a model file. Its matrices, boxes and constants feed
+# LMIs (Clarabel's tolerances are relative, see ctabs._lmi.DATA_LIMIT) and products such
+# as cell counts and Lipschitz constants; beyond this, float64 loses the small entries
+# or overflows downstream. Rescale the units instead.
+MAX_MAGNITUDE = 1e12
+
+# Deepest list nesting the reader walks (a matrix is 2 levels; the TOML parser itself
+# is recursive, so a file nested thousands deep is refused as too deep).
+MAX_DEPTH = 32
+
+
+def toml_number(fail: Fail, value: Any, key: str) -> float:
+    """A finite number of magnitude at most :data:`MAX_MAGNITUDE` (not bool)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise fail(key, f"must be a number, got {type(value).__name__}")
+    try:
+        v = float(value)
+    except OverflowError:
+        raise fail(key, f"{value} is too large (at most {MAX_MAGNITUDE:g})") from None
+    if not math.isfinite(v):
+        raise fail(key, f"must be finite, got {v}")
+    if abs(v) > MAX_MAGNITUDE:
+        raise fail(
+            key, f"{v:g} is too large in magnitude (at most {MAX_MAGNITUDE:g}; rescale the units)"
+        )
+    return v
+
+
+def toml_positive(fail: Fail, value: Any, key: str) -> float:
+    """A number > 0, as :func:`toml_number`."""
+    v = toml_number(fail, value, key)
+    if v <= 0:
+        raise fail(key, f"must be > 0, got {v}")
+    return v
+
+
+def toml_integer(fail: Fail, value: Any, key: str, minimum: int | None = None) -> int:
+    """A TOML integer (not a float, not bool) >= ``minimum``, within int64."""
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise fail(key, f"must be an integer, got {value!r}")
+    if minimum is not None and value < minimum:
+        raise fail(key, f"must be >= {minimum}, got {value}")
+    if value > INT64_MAX:
+        raise fail(key, f"{value} is beyond the 64-bit integer range")
+    return int(value)
+
+
+def toml_array(fail: Fail, value: Any, key: str) -> NDArray[np.float64]:
+    """A numeric array from a number or a (nested) list; rectangular and finite."""
+    # Iterative, so a deeply nested list is refused by its depth, not by Python's stack.
+    stack: list[tuple[Any, int]] = [(value, 0)]
+    while stack:
+        v, depth = stack.pop()
+        if isinstance(v, list):
+            if depth >= MAX_DEPTH:
+                raise fail(key, f"lists nested more than {MAX_DEPTH} deep (a matrix has 2)")
+            stack.extend((x, depth + 1) for x in v)
+        elif isinstance(v, bool) or not isinstance(v, int | float):
+            raise fail(key, f"entries must be numbers, got {str(v)[:60]!r}")
+        else:
+            toml_number(fail, v, key)
+    try:
+        arr = np.array(value, dtype=float)
+    except ValueError:
+        raise fail(key, "rows have different lengths (not a rectangular array)") from None
+    if arr.dtype == object:
+        raise fail(key, "rows have different lengths (not a rectangular array)")
+    if not np.all(np.isfinite(arr)):
+        raise fail(key, "entries must be finite")
+    return arr
+
+
+def toml_matrix(
+    fail: Fail, value: Any, key: str, rows: int | None, cols: int | None
+) -> NDArray[np.float64]:
+    """A matrix of shape ``(rows, cols)`` (None: any); a number is 1 × 1, and a flat list
+    is a column when ``rows`` is its length (as the paper writes G ∈ Rⁿ), else a row."""
+    arr = toml_array(fail, value, key)
+    if arr.ndim == 0:
+        arr = arr.reshape(1, 1)
+    elif arr.ndim == 1:
+        arr = arr.reshape(-1, 1) if (rows is not None and arr.shape[0] == rows) else arr[None]
+    if arr.ndim != 2:
+        raise fail(key, f"must be a matrix, got {arr.ndim} dimensions")
+    if (rows is not None and arr.shape[0] != rows) or (cols is not None and arr.shape[1] != cols):
+        want = f"({rows if rows is not None else '?'}, {cols if cols is not None else '?'})"
+        raise fail(key, f"wrong shape {arr.shape}, expected {want}")
+    return arr
+
+
+def toml_vector(fail: Fail, value: Any, key: str, length: int | None) -> NDArray[np.float64]:
+    """A list of ``length`` numbers (None: any); a number is a list of one."""
+    arr = toml_array(fail, value, key)
+    if arr.ndim == 0:
+        arr = arr.reshape(1)
+    if arr.ndim != 1:
+        raise fail(key, f"must be a list of numbers, got {arr.ndim} dimensions")
+    if length is not None and arr.shape[0] != length:
+        raise fail(key, f"wrong length {arr.shape[0]}, expected {length}")
+    return arr
+
+
+def toml_per_axis(fail: Fail, value: Any, key: str, n: int) -> NDArray[np.float64]:
+    """One number per axis of R^n; a single number is repeated on every axis."""
+    arr = toml_vector(fail, value, key, None)
+    if arr.shape[0] == 1 and n > 1:
+        arr = np.repeat(arr, n)
+    if arr.shape[0] != n:
+        raise fail(key, f"wrong length {arr.shape[0]}, expected {n}")
+    return arr
+
+
+def toml_box(
+    fail: Fail, lower: Any, upper: Any, key: str, dim: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The ends of a closed box ``key.lower <= key.upper`` in R^dim (a point is a box)."""
+    lo = toml_vector(fail, lower, f"{key}.lower", dim)
+    hi = toml_vector(fail, upper, f"{key}.upper", dim)
+    bad = np.nonzero(lo > hi)[0]
+    if bad.size:
+        j = int(bad[0])
+        raise fail(key, f"lower > upper on axis {j} ({lo[j]} > {hi[j]})")
+    return lo, hi

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import copy
 import json
-import math
 import re
 import tomllib
 from dataclasses import dataclass, field
@@ -36,6 +35,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from ctabs import _validation as _v
 from ctabs.exceptions import ModelFileError
 from ctabs.systems import _SubsystemDims
 
@@ -294,117 +294,12 @@ def _check_keys(ctx: _Ctx, table: Any, allowed: set[str], where: str) -> dict[st
     return table
 
 
-# Largest magnitude of a number in a model file. Its matrices, boxes and constants feed
-# LMIs (Clarabel's tolerances are relative, see ctabs._lmi.DATA_LIMIT) and products such
-# as cell counts and Lipschitz constants; beyond this, float64 loses the small entries
-# or overflows downstream. Rescale the units instead.
-MAX_MAGNITUDE = 1e12
-
-# Deepest list nesting the reader walks (a matrix is 2 levels; the TOML parser itself
-# is recursive, so a file nested thousands deep is refused as too deep).
-_MAX_DEPTH = 32
-
-_INT64_MAX = 2**63 - 1
-
-
-def _number(ctx: _Ctx, value: Any, key: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise ctx.fail(key, f"must be a number, got {type(value).__name__}")
-    try:
-        v = float(value)
-    except OverflowError:
-        raise ctx.fail(key, f"{value} is too large (at most {MAX_MAGNITUDE:g})") from None
-    if not math.isfinite(v):
-        raise ctx.fail(key, f"must be finite, got {v}")
-    if abs(v) > MAX_MAGNITUDE:
-        raise ctx.fail(
-            key, f"{v:g} is too large in magnitude (at most {MAX_MAGNITUDE:g}; rescale the units)"
-        )
-    return v
-
-
-def _positive(ctx: _Ctx, value: Any, key: str) -> float:
-    v = _number(ctx, value, key)
-    if v <= 0:
-        raise ctx.fail(key, f"must be > 0, got {v}")
-    return v
-
-
-def _integer(ctx: _Ctx, value: Any, key: str, minimum: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise ctx.fail(key, f"must be an integer, got {value!r}")
-    if minimum is not None and value < minimum:
-        raise ctx.fail(key, f"must be >= {minimum}, got {value}")
-    if value > _INT64_MAX:
-        raise ctx.fail(key, f"{value} is beyond the 64-bit integer range")
-    return int(value)
-
-
-def _array(ctx: _Ctx, value: Any, key: str) -> np.ndarray:
-    """A numeric array from a number or a (nested) list; rectangular and finite."""
-
-    # Iterative, so a deeply nested list is refused by its depth, not by Python's stack.
-    stack: list[tuple[Any, int]] = [(value, 0)]
-    while stack:
-        v, depth = stack.pop()
-        if isinstance(v, list):
-            if depth >= _MAX_DEPTH:
-                raise ctx.fail(key, f"lists nested more than {_MAX_DEPTH} deep (a matrix has 2)")
-            stack.extend((x, depth + 1) for x in v)
-        elif isinstance(v, bool) or not isinstance(v, int | float):
-            raise ctx.fail(key, f"entries must be numbers, got {str(v)[:60]!r}")
-        else:
-            _number(ctx, v, key)
-    try:
-        arr = np.array(value, dtype=float)
-    except ValueError:
-        raise ctx.fail(key, "rows have different lengths (not a rectangular array)") from None
-    if arr.dtype == object:
-        raise ctx.fail(key, "rows have different lengths (not a rectangular array)")
-    if not np.all(np.isfinite(arr)):
-        raise ctx.fail(key, "entries must be finite")
-    return arr
-
-
-def _matrix(ctx: _Ctx, value: Any, key: str, rows: int | None, cols: int | None) -> np.ndarray:
-    arr = _array(ctx, value, key)
-    if arr.ndim == 0:
-        arr = arr.reshape(1, 1)
-    elif arr.ndim == 1:
-        # a flat list is a column when the rows are known to be its length, as the paper
-        # writes G ∈ R^n; otherwise a single row
-        arr = arr.reshape(-1, 1) if (rows is not None and arr.shape[0] == rows) else arr[None]
-    if arr.ndim != 2:
-        raise ctx.fail(key, f"must be a matrix, got {arr.ndim} dimensions")
-    if (rows is not None and arr.shape[0] != rows) or (cols is not None and arr.shape[1] != cols):
-        want = f"({rows if rows is not None else '?'}, {cols if cols is not None else '?'})"
-        raise ctx.fail(key, f"wrong shape {arr.shape}, expected {want}")
-    return arr
-
-
-def _vector(ctx: _Ctx, value: Any, key: str, length: int | None) -> np.ndarray:
-    arr = _array(ctx, value, key)
-    if arr.ndim == 0:
-        arr = arr.reshape(1)
-    if arr.ndim != 1:
-        raise ctx.fail(key, f"must be a list of numbers, got {arr.ndim} dimensions")
-    if length is not None and arr.shape[0] != length:
-        raise ctx.fail(key, f"wrong length {arr.shape[0]}, expected {length}")
-    return arr
-
-
 def _box(ctx: _Ctx, value: Any, key: str, dim: int) -> Box:
     t = _check_keys(ctx, value, {"lower", "upper"}, key)
     for k in ("lower", "upper"):
         if k not in t:
             raise ctx.fail(f"{key}.{k}", "missing")
-    lo = _vector(ctx, t["lower"], f"{key}.lower", dim)
-    hi = _vector(ctx, t["upper"], f"{key}.upper", dim)
-    bad = np.nonzero(lo > hi)[0]
-    if bad.size:
-        j = int(bad[0])
-        raise ctx.fail(key, f"lower > upper on axis {j} ({lo[j]} > {hi[j]})")
-    return Box(lo, hi)
+    return Box(*_v.toml_box(ctx.fail, t["lower"], t["upper"], key, dim))
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
@@ -442,7 +337,7 @@ def _input_lattice(ctx: _Ctx, t: Any, key: str, n: int, widths: np.ndarray) -> n
     if "points" in t:
         if "step" in t or "max" in t:
             raise ctx.fail(key, "give either points or step/max, not both")
-        pts = _array(ctx, t["points"], f"{key}.points")
+        pts = _v.toml_array(ctx.fail, t["points"], f"{key}.points")
         if pts.ndim == 1 and n == 1:
             pts = pts[:, None]
         if pts.ndim != 2 or pts.shape[1] != n or pts.shape[0] == 0:
@@ -450,19 +345,11 @@ def _input_lattice(ctx: _Ctx, t: Any, key: str, n: int, widths: np.ndarray) -> n
     else:
         if "max" not in t:
             raise ctx.fail(f"{key}.max", "missing (the largest |input| per axis)")
-        mx = _vector(ctx, t["max"], f"{key}.max", None)
-        if mx.shape[0] == 1 and n > 1:
-            mx = np.repeat(mx, n)
-        if mx.shape[0] != n:
-            raise ctx.fail(f"{key}.max", f"wrong length {mx.shape[0]}, expected {n}")
+        mx = _v.toml_per_axis(ctx.fail, t["max"], f"{key}.max", n)
         if np.any(mx < 0):
             raise ctx.fail(f"{key}.max", "must be >= 0")
         if "step" in t:
-            st = _vector(ctx, t["step"], f"{key}.step", None)
-            if st.shape[0] == 1 and n > 1:
-                st = np.repeat(st, n)
-            if st.shape[0] != n:
-                raise ctx.fail(f"{key}.step", f"wrong length {st.shape[0]}, expected {n}")
+            st = _v.toml_per_axis(ctx.fail, t["step"], f"{key}.step", n)
             if np.any(st <= 0):
                 raise ctx.fail(f"{key}.step", "must be > 0")
         else:
@@ -497,11 +384,7 @@ def _abstraction(
         raise ctx.fail(f"{key}.widths", "give exactly one of widths or counts")
     span = X_hat.upper - X_hat.lower
     if "widths" in t:
-        widths = _vector(ctx, t["widths"], f"{key}.widths", None)
-        if widths.shape[0] == 1 and n > 1:
-            widths = np.repeat(widths, n)
-        if widths.shape[0] != n:
-            raise ctx.fail(f"{key}.widths", f"wrong length {widths.shape[0]}, expected {n}")
+        widths = _v.toml_per_axis(ctx.fail, t["widths"], f"{key}.widths", n)
         if np.any(widths <= 0):
             raise ctx.fail(f"{key}.widths", "must be > 0")
         with np.errstate(over="ignore", invalid="ignore"):
@@ -519,7 +402,9 @@ def _abstraction(
         c = [c] * n if isinstance(c, int) and not isinstance(c, bool) else c
         if not isinstance(c, list) or len(c) != n:
             raise ctx.fail(f"{key}.counts", f"must be a list of {n} integers")
-        counts = np.array([_integer(ctx, v, f"{key}.counts", 1) for v in c], dtype=np.int64)
+        counts = np.array(
+            [_v.toml_integer(ctx.fail, v, f"{key}.counts", 1) for v in c], dtype=np.int64
+        )
         eff_widths = span / counts
         if np.any(eff_widths <= 0):
             raise ctx.fail("X_hat", "has zero width on an axis")
@@ -530,14 +415,14 @@ def _abstraction(
     if "noise_std" in t and "R_tilde" in t:
         raise ctx.fail(f"{key}.noise_std", "give either noise_std or R_tilde, not both")
     if "noise_std" in t:
-        noise_std = _vector(ctx, t["noise_std"], f"{key}.noise_std", None)
+        noise_std = _v.toml_vector(ctx.fail, t["noise_std"], f"{key}.noise_std", None)
         if noise_std.shape[0] == 1 and n > 1:
             noise_std = np.repeat(noise_std, n)
         if noise_std.shape[0] != n or np.any(noise_std < 0):
             raise ctx.fail(f"{key}.noise_std", f"must be {n} numbers >= 0")
         R_tilde = np.diag(noise_std)
     elif "R_tilde" in t:
-        R_tilde = _matrix(ctx, t["R_tilde"], f"{key}.R_tilde", n, None)
+        R_tilde = _v.toml_matrix(ctx.fail, t["R_tilde"], f"{key}.R_tilde", n, None)
         from ctabs.mdp import correlation_blocks
 
         cov = R_tilde @ R_tilde.T
@@ -551,7 +436,7 @@ def _abstraction(
         noise_std = np.sqrt(np.diag(cov))
     D_tilde = W_hat = w_points = None
     if "D_tilde" in t:
-        D_tilde = _matrix(ctx, t["D_tilde"], f"{key}.D_tilde", n, p)
+        D_tilde = _v.toml_matrix(ctx.fail, t["D_tilde"], f"{key}.D_tilde", n, p)
         if np.any(D_tilde != 0):
             if "W_hat" not in t:
                 raise ctx.fail(f"{key}.W_hat", "missing (needed when D_tilde != 0)")
@@ -560,7 +445,7 @@ def _abstraction(
             # take (the neighbours' cell centres through M̂ Ĉ2); given points are checked
             # to contain that set (ctabs.pipeline.internal_input_values)
             if "w_points" in t:
-                w_points = _array(ctx, t["w_points"], f"{key}.w_points")
+                w_points = _v.toml_array(ctx.fail, t["w_points"], f"{key}.w_points")
                 if w_points.ndim == 1 and p == 1:
                     w_points = w_points[:, None]
                 if w_points.ndim != 2 or w_points.shape[1] != p or w_points.shape[0] == 0:
@@ -574,7 +459,7 @@ def _abstraction(
             raise ctx.fail(f"{key}.{k}", "only meaningful with a nonzero D_tilde")
     cutoff = 1e-12
     if "cutoff" in t:
-        cutoff = _number(ctx, t["cutoff"], f"{key}.cutoff")
+        cutoff = _v.toml_number(ctx.fail, t["cutoff"], f"{key}.cutoff")
         if not 0 <= cutoff < 1:
             raise ctx.fail(f"{key}.cutoff", f"must be in [0, 1), got {cutoff}")
     return AbstractionOptions(
@@ -604,7 +489,7 @@ def _P(ctx: _Ctx, value: Any, key: str, A: np.ndarray, B: np.ndarray) -> tuple[n
         if Pm.shape[1] == 0:
             raise ctx.fail(key, '"auto": ' + _con2_remedy(A, B))
         return Pm, True
-    arr = _array(ctx, value, key)
+    arr = _v.toml_array(ctx.fail, value, key)
     if arr.ndim == 1 and arr.shape[0] == n:
         arr = arr.reshape(n, 1) if n > 1 else arr.reshape(1, 1)
     if arr.ndim != 2 or arr.shape[0] != n or not 1 <= arr.shape[1] <= n:
@@ -626,23 +511,23 @@ def _certificate(
     if "kappa_tilde" in t and "k_max" in t:
         raise ctx.fail(f"{key}.kappa_tilde", "give either kappa_tilde or k_max, not both")
     if "kappa_tilde" in t:
-        o.kappa_tilde = _positive(ctx, t["kappa_tilde"], f"{key}.kappa_tilde")
+        o.kappa_tilde = _v.toml_positive(ctx.fail, t["kappa_tilde"], f"{key}.kappa_tilde")
     if "k_max" in t:
-        o.k_max = _positive(ctx, t["k_max"], f"{key}.k_max")
+        o.k_max = _v.toml_positive(ctx.fail, t["k_max"], f"{key}.k_max")
     if o.kappa_tilde is None and o.k_max is None and "K" not in t:
         raise ctx.fail(f"{key}.kappa_tilde", "missing (give kappa_tilde, k_max, or M_bar and K)")
     if "pi" in t:
-        o.pi = _positive(ctx, t["pi"], f"{key}.pi")
+        o.pi = _v.toml_positive(ctx.fail, t["pi"], f"{key}.pi")
     if "kappa_bar" in t:
-        o.kappa_bar = _positive(ctx, t["kappa_bar"], f"{key}.kappa_bar")
+        o.kappa_bar = _v.toml_positive(ctx.fail, t["kappa_bar"], f"{key}.kappa_bar")
         if o.kappa_bar >= 1:
             raise ctx.fail(f"{key}.kappa_bar", f"must be < 1, got {o.kappa_bar}")
     if "M_bar" in t:
-        o.M_bar = _matrix(ctx, t["M_bar"], f"{key}.M_bar", n, n)
+        o.M_bar = _v.toml_matrix(ctx.fail, t["M_bar"], f"{key}.M_bar", n, n)
         if not np.allclose(o.M_bar, o.M_bar.T) or np.linalg.eigvalsh(o.M_bar).min() <= 0:
             raise ctx.fail(f"{key}.M_bar", "must be symmetric positive definite")
     if "K" in t:
-        o.K = _matrix(ctx, t["K"], f"{key}.K", m, n)
+        o.K = _v.toml_matrix(ctx.fail, t["K"], f"{key}.K", m, n)
         if o.M_bar is None:
             raise ctx.fail(f"{key}.M_bar", "missing (needed with a given K)")
     if "P" in t:
@@ -652,7 +537,7 @@ def _certificate(
         if isinstance(f, int | float) and not isinstance(f, bool) and float(f) == 0.0:
             o.F = np.zeros((m, n))
         else:
-            o.F = _matrix(ctx, f, f"{key}.F", m, n)
+            o.F = _v.toml_matrix(ctx.fail, f, f"{key}.F", m, n)
     return o
 
 
@@ -663,23 +548,23 @@ def _subsystem(
     for k in ("A", "B", "C1", "X", "X_hat", "x0"):
         if k not in raw:
             raise ctx.fail(f"{key}.{k}", "missing")
-    A = _matrix(ctx, raw["A"], f"{key}.A", None, None)
+    A = _v.toml_matrix(ctx.fail, raw["A"], f"{key}.A", None, None)
     n = A.shape[0]
     if A.shape != (n, n):
         raise ctx.fail(f"{key}.A", f"must be square, got shape {A.shape}")
-    B = _matrix(ctx, raw["B"], f"{key}.B", n, None)
+    B = _v.toml_matrix(ctx.fail, raw["B"], f"{key}.B", n, None)
     m = B.shape[1]
-    C1 = _matrix(ctx, raw["C1"], f"{key}.C1", None, n)
+    C1 = _v.toml_matrix(ctx.fail, raw["C1"], f"{key}.C1", None, n)
     if "C2" in raw:
-        C2 = _matrix(ctx, raw["C2"], f"{key}.C2", None, n)
+        C2 = _v.toml_matrix(ctx.fail, raw["C2"], f"{key}.C2", None, n)
     else:
         C2 = np.zeros((0, n))
     if "D" in raw:
-        D = _matrix(ctx, raw["D"], f"{key}.D", n, None)
+        D = _v.toml_matrix(ctx.fail, raw["D"], f"{key}.D", n, None)
     else:
         D = np.zeros((n, 0))
-    G = _matrix(ctx, raw["G"], f"{key}.G", n, None) if "G" in raw else np.zeros((n, 1))
-    b = _vector(ctx, raw["b"], f"{key}.b", n) if "b" in raw else np.zeros(n)
+    G = _v.toml_matrix(ctx.fail, raw["G"], f"{key}.G", n, None) if "G" in raw else np.zeros((n, 1))
+    b = _v.toml_vector(ctx.fail, raw["b"], f"{key}.b", n) if "b" in raw else np.zeros(n)
     X = _box(ctx, raw["X"], f"{key}.X", n)
     names = None
     if "states" in raw:
@@ -715,13 +600,13 @@ def _subsystem(
         raise in_abstract_space(exc) from None
     if np.any(X_hat.upper <= X_hat.lower):
         raise ctx.fail(f"{key}.X_hat", "must have positive width on every axis")
-    x0 = _vector(ctx, raw["x0"], f"{key}.x0", n)
+    x0 = _v.toml_vector(ctx.fail, raw["x0"], f"{key}.x0", n)
     if not np.all(X.contains(x0)):
         raise ctx.fail(f"{key}.x0", f"must lie in X, got {x0.tolist()}")
     x_hat0 = None
     if "x_hat0" in raw:
         try:
-            x_hat0 = _vector(ctx, raw["x_hat0"], f"{key}.x_hat0", nh)
+            x_hat0 = _v.toml_vector(ctx.fail, raw["x_hat0"], f"{key}.x_hat0", nh)
         except ModelFileError as exc:
             if not reduced:
                 raise
@@ -954,20 +839,20 @@ def _coupling(ctx: _Ctx, t: Any, subs: list[SubsystemModel]) -> tuple[sp.csr_mat
             k = f"network.coupling.entries[{i}]"
             if not isinstance(e, list) or len(e) != 3:
                 raise ctx.fail(k, "must be [row, col, value]")
-            r = _integer(ctx, e[0], k, 0)
-            c = _integer(ctx, e[1], k, 0)
+            r = _v.toml_integer(ctx.fail, e[0], k, 0)
+            c = _v.toml_integer(ctx.fail, e[1], k, 0)
             if r >= shape[0] or c >= shape[1]:
                 raise ctx.fail(k, f"index ({r}, {c}) outside M of shape {shape}")
             rows.append(r)
             cols.append(c)
-            vals.append(_number(ctx, e[2], k))
+            vals.append(_v.toml_number(ctx.fail, e[2], k))
         M = sp.csr_matrix((vals, (rows, cols)), shape=shape)
         return M, kind
     if "entries" in t:
         raise ctx.fail("network.coupling.entries", f"not used with kind = {kind!r}")
     if kind == "none":
         return sp.csr_matrix(shape), kind
-    weight = _number(ctx, t.get("weight", 1.0), "network.coupling.weight")
+    weight = _v.toml_number(ctx.fail, t.get("weight", 1.0), "network.coupling.weight")
     if kind == "ring":
         if N < 2:
             raise ctx.fail("network.coupling.kind", "a ring needs at least 2 subsystems")
@@ -980,7 +865,7 @@ def _coupling(ctx: _Ctx, t: Any, subs: list[SubsystemModel]) -> tuple[sp.csr_mat
         sh = t["shape"]
         if not isinstance(sh, list) or len(sh) != 2:
             raise ctx.fail("network.coupling.shape", "must be [rows, cols]")
-        r_, c_ = (_integer(ctx, v, "network.coupling.shape", 1) for v in sh)
+        r_, c_ = (_v.toml_integer(ctx.fail, v, "network.coupling.shape", 1) for v in sh)
         if r_ * c_ != N:
             raise ctx.fail("network.coupling.shape", f"{r_}x{c_} != {N} subsystems")
         edges = set()
@@ -1031,7 +916,7 @@ def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
         raise ctx.fail("options.mode", f"must be 'sound' or 'paper', got {mode!r}")
     if "tau" not in opts:
         raise ctx.fail("options.tau", "missing (the sampling time)")
-    tau = _positive(ctx, opts["tau"], "options.tau")
+    tau = _v.toml_positive(ctx.fail, opts["tau"], "options.tau")
     time_unit = opts.get("time_unit")
     if time_unit is not None and (
         not isinstance(time_unit, str) or not time_unit.strip() or len(time_unit) > 20
@@ -1059,14 +944,16 @@ def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
                 raise ctx.fail(f"spec.{k}", "only used with kind = 'automaton'")
     if "horizon" not in spec_t:
         raise ctx.fail("spec.horizon", "missing (the horizon T_d in sampling steps)")
-    horizon = _integer(ctx, spec_t["horizon"], "spec.horizon", 1)
+    horizon = _v.toml_integer(ctx.fail, spec_t["horizon"], "spec.horizon", 1)
     eps = closeness_target = None
     if ("eps" in spec_t) == ("closeness_target" in spec_t):
         raise ctx.fail("spec.eps", "give exactly one of eps or closeness_target")
     if "eps" in spec_t:
-        eps = _positive(ctx, spec_t["eps"], "spec.eps")
+        eps = _v.toml_positive(ctx.fail, spec_t["eps"], "spec.eps")
     else:
-        closeness_target = _number(ctx, spec_t["closeness_target"], "spec.closeness_target")
+        closeness_target = _v.toml_number(
+            ctx.fail, spec_t["closeness_target"], "spec.closeness_target"
+        )
         if not 0 < closeness_target < 1:
             raise ctx.fail(
                 "spec.closeness_target",
@@ -1094,7 +981,7 @@ def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
         tname = mem.get("template")
         if not isinstance(tname, str) or tname not in templates:
             raise ctx.fail(f"{k}.template", f"unknown template {tname!r}")
-        count = _integer(ctx, mem.get("count", 1), f"{k}.count", 1)
+        count = _v.toml_integer(ctx.fail, mem.get("count", 1), f"{k}.count", 1)
         order.extend([tname] * count)
     if len(order) > 1_000_000:
         raise ctx.fail("network.members", f"{len(order)} subsystems is too many")
@@ -1108,7 +995,7 @@ def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
         o = _check_keys(ctx, o, _TEMPLATE_KEYS | {"index"}, k)
         if "index" not in o:
             raise ctx.fail(f"{k}.index", "missing")
-        idx = _integer(ctx, o["index"], f"{k}.index", 0)
+        idx = _v.toml_integer(ctx.fail, o["index"], f"{k}.index", 0)
         if idx >= len(order):
             raise ctx.fail(f"{k}.index", f"{idx} >= number of subsystems {len(order)}")
         if idx in overrides:
@@ -1134,31 +1021,33 @@ def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
     if "mu" in opts:
         mu_v = opts["mu"]
         if isinstance(mu_v, int | float) and not isinstance(mu_v, bool):
-            mu = np.full(len(subs), _positive(ctx, mu_v, "options.mu"))
+            mu = np.full(len(subs), _v.toml_positive(ctx.fail, mu_v, "options.mu"))
         else:
-            mu = _vector(ctx, mu_v, "options.mu", len(subs))
+            mu = _v.toml_vector(ctx.fail, mu_v, "options.mu", len(subs))
             if np.any(mu <= 0):
                 raise ctx.fail("options.mu", "must be > 0")
 
     sim_t = _check_keys(ctx, data.get("simulation", {}), _SIM_KEYS, "simulation")
     sim = SimulationOptions()
     if "paths" in sim_t:
-        sim.paths = _integer(ctx, sim_t["paths"], "simulation.paths", 1)
+        sim.paths = _v.toml_integer(ctx.fail, sim_t["paths"], "simulation.paths", 1)
     if "seed" in sim_t:
-        sim.seed = _integer(ctx, sim_t["seed"], "simulation.seed", 0)
+        sim.seed = _v.toml_integer(ctx.fail, sim_t["seed"], "simulation.seed", 0)
     if "substeps" in sim_t:
-        sim.substeps = _integer(ctx, sim_t["substeps"], "simulation.substeps", 1)
+        sim.substeps = _v.toml_integer(ctx.fail, sim_t["substeps"], "simulation.substeps", 1)
     if "plot_paths" in sim_t:
-        sim.plot_paths = _integer(ctx, sim_t["plot_paths"], "simulation.plot_paths", 0)
+        sim.plot_paths = _v.toml_integer(ctx.fail, sim_t["plot_paths"], "simulation.plot_paths", 0)
     if "representative" in sim_t:
-        sim.representative = _integer(ctx, sim_t["representative"], "simulation.representative", 0)
+        sim.representative = _v.toml_integer(
+            ctx.fail, sim_t["representative"], "simulation.representative", 0
+        )
         if sim.representative >= len(subs):
             raise ctx.fail("simulation.representative", f">= number of subsystems {len(subs)}")
 
     paper_t = _check_keys(ctx, data.get("paper", {}), _PAPER_KEYS, "paper")
     paper_nu = None
     if "nu_hat_sup" in paper_t:
-        paper_nu = _number(ctx, paper_t["nu_hat_sup"], "paper.nu_hat_sup")
+        paper_nu = _v.toml_number(ctx.fail, paper_t["nu_hat_sup"], "paper.nu_hat_sup")
         if paper_nu < 0:
             raise ctx.fail("paper.nu_hat_sup", "must be >= 0")
 
