@@ -2,23 +2,41 @@
 
 - :class:`NetworkLayout`: which subsystem's states, internal inputs and internal outputs
   sit where in the network's stacked vectors, and the coupling ``w = M ζ2``.
+- a stepper per integrator (:func:`make_stepper`): the exact discretization of the
+  linear closed loop per class (:class:`ExactStepper`) or of the whole network
+  (:class:`NetworkExactStepper`), or Euler–Maruyama (:class:`EulerStepper`).
 
-Every part is deterministic; only the steppers draw random numbers, through the
-chunk's generator, in the order :func:`ctabs.simulate.run_chunk` calls them.
+Every part is deterministic but the steppers, which draw their random numbers through
+the chunk's streams, in the order :func:`ctabs.simulate.run_chunk` calls them.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
+import scipy.linalg as sla
 import scipy.sparse as sp
 
 from ctabs.exceptions import InvalidArgumentError
 
-__all__ = ["GroupLayout", "NetworkLayout", "in_box", "mm"]
+__all__ = [
+    "DENSE_LIMIT",
+    "EulerStepper",
+    "ExactStepper",
+    "GroupLayout",
+    "NetworkExactStepper",
+    "NetworkLayout",
+    "Normal",
+    "Stepper",
+    "SubStep",
+    "exact_discretization",
+    "in_box",
+    "make_stepper",
+    "mm",
+]
 
 
 def mm(x: np.ndarray, A: np.ndarray) -> np.ndarray:
@@ -230,3 +248,201 @@ class NetworkLayout:
             r_off += r
         Acl += (Rb @ self.M @ C2b).toarray()
         return Acl, Gn
+
+
+# ---------------------------------------------------------------------- steppers
+
+
+def exact_discretization(
+    A_cl: np.ndarray, G: np.ndarray, h: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact discretization of ``dx = (A_cl x + c) dt + G dW`` over a step ``h``.
+
+    Returns
+    -------
+    Phi, Gamma, L : ndarray
+        ``x(h) = Phi x(0) + Gamma c + L z`` with ``z ~ N(0, I)``: ``Phi = e^{A_cl h}``,
+        ``Gamma = ∫_0^h e^{A_cl s} ds`` and ``L Lᵀ = ∫_0^h e^{A_cl s} G Gᵀ e^{A_clᵀ s} ds``.
+    """
+    n = A_cl.shape[0]
+    aug = np.zeros((2 * n, 2 * n))
+    aug[:n, :n] = A_cl
+    aug[:n, n:] = np.eye(n)
+    E = sla.expm(aug * h)
+    Phi = E[:n, :n]
+    Gamma = E[:n, n:]
+    GG = G @ G.T
+    eig = np.linalg.eigvals(A_cl)
+    if np.all(eig.real < 0):
+        # stationary covariance X: A X + X Aᵀ + GGᵀ = 0, then Cov(h) = X − Φ X Φᵀ; stable
+        # for the large decay rates a large κ̃ produces (Van Loan's block exponential
+        # multiplies e^{+|A|h} by e^{−|A|h} there).
+        X = sla.solve_continuous_lyapunov(A_cl, -GG)
+        cov = X - Phi @ X @ Phi.T
+    else:
+        vl = np.zeros((2 * n, 2 * n))
+        vl[:n, :n] = -A_cl
+        vl[:n, n:] = GG
+        vl[n:, n:] = A_cl.T
+        F = sla.expm(vl * h)
+        cov = F[n:, n:].T @ F[:n, n:]
+    cov = 0.5 * (cov + cov.T)
+    w, V = np.linalg.eigh(cov)
+    L = V * np.sqrt(np.clip(w, 0.0, None))
+    return Phi, Gamma, L
+
+
+#: ``normal(tail)``: standard normals of shape ``(paths, *tail)`` from the chunk's streams.
+Normal = Callable[[tuple[int, ...]], np.ndarray]
+
+
+@dataclass(frozen=True, eq=False)
+class SubStep:
+    """What the concrete network is driven by over one sub-step, per group.
+
+    Attributes
+    ----------
+    frozen : list of ndarray, (paths, N_g, m)
+        The part of ν frozen over the sampling period (``Interface.sampled_part``).
+    nu : list of ndarray, (paths, N_g, m)
+        ``ν(t)`` at the start of the sub-step.
+    w_k, w_t : list of ndarray, (paths, N_g, p)
+        The internal inputs ``w = M ζ2`` at ``kτ`` and at the start of the sub-step.
+    """
+
+    frozen: list[np.ndarray]
+    nu: list[np.ndarray]
+    w_k: list[np.ndarray]
+    w_t: list[np.ndarray]
+
+
+class Stepper(Protocol):
+    """Advances the concrete states of every group over one sub-step of length ``h``."""
+
+    def advance(self, xi: list[np.ndarray], u: SubStep, normal: Normal) -> None:
+        """Replace ``xi[g]`` (paths, N_g, n) by the states one sub-step later."""
+        ...
+
+
+@dataclass(frozen=True, eq=False)
+class ExactStepper:
+    """The exact discretization per class, when the closed loops separate (``D = BH``).
+
+    ``ξ ← Φ ξ + Γ (B ν_k + b + (D − BH) w(kτ)) + L z``: the coupling residual (zero under
+    ``Con_3``, below the tolerance of :meth:`NetworkLayout.build`) is kept frozen at
+    ``w(kτ)``.
+
+    Attributes
+    ----------
+    layout : NetworkLayout
+    subsystems : list
+        The subsystem of every group.
+    disc : list of (Phi, Gamma, L)
+        :func:`exact_discretization` of every group's ``A + BK`` over the sub-step.
+    """
+
+    layout: NetworkLayout
+    subsystems: list[Any]
+    disc: list[tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+    def advance(self, xi: list[np.ndarray], u: SubStep, normal: Normal) -> None:
+        for g, (d, s) in enumerate(zip(self.layout.groups, self.subsystems, strict=True)):
+            Phi, Gam, L = self.disc[g]
+            forcing = mm(u.frozen[g], s.B) + s.b
+            if d.p:
+                # zero when D = BH exactly; kept frozen at w(kτ) otherwise
+                forcing = forcing + mm(u.w_k[g], d.resid)
+            z = normal((xi[g].shape[1], L.shape[1]))
+            xi[g] = mm(xi[g], Phi) + mm(forcing, Gam) + mm(z, L)
+
+
+@dataclass(frozen=True, eq=False)
+class NetworkExactStepper:
+    """The exact discretization of the whole network's closed loop (``D ≠ BH``):
+    :meth:`NetworkLayout.network_closed_loop` over the sub-step.
+
+    Attributes
+    ----------
+    layout : NetworkLayout
+    subsystems : list
+        The subsystem of every group.
+    Phi, Gamma, L : ndarray
+        :func:`exact_discretization` of the network.
+    """
+
+    layout: NetworkLayout
+    subsystems: list[Any]
+    Phi: np.ndarray
+    Gamma: np.ndarray
+    L: np.ndarray
+
+    def advance(self, xi: list[np.ndarray], u: SubStep, normal: Normal) -> None:
+        n_paths = xi[0].shape[0]
+        flat = np.zeros((n_paths, self.layout.n_states))
+        forcing = np.zeros_like(flat)
+        for g, (d, s) in enumerate(zip(self.layout.groups, self.subsystems, strict=True)):
+            flat[:, d.sidx] = xi[g]
+            forcing[:, d.sidx] = mm(u.frozen[g], s.B) + s.b
+        z = normal((self.L.shape[1],))
+        flat = flat @ self.Phi.T + forcing @ self.Gamma.T + z @ self.L.T
+        for g, d in enumerate(self.layout.groups):
+            xi[g] = flat[:, d.sidx]
+
+
+@dataclass(frozen=True, eq=False)
+class EulerStepper:
+    """Euler–Maruyama on the network SDE with ``ν(t)`` and ``w(t)`` at every step:
+    ``ξ ← ξ + (Aξ + Bν + Dw + b) h + √h G z``. An independent check of the exact one.
+
+    Attributes
+    ----------
+    layout : NetworkLayout
+    subsystems : list
+        The subsystem of every group.
+    h : float
+        The sub-step.
+    """
+
+    layout: NetworkLayout
+    subsystems: list[Any]
+    h: float
+
+    def advance(self, xi: list[np.ndarray], u: SubStep, normal: Normal) -> None:
+        h = self.h
+        for g, (d, s) in enumerate(zip(self.layout.groups, self.subsystems, strict=True)):
+            drift = mm(xi[g], s.A) + mm(u.nu[g], s.B) + s.b
+            if d.p:
+                drift = drift + mm(u.w_t[g], s.D)
+            z = normal((xi[g].shape[1], s.G.shape[1]))
+            xi[g] = xi[g] + drift * h + np.sqrt(h) * mm(z, s.G)
+
+
+#: The exact network exponential is dense: refused above this many states.
+DENSE_LIMIT = 2000
+
+
+def make_stepper(
+    method: str, layout: NetworkLayout, subsystems: list[Any], h: float
+) -> ExactStepper | NetworkExactStepper | EulerStepper:
+    """The stepper of ``method`` (``"exact"`` or ``"euler"``) over sub-steps ``h``.
+
+    Raises
+    ------
+    InvalidArgumentError
+        ``"exact"`` with ``D ≠ BH`` on more than :data:`DENSE_LIMIT` states.
+    """
+    if method == "euler":
+        return EulerStepper(layout, subsystems, h)
+    if layout.coupled:
+        if layout.n_states > DENSE_LIMIT:
+            raise InvalidArgumentError(
+                f"D != BH (Con_3 residual) couples the closed loop of {layout.n_states} "
+                f"states; the exact network exponential is limited to {DENSE_LIMIT}",
+                "groups",
+            )
+        Phi, Gam, L = exact_discretization(*layout.network_closed_loop(), h)
+        return NetworkExactStepper(layout, subsystems, Phi, Gam, L)
+    disc = [
+        exact_discretization(d.A_cl, s.G, h) for d, s in zip(layout.groups, subsystems, strict=True)
+    ]
+    return ExactStepper(layout, subsystems, disc)

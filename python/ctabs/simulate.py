@@ -30,11 +30,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import scipy.linalg as sla
 import scipy.sparse as sp
 
 from ctabs import _validation as _v
-from ctabs._closed_loop import NetworkLayout
+from ctabs._closed_loop import NetworkLayout, Stepper, SubStep, exact_discretization, make_stepper
 from ctabs._closed_loop import in_box as _in_box
 from ctabs._closed_loop import mm as _mm
 from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
@@ -52,8 +51,6 @@ __all__ = [
     "run_monte_carlo",
     "simulate_closed_loop",
 ]
-
-_DENSE_LIMIT = 2000
 
 #: Paths per block of random streams: block b draws from its own generator, seeded by
 #: ``SeedSequence(seed).spawn(n_blocks)[b]``. Chunks are runs of whole blocks, so every
@@ -164,45 +161,6 @@ class SimulationResult:
         if sup is None:
             return (self.distance_inf if norm == "inf" else self.distance).max(axis=1)
         return sup
-
-
-def exact_discretization(
-    A_cl: np.ndarray, G: np.ndarray, h: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Exact discretization of ``dx = (A_cl x + c) dt + G dW`` over a step ``h``.
-
-    Returns
-    -------
-    Phi, Gamma, L : ndarray
-        ``x(h) = Phi x(0) + Gamma c + L z`` with ``z ~ N(0, I)``: ``Phi = e^{A_cl h}``,
-        ``Gamma = ∫_0^h e^{A_cl s} ds`` and ``L Lᵀ = ∫_0^h e^{A_cl s} G Gᵀ e^{A_clᵀ s} ds``.
-    """
-    n = A_cl.shape[0]
-    aug = np.zeros((2 * n, 2 * n))
-    aug[:n, :n] = A_cl
-    aug[:n, n:] = np.eye(n)
-    E = sla.expm(aug * h)
-    Phi = E[:n, :n]
-    Gamma = E[:n, n:]
-    GG = G @ G.T
-    eig = np.linalg.eigvals(A_cl)
-    if np.all(eig.real < 0):
-        # stationary covariance X: A X + X Aᵀ + GGᵀ = 0, then Cov(h) = X − Φ X Φᵀ; stable
-        # for the large decay rates a large κ̃ produces (Van Loan's block exponential
-        # multiplies e^{+|A|h} by e^{−|A|h} there).
-        X = sla.solve_continuous_lyapunov(A_cl, -GG)
-        cov = X - Phi @ X @ Phi.T
-    else:
-        vl = np.zeros((2 * n, 2 * n))
-        vl[:n, :n] = -A_cl
-        vl[:n, n:] = GG
-        vl[n:, n:] = A_cl.T
-        F = sla.expm(vl * h)
-        cov = F[n:, n:].T @ F[:n, n:]
-    cov = 0.5 * (cov + cov.T)
-    w, V = np.linalg.eigh(cov)
-    L = V * np.sqrt(np.clip(w, 0.0, None))
-    return Phi, Gamma, L
 
 
 def monte_carlo_bytes(
@@ -338,8 +296,7 @@ class MonteCarloPlan:
 
     groups: list[GroupSpec]
     layout: NetworkLayout
-    net_disc: Any
-    disc: list[Any]
+    stepper: Stepper
     xi0: list[np.ndarray]
     xh0: list[np.ndarray]
     paths: int
@@ -467,24 +424,7 @@ def plan_monte_carlo(
         record_dim=layout.subsystems[representative].A.shape[0],
         nu_sample_paths=nu_sample_paths,
     )
-    h = tau / substeps
-    net_disc = None
-    disc: list[Any] = []
-    if method == "exact":
-        if layout.coupled:
-            if layout.n_states > _DENSE_LIMIT:
-                raise InvalidArgumentError(
-                    f"D != BH (Con_3 residual) couples the closed loop of {layout.n_states} "
-                    f"states; the exact network exponential is limited to {_DENSE_LIMIT}",
-                    "groups",
-                )
-            net_disc = exact_discretization(*layout.network_closed_loop(), h)
-        else:
-            disc = [
-                exact_discretization(d.A_cl, grp.subsystem.G, h)
-                for d, grp in zip(layout.groups, groups, strict=True)
-            ]
-
+    stepper = make_stepper(method, layout, [g.subsystem for g in groups], tau / substeps)
     xi0, xh0 = [], []
     for d, grp in zip(layout.groups, groups, strict=True):
         x0g = np.stack([np.asarray(x0[i], dtype=float) for i in d.members])
@@ -499,8 +439,7 @@ def plan_monte_carlo(
     return MonteCarloPlan(
         groups=list(groups),
         layout=layout,
-        net_disc=net_disc,
-        disc=disc,
+        stepper=stepper,
         xi0=xi0,
         xh0=xh0,
         paths=paths,
@@ -555,7 +494,7 @@ def run_chunk(
             [g.standard_normal((k, *tail)) for g, k in zip(gens, bsz, strict=True)]
         )
 
-    kind, T, substeps, method = plan.kind, plan.horizon, plan.substeps, plan.method
+    kind, T, substeps = plan.kind, plan.horizon, plan.substeps
     xi = [np.broadcast_to(x, (Np, *x.shape)).copy() for x in plan.xi0]
     xh = [np.broadcast_to(x, (Np, *x.shape)).copy() for x in plan.xh0]
 
@@ -655,7 +594,6 @@ def run_chunk(
     record_sample(0)
     outputs_check(0, fine=True)
     rec_xi[:, 0] = xi[rep_g][:n_rec, rep_local]
-    h = plan.tau / substeps
 
     for k in range(T):
         # abstract inputs and internal inputs at step k
@@ -699,36 +637,7 @@ def run_chunk(
                 nu_norm_max[g] = max(nu_norm_max[g], float(nrm.max()))
                 if n_nu:
                     nu_samples[g].append(nu[:n_nu].reshape(-1, nu.shape[-1]).astype(np.float32))
-            if method == "euler":
-                for g, grp in enumerate(groups):
-                    s = grp.subsystem
-                    drift = _mm(xi[g], s.A) + _mm(nus[g], s.B) + s.b
-                    if G_data[g].p:
-                        drift = drift + _mm(w_t[g], s.D)
-                    z = normal((xi[g].shape[1], s.G.shape[1]))
-                    xi[g] = xi[g] + drift * h + np.sqrt(h) * _mm(z, s.G)
-            elif plan.coupled:
-                Phi, Gam, L = plan.net_disc
-                flat = np.zeros((Np, layout.n_states))
-                forcing = np.zeros_like(flat)
-                for g, (d, grp) in enumerate(zip(G_data, groups, strict=True)):
-                    s = grp.subsystem
-                    flat[:, d.sidx] = xi[g]
-                    forcing[:, d.sidx] = _mm(frozen[g], s.B) + s.b
-                z = normal((L.shape[1],))
-                flat = flat @ Phi.T + forcing @ Gam.T + z @ L.T
-                for g, d in enumerate(G_data):
-                    xi[g] = flat[:, d.sidx]
-            else:
-                for g, (d, grp) in enumerate(zip(G_data, groups, strict=True)):
-                    s = grp.subsystem
-                    Phi, Gam, L = plan.disc[g]
-                    forcing = _mm(frozen[g], s.B) + s.b
-                    if d.p:
-                        # zero when D = BH exactly; kept frozen at w(kτ) otherwise
-                        forcing = forcing + _mm(w_k[g], d.resid)
-                    z = normal((xi[g].shape[1], L.shape[1]))
-                    xi[g] = _mm(xi[g], Phi) + _mm(forcing, Gam) + _mm(z, L)
+            plan.stepper.advance(xi, SubStep(frozen, nus, w_k, w_t), normal)
             rec_xi[:, k * substeps + j + 1] = xi[rep_g][:n_rec, rep_local]
             if j < substeps - 1:
                 outputs_check(k, fine=True)
