@@ -136,8 +136,13 @@ def test_errors_name_the_argument():
     grid = ctabs.Grid([0.0, 0.0], [1.0, 1.0], counts=[3, 3])
     A, B, U = np.eye(2), np.eye(2), np.zeros((1, 2))
     with pytest.raises(InvalidArgumentError) as e:
-        ctabs.build_affine_mdp(grid, A, B, U, R_tilde=[[1.0, 0.0], [0.5, 1.0]])
-    assert e.value.argument == "R_tilde" and "not diagonal" in str(e.value)
+        ctabs.build_affine_mdp(grid, A, B, U, R_tilde=[[1.0, 0.0], [np.inf, 1.0]])
+    assert e.value.argument == "R_tilde"
+    g4 = ctabs.Grid([0.0] * 4, [1.0] * 4, counts=[2] * 4)
+    with pytest.raises(InvalidArgumentError) as e:
+        R4 = np.tril(np.full((4, 4), 0.1))
+        ctabs.build_affine_mdp(g4, np.eye(4), np.eye(4), np.zeros((1, 4)), R_tilde=R4)
+    assert e.value.argument == "R_tilde" and "at most 3" in str(e.value)
     with pytest.raises(InvalidArgumentError) as e:
         ctabs.build_affine_mdp(grid, np.eye(3), B, U)
     assert e.value.argument == "A_tilde"

@@ -462,3 +462,39 @@ def test_lower_bounds_across_the_bivariate_rules_branches(rho):
     above, low, n = _violations(G2, mdp, R @ R.T, U2, [(44, 1)], 30, 2 * EPS2)
     assert n == 6
     assert above == [] and low == []
+
+
+def test_affine_kernel_with_correlated_noise():
+    """build_affine_mdp with Ã = I, B̃ = I, c = 0 is the shift form: its rows equal
+    build_mdp's (1e-13: the two compute the fractional offsets in different orders);
+    with a rotation Ã its cells match scipy and are lower bounds of the 30-digit truth;
+    rows sum to at most 1."""
+    a = ctabs.build_affine_mdp(G2, np.eye(2), np.eye(2), U2, R_tilde=R2)
+    b = ctabs.build_mdp(G2, U2, R_tilde=R2)
+    A, _ = a.to_scipy()
+    B, _ = b.to_scipy()
+    assert A.shape == B.shape
+    assert abs(A - B).max() <= 1e-13
+    th = 0.3
+    Rot = 0.95 * np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    c = np.array([0.1, 0.05])
+    mdp = ctabs.build_affine_mdp(G2, Rot, np.eye(2), U2, c=c, R_tilde=R2)
+    cells, total = _row_sums(mdp)
+    assert np.all(cells <= 1.0) and np.all(np.abs(total - 1.0) <= 1e-12)
+    cov = R2 @ R2.T
+    for cell, choice in [(44, 1), (13, 3)]:
+        mean = Rot @ G2.center_of(cell) + np.asarray(U2[choice]) + c
+        row = sorted(
+            ((k, p) for k, p in _cells(mdp, cell, choice).items() if k != G2.n_cells),
+            key=lambda kp: -kp[1],
+        )
+        assert len(row) > 10
+        for k, p in row[:3] + row[-1:]:
+            lo, hi = _box(G2, k)
+            ref = _mp_rect(lo, hi, mean, cov, 30)
+            assert mp.mpf(p) <= ref and ref - mp.mpf(p) <= 2 * EPS2
+            sc = multivariate_normal.cdf(
+                hi, mean=mean, cov=cov, lower_limit=lo, abseps=1e-12, releps=0
+            )
+            assert p == pytest.approx(sc, abs=2e-12)  # as in test_2d_cells_match_scipy
+    assert 0 <= mdp.dropped_mass < 1e-9

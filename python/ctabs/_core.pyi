@@ -19,6 +19,7 @@ __all__ = [
     "build_correlated_kernel",
     "correlated_structured_plan",
     "correlated_value_iteration",
+    "build_affine_correlated_kernel",
 ]
 __version__: str
 
@@ -153,3 +154,15 @@ def correlated_value_iteration(
     keep_all: bool = True,
     memory_limit: int = ...,
 ) -> tuple[NDArray[np.float64], NDArray[np.unsignedinteger]]: ...
+def build_affine_correlated_kernel(
+    lower: NDArray[np.float64],
+    upper: NDArray[np.float64],
+    counts: NDArray[np.uint64],
+    a_tilde: NDArray[np.float64],
+    b_tilde: NDArray[np.float64],
+    inputs: NDArray[np.float64],
+    c: NDArray[np.float64],
+    cov: NDArray[np.float64],
+    cutoff: float,
+    memory_limit: int,
+) -> dict[str, Any]: ...

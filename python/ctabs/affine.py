@@ -13,6 +13,8 @@ on it stay lower bounds for the abstraction.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -28,7 +30,10 @@ __all__ = ["build_affine_mdp"]
 _CORRELATION_TOL = 1e-12
 
 
-def _sigma(noise_std: ArrayLike | None, R_tilde: ArrayLike | None, dim: int) -> np.ndarray:
+def _noise(
+    noise_std: ArrayLike | None, R_tilde: ArrayLike | None, dim: int
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The per-axis σ and, when R̃R̃ᵀ is not diagonal, the covariance (else None)."""
     if noise_std is not None and R_tilde is not None:
         raise InvalidArgumentError("give at most one of `noise_std` and `R_tilde`", "R_tilde")
     if R_tilde is not None:
@@ -38,27 +43,20 @@ def _sigma(noise_std: ArrayLike | None, R_tilde: ArrayLike | None, dim: int) -> 
         cov = R @ R.T
         d = np.sqrt(np.diag(cov))
         off = np.abs(cov - np.diag(np.diag(cov)))
-        bad = np.argwhere(off > _CORRELATION_TOL * np.outer(d, d))
-        if bad.size:
-            i, j = (int(v) for v in bad[0])
-            raise InvalidArgumentError(
-                f"R_tilde: the covariance R_tilde R_tilde^T is not diagonal (entry [{i}, {j}] "
-                f"= {float(cov[i, j])!r}); build_affine_mdp integrates diagonal Gaussians only: "
-                "its kernel is not shift-invariant, so a correlated one would need a "
-                "non-separable stencil per row (build_mdp supports correlated noise; or "
-                "transform the state coordinates so the noise is uncorrelated)",
-                "R_tilde",
-            )
-        return d
+        if not np.all(np.isfinite(cov)):
+            raise InvalidArgumentError("R_tilde: R_tilde R_tilde^T is not finite", "R_tilde")
+        if np.any(off > _CORRELATION_TOL * np.outer(d, d)):
+            return d, np.ascontiguousarray((cov + cov.T) / 2)
+        return d, None
     if noise_std is None:
-        return np.zeros(dim)
+        return np.zeros(dim), None
     s = as_vector(noise_std, "noise_std", dim)
     if np.any(s < 0):
         j = int(np.flatnonzero(s < 0)[0])
         raise InvalidArgumentError(
             f"noise_std: axis {j} has a negative standard deviation {float(s[j])!r}", "noise_std"
         )
-    return s
+    return s, None
 
 
 def build_affine_mdp(
@@ -100,9 +98,11 @@ def build_affine_mdp(
         Bytes; default 80 % of the machine's memory. The kernel is counted exactly
         first; above the limit a :class:`MemoryLimitError` states the estimate.
     R_tilde : array_like, shape (dim, r), optional (keyword)
-        Instead of ``noise_std``: R̃ with a diagonal covariance R̃R̃ᵀ; a correlated one is
-        refused with an :class:`InvalidArgumentError` (the affine kernel is not
-        shift-invariant; ``build_mdp`` integrates correlated noise).
+        Instead of ``noise_std``: R̃. A non-diagonal R̃R̃ᵀ (correlated noise) is
+        integrated as in ``build_mdp`` (rectangle probabilities of a correlated Gaussian,
+        each a lower bound; blocks of at most 3 correlated axes), with one stencil per
+        row since the affine kernel is not shift-invariant; ``dropped_mass`` is then an
+        upper bound (docs/method.md "Correlated noise").
 
     Returns
     -------
@@ -129,12 +129,26 @@ def build_affine_mdp(
         U = U[:, None]
     U = as_matrix(U, "inputs", m)
     cv = np.zeros(dim) if c is None else as_vector(c, "c", dim)
-    sigma = _sigma(noise_std, R_tilde, dim)
+    sigma, cov = _noise(noise_std, R_tilde, dim)
     if isinstance(cutoff, bool) or not isinstance(cutoff, int | float | np.floating | np.integer):
         raise InvalidArgumentError(f"cutoff: need a number in [0, 1), got {cutoff!r}", "cutoff")
     if not 0.0 <= float(cutoff) < 1.0:
         raise InvalidArgumentError(f"cutoff: {cutoff!r} is outside [0, 1)", "cutoff")
     limit = _memory_limit(memory_limit)
+    if cov is not None:
+        out = _core.build_affine_correlated_kernel(
+            np.ascontiguousarray(grid.lower, dtype=float),
+            np.ascontiguousarray(grid.upper, dtype=float),
+            np.ascontiguousarray(grid.counts, dtype=np.uint64),
+            np.ascontiguousarray(A),
+            np.ascontiguousarray(B),
+            np.ascontiguousarray(U),
+            np.ascontiguousarray(cv),
+            cov,
+            float(cutoff),
+            limit,
+        )
+        return _finite_mdp(out, grid)
     out = _core.build_affine_kernel(
         np.ascontiguousarray(grid.lower, dtype=float),
         np.ascontiguousarray(grid.upper, dtype=float),
@@ -147,6 +161,10 @@ def build_affine_mdp(
         float(cutoff),
         limit,
     )
+    return _finite_mdp(out, grid)
+
+
+def _finite_mdp(out: dict[str, Any], grid: Grid) -> FiniteMDP:
     return FiniteMDP(
         n_states=out["n_states"],
         n_choices=out["n_choices"],

@@ -927,5 +927,51 @@ fn add_correlated(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(build_correlated_kernel, m)?)?;
     m.add_function(wrap_pyfunction!(correlated_structured_plan, m)?)?;
     m.add_function(wrap_pyfunction!(correlated_value_iteration, m)?)?;
+    m.add_function(wrap_pyfunction!(build_affine_correlated_kernel, m)?)?;
     Ok(())
+}
+
+/// Builds the kernel of `x' = Ã x + B̃ u + c + R̃ς` with a correlated covariance `cov`
+/// (`R̃R̃ᵀ`, dim × dim): one stencil per row. Returns a dict like `build_kernel`.
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn build_affine_correlated_kernel<'py>(
+    py: Python<'py>,
+    lower: PyReadonlyArray1<'py, f64>,
+    upper: PyReadonlyArray1<'py, f64>,
+    counts: PyReadonlyArray1<'py, u64>,
+    a_tilde: PyReadonlyArray2<'py, f64>,
+    b_tilde: PyReadonlyArray2<'py, f64>,
+    inputs: PyReadonlyArray2<'py, f64>,
+    c: PyReadonlyArray1<'py, f64>,
+    cov: PyReadonlyArray2<'py, f64>,
+    cutoff: f64,
+    memory_limit: u64,
+) -> PyResult<Bound<'py, PyDict>> {
+    let grid = grid_of(py, &lower, &upper, &counts)?;
+    let m = b_tilde.shape()[1];
+    if inputs.shape()[1] != m {
+        return Err(to_pyerr(
+            py,
+            CoreError::invalid(
+                "inputs",
+                format!("inputs have {} columns, B_tilde has {m}", inputs.shape()[1]),
+            ),
+        ));
+    }
+    let spec = crate::affine::AffineSpec {
+        grid: &grid,
+        a: slice(&a_tilde, "A_tilde")?,
+        b: slice(&b_tilde, "B_tilde")?,
+        inputs: slice(&inputs, "inputs")?,
+        m,
+        c: slice(&c, "c")?,
+        sigma: &[],
+        cutoff,
+    };
+    let cov = slice(&cov, "R_tilde")?;
+    let (mdp, st) = py
+        .detach(|| crate::stencil::build_affine(&spec, cov, memory_limit))
+        .map_err(|e| to_pyerr(py, e))?;
+    kernel_dict(py, &st, Some(mdp))
 }

@@ -30,7 +30,7 @@ use crate::error::{try_filled, try_with_capacity, CoreError, CoreResult};
 use crate::grid::Grid;
 use crate::kernel::{kernel_bytes, split_state_chunks, KernelStats};
 use crate::mdp::SparseMdp;
-use crate::mvn::{condition3, rect2, rect3};
+use crate::mvn::{condition3, rect2, rect3, EPS3};
 use crate::normal::interval_prob;
 use crate::vi::{PolicyInt, TIE_TOL};
 use rayon::prelude::*;
@@ -872,6 +872,164 @@ pub fn build(
         None
     };
     Ok((m, plan.stats))
+}
+
+/// The kernel of `x' = Ã x + B̃ u + c + R̃ς` with a correlated covariance `cov` (`R̃R̃ᵀ`,
+/// dim × dim): the affine map is not shift-invariant, so every row (cell centre x̂, input
+/// u) gets its own stencil at the fractional offset of its mean `m = Ã x̂ + B̃ u + c`
+/// (`δ = (m − lower)/η`, `q = ⌊δ⌋`, cell `q + t` with the stencil's lower bounds), clipped
+/// to the grid; `1 − Σ` goes to the sink. `spec.sigma` is ignored (the marginals come
+/// from `cov`). The reported dropped mass is the largest over rows of `P(inside the box) −
+/// Σ kept`, with `P(inside)` the box's own rectangle probability (the same rules, on a
+/// one-cell grid) plus 3 ε₃ per correlated block: an upper bound of the mass inside the
+/// box that is not kept (up to the box's quadrature estimate on a 3-D block).
+pub fn build_affine(
+    spec: &crate::affine::AffineSpec<'_>,
+    cov: &[f64],
+    memory_limit: u64,
+) -> CoreResult<(SparseMdp, KernelStats)> {
+    use std::sync::atomic::{AtomicU64, Ordering};
+    let g = spec.grid;
+    let d = g.dim();
+    if cov.len() != d * d {
+        return Err(CoreError::invalid(
+            "R_tilde",
+            format!("need a {d} x {d} covariance, got {} numbers", cov.len()),
+        ));
+    }
+    let (blocks, sigma) = blocks(cov, d)?;
+    let check = crate::affine::AffineSpec {
+        sigma: &sigma,
+        ..spec.clone()
+    };
+    check.validate()?;
+    let m = spec.m;
+    let n_u = spec.inputs.len() / m;
+    let n = g.n_cells;
+    crate::kernel::check_kernel_lower_bound(n, n_u, 1, memory_limit, "the kernel")?;
+    // bytes the rows may still take while they are computed (12 per entry)
+    let budget = AtomicU64::new(memory_limit);
+    // the box as one cell: its rectangle probability per row
+    let whole = Grid::new(&g.lower, &g.upper, &vec![1; d])?;
+    let n_corr = blocks.iter().filter(|b| b.len() > 1).count() as f64;
+    let rows: Vec<(Vec<(u32, f64)>, f64)> = (0..n * n_u)
+        .into_par_iter()
+        .with_min_len(16)
+        .map(|r| -> CoreResult<(Vec<(u32, f64)>, f64)> {
+            let (cell, u) = (r / n_u, r % n_u);
+            let x = g.center(cell);
+            let mut f = vec![0.0; d];
+            let mut q = vec![0isize; d];
+            let mut reach = vec![(0isize, 0isize); d];
+            let mut fw = vec![0.0; d];
+            let mut rw = vec![(0isize, 0isize); d];
+            for j in 0..d {
+                let mut mj = spec.c[j];
+                for k in 0..d {
+                    mj += spec.a[j * d + k] * x[k];
+                }
+                for k in 0..m {
+                    mj += spec.b[j * m + k] * spec.inputs[u * m + k];
+                }
+                let delta = (mj - g.lower[j]) / g.widths[j];
+                if delta.is_nan() || delta.abs() >= 1e15 {
+                    return Ok((Vec::new(), 0.0));
+                }
+                let qj = delta.floor();
+                q[j] = qj as isize;
+                f[j] = (delta - qj).clamp(0.0, 1.0 - f64::EPSILON / 2.0);
+                let nj = g.counts[j] as isize;
+                reach[j] = (-q[j], nj - 1 - q[j]);
+                let dw = (mj - g.lower[j]) / whole.widths[j];
+                let qw = dw.floor();
+                fw[j] = (dw - qw).clamp(0.0, 1.0 - f64::EPSILON / 2.0);
+                rw[j] = (-(qw as isize), -(qw as isize));
+            }
+            let bx = make_stencil(&whole, &fw, cov, &sigma, &blocks, 0.0, &rw)?;
+            let inside = (bx.vals.first().copied().unwrap_or(0.0) + 3.0 * EPS3 * n_corr).min(1.0);
+            let st = make_stencil(g, &f, cov, &sigma, &blocks, spec.cutoff, &reach)?;
+            let mut out = Vec::new();
+            let mut idx = vec![0usize; d];
+            for (flat, &v) in st.vals.iter().enumerate() {
+                if v <= 0.0 {
+                    continue;
+                }
+                let mut rem = flat;
+                for j in (0..d).rev() {
+                    idx[j] = rem % st.shape[j];
+                    rem /= st.shape[j];
+                }
+                let mut col = 0usize;
+                for j in 0..d {
+                    col += (q[j] + st.lo[j] + idx[j] as isize) as usize * g.strides[j];
+                }
+                out.push((col as u32, v));
+            }
+            let used = 12 * (out.len() as u64 + 1);
+            if budget
+                .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |b| {
+                    b.checked_sub(used)
+                })
+                .is_err()
+            {
+                return Err(CoreError::MemoryLimit {
+                    estimate_bytes: memory_limit.saturating_add(used),
+                    limit_bytes: memory_limit,
+                    what: "the correlated affine kernel's rows".into(),
+                });
+            }
+            let kept: f64 = out.iter().map(|e| e.1).sum();
+            Ok((out, (inside - kept).max(0.0)))
+        })
+        .collect::<CoreResult<_>>()?;
+    let nnz = rows.iter().map(|r| r.0.len() + 1).sum::<usize>() + 1;
+    let n_choices = n * n_u + 1;
+    let bytes = kernel_bytes(nnz as u64, n_choices as u64, n as u64 + 1);
+    CoreError::check_limit(bytes, memory_limit, || {
+        format!("the kernel ({nnz} nonzeros, {n_choices} choices)")
+    })?;
+    let what = "the kernel";
+    let mut indices = try_with_capacity(nnz, what)?;
+    let mut data = try_with_capacity(nnz, what)?;
+    let mut indptr = try_with_capacity(n_choices + 1, what)?;
+    indptr.push(0usize);
+    let mut dropped = 0.0f64;
+    for (entries, drop) in &rows {
+        let mut sum = 0.0;
+        for &(c, v) in entries {
+            indices.push(c);
+            data.push(v);
+            sum += v;
+        }
+        indices.push(n as u32);
+        data.push((1.0 - sum).max(0.0));
+        indptr.push(indices.len());
+        dropped = dropped.max(*drop);
+    }
+    indices.push(n as u32);
+    data.push(1.0);
+    indptr.push(indices.len());
+    let mut row_groups: Vec<usize> = try_with_capacity(n + 2, what)?;
+    row_groups.extend((0..=n).map(|s| s * n_u));
+    row_groups.push(n * n_u + 1);
+    let stats = KernelStats {
+        n_states: n + 1,
+        n_choices,
+        nnz,
+        dropped_mass: dropped,
+        bytes,
+    };
+    Ok((
+        SparseMdp {
+            n_states: n + 1,
+            row_groups,
+            indptr,
+            indices,
+            data,
+            n_internal: 1,
+        },
+        stats,
+    ))
 }
 
 #[cfg(test)]
