@@ -5,6 +5,8 @@
 - a stepper per integrator (:func:`make_stepper`): the exact discretization of the
   linear closed loop per class (:class:`ExactStepper`) or of the whole network
   (:class:`NetworkExactStepper`), or Euler–Maruyama (:class:`EulerStepper`).
+- a specification monitor (:func:`make_monitor`): safety and reach-avoid on boxes of ζ1
+  (:class:`BoxMonitor`) or the automaton (:class:`AutomatonMonitor`).
 
 Every part is deterministic but the steppers, which draw their random numbers through
 the chunk's streams, in the order :func:`ctabs.simulate.run_chunk` calls them.
@@ -24,16 +26,20 @@ from ctabs.exceptions import InvalidArgumentError
 
 __all__ = [
     "DENSE_LIMIT",
+    "AutomatonMonitor",
+    "BoxMonitor",
     "EulerStepper",
     "ExactStepper",
     "GroupLayout",
     "NetworkExactStepper",
     "NetworkLayout",
     "Normal",
+    "SpecificationMonitor",
     "Stepper",
     "SubStep",
     "exact_discretization",
     "in_box",
+    "make_monitor",
     "make_stepper",
     "mm",
 ]
@@ -446,3 +452,171 @@ def make_stepper(
         exact_discretization(d.A_cl, s.G, h) for d, s in zip(layout.groups, subsystems, strict=True)
     ]
     return ExactStepper(layout, subsystems, disc)
+
+
+# ---------------------------------------------------------------------- monitors
+
+
+class SpecificationMonitor(Protocol):
+    """Follows the specification along the paths of a chunk, per subsystem.
+
+    At every instant the simulation first reports the abstraction's outputs
+    (:meth:`abstract`, per group), then the concrete outputs at the sampling instant
+    (:meth:`sample`) and, when :attr:`reads_substeps`, at every sub-step
+    (:meth:`substep`, the sampling instants included).
+    """
+
+    #: Whether :meth:`substep` does anything (else the caller may skip the outputs).
+    reads_substeps: bool
+
+    def abstract(self, g: int, y_hat: np.ndarray, inside: np.ndarray) -> None:
+        """The abstraction's outputs ``C1 P ξ̂`` of group ``g``, (paths, N_g, q1), and
+        which of them are in ``X̂`` (not in the sink), (paths, N_g)."""
+        ...
+
+    def sample(self, k: int, y: Sequence[np.ndarray]) -> None:
+        """The concrete outputs ``ζ1(kτ)`` of every group, (paths, N_g, q1)."""
+        ...
+
+    def substep(self, y: Sequence[np.ndarray]) -> None:
+        """The concrete outputs at a sub-step."""
+        ...
+
+    def policy_state(self, g: int) -> np.ndarray | None:
+        """The automaton state the policy of group ``g`` reads, (paths, N_g), or None."""
+        ...
+
+    def outcome(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Per path (bool): the concrete specification met at the sampling instants,
+        also at every sub-step, and the abstraction met its deflated specification."""
+        ...
+
+
+def _advance(st: np.ndarray, safe: np.ndarray, reached: np.ndarray | None) -> None:
+    """One instant of a reach-avoid run ``st`` (0 running, 1 reached, -1 failed): a
+    running subsystem that reaches the target is done, one that leaves the safe set fails."""
+    running = st == 0
+    if reached is not None:
+        st[running & reached] = 1
+        running = st == 0
+    st[running & ~safe] = -1
+
+
+class BoxMonitor:
+    """Safety (``reach=False``) or reach-avoid (``reach=True``) on boxes of ζ1.
+
+    Three runs per subsystem (0 running, 1 reached, -1 failed): the concrete outputs at
+    the sampling instants (what the guarantee covers), at every sub-step, and the
+    abstraction's outputs against the ε-deflated boxes (the sink fails).
+
+    Parameters
+    ----------
+    groups : sequence of ctabs.simulate.GroupSpec
+        Their ``safe``, ``target``, ``safe_abs``, ``target_abs`` boxes.
+    n_paths : int
+    reach : bool
+    """
+
+    reads_substeps = True
+
+    def __init__(self, groups: Sequence[Any], n_paths: int, reach: bool) -> None:
+        self.groups = list(groups)
+        self.reach = reach
+        shapes = [(n_paths, len(grp.members)) for grp in self.groups]
+        self.sampled = [np.zeros(s, dtype=np.int8) for s in shapes]
+        self.fine = [np.zeros(s, dtype=np.int8) for s in shapes]
+        self.abstract_run = [np.zeros(s, dtype=np.int8) for s in shapes]
+        self.n_paths = n_paths
+
+    def abstract(self, g: int, y_hat: np.ndarray, inside: np.ndarray) -> None:
+        grp = self.groups[g]
+        reached = None
+        if self.reach and grp.target_abs is not None:
+            reached = in_box(y_hat, grp.target_abs) & inside
+        _advance(self.abstract_run[g], in_box(y_hat, grp.safe_abs) & inside, reached)
+
+    def _concrete(self, runs: list[np.ndarray], y: Sequence[np.ndarray]) -> None:
+        for g, grp in enumerate(self.groups):
+            reached = None
+            if self.reach and grp.target is not None:
+                reached = in_box(y[g], grp.target)
+            _advance(runs[g], in_box(y[g], grp.safe), reached)
+
+    def sample(self, k: int, y: Sequence[np.ndarray]) -> None:
+        self._concrete(self.sampled, y)
+
+    def substep(self, y: Sequence[np.ndarray]) -> None:
+        self._concrete(self.fine, y)
+
+    def policy_state(self, g: int) -> np.ndarray | None:
+        return None
+
+    def _met(self, runs: list[np.ndarray]) -> np.ndarray:
+        ok = np.ones(self.n_paths, dtype=bool)
+        for st in runs:
+            ok &= np.all(st == (1 if self.reach else 0), axis=1)
+        return ok
+
+    def outcome(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        sampled = self._met(self.sampled)
+        return sampled, self._met(self.fine) & sampled, self._met(self.abstract_run)
+
+
+class AutomatonMonitor:
+    """``kind = "automaton"``: every group's ``monitor`` (ctabs.automaton.SpecMonitor).
+
+    The automaton state of every subsystem is driven by its concrete outputs at the
+    sampling instants (the labels the guarantee reads; the policy is applied at that
+    state). Beside it, whether the abstraction's robust labels allowed the concrete
+    valuation at every instant so far.
+
+    Parameters
+    ----------
+    groups : sequence of ctabs.simulate.GroupSpec
+    n_paths : int
+    """
+
+    reads_substeps = False
+
+    def __init__(self, groups: Sequence[Any], n_paths: int) -> None:
+        self.monitors = [grp.monitor for grp in groups]
+        self.n_paths = n_paths
+        G = len(self.monitors)
+        self.q: list[Any] = [None] * G  # automaton state per subsystem
+        self.allowed: list[Any] = [None] * G  # valuations the robust labels allow now
+        self.consistent: list[Any] = [None] * G  # they allowed the concrete one so far
+
+    def abstract(self, g: int, y_hat: np.ndarray, inside: np.ndarray) -> None:
+        self.allowed[g] = self.monitors[g].abstract_consistent(y_hat, inside)
+        if self.consistent[g] is None:
+            self.consistent[g] = np.ones(y_hat.shape[:-1], dtype=bool)
+
+    def sample(self, k: int, y: Sequence[np.ndarray]) -> None:
+        for g, mon in enumerate(self.monitors):
+            self.q[g] = mon.start(y[g]) if k == 0 else mon.step(self.q[g], y[g])
+            v = mon.dfa.valuation(y[g])
+            self.consistent[g] &= np.take_along_axis(self.allowed[g], v[..., None], axis=-1)[..., 0]
+
+    def substep(self, y: Sequence[np.ndarray]) -> None:
+        return None
+
+    def policy_state(self, g: int) -> np.ndarray | None:
+        return self.q[g]
+
+    def outcome(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        # concrete: the run on the concrete outputs accepts; abstract: it accepts and the
+        # abstraction's robust labels allowed it at every instant
+        conc = np.ones(self.n_paths, dtype=bool)
+        abst = np.ones(self.n_paths, dtype=bool)
+        for g, mon in enumerate(self.monitors):
+            acc = mon.accepted(self.q[g])
+            conc &= np.all(acc, axis=1)
+            abst &= np.all(acc & self.consistent[g], axis=1)
+        return conc, conc.copy(), abst
+
+
+def make_monitor(kind: str, groups: Sequence[Any], n_paths: int) -> BoxMonitor | AutomatonMonitor:
+    """The monitor of ``kind`` (``"safety"``, ``"reach_avoid"`` or ``"automaton"``)."""
+    if kind == "automaton":
+        return AutomatonMonitor(groups, n_paths)
+    return BoxMonitor(groups, n_paths, reach=kind == "reach_avoid")

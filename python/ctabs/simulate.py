@@ -33,7 +33,14 @@ import numpy as np
 import scipy.sparse as sp
 
 from ctabs import _validation as _v
-from ctabs._closed_loop import NetworkLayout, Stepper, SubStep, exact_discretization, make_stepper
+from ctabs._closed_loop import (
+    NetworkLayout,
+    Stepper,
+    SubStep,
+    exact_discretization,
+    make_monitor,
+    make_stepper,
+)
 from ctabs._closed_loop import in_box as _in_box
 from ctabs._closed_loop import mm as _mm
 from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
@@ -502,16 +509,7 @@ def run_chunk(
     distance_inf = np.zeros((Np, T + 1))
     in_X = np.ones(Np, dtype=bool)
     abs_sink = np.zeros(Np, dtype=bool)
-    # reach-avoid bookkeeping per subsystem: 0 running, 1 reached, -1 failed
-    c_state = [np.zeros((Np, len(d.members)), dtype=np.int8) for d in G_data]
-    c_state_cont = [np.zeros((Np, len(d.members)), dtype=np.int8) for d in G_data]
-    a_state = [np.zeros((Np, len(d.members)), dtype=np.int8) for d in G_data]
-    # kind "automaton": the concrete automaton state per subsystem (read at every kτ),
-    # the valuations the abstraction's robust labels allow at the current instant, and
-    # whether they allowed the concrete valuation at every instant so far
-    q_conc: list[Any] = [None] * len(groups)
-    cons_abs: list[Any] = [None] * len(groups)
-    q_abs: list[Any] = [None] * len(groups)
+    monitor = make_monitor(kind, groups, Np)
 
     rep_g, rep_local = plan.rep_g, plan.rep_local
     # the first paths of the run (across chunks) are recorded and sampled
@@ -530,43 +528,17 @@ def run_chunk(
         return layout.coupling(parts, Np)
 
     def outputs_check(k: int, fine: bool) -> None:
-        """Update the specification bookkeeping with the current states."""
-        if kind == "automaton":
-            # labels are read at the sampling instants only (what the guarantee covers)
-            for g, grp in enumerate(groups):
-                if not fine:
-                    y = _mm(xi[g], grp.subsystem.C1)
-                    mon = grp.monitor
-                    q_conc[g] = mon.start(y) if k == 0 else mon.step(q_conc[g], y)
-                    v = mon.dfa.valuation(y)
-                    q_abs[g] &= np.take_along_axis(cons_abs[g], v[..., None], axis=-1)[..., 0]
+        """Report the concrete outputs to the monitor."""
+        if fine and not monitor.reads_substeps:
             return
-        for g, grp in enumerate(groups):
-            y = _mm(xi[g], grp.subsystem.C1)
-            st = c_state_cont[g] if fine else c_state[g]
-            running = st == 0
-            if kind == "reach_avoid" and grp.target is not None:
-                reached = _in_box(y, grp.target)
-                st[running & reached] = 1
-                running = st == 0
-            st[running & ~_in_box(y, grp.safe)] = -1
+        y = [_mm(xi[g], grp.subsystem.C1) for g, grp in enumerate(groups)]
+        if fine:
+            monitor.substep(y)
+        else:
+            monitor.sample(k, y)
 
     def abstract_check(g: int, inside: np.ndarray) -> None:
-        d, grp = G_data[g], groups[g]
-        st = a_state[g]
-        y = _mm(xh[g], d.C1P)
-        if kind == "automaton":
-            cons_abs[g] = grp.monitor.abstract_consistent(y, inside)
-            if q_abs[g] is None:
-                q_abs[g] = np.ones(y.shape[:-1], dtype=bool)
-            return
-        running = st == 0
-        ok_safe = _in_box(y, grp.safe_abs) & inside
-        if kind == "reach_avoid" and grp.target_abs is not None:
-            reached = _in_box(y, grp.target_abs) & inside
-            st[running & reached] = 1
-            running = st == 0
-        st[running & ~ok_safe] = -1
+        monitor.abstract(g, _mm(xh[g], G_data[g].C1P), inside)
 
     def record_sample(k: int) -> None:
         nonlocal in_X
@@ -604,7 +576,7 @@ def run_chunk(
             ix[sunk[g]] = grp.controller.grid.n_cells
             idx.append(ix)
             nu_hat.append(
-                grp.controller.abstract_input(k, ix, q_conc[g])
+                grp.controller.abstract_input(k, ix, monitor.policy_state(g))
                 if kind == "automaton"
                 else grp.controller.abstract_input(k, ix)
             )
@@ -664,33 +636,16 @@ def run_chunk(
         if progress is not None:
             progress(1)
 
-    def success(states: list[np.ndarray]) -> np.ndarray:
-        ok = np.ones(Np, dtype=bool)
-        if kind == "automaton":
-            # concrete: the automaton run on the concrete outputs accepts; abstract: it
-            # accepts and the abstraction's robust labels allowed it at every instant
-            for g, grp in enumerate(groups):
-                acc = grp.monitor.accepted(q_conc[g])
-                if states is a_state:
-                    acc = acc & q_abs[g]
-                ok &= np.all(acc, axis=1)
-            return ok
-        for st in states:
-            if kind == "reach_avoid":
-                ok &= np.all(st == 1, axis=1)
-            else:
-                ok &= np.all(st == 0, axis=1)
-        return ok
-
+    concrete_ok, concrete_ok_continuous, abstract_ok = monitor.outcome()
     return _Chunk(
         index=index,
         sup2=distance.max(axis=1),
         supi=distance_inf.max(axis=1),
         trace2=distance[:n_tr].copy(),
         tracei=distance_inf[:n_tr].copy(),
-        concrete_ok=success(c_state),
-        concrete_ok_continuous=success(c_state_cont) & success(c_state),
-        abstract_ok=success(a_state),
+        concrete_ok=concrete_ok,
+        concrete_ok_continuous=concrete_ok_continuous,
+        abstract_ok=abstract_ok,
         abstract_sink=abs_sink,
         in_X=in_X,
         rec_xi=rec_xi,
