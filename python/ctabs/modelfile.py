@@ -25,6 +25,7 @@ Layout (see the documentation for every key)::
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import re
 import tomllib
@@ -35,6 +36,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from ctabs import _modelschema as _s
 from ctabs import _validation as _v
 from ctabs.exceptions import ModelFileError
 from ctabs.systems import _SubsystemDims
@@ -51,55 +53,6 @@ __all__ = [
     "parse_model",
 ]
 
-_TOP_KEYS = {
-    "model",
-    "options",
-    "subsystems",
-    "network",
-    "abstraction",
-    "certificate",
-    "spec",
-    "simulation",
-    "paper",
-}
-_MODEL_KEYS = {"name", "description"}
-_OPTIONS_KEYS = {"mode", "tau", "mu", "time_unit"}
-_MATRIX_KEYS = {"A", "B", "C1", "C2", "D", "G", "b"}
-_TEMPLATE_KEYS = _MATRIX_KEYS | {
-    "X",
-    "X_hat",
-    "x0",
-    "x_hat0",
-    "states",
-    "abstraction",
-    "certificate",
-    "spec",
-}
-_ABSTRACTION_KEYS = {
-    "widths",
-    "counts",
-    "inputs",
-    "noise_std",
-    "R_tilde",
-    "D_tilde",
-    "W_hat",
-    "w_points",
-    "cutoff",
-}
-_INPUTS_KEYS = {"step", "max", "points"}
-_CERT_KEYS = {"kappa_tilde", "k_max", "pi", "kappa_bar", "M_bar", "K", "P", "F"}
-_SPEC_KEYS = {"kind", "safe", "target", "horizon", "eps", "closeness_target"}
-# kind = "automaton" (docs/model-file.md#automaton-specifications); "formula" is refused
-# with the reason (no LTLf translator from PyPI alone)
-_AUTOMATON_KEYS = {"propositions", "states", "initial", "accepting", "transitions", "formula"}
-_SPEC_KEYS |= _AUTOMATON_KEYS
-_SPEC_LOCAL_KEYS = {"safe", "target", "propositions"}
-_TRANSITION_KEYS = {"from", "guard", "to"}
-_SIM_KEYS = {"paths", "seed", "substeps", "plot_paths", "representative"}
-_PAPER_KEYS = {"nu_hat_sup"}
-_NETWORK_KEYS = {"members", "coupling", "override"}
-_COUPLING_KEYS = {"kind", "weight", "shape", "entries"}
-_COUPLING_KINDS = {"none", "ring", "line", "grid", "entries"}
 _IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
 
 
@@ -284,22 +237,9 @@ class _Ctx:
         return ModelFileError(f"{self.path}: {key}: {why}", path=self.path, key=key)
 
 
-def _check_keys(ctx: _Ctx, table: Any, allowed: set[str], where: str) -> dict[str, Any]:
-    if not isinstance(table, dict):
-        raise ctx.fail(where, f"must be a table, got {type(table).__name__}")
-    for k in table:
-        if k not in allowed:
-            full = f"{where}.{k}" if where else k
-            raise ctx.fail(full, f"unknown key (allowed: {', '.join(sorted(allowed))})")
-    return table
-
-
 def _box(ctx: _Ctx, value: Any, key: str, dim: int) -> Box:
-    t = _check_keys(ctx, value, {"lower", "upper"}, key)
-    for k in ("lower", "upper"):
-        if k not in t:
-            raise ctx.fail(f"{key}.{k}", "missing")
-    return Box(*_v.toml_box(ctx.fail, t["lower"], t["upper"], key, dim))
+    t = _s.BoxTable.read(ctx.fail, value, key)
+    return Box(*_v.toml_box(ctx.fail, t.lower, t.upper, key, dim))
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
@@ -333,23 +273,23 @@ def _canonical(obj: Any) -> str:
 
 
 def _input_lattice(ctx: _Ctx, t: Any, key: str, n: int, widths: np.ndarray) -> np.ndarray:
-    t = _check_keys(ctx, t, _INPUTS_KEYS, key)
-    if "points" in t:
-        if "step" in t or "max" in t:
+    u = _s.InputsTable.read(ctx.fail, t, key)
+    if u.given("points"):
+        if u.given("step") or u.given("max"):
             raise ctx.fail(key, "give either points or step/max, not both")
-        pts = _v.toml_array(ctx.fail, t["points"], f"{key}.points")
+        pts = _v.toml_array(ctx.fail, u.points, f"{key}.points")
         if pts.ndim == 1 and n == 1:
             pts = pts[:, None]
         if pts.ndim != 2 or pts.shape[1] != n or pts.shape[0] == 0:
             raise ctx.fail(f"{key}.points", f"must be a non-empty list of length-{n} points")
     else:
-        if "max" not in t:
+        if not u.given("max"):
             raise ctx.fail(f"{key}.max", "missing (the largest |input| per axis)")
-        mx = _v.toml_per_axis(ctx.fail, t["max"], f"{key}.max", n)
+        mx = _v.toml_per_axis(ctx.fail, u.max, f"{key}.max", n)
         if np.any(mx < 0):
             raise ctx.fail(f"{key}.max", "must be >= 0")
-        if "step" in t:
-            st = _v.toml_per_axis(ctx.fail, t["step"], f"{key}.step", n)
+        if u.given("step"):
+            st = _v.toml_per_axis(ctx.fail, u.step, f"{key}.step", n)
             if np.any(st <= 0):
                 raise ctx.fail(f"{key}.step", "must be > 0")
         else:
@@ -378,13 +318,13 @@ def _input_lattice(ctx: _Ctx, t: Any, key: str, n: int, widths: np.ndarray) -> n
 def _abstraction(
     ctx: _Ctx, t: dict[str, Any], key: str, n: int, p: int, X_hat: Box
 ) -> AbstractionOptions:
-    _check_keys(ctx, t, _ABSTRACTION_KEYS, key)
+    a = _s.AbstractionTable.read(ctx.fail, t, key)
     widths = counts = None
-    if ("widths" in t) == ("counts" in t):
+    if a.given("widths") == a.given("counts"):
         raise ctx.fail(f"{key}.widths", "give exactly one of widths or counts")
     span = X_hat.upper - X_hat.lower
-    if "widths" in t:
-        widths = _v.toml_per_axis(ctx.fail, t["widths"], f"{key}.widths", n)
+    if a.given("widths"):
+        widths = _v.toml_per_axis(ctx.fail, a.widths, f"{key}.widths", n)
         if np.any(widths <= 0):
             raise ctx.fail(f"{key}.widths", "must be > 0")
         with np.errstate(over="ignore", invalid="ignore"):
@@ -398,7 +338,7 @@ def _abstraction(
             raise ctx.fail(f"{key}.widths", "must divide the X_hat box evenly on every axis")
         eff_widths = widths
     else:
-        c = t["counts"]
+        c = a.counts
         c = [c] * n if isinstance(c, int) and not isinstance(c, bool) else c
         if not isinstance(c, list) or len(c) != n:
             raise ctx.fail(f"{key}.counts", f"must be a list of {n} integers")
@@ -408,21 +348,19 @@ def _abstraction(
         eff_widths = span / counts
         if np.any(eff_widths <= 0):
             raise ctx.fail("X_hat", "has zero width on an axis")
-    if "inputs" not in t:
-        raise ctx.fail(f"{key}.inputs", "missing (the abstract input lattice)")
-    inputs = _input_lattice(ctx, t["inputs"], f"{key}.inputs", n, eff_widths)
+    inputs = _input_lattice(ctx, a.inputs, f"{key}.inputs", n, eff_widths)
     noise_std = R_tilde = None
-    if "noise_std" in t and "R_tilde" in t:
+    if a.given("noise_std") and a.given("R_tilde"):
         raise ctx.fail(f"{key}.noise_std", "give either noise_std or R_tilde, not both")
-    if "noise_std" in t:
-        noise_std = _v.toml_vector(ctx.fail, t["noise_std"], f"{key}.noise_std", None)
+    if a.given("noise_std"):
+        noise_std = _v.toml_vector(ctx.fail, a.noise_std, f"{key}.noise_std", None)
         if noise_std.shape[0] == 1 and n > 1:
             noise_std = np.repeat(noise_std, n)
         if noise_std.shape[0] != n or np.any(noise_std < 0):
             raise ctx.fail(f"{key}.noise_std", f"must be {n} numbers >= 0")
         R_tilde = np.diag(noise_std)
-    elif "R_tilde" in t:
-        R_tilde = _v.toml_matrix(ctx.fail, t["R_tilde"], f"{key}.R_tilde", n, None)
+    elif a.given("R_tilde"):
+        R_tilde = _v.toml_matrix(ctx.fail, a.R_tilde, f"{key}.R_tilde", n, None)
         from ctabs.mdp import correlation_blocks
 
         cov = R_tilde @ R_tilde.T
@@ -435,17 +373,17 @@ def _abstraction(
             )
         noise_std = np.sqrt(np.diag(cov))
     D_tilde = W_hat = w_points = None
-    if "D_tilde" in t:
-        D_tilde = _v.toml_matrix(ctx.fail, t["D_tilde"], f"{key}.D_tilde", n, p)
+    if a.given("D_tilde"):
+        D_tilde = _v.toml_matrix(ctx.fail, a.D_tilde, f"{key}.D_tilde", n, p)
         if np.any(D_tilde != 0):
-            if "W_hat" not in t:
+            if not a.given("W_hat"):
                 raise ctx.fail(f"{key}.W_hat", "missing (needed when D_tilde != 0)")
-            W_hat = _box(ctx, t["W_hat"], f"{key}.W_hat", p)
+            W_hat = _box(ctx, a.W_hat, f"{key}.W_hat", p)
             # optional: by default the pipeline enumerates the exact set of values ŵ can
             # take (the neighbours' cell centres through M̂ Ĉ2); given points are checked
             # to contain that set (ctabs.pipeline.internal_input_values)
-            if "w_points" in t:
-                w_points = _v.toml_array(ctx.fail, t["w_points"], f"{key}.w_points")
+            if a.given("w_points"):
+                w_points = _v.toml_array(ctx.fail, a.w_points, f"{key}.w_points")
                 if w_points.ndim == 1 and p == 1:
                     w_points = w_points[:, None]
                 if w_points.ndim != 2 or w_points.shape[1] != p or w_points.shape[0] == 0:
@@ -455,13 +393,9 @@ def _abstraction(
         else:
             D_tilde = None
     for k in ("W_hat", "w_points"):
-        if k in t and D_tilde is None:
+        if a.given(k) and D_tilde is None:
             raise ctx.fail(f"{key}.{k}", "only meaningful with a nonzero D_tilde")
-    cutoff = 1e-12
-    if "cutoff" in t:
-        cutoff = _v.toml_number(ctx.fail, t["cutoff"], f"{key}.cutoff")
-        if not 0 <= cutoff < 1:
-            raise ctx.fail(f"{key}.cutoff", f"must be in [0, 1), got {cutoff}")
+    cutoff = 1e-12 if a.cutoff is None else a.cutoff
     return AbstractionOptions(
         widths=widths,
         counts=counts,
@@ -506,34 +440,27 @@ def _P(ctx: _Ctx, value: Any, key: str, A: np.ndarray, B: np.ndarray) -> tuple[n
 def _certificate(
     ctx: _Ctx, t: dict[str, Any], key: str, n: int, m: int, A: np.ndarray, B: np.ndarray
 ) -> CertificateOptions:
-    _check_keys(ctx, t, _CERT_KEYS, key)
+    c = _s.CertificateTable.read(ctx.fail, t, key)
     o = CertificateOptions()
-    if "kappa_tilde" in t and "k_max" in t:
+    if c.given("kappa_tilde") and c.given("k_max"):
         raise ctx.fail(f"{key}.kappa_tilde", "give either kappa_tilde or k_max, not both")
-    if "kappa_tilde" in t:
-        o.kappa_tilde = _v.toml_positive(ctx.fail, t["kappa_tilde"], f"{key}.kappa_tilde")
-    if "k_max" in t:
-        o.k_max = _v.toml_positive(ctx.fail, t["k_max"], f"{key}.k_max")
-    if o.kappa_tilde is None and o.k_max is None and "K" not in t:
+    o.kappa_tilde, o.k_max, o.kappa_bar = c.kappa_tilde, c.k_max, c.kappa_bar
+    if o.kappa_tilde is None and o.k_max is None and not c.given("K"):
         raise ctx.fail(f"{key}.kappa_tilde", "missing (give kappa_tilde, k_max, or M_bar and K)")
-    if "pi" in t:
-        o.pi = _v.toml_positive(ctx.fail, t["pi"], f"{key}.pi")
-    if "kappa_bar" in t:
-        o.kappa_bar = _v.toml_positive(ctx.fail, t["kappa_bar"], f"{key}.kappa_bar")
-        if o.kappa_bar >= 1:
-            raise ctx.fail(f"{key}.kappa_bar", f"must be < 1, got {o.kappa_bar}")
-    if "M_bar" in t:
-        o.M_bar = _v.toml_matrix(ctx.fail, t["M_bar"], f"{key}.M_bar", n, n)
+    if c.pi is not None:
+        o.pi = c.pi
+    if c.given("M_bar"):
+        o.M_bar = _v.toml_matrix(ctx.fail, c.M_bar, f"{key}.M_bar", n, n)
         if not np.allclose(o.M_bar, o.M_bar.T) or np.linalg.eigvalsh(o.M_bar).min() <= 0:
             raise ctx.fail(f"{key}.M_bar", "must be symmetric positive definite")
-    if "K" in t:
-        o.K = _v.toml_matrix(ctx.fail, t["K"], f"{key}.K", m, n)
+    if c.given("K"):
+        o.K = _v.toml_matrix(ctx.fail, c.K, f"{key}.K", m, n)
         if o.M_bar is None:
             raise ctx.fail(f"{key}.M_bar", "missing (needed with a given K)")
-    if "P" in t:
-        o.P, o.P_auto = _P(ctx, t["P"], f"{key}.P", A, B)
-    if "F" in t:
-        f = t["F"]
+    if c.given("P"):
+        o.P, o.P_auto = _P(ctx, c.P, f"{key}.P", A, B)
+    if c.given("F"):
+        f = c.F
         if isinstance(f, int | float) and not isinstance(f, bool) and float(f) == 0.0:
             o.F = np.zeros((m, n))
         else:
@@ -544,31 +471,28 @@ def _certificate(
 def _subsystem(
     ctx: _Ctx, raw: dict[str, Any], key: str, template: str, glob: dict[str, Any]
 ) -> SubsystemModel:
-    _check_keys(ctx, raw, _TEMPLATE_KEYS, key)
-    for k in ("A", "B", "C1", "X", "X_hat", "x0"):
-        if k not in raw:
-            raise ctx.fail(f"{key}.{k}", "missing")
-    A = _v.toml_matrix(ctx.fail, raw["A"], f"{key}.A", None, None)
+    t = _s.TemplateTable.read(ctx.fail, raw, key)
+    A = _v.toml_matrix(ctx.fail, t.A, f"{key}.A", None, None)
     n = A.shape[0]
     if A.shape != (n, n):
         raise ctx.fail(f"{key}.A", f"must be square, got shape {A.shape}")
-    B = _v.toml_matrix(ctx.fail, raw["B"], f"{key}.B", n, None)
+    B = _v.toml_matrix(ctx.fail, t.B, f"{key}.B", n, None)
     m = B.shape[1]
-    C1 = _v.toml_matrix(ctx.fail, raw["C1"], f"{key}.C1", None, n)
-    if "C2" in raw:
-        C2 = _v.toml_matrix(ctx.fail, raw["C2"], f"{key}.C2", None, n)
+    C1 = _v.toml_matrix(ctx.fail, t.C1, f"{key}.C1", None, n)
+    if t.given("C2"):
+        C2 = _v.toml_matrix(ctx.fail, t.C2, f"{key}.C2", None, n)
     else:
         C2 = np.zeros((0, n))
-    if "D" in raw:
-        D = _v.toml_matrix(ctx.fail, raw["D"], f"{key}.D", n, None)
+    if t.given("D"):
+        D = _v.toml_matrix(ctx.fail, t.D, f"{key}.D", n, None)
     else:
         D = np.zeros((n, 0))
-    G = _v.toml_matrix(ctx.fail, raw["G"], f"{key}.G", n, None) if "G" in raw else np.zeros((n, 1))
-    b = _v.toml_vector(ctx.fail, raw["b"], f"{key}.b", n) if "b" in raw else np.zeros(n)
-    X = _box(ctx, raw["X"], f"{key}.X", n)
+    G = _v.toml_matrix(ctx.fail, t.G, f"{key}.G", n, None) if t.given("G") else np.zeros((n, 1))
+    b = _v.toml_vector(ctx.fail, t.b, f"{key}.b", n) if t.given("b") else np.zeros(n)
+    X = _box(ctx, t.X, f"{key}.X", n)
     names = None
-    if "states" in raw:
-        names = raw["states"]
+    if t.given("states"):
+        names = t.states
         if (
             not isinstance(names, list)
             or len(names) != n
@@ -576,8 +500,8 @@ def _subsystem(
         ):
             raise ctx.fail(f"{key}.states", f"must be a list of {n} short state names")
     # the certificate first: its P (n × n̂) fixes the abstraction's dimension n̂
-    cert_raw = _merge(glob.get("certificate", {}), raw.get("certificate", {}))
-    cert_key = f"{key}.certificate" if "certificate" in raw else "certificate"
+    cert_raw = _merge(glob.get("certificate", {}), t.certificate or {})
+    cert_key = f"{key}.certificate" if t.given("certificate") else "certificate"
     certificate = _certificate(ctx, cert_raw, cert_key, n, m, A, B)
     nh = n if certificate.P is None else certificate.P.shape[1]
     reduced = nh < n
@@ -593,20 +517,20 @@ def _subsystem(
         )
 
     try:
-        X_hat = _box(ctx, raw["X_hat"], f"{key}.X_hat", nh)
+        X_hat = _box(ctx, t.X_hat, f"{key}.X_hat", nh)
     except ModelFileError as exc:
         if not reduced:
             raise
         raise in_abstract_space(exc) from None
     if np.any(X_hat.upper <= X_hat.lower):
         raise ctx.fail(f"{key}.X_hat", "must have positive width on every axis")
-    x0 = _v.toml_vector(ctx.fail, raw["x0"], f"{key}.x0", n)
+    x0 = _v.toml_vector(ctx.fail, t.x0, f"{key}.x0", n)
     if not np.all(X.contains(x0)):
         raise ctx.fail(f"{key}.x0", f"must lie in X, got {x0.tolist()}")
     x_hat0 = None
-    if "x_hat0" in raw:
+    if t.given("x_hat0"):
         try:
-            x_hat0 = _v.toml_vector(ctx.fail, raw["x_hat0"], f"{key}.x_hat0", nh)
+            x_hat0 = _v.toml_vector(ctx.fail, t.x_hat0, f"{key}.x_hat0", nh)
         except ModelFileError as exc:
             if not reduced:
                 raise
@@ -626,8 +550,8 @@ def _subsystem(
     elif not np.all(X_hat.contains(x0)):
         raise ctx.fail(f"{key}.x0", "lies outside X_hat: give x_hat0 explicitly")
 
-    abs_raw = _merge(glob.get("abstraction", {}), raw.get("abstraction", {}))
-    abs_key = f"{key}.abstraction" if "abstraction" in raw else "abstraction"
+    abs_raw = _merge(glob.get("abstraction", {}), t.abstraction or {})
+    abs_key = f"{key}.abstraction" if t.given("abstraction") else "abstraction"
     try:
         abstraction = _abstraction(ctx, abs_raw, abs_key, nh, D.shape[1], X_hat)
     except ModelFileError as exc:
@@ -635,13 +559,11 @@ def _subsystem(
             raise
         raise in_abstract_space(exc) from None
 
-    spec_raw = _merge(
-        {k: v for k, v in glob.get("spec", {}).items() if k in _SPEC_LOCAL_KEYS},
-        raw.get("spec", {}),
-    )
-    if "spec" in raw:
-        _check_keys(ctx, raw["spec"], _SPEC_LOCAL_KEYS, f"{key}.spec")
-    spec_key = f"{key}.spec" if "spec" in raw else "spec"
+    if t.spec is not None:
+        _s.TemplateSpecTable.check_keys(ctx.fail, t.spec, f"{key}.spec")
+    local = _s.TemplateSpecTable.keys()
+    spec_raw = _merge({k: v for k, v in glob["spec"].items() if k in local}, t.spec or {})
+    spec_key = f"{key}.spec" if t.given("spec") else "spec"
     q1 = C1.shape[0]
     automaton_kind = glob.get("spec", {}).get("kind") == "automaton"
     props = None
@@ -739,8 +661,8 @@ def _propositions(
     return out
 
 
-def _automaton(ctx: _Ctx, spec_t: dict[str, Any]) -> AutomatonOptions:
-    if "formula" in spec_t:
+def _automaton(ctx: _Ctx, spec: _s.SpecTable) -> AutomatonOptions:
+    if spec.given("formula"):
         raise ctx.fail(
             "spec.formula",
             "LTLf formulas are not accepted: no well-kept LTLf-to-automaton translator "
@@ -748,9 +670,9 @@ def _automaton(ctx: _Ctx, spec_t: dict[str, Any]) -> AutomatonOptions:
             "the automaton as states, initial, accepting and transitions",
         )
     for k in ("states", "initial", "accepting", "transitions"):
-        if k not in spec_t:
+        if not spec.given(k):
             raise ctx.fail(f"spec.{k}", "missing (needed for kind = 'automaton')")
-    states = spec_t["states"]
+    states = spec.states
     if (
         not isinstance(states, list)
         or not states
@@ -759,27 +681,21 @@ def _automaton(ctx: _Ctx, spec_t: dict[str, Any]) -> AutomatonOptions:
         raise ctx.fail("spec.states", "must be a non-empty list of state names (strings)")
     if len(states) > 1000:
         raise ctx.fail("spec.states", f"{len(states)} states is too many (at most 1000)")
-    initial = spec_t["initial"]
+    initial = spec.initial
     if not isinstance(initial, str):
         raise ctx.fail("spec.initial", "must be a state name (a string)")
-    acc = spec_t["accepting"]
+    acc = spec.accepting
     if not isinstance(acc, list) or not all(isinstance(s, str) for s in acc):
         raise ctx.fail("spec.accepting", "must be a list of state names (strings)")
-    tr = spec_t["transitions"]
+    tr = spec.transitions
     if not isinstance(tr, list) or not tr:
         raise ctx.fail("spec.transitions", "must be a non-empty array of tables {from, guard, to}")
     if len(tr) > 10_000:
         raise ctx.fail("spec.transitions", f"{len(tr)} transitions is too many (at most 10000)")
     trans: list[tuple[str, str, str]] = []
     for i, t in enumerate(tr):
-        k = f"spec.transitions[{i}]"
-        t = _check_keys(ctx, t, _TRANSITION_KEYS, k)
-        for f in ("from", "guard", "to"):
-            if f not in t:
-                raise ctx.fail(f"{k}.{f}", "missing")
-            if not isinstance(t[f], str):
-                raise ctx.fail(f"{k}.{f}", f"must be a string, got {t[f]!r}")
-        trans.append((t["from"], t["guard"], t["to"]))
+        e = _s.TransitionTable.read(ctx.fail, t, f"spec.transitions[{i}]")
+        trans.append((str(e.from_), str(e.guard), str(e.to)))  # all three required
     return AutomatonOptions(
         states=list(states), initial=initial, accepting=list(acc), transitions=trans
     )
@@ -811,14 +727,9 @@ def _check_automaton(ctx: _Ctx, aut: AutomatonOptions, sub: SubsystemModel) -> N
         raise ctx.fail(key, msg) from None
 
 
-def _coupling(ctx: _Ctx, t: Any, subs: list[SubsystemModel]) -> tuple[sp.csr_matrix, str]:
-    t = _check_keys(ctx, t, _COUPLING_KEYS, "network.coupling")
-    kind = t.get("kind", "none")
-    if kind not in _COUPLING_KINDS:
-        raise ctx.fail(
-            "network.coupling.kind",
-            f"unknown kind {kind!r} (allowed: {', '.join(sorted(_COUPLING_KINDS))})",
-        )
+def _coupling(ctx: _Ctx, table: Any, subs: list[SubsystemModel]) -> tuple[sp.csr_matrix, str]:
+    t = _s.CouplingTable.read(ctx.fail, table, "network.coupling")
+    kind = t.kind or "none"
     N = len(subs)
     p = [s.p for s in subs]
     q = [s.q2 for s in subs]
@@ -827,11 +738,11 @@ def _coupling(ctx: _Ctx, t: Any, subs: list[SubsystemModel]) -> tuple[sp.csr_mat
     shape = (int(row0[-1]), int(col0[-1]))
     if kind == "entries":
         for k in ("weight", "shape"):
-            if k in t:
+            if t.given(k):
                 raise ctx.fail(f"network.coupling.{k}", "not used with kind = 'entries'")
-        if "entries" not in t:
+        if not t.given("entries"):
             raise ctx.fail("network.coupling.entries", "missing ([[row, col, value], ...])")
-        ent = t["entries"]
+        ent = t.entries
         if not isinstance(ent, list):
             raise ctx.fail("network.coupling.entries", "must be a list of [row, col, value]")
         rows, cols, vals = [], [], []
@@ -848,11 +759,13 @@ def _coupling(ctx: _Ctx, t: Any, subs: list[SubsystemModel]) -> tuple[sp.csr_mat
             vals.append(_v.toml_number(ctx.fail, e[2], k))
         M = sp.csr_matrix((vals, (rows, cols)), shape=shape)
         return M, kind
-    if "entries" in t:
+    if t.given("entries"):
         raise ctx.fail("network.coupling.entries", f"not used with kind = {kind!r}")
     if kind == "none":
         return sp.csr_matrix(shape), kind
-    weight = _v.toml_number(ctx.fail, t.get("weight", 1.0), "network.coupling.weight")
+    weight = _v.toml_number(
+        ctx.fail, 1.0 if t.weight is None else t.weight, "network.coupling.weight"
+    )
     if kind == "ring":
         if N < 2:
             raise ctx.fail("network.coupling.kind", "a ring needs at least 2 subsystems")
@@ -860,9 +773,9 @@ def _coupling(ctx: _Ctx, t: Any, subs: list[SubsystemModel]) -> tuple[sp.csr_mat
     elif kind == "line":
         edges = {(i, j) for i in range(N) for j in (i - 1, i + 1) if 0 <= j < N}
     else:  # grid
-        if "shape" not in t:
+        if not t.given("shape"):
             raise ctx.fail("network.coupling.shape", "missing ([rows, cols] of the grid)")
-        sh = t["shape"]
+        sh = t.shape
         if not isinstance(sh, list) or len(sh) != 2:
             raise ctx.fail("network.coupling.shape", "must be [rows, cols]")
         r_, c_ = (_v.toml_integer(ctx.fail, v, "network.coupling.shape", 1) for v in sh)
@@ -875,7 +788,7 @@ def _coupling(ctx: _Ctx, t: Any, subs: list[SubsystemModel]) -> tuple[sp.csr_mat
                     a, bb = i + di, j + dj
                     if 0 <= a < r_ and 0 <= bb < c_:
                         edges.add((i * c_ + j, a * c_ + bb))
-    if "shape" in t and kind != "grid":
+    if t.given("shape") and kind != "grid":
         raise ctx.fail("network.coupling.shape", f"not used with kind = {kind!r}")
     rows, cols, vals = [], [], []
     for i, j in sorted(edges):
@@ -901,71 +814,48 @@ def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
         With ``key`` set to the dotted key that is wrong.
     """
     ctx = _Ctx(path)
-    _check_keys(ctx, data, _TOP_KEYS, "")
-    mdl = _check_keys(ctx, data.get("model", {}), _MODEL_KEYS, "model")
-    name = mdl.get("name", Path(path).stem)
-    if not isinstance(name, str):
-        raise ctx.fail("model.name", "must be a string")
-    description = mdl.get("description", "")
-    if not isinstance(description, str):
-        raise ctx.fail("model.description", "must be a string")
+    doc = _s.Document.read(ctx.fail, data, "")
+    mdl = _s.ModelTable.read(ctx.fail, doc.model or {}, "model")
+    name = Path(path).stem if mdl.name is None else mdl.name
+    description = mdl.description or ""
 
-    opts = _check_keys(ctx, data.get("options", {}), _OPTIONS_KEYS, "options")
-    mode = opts.get("mode", "sound")
-    if mode not in ("sound", "paper"):
-        raise ctx.fail("options.mode", f"must be 'sound' or 'paper', got {mode!r}")
-    if "tau" not in opts:
-        raise ctx.fail("options.tau", "missing (the sampling time)")
-    tau = _v.toml_positive(ctx.fail, opts["tau"], "options.tau")
-    time_unit = opts.get("time_unit")
-    if time_unit is not None and (
-        not isinstance(time_unit, str) or not time_unit.strip() or len(time_unit) > 20
-    ):
-        raise ctx.fail("options.time_unit", 'must be a short non-empty string, e.g. "min"')
+    opts = _s.OptionsTable.read(ctx.fail, doc.options or {}, "options")
+    mode = opts.mode or "sound"
+    tau = opts.tau
+    assert tau is not None  # required: read() refuses a file without it
+    time_unit = opts.time_unit
 
-    glob: dict[str, Any] = {}
-    for sec, allowed in (
-        ("abstraction", _ABSTRACTION_KEYS),
-        ("certificate", _CERT_KEYS),
-        ("spec", _SPEC_KEYS),
-    ):
-        glob[sec] = _check_keys(ctx, data.get(sec, {}), allowed, sec)
-
-    spec_t = glob["spec"]
-    kind = spec_t.get("kind", "safety")
-    if kind not in ("safety", "reach_avoid", "automaton"):
-        raise ctx.fail("spec.kind", f"must be 'safety', 'reach_avoid' or 'automaton', got {kind!r}")
+    # the global sections' keys now; their values are checked per template, merged with
+    # the template's own tables
+    glob: dict[str, Any] = {
+        "abstraction": _s.AbstractionTable.check_keys(
+            ctx.fail, doc.abstraction or {}, "abstraction"
+        ),
+        "certificate": _s.CertificateTable.check_keys(
+            ctx.fail, doc.certificate or {}, "certificate"
+        ),
+        "spec": _s.SpecTable.check_keys(ctx.fail, doc.spec or {}, "spec"),
+    }
+    spec_t = _s.SpecTable.read(ctx.fail, glob["spec"], "spec")
+    kind = spec_t.kind or "safety"
     automaton = None
     if kind == "automaton":
         automaton = _automaton(ctx, spec_t)
     else:
-        for k in sorted(_AUTOMATON_KEYS):
-            if k in spec_t:
+        for k in sorted(_s.SpecTable.keys(group="automaton")):
+            if k in glob["spec"]:
                 raise ctx.fail(f"spec.{k}", "only used with kind = 'automaton'")
-    if "horizon" not in spec_t:
-        raise ctx.fail("spec.horizon", "missing (the horizon T_d in sampling steps)")
-    horizon = _v.toml_integer(ctx.fail, spec_t["horizon"], "spec.horizon", 1)
-    eps = closeness_target = None
-    if ("eps" in spec_t) == ("closeness_target" in spec_t):
+    horizon = spec_t.horizon
+    assert horizon is not None  # required
+    if spec_t.given("eps") == spec_t.given("closeness_target"):
         raise ctx.fail("spec.eps", "give exactly one of eps or closeness_target")
-    if "eps" in spec_t:
-        eps = _v.toml_positive(ctx.fail, spec_t["eps"], "spec.eps")
-    else:
-        closeness_target = _v.toml_number(
-            ctx.fail, spec_t["closeness_target"], "spec.closeness_target"
-        )
-        if not 0 < closeness_target < 1:
-            raise ctx.fail(
-                "spec.closeness_target",
-                f"must be in (0, 1) (an upper bound on P(sup ||ζ-ζ̂|| >= ε)), got "
-                f"{closeness_target}",
-            )
+    eps, closeness_target = spec_t.eps, spec_t.closeness_target
 
-    templates = data.get("subsystems")
+    templates = doc.subsystems
     if not isinstance(templates, dict) or not templates:
         raise ctx.fail("subsystems", "missing (at least one [subsystems.NAME] table)")
-    net = _check_keys(ctx, data.get("network", {}), _NETWORK_KEYS, "network")
-    members = net.get("members")
+    net = _s.NetworkTable.read(ctx.fail, doc.network or {}, "network")
+    members = net.members
     if members is None:
         if len(templates) != 1:
             raise ctx.fail("network.members", "missing (needed with several templates)")
@@ -975,27 +865,25 @@ def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
     order: list[str] = []
     for i, mem in enumerate(members):
         k = f"network.members[{i}]"
-        if isinstance(mem, str):
-            mem = {"template": mem}
-        mem = _check_keys(ctx, mem, {"template", "count"}, k)
-        tname = mem.get("template")
+        entry = _s.MemberTable.read(ctx.fail, {"template": mem} if isinstance(mem, str) else mem, k)
+        tname = entry.template
         if not isinstance(tname, str) or tname not in templates:
             raise ctx.fail(f"{k}.template", f"unknown template {tname!r}")
-        count = _v.toml_integer(ctx.fail, mem.get("count", 1), f"{k}.count", 1)
+        count = _v.toml_integer(
+            ctx.fail, 1 if entry.count is None else entry.count, f"{k}.count", 1
+        )
         order.extend([tname] * count)
     if len(order) > 1_000_000:
         raise ctx.fail("network.members", f"{len(order)} subsystems is too many")
 
     overrides: dict[int, tuple[int, dict[str, Any]]] = {}
-    ov = net.get("override", [])
+    ov = [] if net.override is None else net.override
     if not isinstance(ov, list):
         raise ctx.fail("network.override", "must be an array of tables [[network.override]]")
     for i, o in enumerate(ov):
         k = f"network.override[{i}]"
-        o = _check_keys(ctx, o, _TEMPLATE_KEYS | {"index"}, k)
-        if "index" not in o:
-            raise ctx.fail(f"{k}.index", "missing")
-        idx = _v.toml_integer(ctx.fail, o["index"], f"{k}.index", 0)
+        idx_t = _s.OverrideTable.read(ctx.fail, o, k)
+        idx = _v.toml_integer(ctx.fail, idx_t.index, f"{k}.index", 0)
         if idx >= len(order):
             raise ctx.fail(f"{k}.index", f"{idx} >= number of subsystems {len(order)}")
         if idx in overrides:
@@ -1015,11 +903,11 @@ def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
             sub = cache[tname]
         subs.append(sub)
 
-    M, ckind = _coupling(ctx, net.get("coupling", {"kind": "none"}), subs)
+    M, ckind = _coupling(ctx, {"kind": "none"} if net.coupling is None else net.coupling, subs)
 
     mu = None
-    if "mu" in opts:
-        mu_v = opts["mu"]
+    if opts.given("mu"):
+        mu_v = opts.mu
         if isinstance(mu_v, int | float) and not isinstance(mu_v, bool):
             mu = np.full(len(subs), _v.toml_positive(ctx.fail, mu_v, "options.mu"))
         else:
@@ -1027,29 +915,12 @@ def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
             if np.any(mu <= 0):
                 raise ctx.fail("options.mu", "must be > 0")
 
-    sim_t = _check_keys(ctx, data.get("simulation", {}), _SIM_KEYS, "simulation")
-    sim = SimulationOptions()
-    if "paths" in sim_t:
-        sim.paths = _v.toml_integer(ctx.fail, sim_t["paths"], "simulation.paths", 1)
-    if "seed" in sim_t:
-        sim.seed = _v.toml_integer(ctx.fail, sim_t["seed"], "simulation.seed", 0)
-    if "substeps" in sim_t:
-        sim.substeps = _v.toml_integer(ctx.fail, sim_t["substeps"], "simulation.substeps", 1)
-    if "plot_paths" in sim_t:
-        sim.plot_paths = _v.toml_integer(ctx.fail, sim_t["plot_paths"], "simulation.plot_paths", 0)
-    if "representative" in sim_t:
-        sim.representative = _v.toml_integer(
-            ctx.fail, sim_t["representative"], "simulation.representative", 0
-        )
-        if sim.representative >= len(subs):
-            raise ctx.fail("simulation.representative", f">= number of subsystems {len(subs)}")
+    sim_t = _s.SimulationTable.read(ctx.fail, doc.simulation or {}, "simulation")
+    sim = SimulationOptions(**{k: v for k, v in dataclasses.asdict(sim_t).items() if v is not None})
+    if sim.representative >= len(subs):
+        raise ctx.fail("simulation.representative", f">= number of subsystems {len(subs)}")
 
-    paper_t = _check_keys(ctx, data.get("paper", {}), _PAPER_KEYS, "paper")
-    paper_nu = None
-    if "nu_hat_sup" in paper_t:
-        paper_nu = _v.toml_number(ctx.fail, paper_t["nu_hat_sup"], "paper.nu_hat_sup")
-        if paper_nu < 0:
-            raise ctx.fail("paper.nu_hat_sup", "must be >= 0")
+    paper_nu = _s.PaperTable.read(ctx.fail, doc.paper or {}, "paper").nu_hat_sup
 
     if kind == "reach_avoid" and any(s.target is None for s in subs):
         raise ctx.fail("spec.target", "missing (needed for kind = 'reach_avoid')")
