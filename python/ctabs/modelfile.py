@@ -5,21 +5,8 @@ problem is reported as a :class:`~ctabs.exceptions.ModelFileError` whose one-lin
 names the file and the dotted key that is wrong, and says why. The format is documented
 in docs/model-file.md.
 
-Layout (see the documentation for every key)::
-
-    [model]           name, description
-    [options]         mode, tau, mu
-    [subsystems.NAME] A, B, C1, C2, D, G, b, X, X_hat, x0, x_hat0, states (+ per-template
-                      [subsystems.NAME.abstraction], .certificate, .spec overrides)
-    [network]         members, coupling, [[network.override]]
-    [abstraction]     widths | counts, inputs, noise_std | R_tilde, D_tilde, W_hat,
-                      w_points, cutoff
-    [certificate]     kappa_tilde | k_max, pi, kappa_bar, M_bar, K, P, F
-    [spec]            kind, safe, target, horizon, eps | closeness_target
-                      (kind = "automaton": propositions, states, initial, accepting,
-                      transitions)
-    [simulation]      paths, seed, substeps, plot_paths, representative
-    [paper]           nu_hat_sup
+The tables and their keys are declared once, in :mod:`ctabs._modelschema`; the section
+builders below check what depends on several keys or on the dimensions.
 """
 
 from __future__ import annotations
