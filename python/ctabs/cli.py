@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from ctabs.exceptions import CtabsError, InvalidArgumentError, ModelFileError
+from ctabs.modes import MODE_NAMES, mode_of
 
 __all__ = ["main"]
 
@@ -59,14 +60,14 @@ def _summary(res: dict[str, Any]) -> str:
         f"{_p(g['p_abs'])}, "
         f"||ν̂||∞ = {_fmt(g['nu_hat_sup'])}",
     ]
-    for m in ("sound", "paper"):
+    for m in MODE_NAMES:
         if m in b:
             lines.append(
                 f"  {m:5s}: closeness bound {_p(b[m]['closeness_bound'])} "
                 f"({b[m].get('closeness_method', 'kushner')}), "
                 f"P_abs − P_close = {_p(b[m]['end_to_end_lower'])}"
                 + ("  (vacuous)" if b[m]["vacuous"] else "")
-                + ("" if m == "sound" else "  [not a guarantee]")
+                + ("" if mode_of(m).guarantee else "  [not a guarantee]")
             )
     snd = b.get("sound")
     if snd and snd["vacuous"]:
@@ -140,7 +141,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default=None, help="output directory (default out/<model name>)")
     r.add_argument(
         "--mode",
-        choices=("sound", "paper"),
+        choices=MODE_NAMES,
         default=None,
         help="which constants drive the guarantee (default: the file's options.mode); the "
         "other mode is reported beside it. Paper mode is not a guarantee.",

@@ -349,7 +349,23 @@ def _llt(B: sp.csr_matrix) -> bool:
 
 
 def _con111(network: Network, reps: list[StorageCertificate], classes: Classes) -> bool | None:
-    """Check M Π(C2_i P_i X̂_i) ⊆ Π Ŵ_i by exact interval arithmetic (linear map of a box)."""
+    """``Con111``: ``M Π(C2_i P_i X̂_i) ⊆ Π Ŵ_i``, by exact interval arithmetic (the image
+    of a box under a linear map).
+
+    Returns
+    -------
+    bool or None
+        True when it holds; None when no certificate has a Ŵ (Ŵ = R^p, nothing to check).
+
+    Raises
+    ------
+    CompositionError
+        ``condition="Con111"``, naming the coordinate of ŵ that leaves Ŵ.
+
+    References
+    ----------
+    The paper's ``Con111``.
+    """
     if all(c.W_hat is None for c in reps):
         return None
     N = network.n_subsystems
@@ -780,6 +796,10 @@ def _check_con_2a(network: Network, M_hat: Any) -> None:
     ------
     CompositionError
         ``condition="Con_2a"``, with the largest entry difference.
+
+    References
+    ----------
+    The paper's ``Con_2a``.
     """
     if M_hat is None:
         return
@@ -816,6 +836,11 @@ def _default_weights(
     mu : ndarray, (N,)
     joint : bool
         Whether μ and X̄ come from a joint synthesis.
+
+    References
+    ----------
+    The paper's ``Thm: Comp1`` (μ), ``Con_1a`` and ``Eq_8a`` (X̄), ``Eq_22`` (μ_i = 1 in
+    the case study).
     """
     reps, cls = classes.representatives, classes.of
     Qn = int(network.q2_offsets[-1])
@@ -865,6 +890,10 @@ def _verify_con_1a(
     ------
     CompositionError
         ``condition="Con_1a"`` when it fails and ``raise_on_failure``.
+
+    References
+    ----------
+    The paper's ``Con_1a`` and ``Def_3a``.
     """
     A = con_1a_matrix(network, certs, mu)
     holds, bound, used = check_con_1a(A, method)
@@ -891,6 +920,10 @@ def _network_constants(
         ``κ >= 1``.
     SolverError
         A constant is not finite.
+
+    References
+    ----------
+    The paper's ``Thm: Comp1`` and ``Comp: Simulation Function1``; docs/method.md §5.
     """
     kap = np.array([c.kappa for c in reps])
     psi = np.array([c.psi for c in reps])

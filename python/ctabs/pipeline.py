@@ -902,7 +902,7 @@ def _check_run_args(
             "model",
         )
     if mode is not None:
-        v.choice(mode, "mode", ("sound", "paper"))
+        mode_of(mode)  # a bad name is refused before any work
     for name, flag in (("simulate", simulate), ("quiet", quiet)):
         if not isinstance(flag, bool | np.bool_):
             raise InvalidArgumentError(f"{name}: need True or False, got {flag!r}", name)

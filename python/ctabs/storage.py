@@ -11,6 +11,10 @@ computes the constants of Theorem ``Thm_3a``:
 * ``mode="paper"``: the constants exactly as the paper prints them (``τ e^{−κ̃τ}`` in
   place of φ, κ̃ in place of κ̂, its printed ρ_ext and ψ). They are *not* guarantees
   (docs/soundness.md); use them to compare with the paper.
+
+Each mode's formulas live in :mod:`ctabs.modes`; :func:`synthesize_storage` runs its steps
+in order: argument checks, ``Con_1``, ``Con_2``/``Con_3``, κ̄ and X̄ of ``Eq_8a``, and the
+constants.
 """
 
 from __future__ import annotations
@@ -471,10 +475,30 @@ def _solve_con1(
     M_bar: np.ndarray | None,
     K: np.ndarray | None,
 ) -> tuple[np.ndarray, np.ndarray, float, float]:
-    """Return (M̄, K, κ̃ used, κ̃ verified)."""
-    A, B = sub.A, sub.B
-    n, m = B.shape
-    user_given = M_bar is not None and K is not None
+    """``Con_1``: M̄ ≻ 0 and K with ``(A+BK)ᵀM̄ + M̄(A+BK) ⪯ −κ̃M̄``.
+
+    A given pair (M̄, K) is verified; otherwise the missing ones are synthesized and the
+    solver's answer is checked a posteriori.
+
+    Returns
+    -------
+    M_bar, K : ndarray
+    kappa_tilde : float
+        The κ̃ used (given, or found).
+    kappa_tilde_verified : float
+        The largest κ̃ the returned pair satisfies, less the rounding tolerance.
+
+    Raises
+    ------
+    ConditionError
+        ``"M_bar>0"``, ``"Con_1"`` (not stabilizable, or the given pair fails), ``"k_max"``.
+    InfeasibleError, SolverError
+        The LMI is infeasible, or the solver's answer fails the a posteriori check.
+
+    References
+    ----------
+    The paper's ``Con_1`` (with ``Eq_7a``'s M̄); docs/method.md §3.
+    """
     if M_bar is not None:
         ev = np.linalg.eigvalsh(_lmi.sym(M_bar))
         if ev[0] <= 0:
@@ -483,32 +507,67 @@ def _solve_con1(
                 condition="M_bar>0",
             )
         M_bar = _lmi.sym(M_bar)
-    if not user_given:
-        _check_stabilizable(A, B, kappa_tilde)
+    if M_bar is not None and K is not None:
+        return _verify_given_con1(sub.A, sub.B, M_bar, K, kappa_tilde, k_max)
+    _check_stabilizable(sub.A, sub.B, kappa_tilde)
+    M_out, Kv, kappa_tilde = _synthesize_con1(sub.A, sub.B, kappa_tilde, k_max, M_bar, K)
+    kt_ok = _kappa_tilde_of(sub.A, sub.B, Kv, M_out)
+    if kt_ok < kappa_tilde:
+        raise SolverError(
+            f"Con_1 fails a posteriori: the solver's M_bar, K satisfy Con_1 only for "
+            f"κ̃ <= {kt_ok:.9g} < κ̃ = {kappa_tilde:.9g}; the solver's answer is inaccurate"
+        )
+    if k_max is not None and sub.m and np.linalg.norm(Kv, 2) > k_max:
+        raise SolverError(
+            f"the solver's K has ‖K‖ = {np.linalg.norm(Kv, 2):.9g} > k_max = {k_max:.9g}"
+        )
+    return M_out, Kv, float(kappa_tilde), float(kt_ok)
 
-    if user_given:
-        assert M_bar is not None and K is not None
-        kt_ok = _kappa_tilde_of(A, B, K, M_bar)
-        if kappa_tilde is None:
-            kappa_tilde = kt_ok
-        if kt_ok < kappa_tilde:
-            raise ConditionError(
-                f"Con_1 fails for the given M_bar and K: (A+BK)ᵀM̄ + M̄(A+BK) ⪯ −κ̃M̄ holds "
-                f"only for κ̃ <= {kt_ok:.6g}, but κ̃ = {kappa_tilde:.6g} was asked",
-                condition="Con_1",
-            )
-        if k_max is not None and np.linalg.norm(K, 2) > k_max:
-            raise ConditionError(
-                f"the given K has ‖K‖ = {np.linalg.norm(K, 2):.6g} > k_max = {k_max:.6g}",
-                condition="k_max",
-            )
-        if kt_ok <= 0:
-            raise ConditionError(
-                f"Con_1 needs κ̃ > 0; the given M_bar, K give at most {kt_ok:.6g}",
-                condition="Con_1",
-            )
-        return M_bar, K, float(kappa_tilde), float(kt_ok)
 
+def _verify_given_con1(
+    A: np.ndarray,
+    B: np.ndarray,
+    M_bar: np.ndarray,
+    K: np.ndarray,
+    kappa_tilde: float | None,
+    k_max: float | None,
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """``Con_1`` for a given pair (M̄, K): the κ̃ it achieves (a generalized eigenvalue),
+    at least the asked one and > 0, and ``‖K‖ <= k_max``; returns as :func:`_solve_con1`."""
+    kt_ok = _kappa_tilde_of(A, B, K, M_bar)
+    if kappa_tilde is None:
+        kappa_tilde = kt_ok
+    if kt_ok < kappa_tilde:
+        raise ConditionError(
+            f"Con_1 fails for the given M_bar and K: (A+BK)ᵀM̄ + M̄(A+BK) ⪯ −κ̃M̄ holds "
+            f"only for κ̃ <= {kt_ok:.6g}, but κ̃ = {kappa_tilde:.6g} was asked",
+            condition="Con_1",
+        )
+    if k_max is not None and np.linalg.norm(K, 2) > k_max:
+        raise ConditionError(
+            f"the given K has ‖K‖ = {np.linalg.norm(K, 2):.6g} > k_max = {k_max:.6g}",
+            condition="k_max",
+        )
+    if kt_ok <= 0:
+        raise ConditionError(
+            f"Con_1 needs κ̃ > 0; the given M_bar, K give at most {kt_ok:.6g}",
+            condition="Con_1",
+        )
+    return M_bar, K, float(kappa_tilde), float(kt_ok)
+
+
+def _synthesize_con1(
+    A: np.ndarray,
+    B: np.ndarray,
+    kappa_tilde: float | None,
+    k_max: float | None,
+    M_bar: np.ndarray | None,
+    K: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """``Con_1`` with at most one of M̄, K given: the LMI linear in the missing one
+    (:func:`_con1_fixed_M`, :func:`_con1_fixed_K`) or in (W, Y) = (M̄⁻¹, K M̄⁻¹)
+    (:func:`_con1_free`); without κ̃, the largest one under ``‖K‖ <= k_max`` (or, for a
+    given K, just below its spectral abscissa). Returns ``(M̄, K, κ̃)``, not yet checked."""
     if M_bar is not None:
         if kappa_tilde is None and k_max is None:
             raise InvalidArgumentError(
@@ -519,8 +578,8 @@ def _solve_con1(
         if kappa_tilde is None:
             assert kt_found is not None
             kappa_tilde = kt_found * (1.0 - 1e-6)
-        M_out = M_bar
-    elif K is not None:
+        return M_bar, Kv, kappa_tilde
+    if K is not None:
         if kappa_tilde is None:
             abscissa = float(np.max(np.linalg.eigvals(A + B @ K).real))
             if abscissa >= 0:
@@ -529,31 +588,18 @@ def _solve_con1(
                     condition="Con_1",
                 )
             kappa_tilde = -2.0 * abscissa * (1.0 - 1e-3)
-        M_out = _con1_fixed_K(A, B, K, kappa_tilde)
-        Kv = K
-    else:
-        if kappa_tilde is None:
-            if k_max is None:
-                raise InvalidArgumentError(
-                    "give kappa_tilde (the decay rate of Con_1), or k_max (then the largest κ̃ "
-                    "under ‖K‖ <= k_max is found by bisection), or M_bar and K",
-                    argument="kappa_tilde",
-                )
-            kappa_tilde, M_out, Kv = _bisect_kappa_tilde(A, B, k_max)
-        else:
-            M_out, Kv = _con1_free(A, B, kappa_tilde, k_max)
-
-    kt_ok = _kappa_tilde_of(A, B, Kv, M_out)
-    if kt_ok < kappa_tilde:
-        raise SolverError(
-            f"Con_1 fails a posteriori: the solver's M_bar, K satisfy Con_1 only for "
-            f"κ̃ <= {kt_ok:.9g} < κ̃ = {kappa_tilde:.9g}; the solver's answer is inaccurate"
-        )
-    if k_max is not None and m and np.linalg.norm(Kv, 2) > k_max:
-        raise SolverError(
-            f"the solver's K has ‖K‖ = {np.linalg.norm(Kv, 2):.9g} > k_max = {k_max:.9g}"
-        )
-    return M_out, Kv, float(kappa_tilde), float(kt_ok)
+        return _con1_fixed_K(A, B, K, kappa_tilde), K, kappa_tilde
+    if kappa_tilde is None:
+        if k_max is None:
+            raise InvalidArgumentError(
+                "give kappa_tilde (the decay rate of Con_1), or k_max (then the largest κ̃ "
+                "under ‖K‖ <= k_max is found by bisection), or M_bar and K",
+                argument="kappa_tilde",
+            )
+        kappa_tilde, M_out, Kv = _bisect_kappa_tilde(A, B, k_max)
+        return M_out, Kv, kappa_tilde
+    M_out, Kv = _con1_free(A, B, kappa_tilde, k_max)
+    return M_out, Kv, kappa_tilde
 
 
 def _bisect_kappa_tilde(
@@ -1175,6 +1221,11 @@ def _check_storage_arguments(
         A shape or value that does not fit, naming the argument.
     ConditionError
         ``P="auto"`` and no nonzero P satisfies ``Con_2``.
+
+    References
+    ----------
+    The paper's ``Eq_7a`` (P, M̄), ``Con_1`` (κ̃, K), ``Eq_405a`` (F), ``Eq_8a`` (π, κ̄),
+    ``eq:Pi_delta`` (δ) and ``Thm_3a`` (η̄).
     """
     if not isinstance(subsystem, AffineSubsystem):
         raise InvalidArgumentError(
@@ -1310,6 +1361,10 @@ def _solve_con2_con3(sub: AffineSubsystem, P: np.ndarray) -> tuple[np.ndarray, n
     ------
     ConditionError
         ``condition="Con_2"`` or ``"Con_3"``, with the remedy in the message.
+
+    References
+    ----------
+    The paper's ``Con_2`` and ``Con_3``; docs/conditions.md.
     """
     Q = _lstsq_condition(
         sub.B,
@@ -1348,6 +1403,10 @@ def _choose_kappa_bar(
     ------
     ConditionError
         ``"Eq_8a"`` (no κ̄ fits) or ``"kappa<1"``.
+
+    References
+    ----------
+    The paper's ``Eq_8a`` and ``Thm_3a`` (``κ = κ̄ + e^{−κ̂τ}``; paper mode κ̂ = κ̃).
     """
     room = -math.expm1(-kappa_hat * tau)  # 1 − e^{−κ̂τ}
     if kappa_bar is None:
@@ -1400,6 +1459,10 @@ def _choose_X_bar(
         invertible C2.
     ConditionError
         ``Eq_8a`` fails for a given X̄.
+
+    References
+    ----------
+    The paper's ``Eq_8a`` and the case study's ``Eq_22``.
     """
     n, p = sub.n, sub.p
     if isinstance(X_bar, str):
@@ -1455,6 +1518,11 @@ def _storage_constants(
         ``κ = κ̄ + e^{−κ̂τ} >= 1``.
     SolverError
         A constant is not finite.
+
+    References
+    ----------
+    The paper's ``Thm_3a``, ``eq:V_dec``, ``eq:V_dec1`` and ``ASM: 1`` (the Lipschitz
+    constant L); docs/soundness.md for the sound ψ.
     """
     sub = a.subsystem
     alpha_gain = _alpha_gain(sub, M_bar)
