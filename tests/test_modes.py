@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import math
 
-import pytest
-from scipy.integrate import quad
-
 import ctabs
+import pytest
 from ctabs.modes import MODE_NAMES, PaperMode, SoundMode, mode_of
+from scipy.integrate import quad
 
 
 @pytest.mark.parametrize("bad", ["Sound", "", "exact", 1, None, ("sound",)])
