@@ -235,6 +235,7 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Rectangle
 
     d = result.to_dict()
     g = d["guarantee"]
@@ -309,7 +310,7 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
         fig, ax = plt.subplots(figsize=(6, 6))
         for c, (name, box) in zip(itertools.cycle(_BOX_COLOURS), props.items(), strict=False):
             (x0, y0), (x1, y1) = box.lower, box.upper
-            ax.add_patch(plt.Rectangle((x0, y0), x1 - x0, y1 - y0, color=c, alpha=0.2))
+            ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, color=c, alpha=0.2))
             ax.text((x0 + x1) / 2, (y0 + y1) / 2, name, ha="center", va="center", fontsize=12)
         for i in range(y.shape[0]):
             ax.plot(y[i, :, 0], y[i, :, 1], lw=0.8, alpha=0.8)
