@@ -11,16 +11,19 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import ctabs
 import numpy as np
 import pytest
 from _models import ROOM, parse_text
-from ctabs.distributed import check_plan, mdp_task_bytes, worker_budget
+from ctabs.distributed import check_plan, mdp_task_bytes, policy_bytes, worker_budget
+from ctabs.pipeline import _classes
 from ctabs.simulate import PATH_BLOCK, GroupSpec, chunk_sizes, simulate_closed_loop
-from dask.distributed import Client, LocalCluster
+from dask.distributed import Client, LocalCluster, get_task_stream
 from test_cli import _ctabs
+from test_exact_pipeline import ROOMS3
 
 N_CLASSES = 20
 
@@ -103,10 +106,77 @@ def hetero():
     return model, ctabs.run_model(model)
 
 
-def test_heterogeneous_network_identical_on_two_workers(client, hetero):
+class _Bars:
+    """Stands in for ``ctabs._progress.Progress``: records each bar's total and updates."""
+
+    log: list[list] = []
+
+    def __init__(self, quiet: bool = True) -> None:
+        pass
+
+    @contextmanager
+    def bar(self, desc: str, total: int | None = None, unit: str = "it"):
+        row = [desc, total, 0]
+        _Bars.log.append(row)
+
+        class B:
+            def update(self, n: int = 1) -> None:
+                row[2] += n
+
+            def set_postfix_str(self, s: str) -> None:
+                pass
+
+        yield B()
+
+    def note(self, message: str) -> None:
+        pass
+
+
+def _stages(stream: list[dict]) -> dict[str, int]:
+    """Finished tasks per stage, from the keys ``ctabs-<stage>-<k>-<run>`` of a task stream
+    (each task once, also when a retry ran it again)."""
+    keys = {str(t["key"]) for t in stream if str(t["key"]).startswith("ctabs-")}
+    out: dict[str, int] = {}
+    for k in keys:
+        stage = k[len("ctabs-") :].rsplit("-", 2)[0]
+        out[stage] = out.get(stage, 0) + 1
+    return out
+
+
+def test_heterogeneous_network_identical_on_two_workers(client, hetero, monkeypatch):
     model, ref = hetero
     assert ref["model"]["classes"] == N_CLASSES
-    res = ctabs.run_model(model, client=client)
+    import ctabs.pipeline as pipeline
+
+    monkeypatch.setattr(pipeline, "Progress", _Bars)
+    _Bars.log = []
+    with get_task_stream(client) as ts:
+        res = ctabs.run_model(model, client=client)
+    stages = _stages(ts.data)
+    # every independent step ran as a task: 2 modes of certificates and an MDP per class,
+    # the closeness queries (3 sound methods, Kushner in paper mode, the error budget, the
+    # curve's range per mode), the curve (4 bounds, 2 norms × 2 confidences of
+    # Clopper–Pearson intervals) and the Monte Carlo chunks
+    assert stages == {
+        "certificate-sound": N_CLASSES,
+        "certificate-paper": N_CLASSES,
+        "mdp": N_CLASSES,
+        "closeness": 4 + 1 + 2,
+        "curve": 4 + 4,
+        "mc": res.simulation.chunks,
+    }
+    # one bar per stage, which counted exactly its finished tasks
+    bars = {desc: (total, done) for desc, total, done in _Bars.log}
+    assert len(bars) == len(_Bars.log) == len(stages)
+    for desc, stage in (
+        ("certificates (sound)", "certificate-sound"),
+        ("certificates (paper)", "certificate-paper"),
+        ("MDPs + controllers", "mdp"),
+        ("closeness bounds, smallest ε", "closeness"),
+        ("bound-vs-ε curve", "curve"),
+        ("closed-loop Monte Carlo", "mc"),
+    ):
+        assert bars[desc] == (stages[stage], stages[stage]), desc
     assert _numbers(res.to_dict()) == _numbers(ref.to_dict())
     _same_simulation(res.simulation, ref.simulation)
     for a, b in zip(res.controllers, ref.controllers, strict=True):
@@ -118,9 +188,36 @@ def test_shipped_examples_identical_on_two_workers(client, name):
     here = os.path.dirname(__file__)
     model = ctabs.load_model(os.path.join(here, "..", "examples", f"{name}.toml"))
     ref = ctabs.run_model(model, paths=300)
-    res = ctabs.run_model(model, paths=300, client=client)
+    with get_task_stream(client) as ts:
+        res = ctabs.run_model(model, paths=300, client=client)
     assert _numbers(res.to_dict()) == _numbers(ref.to_dict())
     _same_simulation(res.simulation, ref.simulation)
+    # ε from spec.closeness_target: the inverse query ran as a task
+    assert ("eps-target" in _stages(ts.data)) == (model.spec.eps is None)
+
+
+def test_kappa_tilde_query_identical_on_two_workers(client):
+    """A vacuous, noise-dominated bound: the κ̃ inverse query runs as a task and gives the
+    in-process κ̃, like every bound and the bound-vs-ε curve."""
+    model = parse_text(
+        ROOMS3 + "[simulation]\npaths = 300\nseed = 4\n",
+        "noisy",
+        COUNTS="21",
+        NOISE="",
+        EPS="0.05",
+    )
+    ref = ctabs.run_model(model)
+    with get_task_stream(client) as ts:
+        res = ctabs.run_model(model, client=client)
+    assert _stages(ts.data)["kappa-tilde"] == 1
+    kt = ref["bounds"]["sound"]["kappa_tilde_for_closeness_0.9"]
+    assert kt is not None and kt > 191.8  # the query found a κ̃ (see test_exact_pipeline)
+    assert _numbers(res.to_dict()) == _numbers(ref.to_dict())
+    curves = {**ref.bound_curve.pop("methods"), **ref.bound_curve}
+    got = {**res.bound_curve.pop("methods"), **res.bound_curve}
+    assert sorted(got) == sorted(curves)
+    for k, v in curves.items():
+        np.testing.assert_array_equal(got[k], v, err_msg=k)
 
 
 def _groups(model, res):
@@ -230,6 +327,29 @@ def test_a_plan_that_cannot_fit_is_refused_before_it_starts(client, hetero):
     assert f"({ei.value.estimate_bytes} bytes)" in str(ei.value)
     # refused from the sizes, before any task was submitted
     assert not any(str(k).startswith("ctabs-") for k in client.who_has())
+
+
+def test_a_monte_carlo_that_cannot_hold_the_policies_is_refused(client):
+    # 20 classes of 8000 cells (3 inputs, no abstraction noise) over 200 steps: the
+    # policies (1 byte per state-step; every Monte Carlo task holds all of them) outgrow
+    # any single class's MDP task and a chunk of paths
+    model = parse_text(
+        _hetero_text(counts=8000),
+        "long.toml",
+        **{"horizon = 5": "horizon = 200", "noise_std = [0.02]\n": "", "[0.1]": "[0.0002]"},
+    )
+    assert model.subsystems[0].abstraction.inputs.shape[0] == 3
+    policies = N_CLASSES * 200 * (8000 + 1)
+    plan = check_plan(client, model)
+    assert plan["policies"] == policy_bytes(_classes(model), 200) == policies
+    assert plan["mdp_task"] < policies
+    with pytest.raises(ctabs.MemoryLimitError, match=r"^client: the Monte Carlo's plan") as ei:
+        ctabs.run_model(model, client=client, memory_limit=policies)
+    assert (ei.value.estimate_bytes, ei.value.limit_bytes) == (policies, policies)
+    assert f"({policies} bytes)" in str(ei.value)
+    assert not any(str(k).startswith("ctabs-") for k in client.who_has())
+    # without the Monte Carlo the same budget holds every MDP task
+    assert check_plan(client, model, simulate=False, memory_limit=policies)["policies"] == policies
 
 
 def test_a_killed_worker_is_retried_and_the_numbers_stay(client, hetero):

@@ -5,16 +5,19 @@ client=...)``, ``ctabs run FILE --workers N`` or ``--scheduler ADDRESS``): the i
 run never imports Dask.
 
 Tasks are what is independent: the certificate of each distinct subsystem per mode, each
-distinct subsystem's MDP build + value iteration + reachable ``||ν̂||``, and the Monte
-Carlo's chunks of paths. The composition stays one step in the client. Every task is a
+distinct subsystem's MDP build + value iteration + reachable ``||ν̂||``, the Monte Carlo's
+chunks of paths, the closeness queries (each method's bound at ε, the inverse queries for
+ε and κ̃) and the bound-vs-ε curves. The composition stays one step in the client. Every task is a
 pure function of its arguments under a key fixed by the run, submitted with
 ``retries=2``: a task whose worker dies is run again elsewhere and gives the same result.
 
 What comes back to the client is only what the run needs: per class the policy (T ×
 n_states in the smallest unsigned int that holds the input indices, 1 byte for up to 256
 inputs) and a few numbers; the MDP kernels and value arrays stay on the workers and are
-dropped with their task. Per Monte Carlo chunk: two float64 and five flags per path,
-the distance traces of the first paths, the recorded paths and input samples.
+dropped with their task. The policies go back out to every worker in the Monte Carlo's
+plan, so :func:`check_plan` counts them in each Monte Carlo task. Per Monte Carlo chunk:
+two float64 and five flags per path, the distance traces of the first paths, the recorded
+paths and input samples.
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ __all__ = [
     "map_tasks",
     "mdp_task_bytes",
     "monte_carlo",
+    "policy_bytes",
     "worker_budget",
 ]
 
@@ -143,6 +147,21 @@ def mdp_task_bytes(
     return kernel + scipy_copy + vi
 
 
+def policy_bytes(classes: Sequence[Any], horizon: int) -> int:
+    """Bytes of every class's policy (``T × n_states`` in the smallest unsigned int that
+    holds the input indices): what the client gathers and what every Monte Carlo task
+    holds, since its plan carries all the refined controllers."""
+    from ctabs.pipeline import _make_grid
+
+    total = 0
+    for c in classes:
+        grid = c.grid if c.grid is not None else _make_grid(c.model)
+        n_inputs = int(c.model.abstraction.inputs.shape[0])
+        item = 1 if n_inputs <= 1 << 8 else 2 if n_inputs <= 1 << 16 else 4
+        total += item * int(horizon) * (int(np.prod(np.asarray(grid.counts))) + 1)
+    return total
+
+
 def _class_estimate(c: Any, horizon: int, n_internal: int) -> int:
     from ctabs.pipeline import _make_grid
 
@@ -206,13 +225,15 @@ def check_plan(
 ) -> dict[str, int]:
     """The memory per task of a distributed run, checked before anything runs.
 
-    Returns ``{"worker_budget", "mdp_task", "monte_carlo_chunk"}`` in bytes.
+    Returns ``{"worker_budget", "mdp_task", "policies", "monte_carlo_chunk"}`` in bytes:
+    a Monte Carlo task holds the policies of every class (:func:`policy_bytes`, in its
+    plan) and its chunk of paths, sized to fit what the policies leave of the budget.
 
     Raises
     ------
     MemoryLimitError
-        When an MDP task or one Monte Carlo chunk of the smallest size would not fit a
-        worker (the message names the estimate).
+        When an MDP task, the policies, or the policies and one Monte Carlo chunk of the
+        smallest size would not fit a worker (the message names the estimate).
     """
     from ctabs.pipeline import TRACE_PATHS, _classes
     from ctabs.simulate import chunk_sizes
@@ -221,13 +242,23 @@ def check_plan(
     classes = _classes(model)
     T = model.spec.horizon
     out = {"worker_budget": budget, "mdp_task": check_mdp_memory(client, classes, T, None, budget)}
+    out["policies"] = policy_bytes(classes, T)
     out["monte_carlo_chunk"] = 0
     if simulate:
+        if out["policies"] >= budget:
+            raise MemoryLimitError(
+                f"client: the Monte Carlo's plan holds the policies of every class, about "
+                f"{out['policies'] / 2**30:.4g} GiB ({out['policies']} bytes), at or above "
+                f"the {budget / 2**30:.4g} GiB a worker has per task; use workers with "
+                "more memory, a shorter horizon or coarser grids, or simulate=False",
+                out["policies"],
+                budget,
+            )
         so = model.simulation
         subs = model.subsystems
         rep = subs[min(so.representative, len(subs) - 1)]
         out["monte_carlo_chunk"] = chunk_sizes(
-            budget,
+            budget - out["policies"],
             max(so.plot_paths, TRACE_PATHS),
             paths=so.paths if paths is None else int(paths),
             horizon=T,
@@ -264,26 +295,31 @@ def map_tasks(
 ) -> list[Any]:
     """``[fn(*a) for a in args]`` as tasks on ``client``, in order.
 
-    Arguments shared by every task (the same object) are scattered to every worker once.
-    Each task has the key ``ctabs-<name>-<k>-<run>`` and ``retries=2``; ``bar`` counts
-    the finished tasks. With ``errors`` (exception types) a task that raises one returns
-    it instead. Ctrl-C cancels the tasks and re-raises.
+    Arguments shared by several tasks (the same object) are scattered to every worker
+    once, so a worker deserializes them once and its tasks share them. Each task has the
+    key ``ctabs-<name>-<k>-<run>`` and ``retries=2``; ``bar`` counts the finished tasks.
+    With ``errors`` (exception types) a task that raises one returns it instead. Ctrl-C
+    cancels the tasks and re-raises.
     """
     dd = _require()
     if not args:
         return []
     run = uuid.uuid4().hex[:12]
-    shared = {
-        k
-        for k, a in enumerate(args[0])
-        if not isinstance(a, int | float | str | bool | type(None))
-        and all(len(t) > k and t[k] is a for t in args)
+    seen: dict[int, tuple[Any, int]] = {}
+    for a in args:
+        for v in a:
+            if not isinstance(v, int | float | str | bool | type(None)):
+                obj, n = seen.get(id(v), (v, 0))
+                seen[id(v)] = (obj, n + 1)
+    scattered = {
+        key: client.scatter(obj, broadcast=True, hash=False)
+        for key, (obj, n) in seen.items()
+        if n > 1
     }
-    scattered = {k: client.scatter(args[0][k], broadcast=True, hash=False) for k in sorted(shared)}
     futures: list[Any] = []
     try:
         for i, a in enumerate(args):
-            call = [scattered.get(k, v) for k, v in enumerate(a)]
+            call = [scattered.get(id(v), v) for v in a]
             futures.append(
                 client.submit(
                     _call, fn, errors, *call, key=f"ctabs-{name}-{i}-{run}", retries=RETRIES

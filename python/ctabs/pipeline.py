@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from ctabs import _interrupt
+from ctabs._blas import one_blas_thread
 from ctabs._progress import Progress
 from ctabs.closeness import Closeness
 from ctabs.exceptions import CtabsError, InvalidArgumentError
@@ -691,6 +692,7 @@ def _advice(budget: dict[str, Any], eps: float) -> tuple[list[str], bool]:
     return out, gain_helps
 
 
+@one_blas_thread
 def _kappa_tilde_needed(
     model: Model,
     classes: list[_Class],
@@ -757,6 +759,70 @@ def _net_info(netcert: Any) -> dict[str, Any]:
         mu = np.asarray(d["mu"])
         d["mu"] = {"min": float(mu.min()), "max": float(mu.max()), "n": int(mu.size)}
     return d
+
+
+@one_blas_thread
+def _query(what: str, obj: Any, *args: Any) -> Any:
+    """One closeness query (a pure function: a task on a cluster).
+
+    ``what`` is ``"entry"`` (a method's bound at ε and its smallest ε for closeness 0.9
+    and for a non-vacuous bound), ``"smallest_eps"``, ``"budget"`` (the exact law's error
+    budget and κ_d), ``"curve"`` (a method's bound at every ε of a grid) on a
+    :class:`Closeness` ``obj``, or ``"clopper_pearson"`` (the intervals of the counts
+    ``obj`` out of ``args[0]`` paths at confidence ``args[1]``).
+    """
+    if what == "entry":
+        method, norm, eps, p_abs = args
+        entry = _method_entry(obj, "", method, norm, eps, p_abs)
+        ok = "closeness_bound" in entry
+        return entry, _smallest_eps(obj, 1.0 - 1e-6, method, norm) if ok else None
+    if what == "smallest_eps":
+        return _smallest_eps(obj, *args)
+    if what == "budget":
+        out: dict[str, Any] = {}
+        try:
+            out["budget"] = obj.budget()
+        except CtabsError as exc:
+            out["budget_error"] = f"{type(exc).__name__}: {exc}"
+        try:
+            out["kappa_d"] = float(obj.cert.kappa_d)
+        except CtabsError as exc:
+            out["kappa_d_error"] = f"{type(exc).__name__}: {exc}"
+        return out
+    if what == "curve":
+        method, norm, grid = args
+        try:
+            return np.array([obj.bound(e, method, norm) for e in grid])
+        except CtabsError:
+            return None
+    if what == "clopper_pearson":
+        n, conf = args
+        return np.array([clopper_pearson(int(k), n, conf) for k in obj]).reshape(-1, 2)
+    raise InvalidArgumentError(f"what: unknown closeness query {what!r}", "what")
+
+
+def _stage(
+    client: Any,
+    progress: Progress,
+    desc: str,
+    name: str,
+    fn: Any,
+    args: list[tuple[Any, ...]],
+) -> list[Any]:
+    """``[fn(*a) for a in args]`` under one progress bar counting the finished tasks: in
+    order here, or as tasks on ``client`` (``ctabs.distributed.map_tasks``). ``fn`` is
+    pure, so both give the same results."""
+    with progress.bar(desc, total=len(args), unit="task") as bar:
+        if client is not None:
+            from ctabs.distributed import map_tasks
+
+            return map_tasks(client, fn, args, bar, name)
+        out = []
+        for a in args:
+            out.append(fn(*a))
+            bar.update(1)
+            _interrupt.check()
+        return out
 
 
 # --------------------------------------------------------------------------- the run
@@ -1001,12 +1067,14 @@ def _solve_class(
         values0 = np.asarray(vi.values)[0]
     s0s = np.asarray(c.grid.index_of(x_hat0_members), dtype=np.int64)
     nu = np.zeros(len(c.members))
+    t1 = time.perf_counter()
     for s0 in np.unique(s0s):
         nu[s0s == s0] = (
             reachable_input_sup(mdp, policy, ab.inputs, int(s0))
             if aut_info is None
             else nu_of(int(s0))
         )
+    t_reach = time.perf_counter() - t1
     extra = {} if aut_info is None else {"automaton": aut_info}
     return {
         **extra,
@@ -1024,6 +1092,7 @@ def _solve_class(
         "n_safe_states": int(safe_mask.sum()),
         "seconds_build": t_build,
         "seconds_value_iteration": t_vi,
+        "seconds_reachable": t_reach,
     }
 
 
@@ -1099,7 +1168,8 @@ def run_model(
         Value-iteration engine (``"auto"``, ``"sparse"``, ``"structured"``).
     client : dask.distributed.Client, optional
         Run the independent tasks (certificates, each class's MDP and controller, the
-        Monte Carlo chunks) on this Dask cluster (docs/distributed.md). The numbers are
+        Monte Carlo chunks, the closeness queries and the bound-vs-ε curves) on this Dask
+        cluster (docs/distributed.md). The numbers are
         identical to the in-process run; a plan whose tasks do not fit the workers'
         memory is refused before anything runs.
     memory_limit : int, optional
@@ -1166,7 +1236,14 @@ def run_model(
         target_p = float(spec.closeness_target or 0.0)
         e0_m, eta_m = err_data[mode]
         cl_prior = Closeness(netcert, T, nu_prior_sub, V0[mode], e0=e0_m, eta=eta_m)
-        e = _smallest_eps(cl_prior, target_p, *stated)
+        (e,) = _stage(
+            client,
+            progress,
+            "smallest ε for the closeness target (inverse query)",
+            "eps-target",
+            _query,
+            [("smallest_eps", cl_prior, target_p, *stated)],
+        )
         if e is None:
             raise CtabsError(
                 f"spec.closeness_target = {spec.closeness_target}: no ε reaches it "
@@ -1299,14 +1376,36 @@ def run_model(
         p_abs_rule = "product of the subsystems' probabilities (D̃ = 0: they decouple)"
     nu_hat = _network_nu_hat(nu_sub)
 
-    # closeness and end-to-end, both modes; every sound method, the smallest stated
+    # closeness and end-to-end, both modes; every sound method, the smallest stated. The
+    # queries (bounds at ε, the inverse queries for ε, the error budget) are pure tasks.
+    t1 = time.perf_counter()
     bounds: dict[str, Any] = {}
     closeness: dict[str, Closeness] = {}
     for m, nc in nets.items():
         e0_m, eta_m = err_data[m]
-        cl = closeness[m] = Closeness(nc, T, nu_sub, V0[m], e0=e0_m, eta=eta_m)
-        table = SOUND_METHODS if mode_of(m).exact_law else (("kushner", "kushner", "2"),)
-        methods = {nm: _method_entry(cl, nm, me, no, eps, p_abs) for nm, me, no in table}
+        closeness[m] = Closeness(nc, T, nu_sub, V0[m], e0=e0_m, eta=eta_m)
+    if "paper" in nets and model.paper_nu_hat_sup is not None:
+        closeness["paper_reference"] = Closeness(
+            nets["paper"], T, model.paper_nu_hat_sup, V0["paper"]
+        )
+    tables = {
+        m: SOUND_METHODS if mode_of(m).exact_law else (("kushner", "kushner", "2"),) for m in nets
+    }
+    queries: list[tuple[Any, ...]] = [
+        ("entry", closeness[m], me, no, eps, p_abs) for m in nets for _, me, no in tables[m]
+    ]
+    if "sound" in nets:
+        queries.append(("budget", closeness["sound"]))
+    if simulate:
+        # where the bound-vs-ε curve ends: past every closeness' ε for 0.9
+        queries += [("smallest_eps", cl, 0.1, "best", "2") for cl in closeness.values()]
+    answers = iter(
+        _stage(client, progress, "closeness bounds, smallest ε", "closeness", _query, queries)
+    )
+    for m, nc in nets.items():
+        table = tables[m]
+        got = {nm: next(answers) for nm, _, _ in table}
+        methods = {nm: e for nm, (e, _) in got.items()}
         ok = {k: v for k, v in methods.items() if "closeness_bound" in v}
         best = min(ok, key=lambda k: ok[k]["closeness_bound"])
         pc = ok[best]["closeness_bound"]
@@ -1322,41 +1421,43 @@ def run_model(
             "end_to_end_lower": max(0.0, p_abs - pc),
             "vacuous": bool(p_abs - pc <= 0.0),
             "eps_for_closeness_0.9": ok[best]["eps_for_closeness_0.9"],
-            "eps_for_nonvacuous_closeness": _smallest_eps(
-                cl, 1.0 - 1e-6, ok[best]["method"], ok[best]["norm"]
-            ),
+            "eps_for_nonvacuous_closeness": got[best][1],
             "methods": methods,
         }
-        if m == "sound":
-            try:
-                budget = cl.budget()
-                bounds[m]["error_budget"] = budget
-                advice, gain_helps = _advice(budget, eps) if bounds[m]["vacuous"] else ([], False)
-                bounds[m]["advice"] = advice
-                bounds[m]["larger_kappa_tilde_helps"] = gain_helps
-            except CtabsError as exc:
-                bounds[m]["error_budget"] = {"error": f"{type(exc).__name__}: {exc}"}
-                bounds[m]["advice"] = []
-            try:
-                bounds[m]["kappa_d"] = float(nc.kappa_d)
-            except CtabsError as exc:
-                bounds[m]["kappa_d"] = None
-                bounds[m]["kappa_d_error"] = f"{type(exc).__name__}: {exc}"
+    if "sound" in nets:
+        sbq = next(answers)
+        sb = bounds["sound"]
+        if "budget" in sbq:
+            sb["error_budget"] = sbq["budget"]
+            advice, gain_helps = _advice(sbq["budget"], eps) if sb["vacuous"] else ([], False)
+            sb["advice"] = advice
+            sb["larger_kappa_tilde_helps"] = gain_helps
+        else:
+            sb["error_budget"] = {"error": sbq["budget_error"]}
+            sb["advice"] = []
+        sb["kappa_d"] = sbq.get("kappa_d")
+        if "kappa_d_error" in sbq:
+            sb["kappa_d_error"] = sbq["kappa_d_error"]
+    e90 = [e for e in answers]
+    timings["closeness"] = time.perf_counter() - t1
     sb = bounds.get("sound", {})
     if sb.get("vacuous") and sb.get("larger_kappa_tilde_helps"):
         t1 = time.perf_counter()
         e0_s, eta_s = err_data["sound"]
-        with progress.bar("κ̃ a sound 0.9 closeness needs (inverse query)"):
-            sb["kappa_tilde_for_closeness_0.9"] = _kappa_tilde_needed(
-                model, classes, network, eps, T, nu_sub, V0["sound"], 0.9, e0_s, eta_s
-            )
+        args = (model, classes, network, eps, T, nu_sub, V0["sound"], 0.9, e0_s, eta_s)
+        (sb["kappa_tilde_for_closeness_0.9"],) = _stage(
+            client,
+            progress,
+            "κ̃ a sound 0.9 closeness needs (inverse query)",
+            "kappa-tilde",
+            _kappa_tilde_needed,
+            [args],
+        )
         timings["kappa_tilde_query"] = time.perf_counter() - t1
     paper_ref = None
-    if "paper" in nets and model.paper_nu_hat_sup is not None:
+    if "paper_reference" in closeness:
         nc = nets["paper"]
-        cl_ref = Closeness(nc, T, model.paper_nu_hat_sup, V0["paper"])
-        closeness["paper_reference"] = cl_ref
-        pc = cl_ref.bound(eps, "kushner", "2")
+        pc = closeness["paper_reference"].bound(eps, "kushner", "2")
         paper_ref = {
             "nu_hat_sup": model.paper_nu_hat_sup,
             "psi_hat": float(nc.rho_gain * model.paper_nu_hat_sup + nc.psi),
@@ -1498,9 +1599,10 @@ def run_model(
         n_paths = paths if paths is not None else so.paths
         mc_limit = memory_limit
         if client is not None:
-            from ctabs.distributed import worker_budget
+            from ctabs.distributed import policy_bytes, worker_budget
 
-            mc_limit = worker_budget(client, memory_limit)
+            # every chunk's task also holds the plan's policies (as check_plan counts)
+            mc_limit = worker_budget(client, memory_limit) - policy_bytes(classes, T)
         plan = plan_monte_carlo(
             groups,
             model.M,
@@ -1530,7 +1632,9 @@ def run_model(
         sim.seconds = time.perf_counter() - t0
         timings["simulation"] = time.perf_counter() - t0
         data["monte_carlo"] = _mc_summary(sim, eps, bounds, p_abs, p_abs_sub, classes)
-        curve = _bound_curve(closeness, sim, eps)
+        t1 = time.perf_counter()
+        curve = _bound_curve(closeness, sim, eps, e90, client, progress)
+        timings["bound_curve"] = time.perf_counter() - t1
         data["monte_carlo"]["curve_checks"] = curve_checks(curve)
         data["bound_curve"] = {k: v for k, v in curve.items() if k in CURVE_KEYS}
     timings["total"] = time.perf_counter() - t_all
@@ -1657,53 +1761,82 @@ CURVE_KEYS = (
 
 
 def _bound_curve(
-    closeness: dict[str, Closeness], sim: SimulationResult, eps: float
+    closeness: dict[str, Closeness],
+    sim: SimulationResult,
+    eps: float,
+    e90: list[float | None] | None = None,
+    client: Any = None,
+    progress: Progress | None = None,
 ) -> dict[str, Any]:
     """Every bound against ε next to the Monte Carlo estimates of both norms.
 
     Keys: ``sound`` (the smallest sound 2-norm bound), ``sound_inf`` (the smallest sound
     ∞-norm bound, the stated one), ``paper`` and ``paper_reference`` (Kushner with the
     paper's constants, 2-norm), ``methods`` (each sound method), ``mc*`` (2-norm) and
-    ``mc_inf*`` (∞-norm) with pointwise 95 % Clopper–Pearson intervals.
+    ``mc_inf*`` (∞-norm) with pointwise 95 % Clopper–Pearson intervals, and
+    ``mc*_lo_simultaneous`` (the lower ends simultaneous over the grid that
+    :func:`curve_checks` uses). ``e90`` is each closeness' smallest ε for a bound of 0.1
+    (best method, 2-norm), in the order of ``closeness``. Each curve and each set of
+    intervals is one task on ``client`` when given.
     """
     sup2 = sim.sup("2")
     supi = sim.sup("inf")
     hi = max(2.5 * eps, float(np.quantile(sup2, 0.999)) * 1.2)
-    for cl in closeness.values():
-        e90 = _smallest_eps(cl, 0.1, "best", "2")
-        if e90 is not None and e90 < 50 * eps:
-            hi = max(hi, 1.3 * e90)
+    if e90 is None:
+        e90 = [_smallest_eps(cl, 0.1, "best", "2") for cl in closeness.values()]
+    for e in e90:
+        if e is not None and e < 50 * eps:
+            hi = max(hi, 1.3 * e)
     lo = min(eps, max(float(supi.min()), 1e-12)) / 3
     grid = np.geomspace(lo, hi, 240)
     out: dict[str, Any] = {"eps": grid, "eps_chosen": eps}
+    curves: list[tuple[str, str, str, str]] = []
     if "sound" in closeness:
-        cl = closeness["sound"]
-        methods = {}
-        for name, me, no in SOUND_METHODS:
-            try:
-                methods[name] = np.array([cl.bound(e, me, no) for e in grid])
-            except CtabsError:
-                continue
+        curves += [("sound", name, me, no) for name, me, no in SOUND_METHODS]
+    curves += [(k, k, "kushner", "2") for k in ("paper", "paper_reference") if k in closeness]
+    queries: list[tuple[Any, ...]] = [
+        ("curve", closeness[k], me, no, grid) for k, _, me, no in curves
+    ]
+    conf = _simultaneous_confidence(grid.size)
+    far = {}
+    for key, sup in (("mc", sup2), ("mc_inf", supi)):
+        far[key] = np.array([int(np.sum(sup >= e)) for e in grid])
+        queries += [("clopper_pearson", far[key], sim.paths, c) for c in (CONFIDENCE, conf)]
+    answers = iter(
+        _stage(client, progress or Progress(True), "bound-vs-ε curve", "curve", _query, queries)
+    )
+    methods = {}
+    for k, name, _, _ in curves:
+        values = next(answers)
+        if values is None:
+            continue
+        if k == "sound":
+            methods[name] = values
+        else:
+            out[k] = values
+    if "sound" in closeness:
         out["methods"] = methods
         two = [v for k, v in methods.items() if k != "gaussian_inf"]
         if two:
             out["sound"] = np.minimum.reduce(two)
             out["sound_inf"] = np.minimum.reduce(list(methods.values()))
-    if "paper" in closeness:
-        out["paper"] = np.array([closeness["paper"].bound(e, "kushner", "2") for e in grid])
     if "paper_reference" in closeness:
-        cl = closeness["paper_reference"]
-        out["paper_reference"] = np.array([cl.bound(e, "kushner", "2") for e in grid])
-        out["paper_reference_nu"] = cl.nu_net
-    for key, sup in (("mc", sup2), ("mc_inf", supi)):
-        far = np.array([int(np.sum(sup >= e)) for e in grid])
-        out[key] = far / sim.paths
-        ci = np.array([clopper_pearson(int(k), sim.paths) for k in far])
+        out["paper_reference_nu"] = closeness["paper_reference"].nu_net
+    for key in ("mc", "mc_inf"):
+        ci, ci_sim = next(answers), next(answers)
+        out[key] = far[key] / sim.paths
         out[f"{key}_lo"] = ci[:, 0]
         out[f"{key}_hi"] = ci[:, 1]
-        out[f"{key}_count"] = far
+        out[f"{key}_count"] = far[key]
+        out[f"{key}_lo_simultaneous"] = ci_sim[:, 0]
     out["paths"] = sim.paths
     return out
+
+
+def _simultaneous_confidence(n_eps: int) -> float:
+    """Per-ε confidence of intervals simultaneous at 95 % over ``n_eps`` values of ε
+    (Bonferroni)."""
+    return 1.0 - 0.05 / max(n_eps, 1)
 
 
 def curve_checks(curve: dict[str, Any]) -> dict[str, Any]:
@@ -1717,10 +1850,12 @@ def curve_checks(curve: dict[str, Any]) -> dict[str, Any]:
     """
     eps = np.asarray(curve["eps"], dtype=float)
     n = int(curve["paths"])
-    conf = 1.0 - 0.05 / max(eps.size, 1)
+    conf = _simultaneous_confidence(eps.size)
     lows = {}
     for key in ("mc", "mc_inf"):
-        if f"{key}_count" in curve:
+        if f"{key}_lo_simultaneous" in curve:
+            lows[key] = np.asarray(curve[f"{key}_lo_simultaneous"], dtype=float)
+        elif f"{key}_count" in curve:
             lows[key] = np.array(
                 [clopper_pearson(int(k), n, conf)[0] for k in curve[f"{key}_count"]]
             )

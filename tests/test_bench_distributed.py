@@ -1,0 +1,80 @@
+"""benches/bench_distributed.py: its network has the distinct classes and grid it claims,
+and its on-paper estimate is the arithmetic of the functions it names (no timings)."""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from pathlib import Path
+
+from ctabs.distributed import mdp_task_bytes, policy_bytes
+from ctabs.pipeline import _classes
+from ctabs.simulate import chunk_sizes
+
+_PATH = Path(__file__).resolve().parent.parent / "benches" / "bench_distributed.py"
+_spec = importlib.util.spec_from_file_location("bench_distributed", _PATH)
+assert _spec is not None and _spec.loader is not None
+bench = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(bench)
+
+
+def test_the_network_has_200_distinct_classes_of_about_1e5_cells():
+    model = bench.load(200, 1e5, 10, 1000)
+    classes = _classes(model)
+    assert len(classes) == model.N == 200
+    # every subsystem its own class: the drift matrices differ pairwise
+    As = {tuple(s.A.ravel().tolist()) for s in model.subsystems}
+    assert len(As) == 200
+    ab = model.subsystems[0].abstraction
+    assert ab.inputs.shape == (9, 2) and model.M.shape[1] == 0  # fully actuated, decoupled
+    # 316 × 316 cells and a uint8 policy per state-step
+    assert policy_bytes(classes, 10) == 200 * 10 * (316 * 316 + 1)
+
+
+def test_the_on_paper_estimate_is_the_arithmetic_of_its_functions():
+    measured = {
+        "certificate (sound)": {"seconds_median": 0.02},
+        "certificate (paper)": {"seconds_median": 0.03},
+        "mdp": {"seconds_median": 0.5},
+        "monte carlo chunk": {
+            "seconds_total": 8.0,
+            "paths": 4000,
+            "subsystems": 20,
+            "bytes_to_client_per_path": 300.0,
+        },
+    }
+    got = bench.on_paper(measured, cells_measured=10_000, nnz_measured=2_000_000, horizon=10)
+    n, eta = 1000, 2.0 / 1000
+    assert got["memory_mdp_task"] == mdp_task_bytes(
+        [n, n], [eta, eta], 9, 1, [bench.SIGMA_CELLS * eta] * 2, bench.CUTOFF, 10
+    )
+    policies = 10_000 * 10 * (n * n + 1)
+    assert got["memory_policies"] == policies
+    sizes, chunk = chunk_sizes(
+        16 * 2**30,
+        10_000,
+        paths=100_000,
+        horizon=10,
+        substeps=1,
+        n_states=20_000,
+        n_noise=20_000,
+        n_coupling=0,
+        n_inputs=20_000,
+        n_subsystems=10_000,
+        n_record=5,
+        record_dim=2,
+    )
+    assert sum(sizes) == 100_000
+    assert got["memory_mc_chunk"] == chunk and got["memory_mc_worker"] == chunk + policies
+    assert got["mc_fits_worker"] is False  # 100 GB of policies on a 16 GiB worker
+    assert got["tasks"] == {"certificates": 20_000, "mdp": 10_000, "monte_carlo_chunks": len(sizes)}
+    # costs scaled by cells (100×) for the MDP, by paths × subsystems for the Monte Carlo
+    assert math.isclose(got["seconds_mdp"], 0.5 * 100, rel_tol=1e-12)
+    per = 8.0 / (4000 * 20)
+    assert math.isclose(got["seconds_mc_chunk"], per * sizes[0] * 10_000, rel_tol=1e-12)
+    wall = 100 * 0.05 + 100 * 50.0 + math.ceil(len(sizes) / 100) * per * sizes[0] * 10_000
+    assert math.isclose(got["wall_seconds"], wall, rel_tol=1e-12)
+    assert got["bytes_moved"]["plan_to_all_workers"] == 100 * policies
+    blocks = math.ceil(100_000 / 256)  # PATH_BLOCK
+    wall = 100 * (0.05 + 50.0) + math.ceil(blocks / 100) * per * 256 * 10_000
+    assert math.isclose(got["wall_seconds_block_chunks"], wall, rel_tol=1e-12)
