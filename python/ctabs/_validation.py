@@ -20,10 +20,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ctabs.boxes import Box
 from ctabs.exceptions import InvalidArgumentError
 
 __all__ = [
     "INT64_MAX",
+    "as_box",
     "as_matrix",
     "as_vector",
     "box",
@@ -244,19 +246,51 @@ def integer_vector(
 
 
 def box(
-    lower: Any, upper: Any, name: str, dim: int | None = None
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """A non-empty finite box ``lower < upper`` per axis; ``name`` prefixes both ends."""
+    lower: Any, upper: Any, name: str, dim: int | None = None, *, degenerate: bool = False
+) -> Box:
+    """A finite box with ``lower < upper`` per axis (``degenerate=True``: ``lower <= upper``,
+    so a point is a box); ``name`` prefixes both ends (``name.lower``, ``name.upper``)."""
     lo = as_vector(lower, f"{name}.lower" if name else "lower", dim)
     up = as_vector(upper, f"{name}.upper" if name else "upper", lo.shape[0])
-    empty = np.flatnonzero(~(up > lo))
+    empty = np.flatnonzero(up < lo if degenerate else ~(up > lo))
     if empty.size:
         j = int(empty[0])
         n = f"{name}.upper" if name else "upper"
         raise _fail(
             n, f"the box is empty on axis {j} (lower = {float(lo[j])!r}, upper = {float(up[j])!r})"
         )
-    return lo, up
+    return Box(lo, up)
+
+
+def as_box(value: Any, name: str, dim: int) -> Box:
+    """A closed finite box in R^dim given as a :class:`~ctabs.boxes.Box` or a pair
+    ``(lower, upper)``; an end of length 1 (or a scalar) is repeated on every axis. Every
+    error names ``name`` itself (the ends are not arguments of their own)."""
+    if value is None:
+        raise _fail(name, "need a box (lower, upper), got None")
+    if isinstance(value, Box):
+        lo_in, hi_in = value.lower, value.upper
+    else:
+        try:
+            lo_in, hi_in = value
+        except (TypeError, ValueError):
+            raise _fail(name, f"need a box (lower, upper), got {_show(value)}") from None
+    ends = []
+    for which, end in (("lower", lo_in), ("upper", hi_in)):
+        a = np.atleast_1d(_numeric_array(end, name)).reshape(-1)
+        if a.shape[0] == 1 and dim > 1:
+            a = np.full(dim, a[0])
+        if a.shape[0] != dim:
+            raise _fail(name, f"the {which} end has length {a.shape[0]}, expected {dim}")
+        if not np.all(np.isfinite(a)):
+            raise _fail(name, f"the {which} end is not finite (a box must be compact)")
+        ends.append(a)
+    lo, hi = ends
+    bad = np.flatnonzero(lo > hi)
+    if bad.size:
+        k = int(bad[0])
+        raise _fail(name, f"lower[{k}] = {lo[k]} > upper[{k}] = {hi[k]}")
+    return Box(lo, hi)
 
 
 def mask(x: Any, name: str, n: int) -> NDArray[np.bool_]:
@@ -410,9 +444,7 @@ def toml_per_axis(fail: Fail, value: Any, key: str, n: int) -> NDArray[np.float6
     return arr
 
 
-def toml_box(
-    fail: Fail, lower: Any, upper: Any, key: str, dim: int
-) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+def toml_box(fail: Fail, lower: Any, upper: Any, key: str, dim: int) -> Box:
     """The ends of a closed box ``key.lower <= key.upper`` in R^dim (a point is a box)."""
     lo = toml_vector(fail, lower, f"{key}.lower", dim)
     hi = toml_vector(fail, upper, f"{key}.upper", dim)
@@ -420,4 +452,4 @@ def toml_box(
     if bad.size:
         j = int(bad[0])
         raise fail(key, f"lower > upper on axis {j} ({lo[j]} > {hi[j]})")
-    return lo, hi
+    return Box(lo, hi)

@@ -52,6 +52,8 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
+from ctabs import _validation as _v
+from ctabs.boxes import Box
 from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
 from ctabs.mdp import FiniteMDP, default_memory_limit
 from ctabs.synthesis import TIE_TOL
@@ -125,19 +127,10 @@ class Proposition:
             raise InvalidArgumentError(
                 f"proposition {name!r}: lower and upper must be arrays of numbers", "lower"
             ) from None
-        if lo.shape != hi.shape or lo.size == 0:
-            raise InvalidArgumentError(
-                f"proposition {name!r}: lower and upper need the same non-zero length, got "
-                f"{lo.size} and {hi.size}",
-                "upper",
-            )
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-            raise InvalidArgumentError(f"proposition {name!r}: box bounds must be finite", "lower")
-        if np.any(lo > hi):
-            j = int(np.flatnonzero(lo > hi)[0])
-            raise InvalidArgumentError(
-                f"proposition {name!r}: lower[{j}] = {lo[j]} > upper[{j}] = {hi[j]}", "upper"
-            )
+        try:
+            b = _v.box(lo, hi, "", degenerate=True)
+        except InvalidArgumentError as e:
+            raise InvalidArgumentError(f"proposition {name!r}: {e}", e.argument) from None
         sub: int | None
         if subsystem is None:
             sub = None
@@ -157,20 +150,23 @@ class Proposition:
             raise InvalidArgumentError(
                 f"proposition {name!r}: subsystem must be >= 0, got {sub}", "subsystem"
             )
-        lo.flags.writeable = False
-        hi.flags.writeable = False
         object.__setattr__(self, "name", name)
-        object.__setattr__(self, "lower", lo)
-        object.__setattr__(self, "upper", hi)
+        object.__setattr__(self, "lower", b.lower)
+        object.__setattr__(self, "upper", b.upper)
         object.__setattr__(self, "subsystem", sub)
 
     @property
     def dim(self) -> int:
         return int(self.lower.shape[0])
 
+    @property
+    def box(self) -> Box:
+        """The proposition's box on the outputs ζ1."""
+        return Box(self.lower, self.upper)
+
     def holds(self, y: NDArray[np.float64]) -> NDArray[np.bool_]:
         """Exact truth on points ``y`` (last axis = output coordinates; closed box)."""
-        return np.asarray(np.all((y >= self.lower) & (y <= self.upper), axis=-1))
+        return self.box.contains(y)
 
     def __repr__(self) -> str:
         return (

@@ -7,6 +7,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ctabs import _validation as v
 from ctabs._validation import as_matrix, as_vector
+from ctabs.boxes import Box
 from ctabs.exceptions import InvalidArgumentError
 
 __all__ = ["Grid", "as_matrix", "as_vector"]
@@ -54,17 +55,9 @@ class Grid:
         widths: ArrayLike | None = None,
         counts: ArrayLike | None = None,
     ) -> None:
-        lo = as_vector(lower, "lower")
-        dim = lo.shape[0]
-        up = as_vector(upper, "upper", dim)
-        empty = np.flatnonzero(~(up > lo))
-        if empty.size:
-            j = int(empty[0])
-            raise InvalidArgumentError(
-                f"upper: the box is empty on axis {j} "
-                f"(lower = {float(lo[j])!r}, upper = {float(up[j])!r})",
-                "upper",
-            )
+        b = v.box(lower, upper, "")
+        lo, up = b.lower, b.upper
+        dim = b.dim
         if (widths is None) == (counts is None):
             raise InvalidArgumentError("give exactly one of `widths` and `counts`", "widths")
         if widths is not None:
@@ -137,6 +130,11 @@ class Grid:
 
     def __hash__(self) -> int:
         return hash((self.lower.tobytes(), self.upper.tobytes(), self.counts.tobytes()))
+
+    @property
+    def box(self) -> Box:
+        """The gridded box ``[lower, upper]``."""
+        return Box(self.lower, self.upper)
 
     @property
     def strides(self) -> NDArray[np.int64]:

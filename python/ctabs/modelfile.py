@@ -25,6 +25,7 @@ import scipy.sparse as sp
 
 from ctabs import _modelschema as _s
 from ctabs import _validation as _v
+from ctabs.boxes import Box
 from ctabs.exceptions import ModelFileError
 from ctabs.systems import _SubsystemDims
 
@@ -41,36 +42,6 @@ __all__ = [
 ]
 
 _IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
-
-
-@dataclass(frozen=True)
-class Box:
-    """An axis-aligned box ``[lower, upper]`` (closed)."""
-
-    lower: np.ndarray
-    upper: np.ndarray
-
-    @property
-    def dim(self) -> int:
-        return int(self.lower.shape[0])
-
-    def as_tuple(self) -> tuple[np.ndarray, np.ndarray]:
-        return (self.lower, self.upper)
-
-    def shrink(self, eps: float) -> Box:
-        """The box deflated by ``eps`` on every coordinate (may be empty)."""
-        return Box(self.lower + eps, self.upper - eps)
-
-    @property
-    def empty(self) -> bool:
-        return bool(np.any(self.lower > self.upper))
-
-    def contains(self, points: np.ndarray) -> np.ndarray:
-        """Boolean mask over the leading axes of ``points`` (last axis = coordinates)."""
-        return np.all((points >= self.lower) & (points <= self.upper), axis=-1)
-
-    def to_dict(self) -> dict[str, list[float]]:
-        return {"lower": self.lower.tolist(), "upper": self.upper.tolist()}
 
 
 @dataclass
@@ -226,7 +197,7 @@ class _Ctx:
 
 def _box(ctx: _Ctx, value: Any, key: str, dim: int) -> Box:
     t = _s.BoxTable.read(ctx.fail, value, key)
-    return Box(*_v.toml_box(ctx.fail, t.lower, t.upper, key, dim))
+    return _v.toml_box(ctx.fail, t.lower, t.upper, key, dim)
 
 
 def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:

@@ -432,7 +432,7 @@ def _internal_inputs(
             )
         tol = 1e-9 * max(1.0, scale)
         if ab.W_hat is not None:
-            bad = ~np.all((pts >= ab.W_hat.lower - tol) & (pts <= ab.W_hat.upper + tol), axis=1)
+            bad = ~ab.W_hat.grow(tol).contains(pts)
             if np.any(bad):
                 raise ModelFileError(
                     f"{model.path}: {ab.key}.W_hat: the abstract internal input "

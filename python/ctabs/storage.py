@@ -53,36 +53,11 @@ VERTEX_LIMIT = 12
 
 
 def _box(name: str, value: Any, dim: int, allow_none: bool = False) -> np.ndarray | None:
-    """A box ``(lower, upper)`` as a (2, dim) array; scalars allowed for dim 1."""
-    if value is None:
-        if allow_none:
-            return None
-        raise InvalidArgumentError(f"{name} is required: a box (lower, upper)", argument=name)
-    try:
-        lo, hi = value
-    except (TypeError, ValueError) as exc:
-        raise InvalidArgumentError(
-            f"{name} must be a box (lower, upper), got {value!r}", argument=name
-        ) from exc
-    lo = np.atleast_1d(_v._numeric_array(lo, name)).reshape(-1)
-    hi = np.atleast_1d(_v._numeric_array(hi, name)).reshape(-1)
-    if lo.shape[0] == 1 and dim > 1:
-        lo = np.full(dim, lo[0])
-    if hi.shape[0] == 1 and dim > 1:
-        hi = np.full(dim, hi[0])
-    if lo.shape[0] != dim or hi.shape[0] != dim:
-        raise InvalidArgumentError(
-            f"{name} bounds have lengths {lo.shape[0]} and {hi.shape[0]}, expected {dim}",
-            argument=name,
-        )
-    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-        raise InvalidArgumentError(f"{name} must be a compact (finite) box", argument=name)
-    if np.any(lo > hi):
-        k = int(np.argmax(lo > hi))
-        raise InvalidArgumentError(
-            f"{name} has lower[{k}] = {lo[k]} > upper[{k}] = {hi[k]}", argument=name
-        )
-    return np.stack([lo, hi])
+    """A box ``(lower, upper)`` as a (2, dim) array, the certificate's public form."""
+    if value is None and allow_none:
+        return None
+    b = _v.as_box(value, name, dim)
+    return np.stack([b.lower, b.upper])
 
 
 def _matrix(name: str, value: Any, shape: tuple[int, int]) -> np.ndarray:
