@@ -76,7 +76,7 @@ def child_grid3d(n: int, horizon: int, keep: str, repeat: int) -> dict:
     info = _structured.plan_info(mdp.structure)
     ru0 = resource.getrusage(resource.RUSAGE_SELF)
     t_vi, (values, policy) = _median(
-        lambda: _structured.value_iteration(mdp.structure, safe, None, horizon, keep_values=keep),
+        lambda: _structured.value_iteration(mdp.structure, safe, None, horizon, keep=keep),
         repeat,
     )
     ru1 = resource.getrusage(resource.RUSAGE_SELF)

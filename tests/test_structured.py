@@ -190,7 +190,7 @@ def test_unmaterialized_mdp_runs_structured_and_saves_memory():
     assert r.engine == "structured"
     ref = ctabs.safety(full, safe, 5, engine="sparse")
     np.testing.assert_allclose(r.values, ref.values, rtol=0, atol=1e-12)
-    v0, pol = _structured.value_iteration(lazy.structure, safe, None, 5, keep_values="initial")
+    v0, pol = _structured.value_iteration(lazy.structure, safe, None, 5, keep="initial")
     assert v0.shape == (1, lazy.n_states)
     np.testing.assert_array_equal(v0[0], r.values[0])
     np.testing.assert_array_equal(pol, r.policy)
@@ -217,8 +217,8 @@ def test_errors_name_the_argument():
         _structured.value_iteration(mdp.structure, safe, None, -1)
     names(e, "horizon")
     with pytest.raises(InvalidArgumentError) as e:
-        _structured.value_iteration(mdp.structure, safe, None, 3, keep_values="some")
-    names(e, "keep_values")
+        _structured.value_iteration(mdp.structure, safe, None, 3, keep="some")
+    names(e, "keep")
     with pytest.raises(MemoryLimitError) as e:
         _structured.value_iteration(mdp.structure, safe, None, 3, memory_limit=1000)
     assert e.value.estimate_bytes > 1000

@@ -28,13 +28,15 @@ when ``engine="structured"``, and for ``engine="auto"`` whenever :func:`applies`
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from ctabs import _core
+from ctabs import _validation as _v
 from ctabs.exceptions import InvalidArgumentError
+from ctabs.synthesis import KEEP, Keep
 
 __all__ = ["applies", "plan_info", "value_iteration"]
 
@@ -135,7 +137,7 @@ def value_iteration(
     target: Any,
     horizon: int,
     *,
-    keep_values: Literal["all", "initial"] = "all",
+    keep: Keep = "all",
     memory_limit: int | None = None,
 ) -> tuple[NDArray[np.float64], NDArray[np.unsignedinteger]]:
     """Safety (``target=None``) or reach-avoid value iteration without a stored kernel.
@@ -147,7 +149,7 @@ def value_iteration(
     safe, target : array_like of bool, shape (n_cells + 1,)
         Masks over the states (the sink, last, is never safe nor a target).
     horizon : int
-    keep_values : {"all", "initial"}
+    keep : {"all", "initial"}
         ``"all"``: values of every step, shape ``(horizon + 1, n_states)`` (the contract
         of ``ctabs.safety``). ``"initial"``: only step 0, shape ``(1, n_states)`` — the
         memory-saving path (two value buffers instead of ``horizon + 1``; 10^7 states ×
@@ -167,10 +169,7 @@ def value_iteration(
     args = _args(structure)
     if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 0:
         raise InvalidArgumentError(f"horizon: need an int >= 0, got {horizon!r}", "horizon")
-    if keep_values not in ("all", "initial"):
-        raise InvalidArgumentError(
-            f"keep_values: need 'all' or 'initial', got {keep_values!r}", "keep_values"
-        )
+    kept = _v.choice(keep, "keep", KEEP)
     n_states = int(structure.grid.n_cells) + 1
     s = _mask(safe, n_states, "safe")
     t = None if target is None else _mask(target, n_states, "target")
@@ -190,7 +189,7 @@ def value_iteration(
         s,
         t,
         int(horizon),
-        keep_all=keep_values == "all",
+        keep_all=kept == "all",
         memory_limit=limit,
     )
     return values, policy

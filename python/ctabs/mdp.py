@@ -633,10 +633,10 @@ class FiniteMDP:
             f.write("(" + ",".join([*k_var, *(f"i{j}" for j in range(g.dim))]) + ")\n")
             cells = np.arange(g.n_cells)
             multi = np.asarray(g.multi_index(cells)).tolist()
-            centres = np.asarray(g.center_of(cells), dtype=float).tolist()
+            centers = np.asarray(g.center_of(cells), dtype=float).tolist()
             body = [
                 f"({','.join(map(str, m))}) centre ({','.join(repr(float(x)) for x in c)})"
-                for m, c in zip(multi, centres, strict=True)
+                for m, c in zip(multi, centers, strict=True)
             ]
             body.append(f"({','.join(['-1'] * g.dim)}) sink (outside the grid)")
             for k in range(layers):

@@ -928,8 +928,8 @@ def _abstract_spec(c: _Class, eps: float, kind: str) -> tuple[Box, Box | None]:
 
 
 def _masks(c: _Class, P: np.ndarray, safe: Box, target: Box | None) -> tuple[Any, ...]:
-    centres = np.asarray(c.grid.centers(), dtype=float)
-    y = centres @ (c.model.C1 @ P).T
+    centers = np.asarray(c.grid.centers(), dtype=float)
+    y = centers @ (c.model.C1 @ P).T
     n_states = c.grid.n_cells + 1
     safe_mask = np.zeros(n_states, dtype=bool)
     if not safe.empty:

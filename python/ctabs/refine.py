@@ -71,10 +71,13 @@ class AbstractController:
         flat = np.ascontiguousarray(x_hat.reshape(-1, self.n), dtype=float)
         return np.asarray(self.grid.index_of(flat), dtype=np.int64).reshape(x_hat.shape[:-1])
 
-    def centres(self, index: np.ndarray) -> np.ndarray:
-        """Cell centres of flat indices inside the grid."""
+    def center_of(self, index: np.ndarray) -> np.ndarray:
+        """Cell centres of flat indices inside the grid (as ``Grid.center_of``, keeping the
+        leading axes of ``index``)."""
         c = np.asarray(self.grid.center_of(index.reshape(-1)), dtype=float)
         return c.reshape(*index.shape, self.n)
+
+    centres = center_of  # the earlier public spelling
 
     def quantize(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Π of the points: ``(values, index, in_grid)``.
@@ -86,7 +89,7 @@ class AbstractController:
         inside = idx < self.grid.n_cells
         out = points.copy()
         if np.any(inside):
-            out[inside] = self.centres(idx[inside])
+            out[inside] = self.center_of(idx[inside])
         return out, idx, inside
 
     def abstract_input(self, k: int, index: np.ndarray, q: np.ndarray | None = None) -> np.ndarray:

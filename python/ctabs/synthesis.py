@@ -43,6 +43,8 @@ MAX_ITERATIONS = 1_000_000
 
 Engine = Literal["auto", "sparse", "structured"]
 Keep = Literal["all", "initial"]
+KEEP: tuple[Keep, ...] = ("all", "initial")
+"""The values of ``keep``: every step's values, or only step 0's (the policy is always whole)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -232,28 +234,26 @@ def _solve(
     if not isinstance(mdp, FiniteMDP):
         raise InvalidArgumentError(f"mdp: need a ctabs.FiniteMDP, got {type(mdp).__name__}", "mdp")
     h = None if horizon is None else _horizon(horizon)
-    if keep not in ("all", "initial"):
-        raise InvalidArgumentError(f"keep: need 'all' or 'initial', got {keep!r}", "keep")
+    kept = _v.choice(keep, "keep", KEEP)
     prec = _v.probability(precision, "precision")
     max_it = _v.integer(max_iterations, "max_iterations", minimum=1)
     if h is None:
         s = _mask(safe, mdp.n_states, "safe", mdp.sink)
         t = None if target is None else _mask(target, mdp.n_states, "target", mdp.sink)
         return _solve_unbounded(mdp, s, t, engine, prec, max_it)
-    keep_all = keep == "all"
     s = _mask(safe, mdp.n_states, "safe", mdp.sink)
     t = None if target is None else _mask(target, mdp.n_states, "target", mdp.sink)
     eng = _resolve_engine(mdp, engine)
     # The kept values (float64) plus the policy, stored in the smallest of uint8/16/32
     # that holds every input index (as both engines do); with keep="initial" the engines
     # hold two value rows.
-    rows = h + 1 if keep_all else 2
+    rows = h + 1 if kept == "all" else 2
     need = rows * mdp.n_states * 8 + h * mdp.n_states * _policy_bytes(mdp)
     limit = default_memory_limit()
     if need > limit:
         raise MemoryLimitError(
             f"horizon: the value and policy arrays for horizon {h} and {mdp.n_states} states "
-            f"(keep={keep!r}) need about {need / 2**30:.3g} GiB, above the memory limit of "
+            f"(keep={kept!r}) need about {need / 2**30:.3g} GiB, above the memory limit of "
             f"{limit / 2**30:.3g} GiB",
             need,
             limit,
@@ -262,9 +262,7 @@ def _solve(
     if eng == "structured":
         structured = importlib.import_module("ctabs._structured")
         try:
-            values, policy = structured.value_iteration(
-                mdp.structure, s, t, h, keep_values="initial" if not keep_all else "all"
-            )
+            values, policy = structured.value_iteration(mdp.structure, s, t, h, keep=kept)
         except MemoryLimitError:
             # One buffer per distinct stencil can outgrow a stored kernel (many
             # internal inputs); "auto" then falls back to the kernel it has.
@@ -274,7 +272,7 @@ def _solve(
     if eng == "sparse":
         rg, ip, idx, dat = mdp.row_groups, mdp.indptr, mdp.indices, mdp.data
         values, policy = _core.value_iteration(
-            mdp.n_states, rg, ip, idx, dat, mdp.n_internal, s, t, h, keep_all=keep_all
+            mdp.n_states, rg, ip, idx, dat, mdp.n_internal, s, t, h, keep_all=kept == "all"
         )
     return SynthesisResult(
         values=values,
@@ -282,7 +280,7 @@ def _solve(
         engine=eng,
         horizon=h,
         problem=problem,
-        keep="all" if keep_all else "initial",
+        keep=kept,
     )
 
 
