@@ -114,23 +114,6 @@ def plan_info(structure: Any) -> dict[str, int]:
     return dict(_core.structured_plan(*args))
 
 
-def _mask(m: Any, n_states: int, name: str) -> NDArray[np.bool_]:
-    a = np.asarray(m)
-    if a.shape != (n_states,):
-        raise InvalidArgumentError(
-            f"{name}: need a boolean mask of shape ({n_states},) (one entry per state, the "
-            f"sink included), got shape {a.shape}",
-            name,
-        )
-    if a.dtype != np.bool_:
-        if not np.all((a == 0) | (a == 1)):
-            raise InvalidArgumentError(f"{name}: entries must be boolean (0/1)", name)
-        a = a.astype(bool)
-    a = a.copy()
-    a[n_states - 1] = False  # the sink is never safe nor a target
-    return np.ascontiguousarray(a)
-
-
 def value_iteration(
     structure: Any,
     safe: Any,
@@ -171,8 +154,8 @@ def value_iteration(
         raise InvalidArgumentError(f"horizon: need an int >= 0, got {horizon!r}", "horizon")
     kept = _v.choice(keep, "keep", KEEP)
     n_states = int(structure.grid.n_cells) + 1
-    s = _mask(safe, n_states, "safe")
-    t = None if target is None else _mask(target, n_states, "target")
+    s = _v.mask(safe, "safe", n_states, sink=n_states - 1)
+    t = None if target is None else _v.mask(target, "target", n_states, sink=n_states - 1)
     if memory_limit is None:
         from ctabs.mdp import default_memory_limit
 

@@ -31,6 +31,7 @@ __all__ = [
     "box",
     "choice",
     "integer",
+    "index_array",
     "integer_vector",
     "horizon",
     "mask",
@@ -293,8 +294,11 @@ def as_box(value: Any, name: str, dim: int) -> Box:
     return Box(lo, hi)
 
 
-def mask(x: Any, name: str, n: int) -> NDArray[np.bool_]:
-    """A boolean array of shape ``(n,)`` (0/1 integers accepted, nothing else)."""
+def mask(x: Any, name: str, n: int, *, sink: int | None = None) -> NDArray[np.bool_]:
+    """A boolean array of shape ``(n,)`` (0/1 integers accepted, nothing else), copied.
+
+    A mask over an MDP's states gives its ``sink``: that entry of the copy is cleared (the
+    sink is never safe and never a target)."""
     if x is None:
         raise _fail(name, f"need a boolean array of shape ({n},), got None")
     try:
@@ -307,8 +311,24 @@ def mask(x: Any, name: str, n: int) -> NDArray[np.bool_]:
         else:
             raise _fail(name, f"need a boolean array, got dtype {a.dtype}")
     if a.shape != (n,):
-        raise _fail(name, f"need shape ({n},), got {a.shape}")
-    return np.ascontiguousarray(a)
+        per_state = " (one entry per state, the sink included)" if sink is not None else ""
+        raise _fail(name, f"need shape ({n},){per_state}, got {a.shape}")
+    out = np.array(a, dtype=bool, order="C")
+    if sink is not None:
+        out[sink] = False
+    return out
+
+
+def index_array(x: Any, name: str) -> NDArray[np.int64]:
+    """A 1-D array of integers (any integer dtype that fits int64), as int64."""
+    a = np.asarray(x)
+    if a.ndim != 1:
+        raise _fail(name, f"need a 1-D array, got shape {a.shape}")
+    if a.size and not np.issubdtype(a.dtype, np.integer):
+        raise _fail(name, f"need integers, got dtype {a.dtype}")
+    if a.dtype == np.uint64 and a.size and a.max() > INT64_MAX:
+        raise _fail(name, "entries exceed int64")
+    return np.ascontiguousarray(a.astype(np.int64))
 
 
 def names(x: Iterable[Any], name: str) -> list[str]:

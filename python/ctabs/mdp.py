@@ -18,6 +18,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from ctabs import _core
+from ctabs import _validation as _v
 from ctabs._validation import _numeric_array
 from ctabs.exceptions import InvalidArgumentError
 from ctabs.grid import Grid, as_matrix, as_vector
@@ -268,9 +269,9 @@ class FiniteMDP:
         InvalidArgumentError
             Naming the offending array and entry.
         """
-        ip = _int_array(indptr, "indptr")
-        rg = _int_array(row_groups, "row_groups")
-        idx64 = _int_array(indices, "indices")
+        ip = _v.index_array(indptr, "indptr")
+        rg = _v.index_array(row_groups, "row_groups")
+        idx64 = _v.index_array(indices, "indices")
         try:
             dat = np.ascontiguousarray(np.asarray(data, dtype=np.float64).ravel())
         except (TypeError, ValueError) as e:
@@ -361,11 +362,11 @@ class FiniteMDP:
         if init is None:
             labels["init"] = np.ones(self.n_states, dtype=bool)
         else:
-            labels["init"] = _mask(init, self.n_states, "init", self.sink, keep_sink=True)
+            labels["init"] = _v.mask(init, "init", self.n_states)
         if safe is not None:
-            labels["safe"] = _mask(safe, self.n_states, "safe", self.sink)
+            labels["safe"] = _v.mask(safe, "safe", self.n_states, sink=self.sink)
         if target is not None:
-            labels["target"] = _mask(target, self.n_states, "target", self.sink)
+            labels["target"] = _v.mask(target, "target", self.n_states, sink=self.sink)
         return labels
 
     # ------------------------------------------------------------------ export
@@ -687,40 +688,6 @@ def _absorbing_state(
                 "sink",
             )
     return s
-
-
-def _int_array(x: ArrayLike, name: str) -> NDArray[np.int64]:
-    a = np.asarray(x)
-    if a.ndim != 1:
-        raise InvalidArgumentError(f"{name}: need a 1-D array, got shape {a.shape}", name)
-    if a.size and not np.issubdtype(a.dtype, np.integer):
-        raise InvalidArgumentError(f"{name}: need integers, got dtype {a.dtype}", name)
-    if a.dtype == np.uint64 and a.size and a.max() > np.iinfo(np.int64).max:
-        raise InvalidArgumentError(f"{name}: entries exceed int64", name)
-    return np.ascontiguousarray(a.astype(np.int64))
-
-
-def _mask(
-    x: ArrayLike, n_states: int, name: str, sink: int | None, keep_sink: bool = False
-) -> NDArray[np.bool_]:
-    """A boolean mask of length ``n_states``; the sink entry is cleared (the sink is never
-    safe and never a target)."""
-    a = np.asarray(x)
-    if a.dtype != np.bool_:
-        if a.size and np.issubdtype(a.dtype, np.number) and np.all(np.isin(a, (0, 1))):
-            a = a.astype(bool)
-        else:
-            raise InvalidArgumentError(f"{name}: need a boolean array, got dtype {a.dtype}", name)
-    if a.shape != (n_states,):
-        raise InvalidArgumentError(
-            f"{name}: need shape ({n_states},) (one entry per state, the sink included), "
-            f"got {a.shape}",
-            name,
-        )
-    a = np.ascontiguousarray(a, dtype=bool).copy()
-    if sink is not None and not keep_sink:
-        a[sink] = False
-    return a
 
 
 def correlation_blocks(cov: ArrayLike) -> list[list[int]]:

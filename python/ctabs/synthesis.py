@@ -29,7 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 from ctabs import _core
 from ctabs import _validation as _v
 from ctabs.exceptions import InvalidArgumentError, MemoryLimitError, SolverError
-from ctabs.mdp import FiniteMDP, _mask, default_memory_limit
+from ctabs.mdp import FiniteMDP, default_memory_limit
 
 __all__ = ["SynthesisResult", "safety", "reach_avoid", "TIE_TOL"]
 
@@ -94,10 +94,6 @@ class SynthesisResult:
             f"SynthesisResult(problem={self.problem!r}, horizon={self.horizon}, "
             f"engine={self.engine!r}, keep={self.keep!r}, n_states={self.values.shape[1]})"
         )
-
-
-def _horizon(horizon: object) -> int:
-    return _v.horizon(horizon)
 
 
 def _structured_applies(mdp: FiniteMDP) -> bool:
@@ -233,16 +229,16 @@ def _solve(
 ) -> SynthesisResult:
     if not isinstance(mdp, FiniteMDP):
         raise InvalidArgumentError(f"mdp: need a ctabs.FiniteMDP, got {type(mdp).__name__}", "mdp")
-    h = None if horizon is None else _horizon(horizon)
+    h = None if horizon is None else _v.horizon(horizon)
     kept = _v.choice(keep, "keep", KEEP)
     prec = _v.probability(precision, "precision")
     max_it = _v.integer(max_iterations, "max_iterations", minimum=1)
     if h is None:
-        s = _mask(safe, mdp.n_states, "safe", mdp.sink)
-        t = None if target is None else _mask(target, mdp.n_states, "target", mdp.sink)
+        s = _v.mask(safe, "safe", mdp.n_states, sink=mdp.sink)
+        t = None if target is None else _v.mask(target, "target", mdp.n_states, sink=mdp.sink)
         return _solve_unbounded(mdp, s, t, engine, prec, max_it)
-    s = _mask(safe, mdp.n_states, "safe", mdp.sink)
-    t = None if target is None else _mask(target, mdp.n_states, "target", mdp.sink)
+    s = _v.mask(safe, "safe", mdp.n_states, sink=mdp.sink)
+    t = None if target is None else _v.mask(target, "target", mdp.n_states, sink=mdp.sink)
     eng = _resolve_engine(mdp, engine)
     # The kept values (float64) plus the policy, stored in the smallest of uint8/16/32
     # that holds every input index (as both engines do); with keep="initial" the engines
