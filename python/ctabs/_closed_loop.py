@@ -5,11 +5,16 @@
 - a stepper per integrator (:func:`make_stepper`): the exact discretization of the
   linear closed loop per class (:class:`ExactStepper`) or of the whole network
   (:class:`NetworkExactStepper`), or Euler–Maruyama (:class:`EulerStepper`).
+  Beside them the refined controllers' inputs (:func:`concrete_inputs`) and the
+  abstraction's transition (:func:`abstract_successor`).
 - a specification monitor (:func:`make_monitor`): safety and reach-avoid on boxes of ζ1
   (:class:`BoxMonitor`) or the automaton (:class:`AutomatonMonitor`).
+- a recorder (:class:`Recorder`): what a chunk keeps per path (sup distances, flags,
+  distance traces, recorded paths, input samples), handed back as a :class:`Chunk`.
 
-Every part is deterministic but the steppers, which draw their random numbers through
-the chunk's streams, in the order :func:`ctabs.simulate.run_chunk` calls them.
+Only the steppers and :func:`abstract_successor` draw random numbers, through the
+chunk's streams, in the order :func:`ctabs.simulate.run_chunk` calls them: that order
+fixes every number of a run.
 """
 
 from __future__ import annotations
@@ -28,15 +33,19 @@ __all__ = [
     "DENSE_LIMIT",
     "AutomatonMonitor",
     "BoxMonitor",
+    "Chunk",
     "EulerStepper",
     "ExactStepper",
     "GroupLayout",
     "NetworkExactStepper",
     "NetworkLayout",
     "Normal",
+    "Recorder",
     "SpecificationMonitor",
     "Stepper",
     "SubStep",
+    "abstract_successor",
+    "concrete_inputs",
     "exact_discretization",
     "in_box",
     "make_monitor",
@@ -454,6 +463,54 @@ def make_stepper(
     return ExactStepper(layout, subsystems, disc)
 
 
+def concrete_inputs(
+    groups: Sequence[Any],
+    layout: NetworkLayout,
+    xi: Sequence[np.ndarray],
+    frozen: Sequence[np.ndarray],
+    w_t: Sequence[np.ndarray],
+) -> list[np.ndarray]:
+    """The refined controllers' inputs ``ν(t) = K ξ(t) + (frozen part) − H w(t)``
+    (``Eq_405a``) per group, (paths, N_g, m)."""
+    nus = []
+    for g, grp in enumerate(groups):
+        itf = grp.interface
+        nu = mm(xi[g], itf.K) + frozen[g]
+        if layout.groups[g].p:
+            nu = nu - mm(w_t[g], itf.H)
+        nus.append(nu)
+    return nus
+
+
+def abstract_successor(
+    controller: Any,
+    x_hat: np.ndarray,
+    nu_hat: np.ndarray,
+    w_hat: np.ndarray,
+    normal: Normal,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The abstraction's transition ``ξ̂(k+1) = Π(ξ̂ + ν̂ + D̃ŵ + R̃ς)`` for one group.
+
+    Returns
+    -------
+    x_hat_next : ndarray, (paths, N_g, n̂)
+        The cell centres.
+    inside : ndarray of bool, (paths, N_g)
+        Whether ``ξ̂ + ν̂ + D̃ŵ + R̃ς`` fell in ``X̂`` (else into the sink).
+    """
+    c = controller
+    nxt = x_hat + nu_hat
+    if c.D_tilde is not None:
+        nxt = nxt + mm(w_hat, c.D_tilde)
+    if c.R_tilde is not None:
+        # correlated abstraction noise: ς through R̃ itself
+        nxt = nxt + mm(normal((*nxt.shape[1:-1], c.R_tilde.shape[1])), c.R_tilde)
+    elif c.noise_std is not None and np.any(c.noise_std > 0):
+        nxt = nxt + normal(nxt.shape[1:]) * c.noise_std
+    q, _, inside = c.quantize(nxt)
+    return q, inside
+
+
 # ---------------------------------------------------------------------- monitors
 
 
@@ -620,3 +677,169 @@ def make_monitor(kind: str, groups: Sequence[Any], n_paths: int) -> BoxMonitor |
     if kind == "automaton":
         return AutomatonMonitor(groups, n_paths)
     return BoxMonitor(groups, n_paths, reach=kind == "reach_avoid")
+
+
+# ---------------------------------------------------------------------- recorder
+
+
+@dataclass
+class Chunk:
+    """What one chunk of paths observed (merged by ``ctabs.simulate.merge_chunks``)."""
+
+    index: int
+    sup2: np.ndarray
+    supi: np.ndarray
+    trace2: np.ndarray
+    tracei: np.ndarray
+    concrete_ok: np.ndarray
+    concrete_ok_continuous: np.ndarray
+    abstract_ok: np.ndarray
+    abstract_sink: np.ndarray
+    in_X: np.ndarray
+    rec_xi: np.ndarray
+    rec_xh: np.ndarray
+    rec_nu: np.ndarray
+    nu_min: list[np.ndarray]
+    nu_max: list[np.ndarray]
+    nu_norm_max: list[float]
+    nu_samples: list[np.ndarray]
+    seconds: float = 0.0
+
+
+class Recorder:
+    """What a chunk keeps of its paths.
+
+    For every path: ``||ζ(kτ) − ζ̂(k)||₂`` and its largest coordinate at every sampling
+    instant (their sup over time is kept for every path, the traces for the first
+    ``trace_paths`` of the run), whether every state stayed in its ``X`` at every ``kτ``,
+    and whether some abstraction entered the sink. For the first ``n_record`` paths of
+    the run: the representative subsystem's state at every sub-step, its abstract state
+    at every ``kτ`` and its input ν at the start of every sub-step. For every group: the
+    extremes of ν over all paths and the samples of ν of the first ``nu_sample_paths``.
+
+    Parameters
+    ----------
+    groups : sequence of ctabs.simulate.GroupSpec
+    n_paths, start : int
+        The chunk's paths and the index in the run of its first path.
+    horizon, substeps : int
+    n_record, nu_sample_paths, trace_paths : int
+        Counted from the first path of the run, across chunks.
+    rep_g, rep_local : int
+        The representative subsystem's group and its index in the group.
+    n_hat : int
+        The dimension of its abstraction (``P`` may be rectangular).
+    """
+
+    def __init__(
+        self,
+        groups: Sequence[Any],
+        *,
+        n_paths: int,
+        start: int,
+        horizon: int,
+        substeps: int,
+        n_record: int,
+        nu_sample_paths: int,
+        trace_paths: int,
+        rep_g: int,
+        rep_local: int,
+        n_hat: int,
+    ) -> None:
+        Np, T = n_paths, horizon
+        self.groups = list(groups)
+        self.n_paths = Np
+        self.rep_g, self.rep_local = rep_g, rep_local
+        self.n_rec = int(np.clip(n_record - start, 0, Np))
+        self.n_nu = int(np.clip(nu_sample_paths - start, 0, Np))
+        self.n_tr = int(np.clip(trace_paths - start, 0, Np))
+        self.distance = np.zeros((Np, T + 1))
+        self.distance_inf = np.zeros((Np, T + 1))
+        self.in_X = np.ones(Np, dtype=bool)
+        self.abs_sink = np.zeros(Np, dtype=bool)
+        rep = self.groups[rep_g].subsystem
+        self.rec_xi = np.zeros((self.n_rec, T * substeps + 1, rep.A.shape[0]))
+        self.rec_xh = np.zeros((self.n_rec, T + 1, n_hat))
+        self.rec_nu = np.zeros((self.n_rec, T * substeps, rep.B.shape[1]))
+        ms = [grp.subsystem.B.shape[1] for grp in self.groups]
+        self.nu_min = [np.full(m, np.inf) for m in ms]
+        self.nu_max = [np.full(m, -np.inf) for m in ms]
+        self.nu_norm_max = [0.0 for _ in ms]
+        self.nu_samples: list[list[np.ndarray]] = [[] for _ in ms]
+
+    def sink(self, inside: np.ndarray) -> None:
+        """Which subsystems' abstractions are in ``X̂``, (paths, N_g), for one group."""
+        self.abs_sink |= ~np.all(inside, axis=1)
+
+    def instant(
+        self,
+        k: int,
+        y: Sequence[np.ndarray],
+        y_hat: Sequence[np.ndarray],
+        xi: Sequence[np.ndarray],
+        xh: Sequence[np.ndarray],
+    ) -> None:
+        """The sampling instant ``kτ``: concrete outputs ``y`` and abstract outputs
+        ``y_hat`` (paths, N_g, q1), states ``xi`` and abstract states ``xh`` per group."""
+        Np = self.n_paths
+        dist2 = np.zeros(Np)
+        dinf = np.zeros(Np)
+        for g, grp in enumerate(self.groups):
+            diff = y[g] - y_hat[g]
+            dist2 += np.einsum("ijk,ijk->i", diff, diff)
+            if diff.size:
+                dinf = np.maximum(dinf, np.abs(diff).reshape(Np, -1).max(axis=1))
+            self.in_X &= np.all(in_box(xi[g], grp.X), axis=1)
+        self.distance[:, k] = np.sqrt(dist2)
+        self.distance_inf[:, k] = dinf
+        self.rec_xh[:, k] = xh[self.rep_g][: self.n_rec, self.rep_local]
+
+    def state(self, i: int, xi: Sequence[np.ndarray]) -> None:
+        """The states at fine instant ``i`` (sub-step ``i`` of the run)."""
+        self.rec_xi[:, i] = xi[self.rep_g][: self.n_rec, self.rep_local]
+
+    def inputs(self, i: int, nu: Sequence[np.ndarray]) -> None:
+        """The inputs ν (paths, N_g, m) per group at the start of sub-step ``i``."""
+        for g, v in enumerate(nu):
+            if g == self.rep_g:
+                self.rec_nu[:, i] = v[: self.n_rec, self.rep_local]
+            self.nu_min[g] = np.minimum(self.nu_min[g], v.min(axis=(0, 1)))
+            self.nu_max[g] = np.maximum(self.nu_max[g], v.max(axis=(0, 1)))
+            nrm = np.abs(v[..., 0]) if v.shape[-1] == 1 else np.linalg.norm(v, axis=-1)
+            self.nu_norm_max[g] = max(self.nu_norm_max[g], float(nrm.max()))
+            if self.n_nu:
+                self.nu_samples[g].append(
+                    v[: self.n_nu].reshape(-1, v.shape[-1]).astype(np.float32)
+                )
+
+    def finish(
+        self, index: int, outcome: tuple[np.ndarray, np.ndarray, np.ndarray], seconds: float
+    ) -> Chunk:
+        """The chunk's :class:`Chunk`, with the monitor's ``outcome``
+        (:meth:`SpecificationMonitor.outcome`)."""
+        concrete_ok, concrete_ok_continuous, abstract_ok = outcome
+        return Chunk(
+            index=index,
+            sup2=self.distance.max(axis=1),
+            supi=self.distance_inf.max(axis=1),
+            trace2=self.distance[: self.n_tr].copy(),
+            tracei=self.distance_inf[: self.n_tr].copy(),
+            concrete_ok=concrete_ok,
+            concrete_ok_continuous=concrete_ok_continuous,
+            abstract_ok=abstract_ok,
+            abstract_sink=self.abs_sink,
+            in_X=self.in_X,
+            rec_xi=self.rec_xi,
+            rec_xh=self.rec_xh,
+            rec_nu=self.rec_nu,
+            nu_min=self.nu_min,
+            nu_max=self.nu_max,
+            nu_norm_max=self.nu_norm_max,
+            nu_samples=[
+                np.concatenate(v, axis=0)
+                if v
+                else np.zeros((0, grp.subsystem.B.shape[1]), np.float32)
+                for v, grp in zip(self.nu_samples, self.groups, strict=True)
+            ],
+            seconds=seconds,
+        )

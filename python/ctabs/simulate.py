@@ -21,6 +21,10 @@ The paths run in chunks that fit a memory budget (:func:`chunk_sizes`); every bl
 :data:`PATH_BLOCK` paths draws its randomness from its own generator, seeded by
 ``numpy.random.SeedSequence(seed).spawn``, so the result depends on ``paths`` and
 ``seed`` only, however the paths are chunked or distributed (docs/distributed.md).
+
+The parts of a chunk (``ctabs._closed_loop``): the network layout, a stepper per
+integrator, the specification monitor and the recorder; :func:`run_chunk` is the loop
+over sampling periods and sub-steps that calls them.
 """
 
 from __future__ import annotations
@@ -33,15 +37,19 @@ import numpy as np
 import scipy.sparse as sp
 
 from ctabs import _validation as _v
+from ctabs._closed_loop import Chunk as _Chunk
 from ctabs._closed_loop import (
     NetworkLayout,
+    Normal,
+    Recorder,
     Stepper,
     SubStep,
+    abstract_successor,
+    concrete_inputs,
     exact_discretization,
     make_monitor,
     make_stepper,
 )
-from ctabs._closed_loop import in_box as _in_box
 from ctabs._closed_loop import mm as _mm
 from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
 from ctabs.refine import AbstractController, Interface
@@ -299,6 +307,10 @@ class MonteCarloPlan:
     Picklable, so that chunks can run in other processes (``ctabs.distributed``). The
     chunk ``c`` covers paths ``starts[c] : starts[c] + sizes[c]`` and draws from the
     generators of the blocks ``block_seeds[starts[c] // PATH_BLOCK : ...]``.
+    ``layout`` places every subsystem in the network's stacked vectors, ``stepper``
+    integrates the concrete network over a sub-step (``method``); ``xi0``, ``xh0`` are the
+    initial states per group and ``rep_g``, ``rep_local`` the recorded subsystem's group
+    and index in it.
     """
 
     groups: list[GroupSpec]
@@ -338,30 +350,6 @@ class MonteCarloPlan:
     def coupled(self) -> bool:
         """``D ≠ BH`` under a nonzero coupling: one network exponential."""
         return self.layout.coupled
-
-
-@dataclass
-class _Chunk:
-    """What one chunk of paths observed (merged by :func:`merge_chunks`)."""
-
-    index: int
-    sup2: np.ndarray
-    supi: np.ndarray
-    trace2: np.ndarray
-    tracei: np.ndarray
-    concrete_ok: np.ndarray
-    concrete_ok_continuous: np.ndarray
-    abstract_ok: np.ndarray
-    abstract_sink: np.ndarray
-    in_X: np.ndarray
-    rec_xi: np.ndarray
-    rec_xh: np.ndarray
-    rec_nu: np.ndarray
-    nu_min: list[np.ndarray]
-    nu_max: list[np.ndarray]
-    nu_norm_max: list[float]
-    nu_samples: list[np.ndarray]
-    seconds: float = 0.0
 
 
 def plan_monte_carlo(
@@ -470,6 +458,25 @@ def plan_monte_carlo(
     )
 
 
+def _block_normal(plan: MonteCarloPlan, index: int) -> Normal:
+    """Standard normals ``(paths of chunk index, *tail)``, each :data:`PATH_BLOCK` block of
+    paths from its own stream (``plan.block_seeds``)."""
+    start, Np = plan.starts[index], plan.sizes[index]
+    b0 = start // PATH_BLOCK
+    nb = -(-Np // PATH_BLOCK)
+    gens = [np.random.default_rng(s) for s in plan.block_seeds[b0 : b0 + nb]]
+    bsz = [min(PATH_BLOCK, Np - j * PATH_BLOCK) for j in range(nb)]
+
+    def normal(tail: tuple[int, ...]) -> np.ndarray:
+        if nb == 1:
+            return gens[0].standard_normal((Np, *tail))
+        return np.concatenate(
+            [g.standard_normal((k, *tail)) for g, k in zip(gens, bsz, strict=True)]
+        )
+
+    return normal
+
+
 def run_chunk(
     plan: MonteCarloPlan, index: int, progress: Callable[[int], Any] | None = None
 ) -> _Chunk:
@@ -485,181 +492,93 @@ def run_chunk(
     import time
 
     t_start = time.perf_counter()
-    groups, layout = plan.groups, plan.layout
-    G_data = layout.groups
+    groups, layout, stepper = plan.groups, plan.layout, plan.stepper
     start, Np = plan.starts[index], plan.sizes[index]
-    b0 = start // PATH_BLOCK
-    nb = -(-Np // PATH_BLOCK)
-    gens = [np.random.default_rng(s) for s in plan.block_seeds[b0 : b0 + nb]]
-    bsz = [min(PATH_BLOCK, Np - j * PATH_BLOCK) for j in range(nb)]
-
-    def normal(tail: tuple[int, ...]) -> np.ndarray:
-        """Standard normals for the chunk's paths, each block from its own stream."""
-        if nb == 1:
-            return gens[0].standard_normal((Np, *tail))
-        return np.concatenate(
-            [g.standard_normal((k, *tail)) for g, k in zip(gens, bsz, strict=True)]
-        )
-
-    kind, T, substeps = plan.kind, plan.horizon, plan.substeps
+    T, substeps = plan.horizon, plan.substeps
+    normal = _block_normal(plan, index)
     xi = [np.broadcast_to(x, (Np, *x.shape)).copy() for x in plan.xi0]
     xh = [np.broadcast_to(x, (Np, *x.shape)).copy() for x in plan.xh0]
+    monitor = make_monitor(plan.kind, groups, Np)
+    rec = Recorder(
+        groups,
+        n_paths=Np,
+        start=start,
+        horizon=T,
+        substeps=substeps,
+        n_record=plan.n_record,
+        nu_sample_paths=plan.nu_sample_paths,
+        trace_paths=plan.trace_paths,
+        rep_g=plan.rep_g,
+        rep_local=plan.rep_local,
+        n_hat=plan.xh0[plan.rep_g].shape[-1],
+    )
 
-    distance = np.zeros((Np, T + 1))
-    distance_inf = np.zeros((Np, T + 1))
-    in_X = np.ones(Np, dtype=bool)
-    abs_sink = np.zeros(Np, dtype=bool)
-    monitor = make_monitor(kind, groups, Np)
+    def outputs(C: Sequence[np.ndarray]) -> list[np.ndarray]:
+        return [_mm(x, Cg) for x, Cg in zip(xi, C, strict=True)]
 
-    rep_g, rep_local = plan.rep_g, plan.rep_local
-    # the first paths of the run (across chunks) are recorded and sampled
-    n_rec = int(np.clip(plan.n_record - start, 0, Np))
-    n_nu = int(np.clip(plan.nu_sample_paths - start, 0, Np))
-    n_tr = int(np.clip(plan.trace_paths - start, 0, Np))
-    rec_xi = np.zeros((n_rec, T * substeps + 1, G_data[rep_g].n))
-    rec_xh = np.zeros((n_rec, T + 1, plan.xh0[rep_g].shape[-1]))  # n̂: P may be rectangular
-    rec_nu = np.zeros((n_rec, T * substeps, groups[rep_g].subsystem.B.shape[1]))
-    nu_min = [np.full(grp.subsystem.B.shape[1], np.inf) for grp in groups]
-    nu_max = [np.full(grp.subsystem.B.shape[1], -np.inf) for grp in groups]
-    nu_norm_max = [0.0 for _ in groups]
-    nu_samples: list[list[np.ndarray]] = [[] for _ in groups]
+    C1 = [grp.subsystem.C1 for grp in groups]
+    C2 = [grp.subsystem.C2 for grp in groups]
 
-    def coupling_in(parts: list[np.ndarray]) -> list[np.ndarray]:
-        return layout.coupling(parts, Np)
+    def abstract_instant(g: int, inside: np.ndarray) -> np.ndarray:
+        """Report group g's abstraction at the current instant; its outputs C1 P ξ̂."""
+        rec.sink(inside)
+        y_hat = _mm(xh[g], layout.groups[g].C1P)
+        monitor.abstract(g, y_hat, inside)
+        return y_hat
 
-    def outputs_check(k: int, fine: bool) -> None:
-        """Report the concrete outputs to the monitor."""
-        if fine and not monitor.reads_substeps:
-            return
-        y = [_mm(xi[g], grp.subsystem.C1) for g, grp in enumerate(groups)]
-        if fine:
-            monitor.substep(y)
-        else:
-            monitor.sample(k, y)
+    def sampling_instant(k: int, y_hat: list[np.ndarray]) -> None:
+        y = outputs(C1)
+        rec.instant(k, y, y_hat, xi, xh)
+        monitor.sample(k, y)
+        monitor.substep(y)
 
-    def abstract_check(g: int, inside: np.ndarray) -> None:
-        monitor.abstract(g, _mm(xh[g], G_data[g].C1P), inside)
-
-    def record_sample(k: int) -> None:
-        nonlocal in_X
-        dist2 = np.zeros(Np)
-        dinf = np.zeros(Np)
-        for g, (d, grp) in enumerate(zip(G_data, groups, strict=True)):
-            diff = _mm(xi[g], grp.subsystem.C1) - _mm(xh[g], d.C1P)
-            dist2 += np.einsum("ijk,ijk->i", diff, diff)
-            if diff.size:
-                dinf = np.maximum(dinf, np.abs(diff).reshape(Np, -1).max(axis=1))
-            in_X &= np.all(_in_box(xi[g], grp.X), axis=1)
-        distance[:, k] = np.sqrt(dist2)
-        distance_inf[:, k] = dinf
-        outputs_check(k, fine=False)
-        rec_xh[:, k] = xh[rep_g][:n_rec, rep_local]
-
-    # step 0
     sunk = []
+    y_hat = []
     for g, grp in enumerate(groups):
-        idx0 = grp.controller.state_index(xh[g])
-        inside0 = idx0 < grp.controller.grid.n_cells
+        inside0 = grp.controller.state_index(xh[g]) < grp.controller.grid.n_cells
         sunk.append(~inside0)
-        abs_sink |= ~np.all(inside0, axis=1)
-        abstract_check(g, inside0)
-    record_sample(0)
-    outputs_check(0, fine=True)
-    rec_xi[:, 0] = xi[rep_g][:n_rec, rep_local]
+        y_hat.append(abstract_instant(g, inside0))
+    sampling_instant(0, y_hat)
+    rec.state(0, xi)
 
     for k in range(T):
-        # abstract inputs and internal inputs at step k
-        idx = []
+        # the abstract inputs and the interface's part frozen over [kτ, (k+1)τ)
         nu_hat = []
         for g, grp in enumerate(groups):
             ix = grp.controller.state_index(xh[g])
             ix[sunk[g]] = grp.controller.grid.n_cells
-            idx.append(ix)
+            q = monitor.policy_state(g)
             nu_hat.append(
-                grp.controller.abstract_input(k, ix, monitor.policy_state(g))
-                if kind == "automaton"
-                else grp.controller.abstract_input(k, ix)
+                grp.controller.abstract_input(k, ix)
+                if q is None
+                else grp.controller.abstract_input(k, ix, q)
             )
-        w_hat = coupling_in([_mm(xh[g], d.C2P) for g, d in enumerate(G_data)])
-        w_k = coupling_in([_mm(xi[g], groups[g].subsystem.C2) for g in range(len(groups))])
-        xi_k = [x.copy() for x in xi]
+        w_hat = layout.coupling([_mm(xh[g], d.C2P) for g, d in enumerate(layout.groups)], Np)
+        w_k = layout.coupling(outputs(C2), Np)
         frozen = [
-            grp.interface.sampled_part(xi_k[g], xh[g], w_k[g], w_hat[g])
+            grp.interface.sampled_part(xi[g].copy(), xh[g], w_k[g], w_hat[g])
             for g, grp in enumerate(groups)
         ]
         for j in range(substeps):
             # w(t) = M ζ2(t) at the sub-step: needed by ν(t) (and by the Euler drift)
-            w_t = (
-                coupling_in([_mm(xi[g], groups[g].subsystem.C2) for g in range(len(groups))])
-                if j
-                else w_k
-            )
-            nus = []
-            for g, grp in enumerate(groups):
-                itf = grp.interface
-                nu = _mm(xi[g], itf.K) + frozen[g]
-                if G_data[g].p:
-                    nu = nu - _mm(w_t[g], itf.H)
-                nus.append(nu)
-                if g == rep_g:
-                    rec_nu[:, k * substeps + j] = nu[:n_rec, rep_local]
-                nu_min[g] = np.minimum(nu_min[g], nu.min(axis=(0, 1)))
-                nu_max[g] = np.maximum(nu_max[g], nu.max(axis=(0, 1)))
-                nrm = np.abs(nu[..., 0]) if nu.shape[-1] == 1 else np.linalg.norm(nu, axis=-1)
-                nu_norm_max[g] = max(nu_norm_max[g], float(nrm.max()))
-                if n_nu:
-                    nu_samples[g].append(nu[:n_nu].reshape(-1, nu.shape[-1]).astype(np.float32))
-            plan.stepper.advance(xi, SubStep(frozen, nus, w_k, w_t), normal)
-            rec_xi[:, k * substeps + j + 1] = xi[rep_g][:n_rec, rep_local]
-            if j < substeps - 1:
-                outputs_check(k, fine=True)
-        # abstract transition ξ̂(k+1) = Π(ξ̂ + ν̂ + D̃ŵ + R̃ς)
+            w_t = layout.coupling(outputs(C2), Np) if j else w_k
+            nus = concrete_inputs(groups, layout, xi, frozen, w_t)
+            rec.inputs(k * substeps + j, nus)
+            stepper.advance(xi, SubStep(frozen, nus, w_k, w_t), normal)
+            rec.state(k * substeps + j + 1, xi)
+            if j < substeps - 1 and monitor.reads_substeps:
+                monitor.substep(outputs(C1))
+        y_hat = []
         for g, grp in enumerate(groups):
-            c = grp.controller
-            nxt = xh[g] + nu_hat[g]
-            if c.D_tilde is not None:
-                nxt = nxt + _mm(w_hat[g], c.D_tilde)
-            if c.R_tilde is not None:
-                # correlated abstraction noise: ς through R̃ itself
-                nxt = nxt + _mm(normal((*nxt.shape[1:-1], c.R_tilde.shape[1])), c.R_tilde)
-            elif c.noise_std is not None and np.any(c.noise_std > 0):
-                nxt = nxt + normal(nxt.shape[1:]) * c.noise_std
-            q, _, inside = c.quantize(nxt)
+            xh[g], inside = abstract_successor(grp.controller, xh[g], nu_hat[g], w_hat[g], normal)
             # once in the sink the MDP stays there
             sunk[g] |= ~inside
-            inside = ~sunk[g]
-            xh[g] = q
-            abs_sink |= ~np.all(inside, axis=1)
-            abstract_check(g, inside)
-        record_sample(k + 1)
-        outputs_check(k + 1, fine=True)
+            y_hat.append(abstract_instant(g, ~sunk[g]))
+        sampling_instant(k + 1, y_hat)
         if progress is not None:
             progress(1)
 
-    concrete_ok, concrete_ok_continuous, abstract_ok = monitor.outcome()
-    return _Chunk(
-        index=index,
-        sup2=distance.max(axis=1),
-        supi=distance_inf.max(axis=1),
-        trace2=distance[:n_tr].copy(),
-        tracei=distance_inf[:n_tr].copy(),
-        concrete_ok=concrete_ok,
-        concrete_ok_continuous=concrete_ok_continuous,
-        abstract_ok=abstract_ok,
-        abstract_sink=abs_sink,
-        in_X=in_X,
-        rec_xi=rec_xi,
-        rec_xh=rec_xh,
-        rec_nu=rec_nu,
-        nu_min=nu_min,
-        nu_max=nu_max,
-        nu_norm_max=nu_norm_max,
-        nu_samples=[
-            np.concatenate(v, axis=0) if v else np.zeros((0, grp.subsystem.B.shape[1]), np.float32)
-            for v, grp in zip(nu_samples, groups, strict=True)
-        ],
-        seconds=time.perf_counter() - t_start,
-    )
+    return rec.finish(index, monitor.outcome(), time.perf_counter() - t_start)
 
 
 def merge_chunks(
