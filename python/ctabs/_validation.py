@@ -30,11 +30,13 @@ __all__ = [
     "as_vector",
     "box",
     "choice",
+    "finite",
     "integer",
     "index_array",
     "integer_vector",
     "horizon",
     "mask",
+    "matrix",
     "positive",
     "probability",
     "real",
@@ -213,6 +215,62 @@ def as_matrix(x: Any, name: str, cols: int | None = None) -> NDArray[np.float64]
         r, c = (int(v) for v in bad[0])
         raise _fail(name, f"entry [{r}, {c}] is {float(a[r, c])!r}")
     return np.ascontiguousarray(a)
+
+
+def finite(a: NDArray[np.float64], name: str) -> NDArray[np.float64]:
+    """``a`` itself, once every entry is checked finite."""
+    if not np.all(np.isfinite(a)):
+        bad = np.argwhere(~np.isfinite(a))[0]
+        raise InvalidArgumentError(
+            f"{name} has a NaN or infinite entry at index {tuple(int(i) for i in bad)} "
+            f"(value {a[tuple(bad)]!r})",
+            argument=name,
+        )
+    return a
+
+
+def matrix(
+    x: Any,
+    name: str,
+    rows: int | None = None,
+    cols: int | None = None,
+    *,
+    scalar_identity: bool = False,
+) -> NDArray[np.float64]:
+    """A finite 2-D float64 array with ``rows`` rows and ``cols`` columns (None: any).
+
+    A scalar is a 1×1 matrix, or with ``scalar_identity`` that multiple of the identity
+    of the (square) shape. A 1-D array is a column when its length is ``rows`` (``G ∈ R^n``
+    as the paper writes it, b), else a row when it is ``cols`` (C1, C2 of a scalar
+    output), else a column.
+    """
+    arr = _numeric_array(x, name)
+    if arr.ndim == 0:
+        if scalar_identity and rows is not None and rows == cols:
+            arr = float(arr) * np.eye(rows)
+        else:
+            arr = arr.reshape(1, 1)
+    elif arr.ndim == 1:
+        if rows is not None and arr.shape[0] == rows and rows != 1:
+            arr = arr.reshape(rows, 1)
+        elif cols is not None and arr.shape[0] == cols:
+            arr = arr.reshape(1, cols)
+        else:
+            arr = arr.reshape(-1, 1)
+    elif arr.ndim != 2:
+        raise InvalidArgumentError(
+            f"{name} must be a matrix, got an array with {arr.ndim} dimensions", argument=name
+        )
+    if rows is not None and arr.shape[0] != rows:
+        raise InvalidArgumentError(
+            f"{name} has {arr.shape[0]} rows, expected {rows} (shape {arr.shape})", argument=name
+        )
+    if cols is not None and arr.shape[1] != cols:
+        raise InvalidArgumentError(
+            f"{name} has {arr.shape[1]} columns, expected {cols} (shape {arr.shape})",
+            argument=name,
+        )
+    return finite(arr, name)
 
 
 def integer_vector(

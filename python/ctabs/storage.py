@@ -60,25 +60,6 @@ def _box(name: str, value: Any, dim: int, allow_none: bool = False) -> np.ndarra
     return np.stack([b.lower, b.upper])
 
 
-def _matrix(name: str, value: Any, shape: tuple[int, int]) -> np.ndarray:
-    arr = _v._numeric_array(value, name)
-    if arr.ndim == 0 and shape == (1, 1):
-        arr = arr.reshape(1, 1)
-    elif arr.ndim == 0 and shape[0] == shape[1]:
-        arr = float(arr) * np.eye(shape[0])
-    elif arr.ndim == 1 and shape[1] == 1 and arr.shape[0] == shape[0]:
-        arr = arr.reshape(shape)
-    if arr.shape != shape:
-        raise InvalidArgumentError(f"{name} has shape {arr.shape}, expected {shape}", argument=name)
-    if not np.all(np.isfinite(arr)):
-        raise InvalidArgumentError(f"{name} has NaN or infinite entries", argument=name)
-    return arr
-
-
-def _positive(name: str, value: Any, *, allow_zero: bool = False) -> float:
-    return _v.positive(value, name, allow_zero=allow_zero)
-
-
 # ----------------------------------------------------------------------------------------
 # the certificate
 
@@ -224,7 +205,7 @@ class StorageCertificate:
             ``Eq_8a`` does not hold for this X̄ (the message gives the eigenvalue).
         """
         s = self.subsystem
-        Xb = _matrix("X_bar", X_bar, (s.p + s.q2, s.p + s.q2))
+        Xb = _v.matrix(X_bar, "X_bar", s.p + s.q2, s.p + s.q2, scalar_identity=True)
         Xb = _lmi.sym(Xb)
         lam = _verify_eq8a(
             s, self.M_bar, self.F, self.pi, self.phi, self.kappa_bar, Xb, from_solver=False
@@ -757,7 +738,7 @@ def _parse_P(value: Any, A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, str]
         raise InvalidArgumentError(
             f"P has shape {arr.shape}, expected (n, n̂) with 1 <= n̂ <= n = {n}", argument="P"
         )
-    return _matrix("P", value, (n, n)), "given"
+    return _v.matrix(value, "P", n, n, scalar_identity=True), "given"
 
 
 def _lstsq_condition(
@@ -1209,26 +1190,34 @@ def _check_storage_arguments(
     md = mode_of(mode)
     sub = subsystem
     n, m, p = sub.n, sub.m, sub.p
-    tau = _positive("tau", tau)
+    tau = _v.positive(tau, "tau")
     Pm, P_source = _parse_P(P, sub.A, sub.B)
     nh = Pm.shape[1]
     Xb = _box("X", X, n)
     Xh = _box("X_hat", X_hat, nh)
     assert Xb is not None and Xh is not None
     Wh = _box("W_hat", W_hat, p, allow_none=True)
-    delta = _positive("delta", delta, allow_zero=True)
+    delta = _v.positive(delta, "delta", allow_zero=True)
     if kappa_tilde is not None:
-        kappa_tilde = _positive("kappa_tilde", kappa_tilde)
+        kappa_tilde = _v.positive(kappa_tilde, "kappa_tilde")
     if k_max is not None:
-        k_max = _positive("k_max", k_max)
+        k_max = _v.positive(k_max, "k_max")
     pi_v = _parse_pi(pi, md)
-    Fm = (np.eye(n) if m == n else np.zeros((m, n))) if F is None else _matrix("F", F, (m, n))
-    Mb = None if M_bar is None else _matrix("M_bar", M_bar, (n, n))
-    Km = None if K is None else _matrix("K", K, (m, n))
+    Fm = (
+        (np.eye(n) if m == n else np.zeros((m, n)))
+        if F is None
+        else _v.matrix(F, "F", m, n, scalar_identity=True)
+    )
+    Mb = None if M_bar is None else _v.matrix(M_bar, "M_bar", n, n, scalar_identity=True)
+    Km = None if K is None else _v.matrix(K, "K", m, n, scalar_identity=True)
     Rt = _parse_R_tilde(R_tilde, n, nh)
-    Dt = np.zeros((nh, p)) if D_tilde is None else _matrix("D_tilde", D_tilde, (nh, p))
+    Dt = (
+        np.zeros((nh, p))
+        if D_tilde is None
+        else _v.matrix(D_tilde, "D_tilde", nh, p, scalar_identity=True)
+    )
     eta = _parse_eta_bar(eta_bar)
-    kb = None if kappa_bar is None else _positive("kappa_bar", kappa_bar)
+    kb = None if kappa_bar is None else _v.positive(kappa_bar, "kappa_bar")
     _lmi.check_scale(
         "Con_1",
         A=sub.A,
@@ -1296,7 +1285,7 @@ def _parse_pi(pi: Any, mode: Mode) -> float | None:
                 "pi",
             )
         return None
-    return 1.0 if pi is None else _positive("pi", pi)
+    return 1.0 if pi is None else _v.positive(pi, "pi")
 
 
 def _parse_R_tilde(R_tilde: Any, n: int, nh: int) -> np.ndarray:
@@ -1324,7 +1313,7 @@ def _parse_eta_bar(eta_bar: Any) -> tuple[float, float, float]:
         raise InvalidArgumentError(
             f"eta_bar: need three positive numbers (η̄1, η̄2, η̄3), got {eta_bar!r}", "eta_bar"
         )
-    e1, e2, e3 = (_positive("eta_bar", e) for e in eta_bar)
+    e1, e2, e3 = (_v.positive(e, "eta_bar") for e in eta_bar)
     return e1, e2, e3
 
 
@@ -1460,7 +1449,7 @@ def _choose_X_bar(
         Xbar = _solve_eq8a(sub, M_bar, F, pi, phi, kappa_bar)
         from_solver = True
     else:
-        Xbar = _lmi.sym(_matrix("X_bar", X_bar, (p + sub.q2, p + sub.q2)))
+        Xbar = _lmi.sym(_v.matrix(X_bar, "X_bar", p + sub.q2, p + sub.q2, scalar_identity=True))
         from_solver = False
     lam8 = _verify_eq8a(sub, M_bar, F, pi, phi, kappa_bar, Xbar, from_solver=from_solver)
     return Xbar, lam8

@@ -24,47 +24,6 @@ from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
 __all__ = ["AffineSubsystem", "Classes", "Network"]
 
 
-def _finite(name: str, arr: np.ndarray) -> np.ndarray:
-    if not np.all(np.isfinite(arr)):
-        bad = np.argwhere(~np.isfinite(arr))[0]
-        raise InvalidArgumentError(
-            f"{name} has a NaN or infinite entry at index {tuple(int(i) for i in bad)} "
-            f"(value {arr[tuple(bad)]!r})",
-            argument=name,
-        )
-    return arr
-
-
-def _as_matrix(name: str, value: Any, rows: int | None, cols: int | None) -> np.ndarray:
-    """A 2-D float array; scalars and 1-D inputs are accepted where unambiguous."""
-    arr = _v._numeric_array(value, name)
-    if arr.ndim == 0:
-        arr = arr.reshape(1, 1)
-    elif arr.ndim == 1:
-        # A 1-D array is a column when the row count is known to match (G ∈ R^n as the
-        # paper writes it, b), otherwise a single row (C1, C2 of a scalar output).
-        if rows is not None and arr.shape[0] == rows and rows != 1:
-            arr = arr.reshape(rows, 1)
-        elif cols is not None and arr.shape[0] == cols:
-            arr = arr.reshape(1, cols)
-        else:
-            arr = arr.reshape(-1, 1)
-    elif arr.ndim != 2:
-        raise InvalidArgumentError(
-            f"{name} must be a matrix, got an array with {arr.ndim} dimensions", argument=name
-        )
-    if rows is not None and arr.shape[0] != rows:
-        raise InvalidArgumentError(
-            f"{name} has {arr.shape[0]} rows, expected {rows} (shape {arr.shape})", argument=name
-        )
-    if cols is not None and arr.shape[1] != cols:
-        raise InvalidArgumentError(
-            f"{name} has {arr.shape[1]} columns, expected {cols} (shape {arr.shape})",
-            argument=name,
-        )
-    return _finite(name, arr)
-
-
 class _SubsystemDims:
     """The dimensions of a subsystem, read off its matrices (shared with the model file)."""
 
@@ -145,7 +104,7 @@ class AffineSubsystem(_SubsystemDims):
         G: Any = None,
         b: Any = None,
     ) -> None:
-        A = _as_matrix("A", A, None, None)
+        A = _v.matrix(A, "A", None, None)
         if A.shape[0] != A.shape[1]:
             raise InvalidArgumentError(f"A must be square, got shape {A.shape}", argument="A")
         n = A.shape[0]
@@ -170,15 +129,15 @@ class AffineSubsystem(_SubsystemDims):
             if g0 == 0.0:
                 G = np.zeros((n, 1))
         self.A = A
-        self.B = _as_matrix("B", B, n, None)
-        self.C1 = _as_matrix("C1", C1, None, n)
-        self.C2 = _as_matrix("C2", C2, None, n)
+        self.B = _v.matrix(B, "B", n, None)
+        self.C1 = _v.matrix(C1, "C1", None, n)
+        self.C2 = _v.matrix(C2, "C2", None, n)
         D_arr = np.array(D, dtype=float)
         if D_arr.size == 0:
             self.D = np.zeros((n, 0))
         else:
-            self.D = _as_matrix("D", D, n, None)
-        self.G = _as_matrix("G", G, n, None)
+            self.D = _v.matrix(D, "D", n, None)
+        self.G = _v.matrix(G, "G", n, None)
         b_arr = np.array(b, dtype=float)
         if b_arr.ndim == 0:
             b_arr = np.full(n, float(b_arr)) if n == 1 else b_arr.reshape(1)
@@ -187,7 +146,7 @@ class AffineSubsystem(_SubsystemDims):
             raise InvalidArgumentError(
                 f"b has length {b_arr.shape[0]}, expected n = {n}", argument="b"
             )
-        self.b = _finite("b", b_arr)
+        self.b = _v.finite(b_arr, "b")
         for arr in (self.A, self.B, self.C1, self.C2, self.D, self.G, self.b):
             arr.setflags(write=False)
         self._key: str | None = None
@@ -462,7 +421,7 @@ class Network:
                 argument="coupling",
             )
         M.sum_duplicates()
-        _finite("coupling", M.data)
+        _v.finite(M.data, "coupling")
         M.eliminate_zeros()
         self.coupling = M
 
