@@ -17,7 +17,7 @@ about ``--cells`` cells, 9 inputs (the whole-cell shifts {-1, 0, 1}²), abstract
 Per-task costs come from a third, instrumented in-process run: each task function is
 wrapped to time it and to measure the bytes it moves by pickling (protocol 5, as Dask
 does) its arguments and its result. Arguments shared by several tasks of a stage (the
-model, the Monte Carlo plan, a closeness) are scattered to every worker once and counted
+model, the Monte Carlo plan, a closeness) reach each worker once and are counted
 apart ("shared"). No number of the run depends on the instrumentation.
 """
 

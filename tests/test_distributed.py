@@ -134,8 +134,13 @@ class _Bars:
 
 def _stages(stream: list[dict]) -> dict[str, int]:
     """Finished tasks per stage, from the keys ``ctabs-<stage>-<k>-<run>`` of a task stream
-    (each task once, also when a retry ran it again)."""
-    keys = {str(t["key"]) for t in stream if str(t["key"]).startswith("ctabs-")}
+    (each task once, also when a retry ran it again; not the shared arguments'
+    ``ctabs-shared-…``)."""
+    keys = {
+        str(t["key"])
+        for t in stream
+        if str(t["key"]).startswith("ctabs-") and not str(t["key"]).startswith("ctabs-shared-")
+    }
     out: dict[str, int] = {}
     for k in keys:
         stage = k[len("ctabs-") :].rsplit("-", 2)[0]

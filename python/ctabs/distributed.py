@@ -274,6 +274,23 @@ def check_plan(
     return out
 
 
+def _identity(x: Any) -> Any:
+    return x
+
+
+def _shared(client: Any, obj: Any, name: str) -> Any:
+    """A future holding ``obj`` for the tasks that share it: a task whose argument is
+    ``obj`` (key ``ctabs-shared-<name>``), not ``client.scatter``. Scattered data has no
+    recipe, so a worker that dies with it can leave its dependents cancelled
+    (dask/distributed#3149); a task the scheduler can run again."""
+    import warnings
+
+    with warnings.catch_warnings():
+        # a large argument (the Monte Carlo plan) is meant to travel in the task
+        warnings.filterwarnings("ignore", message=".*[Ll]arge.*")
+        return client.submit(_identity, obj, key=f"ctabs-shared-{name}", pure=False)
+
+
 def _call(fn: Callable[..., Any], errors: Any, *args: Any) -> Any:
     """``fn(*args)``, returning an exception of the types ``errors`` instead of raising
     it (a deterministic failure: retrying it would fail the same way)."""
@@ -295,11 +312,11 @@ def map_tasks(
 ) -> list[Any]:
     """``[fn(*a) for a in args]`` as tasks on ``client``, in order.
 
-    Arguments shared by several tasks (the same object) are scattered to every worker
-    once, so a worker deserializes them once and its tasks share them. Each task has the
-    key ``ctabs-<name>-<k>-<run>`` and ``retries=2``; ``bar`` counts the finished tasks.
-    With ``errors`` (exception types) a task that raises one returns it instead. Ctrl-C
-    cancels the tasks and re-raises.
+    Arguments shared by several tasks (the same object) become one task each
+    (:func:`_shared`), so a worker fetches and deserializes them once and its tasks share
+    them. Each task has the key ``ctabs-<name>-<k>-<run>`` and ``retries=2``; ``bar``
+    counts the finished tasks. With ``errors`` (exception types) a task that raises one
+    returns it instead. Ctrl-C cancels the tasks and re-raises.
     """
     dd = _require()
     if not args:
@@ -311,15 +328,15 @@ def map_tasks(
             if not isinstance(v, int | float | str | bool | type(None)):
                 obj, n = seen.get(id(v), (v, 0))
                 seen[id(v)] = (obj, n + 1)
-    scattered = {
-        key: client.scatter(obj, broadcast=True, hash=False)
-        for key, (obj, n) in seen.items()
+    shared_f = {
+        key: _shared(client, obj, f"{name}-{j}-{run}")
+        for j, (key, (obj, n)) in enumerate(seen.items())
         if n > 1
     }
     futures: list[Any] = []
     try:
         for i, a in enumerate(args):
-            call = [scattered.get(id(v), v) for v in a]
+            call = [shared_f.get(id(v), v) for v in a]
             futures.append(
                 client.submit(
                     _call, fn, errors, *call, key=f"ctabs-{name}-{i}-{run}", retries=RETRIES
@@ -330,7 +347,7 @@ def map_tasks(
             _interrupt.check()
         return list(client.gather(futures))
     except KeyboardInterrupt:
-        client.cancel(futures + list(scattered.values()), force=True)
+        client.cancel(futures + list(shared_f.values()), force=True)
         raise
 
 
@@ -341,7 +358,7 @@ def monte_carlo(client: Any, plan: Any, bar: Any) -> Any:
 
     dd = _require()
     run = uuid.uuid4().hex[:12]
-    plan_f = client.scatter(plan, broadcast=True, hash=False)
+    plan_f = _shared(client, plan, f"mc-{run}")
     futures: list[Any] = []
     try:
         futures = [
