@@ -150,8 +150,7 @@ def value_iteration(
         of the max.
     """
     args = _args(structure)
-    if isinstance(horizon, bool) or not isinstance(horizon, int | np.integer) or horizon < 0:
-        raise InvalidArgumentError(f"horizon: need an int >= 0, got {horizon!r}", "horizon")
+    horizon = _v.horizon(horizon)
     kept = _v.choice(keep, "keep", KEEP)
     n_states = int(structure.grid.n_cells) + 1
     s = _v.mask(safe, "safe", n_states, sink=n_states - 1)

@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ctabs import _core
+from ctabs import _validation as _v
 from ctabs._validation import _numeric_array
 from ctabs.exceptions import InvalidArgumentError
 from ctabs.grid import Grid, as_matrix, as_vector
@@ -130,10 +131,7 @@ def build_affine_mdp(
     U = as_matrix(U, "inputs", m)
     cv = np.zeros(dim) if c is None else as_vector(c, "c", dim)
     sigma, cov = _noise(noise_std, R_tilde, dim)
-    if isinstance(cutoff, bool) or not isinstance(cutoff, int | float | np.floating | np.integer):
-        raise InvalidArgumentError(f"cutoff: need a number in [0, 1), got {cutoff!r}", "cutoff")
-    if not 0.0 <= float(cutoff) < 1.0:
-        raise InvalidArgumentError(f"cutoff: {cutoff!r} is outside [0, 1)", "cutoff")
+    cutoff = _v.real(cutoff, "cutoff", lo=0.0, hi=1.0, hi_open=True)
     limit = _memory_limit(memory_limit)
     if cov is not None:
         out = _core.build_affine_correlated_kernel(

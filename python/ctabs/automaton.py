@@ -662,9 +662,7 @@ def robust_labels(
         raise InvalidArgumentError(
             f"dfa: need a ctabs.automaton.DFA, got {type(dfa).__name__}", "dfa"
         )
-    e = float(eps)
-    if not np.isfinite(e) or e < 0:
-        raise InvalidArgumentError(f"eps: need a finite number >= 0, got {eps!r}", "eps")
+    e = _v.real(eps, "eps", lo=0.0)
     y = np.asarray(outputs, dtype=np.float64)
     if y.ndim != 2 or (dfa.output_dim is not None and y.shape[1] != dfa.output_dim):
         raise InvalidArgumentError(

@@ -52,17 +52,9 @@ def _memory_limit(memory_limit: object) -> int:
     """``memory_limit`` validated as a positive int of bytes; None -> the default."""
     if memory_limit is None:
         return default_memory_limit()
-    if isinstance(memory_limit, bool) or not isinstance(memory_limit, int | np.integer):
-        raise InvalidArgumentError(
-            f"memory_limit: need an int (bytes), got {memory_limit!r}", "memory_limit"
-        )
-    if memory_limit <= 0:
-        raise InvalidArgumentError(
-            f"memory_limit: need a positive number of bytes, got {memory_limit}",
-            "memory_limit",
-        )
+    limit = _v.integer(memory_limit, "memory_limit", minimum=1, maximum=None)
     # the core counts bytes in 64 bits; a larger limit is no limit
-    return min(int(memory_limit), 2**64 - 1)
+    return min(limit, 2**64 - 1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -838,11 +830,7 @@ def build_mdp(
         if Wa.ndim == 1 and Dt.shape[1] == 1:
             Wa = Wa[:, None]
         W = as_matrix(Wa, "w_points", Dt.shape[1])
-    if isinstance(cutoff, bool) or not isinstance(cutoff, int | float | np.floating | np.integer):
-        raise InvalidArgumentError(f"cutoff: need a number in [0, 1), got {cutoff!r}", "cutoff")
-    cut = float(cutoff)
-    if not (0.0 <= cut < 1.0):
-        raise InvalidArgumentError(f"cutoff: {cut!r} is outside [0, 1)", "cutoff")
+    cut = _v.real(cutoff, "cutoff", lo=0.0, hi=1.0, hi_open=True)
     limit = _memory_limit(memory_limit)
     if not isinstance(materialize, bool | np.bool_):
         raise InvalidArgumentError(

@@ -125,7 +125,7 @@ class AffineSubsystem(_SubsystemDims):
             try:
                 g0: float | None = float(G)
             except (TypeError, ValueError):
-                g0 = None  # not a number: _as_matrix names G below
+                g0 = None  # not a number: _validation.matrix names G below
             if g0 == 0.0:
                 G = np.zeros((n, 1))
         self.A = A
