@@ -21,12 +21,13 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, Protocol, overload
 
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
 
+from ctabs.boxes import Box
 from ctabs.exceptions import InvalidArgumentError
 
 __all__ = [
@@ -47,7 +48,7 @@ __all__ = [
     "abstract_successor",
     "concrete_inputs",
     "exact_discretization",
-    "in_box",
+    "as_box",
     "make_monitor",
     "make_stepper",
     "mm",
@@ -62,9 +63,17 @@ def mm(x: np.ndarray, A: np.ndarray) -> np.ndarray:
     return (x.reshape(-1, x.shape[-1]) @ A.T).reshape(*lead, A.shape[0])
 
 
-def in_box(y: np.ndarray, box: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    """All coordinates of all subsystems in the box: (paths, N_g, q) -> (paths, N_g)."""
-    return np.all((y >= box[0]) & (y <= box[1]), axis=-1)
+@overload
+def as_box(box: Box | tuple[np.ndarray, np.ndarray]) -> Box: ...
+@overload
+def as_box(box: None) -> None: ...
+def as_box(box: Box | tuple[np.ndarray, np.ndarray] | None) -> Box | None:
+    """A GroupSpec's box (a ``(lower, upper)`` pair or a Box; the deflated ones may be
+    empty) as a Box, once per run."""
+    if box is None or isinstance(box, Box):
+        return box
+    lower, upper = box
+    return Box(lower, upper)
 
 
 @dataclass(frozen=True, eq=False)
@@ -579,6 +588,10 @@ class BoxMonitor:
     def __init__(self, groups: Sequence[Any], n_paths: int, reach: bool) -> None:
         self.groups = list(groups)
         self.reach = reach
+        self.safe = [as_box(grp.safe) for grp in self.groups]
+        self.target = [as_box(grp.target) for grp in self.groups]
+        self.safe_abs = [as_box(grp.safe_abs) for grp in self.groups]
+        self.target_abs = [as_box(grp.target_abs) for grp in self.groups]
         shapes = [(n_paths, len(grp.members)) for grp in self.groups]
         self.sampled = [np.zeros(s, dtype=np.int8) for s in shapes]
         self.fine = [np.zeros(s, dtype=np.int8) for s in shapes]
@@ -586,18 +599,18 @@ class BoxMonitor:
         self.n_paths = n_paths
 
     def abstract(self, g: int, y_hat: np.ndarray, inside: np.ndarray) -> None:
-        grp = self.groups[g]
+        safe_abs, target_abs = self.safe_abs[g], self.target_abs[g]
         reached = None
-        if self.reach and grp.target_abs is not None:
-            reached = in_box(y_hat, grp.target_abs) & inside
-        _advance(self.abstract_run[g], in_box(y_hat, grp.safe_abs) & inside, reached)
+        if self.reach and target_abs is not None:
+            reached = target_abs.contains(y_hat) & inside
+        _advance(self.abstract_run[g], safe_abs.contains(y_hat) & inside, reached)
 
     def _concrete(self, runs: list[np.ndarray], y: Sequence[np.ndarray]) -> None:
-        for g, grp in enumerate(self.groups):
+        for g, (safe, target) in enumerate(zip(self.safe, self.target, strict=True)):
             reached = None
-            if self.reach and grp.target is not None:
-                reached = in_box(y[g], grp.target)
-            _advance(runs[g], in_box(y[g], grp.safe), reached)
+            if self.reach and target is not None:
+                reached = target.contains(y[g])
+            _advance(runs[g], safe.contains(y[g]), reached)
 
     def sample(self, k: int, y: Sequence[np.ndarray]) -> None:
         self._concrete(self.sampled, y)
@@ -756,6 +769,7 @@ class Recorder:
         self.distance = np.zeros((Np, T + 1))
         self.distance_inf = np.zeros((Np, T + 1))
         self.in_X = np.ones(Np, dtype=bool)
+        self.X = [as_box(grp.X) for grp in self.groups]
         self.abs_sink = np.zeros(Np, dtype=bool)
         rep = self.groups[rep_g].subsystem
         self.rec_xi = np.zeros((self.n_rec, T * substeps + 1, rep.A.shape[0]))
@@ -784,12 +798,12 @@ class Recorder:
         Np = self.n_paths
         dist2 = np.zeros(Np)
         dinf = np.zeros(Np)
-        for g, grp in enumerate(self.groups):
+        for g, X in enumerate(self.X):
             diff = y[g] - y_hat[g]
             dist2 += np.einsum("ijk,ijk->i", diff, diff)
             if diff.size:
                 dinf = np.maximum(dinf, np.abs(diff).reshape(Np, -1).max(axis=1))
-            self.in_X &= np.all(in_box(xi[g], grp.X), axis=1)
+            self.in_X &= np.all(X.contains(xi[g]), axis=1)
         self.distance[:, k] = np.sqrt(dist2)
         self.distance_inf[:, k] = dinf
         self.rec_xh[:, k] = xh[self.rep_g][: self.n_rec, self.rep_local]
