@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import brentq
 
+from ctabs import _validation as _v
 from ctabs import exact
 from ctabs.composition import NetworkCertificate, compose
 from ctabs.exact import ErrorLaw
@@ -73,12 +74,10 @@ def _bound(
 
 
 def _args(eps: Any, horizon: Any, nu_hat_sup: Any, V0: Any) -> tuple[float, int, float, float]:
-    from ctabs import _validation as v
-
-    e = v.positive(eps, "eps")
-    h = v.horizon(horizon)
-    nu = v.positive(nu_hat_sup, "nu_hat_sup", allow_zero=True)
-    v0 = v.positive(V0, "V0", allow_zero=True)
+    e = _v.positive(eps, "eps")
+    h = _v.horizon(horizon)
+    nu = _v.positive(nu_hat_sup, "nu_hat_sup", allow_zero=True)
+    v0 = _v.positive(V0, "V0", allow_zero=True)
     return e, h, nu, v0
 
 
@@ -168,10 +167,7 @@ class Closeness:
         law_n = self.law.n
         if self._e0_raw is None:
             return np.zeros(law_n)
-        try:
-            e = np.asarray(self._e0_raw, dtype=float).reshape(-1)
-        except (TypeError, ValueError) as exc:
-            raise InvalidArgumentError(f"e0 must be an array of numbers: {exc}", "e0") from exc
+        e = _v._numeric_array(self._e0_raw, "e0").reshape(-1)
         if e.size != law_n or not np.all(np.isfinite(e)):
             raise InvalidArgumentError(
                 f"e0 must be the stacked initial error ξ(0) − Pξ̂(0) with Σn_i = {law_n} finite "

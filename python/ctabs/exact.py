@@ -46,6 +46,7 @@ import scipy.sparse as sp
 from scipy import special
 
 from ctabs import _lmi
+from ctabs import _validation as _v
 from ctabs.exceptions import ConditionError, InvalidArgumentError, SolverError
 from ctabs.modes import mode_of
 from ctabs.systems import Classes
@@ -531,10 +532,7 @@ def discrete_certificate(law: ErrorLaw) -> DiscreteCertificate:
 
 
 def _per_subsystem(name: str, value: Any, N: int) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=float).reshape(-1)
-    except (TypeError, ValueError) as exc:
-        raise InvalidArgumentError(f"{name} must be a number or an array: {exc}", name) from exc
+    arr = _v._numeric_array(value, name).reshape(-1)
     if arr.size == 1:
         arr = np.full(N, float(arr[0]))
     if arr.size != N:
@@ -552,10 +550,7 @@ def _stacked(name: str, value: Any, law: ErrorLaw, default: np.ndarray) -> np.nd
     n = law.n_hat
     if value is None:
         return default
-    try:
-        arr = np.asarray(value, dtype=float).reshape(-1)
-    except (TypeError, ValueError) as exc:
-        raise InvalidArgumentError(f"{name} must be an array of numbers: {exc}", name) from exc
+    arr = _v._numeric_array(value, name).reshape(-1)
     dims = np.diff(law.abstract_off)
     if arr.size != n:
         if dims.size and np.all(dims == arr.size):
