@@ -230,6 +230,78 @@ pub struct Plan {
     /// into the class array (index offsets and the class' row origin folded in).
     choice_class: Vec<usize>,
     choice_base: Vec<isize>,
+    /// Set when the inputs form a box on the lattice: the max runs as a separable filter.
+    sep: Option<SepMax>,
+    /// `false` forces the per-input max even for a box (benches and tests compare both).
+    use_sep: bool,
+}
+
+/// Inputs whose whole-cell offsets form a product set S_0 × … × S_{d−1} (one class, no
+/// internal inputs, duplicates allowed): the max over inputs of the class array C is a
+/// max over S_{d−1}, then S_{d−2}, …, then S_0 (a max over a product is the iterated
+/// max). Offsets are stored relative to the class' row origin, i.e. as indices into C.
+#[derive(Clone, Debug)]
+struct SepMax {
+    /// Per axis: the distinct offsets, ascending.
+    sets: Vec<Vec<usize>>,
+    /// Per choice (index order): its offset on axis 0 and its flat offset on the others
+    /// inside one axis-0 plane of C.
+    ch0: Vec<usize>,
+    ch_rest: Vec<usize>,
+}
+
+/// The box test of `SepMax`: 2-D and up (a 1-D box gains nothing: its one axis is the
+/// streamed axis, maxed per input anyway), no internal inputs, one class, and the
+/// distinct offset tuples are exactly the product of the per-axis offset sets.
+fn sep_max(
+    ops: &[Vec<AxisOp>],
+    classes: &[Vec<usize>],
+    ch_op: &[(usize, isize)],
+    d: usize,
+    n_u: usize,
+    n_w: usize,
+) -> Option<SepMax> {
+    if d < 2 || n_w != 1 || classes.len() != 1 {
+        return None;
+    }
+    let key = &classes[0];
+    let mut offs = vec![0usize; n_u * d];
+    let mut sets: Vec<Vec<usize>> = vec![Vec::new(); d];
+    for u in 0..n_u {
+        for j in 0..d {
+            let op = &ops[j][key[j]];
+            let o = ch_op[u * d + j].1 - op.row0;
+            if o < 0 || o as usize >= op.n_rows {
+                return None;
+            }
+            offs[u * d + j] = o as usize;
+            sets[j].push(o as usize);
+        }
+    }
+    for st in sets.iter_mut() {
+        st.sort_unstable();
+        st.dedup();
+    }
+    let mut tuples: Vec<&[usize]> = offs.chunks(d).collect();
+    tuples.sort_unstable();
+    tuples.dedup();
+    let product = sets
+        .iter()
+        .try_fold(1usize, |acc, st| acc.checked_mul(st.len()))?;
+    // the distinct tuples are a subset of the product; equal counts make them all of it
+    if tuples.len() != product {
+        return None;
+    }
+    // flat strides of C inside one axis-0 plane (axes 1 ..= d-1, extended rows)
+    let mut stride = vec![1usize; d];
+    for j in (1..d - 1).rev() {
+        stride[j] = stride[j + 1] * ops[j + 1][key[j + 1]].n_rows;
+    }
+    let ch0 = (0..n_u).map(|u| offs[u * d]).collect();
+    let ch_rest = (0..n_u)
+        .map(|u| (1..d).map(|j| offs[u * d + j] * stride[j]).sum())
+        .collect();
+    Some(SepMax { sets, ch0, ch_rest })
 }
 
 fn shape_len(shape: &[usize]) -> usize {
@@ -383,6 +455,7 @@ impl Plan {
             choice_class.push(cl);
             choice_base.push(base);
         }
+        let sep = sep_max(&ops, &classes, &ch_op, d, n_u, n_w);
         Ok(Plan {
             axes,
             n_u,
@@ -391,7 +464,21 @@ impl Plan {
             classes,
             choice_class,
             choice_base,
+            sep,
+            use_sep: true,
         })
+    }
+
+    /// Whether the max over inputs runs as the separable filter (inputs form a box).
+    pub fn separable_max(&self) -> bool {
+        self.sep.is_some() && self.use_sep
+    }
+
+    /// Turns the separable max off (or back on): the per-input max gives bit-identical
+    /// values and policies, so this only changes speed and memory (benches, tests).
+    #[doc(hidden)]
+    pub fn set_separable_max(&mut self, on: bool) {
+        self.use_sep = on;
     }
 
     pub fn n_cells(&self) -> usize {
@@ -424,6 +511,9 @@ impl Plan {
 
     /// Working memory of `run` in bytes, outputs excluded.
     pub fn working_bytes(&self) -> u64 {
+        if self.separable_max() {
+            return self.sep_chunks().1 as u64 * self.sep_scratch_len() as u64 * 8;
+        }
         let d = self.axes.len();
         let mut total = 0u64;
         for cl in 0..self.classes.len() {
@@ -500,10 +590,23 @@ impl Plan {
         let d = self.axes.len();
         let counts: Vec<usize> = self.axes.iter().map(|a| a.count).collect();
         let what = "the structured engine's buffers";
-        let mut class_arrays: Vec<Vec<f64>> = (0..self.classes.len())
+        let sep = self.sep.as_ref().filter(|_| self.use_sep);
+        let mut sep_scratch: Vec<SepScratch> = match sep {
+            Some(_) => (0..self.sep_chunks().1)
+                .map(|_| self.sep_scratch())
+                .collect::<CoreResult<_>>()?,
+            None => Vec::new(),
+        };
+        let n_arrays = if sep.is_some() { 0 } else { self.classes.len() };
+        let mut class_arrays: Vec<Vec<f64>> = (0..n_arrays)
             .map(|cl| try_filled(shape_len(&self.class_shape(cl)), 0.0, what))
             .collect::<CoreResult<_>>()?;
-        let mut bufs: Vec<Vec<f64>> = (0..d.saturating_sub(1))
+        let n_bufs = if sep.is_some() {
+            0
+        } else {
+            d.saturating_sub(1)
+        };
+        let mut bufs: Vec<Vec<f64>> = (0..n_bufs)
             .map(|level| {
                 let m = (0..self.classes.len())
                     .map(|cl| shape_len(&self.level_shape(cl, level)))
@@ -554,6 +657,11 @@ impl Plan {
                 }
             };
             let v_grid = &next[..n_cells];
+            if let Some(sp) = sep {
+                let pol_k = &mut policy[k * n_states..(k + 1) * n_states];
+                self.step_sep(sp, v_grid, safe, target, cur, pol_k, &mut sep_scratch);
+                continue;
+            }
             // partial convolutions, depth-first over the sorted classes
             let mut prev: Option<&Vec<usize>> = None;
             for cl in 0..self.classes.len() {
@@ -603,6 +711,276 @@ impl Plan {
             values.copy_from_slice(last);
         }
         Ok(())
+    }
+
+    /// Axis-0 planes per work chunk and the number of chunks of the separable step. A
+    /// chunk recomputes (stencil width + window − 2) planes at its lower edge, so chunks
+    /// stay at least 8× that long; a few per thread balance a shared machine.
+    fn sep_chunks(&self) -> (usize, usize) {
+        let op0 = &self.ops[0][self.classes[0][0]];
+        let n0 = self.axes[0].count;
+        let halo = op0.w + (op0.n_rows - n0);
+        let want = 2 * rayon::current_num_threads().max(1);
+        let n_chunks = (n0 / (8 * halo.max(1))).clamp(1, want);
+        let ppc = n0.div_ceil(n_chunks);
+        (ppc, n0.div_ceil(ppc))
+    }
+
+    /// Plane sizes of the separable step: grid plane P (axes 1 ..), extended plane PB
+    /// (class rows on axes 1 ..), its axis-0 stencil width and window ring length.
+    fn sep_sizes(&self) -> (usize, usize, usize, usize) {
+        let key = &self.classes[0];
+        let d = self.axes.len();
+        let p: usize = (1..d).map(|j| self.axes[j].count).product();
+        let pb: usize = (1..d).map(|j| self.ops[j][key[j]].n_rows).product();
+        let op0 = &self.ops[0][key[0]];
+        (p, pb, op0.w.max(1), op0.n_rows - self.axes[0].count + 1)
+    }
+
+    fn sep_scratch_len(&self) -> usize {
+        let (p, pb, w0, ring) = self.sep_sizes();
+        let l = self.axes[self.axes.len() - 1].count;
+        let vh = self.sep.as_ref().map_or(0, |sp| {
+            sp.sets.iter().map(|st| st.len() + 1).max().unwrap_or(0) * pb
+        });
+        w0 * pb + ring * pb + ring * p + 2 * pb + vh + p + 2 * l
+    }
+
+    fn sep_scratch(&self) -> CoreResult<SepScratch> {
+        let (p, pb, w0, ring) = self.sep_sizes();
+        let l = self.axes[self.axes.len() - 1].count;
+        let what = "the structured engine's buffers";
+        Ok(SepScratch {
+            b1: try_filled(w0 * pb, 0.0, what)?,
+            c: try_filled(ring * pb, 0.0, what)?,
+            y: try_filled(ring * p, 0.0, what)?,
+            ta: try_filled(pb, 0.0, what)?,
+            tb: try_filled(pb, 0.0, what)?,
+            vh: Vec::new(),
+            best: try_filled(p, 0.0, what)?,
+            thr: try_filled(l, 0.0, what)?,
+            idx: try_filled(l, 0.0, what)?,
+        })
+    }
+
+    /// One Bellman step through the separable max (inputs form a box, see `SepMax`).
+    ///
+    /// ORDER. Q_u(x) = C(x + u), C = K ∗ V the complete separable convolution (all axes).
+    /// The max must come after all of it: a max along one axis does not commute with a
+    /// convolution along another (Σ_t k_t max_u f ≥ max_u Σ_t k_t f, strictly in general).
+    /// Once C is complete, max_{u ∈ S_0×…×S_{d−1}} C(x + u) = max_{u_0} max_{u_1} … C(x + u)
+    /// (a max over a product set is the iterated max), so per axis-0 plane p:
+    ///   B(q)  = V plane q convolved along axes d−1 … 1          (the engine's first passes)
+    ///   C(p)  = Σ_t k0_t(p) · B(p + base + t)                     (the axis-0 pass)
+    ///   Y(p)  = C(p) maxed along axes d−1 … 1 over S_{d−1} … S_1 (in-plane, `max_pass`)
+    ///   best(x_0) = max over o ∈ S_0 of Y(x_0 + o)
+    /// streamed in increasing p with rings of the last w_0 B planes and the last window of
+    /// C and Y planes, so a chunk reads V and writes values and policy once; the rest stays
+    /// in per-thread buffers. C has the same bits as the per-input engine's class array
+    /// (same operators, same order of the sums, `pass_impl`), and best is the max of the
+    /// same finite set of numbers ≥ +0.0, so best is bit-identical too.
+    ///
+    /// TIE RULE, exactly: the policy is the smallest input index u with
+    /// C(x + u) ≥ best − TIE_TOL. A separable max cannot carry that index (the threshold
+    /// depends on the global best), so it is recovered per line by scanning the inputs in
+    /// index order against the C ring and stopping when every lane is resolved; unsafe and
+    /// target lanes start resolved. Some u attains best, so every lane is resolved.
+    #[allow(clippy::too_many_arguments)]
+    fn step_sep<P: PolicyInt>(
+        &self,
+        sp: &SepMax,
+        v_grid: &[f64],
+        safe: &[bool],
+        target: Option<&[bool]>,
+        cur: &mut [f64],
+        pol: &mut [P],
+        scratch: &mut [SepScratch],
+    ) {
+        let n_cells = self.n_cells();
+        let (p, ..) = self.sep_sizes();
+        let (ppc, _) = self.sep_chunks();
+        cur[n_cells] = 0.0;
+        pol[n_cells] = P::default();
+        cur[..n_cells]
+            .par_chunks_mut(ppc * p)
+            .zip(pol[..n_cells].par_chunks_mut(ppc * p))
+            .zip(scratch.par_iter_mut())
+            .enumerate()
+            .for_each(|(ci, ((vals, pols), sc))| {
+                let x_lo = ci * ppc;
+                let x_hi = x_lo + vals.len() / p;
+                self.sep_chunk(sp, v_grid, safe, target, x_lo, x_hi, vals, pols, sc);
+            });
+    }
+
+    /// Output planes x_lo .. x_hi of `step_sep` on the calling thread.
+    #[allow(clippy::too_many_arguments)]
+    fn sep_chunk<P: PolicyInt>(
+        &self,
+        sp: &SepMax,
+        v_grid: &[f64],
+        safe: &[bool],
+        target: Option<&[bool]>,
+        x_lo: usize,
+        x_hi: usize,
+        vals: &mut [f64],
+        pols: &mut [P],
+        sc: &mut SepScratch,
+    ) {
+        let d = self.axes.len();
+        let key = &self.classes[0];
+        let (p, pb, wr, ring) = self.sep_sizes();
+        let n: Vec<usize> = self.axes.iter().map(|a| a.count).collect();
+        let r: Vec<usize> = (0..d).map(|j| self.ops[j][key[j]].n_rows).collect();
+        let op0 = &self.ops[0][key[0]];
+        let (n0, nr0, w0) = (n[0], r[0], op0.w);
+        let base0 = op0.row0 + op0.c;
+        let l = n[d - 1];
+        // in-plane shapes before each conv step (axes d−1 … 1 turn n_j into r_j) and
+        // before each max step (r_j back into n_j)
+        let mut conv_shapes = vec![n[1..].to_vec()];
+        let mut max_shapes = vec![r[1..].to_vec()];
+        for j in (1..d).rev() {
+            let mut sh = conv_shapes.last().unwrap().clone();
+            sh[j - 1] = r[j];
+            conv_shapes.push(sh);
+            let mut sh = max_shapes.last().unwrap().clone();
+            sh[j - 1] = n[j];
+            max_shapes.push(sh);
+        }
+        let mut stride_c = vec![1usize; d];
+        for j in (1..d - 1).rev() {
+            stride_c[j] = stride_c[j + 1] * r[j + 1];
+        }
+        let SepScratch {
+            b1,
+            c,
+            y,
+            ta,
+            tb,
+            vh,
+            best,
+            thr,
+            idx,
+        } = sc;
+        let m = d - 1;
+        let mut next_q = (x_lo as isize + base0).max(0) as usize;
+        for pl in x_lo..x_hi + ring - 1 {
+            if w0 > 0 {
+                let q_hi = (pl as isize + base0 + w0 as isize - 1).min(n0 as isize - 1);
+                while next_q as isize <= q_hi {
+                    let q = next_q;
+                    let dst = &mut b1[(q % wr) * pb..(q % wr + 1) * pb];
+                    chain(
+                        m,
+                        &v_grid[q * p..(q + 1) * p],
+                        dst,
+                        ta,
+                        tb,
+                        |k| shape_len(&conv_shapes[k + 1]),
+                        |k, src, out| {
+                            let j = d - 1 - k;
+                            pass_serial(&self.ops[j][key[j]], src, &conv_shapes[k], j - 1, out)
+                        },
+                    );
+                    next_q += 1;
+                }
+            }
+            let mut taps: Vec<(f64, &[f64])> = Vec::with_capacity(w0);
+            for t in 0..w0 {
+                let q = pl as isize + base0 + t as isize;
+                if q < 0 || q >= n0 as isize {
+                    continue;
+                }
+                let cf = op0.coef[t * nr0 + pl];
+                if cf == 0.0 {
+                    continue;
+                }
+                let q = q as usize % wr;
+                taps.push((cf, &b1[q * pb..(q + 1) * pb]));
+            }
+            let cs = pl % ring;
+            simd::conv(&mut c[cs * pb..(cs + 1) * pb], &taps);
+            chain(
+                m,
+                &c[cs * pb..(cs + 1) * pb],
+                &mut y[cs * p..(cs + 1) * p],
+                ta,
+                tb,
+                |k| shape_len(&max_shapes[k + 1]),
+                |k, src, out| {
+                    let j = d - 1 - k;
+                    max_pass(&sp.sets[j], src, &max_shapes[k], j - 1, n[j], out, vh)
+                },
+            );
+            if pl + 1 < x_lo + ring {
+                continue;
+            }
+            // output plane x: Y and C planes x .. x + ring are in the rings
+            let x = pl + 1 - ring;
+            let slot = |o: usize| (x + o) % ring;
+            let s0 = &sp.sets[0];
+            best.copy_from_slice(&y[slot(s0[0]) * p..(slot(s0[0]) + 1) * p]);
+            for &o in &s0[1..] {
+                simd::vmax(best, &y[slot(o) * p..(slot(o) + 1) * p]);
+            }
+            let unset = self.n_u as f64;
+            for line in 0..p / l {
+                let f = x * p + line * l;
+                let mut rem = line;
+                let mut line_c = 0;
+                for j in (1..d - 1).rev() {
+                    line_c += (rem % n[j]) * stride_c[j];
+                    rem /= n[j];
+                }
+                let bl = &best[line * l..(line + 1) * l];
+                let sf = &safe[f..f + l];
+                for (t, &b) in thr.iter_mut().zip(bl) {
+                    *t = b - TIE_TOL;
+                }
+                // closed lanes (unsafe or target) start resolved at index 0, their output
+                let mut remaining = 0usize;
+                match target {
+                    Some(t) => {
+                        for ((ix, &s), &g) in idx.iter_mut().zip(sf).zip(&t[f..f + l]) {
+                            let open = s & !g;
+                            *ix = if open { unset } else { 0.0 };
+                            remaining += open as usize;
+                        }
+                    }
+                    None => {
+                        for (ix, &s) in idx.iter_mut().zip(sf) {
+                            *ix = if s { unset } else { 0.0 };
+                            remaining += s as usize;
+                        }
+                    }
+                }
+                let mut remaining = remaining as f64;
+                if remaining > 0.0 {
+                    for u in 0..self.n_u {
+                        let st = slot(sp.ch0[u]) * pb + line_c + sp.ch_rest[u];
+                        remaining -=
+                            simd::tie_first_count(idx, thr, &c[st..st + l], u as f64, unset);
+                        if remaining <= 0.0 {
+                            break;
+                        }
+                    }
+                }
+                let o = f - x_lo * p;
+                // clamped like the sparse engine (sums of kept entries may exceed 1 by an ulp)
+                for ((v, &b), &s) in vals[o..o + l].iter_mut().zip(bl).zip(sf) {
+                    *v = if s { b.clamp(0.0, 1.0) } else { 0.0 };
+                }
+                if let Some(t) = target {
+                    for (v, &g) in vals[o..o + l].iter_mut().zip(&t[f..f + l]) {
+                        *v = if g { 1.0 } else { *v };
+                    }
+                }
+                for (pu, &ix) in pols[o..o + l].iter_mut().zip(idx.iter()) {
+                    *pu = P::from_usize(ix as usize);
+                }
+            }
+        }
     }
 
     /// Max over inputs of min over internal inputs, TIE RULE, masks; writes one step.
@@ -726,6 +1104,56 @@ impl Plan {
     }
 }
 
+/// Per-chunk buffers of the separable step (see `Plan::step_sep`).
+struct SepScratch {
+    /// Ring of the last w_0 planes convolved along axes 1 …
+    b1: Vec<f64>,
+    /// Rings of the complete convolution C and of its in-plane max Y, one window long.
+    c: Vec<f64>,
+    y: Vec<f64>,
+    /// Ping-pong planes of the in-plane passes, van Herk rows, one plane of best, one
+    /// line of thresholds and chosen indices.
+    ta: Vec<f64>,
+    tb: Vec<f64>,
+    vh: Vec<f64>,
+    best: Vec<f64>,
+    thr: Vec<f64>,
+    idx: Vec<f64>,
+}
+
+/// Runs steps k = 0 .. m of `f(k, input, output)` from `src` to `dst` through the
+/// ping-pong buffers; `out_len(k)` is the length step k writes.
+fn chain(
+    m: usize,
+    src: &[f64],
+    dst: &mut [f64],
+    ta: &mut Vec<f64>,
+    tb: &mut Vec<f64>,
+    out_len: impl Fn(usize) -> usize,
+    mut f: impl FnMut(usize, &[f64], &mut [f64]),
+) {
+    if m == 0 {
+        dst.copy_from_slice(src);
+        return;
+    }
+    let (mut a, mut b) = (ta, tb);
+    for k in 0..m {
+        let last = k + 1 == m;
+        if k == 0 {
+            if last {
+                f(0, src, dst);
+            } else {
+                f(0, src, &mut a[..out_len(0)]);
+            }
+        } else if last {
+            f(k, &a[..out_len(k - 1)], dst);
+        } else {
+            f(k, &a[..out_len(k - 1)], &mut b[..out_len(k)]);
+            std::mem::swap(&mut a, &mut b);
+        }
+    }
+}
+
 struct SyncPtr(*mut f64);
 // SAFETY: the pointer is only written through disjoint per-work-item ranges (the SAFETY
 // comments at each use), and the buffer outlives the parallel loop that shares it.
@@ -736,6 +1164,19 @@ unsafe impl Send for SyncPtr {}
 /// One 1-D pass along axis `a`: `in_shape[a]` is the grid's count on that axis, the output
 /// has `op.n_rows` there; zero outside the grid (the sink's value).
 fn pass(op: &AxisOp, input: &[f64], in_shape: &[usize], a: usize, out: &mut [f64]) {
+    pass_impl(op, input, in_shape, a, out, true)
+}
+
+/// `pass` on the calling thread (the separable path runs one per worker).
+fn pass_serial(op: &AxisOp, input: &[f64], in_shape: &[usize], a: usize, out: &mut [f64]) {
+    pass_impl(op, input, in_shape, a, out, false)
+}
+
+/// Every output entry is Σ_t coef·input over the in-grid taps in increasing t, summed from
+/// 0.0 with separate multiply and add (taps with coefficient 0 or outside the grid add
+/// +0.0, which leaves a sum ≥ +0.0 unchanged): the same bits whether `par` or not, and the
+/// same as the kernel's row sums up to summation order.
+fn pass_impl(op: &AxisOp, input: &[f64], in_shape: &[usize], a: usize, out: &mut [f64], par: bool) {
     let d = in_shape.len();
     let n_in = in_shape[a] as isize;
     let nr = op.n_rows;
@@ -749,55 +1190,74 @@ fn pass(op: &AxisOp, input: &[f64], in_shape: &[usize], a: usize, out: &mut [f64
         return;
     }
     let base = op.row0 + op.c;
+    let ptr = SyncPtr(out.as_mut_ptr());
+    let ptr = &ptr;
     if a == d - 1 {
         // Work items are (line, block of rows), so a single long line (1-D grids) is
         // split across threads too.
         const BLK: usize = 4096;
         let n_in_u = n_in as usize;
         let nblk = nr.div_ceil(BLK);
-        let ptr = SyncPtr(out.as_mut_ptr());
-        let ptr = &ptr;
-        (0..outer * nblk)
-            .into_par_iter()
-            .with_min_len(16)
-            .for_each(|it| {
-                let o = it / nblk;
-                let b0 = (it % nblk) * BLK;
-                let b1 = (b0 + BLK).min(nr);
-                // SAFETY: work item (o, block) alone writes out[o, b0..b1].
-                let oline =
-                    unsafe { std::slice::from_raw_parts_mut(ptr.0.add(o * nr + b0), b1 - b0) };
-                let iline = &input[o * n_in_u..(o + 1) * n_in_u];
-                oline.fill(0.0);
+        let body = |it: usize| {
+            let o = it / nblk;
+            let b0 = (it % nblk) * BLK;
+            let b1 = (b0 + BLK).min(nr);
+            // SAFETY: work item (o, block) alone writes out[o, b0..b1].
+            let oline = unsafe { std::slice::from_raw_parts_mut(ptr.0.add(o * nr + b0), b1 - b0) };
+            let iline = &input[o * n_in_u..(o + 1) * n_in_u];
+            // rows whose taps all lie in the grid: one register-blocked sweep
+            let w = op.w as isize;
+            let i_lo = (-base).clamp(b0 as isize, b1 as isize) as usize;
+            let i_hi = (n_in - base - w + 1).clamp(i_lo as isize, b1 as isize) as usize;
+            let edge = |r: usize| {
+                let mut acc = 0.0;
                 for t in 0..op.w {
-                    let off = base + t as isize;
-                    let r_lo = (-off).max(b0 as isize);
-                    let r_hi = (b1 as isize).min(n_in - off);
-                    if r_hi <= r_lo {
-                        continue;
+                    let col = r as isize + base + t as isize;
+                    if col >= 0 && col < n_in {
+                        acc += op.coef[t * nr + r] * iline[col as usize];
                     }
-                    let (r_lo, r_hi) = (r_lo as usize, r_hi as usize);
-                    let cf = &op.coef[t * nr + r_lo..t * nr + r_hi];
-                    let s0 = (r_lo as isize + off) as usize;
-                    let src = &iline[s0..s0 + (r_hi - r_lo)];
-                    simd::axpy_v(&mut oline[r_lo - b0..r_hi - b0], cf, src);
                 }
-            });
+                acc
+            };
+            for r in b0..i_lo {
+                oline[r - b0] = edge(r);
+            }
+            if i_hi > i_lo {
+                let s0 = (i_lo as isize + base) as usize;
+                simd::conv_v(
+                    &mut oline[i_lo - b0..i_hi - b0],
+                    &op.coef[i_lo..],
+                    nr,
+                    &iline[s0..],
+                    op.w,
+                );
+            }
+            for r in i_hi.max(i_lo)..b1 {
+                oline[r - b0] = edge(r);
+            }
+        };
+        if par {
+            (0..outer * nblk)
+                .into_par_iter()
+                .with_min_len(16)
+                .for_each(body);
+        } else {
+            (0..outer * nblk).for_each(body);
+        }
     } else {
         const BLK: usize = 1024;
         let nblk = inner.div_ceil(BLK);
-        let ptr = SyncPtr(out.as_mut_ptr());
-        let ptr = &ptr;
-        (0..outer * nblk).into_par_iter().for_each(|it| {
+        let body = |it: usize| {
             let o = it / nblk;
             let j0 = (it % nblk) * BLK;
             let len = BLK.min(inner - j0);
+            let mut taps: Vec<(f64, &[f64])> = Vec::with_capacity(op.w);
             for r in 0..nr {
                 // SAFETY: work item (o, block) alone writes out[o, r, j0..j0+len] for all r.
                 let dst = unsafe {
                     std::slice::from_raw_parts_mut(ptr.0.add((o * nr + r) * inner + j0), len)
                 };
-                dst.fill(0.0);
+                taps.clear();
                 for t in 0..op.w {
                     let col = r as isize + base + t as isize;
                     if col < 0 || col >= n_in {
@@ -808,10 +1268,93 @@ fn pass(op: &AxisOp, input: &[f64], in_shape: &[usize], a: usize, out: &mut [f64
                         continue;
                     }
                     let s0 = (o * n_in as usize + col as usize) * inner + j0;
-                    simd::axpy(dst, c, &input[s0..s0 + len]);
+                    taps.push((c, &input[s0..s0 + len]));
+                }
+                simd::conv(dst, &taps);
+            }
+        };
+        if par {
+            (0..outer * nblk).into_par_iter().for_each(body);
+        } else {
+            (0..outer * nblk).for_each(body);
+        }
+    }
+}
+
+/// Max filter along axis `a` (serial): `out[.., x, ..] = max over k in set of
+/// input[.., x + k, ..]`, x < n_out. Windows of 4 or more consecutive offsets use van Herk /
+/// Gil–Werman (about 3 comparisons per sample whatever the window), smaller or gapped
+/// sets compare directly (|set| − 1 per sample). Either way each output is one of its
+/// inputs, the largest: a max is exact, so the order of the comparisons cannot change it.
+fn max_pass(
+    set: &[usize],
+    input: &[f64],
+    in_shape: &[usize],
+    a: usize,
+    n_out: usize,
+    out: &mut [f64],
+    vh: &mut Vec<f64>,
+) {
+    let outer: usize = in_shape[..a].iter().product();
+    let inner: usize = in_shape[a + 1..].iter().product();
+    let r = in_shape[a];
+    assert_eq!(out.len(), outer * n_out * inner, "max_pass: output length");
+    let m = set.len();
+    let herk = m >= 4 && set[m - 1] - set[0] + 1 == m;
+    if herk {
+        vh.resize((m + 1) * inner, 0.0);
+    }
+    for o in 0..outer {
+        let src = &input[o * r * inner..(o + 1) * r * inner];
+        let dst = &mut out[o * n_out * inner..(o + 1) * n_out * inner];
+        if herk {
+            herk_rows(&src[set[0] * inner..], inner, m, n_out, dst, vh);
+        } else if inner == 1 {
+            dst.copy_from_slice(&src[set[0]..set[0] + n_out]);
+            for &k in &set[1..] {
+                simd::vmax(dst, &src[k..k + n_out]);
+            }
+        } else {
+            for x in 0..n_out {
+                let drow = &mut dst[x * inner..(x + 1) * inner];
+                drow.copy_from_slice(&src[(x + set[0]) * inner..(x + set[0] + 1) * inner]);
+                for &k in &set[1..] {
+                    simd::vmax(drow, &src[(x + k) * inner..(x + k + 1) * inner]);
                 }
             }
-        });
+        }
+    }
+}
+
+/// van Herk / Gil–Werman on rows of `inner` values: `dst` row x = max of `src` rows
+/// x .. x + m. Output block [b, b + m) needs the suffix maxima of input rows b .. b + m
+/// (one row each) and a running prefix max of rows b + m .. ; the window of x = b + i is
+/// suffix i ∪ prefix i − 1. Rows read stay below n_out + m − 1 ≤ the rows of `src`.
+fn herk_rows(src: &[f64], inner: usize, m: usize, n_out: usize, dst: &mut [f64], vh: &mut [f64]) {
+    let row = |i: usize| &src[i * inner..(i + 1) * inner];
+    let (suf, pre) = vh.split_at_mut(m * inner);
+    let pre = &mut pre[..inner];
+    let mut b = 0;
+    while b < n_out {
+        suf[(m - 1) * inner..].copy_from_slice(row(b + m - 1));
+        for i in (0..m - 1).rev() {
+            let (lo, hi) = suf.split_at_mut((i + 1) * inner);
+            let si = &mut lo[i * inner..];
+            si.copy_from_slice(row(b + i));
+            simd::vmax(si, &hi[..inner]);
+        }
+        dst[b * inner..(b + 1) * inner].copy_from_slice(&suf[..inner]);
+        for i in 1..m.min(n_out - b) {
+            if i == 1 {
+                pre.copy_from_slice(row(b + m));
+            } else {
+                simd::vmax(pre, row(b + m + i - 1));
+            }
+            let drow = &mut dst[(b + i) * inner..(b + i + 1) * inner];
+            drow.copy_from_slice(&suf[i * inner..(i + 1) * inner]);
+            simd::vmax(drow, pre);
+        }
+        b += m;
     }
 }
 
@@ -851,18 +1394,6 @@ mod simd {
     }
 
     #[inline(always)]
-    fn axpy_b(dst: &mut [f64], c: f64, src: &[f64]) {
-        for (d, &s) in dst.iter_mut().zip(src) {
-            *d += c * s;
-        }
-    }
-    #[inline(always)]
-    fn axpy_v_b(dst: &mut [f64], cf: &[f64], src: &[f64]) {
-        for ((d, &c), &s) in dst.iter_mut().zip(cf).zip(src) {
-            *d += c * s;
-        }
-    }
-    #[inline(always)]
     fn vmax_b(best: &mut [f64], q: &[f64]) {
         for (b, &v) in best.iter_mut().zip(q) {
             *b = if v > *b { v } else { *b };
@@ -887,8 +1418,72 @@ mod simd {
             .fold(f64::NEG_INFINITY, |m, &v| if v > m { v } else { m })
             < unset
     }
-    dispatch!(axpy, axpy_b, (dst: &mut [f64], c: f64, src: &[f64]));
-    dispatch!(axpy_v, axpy_v_b, (dst: &mut [f64], cf: &[f64], src: &[f64]));
+    /// Lanes per register block: 4 AVX-512 accumulators, enough to hide the add latency.
+    const LANES: usize = 32;
+    /// dst = Σ_taps c·src in tap order, from 0.0 (no FMA contraction: Rust never fuses).
+    #[inline(always)]
+    fn conv_b(dst: &mut [f64], taps: &[(f64, &[f64])]) {
+        let n = dst.len();
+        let mut i = 0;
+        while i + LANES <= n {
+            let mut acc = [0.0f64; LANES];
+            for &(c, s) in taps {
+                let s = &s[i..i + LANES];
+                for l in 0..LANES {
+                    acc[l] += c * s[l];
+                }
+            }
+            dst[i..i + LANES].copy_from_slice(&acc);
+            i += LANES;
+        }
+        for j in i..n {
+            let mut a = 0.0;
+            for &(c, s) in taps {
+                a += c * s[j];
+            }
+            dst[j] = a;
+        }
+    }
+    /// As `conv_b` with one coefficient per output entry: tap t multiplies
+    /// `coef[t * nr + i]` by `src[t + i]`.
+    #[inline(always)]
+    fn conv_v_b(dst: &mut [f64], coef: &[f64], nr: usize, src: &[f64], w: usize) {
+        let n = dst.len();
+        let mut i = 0;
+        while i + LANES <= n {
+            let mut acc = [0.0f64; LANES];
+            for t in 0..w {
+                let c = &coef[t * nr + i..t * nr + i + LANES];
+                let s = &src[t + i..t + i + LANES];
+                for l in 0..LANES {
+                    acc[l] += c[l] * s[l];
+                }
+            }
+            dst[i..i + LANES].copy_from_slice(&acc);
+            i += LANES;
+        }
+        for j in i..n {
+            let mut a = 0.0;
+            for t in 0..w {
+                a += coef[t * nr + j] * src[t + j];
+            }
+            dst[j] = a;
+        }
+    }
+    /// `tie_first`, returning how many lanes it set.
+    #[inline(always)]
+    fn tie_first_count_b(idx: &mut [f64], thr: &[f64], q: &[f64], u: f64, unset: f64) -> f64 {
+        let mut n = 0.0;
+        for ((ix, &t), &v) in idx.iter_mut().zip(thr).zip(q) {
+            let hit = v >= t && *ix == unset;
+            *ix = if hit { u } else { *ix };
+            n += if hit { 1.0 } else { 0.0 };
+        }
+        n
+    }
+    dispatch!(conv, conv_b, (dst: &mut [f64], taps: &[(f64, &[f64])]));
+    dispatch!(conv_v, conv_v_b, (dst: &mut [f64], coef: &[f64], nr: usize, src: &[f64], w: usize));
+    dispatch!(tie_first_count, tie_first_count_b, (idx: &mut [f64], thr: &[f64], q: &[f64], u: f64, unset: f64) -> f64);
     dispatch!(vmax, vmax_b, (best: &mut [f64], q: &[f64]));
     dispatch!(vmin, vmin_b, (acc: &mut [f64], q: &[f64]));
     dispatch!(tie_first, tie_first_b, (idx: &mut [f64], thr: &[f64], q: &[f64], u: f64, unset: f64));
@@ -1224,6 +1819,258 @@ mod tests {
             assert!(md <= 1e-12, "max diff {md}");
             assert_eq!(p1, p2);
         }
+    }
+
+    /// Box inputs: per axis a set of whole-cell offsets (contiguous windows of 1 … 6, odd
+    /// and even, often wider than the axis, or a set with a gap), their product listed in a
+    /// random order with random duplicates, so the index order of the TIE RULE is not the
+    /// lattice order.
+    #[allow(clippy::type_complexity)]
+    fn box_case() -> impl Strategy<
+        Value = (
+            Vec<Axis1d>,
+            Vec<f64>,
+            usize,
+            f64,
+            Vec<bool>,
+            Vec<bool>,
+            bool,
+        ),
+    > {
+        (1usize..=3, any::<u64>()).prop_map(|(d, seed)| {
+            let mut st = seed | 1;
+            let mut rnd = move || {
+                st ^= st << 13;
+                st ^= st >> 7;
+                st ^= st << 17;
+                (st >> 11) as f64 / (1u64 << 53) as f64
+            };
+            // deterministic axes make exact ties (values 0 and 1 only)
+            let all_det = rnd() < 0.25;
+            let axes: Vec<Axis1d> = (0..d)
+                .map(|_| {
+                    let count = 1 + (rnd() * 6.0) as usize;
+                    let width = 0.25 + rnd();
+                    let lower = rnd() * 4.0 - 2.0;
+                    let sigma = if all_det || rnd() < 0.3 {
+                        0.0
+                    } else {
+                        rnd() * 1.5 * width
+                    };
+                    Axis1d::new(lower, lower + count as f64 * width, count, sigma)
+                })
+                .collect();
+            // spans up to count (the plan shares one operator only that far), so a window
+            // is up to count + 1 cells: wider than the axis
+            let sets: Vec<Vec<i64>> = axes
+                .iter()
+                .map(|ax| {
+                    let c = ax.count as i64;
+                    let lo = -((rnd() * (c + 1) as f64) as i64).min(c);
+                    if rnd() < 0.2 && c >= 2 {
+                        vec![lo, lo + 2]
+                    } else {
+                        let m = 1 + (rnd() * 6.0) as i64;
+                        (lo..lo + m.min(c + 1)).collect()
+                    }
+                })
+                .collect();
+            let mut pts: Vec<Vec<i64>> = vec![Vec::new()];
+            for st in &sets {
+                pts = pts
+                    .iter()
+                    .flat_map(|p| {
+                        st.iter().map(move |&k| {
+                            let mut q = p.clone();
+                            q.push(k);
+                            q
+                        })
+                    })
+                    .collect();
+            }
+            let n_dup = (rnd() * 3.0) as usize;
+            for _ in 0..n_dup {
+                let i = (rnd() * pts.len() as f64) as usize;
+                pts.push(pts[i].clone());
+            }
+            for i in (1..pts.len()).rev() {
+                let j = (rnd() * (i + 1) as f64) as usize;
+                pts.swap(i, j);
+            }
+            let shifts: Vec<f64> = pts
+                .iter()
+                .flat_map(|p| p.iter().enumerate().map(|(j, &k)| k as f64 * axes[j].width))
+                .collect();
+            let n_u = pts.len();
+            let n: usize = axes.iter().map(|a| a.count).product();
+            let safe: Vec<bool> = (0..=n).map(|s| s < n && rnd() < 0.85).collect();
+            let target: Vec<bool> = (0..=n).map(|s| s < n && rnd() < 0.15).collect();
+            let cutoff = if rnd() < 0.5 { 1e-12 } else { 1e-3 };
+            (axes, shifts, n_u, cutoff, safe, target, rnd() < 0.5)
+        })
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(300))]
+        /// The separable max against the dense reference (values within 1e-12, policies
+        /// equal) and against the per-input max on the same plan (bit-identical).
+        #[test]
+        fn box_inputs_match_reference_and_per_input_max(c in box_case()) {
+            let (axes, shifts, n_u, cutoff, safe, target, ra) = c;
+            let horizon = 4;
+            let mut plan = Plan::new(axes.clone(), &shifts, n_u, 1, cutoff).unwrap();
+            // whole-cell sharing can fail on a face (rounding): then two classes, no box
+            prop_assert_eq!(plan.separable_max(), axes.len() >= 2 && plan.n_classes() == 1);
+            let n = plan.n_cells() + 1;
+            let tgt = if ra { Some(&target[..]) } else { None };
+            let mut vals = vec![0.0; (horizon + 1) * n];
+            let mut pol = vec![0u32; horizon * n];
+            plan.run(&safe, tgt, horizon, &mut vals, true, &mut pol, &mut || false).unwrap();
+            let (rv, rp) = reference(&axes, &shifts, n_u, 1, cutoff, &safe, tgt, horizon);
+            for k in 0..=horizon {
+                for s in 0..n {
+                    prop_assert!((vals[k * n + s] - rv[k][s]).abs() <= 1e-12, "k={} s={} {} vs {}", k, s, vals[k*n+s], rv[k][s]);
+                }
+            }
+            for k in 0..horizon {
+                for s in 0..n {
+                    prop_assert_eq!(pol[k * n + s] as usize, rp[k][s], "k={} s={}", k, s);
+                }
+            }
+            plan.set_separable_max(false);
+            let mut v2 = vec![0.0; (horizon + 1) * n];
+            let mut p2 = vec![0u32; horizon * n];
+            plan.run(&safe, tgt, horizon, &mut v2, true, &mut p2, &mut || false).unwrap();
+            prop_assert!(vals.iter().zip(&v2).all(|(a, b)| a.to_bits() == b.to_bits()));
+            prop_assert_eq!(pol, p2);
+        }
+    }
+
+    /// Grids long enough on axis 0 for several work chunks (each recomputing its lower
+    /// halo), windows of 3 and 5 (van Herk), against the per-input max (bit-identical) and
+    /// the core's stored kernel with the sparse engine (1e-12, policies equal).
+    #[test]
+    fn box_chunks_match_per_input_max_and_sparse_engine() {
+        use crate::kernel::{build, KernelSpec};
+        use crate::mdp::MdpRef;
+        use crate::vi::{value_iteration, Problem};
+        for (counts, win, sig) in [
+            (vec![400usize, 6], vec![5i64, 3], vec![0.7, 0.4]),
+            (vec![260, 5, 4], vec![3, 5, 2], vec![0.6, 0.0, 0.9]),
+        ] {
+            let d = counts.len();
+            let g = Grid::new(&vec![0.0; d], &vec![1.0; d], &counts).unwrap();
+            let sigma: Vec<f64> = (0..d).map(|j| sig[j] * g.widths[j]).collect();
+            let mut pts: Vec<Vec<i64>> = vec![Vec::new()];
+            for &m in &win[..d] {
+                let lo = -(m - 1) / 2;
+                pts = pts
+                    .iter()
+                    .flat_map(|p| {
+                        (lo..lo + m).map(move |k| {
+                            let mut q = p.clone();
+                            q.push(k);
+                            q
+                        })
+                    })
+                    .collect();
+            }
+            let shifts: Vec<f64> = pts
+                .iter()
+                .flat_map(|p| p.iter().enumerate().map(|(j, &k)| k as f64 * g.widths[j]))
+                .collect();
+            let n_u = pts.len();
+            let mut plan =
+                Plan::new(Axis1d::from_grid(&g, &sigma), &shifts, n_u, 1, 1e-12).unwrap();
+            assert!(plan.separable_max());
+            assert!(plan.sep_chunks().1 > 1 || rayon::current_num_threads() == 1);
+            let n = g.n_cells + 1;
+            let safe: Vec<bool> = (0..n)
+                .map(|s| {
+                    s + 1 < n
+                        && g.multi_index(s)
+                            .iter()
+                            .zip(&counts)
+                            .all(|(&i, &c)| i > 0 && i + 1 < c || c < 8)
+                })
+                .collect();
+            let target: Vec<bool> = (0..n).map(|s| s + 1 < n && s % 37 == 5).collect();
+            let h = 6;
+            for tgt in [None, Some(&target[..])] {
+                let (mut v1, mut p1) = (vec![0.0; (h + 1) * n], vec![0u16; h * n]);
+                plan.set_separable_max(true);
+                plan.run(&safe, tgt, h, &mut v1, true, &mut p1, &mut || false)
+                    .unwrap();
+                let (mut v2, mut p2) = (vec![0.0; (h + 1) * n], vec![0u16; h * n]);
+                plan.set_separable_max(false);
+                plan.run(&safe, tgt, h, &mut v2, true, &mut p2, &mut || false)
+                    .unwrap();
+                assert!(v1.iter().zip(&v2).all(|(a, b)| a.to_bits() == b.to_bits()));
+                assert_eq!(p1, p2);
+                let spec = KernelSpec {
+                    grid: &g,
+                    shifts: &shifts,
+                    sigma: &sigma,
+                    cutoff: 1e-12,
+                    n_internal: 1,
+                };
+                let (m, _) = build(spec, u64::MAX).unwrap();
+                let rg: Vec<i64> = m.row_groups.iter().map(|&x| x as i64).collect();
+                let ip: Vec<i64> = m.indptr.iter().map(|&x| x as i64).collect();
+                let r = MdpRef {
+                    n_states: m.n_states,
+                    row_groups: &rg,
+                    indptr: &ip,
+                    indices: &m.indices,
+                    data: &m.data,
+                    n_internal: 1,
+                };
+                let pb = Problem {
+                    safe: &safe,
+                    target: tgt,
+                    horizon: h,
+                };
+                let (mut v3, mut p3) = (vec![0.0; (h + 1) * n], vec![0u16; h * n]);
+                value_iteration(&r, &pb, &mut v3, &mut p3, &mut || false).unwrap();
+                let md = v1
+                    .iter()
+                    .zip(&v3)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0, f64::max);
+                assert!(md <= 1e-12, "{counts:?}: max diff {md}");
+                assert_eq!(p1, p3, "{counts:?}");
+                // the memory-saving path too
+                let mut v0 = vec![0.0; n];
+                let mut p0 = vec![0u16; h * n];
+                plan.set_separable_max(true);
+                plan.run(&safe, tgt, h, &mut v0, false, &mut p0, &mut || false)
+                    .unwrap();
+                assert_eq!(&v0[..], &v1[..n]);
+                assert_eq!(p0, p1);
+            }
+        }
+    }
+
+    /// Not a box: a missing corner, internal inputs, or two classes fall back.
+    #[test]
+    fn non_box_inputs_fall_back() {
+        let axes: Vec<Axis1d> = (0..2).map(|_| Axis1d::new(0.0, 1.0, 10, 0.05)).collect();
+        let full: Vec<f64> = [(-1, -1), (-1, 0), (0, -1), (0, 0)]
+            .iter()
+            .flat_map(|&(a, b)| [a as f64 * 0.1, b as f64 * 0.1])
+            .collect();
+        assert!(Plan::new(axes.clone(), &full, 4, 1, 1e-12)
+            .unwrap()
+            .separable_max());
+        assert!(!Plan::new(axes.clone(), &full[..6], 3, 1, 1e-12)
+            .unwrap()
+            .separable_max());
+        assert!(!Plan::new(axes.clone(), &full, 2, 2, 1e-12)
+            .unwrap()
+            .separable_max());
+        let mut off = full.clone();
+        off[0] += 0.03;
+        assert!(!Plan::new(axes, &off, 4, 1, 1e-12).unwrap().separable_max());
     }
 
     #[test]
