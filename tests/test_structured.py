@@ -266,3 +266,85 @@ def test_ctrl_c_interrupts_between_steps():
             ctabs.safety(mdp, safe, 500, keep="initial")
     finally:
         t.cancel()
+
+
+def _box_case(windows, counts, sigma_cells, seed, lower=0.0):
+    """Whole-cell inputs forming a box: per axis the offsets ``range(lo, lo + m)`` for
+    ``(lo, m)`` in ``windows`` (or an explicit list), listed in a shuffled order with a
+    duplicate, so the TIE RULE's index order is not the lattice order."""
+    rng = np.random.default_rng(seed)
+    dim = len(counts)
+    grid = ctabs.Grid(np.full(dim, lower), np.full(dim, lower + 1.0), counts=np.array(counts))
+    sets = [list(w) if isinstance(w, list) else list(range(w[0], w[0] + w[1])) for w in windows]
+    pts = np.array(list(itertools.product(*sets)), dtype=float)
+    pts = np.vstack([pts, pts[rng.integers(len(pts))]])
+    pts = pts[rng.permutation(len(pts))]
+    mdp = ctabs.build_mdp(grid, pts * grid.widths, noise_std=np.array(sigma_cells) * grid.widths)
+    n = mdp.n_states
+    safe = rng.random(n) < 0.85
+    safe[-1] = False
+    target = rng.random(n) < 0.1
+    target[-1] = False
+    return mdp, safe, target
+
+
+BOX_CASES = [
+    # 1-D: the separable max needs two axes, the engine must fall back and still agree
+    ([(-1, 3)], [40], [0.6], 0),
+    ([(-2, 4)], [5], [0.0], 0),
+    # 2-D: odd and even windows, van Herk (>= 4 consecutive offsets), a gapped set,
+    # windows wider than the axis (5 offsets on 4 cells), a deterministic axis (ties)
+    ([(-1, 3), (-1, 3)], [30, 20], [0.6, 0.6], 1),
+    ([(-2, 4), (0, 2)], [25, 9], [0.5, 0.9], 1),
+    ([(-1, 2), (-3, 6)], [20, 17], [0.7, 0.0], 1),
+    ([[-2, 0, 2], (-2, 5)], [18, 4], [0.4, 0.8], 1),
+    ([(0, 1), (-1, 3)], [6, 2], [0.0, 0.0], 1),
+    # 3-D: the 27-input cube, an even/odd mix, everything deterministic (values 0/1: ties)
+    ([(-1, 3)] * 3, [12, 10, 9], [0.6] * 3, 1),
+    ([(-1, 2), (-2, 5), (0, 3)], [14, 8, 6], [0.5, 0.0, 1.1], 1),
+    ([(-1, 3)] * 3, [7, 6, 5], [0.0] * 3, 1),
+]
+
+
+@pytest.mark.parametrize("case", range(len(BOX_CASES)))
+def test_box_inputs_match_sparse(case):
+    windows, counts, sigma_cells, separable = BOX_CASES[case]
+    for seed in range(3):
+        mdp, safe, target = _box_case(windows, counts, sigma_cells, 10 * case + seed)
+        info = _structured.plan_info(mdp.structure)
+        assert (info["n_classes"], info["separable_max"]) == (1, separable)
+        h = 3 + seed
+        for tgt in (None, target):
+            if tgt is None:
+                a = ctabs.safety(mdp, safe, h, engine="sparse")
+                b = ctabs.safety(mdp, safe, h, engine="structured")
+            else:
+                a = ctabs.reach_avoid(mdp, tgt, safe, h, engine="sparse")
+                b = ctabs.reach_avoid(mdp, tgt, safe, h, engine="structured")
+            assert b.engine == "structured"
+            np.testing.assert_allclose(b.values, a.values, rtol=0, atol=1e-12)
+            np.testing.assert_array_equal(b.policy, a.policy)
+            if tgt is None:
+                assert a.values[0].max() > 0  # not all zero
+    if sigma_cells == [0.0] * len(counts):
+        # deterministic: every value is 0 or 1, so most states tie across many inputs and
+        # the policy is the smallest tied index (TIE RULE), which the comparison checked
+        assert set(np.unique(b.values)) <= {0.0, 1.0}
+        assert np.mean(b.policy[0] == 0) < 1  # and not trivially input 0 everywhere
+
+
+def test_box_inputs_with_internal_inputs_fall_back():
+    # the min over internal inputs sits between the convolution and the max: not separable
+    grid, inputs, sigma = _lattice_case(
+        8, 0.0, 0.6, list(itertools.product([-1, 0, 1], repeat=2)), 2
+    )
+    mdp = ctabs.build_mdp(
+        grid, inputs, noise_std=sigma, D_tilde=np.diag(grid.widths)[:, :1], w_points=[[-1], [1]]
+    )
+    assert _structured.plan_info(mdp.structure)["separable_max"] == 0
+    safe = np.append(np.ones(grid.n_cells, bool), False)
+    safe[:8] = False
+    a = ctabs.safety(mdp, safe, 4, engine="sparse")
+    b = ctabs.safety(mdp, safe, 4, engine="structured")
+    np.testing.assert_allclose(b.values, a.values, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(b.policy, a.policy)

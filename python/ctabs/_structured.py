@@ -84,7 +84,9 @@ def _args(structure: Any) -> _Args:
 
 def plan_info(structure: Any) -> dict[str, int]:
     """The engine's plan: ``n_classes`` (distinct separable stencils after whole-cell
-    sharing), ``working_bytes`` (memory besides the outputs), ``n_cells``."""
+    sharing), ``working_bytes`` (memory besides the outputs), ``n_cells``, and
+    ``separable_max`` (1 when the inputs form a box on the lattice, so the max over inputs
+    runs as a separable filter, else 0)."""
     return dict(_core.structured_plan(*_args(structure)))
 
 

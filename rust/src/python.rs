@@ -506,7 +506,7 @@ fn structured_plan_of(
         .map_err(|e| to_pyerr(py, e))
 }
 
-/// Plans the structured engine: `{n_classes, working_bytes, n_cells}`.
+/// Plans the structured engine: `{n_classes, working_bytes, n_cells, separable_max}`.
 #[pyfunction]
 #[allow(clippy::too_many_arguments)]
 fn structured_plan<'py>(
@@ -526,6 +526,7 @@ fn structured_plan<'py>(
     d.set_item("n_classes", plan.n_classes())?;
     d.set_item("working_bytes", plan.working_bytes())?;
     d.set_item("n_cells", plan.n_cells())?;
+    d.set_item("separable_max", plan.separable_max() as usize)?;
     Ok(d)
 }
 

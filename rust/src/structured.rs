@@ -919,11 +919,8 @@ impl Plan {
             // output plane x: Y and C planes x .. x + ring are in the rings
             let x = pl + 1 - ring;
             let slot = |o: usize| (x + o) % ring;
-            let s0 = &sp.sets[0];
-            best.copy_from_slice(&y[slot(s0[0]) * p..(slot(s0[0]) + 1) * p]);
-            for &o in &s0[1..] {
-                simd::vmax(best, &y[slot(o) * p..(slot(o) + 1) * p]);
-            }
+            let y_at = |o: usize| &y[slot(o) * p..(slot(o) + 1) * p];
+            max_rows(best, sp.sets[0].iter().map(|&o| y_at(o)));
             let unset = self.n_u as f64;
             for line in 0..p / l {
                 let f = x * p + line * l;
@@ -1309,18 +1306,32 @@ fn max_pass(
         let dst = &mut out[o * n_out * inner..(o + 1) * n_out * inner];
         if herk {
             herk_rows(&src[set[0] * inner..], inner, m, n_out, dst, vh);
-        } else if inner == 1 {
-            dst.copy_from_slice(&src[set[0]..set[0] + n_out]);
-            for &k in &set[1..] {
-                simd::vmax(dst, &src[k..k + n_out]);
-            }
         } else {
-            for x in 0..n_out {
-                let drow = &mut dst[x * inner..(x + 1) * inner];
-                drow.copy_from_slice(&src[(x + set[0]) * inner..(x + set[0] + 1) * inner]);
-                for &k in &set[1..] {
-                    simd::vmax(drow, &src[(x + k) * inner..(x + k + 1) * inner]);
-                }
+            // row x of the output is the max of input rows x + k (rows of one value when
+            // `inner` is 1: then the row loop runs once over the whole line)
+            let (rows, len) = if inner == 1 {
+                (1, n_out)
+            } else {
+                (n_out, inner)
+            };
+            for x in 0..rows {
+                let drow = &mut dst[x * len..(x + 1) * len];
+                let at = |k: usize| &src[(x + k) * inner..(x + k) * inner + len];
+                max_rows(drow, set.iter().map(|&k| at(k)));
+            }
+        }
+    }
+}
+
+/// dst = the elementwise max of the rows (at least one).
+fn max_rows<'a>(dst: &mut [f64], mut rows: impl Iterator<Item = &'a [f64]>) {
+    let first = rows.next().expect("max_rows: no rows");
+    match rows.next() {
+        None => dst.copy_from_slice(first),
+        Some(second) => {
+            simd::vmax2(dst, first, second);
+            for r in rows {
+                simd::vmax(dst, r);
             }
         }
     }
@@ -1400,6 +1411,12 @@ mod simd {
         }
     }
     #[inline(always)]
+    fn vmax2_b(dst: &mut [f64], a: &[f64], b: &[f64]) {
+        for ((d, &x), &y) in dst.iter_mut().zip(a).zip(b) {
+            *d = if y > x { y } else { x };
+        }
+    }
+    #[inline(always)]
     fn vmin_b(acc: &mut [f64], q: &[f64]) {
         for (a, &v) in acc.iter_mut().zip(q) {
             *a = if v < *a { v } else { *a };
@@ -1436,6 +1453,17 @@ mod simd {
             dst[i..i + LANES].copy_from_slice(&acc);
             i += LANES;
         }
+        while i + 8 <= n {
+            let mut acc = [0.0f64; 8];
+            for &(c, s) in taps {
+                let s = &s[i..i + 8];
+                for l in 0..8 {
+                    acc[l] += c * s[l];
+                }
+            }
+            dst[i..i + 8].copy_from_slice(&acc);
+            i += 8;
+        }
         for j in i..n {
             let mut a = 0.0;
             for &(c, s) in taps {
@@ -1462,6 +1490,18 @@ mod simd {
             dst[i..i + LANES].copy_from_slice(&acc);
             i += LANES;
         }
+        while i + 8 <= n {
+            let mut acc = [0.0f64; 8];
+            for t in 0..w {
+                let c = &coef[t * nr + i..t * nr + i + 8];
+                let s = &src[t + i..t + i + 8];
+                for l in 0..8 {
+                    acc[l] += c[l] * s[l];
+                }
+            }
+            dst[i..i + 8].copy_from_slice(&acc);
+            i += 8;
+        }
         for j in i..n {
             let mut a = 0.0;
             for t in 0..w {
@@ -1485,6 +1525,7 @@ mod simd {
     dispatch!(conv_v, conv_v_b, (dst: &mut [f64], coef: &[f64], nr: usize, src: &[f64], w: usize));
     dispatch!(tie_first_count, tie_first_count_b, (idx: &mut [f64], thr: &[f64], q: &[f64], u: f64, unset: f64) -> f64);
     dispatch!(vmax, vmax_b, (best: &mut [f64], q: &[f64]));
+    dispatch!(vmax2, vmax2_b, (dst: &mut [f64], a: &[f64], b: &[f64]));
     dispatch!(vmin, vmin_b, (acc: &mut [f64], q: &[f64]));
     dispatch!(tie_first, tie_first_b, (idx: &mut [f64], thr: &[f64], q: &[f64], u: f64, unset: f64));
     dispatch!(all_below, all_below_b, (idx: &[f64], unset: f64) -> bool);
