@@ -937,17 +937,18 @@ impl Plan {
                 }
                 // closed lanes (unsafe or target) start resolved at index 0, their output
                 let mut remaining = 0usize;
+                // (flags as 0.0/1.0 factors: exact, and the loops vectorize)
                 match target {
                     Some(t) => {
                         for ((ix, &s), &g) in idx.iter_mut().zip(sf).zip(&t[f..f + l]) {
-                            let open = s & !g;
-                            *ix = if open { unset } else { 0.0 };
+                            let open = (s & !g) as u8;
+                            *ix = unset * open as f64;
                             remaining += open as usize;
                         }
                     }
                     None => {
                         for (ix, &s) in idx.iter_mut().zip(sf) {
-                            *ix = if s { unset } else { 0.0 };
+                            *ix = unset * s as u8 as f64;
                             remaining += s as usize;
                         }
                     }
@@ -965,12 +966,14 @@ impl Plan {
                 }
                 let o = f - x_lo * p;
                 // clamped like the sparse engine (sums of kept entries may exceed 1 by an ulp)
+                // b·1 = b, b·0 = +0 (b ≥ 0 after the clamp); v·0 + 1 = 1, v·1 + 0 = v
                 for ((v, &b), &s) in vals[o..o + l].iter_mut().zip(bl).zip(sf) {
-                    *v = if s { b.clamp(0.0, 1.0) } else { 0.0 };
+                    *v = b.clamp(0.0, 1.0) * s as u8 as f64;
                 }
                 if let Some(t) = target {
                     for (v, &g) in vals[o..o + l].iter_mut().zip(&t[f..f + l]) {
-                        *v = if g { 1.0 } else { *v };
+                        let g = g as u8 as f64;
+                        *v = *v * (1.0 - g) + g;
                     }
                 }
                 for (pu, &ix) in pols[o..o + l].iter_mut().zip(idx.iter()) {
