@@ -88,11 +88,13 @@ def child_grid3d(n: int, horizon: int, keep: str, repeat: int) -> dict:
         "states": N + 1,
         "nnz_equiv": mdp.nnz,
         "classes": info["n_classes"],
+        "separable_max": info["separable_max"],
         "t_plan": t_plan,
         "t_vi": t_vi,
         "cpu_s": cpu,
         "load": os.getloadavg()[0],
         "cell_updates_per_s": N * 27 * horizon / t_vi,
+        "state_steps_per_s": N * horizon / t_vi,
         "nnz_per_s": mdp.nnz * horizon / t_vi,
         "keep": keep,
         "v0_centre": float(values[0][centre]),
@@ -289,9 +291,10 @@ def _fmt(x, nd=3) -> str:
 def run_grid3d(sizes: list[float], horizon: int, keep: str | None = None) -> list[dict]:
     rows = []
     print(
-        "| states | equiv. nnz | classes | plan (s) | VI (s) | cell updates/s | nnz/s | peak GiB |"
+        "| states | equiv. nnz | classes | plan (s) | VI (s) | state-steps/s | cell updates/s "
+        "| nnz/s | peak GiB |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for s in sizes:
         n = round(s ** (1 / 3))
         k = keep or ("all" if (n**3) * (horizon + 1) * 8 < 6 * 2**30 else "initial")
@@ -302,8 +305,10 @@ def run_grid3d(sizes: list[float], horizon: int, keep: str | None = None) -> lis
             print(f"| {n}^3 | error: {r['error']} |")
             continue
         print(
-            f"| {r['states']:,} ({n}^3) | {r['nnz_equiv']:.3g} | {r['classes']} | "
-            f"{r['t_plan']:.2f} | {r['t_vi']:.2f} | {r['cell_updates_per_s']:.3g} | "
+            f"| {r['states']:,} ({n}^3) | {r['nnz_equiv']:.3g} | {r['classes']}"
+            f"{' (separable max)' if r['separable_max'] else ''} | "
+            f"{r['t_plan']:.2f} | {r['t_vi']:.2f} | {r['state_steps_per_s']:.3g} | "
+            f"{r['cell_updates_per_s']:.3g} | "
             f"{r['nnz_per_s']:.3g} | {r['peak_gib']:.2f} (values: {k}) | "
             f"CPU {r['cpu_s']:.1f} s, load {r['load']:.1f} |",
             flush=True,
