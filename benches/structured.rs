@@ -9,6 +9,9 @@
 //! separable max, interleaved (`CTABS_ROOFLINE_REPEAT` rounds, default 3; `CTABS_ROOFLINE_N`
 //! cells per axis, default 215), medians of wall and CPU time.
 
+// The roofline mode is a report printed by this bench binary (the library never prints).
+#![allow(clippy::print_stdout)]
+
 use criterion::{criterion_group, BenchmarkId, Criterion, Throughput};
 use ctabs::affine::{self, AffineSpec};
 use ctabs::grid::Grid;
