@@ -977,7 +977,8 @@ impl Plan {
                     }
                 }
                 for (pu, &ix) in pols[o..o + l].iter_mut().zip(idx.iter()) {
-                    *pu = P::from_usize(ix as usize);
+                    // through u32 (n_u fits: checked in `run`), which vectorizes
+                    *pu = P::from_usize(ix as u32 as usize);
                 }
             }
         }
