@@ -713,15 +713,15 @@ impl Plan {
         Ok(())
     }
 
-    /// Axis-0 planes per work chunk and the number of chunks of the separable step. A
-    /// chunk recomputes (stencil width + window − 2) planes at its lower edge, so chunks
-    /// stay at least 8× that long; a few per thread balance a shared machine.
+    /// Axis-0 planes per work chunk and the number of chunks of the separable step: one
+    /// per thread, as long as a chunk is at least twice the (stencil width + window − 2)
+    /// planes it recomputes at its lower edge.
     fn sep_chunks(&self) -> (usize, usize) {
         let op0 = &self.ops[0][self.classes[0][0]];
         let n0 = self.axes[0].count;
         let halo = op0.w + (op0.n_rows - n0);
-        let want = 2 * rayon::current_num_threads().max(1);
-        let n_chunks = (n0 / (8 * halo.max(1))).clamp(1, want);
+        let want = rayon::current_num_threads().max(1);
+        let n_chunks = (n0 / (2 * halo.max(1))).clamp(1, want);
         let ppc = n0.div_ceil(n_chunks);
         (ppc, n0.div_ceil(ppc))
     }
