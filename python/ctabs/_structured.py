@@ -107,7 +107,8 @@ def _noise(args: _Args, structure: Any) -> _Args:
 def plan_info(structure: Any) -> dict[str, int]:
     """The engine's plan: ``n_classes`` (distinct stencils: separable ones after
     whole-cell sharing, or the correlated ones), ``working_bytes`` (memory besides the
-    outputs), ``n_cells``."""
+    outputs), ``n_cells``, and for separable noise ``separable_max`` (1 when the inputs
+    form a box on the lattice, so the max over inputs runs as a separable filter, else 0)."""
     args = _args(structure)
     if getattr(structure, "noise_cov", None) is not None:
         return dict(_core.correlated_structured_plan(*_noise(args, structure)))
