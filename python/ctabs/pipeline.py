@@ -32,15 +32,21 @@ import numpy as np
 
 from ctabs import _interrupt
 from ctabs._blas import one_blas_thread
+from ctabs._core import __version__
 from ctabs._progress import Progress
-from ctabs.closeness import Closeness
+from ctabs.closeness import Closeness, kappa_tilde_for_confidence
+from ctabs.composition import compose
 from ctabs.exceptions import CtabsError, InvalidArgumentError
+from ctabs.grid import Grid
+from ctabs.mdp import build_mdp
 from ctabs.modelfile import Box, Model, SubsystemModel, load_model
 from ctabs.modes import mode_of
 from ctabs.refine import AbstractController, Controller, Interface
 from ctabs.simulate import GroupSpec, SimulationResult, plan_monte_carlo, run_monte_carlo
 from ctabs.stats import clopper_pearson
-from ctabs.systems import Classes
+from ctabs.storage import synthesize_storage
+from ctabs.synthesis import reach_avoid, safety
+from ctabs.systems import AffineSubsystem, Classes, Network
 
 __all__ = ["RunResult", "run", "run_model", "check_model", "export_model", "export_prism"]
 
@@ -50,12 +56,6 @@ _log = logging.getLogger("ctabs")
 
 
 # --------------------------------------------------------------------------- helpers
-
-
-def _ctabs() -> Any:
-    import ctabs
-
-    return ctabs
 
 
 @dataclass
@@ -91,10 +91,9 @@ def _classes(model: Model) -> list[_Class]:
 
 def _make_grid(sm: SubsystemModel) -> Any:
     ab = sm.abstraction
-    ct = _ctabs()
     if ab.widths is not None:
-        return ct.Grid(sm.X_hat.lower, sm.X_hat.upper, widths=ab.widths)
-    return ct.Grid(sm.X_hat.lower, sm.X_hat.upper, counts=ab.counts)
+        return Grid(sm.X_hat.lower, sm.X_hat.upper, widths=ab.widths)
+    return Grid(sm.X_hat.lower, sm.X_hat.upper, counts=ab.counts)
 
 
 def _lattice_aligned(grid: Any, inputs: np.ndarray, starts: np.ndarray) -> bool:
@@ -146,7 +145,6 @@ def _x_hat0_batch(sms: list[SubsystemModel], grid: Any) -> np.ndarray:
 
 
 def _synthesize(cls: _Class, model: Model, mode: str, kappa_tilde: float | None = None) -> Any:
-    ct = _ctabs()
     sm = cls.model
     co = sm.certificate
     ab = sm.abstraction
@@ -167,7 +165,7 @@ def _synthesize(cls: _Class, model: Model, mode: str, kappa_tilde: float | None 
         "D_tilde": ab.D_tilde,
         "W_hat": None if ab.W_hat is None else ab.W_hat.as_tuple(),
     }
-    return ct.synthesize_storage(cls.subsystem, model.tau, **kw)
+    return synthesize_storage(cls.subsystem, model.tau, **kw)
 
 
 def _network_nu_hat(per_subsystem: np.ndarray) -> float:
@@ -708,7 +706,6 @@ def _kappa_tilde_needed(
     """The κ̃ (same for every class) whose sound certificate gives closeness ≥ confidence
     at ε (``kappa_tilde_for_confidence``); None when out of reach or not applicable (a
     given K fixes κ̃)."""
-    ct = _ctabs()
     if any(c.model.certificate.K is not None for c in classes):
         return None
 
@@ -721,10 +718,10 @@ def _kappa_tilde_needed(
         mu = model.mu
         if mu is None and model.M.shape[1] == 0:
             mu = np.array([1.0 / x.alpha_gain for x in certs])
-        return ct.compose(network, certs, mu=mu)
+        return compose(network, certs, mu=mu)
 
     try:
-        r = ct.kappa_tilde_for_confidence(
+        r = kappa_tilde_for_confidence(
             network,
             model.tau,
             confidence,
@@ -833,20 +830,19 @@ def _certify(
 ) -> tuple[Any, dict[str, Any], dict[str, str], dict[str, float]]:
     """Certificates per class and mode (tasks on ``client`` when given), network
     composition per mode (here: one small SDP/LP)."""
-    ct = _ctabs()
     timings: dict[str, float] = {}
     nets: dict[str, Any] = {}
     net_errors: dict[str, str] = {}
     subsystems = [None] * model.N
     for c in classes:
         sm = c.model
-        c.subsystem = ct.AffineSubsystem(sm.A, sm.B, sm.C1, sm.C2, sm.D, sm.G, sm.b)
+        c.subsystem = AffineSubsystem(sm.A, sm.B, sm.C1, sm.C2, sm.D, sm.G, sm.b)
         for i in c.members:
             subsystems[i] = c.subsystem
         c.grid = _make_grid(sm)
         c.delta_grid = float(c.grid.delta)
         c.delta, c.delta_reason = _effective_delta(c, model)
-    network = ct.Network(subsystems, model.M)
+    network = Network(subsystems, model.M)
     for mode in modes:
         t0 = time.perf_counter()
         with progress.bar(f"certificates ({mode})", total=len(classes), unit="class") as bar:
@@ -886,7 +882,7 @@ def _certify(
                 # normalization min μ_i c_i ≥ 1 with nothing else to trade off)
                 mu = np.array([1.0 / cert.alpha_gain for cert in certs])
             try:
-                nets[mode] = ct.compose(network, certs, mu=mu)
+                nets[mode] = compose(network, certs, mu=mu)
             except CtabsError as exc:
                 if mode == modes[0]:
                     raise
@@ -1031,7 +1027,6 @@ def _solve_class(
     int holding the input indices), the values at the members' starts, their reachable
     input sups and the MDP's sizes; the kernel and the value arrays are dropped here.
     """
-    ct = _ctabs()
     ab = c.model.abstraction
     cert = c.certificates[mode]
     t1 = time.perf_counter()
@@ -1042,7 +1037,7 @@ def _solve_class(
         kw["w_points"] = w_set["points"] if w_set is not None else None
     # extra (unreachable) given points only lower the min over ŵ: check the reachable
     _check_face_ties(c, w_set["reachable"] if w_set is not None else None)
-    mdp = ct.build_mdp(c.grid, ab.inputs, **kw)
+    mdp = build_mdp(c.grid, ab.inputs, **kw)
     t_build = time.perf_counter() - t1
     safe, target = _abstract_spec(c, eps, kind)
     safe_mask, target_mask = _masks(c, cert.P, safe, target)
@@ -1058,9 +1053,9 @@ def _solve_class(
             mdp, y, model_automaton, c.model.propositions, eps, T, ab.inputs
         )
     elif kind == "safety":
-        vi = ct.safety(mdp, safe_mask, T, engine=engine)
+        vi = safety(mdp, safe_mask, T, engine=engine)
     else:
-        vi = ct.reach_avoid(mdp, target_mask, safe_mask, T, engine=engine)
+        vi = reach_avoid(mdp, target_mask, safe_mask, T, engine=engine)
     t_vi = time.perf_counter() - t1
     policy = np.asarray(vi.policy)
     if aut_info is None:
@@ -1666,7 +1661,7 @@ def provenance(model: Model, seed: int | None) -> dict[str, Any]:
     except (OSError, ValueError):
         pass
     return {
-        "ctabs": _ctabs().__version__,
+        "ctabs": __version__,
         "python": sys.version.split()[0],
         "dependencies": {
             d: version(d) for d in ("numpy", "scipy", "cvxpy", "clarabel", "matplotlib")
@@ -2009,7 +2004,6 @@ def export_model(
         raise InvalidArgumentError(
             f"format: {format!r} is not one of {', '.join(EXPORT_FORMATS)}", "format"
         )
-    ct = _ctabs()
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     written: list[str] = []
@@ -2032,7 +2026,7 @@ def export_model(
         if ab.D_tilde is not None:
             kw["D_tilde"] = ab.D_tilde
             kw["w_points"] = w_sets[c.index]["points"]
-        mdp = ct.build_mdp(c.grid, ab.inputs, **kw)
+        mdp = build_mdp(c.grid, ab.inputs, **kw)
         P = c.model.certificate.P if c.model.certificate.P is not None else np.eye(c.model.n)
         safe, target = _abstract_spec(c, e, model.spec.kind)
         safe_mask, tmask = _masks(c, P, safe, target)
@@ -2043,9 +2037,9 @@ def export_model(
         if mdp.n_internal > 1:
             T = model.spec.horizon
             if model.spec.kind == "safety":
-                vi = ct.safety(mdp, safe_mask, T)
+                vi = safety(mdp, safe_mask, T)
             else:
-                vi = ct.reach_avoid(mdp, tmask, safe_mask, T)
+                vi = reach_avoid(mdp, tmask, safe_mask, T)
             policy = np.asarray(vi.policy)
             _log.info(
                 "class %d has internal inputs: exporting the worst case over ŵ of its "
