@@ -10,6 +10,7 @@ pub mod kernel;
 pub mod mdp;
 pub mod mvn;
 pub mod normal;
+pub mod rows;
 pub mod sparse;
 pub mod stencil;
 pub mod structured;
