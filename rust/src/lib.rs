@@ -9,6 +9,8 @@ pub mod interval;
 pub mod kernel;
 pub mod mdp;
 pub mod normal;
+#[doc(hidden)]
+pub mod roofline;
 pub mod sparse;
 pub mod structured;
 pub mod vi;

@@ -300,6 +300,7 @@ fn value_iteration<'py>(
         "plain" => vi::Layout::Plain,
         "runs" => vi::Layout::Runs,
         "offsets" => vi::Layout::Offsets,
+        "pipelined" => vi::Layout::Pipelined,
         _ => {
             return Err(to_pyerr(
                 py,
@@ -462,7 +463,27 @@ fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(structured_plan, m)?)?;
     m.add_function(wrap_pyfunction!(structured_value_iteration, m)?)?;
     m.add_function(wrap_pyfunction!(build_affine_kernel, m)?)?;
+    m.add_function(wrap_pyfunction!(_triad, m)?)?;
+    m.add_function(wrap_pyfunction!(_read_stream, m)?)?;
     Ok(())
+}
+
+/// Seconds of each repetition of a STREAM triad on three float64 arrays of `n` entries
+/// with `threads` threads (benches/bench_roofline.py; not part of the API).
+#[doc(hidden)]
+#[pyfunction]
+fn _triad(py: Python<'_>, n: usize, threads: usize, reps: usize) -> PyResult<Vec<f64>> {
+    py.detach(|| crate::roofline::triad(n, threads, reps))
+        .map_err(pyo3::exceptions::PyRuntimeError::new_err)
+}
+
+/// Seconds of each repetition of a read-only sum over `n` float64 with `threads` threads
+/// (benches/bench_roofline.py; not part of the API).
+#[doc(hidden)]
+#[pyfunction]
+fn _read_stream(py: Python<'_>, n: usize, threads: usize, reps: usize) -> PyResult<Vec<f64>> {
+    py.detach(|| crate::roofline::read(n, threads, reps))
+        .map_err(pyo3::exceptions::PyRuntimeError::new_err)
 }
 
 // ==== bindings of the structured engine and the affine kernels ====

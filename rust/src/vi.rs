@@ -56,8 +56,20 @@ pub fn max_inputs(m: &MdpRef<'_>) -> usize {
 
 #[inline]
 pub(crate) fn row_dot(m: &MdpRef<'_>, r: usize, v: &[f64]) -> f64 {
+    debug_assert_eq!(v.len(), m.n_states);
+    // SAFETY: v has n_states entries, all initialized.
+    unsafe { row_dot_ptr(m, r, v.as_ptr()) }
+}
+
+/// [`row_dot`] on a raw value vector.
+///
+/// # Safety
+/// `v` points to `n_states` initialized values, none of the row's columns being written
+/// concurrently.
+#[inline]
+unsafe fn row_dot_ptr(m: &MdpRef<'_>, r: usize, v: *const f64) -> f64 {
     // SAFETY: `check_structure` proved indptr monotone within 0..=nnz and every column
-    // index < n_states = v.len().
+    // index < n_states; the caller vouches for `v`.
     unsafe {
         let a = *m.indptr.get_unchecked(r) as usize;
         let b = *m.indptr.get_unchecked(r + 1) as usize;
@@ -69,13 +81,12 @@ pub(crate) fn row_dot(m: &MdpRef<'_>, r: usize, v: &[f64]) -> f64 {
         let mut k = 0;
         while k + 4 <= n {
             for (t, acc) in s.iter_mut().enumerate() {
-                *acc +=
-                    dat.get_unchecked(k + t) * v.get_unchecked(*idx.get_unchecked(k + t) as usize);
+                *acc += dat.get_unchecked(k + t) * *v.add(*idx.get_unchecked(k + t) as usize);
             }
             k += 4;
         }
         while k < n {
-            s[k & 3] += dat.get_unchecked(k) * v.get_unchecked(*idx.get_unchecked(k) as usize);
+            s[k & 3] += dat.get_unchecked(k) * *v.add(*idx.get_unchecked(k) as usize);
             k += 1;
         }
         (s[0] + s[1]) + (s[2] + s[3])
@@ -148,10 +159,14 @@ pub fn encode_runs(m: &MdpRef<'_>) -> Runs {
     runs
 }
 
+/// The dot product of row `r` with `v` through [`Runs`].
+///
+/// # Safety
+/// `runs` encodes `m`; `v` as in [`row_dot_ptr`].
 #[inline]
-fn row_dot_runs(m: &MdpRef<'_>, runs: &Runs, r: usize, v: &[f64]) -> f64 {
+unsafe fn row_dot_runs(m: &MdpRef<'_>, runs: &Runs, r: usize, v: *const f64) -> f64 {
     // SAFETY: the runs were encoded from validated indices (every covered column
-    // < n_states = v.len()) and cover exactly the row's entries indptr[r]..indptr[r+1].
+    // < n_states) and cover exactly the row's entries indptr[r]..indptr[r+1].
     unsafe {
         let mut d = *m.indptr.get_unchecked(r) as usize;
         let (q0, q1) = (*runs.ptr.get_unchecked(r), *runs.ptr.get_unchecked(r + 1));
@@ -162,7 +177,7 @@ fn row_dot_runs(m: &MdpRef<'_>, runs: &Runs, r: usize, v: &[f64]) -> f64 {
             let st = *runs.start.get_unchecked(q) as usize;
             let l = *runs.len.get_unchecked(q) as usize;
             let dat = m.data.as_ptr().add(d);
-            let val = v.as_ptr().add(st);
+            let val = v.add(st);
             let mut k = 0;
             while k + 4 <= l {
                 s0 += *dat.add(k) * *val.add(k);
@@ -194,6 +209,9 @@ pub struct Offsets {
     pub base: Vec<u32>,
     pub len: Vec<u32>,
     pub off: Vec<u16>,
+    /// One past the largest column the row reads (0 for a row that reads none): the
+    /// step pipeline waits until the previous step has produced the values below it.
+    pub hi: Vec<u32>,
 }
 
 /// Encodes `m` as [`Offsets`], or `None` when some row spans more than 65535 columns
@@ -203,10 +221,12 @@ pub fn encode_offsets(m: &MdpRef<'_>, dead: &[bool]) -> Option<Offsets> {
     let mut off = vec![0u16; m.data.len()];
     let mut base = vec![0u32; n_rows];
     let mut len = vec![0u32; n_rows];
+    let mut hi_end = vec![0u32; n_rows];
     // Disjoint output slices per block of rows, filled in parallel.
     let mut tasks = Vec::with_capacity(n_rows / RUN_CHUNK + 1);
     {
         let (mut o, mut b, mut l) = (&mut off[..], &mut base[..], &mut len[..]);
+        let mut e = &mut hi_end[..];
         let mut r0 = 0;
         while r0 < n_rows {
             let r1 = (r0 + RUN_CHUNK).min(n_rows);
@@ -214,14 +234,16 @@ pub fn encode_offsets(m: &MdpRef<'_>, dead: &[bool]) -> Option<Offsets> {
             let (oa, ob) = std::mem::take(&mut o).split_at_mut(nnz);
             let (ba, bb) = std::mem::take(&mut b).split_at_mut(r1 - r0);
             let (la, lb) = std::mem::take(&mut l).split_at_mut(r1 - r0);
-            tasks.push((r0, r1, oa, ba, la));
+            let (ea, eb) = std::mem::take(&mut e).split_at_mut(r1 - r0);
+            tasks.push((r0, r1, oa, ba, la, ea));
             o = ob;
             b = bb;
             l = lb;
+            e = eb;
             r0 = r1;
         }
     }
-    let ok = tasks.into_par_iter().all(|(r0, r1, o, b, l)| {
+    let ok = tasks.into_par_iter().all(|(r0, r1, o, b, l, e)| {
         let first = m.indptr[r0] as usize;
         for r in r0..r1 {
             let (a, mut z) = (m.indptr[r] as usize, m.indptr[r + 1] as usize);
@@ -236,23 +258,40 @@ pub fn encode_offsets(m: &MdpRef<'_>, dead: &[bool]) -> Option<Offsets> {
             }
             b[r - r0] = lo;
             l[r - r0] = (z - a) as u32;
+            e[r - r0] = if z > a { hi + 1 } else { 0 };
             for (k, &c) in cols.iter().enumerate() {
                 o[a - first + k] = (c - lo) as u16;
             }
         }
         true
     });
-    ok.then_some(Offsets { base, len, off })
+    ok.then_some(Offsets {
+        base,
+        len,
+        off,
+        hi: hi_end,
+    })
 }
 
 #[inline]
 pub(crate) fn row_dot_offsets(m: &MdpRef<'_>, q: &Offsets, r: usize, v: &[f64]) -> f64 {
-    // SAFETY: encoded from validated indices: base + off < n_states = v.len() for the
-    // first len[r] entries of the row, which lie within indptr[r]..indptr[r+1].
+    debug_assert_eq!(v.len(), m.n_states);
+    // SAFETY: v has n_states entries, all initialized.
+    unsafe { row_dot_offsets_ptr(m, q, r, v.as_ptr()) }
+}
+
+/// [`row_dot_offsets`] on a raw value vector: reads `v` only below `q.hi[r]`.
+///
+/// # Safety
+/// `q` encodes `m`; `v` as in [`row_dot_ptr`].
+#[inline]
+unsafe fn row_dot_offsets_ptr(m: &MdpRef<'_>, q: &Offsets, r: usize, v: *const f64) -> f64 {
+    // SAFETY: encoded from validated indices: base + off < n_states for the first len[r]
+    // entries of the row, which lie within indptr[r]..indptr[r+1].
     unsafe {
         let a = *m.indptr.get_unchecked(r) as usize;
         let n = *q.len.get_unchecked(r) as usize;
-        let vb = v.as_ptr().add(*q.base.get_unchecked(r) as usize);
+        let vb = v.add(*q.base.get_unchecked(r) as usize);
         let dat = m.data.as_ptr().add(a);
         let off = q.off.as_ptr().add(a);
         let (mut s0, mut s1, mut s2, mut s3) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
@@ -280,14 +319,19 @@ enum Cols {
 }
 
 /// One Bellman step for the states `s0 .. s0 + out.len()`.
+///
+/// # Safety
+/// `next` points to `n_states` values, those the rows of these states read (below
+/// [`Offsets::hi`] with the offsets layout, any column otherwise) initialized and not
+/// written concurrently; `cols` encodes `m`.
 #[inline]
 #[allow(clippy::too_many_arguments)]
-fn step_chunk<P: PolicyInt>(
+unsafe fn step_chunk<P: PolicyInt>(
     m: &MdpRef<'_>,
     cols: &Cols,
     pb: &Problem<'_>,
     s0: usize,
-    next: &[f64],
+    next: *const f64,
     out: &mut [f64],
     pol: &mut [P],
     scratch: &mut Vec<f64>,
@@ -312,10 +356,13 @@ fn step_chunk<P: PolicyInt>(
         while r < r1 {
             let mut g = f64::INFINITY;
             for rr in r..r + ni {
-                let x = match cols {
-                    Cols::Plain => row_dot(m, rr, next),
-                    Cols::Runs(q) => row_dot_runs(m, q, rr, next),
-                    Cols::Offsets(q) => row_dot_offsets(m, q, rr, next),
+                // SAFETY: the caller's contract.
+                let x = unsafe {
+                    match cols {
+                        Cols::Plain => row_dot_ptr(m, rr, next),
+                        Cols::Runs(q) => row_dot_runs(m, q, rr, next),
+                        Cols::Offsets(q) => row_dot_offsets_ptr(m, q, rr, next),
+                    }
                 };
                 g = g.min(x);
             }
@@ -354,11 +401,15 @@ pub enum Layout {
     /// Runs of consecutive columns ([`Runs`], encoded once per call).
     Runs,
     /// 16-bit offsets from a per-row base ([`Offsets`]), falling back to plain when a
-    /// row spans more than 65535 columns.
+    /// row spans more than 65535 columns. One parallel sweep per step.
     Offsets,
-    /// Currently [`Layout::Offsets`] (with its fallback). Measured on grid kernels (runs
-    /// of ~7 columns), the runs layout saves more bandwidth, but its per-run overhead
-    /// and its encoding (~4 steps' time per call) ate the gain.
+    /// [`Layout::Offsets`] with the steps pipelined across threads (see [`pipelined`]);
+    /// per-step sweeps where the pipeline does not apply (one thread, a row reading far
+    /// ahead of its state, the offsets fallback).
+    Pipelined,
+    /// Currently [`Layout::Pipelined`] (with its fallbacks). Measured on grid kernels
+    /// (runs of ~7 columns), the runs layout saves more bandwidth, but its per-run
+    /// overhead and its encoding (~4 steps' time per call) ate the gain.
     Auto,
 }
 
@@ -427,10 +478,15 @@ pub fn value_iteration_keep<P: PolicyInt>(
         Layout::Plain => Cols::Plain,
         _ if h == 0 => Cols::Plain,
         Layout::Runs => Cols::Runs(encode_runs(m)),
-        Layout::Offsets | Layout::Auto => {
+        Layout::Offsets | Layout::Pipelined | Layout::Auto => {
             encode_offsets(m, &dead).map_or(Cols::Plain, Cols::Offsets)
         }
     };
+    if let (Layout::Pipelined | Layout::Auto, Cols::Offsets(q)) = (layout, &cols) {
+        if let Some(plan) = PipePlan::new(m, q, pb) {
+            return pipelined(m, &cols, pb, &plan, keep_all, values, policy, cancel);
+        }
+    }
     let cols = &cols;
     let terminal = |term: &mut [f64]| {
         for s in 0..n {
@@ -475,8 +531,196 @@ pub fn value_iteration_keep<P: PolicyInt>(
             .zip(pol.par_chunks_mut(CHUNK))
             .enumerate()
             .for_each_init(Vec::new, |scratch, (c, (o, p))| {
-                step_chunk(m, cols, pb, c * CHUNK, next, o, p, scratch)
+                // SAFETY: `next` is a whole step's values, read-only during this step.
+                unsafe { step_chunk(m, cols, pb, c * CHUNK, next.as_ptr(), o, p, scratch) }
             });
+    }
+    Ok(())
+}
+
+/// States per block of the step pipeline: the unit of its progress counters.
+const PIPE_BLOCK: usize = 256;
+
+/// Where the step pipeline applies, and what each block of states waits for.
+struct PipePlan {
+    threads: usize,
+    /// `need[j]`: block `j` may run once the previous step has produced the values of
+    /// the states below `need[j]` (non-decreasing in `j`).
+    need: Vec<usize>,
+}
+
+impl PipePlan {
+    /// `None` when the pipeline would not help: one thread, a horizon below 2, few
+    /// blocks, or rows reading far ahead of their state (then the next step could start
+    /// only near the end of the previous one).
+    fn new(m: &MdpRef<'_>, q: &Offsets, pb: &Problem<'_>) -> Option<PipePlan> {
+        let threads = rayon::current_num_threads().min(pb.horizon).min(8);
+        let n = m.n_states;
+        let nb = n.div_ceil(PIPE_BLOCK);
+        if threads < 2 || nb < 8 * threads {
+            return None;
+        }
+        let mut need: Vec<usize> = (0..nb)
+            .into_par_iter()
+            .map(|j| {
+                let (a, z) = (j * PIPE_BLOCK, ((j + 1) * PIPE_BLOCK).min(n));
+                (a..z)
+                    // Rows of target and unsafe states are never evaluated.
+                    .filter(|&s| pb.safe[s] && !pb.target.is_some_and(|t| t[s]))
+                    .flat_map(|s| m.row_groups[s] as usize..m.row_groups[s + 1] as usize)
+                    .map(|r| q.hi[r] as usize)
+                    .max()
+                    .unwrap_or(0)
+            })
+            .collect();
+        let mut run = 0;
+        let mut lead = 0;
+        for (j, x) in need.iter_mut().enumerate() {
+            run = run.max(*x);
+            *x = run;
+            lead = lead.max(run.saturating_sub((j + 1) * PIPE_BLOCK));
+        }
+        // A lead of n/8 lets a step start after an eighth of the previous one.
+        (lead <= n / 8).then_some(PipePlan { threads, need })
+    }
+}
+
+/// A raw pointer shared by the pipeline's threads; what each may touch through it is
+/// fixed by the progress counters (see [`pipelined`]).
+#[derive(Clone, Copy)]
+struct SharedPtr<T>(*mut T);
+// SAFETY: the pointees are plain numbers; `pipelined` hands every element to one writer
+// at a time and lets readers read it only after the writer has published it.
+unsafe impl<T> Send for SharedPtr<T> {}
+// SAFETY: as for Send.
+unsafe impl<T> Sync for SharedPtr<T> {}
+impl<T> SharedPtr<T> {
+    /// The pointer (a method, so that closures capture the whole Sync wrapper).
+    fn get(self) -> *mut T {
+        self.0
+    }
+}
+
+/// The value iteration with its steps pipelined: `threads` threads, thread `t` doing
+/// steps `h − 1 − t, h − 1 − t − threads, …`, each a sweep over blocks of
+/// [`PIPE_BLOCK`] states in order. Block `j` of step `k` waits until step `k + 1` has
+/// published the values below `need[j]` (an atomic counter per step). With kernels
+/// whose rows read near their own state (grid abstractions: a few grid lines), step `k`
+/// follows step `k + 1` a few lines behind, so it reads the kernel arrays that step
+/// `k + 1` has just brought into the shared cache: one trip to memory per `threads`
+/// steps instead of one per step. Every value is computed by the same arithmetic as
+/// in the per-step sweep, so the results are bit-identical.
+///
+/// Buffers: `keep_all` uses the rows of `values`; else `threads + 1` rotating rows
+/// (step `k` in row `k mod (threads + 1)`, row 0 being `values`): the row step `k`
+/// overwrites held step `k + threads + 1`, last read by step `k + threads`, which the
+/// same thread finished before.
+#[allow(clippy::too_many_arguments)]
+fn pipelined<P: PolicyInt>(
+    m: &MdpRef<'_>,
+    cols: &Cols,
+    pb: &Problem<'_>,
+    plan: &PipePlan,
+    keep_all: bool,
+    values: &mut [f64],
+    policy: &mut [P],
+    cancel: &mut dyn FnMut() -> bool,
+) -> CoreResult<()> {
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    let (n, h, nt) = (m.n_states, pb.horizon, plan.threads);
+    let mut extra: Vec<f64> = Vec::new();
+    if !keep_all {
+        extra
+            .try_reserve_exact(nt * n)
+            .map_err(|_| CoreError::AllocationFailed {
+                bytes: (nt * n * 8) as u64,
+                what: "the pipeline's value buffers".into(),
+            })?;
+        extra.resize(nt * n, 0.0);
+    }
+    let vp = SharedPtr(values.as_mut_ptr());
+    let ep = SharedPtr(extra.as_mut_ptr());
+    let pp = SharedPtr(policy.as_mut_ptr());
+    // The buffer of step k.
+    let buf = move |k: usize| -> *mut f64 {
+        // SAFETY: within the allocations: k <= h rows of `values` (keep_all), else
+        // 1 <= k mod (nt + 1) <= nt rows of `extra`.
+        unsafe {
+            if keep_all {
+                vp.get().add(k * n)
+            } else {
+                match k % (nt + 1) {
+                    0 => vp.get(),
+                    i => ep.get().add((i - 1) * n),
+                }
+            }
+        }
+    };
+    {
+        // SAFETY: the terminal step's buffer, n values, no other thread running yet.
+        let term = unsafe { std::slice::from_raw_parts_mut(buf(h), n) };
+        for (s, x) in term.iter_mut().enumerate() {
+            *x = match pb.target {
+                Some(t) => t[s] as u8 as f64,
+                None => pb.safe[s] as u8 as f64,
+            };
+        }
+    }
+    let progress: Vec<AtomicUsize> = (0..=h).map(|_| AtomicUsize::new(0)).collect();
+    progress[h].store(n, Ordering::Release);
+    let abort = AtomicBool::new(false);
+    let worker = |t: usize, cancel: &mut dyn FnMut() -> bool| {
+        let mut scratch = Vec::new();
+        let mut k = h - 1 - t;
+        loop {
+            if cancel() {
+                abort.store(true, Ordering::Relaxed);
+            }
+            if abort.load(Ordering::Relaxed) {
+                return;
+            }
+            let (next, out) = (buf(k + 1) as *const f64, buf(k));
+            let mut spins = 0u32;
+            for (j, &need) in plan.need.iter().enumerate() {
+                while progress[k + 1].load(Ordering::Acquire) < need {
+                    if abort.load(Ordering::Relaxed) {
+                        return;
+                    }
+                    spins += 1;
+                    if spins < 1 << 12 {
+                        std::hint::spin_loop();
+                    } else {
+                        // Another process may hold the core of the thread we wait for.
+                        std::thread::yield_now();
+                    }
+                }
+                let (a, z) = (j * PIPE_BLOCK, ((j + 1) * PIPE_BLOCK).min(n));
+                // SAFETY: states a..z of step k are written by this thread only and read
+                // by others only after the Release below; `next` is read below
+                // need[j], published by step k + 1 (Acquire above) and not rewritten
+                // before this step ends (buffer rotation, see the doc comment).
+                unsafe {
+                    let o = std::slice::from_raw_parts_mut(out.add(a), z - a);
+                    let p = std::slice::from_raw_parts_mut(pp.get().add(k * n + a), z - a);
+                    step_chunk(m, cols, pb, a, next, o, p, &mut scratch);
+                }
+                progress[k].store(z, Ordering::Release);
+            }
+            if k < nt {
+                return;
+            }
+            k -= nt;
+        }
+    };
+    std::thread::scope(|sc| {
+        for t in 1..nt {
+            let worker = &worker;
+            sc.spawn(move || worker(t, &mut || false));
+        }
+        worker(0, cancel);
+    });
+    if abort.load(Ordering::Relaxed) {
+        return Err(CoreError::Interrupted);
     }
     Ok(())
 }
@@ -642,6 +886,165 @@ mod tests {
         assert!(out[0].0.iter().any(|&x| x > 0.01 && x < 0.99));
     }
 
+    /// The pipelined steps against the per-step sweeps: the same arithmetic, so the
+    /// same bits, for 2 and 3 threads, both buffer schemes, safety and reach-avoid,
+    /// with and without internal inputs.
+    #[test]
+    fn pipelined_steps_are_bit_identical_to_per_step_sweeps() {
+        let g = Grid::new(&[0.0, 0.0], &[1.0, 1.0], &[120, 90]).unwrap();
+        let e = g.widths[0];
+        let shifts = [
+            0.0,
+            0.0,
+            e,
+            0.3 * e,
+            -e,
+            0.0,
+            0.5 * e,
+            -e,
+            0.0,
+            e,
+            -0.2 * e,
+            0.0,
+        ];
+        for ni in [1usize, 2] {
+            let spec = KernelSpec {
+                grid: &g,
+                shifts: &shifts,
+                sigma: &[0.6 * e, 0.4 * e],
+                cutoff: 1e-9,
+                n_internal: ni,
+            };
+            let (m, _) = build(spec, u64::MAX).unwrap();
+            let (rg, ip) = as_ref(&m);
+            let r = MdpRef {
+                n_states: m.n_states,
+                row_groups: &rg,
+                indptr: &ip,
+                indices: &m.indices,
+                data: &m.data,
+                n_internal: ni,
+            };
+            let n = m.n_states;
+            let safe: Vec<bool> = (0..n)
+                .map(|s| {
+                    s + 1 < n && {
+                        let x = g.center(s);
+                        (x[0] - 0.5).abs() < 0.45 && (x[1] - 0.5).abs() < 0.45 && s % 97 != 5
+                    }
+                })
+                .collect();
+            let target: Vec<bool> = (0..n).map(|s| s + 1 < n && s % 41 == 7).collect();
+            for threads in [2usize, 3] {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                for (h, tgt, keep_all) in [
+                    (1, None, true),
+                    (7, None, true),
+                    (8, None, false),
+                    (9, Some(&target[..]), false),
+                    (10, Some(&target[..]), true),
+                ] {
+                    let pb = Problem {
+                        safe: &safe,
+                        target: tgt,
+                        horizon: h,
+                    };
+                    let dead: Vec<bool> = (0..n)
+                        .map(|s| !safe[s] && !tgt.is_some_and(|t: &[bool]| t[s]))
+                        .collect();
+                    let q = encode_offsets(&r, &dead).unwrap();
+                    let applies = pool.install(|| PipePlan::new(&r, &q, &pb).is_some());
+                    assert_eq!(applies, h >= 2, "h = {h}");
+                    let rows = if keep_all { h + 1 } else { 1 };
+                    let mut out = vec![];
+                    for lay in [Layout::Offsets, Layout::Pipelined] {
+                        let mut v = vec![f64::NAN; rows * n];
+                        let mut p = vec![u8::MAX; h * n];
+                        pool.install(|| {
+                            value_iteration_keep(
+                                &r,
+                                &pb,
+                                lay,
+                                keep_all,
+                                &mut v,
+                                &mut p,
+                                &mut || false,
+                            )
+                        })
+                        .unwrap();
+                        out.push((v, p));
+                    }
+                    let (a, b) = (&out[0], &out[1]);
+                    assert!(
+                        a.0.iter()
+                            .zip(&b.0)
+                            .all(|(x, y)| x.to_bits() == y.to_bits()),
+                        "values, h = {h}, {threads} threads"
+                    );
+                    assert_eq!(a.1, b.1, "policy, h = {h}, {threads} threads");
+                    assert!(a.0[..n].iter().any(|&x| x > 0.01 && x < 0.99));
+                    assert!(a.1.iter().any(|&u| u > 0));
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn pipelined_steps_can_be_interrupted() {
+        let g = Grid::new(&[0.0, 0.0], &[1.0, 1.0], &[100, 100]).unwrap();
+        let e = g.widths[0];
+        let spec = KernelSpec {
+            grid: &g,
+            shifts: &[0.0, 0.0, e, 0.0],
+            sigma: &[0.5 * e, 0.5 * e],
+            cutoff: 1e-9,
+            n_internal: 1,
+        };
+        let (m, _) = build(spec, u64::MAX).unwrap();
+        let (rg, ip) = as_ref(&m);
+        let r = MdpRef {
+            n_states: m.n_states,
+            row_groups: &rg,
+            indptr: &ip,
+            indices: &m.indices,
+            data: &m.data,
+            n_internal: 1,
+        };
+        let n = m.n_states;
+        let safe: Vec<bool> = (0..n).map(|s| s + 1 < n).collect();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        let h = 20;
+        let pb = Problem {
+            safe: &safe,
+            target: None,
+            horizon: h,
+        };
+        let mut calls = 0;
+        let mut v = vec![0.0; n];
+        let mut p = vec![0u8; h * n];
+        let res = pool.install(|| {
+            value_iteration_keep(
+                &r,
+                &pb,
+                Layout::Pipelined,
+                false,
+                &mut v,
+                &mut p,
+                &mut || {
+                    calls += 1;
+                    calls == 3
+                },
+            )
+        });
+        assert_eq!(res, Err(CoreError::Interrupted));
+        assert_eq!(calls, 3);
+    }
     #[test]
     fn keeping_step_zero_only_gives_the_same_step_zero_and_policy() {
         let g = Grid::new(&[0.0, 0.0], &[3.0, 2.0], &[7, 5]).unwrap();
