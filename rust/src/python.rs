@@ -301,6 +301,8 @@ fn value_iteration<'py>(
         "runs" => vi::Layout::Runs,
         "offsets" => vi::Layout::Offsets,
         "pipelined" => vi::Layout::Pipelined,
+        "stencils" => vi::Layout::Stencils,
+        "stencils_pipelined" => vi::Layout::StencilsPipelined,
         _ => {
             return Err(to_pyerr(
                 py,

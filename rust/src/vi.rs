@@ -311,11 +311,255 @@ unsafe fn row_dot_offsets_ptr(m: &MdpRef<'_>, q: &Offsets, r: usize, v: *const f
     }
 }
 
+/// Column indices as a per-row base and a shared stencil: row `r` reads the values
+/// `base[r] + off .. base[r] + off + len` for the runs `(off, len)` of stencil `pat[r]`
+/// (runs `ptr[p] .. ptr[p + 1]` of `off` / `len`), in the order of its entries in
+/// `data` (from `indptr[r]`); a trailing entry into a dead state is dropped as in
+/// [`Offsets`].
+///
+/// Grid kernels have few distinct stencils (one for the interior, a few near the faces
+/// of the grid), also after the probabilities are perturbed, so a row costs 8 bytes of
+/// columns (plus its `indptr`) whatever its length: ~8.3 bytes per nonzero in all
+/// instead of 10 with [`Offsets`].
+#[derive(Debug, Default)]
+pub struct Stencils {
+    pub base: Vec<u32>,
+    pub pat: Vec<u32>,
+    pub ptr: Vec<u32>,
+    pub off: Vec<u32>,
+    pub len: Vec<u32>,
+    /// As [`Offsets::hi`].
+    pub hi: Vec<u32>,
+    /// The most entries a stencil reads (the size of the row kernel's buffer).
+    pub max_len: usize,
+}
+
+/// A multiply–rotate hasher for the stencil keys (short `u32` slices): SipHash would
+/// cost more than the encoding's memory traffic.
+#[derive(Default, Clone, Copy)]
+struct KeyHasher(u64);
+impl std::hash::Hasher for KeyHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(b as u64);
+        }
+    }
+    fn write_u32(&mut self, x: u32) {
+        self.write_u64(x as u64);
+    }
+    fn write_u64(&mut self, x: u64) {
+        self.0 = (self.0.rotate_left(5) ^ x).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
+    fn write_usize(&mut self, x: usize) {
+        self.write_u64(x as u64);
+    }
+}
+type KeyMap = std::collections::HashMap<Vec<u32>, u32, std::hash::BuildHasherDefault<KeyHasher>>;
+
+/// Encodes `m` as [`Stencils`], or `None` when the rows do not share their stencils
+/// (more than one distinct stencil per 64 rows, or more than 2^16 runs in all) or a
+/// row spans 2^32 columns. `dead` as in [`encode_offsets`].
+pub fn encode_stencils(m: &MdpRef<'_>, dead: &[bool]) -> Option<Stencils> {
+    let n_rows = m.indptr.len() - 1;
+    let max_pats = (n_rows / 64).max(64);
+    let mut base = vec![0u32; n_rows];
+    let mut pat = vec![0u32; n_rows];
+    let mut hi = vec![0u32; n_rows];
+    // Per block of rows: its distinct stencils (flattened off, len pairs) and each row's
+    // local stencil id; the blocks' stencils are merged afterwards.
+    let blocks: Option<Vec<Vec<Vec<u32>>>> = base
+        .par_chunks_mut(RUN_CHUNK)
+        .zip(pat.par_chunks_mut(RUN_CHUNK))
+        .zip(hi.par_chunks_mut(RUN_CHUNK))
+        .enumerate()
+        .map(|(blk, ((b, p), e))| {
+            let mut map = KeyMap::default();
+            let mut keys: Vec<Vec<u32>> = Vec::new();
+            let mut key: Vec<u32> = Vec::new();
+            let mut last = u32::MAX;
+            for i in 0..b.len() {
+                let r = blk * RUN_CHUNK + i;
+                let (a, mut z) = (m.indptr[r] as usize, m.indptr[r + 1] as usize);
+                if z > a && dead[m.indices[z - 1] as usize] {
+                    z -= 1;
+                }
+                let cols = &m.indices[a..z];
+                let lo = cols.iter().copied().min().unwrap_or(0);
+                key.clear();
+                let mut end = 0u32;
+                let mut k = 0;
+                while k < cols.len() {
+                    let s = cols[k] - lo;
+                    let mut l = 1usize;
+                    while k + l < cols.len() && cols[k + l] == cols[k].wrapping_add(l as u32) {
+                        l += 1;
+                    }
+                    key.push(s);
+                    key.push(l as u32);
+                    end = end.max(s.checked_add(l as u32)?);
+                    k += l;
+                }
+                b[i] = lo;
+                e[i] = if z > a { lo.checked_add(end)? } else { 0 };
+                // Neighbouring rows (the inputs of one state) mostly share a stencil.
+                let id = if last != u32::MAX && keys[last as usize] == key {
+                    last
+                } else if let Some(&id) = map.get(&key) {
+                    id
+                } else {
+                    if keys.len() >= max_pats {
+                        return None;
+                    }
+                    let id = keys.len() as u32;
+                    keys.push(key.clone());
+                    map.insert(key.clone(), id);
+                    id
+                };
+                p[i] = id;
+                last = id;
+            }
+            Some(keys)
+        })
+        .collect();
+    let blocks = blocks?;
+    // Global ids: the blocks' stencils merged in order.
+    let mut map = KeyMap::default();
+    let mut keys: Vec<&Vec<u32>> = Vec::new();
+    let remap: Vec<Vec<u32>> = blocks
+        .iter()
+        .map(|bk| {
+            bk.iter()
+                .map(|k| {
+                    *map.entry(k.clone()).or_insert_with(|| {
+                        keys.push(k);
+                        keys.len() as u32 - 1
+                    })
+                })
+                .collect()
+        })
+        .collect();
+    let n_runs: usize = keys.iter().map(|k| k.len() / 2).sum();
+    if keys.len() > max_pats || n_runs > 1 << 16 {
+        return None;
+    }
+    pat.par_chunks_mut(RUN_CHUNK)
+        .zip(&remap)
+        .for_each(|(p, g)| p.iter_mut().for_each(|x| *x = g[*x as usize]));
+    let mut q = Stencils {
+        base,
+        pat,
+        ptr: Vec::with_capacity(keys.len() + 1),
+        off: Vec::with_capacity(n_runs),
+        len: Vec::with_capacity(n_runs),
+        hi,
+        max_len: 0,
+    };
+    q.ptr.push(0);
+    for k in keys {
+        let mut total = 0usize;
+        for w in k.chunks_exact(2) {
+            q.off.push(w[0]);
+            q.len.push(w[1]);
+            total += w[1] as usize;
+        }
+        q.max_len = q.max_len.max(total);
+        q.ptr.push(q.off.len() as u32);
+    }
+    Some(q)
+}
+
+/// The dot product of row `r` with `v` through [`Stencils`]: the row's values are
+/// copied run by run into `tmp` (contiguous loads from a vector in cache), then
+/// multiplied with the row's probabilities in exactly the order of
+/// [`row_dot_offsets_ptr`], so both layouts give the same bits.
+///
+/// # Safety
+/// `q` encodes `m`; `tmp` holds `q.max_len` values; `v` as in [`row_dot_ptr`].
+#[inline]
+unsafe fn row_dot_stencil(
+    m: &MdpRef<'_>,
+    q: &Stencils,
+    r: usize,
+    v: *const f64,
+    tmp: *mut f64,
+) -> f64 {
+    // SAFETY: encoded from validated indices: base + off + len <= hi[r] <= n_states for
+    // every run; the runs' total is the row's entry count after the dropped dead entry,
+    // <= max_len and within indptr[r]..indptr[r+1].
+    unsafe {
+        let a = *m.indptr.get_unchecked(r) as usize;
+        let p = *q.pat.get_unchecked(r) as usize;
+        let vb = v.add(*q.base.get_unchecked(r) as usize);
+        let (p0, p1) = (
+            *q.ptr.get_unchecked(p) as usize,
+            *q.ptr.get_unchecked(p + 1) as usize,
+        );
+        let mut n = 0usize;
+        for t in p0..p1 {
+            let src = vb.add(*q.off.get_unchecked(t) as usize);
+            let l = *q.len.get_unchecked(t) as usize;
+            let dst = tmp.add(n);
+            // Fixed-size copies: a call to memcpy per short run would cost more.
+            let mut i = 0;
+            while i + 4 <= l {
+                dst.add(i)
+                    .cast::<[f64; 4]>()
+                    .write_unaligned(src.add(i).cast::<[f64; 4]>().read_unaligned());
+                i += 4;
+            }
+            while i < l {
+                *dst.add(i) = *src.add(i);
+                i += 1;
+            }
+            n += l;
+        }
+        let dat = m.data.as_ptr().add(a);
+        let (mut s0, mut s1, mut s2, mut s3) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+        let mut k = 0;
+        while k + 4 <= n {
+            s0 += *dat.add(k) * *tmp.add(k);
+            s1 += *dat.add(k + 1) * *tmp.add(k + 1);
+            s2 += *dat.add(k + 2) * *tmp.add(k + 2);
+            s3 += *dat.add(k + 3) * *tmp.add(k + 3);
+            k += 4;
+        }
+        while k < n {
+            s0 += *dat.add(k) * *tmp.add(k);
+            k += 1;
+        }
+        (s0 + s1) + (s2 + s3)
+    }
+}
+
 /// The column encoding chosen for one value iteration.
 enum Cols {
     Plain,
     Runs(Runs),
     Offsets(Offsets),
+    Stencils(Stencils),
+}
+
+impl Cols {
+    /// One past the largest column each row reads, where the layout knows it.
+    fn hi(&self) -> Option<&[u32]> {
+        match self {
+            Cols::Offsets(q) => Some(&q.hi),
+            Cols::Stencils(q) => Some(&q.hi),
+            _ => None,
+        }
+    }
+}
+
+/// Per-thread buffers of [`step_chunk`].
+#[derive(Default)]
+struct Scratch {
+    /// The inputs' values of one state.
+    g: Vec<f64>,
+    /// One row's values ([`row_dot_stencil`]).
+    tmp: Vec<f64>,
 }
 
 /// One Bellman step for the states `s0 .. s0 + out.len()`.
@@ -334,9 +578,15 @@ unsafe fn step_chunk<P: PolicyInt>(
     next: *const f64,
     out: &mut [f64],
     pol: &mut [P],
-    scratch: &mut Vec<f64>,
+    scratch: &mut Scratch,
 ) {
     let ni = m.n_internal;
+    if let Cols::Stencils(q) = cols {
+        if scratch.tmp.len() < q.max_len {
+            scratch.tmp.resize(q.max_len, 0.0);
+        }
+    }
+    let tmp = scratch.tmp.as_mut_ptr();
     for (k, (o, p)) in out.iter_mut().zip(pol.iter_mut()).enumerate() {
         let s = s0 + k;
         if pb.target.is_some_and(|t| t[s]) {
@@ -350,7 +600,7 @@ unsafe fn step_chunk<P: PolicyInt>(
             continue;
         }
         let (r0, r1) = (m.row_groups[s] as usize, m.row_groups[s + 1] as usize);
-        scratch.clear();
+        scratch.g.clear();
         let mut best = f64::NEG_INFINITY;
         let mut r = r0;
         while r < r1 {
@@ -362,15 +612,17 @@ unsafe fn step_chunk<P: PolicyInt>(
                         Cols::Plain => row_dot_ptr(m, rr, next),
                         Cols::Runs(q) => row_dot_runs(m, q, rr, next),
                         Cols::Offsets(q) => row_dot_offsets_ptr(m, q, rr, next),
+                        Cols::Stencils(q) => row_dot_stencil(m, q, rr, next, tmp),
                     }
                 };
                 g = g.min(x);
             }
             best = best.max(g);
-            scratch.push(g);
+            scratch.g.push(g);
             r += ni;
         }
         let arg = scratch
+            .g
             .iter()
             .position(|&g| g >= best - TIE_TOL)
             .unwrap_or(0);
@@ -407,9 +659,15 @@ pub enum Layout {
     /// per-step sweeps where the pipeline does not apply (one thread, a row reading far
     /// ahead of its state, the offsets fallback).
     Pipelined,
-    /// Currently [`Layout::Pipelined`] (with its fallbacks). Measured on grid kernels
-    /// (runs of ~7 columns), the runs layout saves more bandwidth, but its per-run
-    /// overhead and its encoding (~4 steps' time per call) ate the gain.
+    /// Shared stencils ([`Stencils`]), falling back to [`Layout::Offsets`] when the
+    /// rows do not share them. One parallel sweep per step.
+    Stencils,
+    /// [`Layout::Stencils`] with the steps pipelined as in [`Layout::Pipelined`].
+    StencilsPipelined,
+    /// Currently [`Layout::StencilsPipelined`] (with its fallbacks). Measured on grid
+    /// kernels (runs of ~7 columns), the runs layout saves bandwidth too, but its
+    /// per-run overhead (a run pointer per row, a length per run, a loop per run) and
+    /// its encoding (~4 steps' time per call) ate the gain.
     Auto,
 }
 
@@ -478,12 +736,22 @@ pub fn value_iteration_keep<P: PolicyInt>(
         Layout::Plain => Cols::Plain,
         _ if h == 0 => Cols::Plain,
         Layout::Runs => Cols::Runs(encode_runs(m)),
-        Layout::Offsets | Layout::Pipelined | Layout::Auto => {
+        Layout::Offsets | Layout::Pipelined => {
             encode_offsets(m, &dead).map_or(Cols::Plain, Cols::Offsets)
         }
+        Layout::Stencils | Layout::StencilsPipelined | Layout::Auto => {
+            match encode_stencils(m, &dead) {
+                Some(q) => Cols::Stencils(q),
+                None => encode_offsets(m, &dead).map_or(Cols::Plain, Cols::Offsets),
+            }
+        }
     };
-    if let (Layout::Pipelined | Layout::Auto, Cols::Offsets(q)) = (layout, &cols) {
-        if let Some(plan) = PipePlan::new(m, q, pb) {
+    let pipe = matches!(
+        layout,
+        Layout::Pipelined | Layout::StencilsPipelined | Layout::Auto
+    );
+    if let (true, Some(hi)) = (pipe, cols.hi()) {
+        if let Some(plan) = PipePlan::new(m, hi, pb) {
             return pipelined(m, &cols, pb, &plan, keep_all, values, policy, cancel);
         }
     }
@@ -530,7 +798,7 @@ pub fn value_iteration_keep<P: PolicyInt>(
         out.par_chunks_mut(CHUNK)
             .zip(pol.par_chunks_mut(CHUNK))
             .enumerate()
-            .for_each_init(Vec::new, |scratch, (c, (o, p))| {
+            .for_each_init(Scratch::default, |scratch, (c, (o, p))| {
                 // SAFETY: `next` is a whole step's values, read-only during this step.
                 unsafe { step_chunk(m, cols, pb, c * CHUNK, next.as_ptr(), o, p, scratch) }
             });
@@ -553,7 +821,7 @@ impl PipePlan {
     /// `None` when the pipeline would not help: one thread, a horizon below 2, few
     /// blocks, or rows reading far ahead of their state (then the next step could start
     /// only near the end of the previous one).
-    fn new(m: &MdpRef<'_>, q: &Offsets, pb: &Problem<'_>) -> Option<PipePlan> {
+    fn new(m: &MdpRef<'_>, hi: &[u32], pb: &Problem<'_>) -> Option<PipePlan> {
         let threads = rayon::current_num_threads().min(pb.horizon).min(8);
         let n = m.n_states;
         let nb = n.div_ceil(PIPE_BLOCK);
@@ -568,7 +836,7 @@ impl PipePlan {
                     // Rows of target and unsafe states are never evaluated.
                     .filter(|&s| pb.safe[s] && !pb.target.is_some_and(|t| t[s]))
                     .flat_map(|s| m.row_groups[s] as usize..m.row_groups[s + 1] as usize)
-                    .map(|r| q.hi[r] as usize)
+                    .map(|r| hi[r] as usize)
                     .max()
                     .unwrap_or(0)
             })
@@ -670,7 +938,7 @@ fn pipelined<P: PolicyInt>(
     progress[h].store(n, Ordering::Release);
     let abort = AtomicBool::new(false);
     let worker = |t: usize, cancel: &mut dyn FnMut() -> bool| {
-        let mut scratch = Vec::new();
+        let mut scratch = Scratch::default();
         let mut k = h - 1 - t;
         loop {
             if cancel() {
@@ -867,7 +1135,12 @@ mod tests {
             .collect();
         let h = 8;
         let mut out = vec![];
-        for lay in [Layout::Plain, Layout::Runs, Layout::Offsets] {
+        for lay in [
+            Layout::Plain,
+            Layout::Runs,
+            Layout::Offsets,
+            Layout::Stencils,
+        ] {
             let mut v = vec![0.0; (h + 1) * m.n_states];
             let mut p = vec![0u8; h * m.n_states];
             let pb = Problem {
@@ -886,9 +1159,9 @@ mod tests {
         assert!(out[0].0.iter().any(|&x| x > 0.01 && x < 0.99));
     }
 
-    /// The pipelined steps against the per-step sweeps: the same arithmetic, so the
-    /// same bits, for 2 and 3 threads, both buffer schemes, safety and reach-avoid,
-    /// with and without internal inputs.
+    /// The pipelined steps and the stencil layout against the per-step sweeps with
+    /// offsets: the same arithmetic, so the same bits, for 2 and 3 threads, both buffer
+    /// schemes, safety and reach-avoid, with and without internal inputs.
     #[test]
     fn pipelined_steps_are_bit_identical_to_per_step_sweeps() {
         let g = Grid::new(&[0.0, 0.0], &[1.0, 1.0], &[120, 90]).unwrap();
@@ -956,11 +1229,21 @@ mod tests {
                         .map(|s| !safe[s] && !tgt.is_some_and(|t: &[bool]| t[s]))
                         .collect();
                     let q = encode_offsets(&r, &dead).unwrap();
-                    let applies = pool.install(|| PipePlan::new(&r, &q, &pb).is_some());
+                    let applies = pool.install(|| PipePlan::new(&r, &q.hi, &pb).is_some());
                     assert_eq!(applies, h >= 2, "h = {h}");
                     let rows = if keep_all { h + 1 } else { 1 };
                     let mut out = vec![];
-                    for lay in [Layout::Offsets, Layout::Pipelined] {
+                    let st = encode_stencils(&r, &dead).unwrap();
+                    assert!(st.ptr.len() - 1 < 200, "a grid kernel has few stencils");
+                    assert_eq!(st.hi, q.hi);
+                    let lays = [
+                        Layout::Offsets,
+                        Layout::Pipelined,
+                        Layout::Stencils,
+                        Layout::StencilsPipelined,
+                        Layout::Auto,
+                    ];
+                    for lay in lays {
                         let mut v = vec![f64::NAN; rows * n];
                         let mut p = vec![u8::MAX; h * n];
                         pool.install(|| {
@@ -977,19 +1260,72 @@ mod tests {
                         .unwrap();
                         out.push((v, p));
                     }
-                    let (a, b) = (&out[0], &out[1]);
-                    assert!(
-                        a.0.iter()
-                            .zip(&b.0)
-                            .all(|(x, y)| x.to_bits() == y.to_bits()),
-                        "values, h = {h}, {threads} threads"
-                    );
-                    assert_eq!(a.1, b.1, "policy, h = {h}, {threads} threads");
+                    let a = &out[0];
+                    for (b, lay) in out[1..].iter().zip(&lays[1..]) {
+                        assert!(
+                            a.0.iter()
+                                .zip(&b.0)
+                                .all(|(x, y)| x.to_bits() == y.to_bits()),
+                            "values, h = {h}, {threads} threads, {lay:?}"
+                        );
+                        assert_eq!(a.1, b.1, "policy, h = {h}, {threads} threads, {lay:?}");
+                    }
                     assert!(a.0[..n].iter().any(|&x| x > 0.01 && x < 0.99));
                     assert!(a.1.iter().any(|&u| u > 0));
                 }
             }
         }
+    }
+
+    /// Rows with unshared column sets (a random MDP) are refused by the stencil encoder,
+    /// and the value iteration then falls back to the offsets (same bits).
+    #[test]
+    fn stencils_refuse_unshared_rows() {
+        let n = 3000usize;
+        let mut ip = vec![0i64];
+        let (mut idx, mut dat) = (vec![], vec![]);
+        let mut x = 12345u64;
+        for _ in 0..n {
+            let mut cols: Vec<u32> = (0..6)
+                .map(|_| {
+                    x = x
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
+                    ((x >> 33) % n as u64) as u32
+                })
+                .collect();
+            cols.sort_unstable();
+            cols.dedup();
+            let w = 1.0 / cols.len() as f64;
+            dat.extend(cols.iter().map(|_| w));
+            idx.extend(cols);
+            ip.push(idx.len() as i64);
+        }
+        let rg: Vec<i64> = (0..=n as i64).collect();
+        let r = MdpRef {
+            n_states: n,
+            row_groups: &rg,
+            indptr: &ip,
+            indices: &idx,
+            data: &dat,
+            n_internal: 1,
+        };
+        assert!(encode_stencils(&r, &vec![false; n]).is_none());
+        let safe: Vec<bool> = (0..n).map(|s| s % 11 != 0).collect();
+        let pb = Problem {
+            safe: &safe,
+            target: None,
+            horizon: 5,
+        };
+        let mut out = vec![];
+        for lay in [Layout::Offsets, Layout::Stencils] {
+            let mut v = vec![0.0; 6 * n];
+            let mut p = vec![0u8; 5 * n];
+            value_iteration_with(&r, &pb, lay, &mut v, &mut p, &mut || false).unwrap();
+            out.push(v);
+        }
+        assert_eq!(out[0], out[1]);
+        assert!(out[0][..n].iter().any(|&x| x > 0.01 && x < 0.99));
     }
 
     #[test]
