@@ -2,6 +2,14 @@
 forced) vs Storm vs a NumPy/SciPy CSR baseline, in one run, on the same MDP.
 
 Usage: python benches/bench_vi.py [--n 250] [--dim 2] [--horizon 50] [--repeat 3]
+       python benches/bench_vi.py --perturbed [--n 460] ...
+
+``--perturbed``: every probability of the Gaussian kernel multiplied by an independent
+uniform factor in [0.5, 1.5] (seed 0), each row renormalized, and the MDP loaded with
+``FiniteMDP.from_csr``: the sparsity pattern of the Gaussian stencil but no shift
+structure, so only the stored-kernel engines apply (n = 460: 5.25·10^7 nonzeros). The
+sparse engine is then also timed with the per-step sweeps it used before the step
+pipeline (``layout="offsets"``), whose values and policies must be bit-identical.
 
 Prints the kernel build rate, the median time of each solver (repeats interleaved;
 Storm: model checking only, the model already built), nonzeros processed per second
@@ -40,6 +48,30 @@ def build(n: int, dim: int) -> tuple[ctabs.FiniteMDP, np.ndarray, float]:
     return mdp, safe, dt
 
 
+def perturbed(mdp: ctabs.FiniteMDP, seed: int = 0) -> ctabs.FiniteMDP:
+    """The same sparsity pattern with randomly perturbed probabilities (rows renormalized)."""
+    rng = np.random.default_rng(seed)
+    ip = mdp.indptr
+    d = mdp.data * rng.uniform(0.5, 1.5, mdp.nnz)
+    d /= np.repeat(np.add.reduceat(d, ip[:-1]), np.diff(ip))
+    return ctabs.FiniteMDP.from_csr(
+        ip, mdp.indices, d, mdp.row_groups, n_internal=mdp.n_internal, sink=mdp.sink
+    )
+
+
+def machine() -> str:
+    """CPU model, core count and the load average, for the record."""
+    model = "?"
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
+        with open("/proc/loadavg") as f:
+            load = " ".join(f.read().split()[:3])
+    except (OSError, StopIteration):
+        load = "?"
+    return f"{model}, {os.cpu_count()} cores, load average {load}"
+
+
 def scipy_safety(mdp: ctabs.FiniteMDP, safe: np.ndarray, horizon: int) -> np.ndarray:
     """The baseline: one SciPy CSR product per step, then a max over each row group."""
     A, rg = mdp.to_scipy()
@@ -53,15 +85,22 @@ def scipy_safety(mdp: ctabs.FiniteMDP, safe: np.ndarray, horizon: int) -> np.nda
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=int, default=250, help="cells per axis")
+    ap.add_argument("--n", type=int, default=None, help="cells per axis (250; 460 perturbed)")
     ap.add_argument("--dim", type=int, default=2)
     ap.add_argument("--horizon", type=int, default=50)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--no-storm", action="store_true")
+    ap.add_argument("--perturbed", action="store_true", help="no shift structure (see above)")
     args = ap.parse_args()
     h = args.horizon
+    if args.n is None:
+        args.n = 460 if args.perturbed else 250
 
+    print(f"machine: {machine()}")
     mdp, safe, t_build = build(args.n, args.dim)
+    if args.perturbed:
+        mdp = perturbed(mdp)
+        assert mdp.structure is None
     work = mdp.nnz * h
     # Rows of unsafe states are never evaluated: count the nonzeros actually multiplied.
     rg, ip = mdp.row_groups, mdp.indptr
@@ -73,17 +112,33 @@ def main() -> None:
     )
     print(f"kernel build (ctabs.build_mdp): {t_build:.3f} s, {mdp.nnz / t_build:.3g} nnz/s")
 
+    policies: dict[str, np.ndarray] = {}
+
     def run(engine: str) -> np.ndarray:
         r = ctabs.safety(mdp, safe, h, engine=engine)  # type: ignore[arg-type]
         assert r.engine == engine
+        policies[engine] = r.policy
         return r.values[0]
 
+    def per_step() -> np.ndarray:
+        # The sparse engine before the step pipeline: one parallel sweep per step.
+        s = safe.copy()
+        s[mdp.sink] = False
+        m = mdp
+        v, p = ctabs._core.value_iteration(
+            m.n_states, m.row_groups, m.indptr, m.indices, m.data, m.n_internal, s, None, h,
+            layout="offsets",
+        )
+        policies["per-step"] = p
+        return np.asarray(v[0])
+
     sparse = 'ctabs safety, engine="sparse"'
-    solvers: dict[str, object] = {
-        sparse: lambda: run("sparse"),
-        'ctabs safety, engine="structured"': lambda: run("structured"),
-        "NumPy/SciPy CSR baseline": lambda: scipy_safety(mdp, safe, h),
-    }
+    solvers: dict[str, object] = {sparse: lambda: run("sparse")}
+    if args.perturbed:
+        solvers['ctabs sparse, per-step sweeps (layout="offsets")'] = per_step
+    else:
+        solvers['ctabs safety, engine="structured"'] = lambda: run("structured")
+    solvers["NumPy/SciPy CSR baseline"] = lambda: scipy_safety(mdp, safe, h)
     if not args.no_storm:
         import stormpy
 
@@ -118,6 +173,10 @@ def main() -> None:
         err = float(np.max(np.abs(v - ref)))
         print(f"max |ctabs sparse − {name}| over all states: {err:.2e}")
         assert err < 1e-9, f"{name} disagrees with ctabs"
+    if "per-step" in policies:
+        assert np.array_equal(policies["per-step"], policies["sparse"]), "policies differ"
+        same = np.array_equal(values[sparse], values[list(values)[1]])
+        print(f"pipelined vs per-step sweeps: identical policies, bit-identical values: {same}")
     rows = [(name, statistics.median(ts)) for name, ts in times.items()]
     t_ctabs = rows[0][1]
 
@@ -131,7 +190,9 @@ def main() -> None:
     )
     for name, t in rows:
         print(f"{name:48s} {t:10.3f} {work / t:10.3g} {processed / t:10.3g} {t / t_ctabs:14.2f}x")
-    print("(structured: nnz/s is the rate the stored kernel would need; it stores none)")
+    if not args.perturbed:
+        print("(structured: nnz/s is the rate the stored kernel would need; it stores none)")
+    print(f"machine after the runs: {machine()}")
 
 
 if __name__ == "__main__":

@@ -504,15 +504,13 @@ unsafe fn row_dot_stencil(
             let dst = tmp.add(n);
             // Fixed-size copies: a call to memcpy per short run would cost more.
             let mut i = 0;
-            while i + 4 <= l {
-                dst.add(i)
-                    .cast::<[f64; 4]>()
-                    .write_unaligned(src.add(i).cast::<[f64; 4]>().read_unaligned());
-                i += 4;
-            }
-            while i < l {
+            while i + 2 <= l {
                 *dst.add(i) = *src.add(i);
-                i += 1;
+                *dst.add(i + 1) = *src.add(i + 1);
+                i += 2;
+            }
+            if i < l {
+                *dst.add(i) = *src.add(i);
             }
             n += l;
         }
