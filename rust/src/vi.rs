@@ -816,14 +816,14 @@ struct PipePlan {
 }
 
 impl PipePlan {
-    /// `None` when the pipeline would not help: one thread, a horizon below 2, few
-    /// blocks, or rows reading far ahead of their state (then the next step could start
-    /// only near the end of the previous one).
+    /// `None` when the pipeline would not help: a horizon below 2, few blocks, or rows
+    /// reading far ahead of their state (then the next step could start only near the
+    /// end of the previous one).
     fn new(m: &MdpRef<'_>, hi: &[u32], pb: &Problem<'_>) -> Option<PipePlan> {
         let threads = rayon::current_num_threads().min(pb.horizon).min(8);
         let n = m.n_states;
         let nb = n.div_ceil(PIPE_BLOCK);
-        if threads < 2 || nb < 8 * threads {
+        if pb.horizon < 2 || nb < 8 * threads {
             return None;
         }
         let mut need: Vec<usize> = (0..nb)
@@ -846,8 +846,12 @@ impl PipePlan {
             *x = run;
             lead = lead.max(run.saturating_sub((j + 1) * PIPE_BLOCK));
         }
-        // A lead of n/8 lets a step start after an eighth of the previous one.
-        (lead <= n / 8).then_some(PipePlan { threads, need })
+        // A lead of n/8 lets a step start after an eighth of the previous one; the task
+        // order needs the lag 2·lead + 2·threads below the blocks of a step (else a
+        // task would wait for a later one).
+        let lead_blocks = lead.div_ceil(PIPE_BLOCK) + 1;
+        (lead <= n / 8 && 2 * lead_blocks + 2 * threads + 1 < nb)
+            .then_some(PipePlan { threads, need })
     }
 }
 
@@ -867,20 +871,22 @@ impl<T> SharedPtr<T> {
     }
 }
 
-/// The value iteration with its steps pipelined: `threads` threads, thread `t` doing
-/// steps `h − 1 − t, h − 1 − t − threads, …`, each a sweep over blocks of
-/// [`PIPE_BLOCK`] states in order. Block `j` of step `k` waits until step `k + 1` has
-/// published the values below `need[j]` (an atomic counter per step). With kernels
-/// whose rows read near their own state (grid abstractions: a few grid lines), step `k`
-/// follows step `k + 1` a few lines behind, so it reads the kernel arrays that step
-/// `k + 1` has just brought into the shared cache: one trip to memory per `threads`
-/// steps instead of one per step. Every value is computed by the same arithmetic as
-/// in the per-step sweep, so the results are bit-identical.
+/// The value iteration with two steps in flight at a time. The work is one list of
+/// tasks (step, block of [`PIPE_BLOCK`] states) that the threads claim in order from an
+/// atomic counter: the steps `h − 1, h − 3, …` and `h − 2, h − 4, …` are two chains of
+/// sweeps, merged so that the second runs a fixed lag of blocks behind the first. Block
+/// `j` of step `k` waits until step `k + 1` has finished its blocks up to `need[j]`
+/// (one frontier per step). With kernels whose rows read near their own state (grid
+/// abstractions: a few grid lines), step `k` then reads the kernel rows that step
+/// `k + 1` has just brought into the cache: one trip to memory per two steps instead of
+/// one per step, with one thread too. Tasks are claimed, not assigned, so a thread that
+/// loses its core to another process holds up one block, not a whole step. Every value
+/// is computed by the same arithmetic as in the per-step sweep, so the results are
+/// bit-identical.
 ///
-/// Buffers: `keep_all` uses the rows of `values`; else `threads + 1` rotating rows
-/// (step `k` in row `k mod (threads + 1)`, row 0 being `values`): the row step `k`
-/// overwrites held step `k + threads + 1`, last read by step `k + threads`, which the
-/// same thread finished before.
+/// Buffers: `keep_all` uses the rows of `values`; else 3 rotating rows (step `k` in row
+/// `k mod 3`, row 0 being `values`): step `k` overwrites step `k + 3`, read by step
+/// `k + 2`, which must have finished first (the second wait in the worker).
 #[allow(clippy::too_many_arguments)]
 fn pipelined<P: PolicyInt>(
     m: &MdpRef<'_>,
@@ -897,12 +903,12 @@ fn pipelined<P: PolicyInt>(
     let mut extra: Vec<f64> = Vec::new();
     if !keep_all {
         extra
-            .try_reserve_exact(nt * n)
+            .try_reserve_exact(2 * n)
             .map_err(|_| CoreError::AllocationFailed {
-                bytes: (nt * n * 8) as u64,
+                bytes: (2 * n * 8) as u64,
                 what: "the pipeline's value buffers".into(),
             })?;
-        extra.resize(nt * n, 0.0);
+        extra.resize(2 * n, 0.0);
     }
     let vp = SharedPtr(values.as_mut_ptr());
     let ep = SharedPtr(extra.as_mut_ptr());
@@ -910,12 +916,12 @@ fn pipelined<P: PolicyInt>(
     // The buffer of step k.
     let buf = move |k: usize| -> *mut f64 {
         // SAFETY: within the allocations: k <= h rows of `values` (keep_all), else
-        // 1 <= k mod (nt + 1) <= nt rows of `extra`.
+        // 1 <= k mod 3 <= 2 rows of `extra`.
         unsafe {
             if keep_all {
                 vp.get().add(k * n)
             } else {
-                match k % (nt + 1) {
+                match k % 3 {
                     0 => vp.get(),
                     i => ep.get().add((i - 1) * n),
                 }
@@ -932,50 +938,104 @@ fn pipelined<P: PolicyInt>(
             };
         }
     }
-    let progress: Vec<AtomicUsize> = (0..=h).map(|_| AtomicUsize::new(0)).collect();
-    progress[h].store(n, Ordering::Release);
+    let nb = plan.need.len();
+    // Blocks of step k + 1 that block j of step k waits for.
+    let need_blocks: Vec<usize> = plan.need.iter().map(|&x| x.div_ceil(PIPE_BLOCK)).collect();
+    let lead = need_blocks
+        .iter()
+        .enumerate()
+        .map(|(j, &b)| b.saturating_sub(j))
+        .max()
+        .unwrap_or(0);
+    // The task order: two chains of steps (h − 1, h − 3, … and h − 2, h − 4, …), each
+    // a sweep over the blocks, merged so that chain 2 runs `lag` blocks behind chain 1:
+    // block j of a step is claimed about 2·lag tasks after block j of the step before,
+    // while its kernel rows are still in the cache.
+    let lag = lead + 2 * nt;
+    let mut order: Vec<(usize, u32)> = Vec::with_capacity(h * nb);
+    for d in 0..h {
+        let (chain, t0) = (d % 2, (d / 2) * nb);
+        for b in 0..nb {
+            order.push((2 * (t0 + b) + chain * (2 * lag + 1), (d * nb + b) as u32));
+        }
+    }
+    order.sort_unstable_by_key(|x| x.0);
+    // done[d][b]: block b of step h − 1 − d is written; frontier[d]: blocks 0..f done.
+    let done: Vec<AtomicBool> = (0..h * nb).map(|_| AtomicBool::new(false)).collect();
+    let frontier: Vec<AtomicUsize> = (0..h).map(|_| AtomicUsize::new(0)).collect();
+    let next_task = AtomicUsize::new(0);
     let abort = AtomicBool::new(false);
+    let finished = |d: usize| -> usize {
+        // Step h (the terminal values) counts as done.
+        if d == usize::MAX {
+            nb
+        } else {
+            frontier[d].load(Ordering::SeqCst)
+        }
+    };
+    let wait = |d: usize, blocks: usize| -> bool {
+        let mut spins = 0u32;
+        while finished(d) < blocks {
+            if abort.load(Ordering::Relaxed) {
+                return false;
+            }
+            spins += 1;
+            if spins < 1 << 10 {
+                std::hint::spin_loop();
+            } else {
+                // The thread we wait for may have lost its core to another process.
+                std::thread::yield_now();
+            }
+        }
+        true
+    };
     let worker = |t: usize, cancel: &mut dyn FnMut() -> bool| {
         let mut scratch = Scratch::default();
-        let mut k = h - 1 - t;
+        let mut since_check = usize::MAX;
         loop {
-            if cancel() {
-                abort.store(true, Ordering::Relaxed);
+            if t == 0 && since_check >= nb {
+                since_check = 0;
+                if cancel() {
+                    abort.store(true, Ordering::Relaxed);
+                }
             }
+            since_check = since_check.saturating_add(1);
             if abort.load(Ordering::Relaxed) {
                 return;
             }
-            let (next, out) = (buf(k + 1) as *const f64, buf(k));
-            let mut spins = 0u32;
-            for (j, &need) in plan.need.iter().enumerate() {
-                while progress[k + 1].load(Ordering::Acquire) < need {
-                    if abort.load(Ordering::Relaxed) {
-                        return;
-                    }
-                    spins += 1;
-                    if spins < 1 << 12 {
-                        std::hint::spin_loop();
-                    } else {
-                        // Another process may hold the core of the thread we wait for.
-                        std::thread::yield_now();
-                    }
-                }
-                let (a, z) = (j * PIPE_BLOCK, ((j + 1) * PIPE_BLOCK).min(n));
-                // SAFETY: states a..z of step k are written by this thread only and read
-                // by others only after the Release below; `next` is read below
-                // need[j], published by step k + 1 (Acquire above) and not rewritten
-                // before this step ends (buffer rotation, see the doc comment).
-                unsafe {
-                    let o = std::slice::from_raw_parts_mut(out.add(a), z - a);
-                    let p = std::slice::from_raw_parts_mut(pp.get().add(k * n + a), z - a);
-                    step_chunk(m, cols, pb, a, next, o, p, &mut scratch);
-                }
-                progress[k].store(z, Ordering::Release);
-            }
-            if k < nt {
+            let g = next_task.fetch_add(1, Ordering::Relaxed);
+            let Some(&(_, task)) = order.get(g) else {
+                return;
+            };
+            let (d, j) = (task as usize / nb, task as usize % nb);
+            let k = h - 1 - d;
+            // Step k reads step k + 1 (d − 1) below need[j], and overwrites (rotating
+            // buffers) what step k + 2 (d − 2) read: both must be far enough.
+            if !wait(d.wrapping_sub(1), need_blocks[j]) || (d >= 2 && !wait(d - 2, nb)) {
                 return;
             }
-            k -= nt;
+            let (next, out) = (buf(k + 1) as *const f64, buf(k));
+            let (a, z) = (j * PIPE_BLOCK, ((j + 1) * PIPE_BLOCK).min(n));
+            // SAFETY: block j of step k is one task, claimed by one thread; others read
+            // it only after `frontier[d]` covers it (SeqCst below, after the writes).
+            // `next` is read below need[j], covered by frontier[d − 1] (waited for
+            // above), and its buffer is not rewritten before step k − 1 ends, which
+            // waits for this step to finish (the second wait, two steps on).
+            unsafe {
+                let o = std::slice::from_raw_parts_mut(out.add(a), z - a);
+                let p = std::slice::from_raw_parts_mut(pp.get().add(k * n + a), z - a);
+                step_chunk(m, cols, pb, a, next, o, p, &mut scratch);
+            }
+            done[d * nb + j].store(true, Ordering::SeqCst);
+            // Advance the frontier over every block done; whoever finishes the block at
+            // the frontier carries it on (SeqCst: no thread misses another's block).
+            loop {
+                let f = frontier[d].load(Ordering::SeqCst);
+                if f >= nb || !done[d * nb + f].load(Ordering::SeqCst) {
+                    break;
+                }
+                let _ = frontier[d].compare_exchange(f, f + 1, Ordering::SeqCst, Ordering::SeqCst);
+            }
         }
     };
     std::thread::scope(|sc| {
@@ -1206,7 +1266,7 @@ mod tests {
                 })
                 .collect();
             let target: Vec<bool> = (0..n).map(|s| s + 1 < n && s % 41 == 7).collect();
-            for threads in [2usize, 3] {
+            for threads in [1usize, 2, 3] {
                 let pool = rayon::ThreadPoolBuilder::new()
                     .num_threads(threads)
                     .build()
