@@ -662,12 +662,15 @@ pub enum Layout {
     Stencils,
     /// [`Layout::Stencils`] with the steps pipelined as in [`Layout::Pipelined`].
     StencilsPipelined,
-    /// Currently [`Layout::StencilsPipelined`] (with its fallbacks). Measured on grid
-    /// kernels (runs of ~7 columns), the runs layout saves bandwidth too, but its
-    /// per-run overhead (a run pointer per row, a length per run, a loop per run) and
-    /// its encoding (~4 steps' time per call) ate the gain.
+    /// [`AUTO`].
     Auto,
 }
+
+/// The layout of [`Layout::Auto`]: the one measured fastest in benches/README.md
+/// ("Roofline"). Measured on grid kernels (runs of ~7 columns), the runs layout saves
+/// bandwidth too, but its per-run overhead and its encoding (~4 steps' time per call)
+/// ate the gain.
+pub const AUTO: Layout = Layout::Offsets;
 
 /// [`value_iteration`] with an explicit [`Layout`] (both give identical results up to
 /// the order of floating-point additions within a row).
@@ -730,14 +733,15 @@ pub fn value_iteration_keep<P: PolicyInt>(
     let dead: Vec<bool> = (0..n)
         .map(|s| !pb.safe[s] && !pb.target.is_some_and(|t| t[s]))
         .collect();
+    let layout = if layout == Layout::Auto { AUTO } else { layout };
     let cols = match layout {
-        Layout::Plain => Cols::Plain,
+        Layout::Plain | Layout::Auto => Cols::Plain,
         _ if h == 0 => Cols::Plain,
         Layout::Runs => Cols::Runs(encode_runs(m)),
         Layout::Offsets | Layout::Pipelined => {
             encode_offsets(m, &dead).map_or(Cols::Plain, Cols::Offsets)
         }
-        Layout::Stencils | Layout::StencilsPipelined | Layout::Auto => {
+        Layout::Stencils | Layout::StencilsPipelined => {
             match encode_stencils(m, &dead) {
                 Some(q) => Cols::Stencils(q),
                 None => encode_offsets(m, &dead).map_or(Cols::Plain, Cols::Offsets),
@@ -746,7 +750,7 @@ pub fn value_iteration_keep<P: PolicyInt>(
     };
     let pipe = matches!(
         layout,
-        Layout::Pipelined | Layout::StencilsPipelined | Layout::Auto
+        Layout::Pipelined | Layout::StencilsPipelined
     );
     if let (true, Some(hi)) = (pipe, cols.hi()) {
         if let Some(plan) = PipePlan::new(m, hi, pb) {
