@@ -183,6 +183,41 @@ def test_column_layouts_agree(wide):
     np.testing.assert_allclose(out["auto"][0], V, rtol=0, atol=1e-13)
 
 
+@pytest.mark.parametrize("keep_all", [True, False])
+def test_pipelined_and_stencil_layouts_are_bit_identical(keep_all):
+    """On a Gaussian kernel with randomly perturbed probabilities (no shift structure, as
+    loaded by from_csr), the stencil layout and the pipelined steps give the same bits as
+    the per-step sweeps over 16-bit offsets, and the values of textbook SciPy DP."""
+    from ctabs import _core
+
+    grid = ctabs.Grid([0.0, 0.0], [1.0, 1.0], counts=[90, 80])
+    eta = grid.widths
+    inputs = np.array([[0, 0], [eta[0], 0], [-eta[0], 0], [0, eta[1]], [0.5 * eta[0], -eta[1]]])
+    g = ctabs.build_mdp(grid, inputs, noise_std=0.6 * eta, cutoff=1e-9)
+    rng = np.random.default_rng(3)
+    d = g.data * rng.uniform(0.5, 1.5, g.nnz)
+    d /= np.repeat(np.add.reduceat(d, g.indptr[:-1]), np.diff(g.indptr))
+    mdp = ctabs.FiniteMDP.from_csr(g.indptr, g.indices, d, g.row_groups, sink=g.sink)
+    c = grid.centers()
+    safe = np.append(np.all(np.abs(c - 0.5) < 0.42, axis=1), False)
+    target = np.append(np.linalg.norm(c - [0.3, 0.6], axis=1) < 0.05, False)
+    args = (mdp.n_states, mdp.row_groups, mdp.indptr, mdp.indices, mdp.data, 1)
+    h = 12
+    for tgt in (None, target):
+        out = {
+            lay: _core.value_iteration(*args, safe, tgt, h, lay, keep_all=keep_all)
+            for lay in ("offsets", "pipelined", "stencils", "stencils_pipelined", "auto")
+        }
+        ref_v, ref_p = out["offsets"]
+        assert np.any((ref_v[0] > 0.01) & (ref_v[0] < 0.99))
+        assert len(np.unique(ref_p)) == len(inputs)
+        for lay, (v, p) in out.items():
+            np.testing.assert_array_equal(v, ref_v, err_msg=lay)
+            np.testing.assert_array_equal(p, ref_p, err_msg=lay)
+        V, _ = numpy_value_iteration(mdp, safe, tgt, h)
+        np.testing.assert_allclose(ref_v, V if keep_all else V[:1], rtol=0, atol=1e-12)
+
+
 def test_auto_picks_the_structured_engine_when_it_applies():
     grid = ctabs.Grid([0.0, 0.0], [2.0, 1.0], counts=[8, 5])
     mdp = ctabs.build_mdp(grid, [[0.0, 0.0], [0.25, -0.1]], noise_std=[0.2, 0.1])
