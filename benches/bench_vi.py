@@ -29,6 +29,7 @@ import time
 
 import ctabs
 import numpy as np
+from ctabs import _core
 
 
 def build(n: int, dim: int) -> tuple[ctabs.FiniteMDP, np.ndarray, float]:
@@ -125,8 +126,16 @@ def main() -> None:
         s = safe.copy()
         s[mdp.sink] = False
         m = mdp
-        v, p = ctabs._core.value_iteration(
-            m.n_states, m.row_groups, m.indptr, m.indices, m.data, m.n_internal, s, None, h,
+        v, p = _core.value_iteration(
+            m.n_states,
+            m.row_groups,
+            m.indptr,
+            m.indices,
+            m.data,
+            m.n_internal,
+            s,
+            None,
+            h,
             layout="offsets",
         )
         policies["per-step"] = p

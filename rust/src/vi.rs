@@ -741,17 +741,12 @@ pub fn value_iteration_keep<P: PolicyInt>(
         Layout::Offsets | Layout::Pipelined => {
             encode_offsets(m, &dead).map_or(Cols::Plain, Cols::Offsets)
         }
-        Layout::Stencils | Layout::StencilsPipelined => {
-            match encode_stencils(m, &dead) {
-                Some(q) => Cols::Stencils(q),
-                None => encode_offsets(m, &dead).map_or(Cols::Plain, Cols::Offsets),
-            }
-        }
+        Layout::Stencils | Layout::StencilsPipelined => match encode_stencils(m, &dead) {
+            Some(q) => Cols::Stencils(q),
+            None => encode_offsets(m, &dead).map_or(Cols::Plain, Cols::Offsets),
+        },
     };
-    let pipe = matches!(
-        layout,
-        Layout::Pipelined | Layout::StencilsPipelined
-    );
+    let pipe = matches!(layout, Layout::Pipelined | Layout::StencilsPipelined);
     if let (true, Some(hi)) = (pipe, cols.hi()) {
         if let Some(plan) = PipePlan::new(m, hi, pb) {
             return pipelined(m, &cols, pb, &plan, keep_all, values, policy, cancel);
