@@ -12,7 +12,7 @@ const TRIAD_CHUNK: usize = 1 << 16;
 /// hardware moves 32 (`a` is read before it is written), so the counted rate is a
 /// lower bound on the bandwidth.
 ///
-/// The arrays are first touched by the pool that runs the triad, in the same chunks.
+/// The arrays are first touched by the pool that runs the triad.
 #[doc(hidden)]
 pub fn triad(n: usize, threads: usize, reps: usize) -> Result<Vec<f64>, String> {
     let pool = rayon::ThreadPoolBuilder::new()
@@ -20,13 +20,8 @@ pub fn triad(n: usize, threads: usize, reps: usize) -> Result<Vec<f64>, String> 
         .build()
         .map_err(|e| e.to_string())?;
     Ok(pool.install(|| {
-        let fill = |x: f64| -> Vec<f64> {
-            let mut v: Vec<f64> = Vec::with_capacity(n);
-            // SAFETY: capacity n; every element is written below before any read.
-            unsafe { v.set_len(n) };
-            v.par_chunks_mut(TRIAD_CHUNK).for_each(|c| c.fill(x));
-            v
-        };
+        // An indexed parallel collect: the pages are first touched by the pool's threads.
+        let fill = |x: f64| -> Vec<f64> { (0..n).into_par_iter().map(|_| x).collect() };
         let mut a = fill(0.0);
         let b = fill(1.0);
         let c = fill(2.0);
@@ -59,10 +54,7 @@ pub fn read(n: usize, threads: usize, reps: usize) -> Result<Vec<f64>, String> {
         .build()
         .map_err(|e| e.to_string())?;
     Ok(pool.install(|| {
-        let mut b: Vec<f64> = Vec::with_capacity(n);
-        // SAFETY: capacity n; every element is written before any read.
-        unsafe { b.set_len(n) };
-        b.par_chunks_mut(TRIAD_CHUNK).for_each(|c| c.fill(1.0));
+        let b: Vec<f64> = (0..n).into_par_iter().map(|_| 1.0).collect();
         let mut out = Vec::with_capacity(reps);
         for _ in 0..reps {
             let t = std::time::Instant::now();
