@@ -185,7 +185,9 @@ def main() -> None:
     if "per-step" in policies:
         assert np.array_equal(policies["per-step"], policies["sparse"]), "policies differ"
         same = np.array_equal(values[sparse], values[list(values)[1]])
-        print(f"pipelined vs per-step sweeps: identical policies, bit-identical values: {same}")
+        print(
+            f"default layout vs per-step offsets: identical policies, bit-identical values: {same}"
+        )
     rows = [(name, statistics.median(ts)) for name, ts in times.items()]
     t_ctabs = rows[0][1]
 
