@@ -1,9 +1,11 @@
 //! Finite-horizon safety and reach-avoid value iteration on a [`MdpRef`] (docs/method.md §7).
 //!
 //! One step is a sparse matrix–vector product followed by a min over the internal inputs
-//! and a max over the inputs of each state. The step is memory bound: the CSR arrays
-//! (12 bytes per nonzero) are streamed once per step, states are processed in parallel
-//! chunks, and nothing is allocated per state.
+//! and a max over the inputs of each state. The step is memory bound: the kernel arrays
+//! are streamed once per step (10 bytes per nonzero with 16-bit column offsets, 8 with
+//! shared stencils; see [`Layout`]), states are processed in parallel chunks, and
+//! nothing is allocated per state. The pipelined schedules keep two steps in flight so
+//! that a row's data is fetched from memory once per two steps.
 //!
 //! No infinite horizon here: a plain value iteration that stops on small successive
 //! differences gives no bound on its error. The unbounded problems are solved by interval
