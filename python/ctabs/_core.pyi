@@ -16,6 +16,8 @@ __all__ = [
     "build_affine_kernel",
     "structured_plan",
     "structured_value_iteration",
+    "_triad",
+    "_read_stream",
 ]
 __version__: str
 
