@@ -669,10 +669,10 @@ pub enum Layout {
 }
 
 /// The layout of [`Layout::Auto`]: the one measured fastest in benches/README.md
-/// ("Roofline"). Measured on grid kernels (runs of ~7 columns), the runs layout saves
-/// bandwidth too, but its per-run overhead and its encoding (~4 steps' time per call)
-/// ate the gain.
-pub const AUTO: Layout = Layout::Offsets;
+/// ("Roofline"; 1.35× the per-step offsets sweep at load 3–5, 10 % slower at load 12).
+/// Measured on grid kernels (runs of ~7 columns), the runs layout saves bandwidth too,
+/// but its per-run overhead and its encoding (~4 steps' time per call) ate the gain.
+pub const AUTO: Layout = Layout::StencilsPipelined;
 
 /// [`value_iteration`] with an explicit [`Layout`] (both give identical results up to
 /// the order of floating-point additions within a row).
@@ -689,8 +689,9 @@ pub fn value_iteration_with<P: PolicyInt>(
 
 /// [`value_iteration_with`] that keeps either every step's values (`keep_all`: `values`
 /// has `(horizon + 1) × n_states` entries) or only step 0 (`values` has `n_states`
-/// entries; one extra `n_states` buffer is allocated for the alternating steps, so the
-/// values need 2 × n_states instead of (horizon + 1) × n_states). The policy is always
+/// entries; one extra `n_states` buffer is allocated for the alternating steps, two with
+/// the pipelined schedules, so the values need 2 or 3 × n_states instead of
+/// (horizon + 1) × n_states). The policy is always
 /// complete; step 0's values are bit-identical either way.
 #[allow(clippy::too_many_arguments)]
 pub fn value_iteration_keep<P: PolicyInt>(
