@@ -669,10 +669,12 @@ pub enum Layout {
 }
 
 /// The layout of [`Layout::Auto`]: the one measured fastest in benches/README.md
-/// ("Roofline"; 1.35× the per-step offsets sweep at load 3–5, 10 % slower at load 12).
+/// ("Roofline": on a shared, loaded machine the pipelined stencils were 1.35× faster
+/// than the per-step offsets sweep in one run and 0.8–0.9× in three others; unmeasured
+/// idle).
 /// Measured on grid kernels (runs of ~7 columns), the runs layout saves bandwidth too,
 /// but its per-run overhead and its encoding (~4 steps' time per call) ate the gain.
-pub const AUTO: Layout = Layout::StencilsPipelined;
+pub const AUTO: Layout = Layout::Offsets;
 
 /// [`value_iteration`] with an explicit [`Layout`] (both give identical results up to
 /// the order of floating-point additions within a row).
