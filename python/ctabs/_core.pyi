@@ -20,6 +20,8 @@ __all__ = [
     "correlated_structured_plan",
     "correlated_value_iteration",
     "build_affine_correlated_kernel",
+    "_triad",
+    "_read_stream",
 ]
 __version__: str
 
@@ -166,3 +168,5 @@ def build_affine_correlated_kernel(
     cutoff: float,
     memory_limit: int,
 ) -> dict[str, Any]: ...
+def _triad(n: int, threads: int, reps: int) -> list[float]: ...
+def _read_stream(n: int, threads: int, reps: int) -> list[float]: ...

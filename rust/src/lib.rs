@@ -11,6 +11,8 @@ pub mod mdp;
 pub mod mvn;
 pub mod normal;
 pub mod rows;
+#[doc(hidden)]
+pub mod roofline;
 pub mod sparse;
 pub mod stencil;
 pub mod structured;

@@ -1,9 +1,11 @@
 //! Finite-horizon safety and reach-avoid value iteration on a [`MdpRef`] (docs/method.md §7).
 //!
 //! One step is a sparse matrix–vector product followed by a min over the internal inputs
-//! and a max over the inputs of each state. The step is memory bound: the CSR arrays
-//! (12 bytes per nonzero) are streamed once per step, states are processed in parallel
-//! chunks, and nothing is allocated per state.
+//! and a max over the inputs of each state. The step is memory bound: the kernel arrays
+//! are streamed once per step (10 bytes per nonzero with 16-bit column offsets, 8 with
+//! shared stencils; see [`Layout`]), states are processed in parallel chunks, and
+//! nothing is allocated per state. The pipelined schedules keep two steps in flight so
+//! that a row's data is fetched from memory once per two steps.
 //!
 //! No infinite horizon here: a plain value iteration that stops on small successive
 //! differences gives no bound on its error. The unbounded problems are solved by interval
@@ -56,8 +58,20 @@ pub fn max_inputs(m: &MdpRef<'_>) -> usize {
 
 #[inline]
 pub(crate) fn row_dot(m: &MdpRef<'_>, r: usize, v: &[f64]) -> f64 {
+    debug_assert_eq!(v.len(), m.n_states);
+    // SAFETY: v has n_states entries, all initialized.
+    unsafe { row_dot_ptr(m, r, v.as_ptr()) }
+}
+
+/// [`row_dot`] on a raw value vector.
+///
+/// # Safety
+/// `v` points to `n_states` initialized values, none of the row's columns being written
+/// concurrently.
+#[inline]
+unsafe fn row_dot_ptr(m: &MdpRef<'_>, r: usize, v: *const f64) -> f64 {
     // SAFETY: `check_structure` proved indptr monotone within 0..=nnz and every column
-    // index < n_states = v.len().
+    // index < n_states; the caller vouches for `v`.
     unsafe {
         let a = *m.indptr.get_unchecked(r) as usize;
         let b = *m.indptr.get_unchecked(r + 1) as usize;
@@ -69,13 +83,12 @@ pub(crate) fn row_dot(m: &MdpRef<'_>, r: usize, v: &[f64]) -> f64 {
         let mut k = 0;
         while k + 4 <= n {
             for (t, acc) in s.iter_mut().enumerate() {
-                *acc +=
-                    dat.get_unchecked(k + t) * v.get_unchecked(*idx.get_unchecked(k + t) as usize);
+                *acc += dat.get_unchecked(k + t) * *v.add(*idx.get_unchecked(k + t) as usize);
             }
             k += 4;
         }
         while k < n {
-            s[k & 3] += dat.get_unchecked(k) * v.get_unchecked(*idx.get_unchecked(k) as usize);
+            s[k & 3] += dat.get_unchecked(k) * *v.add(*idx.get_unchecked(k) as usize);
             k += 1;
         }
         (s[0] + s[1]) + (s[2] + s[3])
@@ -148,10 +161,14 @@ pub fn encode_runs(m: &MdpRef<'_>) -> Runs {
     runs
 }
 
+/// The dot product of row `r` with `v` through [`Runs`].
+///
+/// # Safety
+/// `runs` encodes `m`; `v` as in [`row_dot_ptr`].
 #[inline]
-fn row_dot_runs(m: &MdpRef<'_>, runs: &Runs, r: usize, v: &[f64]) -> f64 {
+unsafe fn row_dot_runs(m: &MdpRef<'_>, runs: &Runs, r: usize, v: *const f64) -> f64 {
     // SAFETY: the runs were encoded from validated indices (every covered column
-    // < n_states = v.len()) and cover exactly the row's entries indptr[r]..indptr[r+1].
+    // < n_states) and cover exactly the row's entries indptr[r]..indptr[r+1].
     unsafe {
         let mut d = *m.indptr.get_unchecked(r) as usize;
         let (q0, q1) = (*runs.ptr.get_unchecked(r), *runs.ptr.get_unchecked(r + 1));
@@ -162,7 +179,7 @@ fn row_dot_runs(m: &MdpRef<'_>, runs: &Runs, r: usize, v: &[f64]) -> f64 {
             let st = *runs.start.get_unchecked(q) as usize;
             let l = *runs.len.get_unchecked(q) as usize;
             let dat = m.data.as_ptr().add(d);
-            let val = v.as_ptr().add(st);
+            let val = v.add(st);
             let mut k = 0;
             while k + 4 <= l {
                 s0 += *dat.add(k) * *val.add(k);
@@ -194,6 +211,9 @@ pub struct Offsets {
     pub base: Vec<u32>,
     pub len: Vec<u32>,
     pub off: Vec<u16>,
+    /// One past the largest column the row reads (0 for a row that reads none): the
+    /// step pipeline waits until the previous step has produced the values below it.
+    pub hi: Vec<u32>,
 }
 
 /// Encodes `m` as [`Offsets`], or `None` when some row spans more than 65535 columns
@@ -203,10 +223,12 @@ pub fn encode_offsets(m: &MdpRef<'_>, dead: &[bool]) -> Option<Offsets> {
     let mut off = vec![0u16; m.data.len()];
     let mut base = vec![0u32; n_rows];
     let mut len = vec![0u32; n_rows];
+    let mut hi_end = vec![0u32; n_rows];
     // Disjoint output slices per block of rows, filled in parallel.
     let mut tasks = Vec::with_capacity(n_rows / RUN_CHUNK + 1);
     {
         let (mut o, mut b, mut l) = (&mut off[..], &mut base[..], &mut len[..]);
+        let mut e = &mut hi_end[..];
         let mut r0 = 0;
         while r0 < n_rows {
             let r1 = (r0 + RUN_CHUNK).min(n_rows);
@@ -214,14 +236,16 @@ pub fn encode_offsets(m: &MdpRef<'_>, dead: &[bool]) -> Option<Offsets> {
             let (oa, ob) = std::mem::take(&mut o).split_at_mut(nnz);
             let (ba, bb) = std::mem::take(&mut b).split_at_mut(r1 - r0);
             let (la, lb) = std::mem::take(&mut l).split_at_mut(r1 - r0);
-            tasks.push((r0, r1, oa, ba, la));
+            let (ea, eb) = std::mem::take(&mut e).split_at_mut(r1 - r0);
+            tasks.push((r0, r1, oa, ba, la, ea));
             o = ob;
             b = bb;
             l = lb;
+            e = eb;
             r0 = r1;
         }
     }
-    let ok = tasks.into_par_iter().all(|(r0, r1, o, b, l)| {
+    let ok = tasks.into_par_iter().all(|(r0, r1, o, b, l, e)| {
         let first = m.indptr[r0] as usize;
         for r in r0..r1 {
             let (a, mut z) = (m.indptr[r] as usize, m.indptr[r + 1] as usize);
@@ -236,23 +260,40 @@ pub fn encode_offsets(m: &MdpRef<'_>, dead: &[bool]) -> Option<Offsets> {
             }
             b[r - r0] = lo;
             l[r - r0] = (z - a) as u32;
+            e[r - r0] = if z > a { hi + 1 } else { 0 };
             for (k, &c) in cols.iter().enumerate() {
                 o[a - first + k] = (c - lo) as u16;
             }
         }
         true
     });
-    ok.then_some(Offsets { base, len, off })
+    ok.then_some(Offsets {
+        base,
+        len,
+        off,
+        hi: hi_end,
+    })
 }
 
 #[inline]
 pub(crate) fn row_dot_offsets(m: &MdpRef<'_>, q: &Offsets, r: usize, v: &[f64]) -> f64 {
-    // SAFETY: encoded from validated indices: base + off < n_states = v.len() for the
-    // first len[r] entries of the row, which lie within indptr[r]..indptr[r+1].
+    debug_assert_eq!(v.len(), m.n_states);
+    // SAFETY: v has n_states entries, all initialized.
+    unsafe { row_dot_offsets_ptr(m, q, r, v.as_ptr()) }
+}
+
+/// [`row_dot_offsets`] on a raw value vector: reads `v` only below `q.hi[r]`.
+///
+/// # Safety
+/// `q` encodes `m`; `v` as in [`row_dot_ptr`].
+#[inline]
+unsafe fn row_dot_offsets_ptr(m: &MdpRef<'_>, q: &Offsets, r: usize, v: *const f64) -> f64 {
+    // SAFETY: encoded from validated indices: base + off < n_states for the first len[r]
+    // entries of the row, which lie within indptr[r]..indptr[r+1].
     unsafe {
         let a = *m.indptr.get_unchecked(r) as usize;
         let n = *q.len.get_unchecked(r) as usize;
-        let vb = v.as_ptr().add(*q.base.get_unchecked(r) as usize);
+        let vb = v.add(*q.base.get_unchecked(r) as usize);
         let dat = m.data.as_ptr().add(a);
         let off = q.off.as_ptr().add(a);
         let (mut s0, mut s1, mut s2, mut s3) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
@@ -272,27 +313,280 @@ pub(crate) fn row_dot_offsets(m: &MdpRef<'_>, q: &Offsets, r: usize, v: &[f64]) 
     }
 }
 
+/// Column indices as a per-row base and a shared stencil: row `r` reads the values
+/// `base[r] + off .. base[r] + off + len` for the runs `(off, len)` of stencil `pat[r]`
+/// (runs `ptr[p] .. ptr[p + 1]` of `off` / `len`), in the order of its entries in
+/// `data` (from `indptr[r]`); a trailing entry into a dead state is dropped as in
+/// [`Offsets`].
+///
+/// Grid kernels have few distinct stencils (one for the interior, a few near the faces
+/// of the grid), also after the probabilities are perturbed, so a row costs 8 bytes of
+/// columns (plus its `indptr`) whatever its length: ~8.3 bytes per nonzero in all
+/// instead of 10 with [`Offsets`].
+#[derive(Debug, Default)]
+pub struct Stencils {
+    pub base: Vec<u32>,
+    pub pat: Vec<u32>,
+    pub ptr: Vec<u32>,
+    pub off: Vec<u32>,
+    pub len: Vec<u32>,
+    /// As [`Offsets::hi`].
+    pub hi: Vec<u32>,
+    /// The most entries a stencil reads (the size of the row kernel's buffer).
+    pub max_len: usize,
+}
+
+/// A multiply–rotate hasher for the stencil keys (short `u32` slices): SipHash would
+/// cost more than the encoding's memory traffic.
+#[derive(Default, Clone, Copy)]
+struct KeyHasher(u64);
+impl std::hash::Hasher for KeyHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(b as u64);
+        }
+    }
+    fn write_u32(&mut self, x: u32) {
+        self.write_u64(x as u64);
+    }
+    fn write_u64(&mut self, x: u64) {
+        self.0 = (self.0.rotate_left(5) ^ x).wrapping_mul(0x51_7c_c1_b7_27_22_0a_95);
+    }
+    fn write_usize(&mut self, x: usize) {
+        self.write_u64(x as u64);
+    }
+}
+type KeyMap = std::collections::HashMap<Vec<u32>, u32, std::hash::BuildHasherDefault<KeyHasher>>;
+
+/// Encodes `m` as [`Stencils`], or `None` when the rows do not share their stencils
+/// (more than one distinct stencil per 64 rows, or more than 2^16 runs in all) or a
+/// row spans 2^32 columns. `dead` as in [`encode_offsets`].
+pub fn encode_stencils(m: &MdpRef<'_>, dead: &[bool]) -> Option<Stencils> {
+    let n_rows = m.indptr.len() - 1;
+    let max_pats = (n_rows / 64).max(64);
+    let mut base = vec![0u32; n_rows];
+    let mut pat = vec![0u32; n_rows];
+    let mut hi = vec![0u32; n_rows];
+    // Per block of rows: its distinct stencils (flattened off, len pairs) and each row's
+    // local stencil id; the blocks' stencils are merged afterwards.
+    let blocks: Option<Vec<Vec<Vec<u32>>>> = base
+        .par_chunks_mut(RUN_CHUNK)
+        .zip(pat.par_chunks_mut(RUN_CHUNK))
+        .zip(hi.par_chunks_mut(RUN_CHUNK))
+        .enumerate()
+        .map(|(blk, ((b, p), e))| {
+            let mut map = KeyMap::default();
+            let mut keys: Vec<Vec<u32>> = Vec::new();
+            let mut key: Vec<u32> = Vec::new();
+            let mut last = u32::MAX;
+            for i in 0..b.len() {
+                let r = blk * RUN_CHUNK + i;
+                let (a, mut z) = (m.indptr[r] as usize, m.indptr[r + 1] as usize);
+                if z > a && dead[m.indices[z - 1] as usize] {
+                    z -= 1;
+                }
+                let cols = &m.indices[a..z];
+                let lo = cols.iter().copied().min().unwrap_or(0);
+                key.clear();
+                let mut end = 0u32;
+                let mut k = 0;
+                while k < cols.len() {
+                    let s = cols[k] - lo;
+                    let mut l = 1usize;
+                    while k + l < cols.len() && cols[k + l] == cols[k].wrapping_add(l as u32) {
+                        l += 1;
+                    }
+                    key.push(s);
+                    key.push(l as u32);
+                    end = end.max(s.checked_add(l as u32)?);
+                    k += l;
+                }
+                b[i] = lo;
+                e[i] = if z > a { lo.checked_add(end)? } else { 0 };
+                // Neighbouring rows (the inputs of one state) mostly share a stencil.
+                let id = if last != u32::MAX && keys[last as usize] == key {
+                    last
+                } else if let Some(&id) = map.get(&key) {
+                    id
+                } else {
+                    if keys.len() >= max_pats {
+                        return None;
+                    }
+                    let id = keys.len() as u32;
+                    keys.push(key.clone());
+                    map.insert(key.clone(), id);
+                    id
+                };
+                p[i] = id;
+                last = id;
+            }
+            Some(keys)
+        })
+        .collect();
+    let blocks = blocks?;
+    // Global ids: the blocks' stencils merged in order.
+    let mut map = KeyMap::default();
+    let mut keys: Vec<&Vec<u32>> = Vec::new();
+    let remap: Vec<Vec<u32>> = blocks
+        .iter()
+        .map(|bk| {
+            bk.iter()
+                .map(|k| {
+                    *map.entry(k.clone()).or_insert_with(|| {
+                        keys.push(k);
+                        keys.len() as u32 - 1
+                    })
+                })
+                .collect()
+        })
+        .collect();
+    let n_runs: usize = keys.iter().map(|k| k.len() / 2).sum();
+    if keys.len() > max_pats || n_runs > 1 << 16 {
+        return None;
+    }
+    pat.par_chunks_mut(RUN_CHUNK)
+        .zip(&remap)
+        .for_each(|(p, g)| p.iter_mut().for_each(|x| *x = g[*x as usize]));
+    let mut q = Stencils {
+        base,
+        pat,
+        ptr: Vec::with_capacity(keys.len() + 1),
+        off: Vec::with_capacity(n_runs),
+        len: Vec::with_capacity(n_runs),
+        hi,
+        max_len: 0,
+    };
+    q.ptr.push(0);
+    for k in keys {
+        let mut total = 0usize;
+        for w in k.chunks_exact(2) {
+            q.off.push(w[0]);
+            q.len.push(w[1]);
+            total += w[1] as usize;
+        }
+        q.max_len = q.max_len.max(total);
+        q.ptr.push(q.off.len() as u32);
+    }
+    Some(q)
+}
+
+/// The dot product of row `r` with `v` through [`Stencils`]: the row's values are
+/// copied run by run into `tmp` (contiguous loads from a vector in cache), then
+/// multiplied with the row's probabilities in exactly the order of
+/// [`row_dot_offsets_ptr`], so both layouts give the same bits.
+///
+/// # Safety
+/// `q` encodes `m`; `tmp` holds `q.max_len` values; `v` as in [`row_dot_ptr`].
+#[inline]
+unsafe fn row_dot_stencil(
+    m: &MdpRef<'_>,
+    q: &Stencils,
+    r: usize,
+    v: *const f64,
+    tmp: *mut f64,
+) -> f64 {
+    // SAFETY: encoded from validated indices: base + off + len <= hi[r] <= n_states for
+    // every run; the runs' total is the row's entry count after the dropped dead entry,
+    // <= max_len and within indptr[r]..indptr[r+1].
+    unsafe {
+        let a = *m.indptr.get_unchecked(r) as usize;
+        let p = *q.pat.get_unchecked(r) as usize;
+        let vb = v.add(*q.base.get_unchecked(r) as usize);
+        let (p0, p1) = (
+            *q.ptr.get_unchecked(p) as usize,
+            *q.ptr.get_unchecked(p + 1) as usize,
+        );
+        let mut n = 0usize;
+        for t in p0..p1 {
+            let src = vb.add(*q.off.get_unchecked(t) as usize);
+            let l = *q.len.get_unchecked(t) as usize;
+            let dst = tmp.add(n);
+            // Fixed-size copies: a call to memcpy per short run would cost more.
+            let mut i = 0;
+            while i + 2 <= l {
+                *dst.add(i) = *src.add(i);
+                *dst.add(i + 1) = *src.add(i + 1);
+                i += 2;
+            }
+            if i < l {
+                *dst.add(i) = *src.add(i);
+            }
+            n += l;
+        }
+        let dat = m.data.as_ptr().add(a);
+        let (mut s0, mut s1, mut s2, mut s3) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+        let mut k = 0;
+        while k + 4 <= n {
+            s0 += *dat.add(k) * *tmp.add(k);
+            s1 += *dat.add(k + 1) * *tmp.add(k + 1);
+            s2 += *dat.add(k + 2) * *tmp.add(k + 2);
+            s3 += *dat.add(k + 3) * *tmp.add(k + 3);
+            k += 4;
+        }
+        while k < n {
+            s0 += *dat.add(k) * *tmp.add(k);
+            k += 1;
+        }
+        (s0 + s1) + (s2 + s3)
+    }
+}
+
 /// The column encoding chosen for one value iteration.
 enum Cols {
     Plain,
     Runs(Runs),
     Offsets(Offsets),
+    Stencils(Stencils),
+}
+
+impl Cols {
+    /// One past the largest column each row reads, where the layout knows it.
+    fn hi(&self) -> Option<&[u32]> {
+        match self {
+            Cols::Offsets(q) => Some(&q.hi),
+            Cols::Stencils(q) => Some(&q.hi),
+            _ => None,
+        }
+    }
+}
+
+/// Per-thread buffers of [`step_chunk`].
+#[derive(Default)]
+struct Scratch {
+    /// The inputs' values of one state.
+    g: Vec<f64>,
+    /// One row's values ([`row_dot_stencil`]).
+    tmp: Vec<f64>,
 }
 
 /// One Bellman step for the states `s0 .. s0 + out.len()`.
+///
+/// # Safety
+/// `next` points to `n_states` values, those the rows of these states read (below
+/// [`Offsets::hi`] with the offsets layout, any column otherwise) initialized and not
+/// written concurrently; `cols` encodes `m`.
 #[inline]
 #[allow(clippy::too_many_arguments)]
-fn step_chunk<P: PolicyInt>(
+unsafe fn step_chunk<P: PolicyInt>(
     m: &MdpRef<'_>,
     cols: &Cols,
     pb: &Problem<'_>,
     s0: usize,
-    next: &[f64],
+    next: *const f64,
     out: &mut [f64],
     pol: &mut [P],
-    scratch: &mut Vec<f64>,
+    scratch: &mut Scratch,
 ) {
     let ni = m.n_internal;
+    if let Cols::Stencils(q) = cols {
+        if scratch.tmp.len() < q.max_len {
+            scratch.tmp.resize(q.max_len, 0.0);
+        }
+    }
+    let tmp = scratch.tmp.as_mut_ptr();
     for (k, (o, p)) in out.iter_mut().zip(pol.iter_mut()).enumerate() {
         let s = s0 + k;
         if pb.target.is_some_and(|t| t[s]) {
@@ -306,24 +600,29 @@ fn step_chunk<P: PolicyInt>(
             continue;
         }
         let (r0, r1) = (m.row_groups[s] as usize, m.row_groups[s + 1] as usize);
-        scratch.clear();
+        scratch.g.clear();
         let mut best = f64::NEG_INFINITY;
         let mut r = r0;
         while r < r1 {
             let mut g = f64::INFINITY;
             for rr in r..r + ni {
-                let x = match cols {
-                    Cols::Plain => row_dot(m, rr, next),
-                    Cols::Runs(q) => row_dot_runs(m, q, rr, next),
-                    Cols::Offsets(q) => row_dot_offsets(m, q, rr, next),
+                // SAFETY: the caller's contract.
+                let x = unsafe {
+                    match cols {
+                        Cols::Plain => row_dot_ptr(m, rr, next),
+                        Cols::Runs(q) => row_dot_runs(m, q, rr, next),
+                        Cols::Offsets(q) => row_dot_offsets_ptr(m, q, rr, next),
+                        Cols::Stencils(q) => row_dot_stencil(m, q, rr, next, tmp),
+                    }
                 };
                 g = g.min(x);
             }
             best = best.max(g);
-            scratch.push(g);
+            scratch.g.push(g);
             r += ni;
         }
         let arg = scratch
+            .g
             .iter()
             .position(|&g| g >= best - TIE_TOL)
             .unwrap_or(0);
@@ -354,13 +653,28 @@ pub enum Layout {
     /// Runs of consecutive columns ([`Runs`], encoded once per call).
     Runs,
     /// 16-bit offsets from a per-row base ([`Offsets`]), falling back to plain when a
-    /// row spans more than 65535 columns.
+    /// row spans more than 65535 columns. One parallel sweep per step.
     Offsets,
-    /// Currently [`Layout::Offsets`] (with its fallback). Measured on grid kernels (runs
-    /// of ~7 columns), the runs layout saves more bandwidth, but its per-run overhead
-    /// and its encoding (~4 steps' time per call) ate the gain.
+    /// [`Layout::Offsets`] with the steps pipelined across threads (see [`pipelined`]);
+    /// per-step sweeps where the pipeline does not apply (one thread, a row reading far
+    /// ahead of its state, the offsets fallback).
+    Pipelined,
+    /// Shared stencils ([`Stencils`]), falling back to [`Layout::Offsets`] when the
+    /// rows do not share them. One parallel sweep per step.
+    Stencils,
+    /// [`Layout::Stencils`] with the steps pipelined as in [`Layout::Pipelined`].
+    StencilsPipelined,
+    /// [`AUTO`].
     Auto,
 }
+
+/// The layout of [`Layout::Auto`]: the one measured fastest in benches/README.md
+/// ("Roofline": on a shared, loaded machine the pipelined stencils were 1.35× faster
+/// than the per-step offsets sweep in one run and 0.8–0.9× in three others; unmeasured
+/// idle).
+/// Measured on grid kernels (runs of ~7 columns), the runs layout saves bandwidth too,
+/// but its per-run overhead and its encoding (~4 steps' time per call) ate the gain.
+pub const AUTO: Layout = Layout::Offsets;
 
 /// [`value_iteration`] with an explicit [`Layout`] (both give identical results up to
 /// the order of floating-point additions within a row).
@@ -377,8 +691,9 @@ pub fn value_iteration_with<P: PolicyInt>(
 
 /// [`value_iteration_with`] that keeps either every step's values (`keep_all`: `values`
 /// has `(horizon + 1) × n_states` entries) or only step 0 (`values` has `n_states`
-/// entries; one extra `n_states` buffer is allocated for the alternating steps, so the
-/// values need 2 × n_states instead of (horizon + 1) × n_states). The policy is always
+/// entries; one extra `n_states` buffer is allocated for the alternating steps, two with
+/// the pipelined schedules, so the values need 2 or 3 × n_states instead of
+/// (horizon + 1) × n_states). The policy is always
 /// complete; step 0's values are bit-identical either way.
 #[allow(clippy::too_many_arguments)]
 pub fn value_iteration_keep<P: PolicyInt>(
@@ -423,14 +738,25 @@ pub fn value_iteration_keep<P: PolicyInt>(
     let dead: Vec<bool> = (0..n)
         .map(|s| !pb.safe[s] && !pb.target.is_some_and(|t| t[s]))
         .collect();
+    let layout = if layout == Layout::Auto { AUTO } else { layout };
     let cols = match layout {
-        Layout::Plain => Cols::Plain,
+        Layout::Plain | Layout::Auto => Cols::Plain,
         _ if h == 0 => Cols::Plain,
         Layout::Runs => Cols::Runs(encode_runs(m)),
-        Layout::Offsets | Layout::Auto => {
+        Layout::Offsets | Layout::Pipelined => {
             encode_offsets(m, &dead).map_or(Cols::Plain, Cols::Offsets)
         }
+        Layout::Stencils | Layout::StencilsPipelined => match encode_stencils(m, &dead) {
+            Some(q) => Cols::Stencils(q),
+            None => encode_offsets(m, &dead).map_or(Cols::Plain, Cols::Offsets),
+        },
     };
+    let pipe = matches!(layout, Layout::Pipelined | Layout::StencilsPipelined);
+    if let (true, Some(hi)) = (pipe, cols.hi()) {
+        if let Some(plan) = PipePlan::new(m, hi, pb) {
+            return pipelined(m, &cols, pb, &plan, keep_all, values, policy, cancel);
+        }
+    }
     let cols = &cols;
     let terminal = |term: &mut [f64]| {
         for s in 0..n {
@@ -474,9 +800,257 @@ pub fn value_iteration_keep<P: PolicyInt>(
         out.par_chunks_mut(CHUNK)
             .zip(pol.par_chunks_mut(CHUNK))
             .enumerate()
-            .for_each_init(Vec::new, |scratch, (c, (o, p))| {
-                step_chunk(m, cols, pb, c * CHUNK, next, o, p, scratch)
+            .for_each_init(Scratch::default, |scratch, (c, (o, p))| {
+                // SAFETY: `next` is a whole step's values, read-only during this step.
+                unsafe { step_chunk(m, cols, pb, c * CHUNK, next.as_ptr(), o, p, scratch) }
             });
+    }
+    Ok(())
+}
+
+/// States per block of the step pipeline: the unit of its progress counters.
+const PIPE_BLOCK: usize = 256;
+
+/// Where the step pipeline applies, and what each block of states waits for.
+struct PipePlan {
+    threads: usize,
+    /// `need[j]`: block `j` may run once the previous step has produced the values of
+    /// the states below `need[j]` (non-decreasing in `j`).
+    need: Vec<usize>,
+}
+
+impl PipePlan {
+    /// `None` when the pipeline would not help: a horizon below 2, few blocks, or rows
+    /// reading far ahead of their state (then the next step could start only near the
+    /// end of the previous one).
+    fn new(m: &MdpRef<'_>, hi: &[u32], pb: &Problem<'_>) -> Option<PipePlan> {
+        let threads = rayon::current_num_threads().min(pb.horizon).min(8);
+        let n = m.n_states;
+        let nb = n.div_ceil(PIPE_BLOCK);
+        if pb.horizon < 2 || nb < 8 * threads {
+            return None;
+        }
+        let mut need: Vec<usize> = (0..nb)
+            .into_par_iter()
+            .map(|j| {
+                let (a, z) = (j * PIPE_BLOCK, ((j + 1) * PIPE_BLOCK).min(n));
+                (a..z)
+                    // Rows of target and unsafe states are never evaluated.
+                    .filter(|&s| pb.safe[s] && !pb.target.is_some_and(|t| t[s]))
+                    .flat_map(|s| m.row_groups[s] as usize..m.row_groups[s + 1] as usize)
+                    .map(|r| hi[r] as usize)
+                    .max()
+                    .unwrap_or(0)
+            })
+            .collect();
+        let mut run = 0;
+        let mut lead = 0;
+        for (j, x) in need.iter_mut().enumerate() {
+            run = run.max(*x);
+            *x = run;
+            lead = lead.max(run.saturating_sub((j + 1) * PIPE_BLOCK));
+        }
+        // A lead of n/8 lets a step start after an eighth of the previous one; the task
+        // order needs the lag 2·lead + 2·threads below the blocks of a step (else a
+        // task would wait for a later one).
+        let lead_blocks = lead.div_ceil(PIPE_BLOCK) + 1;
+        (lead <= n / 8 && 2 * lead_blocks + 2 * threads + 1 < nb)
+            .then_some(PipePlan { threads, need })
+    }
+}
+
+/// A raw pointer shared by the pipeline's threads; what each may touch through it is
+/// fixed by the progress counters (see [`pipelined`]).
+#[derive(Clone, Copy)]
+struct SharedPtr<T>(*mut T);
+// SAFETY: the pointees are plain numbers; `pipelined` hands every element to one writer
+// at a time and lets readers read it only after the writer has published it.
+unsafe impl<T> Send for SharedPtr<T> {}
+// SAFETY: as for Send.
+unsafe impl<T> Sync for SharedPtr<T> {}
+impl<T> SharedPtr<T> {
+    /// The pointer (a method, so that closures capture the whole Sync wrapper).
+    fn get(self) -> *mut T {
+        self.0
+    }
+}
+
+/// The value iteration with two steps in flight at a time. The work is one list of
+/// tasks (step, block of [`PIPE_BLOCK`] states) that the threads claim in order from an
+/// atomic counter: the steps `h − 1, h − 3, …` and `h − 2, h − 4, …` are two chains of
+/// sweeps, merged so that the second runs a fixed lag of blocks behind the first. Block
+/// `j` of step `k` waits until step `k + 1` has finished its blocks up to `need[j]`
+/// (one frontier per step). With kernels whose rows read near their own state (grid
+/// abstractions: a few grid lines), step `k` then reads the kernel rows that step
+/// `k + 1` has just brought into the cache: one trip to memory per two steps instead of
+/// one per step, with one thread too. Tasks are claimed, not assigned, so a thread that
+/// loses its core to another process holds up one block, not a whole step. Every value
+/// is computed by the same arithmetic as in the per-step sweep, so the results are
+/// bit-identical.
+///
+/// Buffers: `keep_all` uses the rows of `values`; else 3 rotating rows (step `k` in row
+/// `k mod 3`, row 0 being `values`): step `k` overwrites step `k + 3`, read by step
+/// `k + 2`, which must have finished first (the second wait in the worker).
+#[allow(clippy::too_many_arguments)]
+fn pipelined<P: PolicyInt>(
+    m: &MdpRef<'_>,
+    cols: &Cols,
+    pb: &Problem<'_>,
+    plan: &PipePlan,
+    keep_all: bool,
+    values: &mut [f64],
+    policy: &mut [P],
+    cancel: &mut dyn FnMut() -> bool,
+) -> CoreResult<()> {
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    let (n, h, nt) = (m.n_states, pb.horizon, plan.threads);
+    let mut extra: Vec<f64> = Vec::new();
+    if !keep_all {
+        extra
+            .try_reserve_exact(2 * n)
+            .map_err(|_| CoreError::AllocationFailed {
+                bytes: (2 * n * 8) as u64,
+                what: "the pipeline's value buffers".into(),
+            })?;
+        extra.resize(2 * n, 0.0);
+    }
+    let vp = SharedPtr(values.as_mut_ptr());
+    let ep = SharedPtr(extra.as_mut_ptr());
+    let pp = SharedPtr(policy.as_mut_ptr());
+    // The buffer of step k.
+    let buf = move |k: usize| -> *mut f64 {
+        // SAFETY: within the allocations: k <= h rows of `values` (keep_all), else
+        // 1 <= k mod 3 <= 2 rows of `extra`.
+        unsafe {
+            if keep_all {
+                vp.get().add(k * n)
+            } else {
+                match k % 3 {
+                    0 => vp.get(),
+                    i => ep.get().add((i - 1) * n),
+                }
+            }
+        }
+    };
+    {
+        // SAFETY: the terminal step's buffer, n values, no other thread running yet.
+        let term = unsafe { std::slice::from_raw_parts_mut(buf(h), n) };
+        for (s, x) in term.iter_mut().enumerate() {
+            *x = match pb.target {
+                Some(t) => t[s] as u8 as f64,
+                None => pb.safe[s] as u8 as f64,
+            };
+        }
+    }
+    let nb = plan.need.len();
+    // Blocks of step k + 1 that block j of step k waits for.
+    let need_blocks: Vec<usize> = plan.need.iter().map(|&x| x.div_ceil(PIPE_BLOCK)).collect();
+    let lead = need_blocks
+        .iter()
+        .enumerate()
+        .map(|(j, &b)| b.saturating_sub(j))
+        .max()
+        .unwrap_or(0);
+    // The task order: two chains of steps (h − 1, h − 3, … and h − 2, h − 4, …), each
+    // a sweep over the blocks, merged so that chain 2 runs `lag` blocks behind chain 1:
+    // block j of a step is claimed about 2·lag tasks after block j of the step before,
+    // while its kernel rows are still in the cache.
+    let lag = lead + 2 * nt;
+    let mut order: Vec<(usize, u32)> = Vec::with_capacity(h * nb);
+    for d in 0..h {
+        let (chain, t0) = (d % 2, (d / 2) * nb);
+        for b in 0..nb {
+            order.push((2 * (t0 + b) + chain * (2 * lag + 1), (d * nb + b) as u32));
+        }
+    }
+    order.sort_unstable_by_key(|x| x.0);
+    // done[d][b]: block b of step h − 1 − d is written; frontier[d]: blocks 0..f done.
+    let done: Vec<AtomicBool> = (0..h * nb).map(|_| AtomicBool::new(false)).collect();
+    let frontier: Vec<AtomicUsize> = (0..h).map(|_| AtomicUsize::new(0)).collect();
+    let next_task = AtomicUsize::new(0);
+    let abort = AtomicBool::new(false);
+    let finished = |d: usize| -> usize {
+        // Step h (the terminal values) counts as done.
+        if d == usize::MAX {
+            nb
+        } else {
+            frontier[d].load(Ordering::SeqCst)
+        }
+    };
+    let wait = |d: usize, blocks: usize| -> bool {
+        let mut spins = 0u32;
+        while finished(d) < blocks {
+            if abort.load(Ordering::Relaxed) {
+                return false;
+            }
+            spins += 1;
+            if spins < 1 << 10 {
+                std::hint::spin_loop();
+            } else {
+                // The thread we wait for may have lost its core to another process.
+                std::thread::yield_now();
+            }
+        }
+        true
+    };
+    let worker = |t: usize, cancel: &mut dyn FnMut() -> bool| {
+        let mut scratch = Scratch::default();
+        let mut since_check = usize::MAX;
+        loop {
+            if t == 0 && since_check >= nb {
+                since_check = 0;
+                if cancel() {
+                    abort.store(true, Ordering::Relaxed);
+                }
+            }
+            since_check = since_check.saturating_add(1);
+            if abort.load(Ordering::Relaxed) {
+                return;
+            }
+            let g = next_task.fetch_add(1, Ordering::Relaxed);
+            let Some(&(_, task)) = order.get(g) else {
+                return;
+            };
+            let (d, j) = (task as usize / nb, task as usize % nb);
+            let k = h - 1 - d;
+            // Step k reads step k + 1 (d − 1) below need[j], and overwrites (rotating
+            // buffers) what step k + 2 (d − 2) read: both must be far enough.
+            if !wait(d.wrapping_sub(1), need_blocks[j]) || (d >= 2 && !wait(d - 2, nb)) {
+                return;
+            }
+            let (next, out) = (buf(k + 1) as *const f64, buf(k));
+            let (a, z) = (j * PIPE_BLOCK, ((j + 1) * PIPE_BLOCK).min(n));
+            // SAFETY: block j of step k is one task, claimed by one thread; others read
+            // it only after `frontier[d]` covers it (SeqCst below, after the writes).
+            // `next` is read below need[j], covered by frontier[d − 1] (waited for
+            // above), and its buffer is not rewritten before step k − 1 ends, which
+            // waits for this step to finish (the second wait, two steps on).
+            unsafe {
+                let o = std::slice::from_raw_parts_mut(out.add(a), z - a);
+                let p = std::slice::from_raw_parts_mut(pp.get().add(k * n + a), z - a);
+                step_chunk(m, cols, pb, a, next, o, p, &mut scratch);
+            }
+            done[d * nb + j].store(true, Ordering::SeqCst);
+            // Advance the frontier over every block done; whoever finishes the block at
+            // the frontier carries it on (SeqCst: no thread misses another's block).
+            loop {
+                let f = frontier[d].load(Ordering::SeqCst);
+                if f >= nb || !done[d * nb + f].load(Ordering::SeqCst) {
+                    break;
+                }
+                let _ = frontier[d].compare_exchange(f, f + 1, Ordering::SeqCst, Ordering::SeqCst);
+            }
+        }
+    };
+    std::thread::scope(|sc| {
+        for t in 1..nt {
+            let worker = &worker;
+            sc.spawn(move || worker(t, &mut || false));
+        }
+        worker(0, cancel);
+    });
+    if abort.load(Ordering::Relaxed) {
+        return Err(CoreError::Interrupted);
     }
     Ok(())
 }
@@ -623,7 +1197,12 @@ mod tests {
             .collect();
         let h = 8;
         let mut out = vec![];
-        for lay in [Layout::Plain, Layout::Runs, Layout::Offsets] {
+        for lay in [
+            Layout::Plain,
+            Layout::Runs,
+            Layout::Offsets,
+            Layout::Stencils,
+        ] {
             let mut v = vec![0.0; (h + 1) * m.n_states];
             let mut p = vec![0u8; h * m.n_states];
             let pb = Problem {
@@ -642,6 +1221,228 @@ mod tests {
         assert!(out[0].0.iter().any(|&x| x > 0.01 && x < 0.99));
     }
 
+    /// The pipelined steps and the stencil layout against the per-step sweeps with
+    /// offsets: the same arithmetic, so the same bits, for 2 and 3 threads, both buffer
+    /// schemes, safety and reach-avoid, with and without internal inputs.
+    #[test]
+    fn pipelined_steps_are_bit_identical_to_per_step_sweeps() {
+        let g = Grid::new(&[0.0, 0.0], &[1.0, 1.0], &[120, 90]).unwrap();
+        let e = g.widths[0];
+        let shifts = [
+            0.0,
+            0.0,
+            e,
+            0.3 * e,
+            -e,
+            0.0,
+            0.5 * e,
+            -e,
+            0.0,
+            e,
+            -0.2 * e,
+            0.0,
+        ];
+        for ni in [1usize, 2] {
+            let spec = KernelSpec {
+                grid: &g,
+                shifts: &shifts,
+                sigma: &[0.6 * e, 0.4 * e],
+                cutoff: 1e-9,
+                n_internal: ni,
+            };
+            let (m, _) = build(spec, u64::MAX).unwrap();
+            let (rg, ip) = as_ref(&m);
+            let r = MdpRef {
+                n_states: m.n_states,
+                row_groups: &rg,
+                indptr: &ip,
+                indices: &m.indices,
+                data: &m.data,
+                n_internal: ni,
+            };
+            let n = m.n_states;
+            let safe: Vec<bool> = (0..n)
+                .map(|s| {
+                    s + 1 < n && {
+                        let x = g.center(s);
+                        (x[0] - 0.5).abs() < 0.45 && (x[1] - 0.5).abs() < 0.45 && s % 97 != 5
+                    }
+                })
+                .collect();
+            let target: Vec<bool> = (0..n).map(|s| s + 1 < n && s % 41 == 7).collect();
+            for threads in [1usize, 2, 3] {
+                let pool = rayon::ThreadPoolBuilder::new()
+                    .num_threads(threads)
+                    .build()
+                    .unwrap();
+                for (h, tgt, keep_all) in [
+                    (1, None, true),
+                    (7, None, true),
+                    (8, None, false),
+                    (9, Some(&target[..]), false),
+                    (10, Some(&target[..]), true),
+                ] {
+                    let pb = Problem {
+                        safe: &safe,
+                        target: tgt,
+                        horizon: h,
+                    };
+                    let dead: Vec<bool> = (0..n)
+                        .map(|s| !safe[s] && !tgt.is_some_and(|t: &[bool]| t[s]))
+                        .collect();
+                    let q = encode_offsets(&r, &dead).unwrap();
+                    let applies = pool.install(|| PipePlan::new(&r, &q.hi, &pb).is_some());
+                    assert_eq!(applies, h >= 2, "h = {h}");
+                    let rows = if keep_all { h + 1 } else { 1 };
+                    let mut out = vec![];
+                    let st = encode_stencils(&r, &dead).unwrap();
+                    assert!(st.ptr.len() - 1 < 200, "a grid kernel has few stencils");
+                    assert_eq!(st.hi, q.hi);
+                    let lays = [
+                        Layout::Offsets,
+                        Layout::Pipelined,
+                        Layout::Stencils,
+                        Layout::StencilsPipelined,
+                        Layout::Auto,
+                    ];
+                    for lay in lays {
+                        let mut v = vec![f64::NAN; rows * n];
+                        let mut p = vec![u8::MAX; h * n];
+                        pool.install(|| {
+                            value_iteration_keep(
+                                &r,
+                                &pb,
+                                lay,
+                                keep_all,
+                                &mut v,
+                                &mut p,
+                                &mut || false,
+                            )
+                        })
+                        .unwrap();
+                        out.push((v, p));
+                    }
+                    let a = &out[0];
+                    for (b, lay) in out[1..].iter().zip(&lays[1..]) {
+                        assert!(
+                            a.0.iter()
+                                .zip(&b.0)
+                                .all(|(x, y)| x.to_bits() == y.to_bits()),
+                            "values, h = {h}, {threads} threads, {lay:?}"
+                        );
+                        assert_eq!(a.1, b.1, "policy, h = {h}, {threads} threads, {lay:?}");
+                    }
+                    assert!(a.0[..n].iter().any(|&x| x > 0.01 && x < 0.99));
+                    assert!(a.1.iter().any(|&u| u > 0));
+                }
+            }
+        }
+    }
+
+    /// Rows with unshared column sets (a random MDP) are refused by the stencil encoder,
+    /// and the value iteration then falls back to the offsets (same bits).
+    #[test]
+    fn stencils_refuse_unshared_rows() {
+        let n = 3000usize;
+        let mut ip = vec![0i64];
+        let (mut idx, mut dat) = (vec![], vec![]);
+        let mut x = 12345u64;
+        for _ in 0..n {
+            let mut cols: Vec<u32> = (0..6)
+                .map(|_| {
+                    x = x
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
+                    ((x >> 33) % n as u64) as u32
+                })
+                .collect();
+            cols.sort_unstable();
+            cols.dedup();
+            let w = 1.0 / cols.len() as f64;
+            dat.extend(cols.iter().map(|_| w));
+            idx.extend(cols);
+            ip.push(idx.len() as i64);
+        }
+        let rg: Vec<i64> = (0..=n as i64).collect();
+        let r = MdpRef {
+            n_states: n,
+            row_groups: &rg,
+            indptr: &ip,
+            indices: &idx,
+            data: &dat,
+            n_internal: 1,
+        };
+        assert!(encode_stencils(&r, &vec![false; n]).is_none());
+        let safe: Vec<bool> = (0..n).map(|s| s % 11 != 0).collect();
+        let pb = Problem {
+            safe: &safe,
+            target: None,
+            horizon: 5,
+        };
+        let mut out = vec![];
+        for lay in [Layout::Offsets, Layout::Stencils] {
+            let mut v = vec![0.0; 6 * n];
+            let mut p = vec![0u8; 5 * n];
+            value_iteration_with(&r, &pb, lay, &mut v, &mut p, &mut || false).unwrap();
+            out.push(v);
+        }
+        assert_eq!(out[0], out[1]);
+        assert!(out[0][..n].iter().any(|&x| x > 0.01 && x < 0.99));
+    }
+
+    #[test]
+    fn pipelined_steps_can_be_interrupted() {
+        let g = Grid::new(&[0.0, 0.0], &[1.0, 1.0], &[100, 100]).unwrap();
+        let e = g.widths[0];
+        let spec = KernelSpec {
+            grid: &g,
+            shifts: &[0.0, 0.0, e, 0.0],
+            sigma: &[0.5 * e, 0.5 * e],
+            cutoff: 1e-9,
+            n_internal: 1,
+        };
+        let (m, _) = build(spec, u64::MAX).unwrap();
+        let (rg, ip) = as_ref(&m);
+        let r = MdpRef {
+            n_states: m.n_states,
+            row_groups: &rg,
+            indptr: &ip,
+            indices: &m.indices,
+            data: &m.data,
+            n_internal: 1,
+        };
+        let n = m.n_states;
+        let safe: Vec<bool> = (0..n).map(|s| s + 1 < n).collect();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(2)
+            .build()
+            .unwrap();
+        let h = 20;
+        let pb = Problem {
+            safe: &safe,
+            target: None,
+            horizon: h,
+        };
+        let mut calls = 0;
+        let mut v = vec![0.0; n];
+        let mut p = vec![0u8; h * n];
+        let res = pool.install(|| {
+            value_iteration_keep(
+                &r,
+                &pb,
+                Layout::Pipelined,
+                false,
+                &mut v,
+                &mut p,
+                &mut || {
+                    calls += 1;
+                    calls == 3
+                },
+            )
+        });
+        assert_eq!(res, Err(CoreError::Interrupted));
+        assert_eq!(calls, 3);
+    }
     #[test]
     fn keeping_step_zero_only_gives_the_same_step_zero_and_policy() {
         let g = Grid::new(&[0.0, 0.0], &[3.0, 2.0], &[7, 5]).unwrap();
