@@ -10,6 +10,7 @@ use crate::error::{try_filled, try_push, try_with_capacity, CoreError, CoreResul
 use crate::grid::Grid;
 use crate::mdp::SparseMdp;
 use crate::normal::{cell_prob, interval_prob};
+use crate::rows::{write_row, Run};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -441,7 +442,7 @@ pub fn plan<'a>(spec: KernelSpec<'a>, memory_limit: u64) -> CoreResult<Plan<'a>>
     })
 }
 
-/// Fills the rows of one state; returns the number of entries written.
+/// Fills the rows of one state through the shared row writer ([`crate::rows`]).
 #[inline]
 fn write_state(
     plan: &Plan<'_>,
@@ -452,9 +453,9 @@ fn write_state(
     val: &mut [f64],
 ) {
     let g = plan.spec.grid;
-    let d = g.dim();
     let sink = g.n_cells as u32;
     let mut pos = 0usize;
+    let mut rows = [Run::default(); 16];
     for_each_choice(
         g,
         &plan.tables,
@@ -462,46 +463,19 @@ fn write_state(
         flat,
         |c, runs| {
             let (_, has_sink, _) = row_info(runs);
-            let row_start = pos;
-            let last = runs[d - 1];
-            let last_vals = &plan.tables[d - 1].values[last.offset as usize..][..last.len as usize];
-            let all_nonempty = runs.iter().all(|r| r.len > 0);
-            if all_nonempty {
-                // Odometer over the outer axes; the last axis is the contiguous inner run.
-                let mut k = [0usize; 16];
-                'rows: loop {
-                    let mut col = last.start as usize;
-                    let mut p = 1.0f64;
-                    for j in 0..d - 1 {
-                        let r = runs[j];
-                        col += (r.start as usize + k[j]) * g.strides[j];
-                        p *= plan.tables[j].values[r.offset as usize + k[j]];
-                    }
-                    for (t, &v) in last_vals.iter().enumerate() {
-                        idx[pos] = (col + t) as u32;
-                        val[pos] = p * v;
-                        pos += 1;
-                    }
-                    let mut j = d - 1;
-                    loop {
-                        if j == 0 {
-                            break 'rows;
-                        }
-                        j -= 1;
-                        k[j] += 1;
-                        if k[j] < runs[j].len as usize {
-                            break;
-                        }
-                        k[j] = 0;
-                    }
-                }
+            for (j, (out, r)) in rows.iter_mut().zip(runs).enumerate() {
+                *out = Run {
+                    start: r.start as usize,
+                    vals: &plan.tables[j].values[r.offset as usize..][..r.len as usize],
+                };
             }
-            if has_sink {
-                let s: f64 = val[row_start..pos].iter().sum();
-                idx[pos] = sink;
-                val[pos] = (1.0 - s).max(0.0);
-                pos += 1;
-            }
+            pos += write_row(
+                &rows[..runs.len()],
+                &g.strides,
+                has_sink.then_some(sink),
+                &mut idx[pos..],
+                &mut val[pos..],
+            );
             indptr[c] = base + pos;
         },
     );

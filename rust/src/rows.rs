@@ -1,9 +1,85 @@
 //! CSR rows of the grid kernels as tensor products of per-axis runs.
 //!
 //! With a diagonal covariance a row of `Eq:1` factors over the axes: on each axis the
-//! kept 1-D cell probabilities form one contiguous run (see the truncation rule in
+//! kept 1-D cell probabilities form one contiguous run (the truncation rule of
 //! `kernel.rs`), and the row's entries are the products of one value per axis, in
 //! flat-index order, followed by the sink entry `max(0, 1 − Σ)` when mass was dropped.
+//! The shift kernel (`kernel.rs`) and the affine kernel (`affine.rs`) both write their rows
+//! here, so the two produce the same bits for the same runs (the identity-dynamics test in
+//! `affine.rs` relies on it) and a change of layout or rounding happens in one place.
+
+/// The kept run of one axis: cells `start .. start + vals.len()` of the axis with their
+/// 1-D probabilities (empty: nothing of the row lands on the grid along this axis).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Run<'a> {
+    pub start: usize,
+    pub vals: &'a [f64],
+}
+
+/// Entries of the row the runs span: Π_j len_j on the grid, plus one if it has a sink
+/// entry.
+#[inline]
+pub fn row_len(runs: &[Run<'_>], sink: bool) -> usize {
+    runs.iter().map(|r| r.vals.len()).product::<usize>() + sink as usize
+}
+
+/// Writes the row of `runs` (one per axis, `strides` the grid's flat-index strides, the
+/// last axis contiguous) into `idx`/`val` and returns the number of entries written,
+/// [`row_len`].
+///
+/// Entries come in ascending column order (an odometer over the outer axes, the last
+/// axis as the inner loop), each `((1·p_0)·p_1 ···)·p_{d−1}` — the product in axis order,
+/// so every caller rounds alike. With `sink = Some(s)` the row ends with `(s, max(0, 1 −
+/// Σ))`, the sum taken over the row's entries in order: the dropped mass goes to the sink,
+/// never renormalized, so values computed on the kernel stay lower bounds.
+#[inline]
+pub fn write_row(
+    runs: &[Run<'_>],
+    strides: &[usize],
+    sink: Option<u32>,
+    idx: &mut [u32],
+    val: &mut [f64],
+) -> usize {
+    let d = runs.len();
+    debug_assert!(d >= 1 && d <= 16 && strides.len() == d && strides[d - 1] == 1);
+    let mut pos = 0usize;
+    if runs.iter().all(|r| !r.vals.is_empty()) {
+        let last = runs[d - 1];
+        let mut k = [0usize; 16];
+        'entries: loop {
+            let mut col = last.start;
+            let mut p = 1.0f64;
+            for j in 0..d - 1 {
+                col += (runs[j].start + k[j]) * strides[j];
+                p *= runs[j].vals[k[j]];
+            }
+            for (t, &v) in last.vals.iter().enumerate() {
+                idx[pos] = (col + t) as u32;
+                val[pos] = p * v;
+                pos += 1;
+            }
+            let mut j = d - 1;
+            loop {
+                if j == 0 {
+                    break 'entries;
+                }
+                j -= 1;
+                k[j] += 1;
+                if k[j] < runs[j].vals.len() {
+                    break;
+                }
+                k[j] = 0;
+            }
+        }
+    }
+    if let Some(s) = sink {
+        let sum: f64 = val[..pos].iter().sum();
+        idx[pos] = s;
+        val[pos] = (1.0 - sum).max(0.0);
+        pos += 1;
+    }
+    pos
+}
 
 #[cfg(test)]
 mod tests {
