@@ -357,6 +357,35 @@ def test_a_monte_carlo_that_cannot_hold_the_policies_is_refused(client):
     assert check_plan(client, model, simulate=False, memory_limit=policies)["policies"] == policies
 
 
+def test_the_plan_counts_one_policy_layer_per_automaton_state(client):
+    # sequencing: 3 identical planar masses (one class), 41 x 41 cells + the sink, 25
+    # lattice inputs (1 byte each), T_d = 40, an automaton of 4 states: the product's
+    # policy is T x n_states x n_q
+    model = ctabs.load_model(Path(__file__).parent.parent / "examples" / "sequencing.toml")
+    classes = _classes(model)
+    assert len(classes) == 1 and model.spec.horizon == 40
+    per_layer = 40 * (41 * 41 + 1)
+    plan = check_plan(client, model)
+    assert plan["policies"] == 4 * per_layer == policy_bytes(classes, 40, n_q=4)
+    assert policy_bytes(classes, 40) == per_layer
+    # the MDP task holds 4 value and policy layers too
+    safety_like = check_plan(client, model, simulate=False)["mdp_task"]
+    c = classes[0]
+    grid = ctabs.pipeline._make_grid(c.model)
+    args = (
+        np.asarray(grid.counts).tolist(),
+        np.asarray(grid.widths, dtype=float).tolist(),
+        int(c.model.abstraction.inputs.shape[0]),
+        1,
+        np.asarray(c.model.abstraction.noise_std).tolist(),
+        float(c.model.abstraction.cutoff),
+        40,
+    )
+    one, four = mdp_task_bytes(*args), mdp_task_bytes(*args, n_q=4)
+    assert four - one == 3 * (8 * 41 * (41 * 41 + 1) + per_layer)
+    assert safety_like == four
+
+
 def test_a_killed_worker_is_retried_and_the_numbers_stay(client, hetero):
     model, ref = hetero
     pids = client.run(os.getpid)  # worker address -> pid

@@ -33,6 +33,7 @@ from ctabs import _interrupt
 from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
 
 __all__ = [
+    "automaton_states",
     "check_mdp_memory",
     "check_plan",
     "connect",
@@ -115,6 +116,7 @@ def mdp_task_bytes(
     noise_std: Sequence[float] | None,
     cutoff: float,
     horizon: int,
+    n_q: int = 1,
 ) -> int:
     """Estimated peak bytes of one class's MDP task (build, value iteration, reachable
     ``||ν̂||``).
@@ -124,8 +126,9 @@ def mdp_task_bytes(
     tail the cutoff keeps (``σ sqrt(2 ln(2/cutoff))`` either side, the whole axis without
     a cutoff) plus one, and one cell on an axis without noise. The reachability pass
     holds a SciPy copy of the kernel (int64 indices: 16 bytes per nonzero); the value
-    iteration keeps ``T + 1`` float64 value rows and ``T`` policy rows. An upper estimate
-    for a dense kernel, not a measurement.
+    iteration keeps ``T + 1`` float64 value rows and ``T`` policy rows, each ``n_q`` times
+    for an automaton specification with ``n_q`` states (the product's values and
+    policies). An upper estimate for a dense kernel, not a measurement.
     """
     counts = [int(c) for c in counts]
     n_cells = math.prod(counts)
@@ -143,14 +146,22 @@ def mdp_task_bytes(
     scipy_copy = 16 * nnz + 8 * n_choices
     n_states = n_cells + 1
     policy = 1 if n_inputs <= 1 << 8 else 2 if n_inputs <= 1 << 16 else 4
-    vi = 8 * (horizon + 1) * n_states + policy * horizon * n_states
+    vi = (8 * (horizon + 1) * n_states + policy * horizon * n_states) * int(n_q)
     return kernel + scipy_copy + vi
 
 
-def policy_bytes(classes: Sequence[Any], horizon: int) -> int:
+def automaton_states(model: Any) -> int:
+    """States of the model's automaton (1 for safety and reach-avoid): the product's
+    policies and values carry one layer per automaton state."""
+    aut = getattr(getattr(model, "spec", None), "automaton", None)
+    return 1 if aut is None else len(aut.states)
+
+
+def policy_bytes(classes: Sequence[Any], horizon: int, n_q: int = 1) -> int:
     """Bytes of every class's policy (``T × n_states`` in the smallest unsigned int that
-    holds the input indices): what the client gathers and what every Monte Carlo task
-    holds, since its plan carries all the refined controllers."""
+    holds the input indices, times the automaton's states for an automaton
+    specification): what the client gathers and what every Monte Carlo task holds, since
+    its plan carries all the refined controllers."""
     from ctabs.pipeline import _make_grid
 
     total = 0
@@ -158,11 +169,12 @@ def policy_bytes(classes: Sequence[Any], horizon: int) -> int:
         grid = c.grid if c.grid is not None else _make_grid(c.model)
         n_inputs = int(c.model.abstraction.inputs.shape[0])
         item = 1 if n_inputs <= 1 << 8 else 2 if n_inputs <= 1 << 16 else 4
-        total += item * int(horizon) * (int(np.prod(np.asarray(grid.counts))) + 1)
+        n_states = int(np.prod(np.asarray(grid.counts))) + 1
+        total += item * int(horizon) * n_states * int(n_q)
     return total
 
 
-def _class_estimate(c: Any, horizon: int, n_internal: int) -> int:
+def _class_estimate(c: Any, horizon: int, n_internal: int, n_q: int = 1) -> int:
     from ctabs.pipeline import _make_grid
 
     ab = c.model.abstraction
@@ -175,6 +187,7 @@ def _class_estimate(c: Any, horizon: int, n_internal: int) -> int:
         None if ab.noise_std is None else np.asarray(ab.noise_std).tolist(),
         float(ab.cutoff),
         horizon,
+        n_q,
     )
 
 
@@ -184,6 +197,7 @@ def check_mdp_memory(
     horizon: int,
     n_internal: dict[int, int] | None = None,
     memory_limit: int | None = None,
+    n_q: int = 1,
 ) -> int:
     """Refuse a plan whose largest MDP task exceeds :func:`worker_budget`; returns the
     largest estimate (:func:`mdp_task_bytes`).
@@ -200,7 +214,7 @@ def check_mdp_memory(
         n_w = (n_internal or {}).get(c.index)
         if n_w is None:
             n_w = 1 if ab.w_points is None else int(np.asarray(ab.w_points).shape[0])
-        need = _class_estimate(c, horizon, n_w)
+        need = _class_estimate(c, horizon, n_w, n_q)
         if need > worst:
             worst, which = need, c
     if which is not None and worst > budget:
@@ -241,8 +255,12 @@ def check_plan(
     budget = worker_budget(client, memory_limit)
     classes = _classes(model)
     T = model.spec.horizon
-    out = {"worker_budget": budget, "mdp_task": check_mdp_memory(client, classes, T, None, budget)}
-    out["policies"] = policy_bytes(classes, T)
+    n_q = automaton_states(model)
+    out = {
+        "worker_budget": budget,
+        "mdp_task": check_mdp_memory(client, classes, T, None, budget, n_q),
+    }
+    out["policies"] = policy_bytes(classes, T, n_q)
     out["monte_carlo_chunk"] = 0
     if simulate:
         if out["policies"] >= budget:
