@@ -984,81 +984,28 @@ def _solve_classes(
         return out
 
 
-def run_model(
+@dataclass(frozen=True)
+class Epsilon:
+    """The closeness radius ε and where it came from."""
+
+    value: float
+    source: str
+
+
+def _choose_eps(
     model: Model,
-    *,
-    mode: str | None = None,
-    simulate: bool = True,
-    paths: int | None = None,
-    seed: int | None = None,
-    quiet: bool = True,
-    engine: str = "auto",
+    mode: str,
+    classes: list[_Class],
+    netcert: Any,
+    V0: float,
+    err: tuple[np.ndarray, np.ndarray],
+    progress: Progress,
     client: Any = None,
-    memory_limit: int | None = None,
-) -> RunResult:
-    """Run the whole pipeline on a model (see the module docstring).
-
-    Parameters
-    ----------
-    model : Model
-        From :func:`ctabs.load_model`.
-    mode : {"sound", "paper"}, optional
-        Which constants drive the guarantee; default the model's ``options.mode``. The
-        other mode is computed too and reported beside it.
-    simulate : bool
-        Run the closed-loop Monte Carlo check.
-    paths, seed : int, optional
-        Override ``simulation.paths`` / ``simulation.seed``.
-    quiet : bool
-        No progress bars.
-    engine : str
-        Value-iteration engine (``"auto"``, ``"sparse"``, ``"structured"``).
-    client : dask.distributed.Client, optional
-        Run the independent tasks (certificates, each class's MDP and controller, the
-        Monte Carlo chunks, the closeness queries and the bound-vs-ε curves) on this Dask
-        cluster (docs/distributed.md). The numbers are
-        identical to the in-process run; a plan whose tasks do not fit the workers'
-        memory is refused before anything runs.
-    memory_limit : int, optional
-        Bytes the Monte Carlo may hold at once (default 80 % of the machine's memory;
-        with ``client``, also at most a worker's limit per thread): sets its chunk size,
-        which changes no number.
-
-    Returns
-    -------
-    RunResult
-        ``to_dict()`` is the content of ``results.json``.
-
-    Raises
-    ------
-    MemoryLimitError
-        A Monte Carlo of which not even one chunk fits, or (with ``client``) a task
-        whose estimate exceeds a worker's memory.
-    """
-    _check_run_args(model, mode, simulate, paths, seed, quiet, engine, memory_limit)
-    if client is not None:
-        from ctabs.distributed import check_plan
-
-        check_plan(client, model, paths=paths, simulate=simulate, memory_limit=memory_limit)
-    progress = Progress(quiet)
-    t_all = time.perf_counter()
-    mode = mode or model.mode
-    other = mode_of(mode).other.name
+) -> Epsilon:
+    """ε: ``spec.eps``, else the smallest ε whose closeness bound (in ``mode``, for any
+    policy on the input lattice) meets ``spec.closeness_target``."""
     spec = model.spec
     T = spec.horizon
-    classes = _classes(model)
-    timings: dict[str, float] = {}
-
-    network, nets, net_errors, t_cert = _certify(model, classes, [mode, other], progress, client)
-    timings.update(t_cert)
-    netcert = nets[mode]
-
-    x_hat0: list[Any] = [None] * model.N
-    for c in classes:
-        xs = _x_hat0_batch([model.subsystems[i] for i in c.members], c.grid)
-        for i, x in zip(c.members, xs, strict=True):
-            x_hat0[i] = x
-
     # a priori ||ν̂||∞ (every input of the lattice) for the inverse query
     nu_prior = _network_nu_hat(
         np.concatenate(
@@ -1070,8 +1017,6 @@ def run_model(
             ]
         )
     )
-    V0 = {m: _V0(model, classes, nets[m], m, x_hat0) for m in nets}
-    err_data = {m: _stacked_error_data(model, classes, m, x_hat0) for m in nets}
     nu_prior_sub = np.zeros(model.N)
     for c in classes:
         nu_prior_sub[c.members] = float(np.linalg.norm(c.model.abstraction.inputs, axis=1).max())
@@ -1081,8 +1026,8 @@ def run_model(
         eps_source = "spec.eps"
     else:
         target_p = float(spec.closeness_target or 0.0)
-        e0_m, eta_m = err_data[mode]
-        cl_prior = Closeness(netcert, T, nu_prior_sub, V0[mode], e0=e0_m, eta=eta_m)
+        e0_m, eta_m = err
+        cl_prior = Closeness(netcert, T, nu_prior_sub, V0, e0=e0_m, eta=eta_m)
         (e,) = _stage(
             client,
             progress,
@@ -1096,16 +1041,51 @@ def run_model(
                 f"spec.closeness_target = {spec.closeness_target}: no ε reaches it "
                 f"({mode} mode, ||ν̂||∞ ≤ {nu_prior:.4g})"
             )
-        eps = e
+        eps = float(e)
         eps_source = (
             f"smallest ε with closeness bound ≤ {spec.closeness_target} for any policy on "
             f"the input lattice (||ν̂||∞ ≤ {nu_prior:.4g})"
         )
 
+    return Epsilon(eps, eps_source)
+
+
+@dataclass(frozen=True)
+class Control:
+    """The abstraction and control stage's result: per class the abstract and the
+    refined controller, per subsystem its ``P_i`` and reachable ``sup ||ν̂_i||``, and
+    the network's ``P_abs`` and ``||ν̂||∞``."""
+
+    controllers: list[AbstractController]
+    refined: list[Controller]
+    w_sets: dict[int, dict[str, Any]]
+    p_abs_sub: np.ndarray
+    nu_sub: np.ndarray
+    p_abs: float
+    p_abs_rule: str
+    nu_hat: float
+    coupled_abs: bool
+    seconds: dict[str, float]
+
+
+def _abstract_and_control(
+    model: Model,
+    mode: str,
+    classes: list[_Class],
+    eps: float,
+    x_hat0: list[Any],
+    engine: str,
+    progress: Progress,
+    client: Any = None,
+) -> Control:
+    """Each class's finite MDP, its controller (value iteration) and the reachable
+    ``||ν̂||`` (tasks on ``client`` when given); fills each class's ``info``."""
+    spec = model.spec
+    T = spec.horizon
     # finite MDPs and controllers, one per class
     t0 = time.perf_counter()
     w_sets = _internal_inputs(model, classes, mode)
-    timings["internal_inputs"] = time.perf_counter() - t0
+    seconds = {"internal_inputs": time.perf_counter() - t0}
     controllers: list[AbstractController] = []
     refined: list[Controller] = []
     p_abs_sub = np.zeros(model.N)
@@ -1208,7 +1188,7 @@ def run_model(
         }
         if "automaton" in r:
             c.info["automaton"] = r["automaton"]
-    timings["mdp_and_controllers"] = time.perf_counter() - t0
+    seconds["mdp_and_controllers"] = time.perf_counter() - t0
 
     coupled_abs = any(c.model.abstraction.D_tilde is not None for c in classes)
     if coupled_abs:
@@ -1222,6 +1202,105 @@ def run_model(
         p_abs = float(np.prod(p_abs_sub))
         p_abs_rule = "product of the subsystems' probabilities (D̃ = 0: they decouple)"
     nu_hat = _network_nu_hat(nu_sub)
+    return Control(
+        controllers=controllers,
+        refined=refined,
+        w_sets=w_sets,
+        p_abs_sub=p_abs_sub,
+        nu_sub=nu_sub,
+        p_abs=p_abs,
+        p_abs_rule=p_abs_rule,
+        nu_hat=nu_hat,
+        coupled_abs=coupled_abs,
+        seconds=seconds,
+    )
+
+
+def run_model(
+    model: Model,
+    *,
+    mode: str | None = None,
+    simulate: bool = True,
+    paths: int | None = None,
+    seed: int | None = None,
+    quiet: bool = True,
+    engine: str = "auto",
+    client: Any = None,
+    memory_limit: int | None = None,
+) -> RunResult:
+    """Run the whole pipeline on a model (see the module docstring).
+
+    Parameters
+    ----------
+    model : Model
+        From :func:`ctabs.load_model`.
+    mode : {"sound", "paper"}, optional
+        Which constants drive the guarantee; default the model's ``options.mode``. The
+        other mode is computed too and reported beside it.
+    simulate : bool
+        Run the closed-loop Monte Carlo check.
+    paths, seed : int, optional
+        Override ``simulation.paths`` / ``simulation.seed``.
+    quiet : bool
+        No progress bars.
+    engine : str
+        Value-iteration engine (``"auto"``, ``"sparse"``, ``"structured"``).
+    client : dask.distributed.Client, optional
+        Run the independent tasks (certificates, each class's MDP and controller, the
+        Monte Carlo chunks, the closeness queries and the bound-vs-ε curves) on this Dask
+        cluster (docs/distributed.md). The numbers are
+        identical to the in-process run; a plan whose tasks do not fit the workers'
+        memory is refused before anything runs.
+    memory_limit : int, optional
+        Bytes the Monte Carlo may hold at once (default 80 % of the machine's memory;
+        with ``client``, also at most a worker's limit per thread): sets its chunk size,
+        which changes no number.
+
+    Returns
+    -------
+    RunResult
+        ``to_dict()`` is the content of ``results.json``.
+
+    Raises
+    ------
+    MemoryLimitError
+        A Monte Carlo of which not even one chunk fits, or (with ``client``) a task
+        whose estimate exceeds a worker's memory.
+    """
+    _check_run_args(model, mode, simulate, paths, seed, quiet, engine, memory_limit)
+    if client is not None:
+        from ctabs.distributed import check_plan
+
+        check_plan(client, model, paths=paths, simulate=simulate, memory_limit=memory_limit)
+    progress = Progress(quiet)
+    t_all = time.perf_counter()
+    mode = mode or model.mode
+    other = mode_of(mode).other.name
+    spec = model.spec
+    T = spec.horizon
+    classes = _classes(model)
+    timings: dict[str, float] = {}
+
+    network, nets, net_errors, t_cert = _certify(model, classes, [mode, other], progress, client)
+    timings.update(t_cert)
+    netcert = nets[mode]
+
+    x_hat0: list[Any] = [None] * model.N
+    for c in classes:
+        xs = _x_hat0_batch([model.subsystems[i] for i in c.members], c.grid)
+        for i, x in zip(c.members, xs, strict=True):
+            x_hat0[i] = x
+
+    V0 = {m: _V0(model, classes, nets[m], m, x_hat0) for m in nets}
+    err_data = {m: _stacked_error_data(model, classes, m, x_hat0) for m in nets}
+    chosen = _choose_eps(model, mode, classes, netcert, V0[mode], err_data[mode], progress, client)
+    eps, eps_source = chosen.value, chosen.source
+
+    ctl = _abstract_and_control(model, mode, classes, eps, x_hat0, engine, progress, client)
+    timings.update(ctl.seconds)
+    controllers, refined = ctl.controllers, ctl.refined
+    p_abs_sub, nu_sub, p_abs, p_abs_rule = ctl.p_abs_sub, ctl.nu_sub, ctl.p_abs, ctl.p_abs_rule
+    nu_hat, coupled_abs = ctl.nu_hat, ctl.coupled_abs
 
     # closeness and end-to-end, both modes; every sound method, the smallest stated. The
     # queries (bounds at ε, the inverse queries for ε, the error budget) are pure tasks.
