@@ -5,7 +5,8 @@
 //! Row of (cell x, input u): mean `m = Ã centre(x) + B̃ u + c`; per axis the kept 1-D cell
 //! probabilities (TRUNCATION RULE, the same recipe as the shift kernel: exact erfc
 //! differences, entries below `cutoff` dropped on their axis), their tensor product in
-//! flat-index order, and `1 − Σ` to the sink (never renormalized). Layout as `kernel.rs`:
+//! flat-index order, and `1 − Σ` to the sink (never renormalized), written by the row writer
+//! the shift kernel uses ([`crate::rows`]). Layout as `kernel.rs`:
 //! `n_u` rows per cell, one self-loop row for the sink.
 
 #![allow(clippy::needless_range_loop)] // index loops mirror the multi-index math
@@ -17,6 +18,7 @@ use crate::kernel::{
 };
 use crate::mdp::SparseMdp;
 use crate::normal::interval_prob;
+use crate::rows::{row_len, write_row, Run};
 use crate::structured::{axis_row_at, Axis1d};
 use rayon::prelude::*;
 
@@ -115,11 +117,14 @@ impl AffineSpec<'_> {
     }
 }
 
-/// Per-axis rows of one (cell, input): kept entries, kept mass and in-box mass.
+/// Per-axis runs of one (cell, input): first kept cell and kept values per axis, kept
+/// mass and in-box mass.
 struct RowParts {
-    /// `offs[j]..offs[j+1]` index `ent` for axis j.
+    /// First kept cell of axis j (its run is contiguous).
+    starts: [usize; 16],
+    /// `offs[j]..offs[j+1]` index `vals` for axis j.
     offs: [usize; 17],
-    ent: Vec<(usize, f64)>,
+    vals: Vec<f64>,
     kept: f64,
     inside: f64,
 }
@@ -134,7 +139,7 @@ struct Ctx<'a> {
 impl Ctx<'_> {
     fn row(&self, centre: &[f64], u: usize, parts: &mut RowParts, buf: &mut Vec<(usize, f64)>) {
         let d = self.axes.len();
-        parts.ent.clear();
+        parts.vals.clear();
         parts.kept = 1.0;
         parts.inside = 1.0;
         parts.offs[0] = 0;
@@ -153,14 +158,21 @@ impl Ctx<'_> {
             };
             parts.kept *= kept;
             parts.inside *= inside;
-            parts.ent.extend_from_slice(buf);
-            parts.offs[j + 1] = parts.ent.len();
+            debug_assert!(buf.windows(2).all(|w| w[1].0 == w[0].0 + 1));
+            parts.starts[j] = buf.first().map_or(0, |e| e.0);
+            parts.vals.extend(buf.iter().map(|e| e.1));
+            parts.offs[j + 1] = parts.vals.len();
         }
     }
 
-    fn row_len(parts: &RowParts, d: usize) -> (usize, bool) {
-        let len: usize = (0..d).map(|j| parts.offs[j + 1] - parts.offs[j]).product();
-        (len, parts.kept < 1.0)
+    /// The runs of `parts` for the shared row writer.
+    fn runs<'p>(parts: &'p RowParts, d: usize, out: &mut [Run<'p>; 16]) {
+        for j in 0..d {
+            out[j] = Run {
+                start: parts.starts[j],
+                vals: &parts.vals[parts.offs[j]..parts.offs[j + 1]],
+            };
+        }
     }
 }
 
@@ -175,8 +187,9 @@ fn centre_of(g: &Grid, flat: usize, out: &mut [f64]) {
 
 fn new_parts() -> RowParts {
     RowParts {
+        starts: [0; 16],
         offs: [0; 17],
-        ent: Vec::new(),
+        vals: Vec::new(),
         kept: 1.0,
         inside: 1.0,
     }
@@ -249,8 +262,9 @@ fn count(ctx: &Ctx<'_>) -> CoreResult<(KernelStats, Vec<usize>)> {
                 let mut drop = 0.0f64;
                 for u in 0..n_u {
                     ctx.row(centre, u, parts, buf);
-                    let (len, sink) = Ctx::row_len(parts, d);
-                    nnz += len + sink as usize;
+                    let mut runs = [Run::default(); 16];
+                    Ctx::runs(parts, d, &mut runs);
+                    nnz += row_len(&runs[..d], parts.kept < 1.0);
                     drop = drop.max((parts.inside - parts.kept).max(0.0));
                 }
                 (nnz, drop)
@@ -331,49 +345,15 @@ pub fn build(spec: &AffineSpec<'_>, memory_limit: u64) -> CoreResult<(SparseMdp,
             centre_of(g, s, &mut centre);
             for u in 0..n_u {
                 ctx.row(&centre, u, &mut parts, &mut buf);
-                let row_start = pos;
-                let mut lens = [0usize; 16];
-                for j in 0..d {
-                    lens[j] = parts.offs[j + 1] - parts.offs[j];
-                }
-                if lens[..d].iter().all(|&l| l > 0) {
-                    // odometer over the outer axes, the last axis as the inner run:
-                    // flat-index order; the product is associated as in kernel.rs
-                    let last = &parts.ent[parts.offs[d - 1]..parts.offs[d]];
-                    let mut k = [0usize; 16];
-                    'entries: loop {
-                        let mut col = 0usize;
-                        let mut p = 1.0f64;
-                        for j in 0..d - 1 {
-                            let (c, v) = parts.ent[parts.offs[j] + k[j]];
-                            col += c * strides[j];
-                            p *= v;
-                        }
-                        for &(c, v) in last {
-                            idx[pos] = (col + c) as u32;
-                            val[pos] = p * v;
-                            pos += 1;
-                        }
-                        let mut j = d - 1;
-                        loop {
-                            if j == 0 {
-                                break 'entries;
-                            }
-                            j -= 1;
-                            k[j] += 1;
-                            if k[j] < lens[j] {
-                                break;
-                            }
-                            k[j] = 0;
-                        }
-                    }
-                }
-                if parts.kept < 1.0 {
-                    let sum: f64 = val[row_start..pos].iter().sum();
-                    idx[pos] = sink;
-                    val[pos] = (1.0 - sum).max(0.0);
-                    pos += 1;
-                }
+                let mut runs = [Run::default(); 16];
+                Ctx::runs(&parts, d, &mut runs);
+                pos += write_row(
+                    &runs[..d],
+                    strides,
+                    (parts.kept < 1.0).then_some(sink),
+                    &mut idx[pos..],
+                    &mut val[pos..],
+                );
                 ptr[(s - s0) * n_u + u] = base + pos;
             }
         }

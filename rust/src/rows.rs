@@ -41,7 +41,7 @@ pub fn write_row(
     val: &mut [f64],
 ) -> usize {
     let d = runs.len();
-    debug_assert!(d >= 1 && d <= 16 && strides.len() == d && strides[d - 1] == 1);
+    debug_assert!((1..=16).contains(&d) && strides.len() == d && strides[d - 1] == 1);
     let mut pos = 0usize;
     if runs.iter().all(|r| !r.vals.is_empty()) {
         let last = runs[d - 1];
