@@ -1216,6 +1216,130 @@ def _abstract_and_control(
     )
 
 
+@dataclass(frozen=True)
+class Bounds:
+    """The bound stage's result: per mode the closeness bound of every method and the
+    end-to-end guarantee (``bounds``, as in results.json), the :class:`Closeness` objects
+    (for the bound-vs-ε curve), each one's ε for closeness 0.9 (``e90``) and the paper
+    reference."""
+
+    bounds: dict[str, Any]
+    closeness: dict[str, Closeness]
+    e90: list[Any]
+    paper_reference: dict[str, Any] | None
+    seconds: dict[str, float]
+
+
+def _bound(
+    model: Model,
+    classes: list[_Class],
+    network: Any,
+    nets: dict[str, Any],
+    V0: dict[str, float],
+    err_data: dict[str, tuple[np.ndarray, np.ndarray]],
+    eps: float,
+    ctl: Control,
+    simulate: bool,
+    progress: Progress,
+    client: Any = None,
+) -> Bounds:
+    """Closeness (``Thm_1a``) and end-to-end bounds in every mode, the sound error budget
+    and, when a larger κ̃ would help a vacuous sound bound, the κ̃ it needs."""
+    T = model.spec.horizon
+    p_abs, nu_sub, nu_hat = ctl.p_abs, ctl.nu_sub, ctl.nu_hat
+    # closeness and end-to-end, both modes; every sound method, the smallest stated. The
+    # queries (bounds at ε, the inverse queries for ε, the error budget) are pure tasks.
+    t1 = time.perf_counter()
+    bounds: dict[str, Any] = {}
+    closeness: dict[str, Closeness] = {}
+    for m, nc in nets.items():
+        e0_m, eta_m = err_data[m]
+        closeness[m] = Closeness(nc, T, nu_sub, V0[m], e0=e0_m, eta=eta_m)
+    if "paper" in nets and model.paper_nu_hat_sup is not None:
+        closeness["paper_reference"] = Closeness(
+            nets["paper"], T, model.paper_nu_hat_sup, V0["paper"]
+        )
+    tables = {
+        m: SOUND_METHODS if mode_of(m).exact_law else (("kushner", "kushner", "2"),) for m in nets
+    }
+    queries: list[tuple[Any, ...]] = [
+        ("entry", closeness[m], me, no, eps, p_abs) for m in nets for _, me, no in tables[m]
+    ]
+    if "sound" in nets:
+        queries.append(("budget", closeness["sound"]))
+    if simulate:
+        # where the bound-vs-ε curve ends: past every closeness' ε for 0.9
+        queries += [("smallest_eps", cl, 0.1, "best", "2") for cl in closeness.values()]
+    answers = iter(
+        _stage(client, progress, "closeness bounds, smallest ε", "closeness", _query, queries)
+    )
+    for m, nc in nets.items():
+        table = tables[m]
+        got = {nm: next(answers) for nm, _, _ in table}
+        methods = {nm: e for nm, (e, _) in got.items()}
+        ok = {k: v for k, v in methods.items() if "closeness_bound" in v}
+        best = min(ok, key=lambda k: ok[k]["closeness_bound"])
+        pc = ok[best]["closeness_bound"]
+        bounds[m] = {
+            "mode": m,
+            "network": _net_info(nc),
+            "V0": V0[m],
+            "psi_hat": float(nc.rho_gain * nu_hat + nc.psi),
+            "closeness_method": best,
+            "closeness_norm": "inf",
+            "closeness_bound": pc,
+            "closeness_probability_lower": 1.0 - pc,
+            "end_to_end_lower": max(0.0, p_abs - pc),
+            "vacuous": bool(p_abs - pc <= 0.0),
+            "eps_for_closeness_0.9": ok[best]["eps_for_closeness_0.9"],
+            "eps_for_nonvacuous_closeness": got[best][1],
+            "methods": methods,
+        }
+    if "sound" in nets:
+        sbq = next(answers)
+        sb = bounds["sound"]
+        if "budget" in sbq:
+            sb["error_budget"] = sbq["budget"]
+            advice, gain_helps = _advice(sbq["budget"], eps) if sb["vacuous"] else ([], False)
+            sb["advice"] = advice
+            sb["larger_kappa_tilde_helps"] = gain_helps
+        else:
+            sb["error_budget"] = {"error": sbq["budget_error"]}
+            sb["advice"] = []
+        sb["kappa_d"] = sbq.get("kappa_d")
+        if "kappa_d_error" in sbq:
+            sb["kappa_d_error"] = sbq["kappa_d_error"]
+    e90 = [e for e in answers]
+    seconds = {"closeness": time.perf_counter() - t1}
+    sb = bounds.get("sound", {})
+    if sb.get("vacuous") and sb.get("larger_kappa_tilde_helps"):
+        t1 = time.perf_counter()
+        e0_s, eta_s = err_data["sound"]
+        args = (model, classes, network, eps, T, nu_sub, V0["sound"], 0.9, e0_s, eta_s)
+        (sb["kappa_tilde_for_closeness_0.9"],) = _stage(
+            client,
+            progress,
+            "κ̃ a sound 0.9 closeness needs (inverse query)",
+            "kappa-tilde",
+            _kappa_tilde_needed,
+            [args],
+        )
+        seconds["kappa_tilde_query"] = time.perf_counter() - t1
+    paper_ref = None
+    if "paper_reference" in closeness:
+        nc = nets["paper"]
+        pc = closeness["paper_reference"].bound(eps, "kushner", "2")
+        paper_ref = {
+            "nu_hat_sup": model.paper_nu_hat_sup,
+            "psi_hat": float(nc.rho_gain * model.paper_nu_hat_sup + nc.psi),
+            "closeness_bound": pc,
+            "closeness_probability_lower": 1.0 - pc,
+            "note": "paper mode with the ||ν̂||∞ given in [paper] (not a guarantee)",
+        }
+
+    return Bounds(bounds, closeness, e90, paper_ref, seconds)
+
+
 def run_model(
     model: Model,
     *,
@@ -1299,98 +1423,12 @@ def run_model(
     ctl = _abstract_and_control(model, mode, classes, eps, x_hat0, engine, progress, client)
     timings.update(ctl.seconds)
     controllers, refined = ctl.controllers, ctl.refined
-    p_abs_sub, nu_sub, p_abs, p_abs_rule = ctl.p_abs_sub, ctl.nu_sub, ctl.p_abs, ctl.p_abs_rule
+    p_abs_sub, p_abs, p_abs_rule = ctl.p_abs_sub, ctl.p_abs, ctl.p_abs_rule
     nu_hat, coupled_abs = ctl.nu_hat, ctl.coupled_abs
 
-    # closeness and end-to-end, both modes; every sound method, the smallest stated. The
-    # queries (bounds at ε, the inverse queries for ε, the error budget) are pure tasks.
-    t1 = time.perf_counter()
-    bounds: dict[str, Any] = {}
-    closeness: dict[str, Closeness] = {}
-    for m, nc in nets.items():
-        e0_m, eta_m = err_data[m]
-        closeness[m] = Closeness(nc, T, nu_sub, V0[m], e0=e0_m, eta=eta_m)
-    if "paper" in nets and model.paper_nu_hat_sup is not None:
-        closeness["paper_reference"] = Closeness(
-            nets["paper"], T, model.paper_nu_hat_sup, V0["paper"]
-        )
-    tables = {
-        m: SOUND_METHODS if mode_of(m).exact_law else (("kushner", "kushner", "2"),) for m in nets
-    }
-    queries: list[tuple[Any, ...]] = [
-        ("entry", closeness[m], me, no, eps, p_abs) for m in nets for _, me, no in tables[m]
-    ]
-    if "sound" in nets:
-        queries.append(("budget", closeness["sound"]))
-    if simulate:
-        # where the bound-vs-ε curve ends: past every closeness' ε for 0.9
-        queries += [("smallest_eps", cl, 0.1, "best", "2") for cl in closeness.values()]
-    answers = iter(
-        _stage(client, progress, "closeness bounds, smallest ε", "closeness", _query, queries)
-    )
-    for m, nc in nets.items():
-        table = tables[m]
-        got = {nm: next(answers) for nm, _, _ in table}
-        methods = {nm: e for nm, (e, _) in got.items()}
-        ok = {k: v for k, v in methods.items() if "closeness_bound" in v}
-        best = min(ok, key=lambda k: ok[k]["closeness_bound"])
-        pc = ok[best]["closeness_bound"]
-        bounds[m] = {
-            "mode": m,
-            "network": _net_info(nc),
-            "V0": V0[m],
-            "psi_hat": float(nc.rho_gain * nu_hat + nc.psi),
-            "closeness_method": best,
-            "closeness_norm": "inf",
-            "closeness_bound": pc,
-            "closeness_probability_lower": 1.0 - pc,
-            "end_to_end_lower": max(0.0, p_abs - pc),
-            "vacuous": bool(p_abs - pc <= 0.0),
-            "eps_for_closeness_0.9": ok[best]["eps_for_closeness_0.9"],
-            "eps_for_nonvacuous_closeness": got[best][1],
-            "methods": methods,
-        }
-    if "sound" in nets:
-        sbq = next(answers)
-        sb = bounds["sound"]
-        if "budget" in sbq:
-            sb["error_budget"] = sbq["budget"]
-            advice, gain_helps = _advice(sbq["budget"], eps) if sb["vacuous"] else ([], False)
-            sb["advice"] = advice
-            sb["larger_kappa_tilde_helps"] = gain_helps
-        else:
-            sb["error_budget"] = {"error": sbq["budget_error"]}
-            sb["advice"] = []
-        sb["kappa_d"] = sbq.get("kappa_d")
-        if "kappa_d_error" in sbq:
-            sb["kappa_d_error"] = sbq["kappa_d_error"]
-    e90 = [e for e in answers]
-    timings["closeness"] = time.perf_counter() - t1
-    sb = bounds.get("sound", {})
-    if sb.get("vacuous") and sb.get("larger_kappa_tilde_helps"):
-        t1 = time.perf_counter()
-        e0_s, eta_s = err_data["sound"]
-        args = (model, classes, network, eps, T, nu_sub, V0["sound"], 0.9, e0_s, eta_s)
-        (sb["kappa_tilde_for_closeness_0.9"],) = _stage(
-            client,
-            progress,
-            "κ̃ a sound 0.9 closeness needs (inverse query)",
-            "kappa-tilde",
-            _kappa_tilde_needed,
-            [args],
-        )
-        timings["kappa_tilde_query"] = time.perf_counter() - t1
-    paper_ref = None
-    if "paper_reference" in closeness:
-        nc = nets["paper"]
-        pc = closeness["paper_reference"].bound(eps, "kushner", "2")
-        paper_ref = {
-            "nu_hat_sup": model.paper_nu_hat_sup,
-            "psi_hat": float(nc.rho_gain * model.paper_nu_hat_sup + nc.psi),
-            "closeness_bound": pc,
-            "closeness_probability_lower": 1.0 - pc,
-            "note": "paper mode with the ||ν̂||∞ given in [paper] (not a guarantee)",
-        }
+    bd = _bound(model, classes, network, nets, V0, err_data, eps, ctl, simulate, progress, client)
+    timings.update(bd.seconds)
+    bounds, closeness, e90, paper_ref = bd.bounds, bd.closeness, bd.e90, bd.paper_reference
 
     assumptions = (
         f"{mode} mode; at the sampling instants kτ (τ = {model.tau:g}, k = 0..{T}) only; "
