@@ -1340,6 +1340,101 @@ def _bound(
     return Bounds(bounds, closeness, e90, paper_ref, seconds)
 
 
+@dataclass(frozen=True)
+class Simulated:
+    """The simulation check's result: the closed-loop Monte Carlo, the bound-vs-ε curve
+    and their results.json sections (``monte_carlo``, ``bound_curve``)."""
+
+    simulation: SimulationResult
+    curve: dict[str, Any]
+    monte_carlo: dict[str, Any]
+    bound_curve: dict[str, Any]
+    seconds: dict[str, float]
+
+
+def _check_by_simulation(
+    model: Model,
+    mode: str,
+    classes: list[_Class],
+    eps: float,
+    x_hat0: list[Any],
+    ctl: Control,
+    bd: Bounds,
+    paths: int | None,
+    seed: int | None,
+    memory_limit: int | None,
+    progress: Progress,
+    client: Any = None,
+) -> Simulated:
+    """The refined controllers in closed loop (Monte Carlo with Clopper–Pearson
+    intervals) against the bounds, and the bound-vs-ε curve."""
+    spec = model.spec
+    T = spec.horizon
+    controllers, bounds, closeness, e90 = ctl.controllers, bd.bounds, bd.closeness, bd.e90
+    p_abs, p_abs_sub = ctl.p_abs, ctl.p_abs_sub
+    t0 = time.perf_counter()
+    groups = []
+    for c, ctrl in zip(classes, controllers, strict=True):
+        cert = c.certificates[mode]
+        itf = Interface(K=cert.K, P=cert.P, Q=cert.Q, H=cert.H, F=cert.F)
+        safe, target = _abstract_spec(c, eps, spec.kind)
+        groups.append(
+            GroupSpec(
+                subsystem=c.subsystem,
+                interface=itf,
+                controller=ctrl,
+                members=c.members,
+                safe=c.model.safe.as_tuple(),
+                X=c.model.X.as_tuple(),
+                safe_abs=safe.as_tuple(),
+                target=None if c.model.target is None else c.model.target.as_tuple(),
+                target_abs=None if target is None else target.as_tuple(),
+                monitor=_spec_monitor(spec, c, eps),
+            )
+        )
+    so = model.simulation
+    n_paths = paths if paths is not None else so.paths
+    mc_limit = memory_limit
+    if client is not None:
+        from ctabs.distributed import policy_bytes, worker_budget
+
+        # every chunk's task also holds the plan's policies (as check_plan counts)
+        mc_limit = worker_budget(client, memory_limit) - policy_bytes(classes, T)
+    plan = plan_monte_carlo(
+        groups,
+        model.M,
+        [s.x0 for s in model.subsystems],
+        x_hat0,
+        tau=model.tau,
+        horizon=T,
+        paths=n_paths,
+        seed=so.seed if seed is None else seed,
+        substeps=so.substeps,
+        kind=spec.kind,
+        n_record=so.plot_paths,
+        representative=so.representative,
+        trace_paths=max(so.plot_paths, TRACE_PATHS),
+        memory_limit=mc_limit,
+    )
+    if client is None:
+        with progress.bar("closed-loop Monte Carlo", total=T * plan.n_chunks, unit="step") as bar:
+            sim = run_monte_carlo(plan, progress=bar.update)
+    else:
+        from ctabs.distributed import monte_carlo
+
+        with progress.bar("closed-loop Monte Carlo", total=plan.n_chunks, unit="chunk") as bar:
+            sim = monte_carlo(client, plan, bar)
+    sim.seconds = time.perf_counter() - t0
+    seconds = {"simulation": time.perf_counter() - t0}
+    mc = _mc_summary(sim, eps, bounds, p_abs, p_abs_sub, classes)
+    t1 = time.perf_counter()
+    curve = _bound_curve(closeness, sim, eps, e90, client, progress)
+    seconds["bound_curve"] = time.perf_counter() - t1
+    mc["curve_checks"] = curve_checks(curve)
+    bc = {k: v for k, v in curve.items() if k in CURVE_KEYS}
+    return Simulated(sim, curve, mc, bc, seconds)
+
+
 def run_model(
     model: Model,
     *,
@@ -1422,13 +1517,12 @@ def run_model(
 
     ctl = _abstract_and_control(model, mode, classes, eps, x_hat0, engine, progress, client)
     timings.update(ctl.seconds)
-    controllers, refined = ctl.controllers, ctl.refined
-    p_abs_sub, p_abs, p_abs_rule = ctl.p_abs_sub, ctl.p_abs, ctl.p_abs_rule
+    p_abs, p_abs_rule = ctl.p_abs, ctl.p_abs_rule
     nu_hat, coupled_abs = ctl.nu_hat, ctl.coupled_abs
 
     bd = _bound(model, classes, network, nets, V0, err_data, eps, ctl, simulate, progress, client)
     timings.update(bd.seconds)
-    bounds, closeness, e90, paper_ref = bd.bounds, bd.closeness, bd.e90, bd.paper_reference
+    bounds, paper_ref = bd.bounds, bd.paper_reference
 
     assumptions = (
         f"{mode} mode; at the sampling instants kτ (τ = {model.tau:g}, k = 0..{T}) only; "
@@ -1539,74 +1633,21 @@ def run_model(
     sim = None
     curve = None
     if simulate:
-        t0 = time.perf_counter()
-        groups = []
-        for c, ctrl in zip(classes, controllers, strict=True):
-            cert = c.certificates[mode]
-            itf = Interface(K=cert.K, P=cert.P, Q=cert.Q, H=cert.H, F=cert.F)
-            safe, target = _abstract_spec(c, eps, spec.kind)
-            groups.append(
-                GroupSpec(
-                    subsystem=c.subsystem,
-                    interface=itf,
-                    controller=ctrl,
-                    members=c.members,
-                    safe=c.model.safe.as_tuple(),
-                    X=c.model.X.as_tuple(),
-                    safe_abs=safe.as_tuple(),
-                    target=None if c.model.target is None else c.model.target.as_tuple(),
-                    target_abs=None if target is None else target.as_tuple(),
-                    monitor=_spec_monitor(spec, c, eps),
-                )
-            )
-        so = model.simulation
-        n_paths = paths if paths is not None else so.paths
-        mc_limit = memory_limit
-        if client is not None:
-            from ctabs.distributed import policy_bytes, worker_budget
-
-            # every chunk's task also holds the plan's policies (as check_plan counts)
-            mc_limit = worker_budget(client, memory_limit) - policy_bytes(classes, T)
-        plan = plan_monte_carlo(
-            groups,
-            model.M,
-            [s.x0 for s in model.subsystems],
-            x_hat0,
-            tau=model.tau,
-            horizon=T,
-            paths=n_paths,
-            seed=so.seed if seed is None else seed,
-            substeps=so.substeps,
-            kind=spec.kind,
-            n_record=so.plot_paths,
-            representative=so.representative,
-            trace_paths=max(so.plot_paths, TRACE_PATHS),
-            memory_limit=mc_limit,
+        checked = _check_by_simulation(
+            model, mode, classes, eps, x_hat0, ctl, bd, paths, seed, memory_limit, progress, client
         )
-        if client is None:
-            with progress.bar(
-                "closed-loop Monte Carlo", total=T * plan.n_chunks, unit="step"
-            ) as bar:
-                sim = run_monte_carlo(plan, progress=bar.update)
-        else:
-            from ctabs.distributed import monte_carlo
-
-            with progress.bar("closed-loop Monte Carlo", total=plan.n_chunks, unit="chunk") as bar:
-                sim = monte_carlo(client, plan, bar)
-        sim.seconds = time.perf_counter() - t0
-        timings["simulation"] = time.perf_counter() - t0
-        data["monte_carlo"] = _mc_summary(sim, eps, bounds, p_abs, p_abs_sub, classes)
-        t1 = time.perf_counter()
-        curve = _bound_curve(closeness, sim, eps, e90, client, progress)
-        timings["bound_curve"] = time.perf_counter() - t1
-        data["monte_carlo"]["curve_checks"] = curve_checks(curve)
-        data["bound_curve"] = {k: v for k, v in curve.items() if k in CURVE_KEYS}
+        sim, curve = checked.simulation, checked.curve
+        timings.update(checked.seconds)
+        data["monte_carlo"] = checked.monte_carlo
+        data["bound_curve"] = checked.bound_curve
     timings["total"] = time.perf_counter() - t_all
     data["timings"] = timings
     data["provenance"] = provenance(
         model, None if not simulate else (model.simulation.seed if seed is None else seed)
     )
-    return RunResult(data=_jsonable(data), simulation=sim, bound_curve=curve, controllers=refined)
+    return RunResult(
+        data=_jsonable(data), simulation=sim, bound_curve=curve, controllers=ctl.refined
+    )
 
 
 def provenance(model: Model, seed: int | None) -> dict[str, Any]:
