@@ -1435,6 +1435,73 @@ def _check_by_simulation(
     return Simulated(sim, curve, mc, bc, seconds)
 
 
+def _guarantee(
+    model: Model, mode: str, classes: list[_Class], chosen: Epsilon, ctl: Control, bd: Bounds
+) -> dict[str, Any]:
+    """results.json's ``guarantee``: the end-to-end lower bound in ``mode`` with the rules
+    that combine it and the assumptions it carries (docs/guarantees.md)."""
+    spec = model.spec
+    T = spec.horizon
+    eps, eps_source, bounds = chosen.value, chosen.source, bd.bounds
+    p_abs, p_abs_rule, nu_hat, coupled_abs = ctl.p_abs, ctl.p_abs_rule, ctl.nu_hat, ctl.coupled_abs
+    assumptions = (
+        f"{mode} mode; at the sampling instants kτ (τ = {model.tau:g}, k = 0..{T}) only; "
+        "for trajectories that stay in the compact sets X (concrete) and X̂ (abstract)"
+        + (" and Ŵ" if coupled_abs else "")
+        + "; the refined controller is the interface Eq_405a with the certificate's K, P, Q, "
+        "H, F and the synthesized abstract policies"
+    )
+    reduced = [c for c in classes if c.certificates[mode].n_hat < c.model.n]
+    if reduced:
+        assumptions += (
+            "; reduced-order abstractions (P is n × n̂, n̂ < n) in "
+            + ", ".join(
+                f"class {c.index} (n̂ = {c.certificates[mode].n_hat} of n = {c.model.n})"
+                for c in reduced
+            )
+            + ": the abstracted-away directions are part of the error ξ − Pξ̂ that the "
+            "closeness bound covers"
+        )
+    assumptions = mode_of(mode).guarantee_words + assumptions
+    b = bounds[mode]
+    aut_keys: dict[str, Any] = {}
+    if spec.automaton is not None:
+        assumptions += (
+            f"; automaton labels robust at ε = {eps:g} (∞-norm) and read at the sampling "
+            "instants; the network's specification is the conjunction of the subsystems' "
+            "automata"
+        )
+        aut_keys = {
+            "automaton_rule": (
+                "P(network accepted) ≥ Π_i P_i − P_close: each P_i is the worst case over "
+                "the valuations the robust labels at ε allow (∞-norm; the sink UNKNOWN), "
+                "the policy runs on the automaton state of the concrete outputs, which on "
+                "the closeness event is one the labels allow; the product over subsystems "
+                "is exact for D̃ = 0, where the abstractions decouple"
+            ),
+            "automaton_labels": "robust, ∞-norm, at ε",
+        }
+    guarantee = {
+        "mode": mode,
+        "eps": eps,
+        "eps_source": eps_source,
+        "horizon": T,
+        "kind": spec.kind,
+        "p_abs": p_abs,
+        "p_abs_rule": p_abs_rule,
+        "closeness_bound": b["closeness_bound"],
+        "closeness_method": b["closeness_method"],
+        "closeness_norm": b["closeness_norm"],
+        "end_to_end_lower": b["end_to_end_lower"],
+        "vacuous": b["vacuous"],
+        "nu_hat_sup": nu_hat,
+        "nu_hat_sup_rule": "sqrt(Σ_i (max ||ν̂_i|| over the states reachable under the policy)²)",
+        "assumptions": assumptions,
+        **aut_keys,
+    }
+    return guarantee
+
+
 def run_model(
     model: Model,
     *,
@@ -1513,72 +1580,16 @@ def run_model(
     V0 = {m: _V0(model, classes, nets[m], m, x_hat0) for m in nets}
     err_data = {m: _stacked_error_data(model, classes, m, x_hat0) for m in nets}
     chosen = _choose_eps(model, mode, classes, netcert, V0[mode], err_data[mode], progress, client)
-    eps, eps_source = chosen.value, chosen.source
+    eps = chosen.value
 
     ctl = _abstract_and_control(model, mode, classes, eps, x_hat0, engine, progress, client)
     timings.update(ctl.seconds)
-    p_abs, p_abs_rule = ctl.p_abs, ctl.p_abs_rule
-    nu_hat, coupled_abs = ctl.nu_hat, ctl.coupled_abs
 
     bd = _bound(model, classes, network, nets, V0, err_data, eps, ctl, simulate, progress, client)
     timings.update(bd.seconds)
     bounds, paper_ref = bd.bounds, bd.paper_reference
 
-    assumptions = (
-        f"{mode} mode; at the sampling instants kτ (τ = {model.tau:g}, k = 0..{T}) only; "
-        "for trajectories that stay in the compact sets X (concrete) and X̂ (abstract)"
-        + (" and Ŵ" if coupled_abs else "")
-        + "; the refined controller is the interface Eq_405a with the certificate's K, P, Q, "
-        "H, F and the synthesized abstract policies"
-    )
-    reduced = [c for c in classes if c.certificates[mode].n_hat < c.model.n]
-    if reduced:
-        assumptions += (
-            "; reduced-order abstractions (P is n × n̂, n̂ < n) in "
-            + ", ".join(
-                f"class {c.index} (n̂ = {c.certificates[mode].n_hat} of n = {c.model.n})"
-                for c in reduced
-            )
-            + ": the abstracted-away directions are part of the error ξ − Pξ̂ that the "
-            "closeness bound covers"
-        )
-    assumptions = mode_of(mode).guarantee_words + assumptions
-    b = bounds[mode]
-    aut_keys: dict[str, Any] = {}
-    if spec.automaton is not None:
-        assumptions += (
-            f"; automaton labels robust at ε = {eps:g} (∞-norm) and read at the sampling "
-            "instants; the network's specification is the conjunction of the subsystems' "
-            "automata"
-        )
-        aut_keys = {
-            "automaton_rule": (
-                "P(network accepted) ≥ Π_i P_i − P_close: each P_i is the worst case over "
-                "the valuations the robust labels at ε allow (∞-norm; the sink UNKNOWN), "
-                "the policy runs on the automaton state of the concrete outputs, which on "
-                "the closeness event is one the labels allow; the product over subsystems "
-                "is exact for D̃ = 0, where the abstractions decouple"
-            ),
-            "automaton_labels": "robust, ∞-norm, at ε",
-        }
-    guarantee = {
-        "mode": mode,
-        "eps": eps,
-        "eps_source": eps_source,
-        "horizon": T,
-        "kind": spec.kind,
-        "p_abs": p_abs,
-        "p_abs_rule": p_abs_rule,
-        "closeness_bound": b["closeness_bound"],
-        "closeness_method": b["closeness_method"],
-        "closeness_norm": b["closeness_norm"],
-        "end_to_end_lower": b["end_to_end_lower"],
-        "vacuous": b["vacuous"],
-        "nu_hat_sup": nu_hat,
-        "nu_hat_sup_rule": "sqrt(Σ_i (max ||ν̂_i|| over the states reachable under the policy)²)",
-        "assumptions": assumptions,
-        **aut_keys,
-    }
+    guarantee = _guarantee(model, mode, classes, chosen, ctl, bd)
 
     data: dict[str, Any] = {
         "model": {
