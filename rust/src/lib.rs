@@ -10,9 +10,9 @@ pub mod kernel;
 pub mod mdp;
 pub mod mvn;
 pub mod normal;
-pub mod rows;
 #[doc(hidden)]
 pub mod roofline;
+pub mod rows;
 pub mod sparse;
 pub mod stencil;
 pub mod structured;
