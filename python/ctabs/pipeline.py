@@ -985,6 +985,37 @@ def _solve_classes(
 
 
 @dataclass(frozen=True)
+class Certified:
+    """The certify stage's result: the network, its composed certificate per mode (and
+    the modes whose composition failed), ξ̂(0) per subsystem, and per mode V(ξ(0), ξ̂(0))
+    and the stacked initial error and cell widths the closeness bound takes."""
+
+    network: Any
+    nets: dict[str, Any]
+    net_errors: dict[str, str]
+    x_hat0: list[Any]
+    V0: dict[str, float]
+    err_data: dict[str, tuple[np.ndarray, np.ndarray]]
+    seconds: dict[str, float]
+
+
+def _certify_stage(
+    model: Model, classes: list[_Class], modes: list[str], progress: Progress, client: Any = None
+) -> Certified:
+    """:func:`_certify` (storage certificates per class, composition per mode) and the
+    initial data the bounds need."""
+    network, nets, net_errors, seconds = _certify(model, classes, modes, progress, client)
+    x_hat0: list[Any] = [None] * model.N
+    for c in classes:
+        xs = _x_hat0_batch([model.subsystems[i] for i in c.members], c.grid)
+        for i, x in zip(c.members, xs, strict=True):
+            x_hat0[i] = x
+    V0 = {m: _V0(model, classes, nets[m], m, x_hat0) for m in nets}
+    err_data = {m: _stacked_error_data(model, classes, m, x_hat0) for m in nets}
+    return Certified(network, nets, net_errors, x_hat0, V0, err_data, seconds)
+
+
+@dataclass(frozen=True)
 class Epsilon:
     """The closeness radius ε and where it came from."""
 
@@ -1567,18 +1598,11 @@ def run_model(
     classes = _classes(model)
     timings: dict[str, float] = {}
 
-    network, nets, net_errors, t_cert = _certify(model, classes, [mode, other], progress, client)
-    timings.update(t_cert)
+    cd = _certify_stage(model, classes, [mode, other], progress, client)
+    timings.update(cd.seconds)
+    network, nets, net_errors, x_hat0 = cd.network, cd.nets, cd.net_errors, cd.x_hat0
+    V0, err_data = cd.V0, cd.err_data
     netcert = nets[mode]
-
-    x_hat0: list[Any] = [None] * model.N
-    for c in classes:
-        xs = _x_hat0_batch([model.subsystems[i] for i in c.members], c.grid)
-        for i, x in zip(c.members, xs, strict=True):
-            x_hat0[i] = x
-
-    V0 = {m: _V0(model, classes, nets[m], m, x_hat0) for m in nets}
-    err_data = {m: _stacked_error_data(model, classes, m, x_hat0) for m in nets}
     chosen = _choose_eps(model, mode, classes, netcert, V0[mode], err_data[mode], progress, client)
     eps = chosen.value
 
