@@ -975,7 +975,9 @@ def _solve_classes(
         if client is not None:
             from ctabs.distributed import check_mdp_memory, map_tasks
 
-            check_mdp_memory(client, classes, T, {k: len(w["points"]) for k, w in w_sets.items()})
+            n_w = {k: len(w["points"]) for k, w in w_sets.items()}
+            n_q = 1 if automaton is None else len(automaton.states)
+            check_mdp_memory(client, classes, T, n_w, n_q=n_q)
             return map_tasks(client, _solve_class, args, bar, "mdp")
         out = []
         for a in args:
@@ -1427,10 +1429,11 @@ def _check_by_simulation(
     n_paths = paths if paths is not None else so.paths
     mc_limit = memory_limit
     if client is not None:
-        from ctabs.distributed import policy_bytes, worker_budget
+        from ctabs.distributed import automaton_states, policy_bytes, worker_budget
 
         # every chunk's task also holds the plan's policies (as check_plan counts)
-        mc_limit = worker_budget(client, memory_limit) - policy_bytes(classes, T)
+        held = policy_bytes(classes, T, automaton_states(model))
+        mc_limit = worker_budget(client, memory_limit) - held
     plan = plan_monte_carlo(
         groups,
         model.M,
