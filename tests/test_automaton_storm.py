@@ -30,33 +30,9 @@ import stormpy
 import stormpy.datastructures
 import stormpy.models
 from ctabs.automaton import DFA, Proposition, product_mdp, robust_labels, synthesize
+from test_storm import to_storm
 
 TOL = 1e-9
-
-
-def to_storm(mdp: ctabs.FiniteMDP, accept: np.ndarray):
-    """A stormpy sparse MDP with the same rows, labelled ``accept``, built entry by entry."""
-    A, rg = mdp.to_scipy()
-    b = stormpy.datastructures.SparseMatrixBuilder(
-        rows=0,
-        columns=0,
-        entries=0,
-        force_dimensions=False,
-        has_custom_row_grouping=True,
-        row_groups=0,
-    )
-    for s in range(mdp.n_states):
-        b.new_row_group(int(rg[s]))
-        for r in range(rg[s], rg[s + 1]):
-            for k in range(A.indptr[r], A.indptr[r + 1]):
-                b.add_next_value(int(r), int(A.indices[k]), float(A.data[k]))
-    lab = stormpy.models.StateLabeling(mdp.n_states)
-    for name, mask in (("init", np.ones(mdp.n_states, bool)), ("accept", accept)):
-        lab.add_label(name)
-        for s in np.flatnonzero(mask):
-            lab.add_label_to_state(name, int(s))
-    comp = stormpy.models.SparseModelComponents(transition_matrix=b.build(), state_labeling=lab)
-    return stormpy.models.SparseMdp(comp)
 
 
 def storm_values(model, k: int) -> np.ndarray:
@@ -109,7 +85,7 @@ def test_product_matches_storm(name, counts, inputs, noise, eps):
     # toA and toB, the minimum, as the three-valued labels do)
     val = labels.fixed({"A": False, "B": False, "C": True}, dfa.proposition_names)
     prod, accept = product_mdp(mdp, dfa, val)
-    model = to_storm(prod, accept)
+    model = to_storm(prod, {"accept": accept})
     nq = dfa.n_states
     for k in (1, 2, 5, T):
         sv = storm_values(model, k).reshape(mdp.n_states, nq)

@@ -249,7 +249,7 @@ def check_plan(
         When an MDP task, the policies, or the policies and one Monte Carlo chunk of the
         smallest size would not fit a worker (the message names the estimate).
     """
-    from ctabs.pipeline import TRACE_PATHS, _classes
+    from ctabs.pipeline import _classes, _monte_carlo_sizes
     from ctabs.simulate import chunk_sizes
 
     budget = worker_budget(client, memory_limit)
@@ -272,23 +272,8 @@ def check_plan(
                 out["policies"],
                 budget,
             )
-        so = model.simulation
-        subs = model.subsystems
-        rep = subs[min(so.representative, len(subs) - 1)]
-        out["monte_carlo_chunk"] = chunk_sizes(
-            budget - out["policies"],
-            max(so.plot_paths, TRACE_PATHS),
-            paths=so.paths if paths is None else int(paths),
-            horizon=T,
-            substeps=so.substeps,
-            n_states=sum(s.n for s in subs),
-            n_noise=sum(s.G.shape[1] for s in subs),
-            n_coupling=sum(s.q2 for s in subs),
-            n_inputs=sum(s.m for s in subs),
-            n_subsystems=len(subs),
-            n_record=so.plot_paths,
-            record_dim=rep.n,
-        )[1]
+        sizes = _monte_carlo_sizes(model, paths)
+        out["monte_carlo_chunk"] = chunk_sizes(budget - out["policies"], **sizes)[1]
     return out
 
 

@@ -828,23 +828,29 @@ def _check_run_args(
 
         memory_limit = _memory_limit(memory_limit)
     if simulate:
-        so = model.simulation
-        subs = model.subsystems
-        rep_sub = subs[min(so.representative, len(subs) - 1)]
-        check_monte_carlo_memory(
-            memory_limit,
-            max(so.plot_paths, TRACE_PATHS),
-            paths=so.paths if paths is None else paths,
-            horizon=model.spec.horizon,
-            substeps=so.substeps,
-            n_states=sum(s.n for s in subs),
-            n_noise=sum(s.G.shape[1] for s in subs),
-            n_coupling=sum(s.q2 for s in subs),
-            n_inputs=sum(s.m for s in subs),
-            n_subsystems=len(subs),
-            n_record=so.plot_paths,
-            record_dim=rep_sub.n,
-        )
+        check_monte_carlo_memory(memory_limit, **_monte_carlo_sizes(model, paths))
+
+
+def _monte_carlo_sizes(model: Model, paths: int | None = None) -> dict[str, int]:
+    """The sizes of the model's closed-loop Monte Carlo that its memory estimate needs
+    (:func:`ctabs.simulate.chunk_sizes`, :func:`ctabs.simulate.check_monte_carlo_memory`):
+    the paths (the model file's unless given), the traced paths, the network's dimensions."""
+    so = model.simulation
+    subs = model.subsystems
+    rep_sub = subs[min(so.representative, len(subs) - 1)]
+    return {
+        "trace_paths": max(so.plot_paths, TRACE_PATHS),
+        "paths": so.paths if paths is None else int(paths),
+        "horizon": model.spec.horizon,
+        "substeps": so.substeps,
+        "n_states": sum(s.n for s in subs),
+        "n_noise": sum(s.G.shape[1] for s in subs),
+        "n_coupling": sum(s.q2 for s in subs),
+        "n_inputs": sum(s.m for s in subs),
+        "n_subsystems": len(subs),
+        "n_record": so.plot_paths,
+        "record_dim": rep_sub.n,
+    }
 
 
 def _spec_monitor(spec: Any, c: _Class, eps: float) -> Any:
