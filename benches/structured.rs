@@ -7,7 +7,8 @@
 //! benches/README.md ("Structured engine roofline"): a STREAM triad on arrays far larger
 //! than the caches, then 215³ states × 27 inputs × horizon 50 with the per-input and the
 //! separable max, interleaved (`CTABS_ROOFLINE_REPEAT` rounds, default 3; `CTABS_ROOFLINE_N`
-//! cells per axis, default 215), medians of wall and CPU time.
+//! cells per axis, default 215), medians of wall and CPU time. `CTABS_ROOFLINE_SEP_ONLY=1`
+//! runs the separable max alone (for profiling; nothing compared).
 
 // The roofline mode is a report printed by this bench binary (the library never prints).
 #![allow(clippy::print_stdout)]
@@ -203,6 +204,8 @@ fn roofline() {
     let ns = g.n_cells + 1;
     let mut plan = Plan::new(Axis1d::from_grid(&g, &sigma), &shifts, 27, 1, 1e-12).unwrap();
     assert!(plan.separable_max());
+    // profiling aid: the separable max alone, no comparison (and no bit-identity check)
+    let sep_only = std::env::var_os("CTABS_ROOFLINE_SEP_ONLY").is_some();
     let threads = rayon::current_num_threads();
     println!("threads {threads}, load before {}", loadavg());
     let mut bw = vec![triad()];
@@ -213,6 +216,9 @@ fn roofline() {
     let mut cpu = [Vec::new(), Vec::new()];
     for round in 0..rounds {
         for (i, on) in [(0, false), (1, true)] {
+            if sep_only && !on {
+                continue;
+            }
             plan.set_separable_max(on);
             let (v, p) = if on {
                 (&mut v_on, &mut p_on)
@@ -233,6 +239,14 @@ fn roofline() {
             );
         }
         bw.push(triad());
+    }
+    if sep_only {
+        println!(
+            "separable only: wall median {:.3} s, cpu median {:.2} s",
+            median(wall[1].clone()),
+            median(cpu[1].clone())
+        );
+        return;
     }
     assert!(v_on
         .iter()
