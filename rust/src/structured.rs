@@ -739,16 +739,14 @@ impl Plan {
 
     fn sep_scratch_len(&self) -> usize {
         let (p, pb, w0, ring) = self.sep_sizes();
-        let l = self.axes[self.axes.len() - 1].count;
         let vh = self.sep.as_ref().map_or(0, |sp| {
             sp.sets.iter().map(|st| st.len() + 1).max().unwrap_or(0) * pb
         });
-        w0 * pb + ring * pb + ring * p + 2 * pb + vh + p + 2 * l
+        w0 * pb + ring * pb + ring * p + 2 * pb + vh + p + self.n_u
     }
 
     fn sep_scratch(&self) -> CoreResult<SepScratch> {
         let (p, pb, w0, ring) = self.sep_sizes();
-        let l = self.axes[self.axes.len() - 1].count;
         let what = "the structured engine's buffers";
         Ok(SepScratch {
             b1: try_filled(w0 * pb, 0.0, what)?,
@@ -758,8 +756,7 @@ impl Plan {
             tb: try_filled(pb, 0.0, what)?,
             vh: Vec::new(),
             best: try_filled(p, 0.0, what)?,
-            thr: try_filled(l, 0.0, what)?,
-            idx: try_filled(l, 0.0, what)?,
+            offs: vec![0; self.n_u],
         })
     }
 
@@ -860,8 +857,7 @@ impl Plan {
             tb,
             vh,
             best,
-            thr,
-            idx,
+            offs,
         } = sc;
         let m = d - 1;
         let mut next_q = (x_lo as isize + base0).max(0) as usize;
@@ -921,7 +917,6 @@ impl Plan {
             let slot = |o: usize| (x + o) % ring;
             let y_at = |o: usize| &y[slot(o) * p..(slot(o) + 1) * p];
             max_rows(best, sp.sets[0].iter().map(|&o| y_at(o)));
-            let unset = self.n_u as f64;
             for line in 0..p / l {
                 let f = x * p + line * l;
                 let mut rem = line;
@@ -930,55 +925,31 @@ impl Plan {
                     line_c += (rem % n[j]) * stride_c[j];
                     rem /= n[j];
                 }
-                let bl = &best[line * l..(line + 1) * l];
-                let sf = &safe[f..f + l];
-                for (t, &b) in thr.iter_mut().zip(bl) {
-                    *t = b - TIE_TOL;
-                }
-                // closed lanes (unsafe or target) start resolved at index 0, their output
-                let mut remaining = 0usize;
-                // (flags as 0.0/1.0 factors: exact, and the loops vectorize)
-                match target {
-                    Some(t) => {
-                        for ((ix, &s), &g) in idx.iter_mut().zip(sf).zip(&t[f..f + l]) {
-                            let open = (s & !g) as u8;
-                            *ix = unset * open as f64;
-                            remaining += open as usize;
-                        }
-                    }
-                    None => {
-                        for (ix, &s) in idx.iter_mut().zip(sf) {
-                            *ix = unset * s as u8 as f64;
-                            remaining += s as usize;
-                        }
-                    }
-                }
-                let mut remaining = remaining as f64;
-                if remaining > 0.0 {
-                    for u in 0..self.n_u {
-                        let st = slot(sp.ch0[u]) * pb + line_c + sp.ch_rest[u];
-                        remaining -=
-                            simd::tie_first_count(idx, thr, &c[st..st + l], u as f64, unset);
-                        if remaining <= 0.0 {
-                            break;
-                        }
-                    }
+                for (of, (&c0, &cr)) in offs.iter_mut().zip(sp.ch0.iter().zip(&sp.ch_rest)) {
+                    *of = slot(c0) * pb + line_c + cr;
                 }
                 let o = f - x_lo * p;
-                // clamped like the sparse engine (sums of kept entries may exceed 1 by an ulp)
-                // b·1 = b, b·0 = +0 (b ≥ 0 after the clamp); v·0 + 1 = 1, v·1 + 0 = v
-                for ((v, &b), &s) in vals[o..o + l].iter_mut().zip(bl).zip(sf) {
-                    *v = b.clamp(0.0, 1.0) * s as u8 as f64;
-                }
+                simd::sep_line(
+                    c,
+                    offs,
+                    &best[line * l..(line + 1) * l],
+                    &safe[f..f + l],
+                    &mut vals[o..o + l],
+                    &mut pols[o..o + l],
+                );
                 if let Some(t) = target {
-                    for (v, &g) in vals[o..o + l].iter_mut().zip(&t[f..f + l]) {
-                        let g = g as u8 as f64;
-                        *v = *v * (1.0 - g) + g;
+                    // target lanes: value 1, input 0 (v·0 + 1 = 1, v·1 + 0 = v)
+                    for ((v, pu), &g) in vals[o..o + l]
+                        .iter_mut()
+                        .zip(pols[o..o + l].iter_mut())
+                        .zip(&t[f..f + l])
+                    {
+                        let gf = g as u8 as f64;
+                        *v = *v * (1.0 - gf) + gf;
+                        if g {
+                            *pu = P::default();
+                        }
                     }
-                }
-                for (pu, &ix) in pols[o..o + l].iter_mut().zip(idx.iter()) {
-                    // through u32 (n_u fits: checked in `run`), which vectorizes
-                    *pu = P::from_usize(ix as u32 as usize);
                 }
             }
         }
@@ -1112,14 +1083,13 @@ struct SepScratch {
     /// Rings of the complete convolution C and of its in-plane max Y, one window long.
     c: Vec<f64>,
     y: Vec<f64>,
-    /// Ping-pong planes of the in-plane passes, van Herk rows, one plane of best, one
-    /// line of thresholds and chosen indices.
+    /// Ping-pong planes of the in-plane passes, van Herk rows, one plane of best, and
+    /// per input its line's start in the C ring.
     ta: Vec<f64>,
     tb: Vec<f64>,
     vh: Vec<f64>,
     best: Vec<f64>,
-    thr: Vec<f64>,
-    idx: Vec<f64>,
+    offs: Vec<usize>,
 }
 
 /// Runs steps k = 0 .. m of `f(k, input, output)` from `src` to `dst` through the
@@ -1377,6 +1347,8 @@ fn herk_rows(src: &[f64], inner: usize, m: usize, n_out: usize, dst: &mut [f64],
 /// crate is built for generic x86-64). IEEE add/mul/max/compare give the same bits
 /// either way.
 mod simd {
+    use super::{PolicyInt, TIE_TOL};
+
     macro_rules! dispatch {
         ($name:ident, $body:ident, ($($a:ident: $t:ty),*)) => {
             dispatch!($name, $body, ($($a: $t),*) -> ());
@@ -1514,20 +1486,129 @@ mod simd {
             dst[j] = a;
         }
     }
-    /// `tie_first`, returning how many lanes it set.
+    /// Lanes per block of `sep_line_b`: thresholds and indices stay in 8 AVX-512 registers
+    /// while all the inputs pass.
+    const TIE_LANES: usize = 32;
+    /// The tail of one output line of the separable step: values and TIE RULE policy.
+    /// Input u's line is `c[offs[u]..][..n]`, `best` the line's max over all inputs.
+    /// The scan runs over the inputs in decreasing index, a smaller index overwriting, so
+    /// each lane ends at the smallest u with C_u ≥ best − TIE_TOL (some u attains best, so
+    /// there is one): the forward scan's choice, without its per-lane "unset" test, early
+    /// exit or branches. Unsafe lanes get value +0 and input 0.
     #[inline(always)]
-    fn tie_first_count_b(idx: &mut [f64], thr: &[f64], q: &[f64], u: f64, unset: f64) -> f64 {
-        let mut n = 0.0;
-        for ((ix, &t), &v) in idx.iter_mut().zip(thr).zip(q) {
-            let hit = v >= t && *ix == unset;
-            *ix = if hit { u } else { *ix };
-            n += if hit { 1.0 } else { 0.0 };
+    fn sep_line_b<P: PolicyInt>(
+        c: &[f64],
+        offs: &[usize],
+        best: &[f64],
+        safe: &[bool],
+        vals: &mut [f64],
+        pols: &mut [P],
+    ) {
+        let n = vals.len();
+        let (best, safe, pols) = (&best[..n], &safe[..n], &mut pols[..n]);
+        // A hard check once per line: the unchecked reads in `sep_block` rely on it.
+        assert!(offs.iter().all(|&o| o + n <= c.len()), "sep_line: offsets");
+        let mut i = 0;
+        while i + TIE_LANES <= n {
+            sep_block::<TIE_LANES, P>(c, offs, best, safe, vals, pols, i);
+            i += TIE_LANES;
         }
-        n
+        while i + 8 <= n {
+            sep_block::<8, P>(c, offs, best, safe, vals, pols, i);
+            i += 8;
+        }
+        while i < n {
+            sep_block::<1, P>(c, offs, best, safe, vals, pols, i);
+            i += 1;
+        }
+    }
+    /// Lanes i .. i + W of `sep_line_b` (W a constant: the lanes stay in registers).
+    #[inline(always)]
+    fn sep_block<const W: usize, P: PolicyInt>(
+        c: &[f64],
+        offs: &[usize],
+        best: &[f64],
+        safe: &[bool],
+        vals: &mut [f64],
+        pols: &mut [P],
+        i: usize,
+    ) {
+        let n = vals.len();
+        let best: &[f64; W] = best[i..i + W].try_into().unwrap();
+        let safe: &[bool; W] = safe[i..i + W].try_into().unwrap();
+        let vals: &mut [f64; W] = (&mut vals[i..i + W]).try_into().unwrap();
+        let pols: &mut [P; W] = (&mut pols[i..i + W]).try_into().unwrap();
+        let mut thr = [0.0f64; W];
+        for l in 0..W {
+            thr[l] = best[l] - TIE_TOL;
+        }
+        let mut ix = [0.0f64; W];
+        for (u, &o) in offs.iter().enumerate().rev() {
+            debug_assert!(o + n <= c.len() && i + W <= n);
+            // SAFETY: o + n <= c.len() (asserted in `sep_line_b`) and i + W <= n (the
+            // slices above), so o + i .. o + i + W lies in `c`.
+            let q: &[f64; W] = unsafe { &*(c.as_ptr().add(o + i) as *const [f64; W]) };
+            let uf = u as f64;
+            for l in 0..W {
+                ix[l] = if q[l] >= thr[l] { uf } else { ix[l] };
+            }
+        }
+        for l in 0..W {
+            let s = safe[l] as u8;
+            // clamped like the sparse engine (sums of kept entries may exceed 1 by an ulp);
+            // b·1 = b, b·0 = +0 (b ≥ 0 after the clamp)
+            vals[l] = best[l].clamp(0.0, 1.0) * s as f64;
+            // through u32 (n_u fits: checked in `run`), which vectorizes
+            pols[l] = P::from_usize((ix[l] as u32 * s as u32) as usize);
+        }
+    }
+    /// `sep_line_b`, dispatched like the others (`dispatch!` takes no type parameters).
+    #[inline]
+    pub fn sep_line<P: PolicyInt>(
+        c: &[f64],
+        offs: &[usize],
+        best: &[f64],
+        safe: &[bool],
+        vals: &mut [f64],
+        pols: &mut [P],
+    ) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            #[target_feature(enable = "avx512f")]
+            unsafe fn avx512<P: PolicyInt>(
+                c: &[f64],
+                offs: &[usize],
+                best: &[f64],
+                safe: &[bool],
+                vals: &mut [f64],
+                pols: &mut [P],
+            ) {
+                sep_line_b(c, offs, best, safe, vals, pols)
+            }
+            #[target_feature(enable = "avx2")]
+            unsafe fn avx2<P: PolicyInt>(
+                c: &[f64],
+                offs: &[usize],
+                best: &[f64],
+                safe: &[bool],
+                vals: &mut [f64],
+                pols: &mut [P],
+            ) {
+                sep_line_b(c, offs, best, safe, vals, pols)
+            }
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                // SAFETY: the CPU supports AVX-512F (checked just above).
+                return unsafe { avx512(c, offs, best, safe, vals, pols) };
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                // SAFETY: the CPU supports AVX2 (checked just above).
+                return unsafe { avx2(c, offs, best, safe, vals, pols) };
+            }
+        }
+        sep_line_b(c, offs, best, safe, vals, pols)
     }
     dispatch!(conv, conv_b, (dst: &mut [f64], taps: &[(f64, &[f64])]));
     dispatch!(conv_v, conv_v_b, (dst: &mut [f64], coef: &[f64], nr: usize, src: &[f64], w: usize));
-    dispatch!(tie_first_count, tie_first_count_b, (idx: &mut [f64], thr: &[f64], q: &[f64], u: f64, unset: f64) -> f64);
     dispatch!(vmax, vmax_b, (best: &mut [f64], q: &[f64]));
     dispatch!(vmax2, vmax2_b, (dst: &mut [f64], a: &[f64], b: &[f64]));
     dispatch!(vmin, vmin_b, (acc: &mut [f64], q: &[f64]));
