@@ -742,7 +742,7 @@ impl Plan {
         let vh = self.sep.as_ref().map_or(0, |sp| {
             sp.sets.iter().map(|st| st.len() + 1).max().unwrap_or(0) * pb
         });
-        w0 * pb + ring * pb + ring * p + 2 * pb + vh + p + self.n_u
+        w0 * pb + ring * pb + ring * p + 2 * pb + vh + 2 * self.n_u
     }
 
     fn sep_scratch(&self) -> CoreResult<SepScratch> {
@@ -755,8 +755,8 @@ impl Plan {
             ta: try_filled(pb, 0.0, what)?,
             tb: try_filled(pb, 0.0, what)?,
             vh: Vec::new(),
-            best: try_filled(p, 0.0, what)?,
             offs: vec![0; self.n_u],
+            yoffs: vec![0; self.sep.as_ref().map_or(0, |sp| sp.sets[0].len())],
         })
     }
 
@@ -856,8 +856,8 @@ impl Plan {
             ta,
             tb,
             vh,
-            best,
             offs,
+            yoffs,
         } = sc;
         let m = d - 1;
         let mut next_q = (x_lo as isize + base0).max(0) as usize;
@@ -915,8 +915,6 @@ impl Plan {
             // output plane x: Y and C planes x .. x + ring are in the rings
             let x = pl + 1 - ring;
             let slot = |o: usize| (x + o) % ring;
-            let y_at = |o: usize| &y[slot(o) * p..(slot(o) + 1) * p];
-            max_rows(best, sp.sets[0].iter().map(|&o| y_at(o)));
             for line in 0..p / l {
                 let f = x * p + line * l;
                 let mut rem = line;
@@ -928,11 +926,15 @@ impl Plan {
                 for (of, (&c0, &cr)) in offs.iter_mut().zip(sp.ch0.iter().zip(&sp.ch_rest)) {
                     *of = slot(c0) * pb + line_c + cr;
                 }
+                for (yo, &o0) in yoffs.iter_mut().zip(&sp.sets[0]) {
+                    *yo = slot(o0) * p + line * l;
+                }
                 let o = f - x_lo * p;
                 simd::sep_line(
                     c,
                     offs,
-                    &best[line * l..(line + 1) * l],
+                    y,
+                    yoffs,
                     &safe[f..f + l],
                     &mut vals[o..o + l],
                     &mut pols[o..o + l],
@@ -1083,13 +1085,13 @@ struct SepScratch {
     /// Rings of the complete convolution C and of its in-plane max Y, one window long.
     c: Vec<f64>,
     y: Vec<f64>,
-    /// Ping-pong planes of the in-plane passes, van Herk rows, one plane of best, and
-    /// per input its line's start in the C ring.
+    /// Ping-pong planes of the in-plane passes, van Herk rows; per input its line's start
+    /// in the C ring, per axis-0 offset its line's start in the Y ring.
     ta: Vec<f64>,
     tb: Vec<f64>,
     vh: Vec<f64>,
-    best: Vec<f64>,
     offs: Vec<usize>,
+    yoffs: Vec<usize>,
 }
 
 /// Runs steps k = 0 .. m of `f(k, input, output)` from `src` to `dst` through the
@@ -1487,70 +1489,104 @@ mod simd {
         }
     }
     /// Lanes per block of `sep_line_b`: thresholds and indices stay in 8 AVX-512 registers
-    /// while all the inputs pass.
+    /// while the inputs pass.
     const TIE_LANES: usize = 32;
-    /// The tail of one output line of the separable step: values and TIE RULE policy.
-    /// Input u's line is `c[offs[u]..][..n]`, `best` the line's max over all inputs.
-    /// The scan runs over the inputs in decreasing index, a smaller index overwriting, so
-    /// each lane ends at the smallest u with C_u ≥ best − TIE_TOL (some u attains best, so
-    /// there is one): the forward scan's choice, without its per-lane "unset" test, early
-    /// exit or branches. Unsafe lanes get value +0 and input 0.
+    /// The tail of one output line of the separable step: the max over the axis-0 offsets
+    /// (`y[yoffs[k]..][..n]`, the in-plane maxima Y), values and the TIE RULE policy.
+    /// Input u's line of C is `c[offs[u]..][..n]`. Each lane starts resolved at input 0
+    /// if unsafe, else scans the inputs in index order and takes the first u with
+    /// C_u ≥ best − TIE_TOL (some u attains best, so there is one); a block of lanes stops
+    /// once all its lanes are resolved. Unsafe lanes get value +0 and input 0.
     #[inline(always)]
     fn sep_line_b<P: PolicyInt>(
         c: &[f64],
         offs: &[usize],
-        best: &[f64],
+        y: &[f64],
+        yoffs: &[usize],
         safe: &[bool],
         vals: &mut [f64],
         pols: &mut [P],
     ) {
         let n = vals.len();
-        let (best, safe, pols) = (&best[..n], &safe[..n], &mut pols[..n]);
-        // A hard check once per line: the unchecked reads in `sep_block` rely on it.
+        let (safe, pols) = (&safe[..n], &mut pols[..n]);
+        // Hard checks once per line: the unchecked reads in `sep_block` rely on them.
         assert!(offs.iter().all(|&o| o + n <= c.len()), "sep_line: offsets");
+        assert!(
+            !yoffs.is_empty() && yoffs.iter().all(|&o| o + n <= y.len()),
+            "sep_line: Y offsets"
+        );
         let mut i = 0;
         while i + TIE_LANES <= n {
-            sep_block::<TIE_LANES, P>(c, offs, best, safe, vals, pols, i);
+            sep_block::<TIE_LANES, P>(c, offs, y, yoffs, safe, vals, pols, i);
             i += TIE_LANES;
         }
         while i + 8 <= n {
-            sep_block::<8, P>(c, offs, best, safe, vals, pols, i);
+            sep_block::<8, P>(c, offs, y, yoffs, safe, vals, pols, i);
             i += 8;
         }
         while i < n {
-            sep_block::<1, P>(c, offs, best, safe, vals, pols, i);
+            sep_block::<1, P>(c, offs, y, yoffs, safe, vals, pols, i);
             i += 1;
         }
     }
+    /// W consecutive values at `src[o + i..]`.
+    ///
+    /// # Safety
+    /// o + i + W <= src.len().
+    #[inline(always)]
+    unsafe fn lanes<const W: usize>(src: &[f64], o: usize, i: usize) -> &[f64; W] {
+        debug_assert!(o + i + W <= src.len());
+        // SAFETY: the caller's contract keeps o + i .. o + i + W inside `src`.
+        unsafe { &*(src.as_ptr().add(o + i) as *const [f64; W]) }
+    }
     /// Lanes i .. i + W of `sep_line_b` (W a constant: the lanes stay in registers).
+    #[allow(clippy::too_many_arguments)]
     #[inline(always)]
     fn sep_block<const W: usize, P: PolicyInt>(
         c: &[f64],
         offs: &[usize],
-        best: &[f64],
+        y: &[f64],
+        yoffs: &[usize],
         safe: &[bool],
         vals: &mut [f64],
         pols: &mut [P],
         i: usize,
     ) {
-        let n = vals.len();
-        let best: &[f64; W] = best[i..i + W].try_into().unwrap();
         let safe: &[bool; W] = safe[i..i + W].try_into().unwrap();
         let vals: &mut [f64; W] = (&mut vals[i..i + W]).try_into().unwrap();
         let pols: &mut [P; W] = (&mut pols[i..i + W]).try_into().unwrap();
+        // SAFETY (every `lanes` call below): `sep_line_b` asserted o + n <= len for each
+        // offset o, and i + W <= n (the slices above have length W).
+        let mut best = *unsafe { lanes::<W>(y, yoffs[0], i) };
+        for &o in &yoffs[1..] {
+            // SAFETY: see above.
+            let q = unsafe { lanes::<W>(y, o, i) };
+            for l in 0..W {
+                best[l] = if q[l] > best[l] { q[l] } else { best[l] };
+            }
+        }
         let mut thr = [0.0f64; W];
         for l in 0..W {
             thr[l] = best[l] - TIE_TOL;
         }
+        let unset = offs.len() as f64;
         let mut ix = [0.0f64; W];
-        for (u, &o) in offs.iter().enumerate().rev() {
-            debug_assert!(o + n <= c.len() && i + W <= n);
-            // SAFETY: o + n <= c.len() (asserted in `sep_line_b`) and i + W <= n (the
-            // slices above), so o + i .. o + i + W lies in `c`.
-            let q: &[f64; W] = unsafe { &*(c.as_ptr().add(o + i) as *const [f64; W]) };
+        for l in 0..W {
+            ix[l] = if safe[l] { unset } else { 0.0 };
+        }
+        for (u, &o) in offs.iter().enumerate() {
+            // SAFETY: see above.
+            let q = unsafe { lanes::<W>(c, o, i) };
             let uf = u as f64;
             for l in 0..W {
-                ix[l] = if q[l] >= thr[l] { uf } else { ix[l] };
+                ix[l] = if q[l] >= thr[l] && ix[l] == unset { uf } else { ix[l] };
+            }
+            if u % 2 == 1 {
+                // no short-circuit: a branch-free max reduction vectorizes
+                let m = ix.iter().fold(0.0f64, |m, &v| if v > m { v } else { m });
+                if m < unset {
+                    break;
+                }
             }
         }
         for l in 0..W {
@@ -1559,7 +1595,7 @@ mod simd {
             // b·1 = b, b·0 = +0 (b ≥ 0 after the clamp)
             vals[l] = best[l].clamp(0.0, 1.0) * s as f64;
             // through u32 (n_u fits: checked in `run`), which vectorizes
-            pols[l] = P::from_usize((ix[l] as u32 * s as u32) as usize);
+            pols[l] = P::from_usize(ix[l] as u32 as usize);
         }
     }
     /// `sep_line_b`, dispatched like the others (`dispatch!` takes no type parameters).
@@ -1567,7 +1603,8 @@ mod simd {
     pub fn sep_line<P: PolicyInt>(
         c: &[f64],
         offs: &[usize],
-        best: &[f64],
+        y: &[f64],
+        yoffs: &[usize],
         safe: &[bool],
         vals: &mut [f64],
         pols: &mut [P],
@@ -1578,34 +1615,36 @@ mod simd {
             unsafe fn avx512<P: PolicyInt>(
                 c: &[f64],
                 offs: &[usize],
-                best: &[f64],
+                y: &[f64],
+                yoffs: &[usize],
                 safe: &[bool],
                 vals: &mut [f64],
                 pols: &mut [P],
             ) {
-                sep_line_b(c, offs, best, safe, vals, pols)
+                sep_line_b(c, offs, y, yoffs, safe, vals, pols)
             }
             #[target_feature(enable = "avx2")]
             unsafe fn avx2<P: PolicyInt>(
                 c: &[f64],
                 offs: &[usize],
-                best: &[f64],
+                y: &[f64],
+                yoffs: &[usize],
                 safe: &[bool],
                 vals: &mut [f64],
                 pols: &mut [P],
             ) {
-                sep_line_b(c, offs, best, safe, vals, pols)
+                sep_line_b(c, offs, y, yoffs, safe, vals, pols)
             }
             if std::arch::is_x86_feature_detected!("avx512f") {
                 // SAFETY: the CPU supports AVX-512F (checked just above).
-                return unsafe { avx512(c, offs, best, safe, vals, pols) };
+                return unsafe { avx512(c, offs, y, yoffs, safe, vals, pols) };
             }
             if std::arch::is_x86_feature_detected!("avx2") {
                 // SAFETY: the CPU supports AVX2 (checked just above).
-                return unsafe { avx2(c, offs, best, safe, vals, pols) };
+                return unsafe { avx2(c, offs, y, yoffs, safe, vals, pols) };
             }
         }
-        sep_line_b(c, offs, best, safe, vals, pols)
+        sep_line_b(c, offs, y, yoffs, safe, vals, pols)
     }
     dispatch!(conv, conv_b, (dst: &mut [f64], taps: &[(f64, &[f64])]));
     dispatch!(conv_v, conv_v_b, (dst: &mut [f64], coef: &[f64], nr: usize, src: &[f64], w: usize));
