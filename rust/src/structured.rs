@@ -1539,6 +1539,17 @@ mod simd {
         // SAFETY: the caller's contract keeps o + i .. o + i + W inside `src`.
         unsafe { &*(src.as_ptr().add(o + i) as *const [f64; W]) }
     }
+    /// The largest of W values ≥ 0, as a tree (a sequential fold compiles to scalar code).
+    #[inline(always)]
+    fn max_lane<const W: usize>(v: &[f64; W]) -> f64 {
+        let mx = |a: f64, b: f64| if b > a { b } else { a };
+        let mut acc = [0.0f64; 8];
+        for (j, &x) in v.iter().enumerate() {
+            acc[j % 8] = mx(acc[j % 8], x);
+        }
+        let a4 = [0, 1, 2, 3].map(|l| mx(acc[l], acc[l + 4]));
+        mx(mx(a4[0], a4[2]), mx(a4[1], a4[3]))
+    }
     /// Lanes i .. i + W of `sep_line_b` (W a constant: the lanes stay in registers).
     #[allow(clippy::too_many_arguments)]
     #[inline(always)]
@@ -1581,12 +1592,8 @@ mod simd {
             for l in 0..W {
                 ix[l] = if q[l] >= thr[l] && ix[l] == unset { uf } else { ix[l] };
             }
-            if u % 2 == 1 {
-                // no short-circuit: a branch-free max reduction vectorizes
-                let m = ix.iter().fold(0.0f64, |m, &v| if v > m { v } else { m });
-                if m < unset {
-                    break;
-                }
+            if u % 2 == 1 && max_lane::<W>(&ix) < unset {
+                break;
             }
         }
         for l in 0..W {
