@@ -2130,6 +2130,10 @@ mod tests {
         for (counts, win, sig) in [
             (vec![400usize, 6], vec![5i64, 3], vec![0.7, 0.4]),
             (vec![260, 5, 4], vec![3, 5, 2], vec![0.6, 0.0, 0.9]),
+            // last axes of 75 = 2·32 + 8 + 3 and 45 = 32 + 8 + 5 cells: the line kernel's
+            // 32-, 8- and 1-lane blocks all run
+            (vec![200, 75], vec![3, 5], vec![0.3, 0.45]),
+            (vec![120, 3, 45], vec![3, 3, 3], vec![0.3, 0.0, 0.4]),
         ] {
             let d = counts.len();
             let g = Grid::new(&vec![0.0; d], &vec![1.0; d], &counts).unwrap();
