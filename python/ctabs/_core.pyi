@@ -1,12 +1,15 @@
 """Private compiled core of ctabs (Rust, pyo3). Use the public API in ``ctabs``."""
 
-from typing import Any
+from typing import Any, final
 
 import numpy as np
 from numpy.typing import NDArray
 
 __all__ = [
     "__version__",
+    "Grid",
+    "StructuredPlan",
+    "check_structured_outputs",
     "build_kernel",
     "sparse_llt_check",
     "validate_csr",
@@ -14,16 +17,52 @@ __all__ = [
     "interval_iteration",
     "write_model",
     "build_affine_kernel",
-    "structured_plan",
-    "structured_value_iteration",
     "build_correlated_kernel",
-    "correlated_structured_plan",
-    "correlated_value_iteration",
     "build_affine_correlated_kernel",
     "_triad",
     "_read_stream",
 ]
 __version__: str
+
+@final
+class Grid:
+    def __new__(
+        cls,
+        lower: NDArray[np.float64],
+        upper: NDArray[np.float64],
+        counts: NDArray[np.uint64],
+    ) -> Grid: ...
+    @property
+    def dim(self) -> int: ...
+    @property
+    def n_cells(self) -> int: ...
+    def index_of(self, points: NDArray[np.float64]) -> NDArray[np.int64]: ...
+
+@final
+class StructuredPlan:
+    def __new__(
+        cls,
+        grid: Grid,
+        shifts: NDArray[np.float64],
+        cutoff: float,
+        n_internal: int,
+        sigma: NDArray[np.float64] | None = None,
+        cov: NDArray[np.float64] | None = None,
+        memory_limit: int = ...,
+    ) -> StructuredPlan: ...
+    def info(self) -> dict[str, int]: ...
+    def value_iteration(
+        self,
+        safe: NDArray[np.bool_],
+        target: NDArray[np.bool_] | None,
+        horizon: int,
+        keep_all: bool = True,
+        memory_limit: int = ...,
+    ) -> tuple[NDArray[np.float64], NDArray[np.unsignedinteger]]: ...
+
+def check_structured_outputs(
+    grid: Grid, n_inputs: int, horizon: int, keep_all: bool, memory_limit: int
+) -> None: ...
 
 def sparse_llt_check(
     n: int,
@@ -32,9 +71,7 @@ def sparse_llt_check(
     data: NDArray[np.float64],
 ) -> bool: ...
 def build_kernel(
-    lower: NDArray[np.float64],
-    upper: NDArray[np.float64],
-    counts: NDArray[np.uint64],
+    grid: Grid,
     shifts: NDArray[np.float64],
     sigma: NDArray[np.float64],
     cutoff: float,
@@ -87,33 +124,8 @@ def write_model(
     data: NDArray[np.float64],
     labels: list[tuple[str, NDArray[np.bool_]]],
 ) -> None: ...
-def structured_plan(
-    lower: NDArray[np.float64],
-    upper: NDArray[np.float64],
-    counts: NDArray[np.uint64],
-    shifts: NDArray[np.float64],
-    sigma: NDArray[np.float64],
-    cutoff: float,
-    n_internal: int,
-) -> dict[str, int]: ...
-def structured_value_iteration(
-    lower: NDArray[np.float64],
-    upper: NDArray[np.float64],
-    counts: NDArray[np.uint64],
-    shifts: NDArray[np.float64],
-    sigma: NDArray[np.float64],
-    cutoff: float,
-    n_internal: int,
-    safe: NDArray[np.bool_],
-    target: NDArray[np.bool_] | None,
-    horizon: int,
-    keep_all: bool = True,
-    memory_limit: int = ...,
-) -> tuple[NDArray[np.float64], NDArray[np.unsignedinteger]]: ...
 def build_affine_kernel(
-    lower: NDArray[np.float64],
-    upper: NDArray[np.float64],
-    counts: NDArray[np.uint64],
+    grid: Grid,
     a_tilde: NDArray[np.float64],
     b_tilde: NDArray[np.float64],
     inputs: NDArray[np.float64],
@@ -123,9 +135,7 @@ def build_affine_kernel(
     memory_limit: int,
 ) -> dict[str, Any]: ...
 def build_correlated_kernel(
-    lower: NDArray[np.float64],
-    upper: NDArray[np.float64],
-    counts: NDArray[np.uint64],
+    grid: Grid,
     shifts: NDArray[np.float64],
     cov: NDArray[np.float64],
     cutoff: float,
@@ -133,33 +143,8 @@ def build_correlated_kernel(
     memory_limit: int,
     materialize: bool,
 ) -> dict[str, Any]: ...
-def correlated_structured_plan(
-    lower: NDArray[np.float64],
-    upper: NDArray[np.float64],
-    counts: NDArray[np.uint64],
-    shifts: NDArray[np.float64],
-    cov: NDArray[np.float64],
-    cutoff: float,
-    n_internal: int,
-) -> dict[str, int]: ...
-def correlated_value_iteration(
-    lower: NDArray[np.float64],
-    upper: NDArray[np.float64],
-    counts: NDArray[np.uint64],
-    shifts: NDArray[np.float64],
-    cov: NDArray[np.float64],
-    cutoff: float,
-    n_internal: int,
-    safe: NDArray[np.bool_],
-    target: NDArray[np.bool_] | None,
-    horizon: int,
-    keep_all: bool = True,
-    memory_limit: int = ...,
-) -> tuple[NDArray[np.float64], NDArray[np.unsignedinteger]]: ...
 def build_affine_correlated_kernel(
-    lower: NDArray[np.float64],
-    upper: NDArray[np.float64],
-    counts: NDArray[np.uint64],
+    grid: Grid,
     a_tilde: NDArray[np.float64],
     b_tilde: NDArray[np.float64],
     inputs: NDArray[np.float64],

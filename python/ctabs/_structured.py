@@ -18,7 +18,7 @@ the cell centres).
 
 With correlated noise (``structure.noise_cov`` set) the stencil is not separable: a
 Bellman step is one dense d-dimensional stencil correlation per distinct fractional
-offset (the stencils of ``build_mdp``'s kernel, computed once per call), then the same
+offset (the stencils of ``build_mdp``'s kernel, computed once per MDP), then the same
 max over inputs; the values agree with the stored kernel's to 1e-12 and the policies
 are identical.
 
@@ -28,6 +28,8 @@ when ``engine="structured"``, and for ``engine="auto"`` whenever :func:`applies`
 
 from __future__ import annotations
 
+import threading
+import weakref
 from typing import Any
 
 import numpy as np
@@ -64,44 +66,53 @@ def applies(structure: Any) -> bool:
     return bool(sigma.shape == (grid.dim,) and np.all(np.isfinite(sigma)) and np.all(sigma >= 0))
 
 
-_Args = tuple[
-    NDArray[np.float64],
-    NDArray[np.float64],
-    NDArray[np.uint64],
-    NDArray[np.float64],
-    NDArray[np.float64],
-    float,
-    int,
-]
+# One core plan per ShiftStructure, built on first use and dropped with the structure.
+_PLANS: weakref.WeakKeyDictionary[Any, _core.StructuredPlan] = weakref.WeakKeyDictionary()
+_PLANS_LOCK = threading.Lock()
 
 
-def _args(structure: Any) -> _Args:
+def _check(structure: Any) -> None:
     if not applies(structure):
         raise InvalidArgumentError(
             "structure: the structured engine needs the ShiftStructure of an MDP built by "
             "ctabs.build_mdp (grid, inputs, diagonal noise_std)",
             "structure",
         )
+
+
+def _build(structure: Any, memory_limit: int) -> _core.StructuredPlan:
     g = structure.grid
-    return (
-        np.ascontiguousarray(g.lower, dtype=float),
-        np.ascontiguousarray(g.upper, dtype=float),
-        np.ascontiguousarray(g.counts, dtype=np.uint64),
-        np.ascontiguousarray(structure.shifts, dtype=float),
-        np.ascontiguousarray(structure.noise_std, dtype=float),
-        float(structure.cutoff),
-        int(structure.n_internal),
-    )
-
-
-def _noise(args: _Args, structure: Any) -> _Args:
-    """The core's arguments with the covariance in place of ``noise_std`` when the noise
-    is correlated."""
+    shifts = np.ascontiguousarray(structure.shifts, dtype=float)
+    cutoff, n_w = float(structure.cutoff), int(structure.n_internal)
     cov = getattr(structure, "noise_cov", None)
     if cov is None:
-        return args
+        sigma = np.ascontiguousarray(structure.noise_std, dtype=float)
+        return _core.StructuredPlan(g._core, shifts, cutoff, n_w, sigma=sigma)
     c = np.ascontiguousarray(cov, dtype=float)
-    return (args[0], args[1], args[2], args[3], c, args[5], args[6])
+    return _core.StructuredPlan(g._core, shifts, cutoff, n_w, cov=c, memory_limit=memory_limit)
+
+
+def _plan(structure: Any, memory_limit: int = 2**64 - 1) -> _core.StructuredPlan:
+    """The core plan of ``structure``, kept for the next call on the same MDP.
+
+    The plan depends only on the grid, the shifts, the noise, the cutoff and the number
+    of internal inputs, all fixed in a ShiftStructure (frozen, read-only arrays); other
+    structure-like objects get a fresh plan per call. ``memory_limit`` bounds only the
+    building of a correlated plan: each value iteration checks its own limit against the
+    plan's working memory.
+    """
+    _check(structure)
+    from ctabs.mdp import ShiftStructure
+
+    if not isinstance(structure, ShiftStructure):
+        return _build(structure, memory_limit)
+    with _PLANS_LOCK:
+        plan = _PLANS.get(structure)
+    if plan is None:
+        built = _build(structure, memory_limit)
+        with _PLANS_LOCK:
+            plan = _PLANS.setdefault(structure, built)
+    return plan
 
 
 def plan_info(structure: Any) -> dict[str, int]:
@@ -109,10 +120,7 @@ def plan_info(structure: Any) -> dict[str, int]:
     whole-cell sharing, or the correlated ones), ``working_bytes`` (memory besides the
     outputs), ``n_cells``, and for separable noise ``separable_max`` (1 when the inputs
     form a box on the lattice, so the max over inputs runs as a separable filter, else 0)."""
-    args = _args(structure)
-    if getattr(structure, "noise_cov", None) is not None:
-        return dict(_core.correlated_structured_plan(*_noise(args, structure)))
-    return dict(_core.structured_plan(*args))
+    return dict(_plan(structure).info())
 
 
 def value_iteration(
@@ -150,7 +158,7 @@ def value_iteration(
         nothing is decided (unsafe, target, sink). TIE RULE: smallest input within 1e-12
         of the max.
     """
-    args = _args(structure)
+    _check(structure)
     horizon = _v.horizon(horizon)
     kept = _v.choice(keep, "keep", KEEP)
     n_states = int(structure.grid.n_cells) + 1
@@ -162,17 +170,12 @@ def value_iteration(
         limit = int(default_memory_limit())
     else:
         limit = int(memory_limit)
-    run = (
-        _core.structured_value_iteration
-        if getattr(structure, "noise_cov", None) is None
-        else _core.correlated_value_iteration
-    )
-    values, policy = run(
-        *_noise(args, structure),
-        s,
-        t,
-        int(horizon),
-        keep_all=kept == "all",
-        memory_limit=limit,
+    keep_all = kept == "all"
+    # The outputs' size is known from the arguments: refuse before a plan is built.
+    n_inputs = int(np.shape(structure.shifts)[0]) // int(structure.n_internal)
+    _core.check_structured_outputs(structure.grid._core, n_inputs, int(horizon), keep_all, limit)
+    plan = _plan(structure, limit)
+    values, policy = plan.value_iteration(
+        s, t, int(horizon), keep_all=keep_all, memory_limit=limit
     )
     return values, policy

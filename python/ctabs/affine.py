@@ -135,9 +135,7 @@ def build_affine_mdp(
     limit = _memory_limit(memory_limit)
     if cov is not None:
         out = _core.build_affine_correlated_kernel(
-            np.ascontiguousarray(grid.lower, dtype=float),
-            np.ascontiguousarray(grid.upper, dtype=float),
-            np.ascontiguousarray(grid.counts, dtype=np.uint64),
+            grid._core,
             np.ascontiguousarray(A),
             np.ascontiguousarray(B),
             np.ascontiguousarray(U),
@@ -148,9 +146,7 @@ def build_affine_mdp(
         )
         return _finite_mdp(out, grid)
     out = _core.build_affine_kernel(
-        np.ascontiguousarray(grid.lower, dtype=float),
-        np.ascontiguousarray(grid.upper, dtype=float),
-        np.ascontiguousarray(grid.counts, dtype=np.uint64),
+        grid._core,
         np.ascontiguousarray(A),
         np.ascontiguousarray(B),
         np.ascontiguousarray(U),

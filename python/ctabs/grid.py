@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from ctabs import _core
 from ctabs import _validation as v
 from ctabs._validation import as_matrix, as_vector
 from ctabs.boxes import Box
@@ -112,6 +115,16 @@ class Grid:
         self.delta: float = 0.5 * float(np.sqrt(np.sum(self.widths**2)))
         for a in (self.lower, self.upper, self.counts, self.widths):
             a.flags.writeable = False
+        # The compiled grid, validated once: Π (`index_of`) and every kernel and engine of
+        # the core run on it.
+        self._core: _core.Grid = _core.Grid(
+            np.ascontiguousarray(lo), np.ascontiguousarray(up), cnt.astype(np.uint64)
+        )
+
+    def __reduce__(self) -> tuple[type[Grid], tuple[Any, ...]]:
+        # The compiled grid does not pickle; the constructor rebuilds it (Dask sends grids
+        # to its workers).
+        return (type(self), (self.lower, self.upper, None, self.counts))
 
     def __repr__(self) -> str:
         return (
@@ -160,22 +173,6 @@ class Grid:
         mesh = np.meshgrid(*axes, indexing="ij")
         return np.stack([m.ravel() for m in mesh], axis=1)
 
-    def _axis_index(self, j: int, x: NDArray[np.float64]) -> NDArray[np.int64]:
-        """Per-axis cell index, -1 outside ``[lower_j, upper_j]``; the same floating-point
-        steps as the Rust core's one quantizer (``grid::axis_cell``), so both agree bit for
-        bit (tests/test_quantizer_identity.py)."""
-        n = int(self.counts[j])
-        lo, w = self.lower[j], self.widths[j]
-        inside = (x >= lo) & (x <= self.upper[j])
-        with np.errstate(invalid="ignore"):
-            i = np.floor((np.where(inside, x, lo) - lo) / w).astype(np.int64)
-        i = np.minimum(i, n - 1)
-        # Correct a division that rounded across a cell face (faces lo + k w, k < n).
-        up_step = (i + 1 < n) & (x >= lo + (i + 1) * w)
-        down_step = ~up_step & (i > 0) & (x < lo + i * w)
-        i = i + up_step.astype(np.int64) - down_step.astype(np.int64)
-        return np.where(inside, i, -1)
-
     def index_of(self, points: ArrayLike) -> NDArray[np.int64]:
         """Flat index of Π(x) for each point; ``n_cells`` (the sink) outside the closed box.
 
@@ -197,14 +194,8 @@ class Grid:
             )
         if np.isnan(p).any():
             raise InvalidArgumentError("points: contains NaN", "points")
-        flat = np.zeros(p.shape[0], dtype=np.int64)
-        outside = np.zeros(p.shape[0], dtype=bool)
-        strides = self.strides
-        for j in range(self.dim):
-            i = self._axis_index(j, p[:, j])
-            outside |= i < 0
-            flat += np.maximum(i, 0) * strides[j]
-        flat[outside] = self.n_cells
+        # The core's one quantizer (grid::axis_cell), the one the kernels and engines use.
+        flat = self._core.index_of(np.ascontiguousarray(p))
         return flat[0] if single else flat
 
     def flat_index(self, multi: ArrayLike) -> NDArray[np.int64]:

@@ -842,9 +842,7 @@ def build_mdp(
     n_w = 1 if W is None else W.shape[0]
     if noise_cov is not None:
         out = _core.build_correlated_kernel(
-            np.ascontiguousarray(grid.lower),
-            np.ascontiguousarray(grid.upper),
-            np.ascontiguousarray(grid.counts, dtype=np.uint64),
+            grid._core,
             shifts,
             noise_cov,
             cut,
@@ -854,9 +852,7 @@ def build_mdp(
         )
     else:
         out = _core.build_kernel(
-            np.ascontiguousarray(grid.lower),
-            np.ascontiguousarray(grid.upper),
-            np.ascontiguousarray(grid.counts, dtype=np.uint64),
+            grid._core,
             shifts,
             np.ascontiguousarray(sigma),
             cut,

@@ -60,17 +60,88 @@ fn opt_slice<'a, T: numpy::Element>(
     a.as_ref().map(|a| slice(a, name)).transpose()
 }
 
-fn grid_of(
-    py: Python<'_>,
-    lower: &PyReadonlyArray1<'_, f64>,
-    upper: &PyReadonlyArray1<'_, f64>,
-    counts: &PyReadonlyArray1<'_, u64>,
-) -> PyResult<Grid> {
-    let counts: Vec<usize> = slice(counts, "counts")?
-        .iter()
-        .map(|&c| c as usize)
-        .collect();
-    Grid::new(slice(lower, "lower")?, slice(upper, "upper")?, &counts).map_err(|e| to_pyerr(py, e))
+/// The grid of Π (`grid::Grid`), validated once at construction. `ctabs.Grid` holds one,
+/// and every binding that works on a grid takes it, so no call rebuilds or re-checks it.
+#[pyclass(name = "Grid", module = "ctabs._core", frozen)]
+struct PyGrid {
+    grid: Grid,
+}
+
+#[pymethods]
+impl PyGrid {
+    #[new]
+    fn new(
+        py: Python<'_>,
+        lower: PyReadonlyArray1<'_, f64>,
+        upper: PyReadonlyArray1<'_, f64>,
+        counts: PyReadonlyArray1<'_, u64>,
+    ) -> PyResult<Self> {
+        let mut cnt = Vec::with_capacity(counts.len());
+        for &c in slice(&counts, "counts")? {
+            cnt.push(usize::try_from(c).map_err(|_| {
+                to_pyerr(
+                    py,
+                    CoreError::invalid("counts", format!("{c} cells do not fit in usize")),
+                )
+            })?);
+        }
+        Grid::new(slice(&lower, "lower")?, slice(&upper, "upper")?, &cnt)
+            .map(|grid| PyGrid { grid })
+            .map_err(|e| to_pyerr(py, e))
+    }
+
+    #[getter]
+    fn dim(&self) -> usize {
+        self.grid.dim()
+    }
+
+    #[getter]
+    fn n_cells(&self) -> usize {
+        self.grid.n_cells
+    }
+
+    /// Flat index of Π(x) for each row of `points` (float64, C order, `(n, dim)`);
+    /// `n_cells` (the sink) for rows outside the closed box.
+    fn index_of<'py>(
+        &self,
+        py: Python<'py>,
+        points: PyReadonlyArray2<'py, f64>,
+    ) -> PyResult<Bound<'py, PyArray1<i64>>> {
+        let d = self.grid.dim();
+        if points.shape()[1] != d {
+            return Err(to_pyerr(
+                py,
+                CoreError::invalid(
+                    "points",
+                    format!("need shape (n, {d}), got {:?}", points.shape()),
+                ),
+            ));
+        }
+        let x = slice(&points, "points")?;
+        let g = &self.grid;
+        let flat = py
+            .detach(|| -> Result<Vec<i64>, CoreError> {
+                let mut out = try_with_capacity(x.len() / d, "the cell indices")?;
+                out.extend(x.chunks_exact(d).map(|p| g.index_of(p) as i64));
+                Ok(out)
+            })
+            .map_err(|e| to_pyerr(py, e))?;
+        Ok(flat.into_pyarray(py))
+    }
+}
+
+/// A `CoreError` naming `inputs` when the shifts do not have one coordinate per axis.
+fn check_shift_dim(py: Python<'_>, shifts: &PyReadonlyArray2<'_, f64>, d: usize) -> PyResult<()> {
+    if shifts.shape()[1] != d {
+        return Err(to_pyerr(
+            py,
+            CoreError::invalid(
+                "inputs",
+                format!("shifts have {} coordinates, the grid {d}", shifts.shape()[1]),
+            ),
+        ));
+    }
+    Ok(())
 }
 
 /// The dict `build_kernel` / `build_affine_kernel` return: the stats and, when the
@@ -154,9 +225,7 @@ fn sparse_llt_check(
 #[allow(clippy::too_many_arguments)]
 fn build_kernel<'py>(
     py: Python<'py>,
-    lower: PyReadonlyArray1<'py, f64>,
-    upper: PyReadonlyArray1<'py, f64>,
-    counts: PyReadonlyArray1<'py, u64>,
+    grid: PyRef<'py, PyGrid>,
     shifts: PyReadonlyArray2<'py, f64>,
     sigma: PyReadonlyArray1<'py, f64>,
     cutoff: f64,
@@ -164,24 +233,12 @@ fn build_kernel<'py>(
     memory_limit: u64,
     materialize: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let grid = grid_of(py, &lower, &upper, &counts)?;
-    if shifts.shape()[1] != grid.dim() {
-        return Err(to_pyerr(
-            py,
-            CoreError::invalid(
-                "inputs",
-                format!(
-                    "shifts have {} coordinates, the grid {}",
-                    shifts.shape()[1],
-                    grid.dim()
-                ),
-            ),
-        ));
-    }
+    let grid = &grid.grid;
+    check_shift_dim(py, &shifts, grid.dim())?;
     let shifts = slice(&shifts, "shifts")?;
     let sigma = slice(&sigma, "sigma")?;
     let spec = KernelSpec {
-        grid: &grid,
+        grid,
         shifts,
         sigma,
         cutoff,
@@ -462,10 +519,12 @@ fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(value_iteration, m)?)?;
     m.add_function(wrap_pyfunction!(interval_iteration, m)?)?;
     m.add_function(wrap_pyfunction!(write_model, m)?)?;
-    m.add_function(wrap_pyfunction!(structured_plan, m)?)?;
-    m.add_function(wrap_pyfunction!(structured_value_iteration, m)?)?;
+    m.add_class::<PyGrid>()?;
+    m.add_class::<PyStructuredPlan>()?;
+    m.add_function(wrap_pyfunction!(check_structured_outputs, m)?)?;
     m.add_function(wrap_pyfunction!(build_affine_kernel, m)?)?;
-    add_correlated(m)?;
+    m.add_function(wrap_pyfunction!(build_correlated_kernel, m)?)?;
+    m.add_function(wrap_pyfunction!(build_affine_correlated_kernel, m)?)?;
     m.add_function(wrap_pyfunction!(_triad, m)?)?;
     m.add_function(wrap_pyfunction!(_read_stream, m)?)?;
     Ok(())
@@ -489,147 +548,251 @@ fn _read_stream(py: Python<'_>, n: usize, threads: usize, reps: usize) -> PyResu
         .map_err(pyo3::exceptions::PyRuntimeError::new_err)
 }
 
-// ==== bindings of the structured engine and the affine kernels ====
+// ==== the structured engines (structured.rs, stencil.rs) ====
 
-#[allow(clippy::too_many_arguments)]
-fn structured_plan_of(
-    py: Python<'_>,
-    lower: &PyReadonlyArray1<'_, f64>,
-    upper: &PyReadonlyArray1<'_, f64>,
-    counts: &PyReadonlyArray1<'_, u64>,
-    shifts: &PyReadonlyArray2<'_, f64>,
-    sigma: &PyReadonlyArray1<'_, f64>,
-    cutoff: f64,
-    n_internal: usize,
-) -> PyResult<crate::structured::Plan> {
-    let grid = grid_of(py, lower, upper, counts)?;
-    let d = grid.dim();
-    let bad = |msg: String| to_pyerr(py, CoreError::invalid("inputs", msg));
-    if shifts.shape()[1] != d {
-        return Err(bad(format!(
-            "shifts have {} coordinates, the grid {d}",
-            shifts.shape()[1]
-        )));
-    }
-    let n_ch = shifts.shape()[0];
-    if n_internal == 0 || n_ch % n_internal != 0 {
-        return Err(bad(format!(
-            "{n_ch} choices are not a multiple of n_internal = {n_internal}"
-        )));
-    }
-    let sigma = slice(sigma, "noise_std")?;
-    if sigma.len() != d {
-        return Err(to_pyerr(
-            py,
-            CoreError::invalid("noise_std", format!("need {d} values, got {}", sigma.len())),
-        ));
-    }
-    let sh = slice(shifts, "shifts")?;
-    let axes = crate::structured::Axis1d::from_grid(&grid, sigma);
-    py.detach(|| crate::structured::Plan::new(axes, sh, n_ch / n_internal, n_internal, cutoff))
-        .map_err(|e| to_pyerr(py, e))
+/// The plan of one structured engine: separable (diagonal noise) or correlated.
+enum PlanKind {
+    Separable(crate::structured::Plan),
+    Correlated(crate::stencil::CorrPlan),
 }
 
-/// Plans the structured engine: `{n_classes, working_bytes, n_cells, separable_max}`.
-#[pyfunction]
-#[allow(clippy::too_many_arguments)]
-fn structured_plan<'py>(
-    py: Python<'py>,
-    lower: PyReadonlyArray1<'py, f64>,
-    upper: PyReadonlyArray1<'py, f64>,
-    counts: PyReadonlyArray1<'py, u64>,
-    shifts: PyReadonlyArray2<'py, f64>,
-    sigma: PyReadonlyArray1<'py, f64>,
-    cutoff: f64,
-    n_internal: usize,
-) -> PyResult<Bound<'py, PyDict>> {
-    let plan = structured_plan_of(
-        py, &lower, &upper, &counts, &shifts, &sigma, cutoff, n_internal,
-    )?;
-    let d = PyDict::new(py);
-    d.set_item("n_classes", plan.n_classes())?;
-    d.set_item("working_bytes", plan.working_bytes())?;
-    d.set_item("n_cells", plan.n_cells())?;
-    d.set_item("separable_max", plan.separable_max() as usize)?;
-    Ok(d)
+/// The structured engine's plan of one shift-form MDP: its operators or stencils and
+/// their sharing, built once and reused by every value iteration on that MDP. It depends
+/// on the grid, the total shifts, the noise (`sigma`, or the covariance `cov` when
+/// correlated), the cutoff and `n_internal` only; nothing a value iteration passes
+/// changes it.
+#[pyclass(name = "StructuredPlan", module = "ctabs._core", frozen)]
+struct PyStructuredPlan {
+    plan: PlanKind,
+    n_inputs: usize,
 }
 
-fn run_structured<'py, P: PolicyInt + numpy::Element>(
-    py: Python<'py>,
-    plan: &crate::structured::Plan,
-    safe: &[bool],
-    target: Option<&[bool]>,
-    horizon: usize,
-    keep_all: bool,
-) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-    let n = plan.n_cells() + 1;
-    let rows = if keep_all { horizon + 1 } else { 1 };
-    let what = "the structured value iteration's outputs";
-    let err = |e| to_pyerr(py, e);
-    let too_big = || {
-        err(CoreError::AllocationFailed {
-            bytes: u64::MAX,
-            what: what.into(),
+impl PyStructuredPlan {
+    fn n_cells(&self) -> usize {
+        match &self.plan {
+            PlanKind::Separable(p) => p.n_cells(),
+            PlanKind::Correlated(p) => p.n_cells,
+        }
+    }
+
+    fn working_bytes(&self) -> u64 {
+        match &self.plan {
+            PlanKind::Separable(p) => p.working_bytes(),
+            PlanKind::Correlated(p) => p.working_bytes(),
+        }
+    }
+}
+
+#[pymethods]
+impl PyStructuredPlan {
+    /// `shifts`: (n_inputs * n_internal, dim) total shifts ν̂ + D̃ŵ, u-major. Give exactly
+    /// one of `sigma` (per-axis standard deviations) and `cov` (`R̃R̃ᵀ`, dim × dim);
+    /// `memory_limit` bounds the correlated stencils.
+    #[new]
+    #[pyo3(signature = (grid, shifts, cutoff, n_internal, sigma=None, cov=None, memory_limit=u64::MAX))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        py: Python<'_>,
+        grid: PyRef<'_, PyGrid>,
+        shifts: PyReadonlyArray2<'_, f64>,
+        cutoff: f64,
+        n_internal: usize,
+        sigma: Option<PyReadonlyArray1<'_, f64>>,
+        cov: Option<PyReadonlyArray2<'_, f64>>,
+        memory_limit: u64,
+    ) -> PyResult<Self> {
+        let grid = &grid.grid;
+        let d = grid.dim();
+        let n_ch = shifts.shape()[0];
+        let plan = match (sigma, cov) {
+            (Some(sigma), None) => {
+                check_shift_dim(py, &shifts, d)?;
+                if n_internal == 0 || n_ch % n_internal != 0 {
+                    return Err(to_pyerr(
+                        py,
+                        CoreError::invalid(
+                            "inputs",
+                            format!(
+                                "{n_ch} choices are not a multiple of n_internal = {n_internal}"
+                            ),
+                        ),
+                    ));
+                }
+                let sigma = slice(&sigma, "noise_std")?;
+                if sigma.len() != d {
+                    return Err(to_pyerr(
+                        py,
+                        CoreError::invalid(
+                            "noise_std",
+                            format!("need {d} values, got {}", sigma.len()),
+                        ),
+                    ));
+                }
+                let sh = slice(&shifts, "shifts")?;
+                let axes = crate::structured::Axis1d::from_grid(grid, sigma);
+                PlanKind::Separable(
+                    py.detach(|| {
+                        crate::structured::Plan::new(
+                            axes,
+                            sh,
+                            n_ch / n_internal,
+                            n_internal,
+                            cutoff,
+                        )
+                    })
+                    .map_err(|e| to_pyerr(py, e))?,
+                )
+            }
+            (None, Some(cov)) => PlanKind::Correlated(corr_plan_of(
+                py,
+                grid,
+                &shifts,
+                &cov,
+                cutoff,
+                n_internal,
+                memory_limit,
+            )?),
+            _ => {
+                return Err(to_pyerr(
+                    py,
+                    CoreError::invalid("noise_std", "give exactly one of `sigma` and `cov`"),
+                ))
+            }
+        };
+        let n_inputs = match &plan {
+            PlanKind::Separable(_) => n_ch / n_internal,
+            PlanKind::Correlated(p) => p.n_choices / p.n_internal,
+        };
+        Ok(PyStructuredPlan { plan, n_inputs })
+    }
+
+    /// `{n_classes, working_bytes, n_cells}` and, for separable noise, `separable_max`
+    /// (1 when the max over inputs runs as a separable filter).
+    fn info<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        match &self.plan {
+            PlanKind::Separable(p) => {
+                d.set_item("n_classes", p.n_classes())?;
+                d.set_item("separable_max", p.separable_max() as usize)?;
+            }
+            PlanKind::Correlated(p) => d.set_item("n_classes", p.stencils.len())?,
+        }
+        d.set_item("working_bytes", self.working_bytes())?;
+        d.set_item("n_cells", self.n_cells())?;
+        Ok(d)
+    }
+
+    /// Safety (`target=None`) or reach-avoid value iteration without a stored kernel.
+    ///
+    /// Returns `(values, policy)` like `value_iteration`; with `keep_all=False` only
+    /// step 0 of the values is kept (shape (1, n_states)).
+    #[pyo3(signature = (safe, target, horizon, keep_all=true, memory_limit=u64::MAX))]
+    fn value_iteration<'py>(
+        &self,
+        py: Python<'py>,
+        safe: PyReadonlyArray1<'py, bool>,
+        target: Option<PyReadonlyArray1<'py, bool>>,
+        horizon: usize,
+        keep_all: bool,
+        memory_limit: u64,
+    ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+        let outputs =
+            structured_outputs(self.n_cells(), self.n_inputs, horizon, keep_all, memory_limit)
+                .map_err(|e| to_pyerr(py, e))?;
+        let need = self.working_bytes().saturating_add(outputs);
+        CoreError::check_limit(need, memory_limit, || match &self.plan {
+            PlanKind::Separable(p) => format!(
+                "structured value iteration ({} classes, horizon {horizon}, {} values kept)",
+                p.n_classes(),
+                if keep_all { "all" } else { "step-0" }
+            ),
+            PlanKind::Correlated(p) => format!(
+                "structured value iteration with correlated noise ({} stencils, horizon \
+                 {horizon})",
+                p.stencils.len()
+            ),
         })
-    };
-    let mut values =
-        try_filled(rows.checked_mul(n).ok_or_else(too_big)?, 0.0f64, what).map_err(err)?;
-    let mut policy = try_filled(
-        horizon.checked_mul(n).ok_or_else(too_big)?,
-        P::default(),
-        what,
-    )
-    .map_err(err)?;
-    detach_cancellable(py, |cancel| {
-        plan.run(
-            safe,
-            target,
-            horizon,
-            &mut values,
-            keep_all,
-            &mut policy,
-            cancel,
-        )
-    })?;
-    let v = PyArray1::from_vec(py, values).reshape([rows, n])?;
-    let p = PyArray1::from_vec(py, policy).reshape([horizon, n])?;
-    Ok((v.into_any(), p.into_any()))
+        .map_err(|e| to_pyerr(py, e))?;
+        let safe = slice(&safe, "safe")?;
+        let target = opt_slice(&target, "target")?;
+        let k = self.n_inputs;
+        if k <= 1 << 8 {
+            self.run::<u8>(py, safe, target, horizon, keep_all)
+        } else if k <= 1 << 16 {
+            self.run::<u16>(py, safe, target, horizon, keep_all)
+        } else {
+            self.run::<u32>(py, safe, target, horizon, keep_all)
+        }
+    }
 }
 
-/// Structured (shift-invariant, no stored kernel) safety / reach-avoid value iteration.
-///
-/// `shifts`: (n_inputs * n_internal, dim) total shifts ν̂ + D̃ŵ, u-major. Returns
-/// `(values, policy)` like `value_iteration`; with `keep_all=False` only step 0 of the
-/// values is kept (shape (1, n_states)).
-#[pyfunction]
-#[pyo3(signature = (lower, upper, counts, shifts, sigma, cutoff, n_internal, safe, target, horizon, keep_all=true, memory_limit=u64::MAX))]
-#[allow(clippy::too_many_arguments)]
-fn structured_value_iteration<'py>(
-    py: Python<'py>,
-    lower: PyReadonlyArray1<'py, f64>,
-    upper: PyReadonlyArray1<'py, f64>,
-    counts: PyReadonlyArray1<'py, u64>,
-    shifts: PyReadonlyArray2<'py, f64>,
-    sigma: PyReadonlyArray1<'py, f64>,
-    cutoff: f64,
-    n_internal: usize,
-    safe: PyReadonlyArray1<'py, bool>,
-    target: Option<PyReadonlyArray1<'py, bool>>,
+impl PyStructuredPlan {
+    fn run<'py, P: PolicyInt + numpy::Element>(
+        &self,
+        py: Python<'py>,
+        safe: &[bool],
+        target: Option<&[bool]>,
+        horizon: usize,
+        keep_all: bool,
+    ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
+        let n = self.n_cells() + 1;
+        let rows = if keep_all { horizon + 1 } else { 1 };
+        let what = "the structured value iteration's outputs";
+        let err = |e| to_pyerr(py, e);
+        let too_big = || {
+            err(CoreError::AllocationFailed {
+                bytes: u64::MAX,
+                what: what.into(),
+            })
+        };
+        let mut values =
+            try_filled(rows.checked_mul(n).ok_or_else(too_big)?, 0.0f64, what).map_err(err)?;
+        let mut policy = try_filled(
+            horizon.checked_mul(n).ok_or_else(too_big)?,
+            P::default(),
+            what,
+        )
+        .map_err(err)?;
+        let plan = &self.plan;
+        detach_cancellable(py, |cancel| match plan {
+            PlanKind::Separable(p) => p.run(
+                safe,
+                target,
+                horizon,
+                &mut values,
+                keep_all,
+                &mut policy,
+                cancel,
+            ),
+            PlanKind::Correlated(p) => p.run(
+                safe,
+                target,
+                horizon,
+                &mut values,
+                keep_all,
+                &mut policy,
+                cancel,
+            ),
+        })?;
+        let v = PyArray1::from_vec(py, values).reshape([rows, n])?;
+        let p = PyArray1::from_vec(py, policy).reshape([horizon, n])?;
+        Ok((v.into_any(), p.into_any()))
+    }
+}
+
+/// Bytes of a structured value iteration's outputs (the values kept and the policy),
+/// refused when they and one class array of the grid's size exceed `memory_limit`.
+fn structured_outputs(
+    n_cells: usize,
+    n_inputs: usize,
     horizon: usize,
     keep_all: bool,
     memory_limit: u64,
-) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-    // The outputs' size is known from the arguments: refuse before the plan allocates its
-    // operators (each about the size of an axis times the stencil).
-    let n = counts
-        .as_slice()
-        .map(|c| c.iter().fold(1u64, |a, &k| a.saturating_mul(k)))
-        .unwrap_or(0)
-        .saturating_add(1);
-    let n_u = shifts.shape()[0] / n_internal.max(1);
-    let pol_bytes: u64 = if n_u <= 1 << 8 {
+) -> Result<u64, CoreError> {
+    let n = (n_cells as u64).saturating_add(1);
+    let pol_bytes: u64 = if n_inputs <= 1 << 8 {
         1
-    } else if n_u <= 1 << 16 {
+    } else if n_inputs <= 1 << 16 {
         2
     } else {
         4
@@ -643,59 +806,44 @@ fn structured_value_iteration<'py>(
         .saturating_mul(n)
         .saturating_mul(8)
         .saturating_add((horizon as u64).saturating_mul(n).saturating_mul(pol_bytes));
-    // One class array of the grid's size at least.
-    let lower_bound = outputs.saturating_add(n.saturating_mul(8));
-    CoreError::check_limit(lower_bound, memory_limit, || {
-        format!("structured value iteration (horizon {horizon}, {n} states)")
-    })
-    .map_err(|e| to_pyerr(py, e))?;
-    let plan = structured_plan_of(
-        py, &lower, &upper, &counts, &shifts, &sigma, cutoff, n_internal,
+    CoreError::check_limit(
+        outputs.saturating_add(n.saturating_mul(8)),
+        memory_limit,
+        || format!("structured value iteration (horizon {horizon}, {n} states)"),
     )?;
-    let safe = slice(&safe, "safe")?;
-    let target = opt_slice(&target, "target")?;
-    let need = plan.working_bytes().saturating_add(outputs);
-    if need > memory_limit {
-        return Err(to_pyerr(
-            py,
-            CoreError::MemoryLimit {
-                estimate_bytes: need,
-                limit_bytes: memory_limit,
-                what: format!(
-                    "structured value iteration ({} classes, horizon {horizon}, {} values kept)",
-                    plan.n_classes(),
-                    if keep_all { "all" } else { "step-0" }
-                ),
-            },
-        ));
-    }
-    if n_u <= 1 << 8 {
-        run_structured::<u8>(py, &plan, safe, target, horizon, keep_all)
-    } else if n_u <= 1 << 16 {
-        run_structured::<u16>(py, &plan, safe, target, horizon, keep_all)
-    } else {
-        run_structured::<u32>(py, &plan, safe, target, horizon, keep_all)
-    }
+    Ok(outputs)
 }
 
-/// Builds the kernel of `x' = Ã x + B̃ u + c + R̃ς` (diagonal noise, per-axis σ) on the
-/// grid. Returns a dict like `build_kernel` (with the CSR arrays).
+/// Refuses a structured value iteration whose outputs alone exceed `memory_limit`, before
+/// its plan (whose operators are about an axis times the stencil each) is built.
 #[pyfunction]
-#[allow(clippy::too_many_arguments)]
-fn build_affine_kernel<'py>(
-    py: Python<'py>,
-    lower: PyReadonlyArray1<'py, f64>,
-    upper: PyReadonlyArray1<'py, f64>,
-    counts: PyReadonlyArray1<'py, u64>,
-    a_tilde: PyReadonlyArray2<'py, f64>,
-    b_tilde: PyReadonlyArray2<'py, f64>,
-    inputs: PyReadonlyArray2<'py, f64>,
-    c: PyReadonlyArray1<'py, f64>,
-    sigma: PyReadonlyArray1<'py, f64>,
-    cutoff: f64,
+fn check_structured_outputs(
+    py: Python<'_>,
+    grid: PyRef<'_, PyGrid>,
+    n_inputs: usize,
+    horizon: usize,
+    keep_all: bool,
     memory_limit: u64,
-) -> PyResult<Bound<'py, PyDict>> {
-    let grid = grid_of(py, &lower, &upper, &counts)?;
+) -> PyResult<()> {
+    structured_outputs(grid.grid.n_cells, n_inputs, horizon, keep_all, memory_limit)
+        .map(|_| ())
+        .map_err(|e| to_pyerr(py, e))
+}
+
+// ==== the affine kernels (affine.rs) ====
+
+/// The checked arguments of the affine kernels; `sigma` is empty for correlated noise.
+#[allow(clippy::too_many_arguments)]
+fn affine_spec<'a>(
+    py: Python<'_>,
+    grid: &'a Grid,
+    a_tilde: &'a PyReadonlyArray2<'_, f64>,
+    b_tilde: &'a PyReadonlyArray2<'_, f64>,
+    inputs: &'a PyReadonlyArray2<'_, f64>,
+    c: &'a PyReadonlyArray1<'_, f64>,
+    sigma: &'a [f64],
+    cutoff: f64,
+) -> PyResult<crate::affine::AffineSpec<'a>> {
     let m = b_tilde.shape()[1];
     if inputs.shape()[1] != m {
         return Err(to_pyerr(
@@ -706,50 +854,81 @@ fn build_affine_kernel<'py>(
             ),
         ));
     }
-    let spec = crate::affine::AffineSpec {
-        grid: &grid,
-        a: slice(&a_tilde, "A_tilde")?,
-        b: slice(&b_tilde, "B_tilde")?,
-        inputs: slice(&inputs, "inputs")?,
+    Ok(crate::affine::AffineSpec {
+        grid,
+        a: slice(a_tilde, "A_tilde")?,
+        b: slice(b_tilde, "B_tilde")?,
+        inputs: slice(inputs, "inputs")?,
         m,
-        c: slice(&c, "c")?,
-        sigma: slice(&sigma, "noise_std")?,
+        c: slice(c, "c")?,
+        sigma,
         cutoff,
-    };
+    })
+}
+
+/// Builds the kernel of `x' = Ã x + B̃ u + c + R̃ς` (diagonal noise, per-axis σ) on the
+/// grid. Returns a dict like `build_kernel` (with the CSR arrays).
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn build_affine_kernel<'py>(
+    py: Python<'py>,
+    grid: PyRef<'py, PyGrid>,
+    a_tilde: PyReadonlyArray2<'py, f64>,
+    b_tilde: PyReadonlyArray2<'py, f64>,
+    inputs: PyReadonlyArray2<'py, f64>,
+    c: PyReadonlyArray1<'py, f64>,
+    sigma: PyReadonlyArray1<'py, f64>,
+    cutoff: f64,
+    memory_limit: u64,
+) -> PyResult<Bound<'py, PyDict>> {
+    let sigma = slice(&sigma, "noise_std")?;
+    let spec = affine_spec(
+        py, &grid.grid, &a_tilde, &b_tilde, &inputs, &c, sigma, cutoff,
+    )?;
     let (mdp, st) = py
         .detach(|| crate::affine::build(&spec, memory_limit))
         .map_err(|e| to_pyerr(py, e))?;
     kernel_dict(py, &st, Some(mdp))
 }
 
+/// Builds the kernel of `x' = Ã x + B̃ u + c + R̃ς` with a correlated covariance `cov`
+/// (`R̃R̃ᵀ`, dim × dim): one stencil per row. Returns a dict like `build_kernel`.
+#[pyfunction]
+#[allow(clippy::too_many_arguments)]
+fn build_affine_correlated_kernel<'py>(
+    py: Python<'py>,
+    grid: PyRef<'py, PyGrid>,
+    a_tilde: PyReadonlyArray2<'py, f64>,
+    b_tilde: PyReadonlyArray2<'py, f64>,
+    inputs: PyReadonlyArray2<'py, f64>,
+    c: PyReadonlyArray1<'py, f64>,
+    cov: PyReadonlyArray2<'py, f64>,
+    cutoff: f64,
+    memory_limit: u64,
+) -> PyResult<Bound<'py, PyDict>> {
+    let spec = affine_spec(
+        py, &grid.grid, &a_tilde, &b_tilde, &inputs, &c, &[], cutoff,
+    )?;
+    let cov = slice(&cov, "R_tilde")?;
+    let (mdp, st) = py
+        .detach(|| crate::stencil::build_affine(&spec, cov, memory_limit))
+        .map_err(|e| to_pyerr(py, e))?;
+    kernel_dict(py, &st, Some(mdp))
+}
+
 // ==== correlated noise (stencil.rs) ====
 
-#[allow(clippy::too_many_arguments)]
 fn corr_plan_of(
     py: Python<'_>,
-    lower: &PyReadonlyArray1<'_, f64>,
-    upper: &PyReadonlyArray1<'_, f64>,
-    counts: &PyReadonlyArray1<'_, u64>,
+    grid: &Grid,
     shifts: &PyReadonlyArray2<'_, f64>,
     cov: &PyReadonlyArray2<'_, f64>,
     cutoff: f64,
     n_internal: usize,
     memory_limit: u64,
 ) -> PyResult<crate::stencil::CorrPlan> {
-    let grid = grid_of(py, lower, upper, counts)?;
     let d = grid.dim();
-    if shifts.shape()[1] != d {
-        return Err(to_pyerr(
-            py,
-            CoreError::invalid(
-                "inputs",
-                format!(
-                    "shifts have {} coordinates, the grid {d}",
-                    shifts.shape()[1]
-                ),
-            ),
-        ));
-    }
+    check_shift_dim(py, shifts, d)?;
     if cov.shape() != [d, d] {
         return Err(to_pyerr(
             py,
@@ -757,7 +936,7 @@ fn corr_plan_of(
         ));
     }
     let spec = crate::stencil::CorrSpec {
-        grid: &grid,
+        grid,
         shifts: slice(shifts, "shifts")?,
         cov: slice(cov, "R_tilde")?,
         cutoff,
@@ -773,9 +952,7 @@ fn corr_plan_of(
 #[allow(clippy::too_many_arguments)]
 fn build_correlated_kernel<'py>(
     py: Python<'py>,
-    lower: PyReadonlyArray1<'py, f64>,
-    upper: PyReadonlyArray1<'py, f64>,
-    counts: PyReadonlyArray1<'py, u64>,
+    grid: PyRef<'py, PyGrid>,
     shifts: PyReadonlyArray2<'py, f64>,
     cov: PyReadonlyArray2<'py, f64>,
     cutoff: f64,
@@ -785,9 +962,7 @@ fn build_correlated_kernel<'py>(
 ) -> PyResult<Bound<'py, PyDict>> {
     let plan = corr_plan_of(
         py,
-        &lower,
-        &upper,
-        &counts,
+        &grid.grid,
         &shifts,
         &cov,
         cutoff,
@@ -803,199 +978,4 @@ fn build_correlated_kernel<'py>(
         None
     };
     kernel_dict(py, &plan.stats, m)
-}
-
-/// Plans the correlated structured engine: `{n_classes, working_bytes, n_cells}`.
-#[pyfunction]
-#[allow(clippy::too_many_arguments)]
-fn correlated_structured_plan<'py>(
-    py: Python<'py>,
-    lower: PyReadonlyArray1<'py, f64>,
-    upper: PyReadonlyArray1<'py, f64>,
-    counts: PyReadonlyArray1<'py, u64>,
-    shifts: PyReadonlyArray2<'py, f64>,
-    cov: PyReadonlyArray2<'py, f64>,
-    cutoff: f64,
-    n_internal: usize,
-) -> PyResult<Bound<'py, PyDict>> {
-    let plan = corr_plan_of(
-        py,
-        &lower,
-        &upper,
-        &counts,
-        &shifts,
-        &cov,
-        cutoff,
-        n_internal,
-        u64::MAX,
-    )?;
-    let d = PyDict::new(py);
-    d.set_item("n_classes", plan.stencils.len())?;
-    d.set_item("working_bytes", plan.working_bytes())?;
-    d.set_item("n_cells", plan.n_cells)?;
-    Ok(d)
-}
-
-fn run_correlated<'py, P: PolicyInt + numpy::Element>(
-    py: Python<'py>,
-    plan: &crate::stencil::CorrPlan,
-    safe: &[bool],
-    target: Option<&[bool]>,
-    horizon: usize,
-    keep_all: bool,
-) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-    let n = plan.n_cells + 1;
-    let rows = if keep_all { horizon + 1 } else { 1 };
-    let what = "the structured value iteration's outputs";
-    let err = |e| to_pyerr(py, e);
-    let too_big = || {
-        err(CoreError::AllocationFailed {
-            bytes: u64::MAX,
-            what: what.into(),
-        })
-    };
-    let mut values =
-        try_filled(rows.checked_mul(n).ok_or_else(too_big)?, 0.0f64, what).map_err(err)?;
-    let mut policy = try_filled(
-        horizon.checked_mul(n).ok_or_else(too_big)?,
-        P::default(),
-        what,
-    )
-    .map_err(err)?;
-    detach_cancellable(py, |cancel| {
-        plan.run(
-            safe,
-            target,
-            horizon,
-            &mut values,
-            keep_all,
-            &mut policy,
-            cancel,
-        )
-    })?;
-    let v = PyArray1::from_vec(py, values).reshape([rows, n])?;
-    let p = PyArray1::from_vec(py, policy).reshape([horizon, n])?;
-    Ok((v.into_any(), p.into_any()))
-}
-
-/// Structured value iteration with correlated noise (dense non-separable stencils, no
-/// stored kernel). Arguments and results as `structured_value_iteration`, with `cov`
-/// (`R̃R̃ᵀ`, dim × dim) in place of `sigma`.
-#[pyfunction]
-#[pyo3(signature = (lower, upper, counts, shifts, cov, cutoff, n_internal, safe, target, horizon, keep_all=true, memory_limit=u64::MAX))]
-#[allow(clippy::too_many_arguments)]
-fn correlated_value_iteration<'py>(
-    py: Python<'py>,
-    lower: PyReadonlyArray1<'py, f64>,
-    upper: PyReadonlyArray1<'py, f64>,
-    counts: PyReadonlyArray1<'py, u64>,
-    shifts: PyReadonlyArray2<'py, f64>,
-    cov: PyReadonlyArray2<'py, f64>,
-    cutoff: f64,
-    n_internal: usize,
-    safe: PyReadonlyArray1<'py, bool>,
-    target: Option<PyReadonlyArray1<'py, bool>>,
-    horizon: usize,
-    keep_all: bool,
-    memory_limit: u64,
-) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-    let plan = corr_plan_of(
-        py,
-        &lower,
-        &upper,
-        &counts,
-        &shifts,
-        &cov,
-        cutoff,
-        n_internal,
-        memory_limit,
-    )?;
-    let n = plan.n_cells as u64 + 1;
-    let n_u = plan.n_choices / plan.n_internal;
-    let pol_bytes: u64 = if n_u <= 1 << 8 {
-        1
-    } else if n_u <= 1 << 16 {
-        2
-    } else {
-        4
-    };
-    let rows = if keep_all {
-        (horizon as u64).saturating_add(1)
-    } else {
-        1
-    };
-    let need = rows
-        .saturating_mul(n)
-        .saturating_mul(8)
-        .saturating_add((horizon as u64).saturating_mul(n).saturating_mul(pol_bytes))
-        .saturating_add(plan.working_bytes());
-    CoreError::check_limit(need, memory_limit, || {
-        format!(
-            "structured value iteration with correlated noise ({} stencils, horizon {horizon})",
-            plan.stencils.len()
-        )
-    })
-    .map_err(|e| to_pyerr(py, e))?;
-    let safe = slice(&safe, "safe")?;
-    let target = opt_slice(&target, "target")?;
-    if n_u <= 1 << 8 {
-        run_correlated::<u8>(py, &plan, safe, target, horizon, keep_all)
-    } else if n_u <= 1 << 16 {
-        run_correlated::<u16>(py, &plan, safe, target, horizon, keep_all)
-    } else {
-        run_correlated::<u32>(py, &plan, safe, target, horizon, keep_all)
-    }
-}
-
-fn add_correlated(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    m.add_function(wrap_pyfunction!(build_correlated_kernel, m)?)?;
-    m.add_function(wrap_pyfunction!(correlated_structured_plan, m)?)?;
-    m.add_function(wrap_pyfunction!(correlated_value_iteration, m)?)?;
-    m.add_function(wrap_pyfunction!(build_affine_correlated_kernel, m)?)?;
-    Ok(())
-}
-
-/// Builds the kernel of `x' = Ã x + B̃ u + c + R̃ς` with a correlated covariance `cov`
-/// (`R̃R̃ᵀ`, dim × dim): one stencil per row. Returns a dict like `build_kernel`.
-#[pyfunction]
-#[allow(clippy::too_many_arguments)]
-fn build_affine_correlated_kernel<'py>(
-    py: Python<'py>,
-    lower: PyReadonlyArray1<'py, f64>,
-    upper: PyReadonlyArray1<'py, f64>,
-    counts: PyReadonlyArray1<'py, u64>,
-    a_tilde: PyReadonlyArray2<'py, f64>,
-    b_tilde: PyReadonlyArray2<'py, f64>,
-    inputs: PyReadonlyArray2<'py, f64>,
-    c: PyReadonlyArray1<'py, f64>,
-    cov: PyReadonlyArray2<'py, f64>,
-    cutoff: f64,
-    memory_limit: u64,
-) -> PyResult<Bound<'py, PyDict>> {
-    let grid = grid_of(py, &lower, &upper, &counts)?;
-    let m = b_tilde.shape()[1];
-    if inputs.shape()[1] != m {
-        return Err(to_pyerr(
-            py,
-            CoreError::invalid(
-                "inputs",
-                format!("inputs have {} columns, B_tilde has {m}", inputs.shape()[1]),
-            ),
-        ));
-    }
-    let spec = crate::affine::AffineSpec {
-        grid: &grid,
-        a: slice(&a_tilde, "A_tilde")?,
-        b: slice(&b_tilde, "B_tilde")?,
-        inputs: slice(&inputs, "inputs")?,
-        m,
-        c: slice(&c, "c")?,
-        sigma: &[],
-        cutoff,
-    };
-    let cov = slice(&cov, "R_tilde")?;
-    let (mdp, st) = py
-        .detach(|| crate::stencil::build_affine(&spec, cov, memory_limit))
-        .map_err(|e| to_pyerr(py, e))?;
-    kernel_dict(py, &st, Some(mdp))
 }
