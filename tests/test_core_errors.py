@@ -189,3 +189,50 @@ def test_core_rejects_inconsistent_arrays_without_crashing():
             None,
             2,
         )
+
+
+@pytest.mark.parametrize(
+    ("lower", "upper", "counts", "argument"),
+    [
+        ([0.0], [0.0], [1], "upper"),
+        ([0.0], [np.nan], [1], "lower"),
+        ([0.0], [1.0], [0], "counts"),
+        ([0.0, 1.0], [1.0], [1], "upper"),
+        ([], [], [], "lower"),
+        ([0.0, 0.0], [1.0, 1.0], [2**40, 2**40], "counts"),
+    ],
+)
+def test_the_compiled_grid_names_the_argument(lower, upper, counts, argument):
+    # ctabs.Grid checks first; the compiled grid must still refuse, not panic, on its own.
+    with raises_named(argument):
+        _core.Grid(np.array(lower, float), np.array(upper, float), np.array(counts, np.uint64))
+
+
+def test_the_compiled_grid_and_plan_refuse_inconsistent_arrays():
+    g = _core.Grid(np.zeros(2), np.ones(2), np.array([3, 4], np.uint64))
+    assert (g.dim, g.n_cells) == (2, 12)
+    with raises_named("points"):
+        g.index_of(np.zeros((5, 3)))
+    with raises_named("flat"):
+        g.center_of(np.array([12]))
+    with raises_named("flat"):
+        g.center_of(np.array([-1]))
+    shifts = np.zeros((3, 2))
+    with raises_named("noise_std"):
+        _core.StructuredPlan(g, shifts, 0.0, 1)
+    with raises_named("noise_std"):
+        _core.StructuredPlan(g, shifts, 0.0, 1, sigma=np.zeros(2), cov=np.eye(2))
+    with raises_named("noise_std"):
+        _core.StructuredPlan(g, shifts, 0.0, 1, sigma=np.zeros(3))
+    with raises_named("inputs"):
+        _core.StructuredPlan(g, shifts, 0.0, 2, sigma=np.zeros(2))
+    with raises_named("inputs"):
+        _core.StructuredPlan(g, np.zeros((3, 1)), 0.0, 1, sigma=np.zeros(2))
+    with raises_named("R_tilde"):
+        _core.StructuredPlan(g, shifts, 0.0, 1, cov=np.eye(3))
+    plan = _core.StructuredPlan(g, shifts, 0.0, 1, sigma=np.zeros(2))
+    with raises_named("safe"):
+        plan.value_iteration(np.ones(12, bool), None, 2)
+    with pytest.raises(ctabs.MemoryLimitError) as e:
+        _core.check_structured_outputs(g, 3, 10**6, True, 10**6)
+    assert e.value.estimate_bytes > 10**6

@@ -86,3 +86,52 @@ def test_widths_and_counts():
     with pytest.raises(ctabs.InvalidArgumentError) as e:
         ctabs.Grid([0.0], [1.0], widths=0.3)
     assert e.value.argument == "widths"
+
+
+@given(grids(), st.integers(0, 2**31))
+def test_a_grid_pickles_with_its_compiled_grid(g, k):
+    # Dask sends grids to its workers by pickle; the copy must quantize as the original.
+    import copy
+    import pickle
+
+    h = pickle.loads(pickle.dumps(g))
+    assert h == g and hash(h) == hash(g) and h is not g
+    for a in ("lower", "upper", "widths", "counts"):
+        assert np.array_equal(getattr(h, a), getattr(g, a))
+        assert getattr(h, a).dtype == getattr(g, a).dtype
+    assert (h.dim, h.n_cells, h.delta) == (g.dim, g.n_cells, g.delta)
+    assert h._core.n_cells == g.n_cells and h._core.dim == g.dim
+    pts = np.random.default_rng(k).uniform(g.lower - 1, g.upper + 1, size=(50, g.dim))
+    assert np.array_equal(h.index_of(pts), g.index_of(pts))
+    assert np.array_equal(copy.deepcopy(g).index_of(pts), g.index_of(pts))
+
+
+@given(grids())
+def test_centres_of_every_cell_agree_bit_for_bit(g):
+    # centers() (NumPy, per axis) and center_of (the compiled grid's centres, the ones its
+    # kernels shift) are two computations of Π's representatives: they must be identical.
+    flat = np.arange(g.n_cells)
+    np.testing.assert_array_equal(g.center_of(flat), g.centers())
+    for j in range(g.dim):
+        got = g.center_of(flat)[:, j]
+        np.testing.assert_array_equal(np.unique(got), g.axis_centers(j))
+    assert g.center_of(np.int64(g.n_cells - 1)).shape == (g.dim,)
+    assert g.center_of(flat.reshape(-1, 1)).shape == (g.n_cells, 1, g.dim)
+
+
+def test_index_of_and_center_of_refuse_bad_points():
+    g = ctabs.Grid([0.0, 0.0], [1.0, 1.0], counts=[2, 3])
+    for bad, arg in [
+        (np.zeros((4, 3)), "points"),
+        ([[0.0, np.nan]], "points"),
+        ([["a", "b"]], "points"),
+    ]:
+        with pytest.raises(ctabs.InvalidArgumentError) as e:
+            g.index_of(bad)
+        assert e.value.argument == arg
+    for bad in ([6], [-1], [0.5]):
+        with pytest.raises(ctabs.InvalidArgumentError) as e:
+            g.center_of(np.asarray(bad))
+        assert e.value.argument == "flat"
+    # an empty batch is an empty answer, not an error
+    assert g.index_of(np.zeros((0, 2))).shape == (0,)

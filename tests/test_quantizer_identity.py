@@ -1,11 +1,13 @@
-"""Π is implemented twice: in Python (``ctabs.Grid.index_of``, vectorized for the
-simulation and the pipeline) and in Rust (``grid::axis_cell``, which the sparse kernels,
-the affine kernels and the structured engine all call). A point that one side puts in a
-different cell than the other would make the MDP describe another abstraction than the
-one the controller runs, so the two must agree bit for bit, on cell faces too.
+"""Π is implemented once, in Rust (``grid::axis_cell``): the sparse kernels, the affine
+kernels and the structured engine call it, and so does ``ctabs.Grid.index_of`` through the
+compiled grid. A point that one path puts in a different cell than another would make the
+MDP describe another abstraction than the one the controller runs, so the paths must agree
+bit for bit, on cell faces too. What stays in Python is the grid's geometry (``axis_edges``,
+``axis_centers``, ``centers``): the faces are checked here against the compiled Π, the
+centres in tests/test_grid.py against the compiled centres.
 
-The Rust quantizer is reached through the compiled module: a deterministic kernel has one
-successor per row, and that successor is Rust's Π of the row's mean. The means are
+The kernels' quantizer is reached through the compiled module: a deterministic kernel has
+one successor per row, and that successor is Rust's Π of the row's mean. The means are
 computed here with the same floating-point operations as in Rust (a cell centre plus a
 shift for ``build_mdp``; the input itself for ``build_affine_mdp`` with Ã = 0, B̃ = I,
 c = 0, where every product and sum is exact), so both sides quantize the same doubles.
@@ -111,3 +113,28 @@ def test_faces_are_tested() -> None:
     mdp = ctabs.build_affine_mdp(g, [[0.0]], [[1.0]], pts, noise_std=0.0)
     np.testing.assert_array_equal(_successors(mdp, 7), np.arange(7))
     np.testing.assert_array_equal(g.index_of(pts), np.arange(7))
+
+
+@given(grids())
+def test_python_faces_are_the_faces_of_the_compiled_quantizer(g: ctabs.Grid) -> None:
+    """Grid.axis_edges (NumPy) gives the faces where the compiled Π changes cell: face k is
+    the first point of cell k, its lower neighbour is in cell k − 1, and the box's upper
+    face is in the last cell."""
+    mid = g.centers()[0]
+    for j in range(g.dim):
+        e = g.axis_edges(j)
+        n = int(g.counts[j])
+
+        def cell(xs: np.ndarray, j: int = j) -> np.ndarray:
+            pts = np.tile(mid, (xs.size, 1))
+            pts[:, j] = xs
+            flat = g.index_of(pts)
+            assert np.all(flat < g.n_cells)
+            return np.asarray(g.multi_index(flat), dtype=np.int64).reshape(-1, g.dim)[:, j]
+
+        np.testing.assert_array_equal(cell(e[:n]), np.arange(n))
+        np.testing.assert_array_equal(cell(np.nextafter(e[1:n], -np.inf)), np.arange(n - 1))
+        np.testing.assert_array_equal(cell(e[n:]), [n - 1])
+        outside = np.tile(mid, (2, 1))
+        outside[:, j] = [np.nextafter(e[0], -np.inf), np.nextafter(e[n], np.inf)]
+        np.testing.assert_array_equal(g.index_of(outside), [g.n_cells, g.n_cells])

@@ -348,3 +348,42 @@ def test_box_inputs_with_internal_inputs_fall_back():
     b = ctabs.safety(mdp, safe, 4, engine="structured")
     np.testing.assert_allclose(b.values, a.values, rtol=0, atol=1e-12)
     np.testing.assert_array_equal(b.policy, a.policy)
+
+
+@pytest.mark.parametrize("correlated", [False, True])
+def test_the_plan_is_built_once_per_mdp_and_reused(correlated):
+    import gc
+    import pickle
+    import weakref
+
+    grid, inputs, sigma = _lattice_case(6, 0.0, 0.7, [[0, 0], [1, 0], [0.5, -0.3]], dim=2)
+    R = np.array([[1.0, 0.0], [0.6, 0.8]]) * sigma[0]
+    kw = {"R_tilde": R} if correlated else {"noise_std": sigma}
+    mdp = ctabs.build_mdp(grid, inputs, **kw)
+    st = mdp.structure
+    assert (st.noise_cov is not None) == correlated
+    safe = np.append(np.ones(grid.n_cells, bool), False)
+    target = np.zeros(mdp.n_states, bool)
+    target[3] = True
+    plan = _structured._plan(st)
+    r = ctabs.safety(mdp, safe, 4, engine="structured")
+    ra = ctabs.reach_avoid(mdp, target, safe, 4, engine="structured")
+    assert _structured._plan(st) is plan
+    # A reused plan gives what the stored kernel gives, call after call.
+    for res, tgt in ((r, None), (ra, target)):
+        if tgt is None:
+            sparse = ctabs.safety(mdp, safe, 4, engine="sparse")
+        else:
+            sparse = ctabs.reach_avoid(mdp, tgt, safe, 4, engine="sparse")
+        np.testing.assert_allclose(res.values, sparse.values, rtol=0, atol=1e-12)
+        again, _ = _structured.value_iteration(st, safe, tgt, 4)
+        np.testing.assert_array_equal(again, res.values)
+    # The plan is not pickled: a copy of the structure builds its own, with the same numbers.
+    st2 = pickle.loads(pickle.dumps(st))
+    assert _structured._plan(st2) is not plan
+    np.testing.assert_array_equal(_structured.value_iteration(st2, safe, None, 4)[0], r.values)
+    # The cache does not keep an MDP alive.
+    alive = weakref.ref(st)
+    del mdp, st, r, ra
+    gc.collect()
+    assert alive() is None

@@ -221,6 +221,12 @@ class Grid:
         )
 
     def center_of(self, flat: ArrayLike) -> NDArray[np.float64]:
-        """Centres of the given flat cells."""
-        m = self.multi_index(flat)
-        return self.lower + (m + 0.5) * self.widths
+        """Centres of the given flat cells, shape ``flat.shape + (dim,)``: the values of Π."""
+        f = np.asarray(flat)
+        if not np.issubdtype(f.dtype, np.integer):
+            raise InvalidArgumentError(f"flat: need integers, got {f.dtype}", "flat")
+        if np.any(f < 0) or np.any(f >= self.n_cells):
+            raise InvalidArgumentError(f"flat: index outside 0..{self.n_cells - 1}", "flat")
+        # The core's centres (grid::Grid::axis_center), the ones its kernels shift.
+        c = self._core.center_of(np.ascontiguousarray(f.reshape(-1), dtype=np.int64))
+        return c.reshape(f.shape + (self.dim,))

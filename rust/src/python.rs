@@ -128,6 +128,40 @@ impl PyGrid {
             .map_err(|e| to_pyerr(py, e))?;
         Ok(flat.into_pyarray(py))
     }
+
+    /// Centres of the flat cells `flat` (each in `0..n_cells`), shape `(n, dim)`: the
+    /// representatives Π maps to.
+    fn center_of<'py>(
+        &self,
+        py: Python<'py>,
+        flat: PyReadonlyArray1<'py, i64>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let g = &self.grid;
+        let f = slice(&flat, "flat")?;
+        let (n, d) = (f.len(), g.dim());
+        let out = py
+            .detach(|| -> Result<Vec<f64>, CoreError> {
+                let mut out = try_with_capacity(n.saturating_mul(d), "the cell centres")?;
+                for &k in f {
+                    let mut rem = usize::try_from(k)
+                        .ok()
+                        .filter(|&k| k < g.n_cells)
+                        .ok_or_else(|| {
+                            CoreError::invalid(
+                                "flat",
+                                format!("index {k} outside 0..{}", g.n_cells - 1),
+                            )
+                        })?;
+                    for (j, &st) in g.strides.iter().enumerate() {
+                        out.push(g.axis_center(j, rem / st));
+                        rem %= st;
+                    }
+                }
+                Ok(out)
+            })
+            .map_err(|e| to_pyerr(py, e))?;
+        Ok(PyArray1::from_vec(py, out).reshape([n, d])?.into_any())
+    }
 }
 
 /// A `CoreError` naming `inputs` when the shifts do not have one coordinate per axis.
