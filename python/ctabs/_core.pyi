@@ -64,7 +64,6 @@ class StructuredPlan:
 def check_structured_outputs(
     grid: Grid, n_inputs: int, horizon: int, keep_all: bool, memory_limit: int
 ) -> None: ...
-
 def sparse_llt_check(
     n: int,
     indptr: NDArray[np.int64],

@@ -175,7 +175,5 @@ def value_iteration(
     n_inputs = int(np.shape(structure.shifts)[0]) // int(structure.n_internal)
     _core.check_structured_outputs(structure.grid._core, n_inputs, int(horizon), keep_all, limit)
     plan = _plan(structure, limit)
-    values, policy = plan.value_iteration(
-        s, t, int(horizon), keep_all=keep_all, memory_limit=limit
-    )
+    values, policy = plan.value_iteration(s, t, int(horizon), keep_all=keep_all, memory_limit=limit)
     return values, policy

@@ -171,7 +171,10 @@ fn check_shift_dim(py: Python<'_>, shifts: &PyReadonlyArray2<'_, f64>, d: usize)
             py,
             CoreError::invalid(
                 "inputs",
-                format!("shifts have {} coordinates, the grid {d}", shifts.shape()[1]),
+                format!(
+                    "shifts have {} coordinates, the grid {d}",
+                    shifts.shape()[1]
+                ),
             ),
         ));
     }
@@ -730,9 +733,14 @@ impl PyStructuredPlan {
         keep_all: bool,
         memory_limit: u64,
     ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyAny>)> {
-        let outputs =
-            structured_outputs(self.n_cells(), self.n_inputs, horizon, keep_all, memory_limit)
-                .map_err(|e| to_pyerr(py, e))?;
+        let outputs = structured_outputs(
+            self.n_cells(),
+            self.n_inputs,
+            horizon,
+            keep_all,
+            memory_limit,
+        )
+        .map_err(|e| to_pyerr(py, e))?;
         let need = self.working_bytes().saturating_add(outputs);
         CoreError::check_limit(need, memory_limit, || match &self.plan {
             PlanKind::Separable(p) => format!(
@@ -940,9 +948,7 @@ fn build_affine_correlated_kernel<'py>(
     cutoff: f64,
     memory_limit: u64,
 ) -> PyResult<Bound<'py, PyDict>> {
-    let spec = affine_spec(
-        py, &grid.grid, &a_tilde, &b_tilde, &inputs, &c, &[], cutoff,
-    )?;
+    let spec = affine_spec(py, &grid.grid, &a_tilde, &b_tilde, &inputs, &c, &[], cutoff)?;
     let cov = slice(&cov, "R_tilde")?;
     let (mdp, st) = py
         .detach(|| crate::stencil::build_affine(&spec, cov, memory_limit))
