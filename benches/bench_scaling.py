@@ -73,7 +73,10 @@ def child_grid3d(n: int, horizon: int, keep: str, repeat: int) -> dict:
     t = time.perf_counter()
     mdp = ctabs.build_mdp(grid, inputs, noise_std=sigma, cutoff=CUTOFF, materialize=False)
     t_plan = time.perf_counter() - t
+    # plan_info builds the engine's plan, which every value iteration below reuses
+    t = time.perf_counter()
     info = _structured.plan_info(mdp.structure)
+    t_structured_plan = time.perf_counter() - t
     ru0 = resource.getrusage(resource.RUSAGE_SELF)
     t_vi, (values, policy) = _median(
         lambda: _structured.value_iteration(mdp.structure, safe, None, horizon, keep=keep),
@@ -90,6 +93,7 @@ def child_grid3d(n: int, horizon: int, keep: str, repeat: int) -> dict:
         "classes": info["n_classes"],
         "separable_max": info["separable_max"],
         "t_plan": t_plan,
+        "t_structured_plan": t_structured_plan,
         "t_vi": t_vi,
         "cpu_s": cpu,
         "load": os.getloadavg()[0],

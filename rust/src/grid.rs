@@ -155,9 +155,9 @@ impl Grid {
 /// `[lower, upper]`, `None` outside the closed interval (or for NaN).
 ///
 /// Every quantizer of the crate calls this function ([`Grid::axis_index`], the structured
-/// engine's and the affine kernels' axes), and `ctabs.Grid.index_of` repeats its
-/// floating-point steps; `tests/test_quantizer_identity.py` checks the Python and Rust
-/// results are identical, cell faces included.
+/// engine's and the affine kernels' axes), and `ctabs.Grid.index_of` calls
+/// [`Grid::index_of`] through the binding; `tests/test_quantizer_identity.py` checks the
+/// kernels' Π against it and the Python grid's faces against it, cell faces included.
 #[inline]
 pub fn axis_cell(lower: f64, upper: f64, width: f64, count: usize, x: f64) -> Option<usize> {
     if !(x >= lower && x <= upper) {
