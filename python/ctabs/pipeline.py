@@ -24,7 +24,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, cast
 
@@ -47,6 +47,24 @@ from ctabs.mdp import build_mdp
 from ctabs.modelfile import Box, Model, SubsystemModel, load_model
 from ctabs.modes import mode_of
 from ctabs.refine import AbstractController, Controller, Interface
+from ctabs.results import (
+    ClassResult,
+    DistanceSup,
+    ErrorBudget,
+    Estimate,
+    GridInfo,
+    Guarantee,
+    InternalInputs,
+    MdpSize,
+    ModeBounds,
+    ModelSummary,
+    MonteCarlo,
+    PaperReference,
+    ReducedOrder,
+    RunResult,
+    jsonable,
+    network_info,
+)
 from ctabs.simulate import GroupSpec, SimulationResult, plan_monte_carlo, run_monte_carlo
 from ctabs.stats import clopper_pearson
 from ctabs.storage import synthesize_storage
@@ -81,7 +99,6 @@ class _Class:
     vi: Any = None
     safe_mask: np.ndarray | None = None
     target_mask: np.ndarray | None = None
-    info: dict[str, Any] = field(default_factory=dict)
 
 
 def _classes(model: Model) -> list[_Class]:
@@ -356,79 +373,6 @@ def _check_face_ties(c: _Class, w_points: np.ndarray | None) -> None:
 
 # --------------------------------------------------------------------------- result
 
-
-@dataclass
-class RunResult:
-    """Everything a run computed; ``to_dict()`` is ``results.json``."""
-
-    data: dict[str, Any]
-    simulation: SimulationResult | None = None
-    bound_curve: dict[str, Any] | None = None
-    controllers: list[Controller] = field(default_factory=list)
-
-    def to_dict(self) -> dict[str, Any]:
-        return self.data
-
-    def __repr__(self) -> str:
-        m = self.data.get("model", {})
-        g = self.data.get("guarantee", {})
-
-        def num(x: Any) -> str:
-            return f"{x:.4g}" if isinstance(x, int | float) else repr(x)
-
-        return (
-            f"RunResult(model={m.get('name')!r}, N={m.get('N')}, mode={g.get('mode')!r}, "
-            f"eps={num(g.get('eps'))}, p_abs={num(g.get('p_abs'))}, "
-            f"end_to_end_lower={num(g.get('end_to_end_lower'))}, "
-            f"classes={len(self.controllers)}, simulated={self.simulation is not None})"
-        )
-
-    def controller(self, index: int = 0) -> Controller:
-        """The refined controller of class ``index`` (classes of identical subsystems, in
-        the order of ``to_dict()["classes"]``; ``.members`` lists its subsystems)."""
-        if isinstance(index, bool) or not isinstance(index, int | np.integer):
-            raise InvalidArgumentError(f"index: need a class index, got {index!r}", "index")
-        if not 0 <= int(index) < len(self.controllers):
-            raise InvalidArgumentError(
-                f"index: class {index} does not exist ({len(self.controllers)} classes)",
-                "index",
-            )
-        return self.controllers[int(index)]
-
-    def controller_of(self, subsystem: int) -> Controller:
-        """The refined controller that drives subsystem ``subsystem`` of the network."""
-        for c in self.controllers:
-            if int(subsystem) in c.members:
-                return c
-        raise InvalidArgumentError(
-            f"subsystem: {subsystem!r} is not a subsystem of the network", "subsystem"
-        )
-
-    def __getitem__(self, key: str) -> Any:
-        return self.data[key]
-
-    @property
-    def guarantee(self) -> dict[str, Any]:
-        return self.data["guarantee"]
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.floating | float):
-        v = float(x)
-        return v if math.isfinite(v) else (None if math.isnan(v) else str(v))
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
-
-
 SOUND_METHODS = (
     ("gaussian_inf", "gaussian", "inf"),
     ("gaussian_2", "gaussian", "2"),
@@ -593,20 +537,6 @@ def _kappa_tilde_needed(
     except CtabsError:
         return None
     return float(r.kappa_tilde)
-
-
-def _net_info(netcert: Any) -> dict[str, Any]:
-    if hasattr(netcert, "to_dict"):
-        d = dict(netcert.to_dict())
-    else:
-        d = {}
-    for k in ("kappa", "psi", "rho_gain", "alpha_gain", "holds", "margin", "mode"):
-        if hasattr(netcert, k):
-            d[k] = getattr(netcert, k)
-    if "mu" in d and isinstance(d["mu"], np.ndarray) and d["mu"].size > 20:
-        mu = np.asarray(d["mu"])
-        d["mu"] = {"min": float(mu.min()), "max": float(mu.max()), "n": int(mu.size)}
-    return d
 
 
 @one_blas_thread
@@ -831,6 +761,29 @@ def _check_run_args(
         check_monte_carlo_memory(memory_limit, **_monte_carlo_sizes(model, paths))
 
 
+def _policy_store(store: Any, client: Any) -> Any:
+    """The run's :class:`~ctabs.policy_store.PolicyStore`: in ``store`` when given, else
+    (with ``client``) a temporary one; None for an in-process run without ``store``.
+    With ``client`` every worker must see it."""
+    from ctabs.policy_store import PolicyStore
+
+    if store is None and client is None:
+        return None
+    if isinstance(store, PolicyStore):
+        st = store
+    else:
+        st = PolicyStore.temporary_in() if store is None else PolicyStore(store)
+    if client is not None:
+        from ctabs.distributed import check_store
+
+        try:
+            check_store(client, st)
+        except BaseException:
+            st.discard()
+            raise
+    return st
+
+
 def _monte_carlo_sizes(model: Model, paths: int | None = None) -> dict[str, int]:
     """The sizes of the model's closed-loop Monte Carlo that its memory estimate needs
     (:func:`ctabs.simulate.chunk_sizes`, :func:`ctabs.simulate.check_monte_carlo_memory`):
@@ -873,8 +826,13 @@ def _solve_class(
     x_hat0_members: np.ndarray,
     engine: str,
     model_automaton: Any = None,
+    store: str | None = None,
 ) -> dict[str, Any]:
     """One class's MDP build, value iteration and reachable ``||ν̂||`` (a pure task).
+
+    ``store``: a policy store's directory (:class:`ctabs.policy_store.PolicyStore`); the
+    task then writes its policy there (``class<c>.npy``, atomically) and returns its
+    :class:`~ctabs.policy_store.PolicyRef` instead of the array.
 
     ``model_automaton`` (``kind = "automaton"``): the model's
     :class:`~ctabs.modelfile.AutomatonOptions`; the policy then depends on the automaton
@@ -929,6 +887,10 @@ def _solve_class(
         )
     t_reach = time.perf_counter() - t1
     extra = {} if aut_info is None else {"automaton": aut_info}
+    if store is not None:
+        from ctabs.policy_store import write_policy
+
+        policy = write_policy(store, c.index, policy)
     return {
         **extra,
         "policy": policy,
@@ -961,8 +923,12 @@ def _solve_classes(
     progress: Progress,
     client: Any = None,
     automaton: Any = None,
+    store: Any = None,
 ) -> list[dict[str, Any]]:
-    """:func:`_solve_class` for every class: in order here, or as tasks on ``client``."""
+    """:func:`_solve_class` for every class: in order here, or as tasks on ``client``;
+    with a :class:`~ctabs.policy_store.PolicyStore` each task writes its policy there
+    and the client gets references (held by the store: a temporary one lives as long)."""
+    path = None if store is None else str(store.path)
     args = [
         (
             c,
@@ -974,6 +940,7 @@ def _solve_classes(
             np.stack([x_hat0[i] for i in c.members]),
             engine,
             automaton,
+            path,
         )
         for c in classes
     ]
@@ -984,12 +951,17 @@ def _solve_classes(
             n_w = {k: len(w["points"]) for k, w in w_sets.items()}
             n_q = 1 if automaton is None else len(automaton.states)
             check_mdp_memory(client, classes, T, n_w, n_q=n_q)
-            return map_tasks(client, _solve_class, args, bar, "mdp")
-        out = []
-        for a in args:
-            out.append(_solve_class(*a))
-            bar.update(1)
-        return out
+            out = map_tasks(client, _solve_class, args, bar, "mdp")
+        else:
+            out = []
+            for a in args:
+                out.append(_solve_class(*a))
+                bar.update(1)
+    if store is not None:
+        store.remove_partial()  # left by a task whose worker died mid-write
+        for r in out:
+            r["policy"] = store.own(r["policy"])
+    return out
 
 
 @dataclass(frozen=True)
@@ -1089,6 +1061,62 @@ def _choose_eps(
     return Epsilon(eps, eps_source)
 
 
+def _class_result(
+    c: _Class,
+    mode: str,
+    r: dict[str, Any],
+    w_set: dict[str, Any] | None,
+    safe: Box,
+    target: Box | None,
+    p_abs_sub: np.ndarray,
+    nu_sub: np.ndarray,
+) -> ClassResult:
+    """One class's numbers from its solved MDP ``r`` (:func:`_solve_class`)."""
+    ab = c.model.abstraction
+    g = c.grid
+    return ClassResult(
+        members=int(len(c.members)),
+        member_indices=c.members.tolist(),
+        reduced_order=ReducedOrder(**_reduced_order_info(c, c.certificates[mode])),
+        grid=GridInfo(
+            lower=np.asarray(g.lower).tolist(),
+            upper=np.asarray(g.upper).tolist(),
+            widths=np.asarray(g.widths).tolist(),
+            counts=np.asarray(g.counts).tolist(),
+            n_cells=int(g.n_cells),
+            delta_grid=c.delta_grid,
+        ),
+        delta=c.delta,
+        delta_reason=c.delta_reason,
+        n_inputs=int(ab.inputs.shape[0]),
+        input_max_norm=float(np.linalg.norm(ab.inputs, axis=1).max()),
+        noise_std=None if ab.noise_std is None else ab.noise_std.tolist(),
+        D_tilde=None if ab.D_tilde is None else ab.D_tilde.tolist(),
+        w_hat=None
+        if w_set is None
+        else InternalInputs(
+            n_points=int(w_set["points"].shape[0]),
+            n_reachable=w_set["n_reachable"],
+            source=w_set["source"],
+            min=w_set["points"].min(axis=0).tolist(),
+            max=w_set["points"].max(axis=0).tolist(),
+        ),
+        mdp=MdpSize(**r["mdp"], cutoff=ab.cutoff),
+        engine=r["engine"],
+        safe_abstract=safe,
+        safe_abstract_empty=bool(safe.empty),
+        target_abstract=target,
+        n_safe_states=r["n_safe_states"],
+        p_abs=sorted({float(p_abs_sub[i]) for i in c.members}),
+        nu_hat_sup=sorted({float(nu_sub[i]) for i in c.members}),
+        seconds_build=r["seconds_build"],
+        seconds_value_iteration=r["seconds_value_iteration"],
+        automaton=r.get("automaton"),
+        certificates=dict(c.certificates),
+        certificate_errors=dict(c.cert_errors),
+    )
+
+
 @dataclass(frozen=True)
 class Control:
     """The abstraction and control stage's result: per class the abstract and the
@@ -1097,6 +1125,7 @@ class Control:
 
     controllers: list[AbstractController]
     refined: list[Controller]
+    classes: list[ClassResult]
     w_sets: dict[int, dict[str, Any]]
     p_abs_sub: np.ndarray
     nu_sub: np.ndarray
@@ -1116,9 +1145,10 @@ def _abstract_and_control(
     engine: str,
     progress: Progress,
     client: Any = None,
+    store: Any = None,
 ) -> Control:
     """Each class's finite MDP, its controller (value iteration) and the reachable
-    ``||ν̂||`` (tasks on ``client`` when given); fills each class's ``info``."""
+    ``||ν̂||`` (tasks on ``client`` when given; policies in ``store`` when given), and each class's :class:`ClassResult`."""
     spec = model.spec
     T = spec.horizon
     # finite MDPs and controllers, one per class
@@ -1127,6 +1157,7 @@ def _abstract_and_control(
     seconds = {"internal_inputs": time.perf_counter() - t0}
     controllers: list[AbstractController] = []
     refined: list[Controller] = []
+    results: list[ClassResult] = []
     p_abs_sub = np.zeros(model.N)
     nu_sub = np.zeros(model.N)
     solved = _solve_classes(
@@ -1141,6 +1172,7 @@ def _abstract_and_control(
         progress,
         client,
         automaton=spec.automaton,
+        store=store,
     )
     for c, r in zip(classes, solved, strict=True):
         ab = c.model.abstraction
@@ -1187,46 +1219,9 @@ def _abstract_and_control(
                 },
             )
         )
-        c.info = {
-            "members": int(len(c.members)),
-            "member_indices": c.members.tolist(),
-            "reduced_order": _reduced_order_info(c, cert),
-            "grid": {
-                "lower": np.asarray(c.grid.lower).tolist(),
-                "upper": np.asarray(c.grid.upper).tolist(),
-                "widths": np.asarray(c.grid.widths).tolist(),
-                "counts": np.asarray(c.grid.counts).tolist(),
-                "n_cells": int(c.grid.n_cells),
-                "delta_grid": c.delta_grid,
-            },
-            "delta": c.delta,
-            "delta_reason": c.delta_reason,
-            "n_inputs": int(ab.inputs.shape[0]),
-            "input_max_norm": float(np.linalg.norm(ab.inputs, axis=1).max()),
-            "noise_std": None if ab.noise_std is None else ab.noise_std.tolist(),
-            "D_tilde": None if ab.D_tilde is None else ab.D_tilde.tolist(),
-            "w_hat": None
-            if c.index not in w_sets
-            else {
-                "n_points": int(w_sets[c.index]["points"].shape[0]),
-                "n_reachable": w_sets[c.index]["n_reachable"],
-                "source": w_sets[c.index]["source"],
-                "min": w_sets[c.index]["points"].min(axis=0).tolist(),
-                "max": w_sets[c.index]["points"].max(axis=0).tolist(),
-            },
-            "mdp": {**r["mdp"], "cutoff": ab.cutoff},
-            "engine": r["engine"],
-            "safe_abstract": safe.to_dict(),
-            "safe_abstract_empty": bool(safe.empty),
-            "target_abstract": None if target is None else target.to_dict(),
-            "n_safe_states": r["n_safe_states"],
-            "p_abs": sorted({float(p_abs_sub[i]) for i in c.members}),
-            "nu_hat_sup": sorted({float(nu_sub[i]) for i in c.members}),
-            "seconds_build": t_build,
-            "seconds_value_iteration": t_vi,
-        }
-        if "automaton" in r:
-            c.info["automaton"] = r["automaton"]
+        results.append(
+            _class_result(c, mode, r, w_sets.get(c.index), safe, target, p_abs_sub, nu_sub)
+        )
     seconds["mdp_and_controllers"] = time.perf_counter() - t0
 
     coupled_abs = any(c.model.abstraction.D_tilde is not None for c in classes)
@@ -1244,6 +1239,7 @@ def _abstract_and_control(
     return Control(
         controllers=controllers,
         refined=refined,
+        classes=results,
         w_sets=w_sets,
         p_abs_sub=p_abs_sub,
         nu_sub=nu_sub,
@@ -1262,10 +1258,10 @@ class Bounds:
     (for the bound-vs-ε curve), each one's ε for closeness 0.9 (``e90``) and the paper
     reference."""
 
-    bounds: dict[str, Any]
+    bounds: dict[str, ModeBounds]
     closeness: dict[str, Closeness]
     e90: list[Any]
-    paper_reference: dict[str, Any] | None
+    paper_reference: PaperReference | None
     seconds: dict[str, float]
 
 
@@ -1289,7 +1285,6 @@ def _bound(
     # closeness and end-to-end, both modes; every sound method, the smallest stated. The
     # queries (bounds at ε, the inverse queries for ε, the error budget) are pure tasks.
     t1 = time.perf_counter()
-    bounds: dict[str, Any] = {}
     closeness: dict[str, Closeness] = {}
     for m, nc in nets.items():
         e0_m, eta_m = err_data[m]
@@ -1312,6 +1307,7 @@ def _bound(
     answers = iter(
         _stage(client, progress, "closeness bounds, smallest ε", "closeness", _query, queries)
     )
+    bounds: dict[str, ModeBounds] = {}
     for m, nc in nets.items():
         table = tables[m]
         got = {nm: next(answers) for nm, _, _ in table}
@@ -1319,43 +1315,38 @@ def _bound(
         ok = {k: v for k, v in methods.items() if "closeness_bound" in v}
         best = min(ok, key=lambda k: ok[k]["closeness_bound"])
         pc = ok[best]["closeness_bound"]
-        bounds[m] = {
-            "mode": m,
-            "network": _net_info(nc),
-            "V0": V0[m],
-            "psi_hat": float(nc.rho_gain * nu_hat + nc.psi),
-            "closeness_method": best,
-            "closeness_norm": "inf",
-            "closeness_bound": pc,
-            "closeness_probability_lower": 1.0 - pc,
-            "end_to_end_lower": max(0.0, p_abs - pc),
-            "vacuous": bool(p_abs - pc <= 0.0),
-            "eps_for_closeness_0.9": ok[best]["eps_for_closeness_0.9"],
-            "eps_for_nonvacuous_closeness": got[best][1],
-            "methods": methods,
-        }
+        bounds[m] = ModeBounds(
+            mode=m,
+            network=nc,
+            V0=V0[m],
+            psi_hat=float(nc.rho_gain * nu_hat + nc.psi),
+            closeness_method=best,
+            closeness_norm="inf",
+            closeness_bound=pc,
+            closeness_probability_lower=1.0 - pc,
+            end_to_end_lower=max(0.0, p_abs - pc),
+            vacuous=bool(p_abs - pc <= 0.0),
+            eps_for_closeness_09=ok[best]["eps_for_closeness_0.9"],
+            eps_for_nonvacuous_closeness=got[best][1],
+            methods=methods,
+        )
+    budget = None
     if "sound" in nets:
         sbq = next(answers)
-        sb = bounds["sound"]
+        vacuous = bounds["sound"].vacuous
         if "budget" in sbq:
-            sb["error_budget"] = sbq["budget"]
-            advice, gain_helps = _advice(sbq["budget"], eps) if sb["vacuous"] else ([], False)
-            sb["advice"] = advice
-            sb["larger_kappa_tilde_helps"] = gain_helps
+            advice, gain_helps = _advice(sbq["budget"], eps) if vacuous else ([], False)
+            budget = ErrorBudget(sbq["budget"], advice, gain_helps, sbq.get("kappa_d"))
         else:
-            sb["error_budget"] = {"error": sbq["budget_error"]}
-            sb["advice"] = []
-        sb["kappa_d"] = sbq.get("kappa_d")
-        if "kappa_d_error" in sbq:
-            sb["kappa_d_error"] = sbq["kappa_d_error"]
+            budget = ErrorBudget({"error": sbq["budget_error"]}, [], None, sbq.get("kappa_d"))
+        budget = replace(budget, kappa_d_error=sbq.get("kappa_d_error"))
     e90 = [e for e in answers]
     seconds = {"closeness": time.perf_counter() - t1}
-    sb = bounds.get("sound", {})
-    if sb.get("vacuous") and sb.get("larger_kappa_tilde_helps"):
+    if budget is not None and bounds["sound"].vacuous and budget.larger_kappa_tilde_helps:
         t1 = time.perf_counter()
         e0_s, eta_s = err_data["sound"]
         args = (model, classes, network, eps, T, nu_sub, V0["sound"], 0.9, e0_s, eta_s)
-        (sb["kappa_tilde_for_closeness_0.9"],) = _stage(
+        (kt,) = _stage(
             client,
             progress,
             "κ̃ a sound 0.9 closeness needs (inverse query)",
@@ -1363,18 +1354,21 @@ def _bound(
             _kappa_tilde_needed,
             [args],
         )
+        budget = replace(budget, kappa_tilde_for_closeness_09=kt, kappa_tilde_queried=True)
         seconds["kappa_tilde_query"] = time.perf_counter() - t1
+    if budget is not None:
+        bounds["sound"] = replace(bounds["sound"], budget=budget)
     paper_ref = None
-    if "paper_reference" in closeness:
+    if "paper_reference" in closeness and model.paper_nu_hat_sup is not None:
         nc = nets["paper"]
         pc = closeness["paper_reference"].bound(eps, "kushner", "2")
-        paper_ref = {
-            "nu_hat_sup": model.paper_nu_hat_sup,
-            "psi_hat": float(nc.rho_gain * model.paper_nu_hat_sup + nc.psi),
-            "closeness_bound": pc,
-            "closeness_probability_lower": 1.0 - pc,
-            "note": "paper mode with the ||ν̂||∞ given in [paper] (not a guarantee)",
-        }
+        paper_ref = PaperReference(
+            nu_hat_sup=model.paper_nu_hat_sup,
+            psi_hat=float(nc.rho_gain * model.paper_nu_hat_sup + nc.psi),
+            closeness_bound=pc,
+            closeness_probability_lower=1.0 - pc,
+            note="paper mode with the ||ν̂||∞ given in [paper] (not a guarantee)",
+        )
 
     return Bounds(bounds, closeness, e90, paper_ref, seconds)
 
@@ -1382,12 +1376,11 @@ def _bound(
 @dataclass(frozen=True)
 class Simulated:
     """The simulation check's result: the closed-loop Monte Carlo, the bound-vs-ε curve
-    and their results.json sections (``monte_carlo``, ``bound_curve``)."""
+    and the Monte Carlo summary against the bounds."""
 
     simulation: SimulationResult
     curve: dict[str, Any]
-    monte_carlo: dict[str, Any]
-    bound_curve: dict[str, Any]
+    monte_carlo: MonteCarlo
     seconds: dict[str, float]
 
 
@@ -1410,7 +1403,7 @@ def _check_by_simulation(
     spec = model.spec
     T = spec.horizon
     controllers, bounds, closeness, e90 = ctl.controllers, bd.bounds, bd.closeness, bd.e90
-    p_abs, p_abs_sub = ctl.p_abs, ctl.p_abs_sub
+    p_abs = ctl.p_abs
     t0 = time.perf_counter()
     groups = []
     for c, ctrl in zip(classes, controllers, strict=True):
@@ -1435,10 +1428,11 @@ def _check_by_simulation(
     n_paths = paths if paths is not None else so.paths
     mc_limit = memory_limit
     if client is not None:
-        from ctabs.distributed import automaton_states, policy_bytes, worker_budget
+        from ctabs.distributed import automaton_states, policy_row_bytes, worker_budget
 
-        # every chunk's task also holds the plan's policies (as check_plan counts)
-        held = policy_bytes(classes, T, automaton_states(model))
+        # the policies are in the store: a chunk maps one class's row of one step at a
+        # time (as check_plan counts)
+        held = policy_row_bytes(classes, automaton_states(model))
         mc_limit = worker_budget(client, memory_limit) - held
     plan = plan_monte_carlo(
         groups,
@@ -1466,19 +1460,17 @@ def _check_by_simulation(
             sim = monte_carlo(client, plan, bar)
     sim.seconds = time.perf_counter() - t0
     seconds = {"simulation": time.perf_counter() - t0}
-    mc = _mc_summary(sim, eps, bounds, p_abs, p_abs_sub, classes)
     t1 = time.perf_counter()
     curve = _bound_curve(closeness, sim, eps, e90, client, progress)
     seconds["bound_curve"] = time.perf_counter() - t1
-    mc["curve_checks"] = curve_checks(curve)
-    bc = {k: v for k, v in curve.items() if k in CURVE_KEYS}
-    return Simulated(sim, curve, mc, bc, seconds)
+    mc = _mc_summary(sim, eps, bounds, p_abs, curve_checks(curve))
+    return Simulated(sim, curve, mc, seconds)
 
 
 def _guarantee(
     model: Model, mode: str, classes: list[_Class], chosen: Epsilon, ctl: Control, bd: Bounds
-) -> dict[str, Any]:
-    """results.json's ``guarantee``: the end-to-end lower bound in ``mode`` with the rules
+) -> Guarantee:
+    """The end-to-end lower bound in ``mode`` with the rules
     that combine it and the assumptions it carries (docs/guarantees.md)."""
     spec = model.spec
     T = spec.horizon
@@ -1504,42 +1496,40 @@ def _guarantee(
         )
     assumptions = mode_of(mode).guarantee_words + assumptions
     b = bounds[mode]
-    aut_keys: dict[str, Any] = {}
+    automaton_rule = automaton_labels = None
     if spec.automaton is not None:
         assumptions += (
             f"; automaton labels robust at ε = {eps:g} (∞-norm) and read at the sampling "
             "instants; the network's specification is the conjunction of the subsystems' "
             "automata"
         )
-        aut_keys = {
-            "automaton_rule": (
-                "P(network accepted) ≥ Π_i P_i − P_close: each P_i is the worst case over "
-                "the valuations the robust labels at ε allow (∞-norm; the sink UNKNOWN), "
-                "the policy runs on the automaton state of the concrete outputs, which on "
-                "the closeness event is one the labels allow; the product over subsystems "
-                "is exact for D̃ = 0, where the abstractions decouple"
-            ),
-            "automaton_labels": "robust, ∞-norm, at ε",
-        }
-    guarantee = {
-        "mode": mode,
-        "eps": eps,
-        "eps_source": eps_source,
-        "horizon": T,
-        "kind": spec.kind,
-        "p_abs": p_abs,
-        "p_abs_rule": p_abs_rule,
-        "closeness_bound": b["closeness_bound"],
-        "closeness_method": b["closeness_method"],
-        "closeness_norm": b["closeness_norm"],
-        "end_to_end_lower": b["end_to_end_lower"],
-        "vacuous": b["vacuous"],
-        "nu_hat_sup": nu_hat,
-        "nu_hat_sup_rule": "sqrt(Σ_i (max ||ν̂_i|| over the states reachable under the policy)²)",
-        "assumptions": assumptions,
-        **aut_keys,
-    }
-    return guarantee
+        automaton_rule = (
+            "P(network accepted) ≥ Π_i P_i − P_close: each P_i is the worst case over "
+            "the valuations the robust labels at ε allow (∞-norm; the sink UNKNOWN), "
+            "the policy runs on the automaton state of the concrete outputs, which on "
+            "the closeness event is one the labels allow; the product over subsystems "
+            "is exact for D̃ = 0, where the abstractions decouple"
+        )
+        automaton_labels = "robust, ∞-norm, at ε"
+    return Guarantee(
+        mode=mode,
+        eps=eps,
+        eps_source=eps_source,
+        horizon=T,
+        kind=spec.kind,
+        p_abs=p_abs,
+        p_abs_rule=p_abs_rule,
+        closeness_bound=b.closeness_bound,
+        closeness_method=b.closeness_method,
+        closeness_norm=b.closeness_norm,
+        end_to_end_lower=b.end_to_end_lower,
+        vacuous=b.vacuous,
+        nu_hat_sup=nu_hat,
+        nu_hat_sup_rule="sqrt(Σ_i (max ||ν̂_i|| over the states reachable under the policy)²)",
+        assumptions=assumptions,
+        automaton_rule=automaton_rule,
+        automaton_labels=automaton_labels,
+    )
 
 
 def run_model(
@@ -1553,6 +1543,7 @@ def run_model(
     engine: str = "auto",
     client: Any = None,
     memory_limit: int | None = None,
+    store: Any = None,
 ) -> RunResult:
     """Run the whole pipeline on a model (see the module docstring).
 
@@ -1581,6 +1572,14 @@ def run_model(
         Bytes the Monte Carlo may hold at once (default 80 % of the machine's memory;
         with ``client``, also at most a worker's limit per thread): sets its chunk size,
         which changes no number.
+    store : path-like or ctabs.policy_store.PolicyStore, optional
+        A directory for the per-class policies (docs/distributed.md, "What is kept
+        where"): each class's MDP task writes its policy to a fresh ``run-<id>/``
+        subdirectory of it, kept after the run, and the controllers map these files
+        read-only. With ``client`` and no ``store``, a temporary directory, removed once
+        the run's controllers are gone; with ``client`` every worker must see the store
+        (checked before the first task). In-process without it the policies stay in
+        memory. The numbers are the same either way.
 
     Returns
     -------
@@ -1592,18 +1591,19 @@ def run_model(
     MemoryLimitError
         A Monte Carlo of which not even one chunk fits, or (with ``client``) a task
         whose estimate exceeds a worker's memory.
+    InvalidArgumentError
+        Naming ``store``: it cannot be created, or a worker cannot see it.
     """
     _check_run_args(model, mode, simulate, paths, seed, quiet, engine, memory_limit)
     if client is not None:
         from ctabs.distributed import check_plan
 
         check_plan(client, model, paths=paths, simulate=simulate, memory_limit=memory_limit)
+    pstore = _policy_store(store, client)
     progress = Progress(quiet)
     t_all = time.perf_counter()
     mode = mode or model.mode
     other = mode_of(mode).other.name
-    spec = model.spec
-    T = spec.horizon
     classes = _classes(model)
     timings: dict[str, float] = {}
 
@@ -1615,82 +1615,82 @@ def run_model(
     chosen = _choose_eps(model, mode, classes, netcert, V0[mode], err_data[mode], progress, client)
     eps = chosen.value
 
-    ctl = _abstract_and_control(model, mode, classes, eps, x_hat0, engine, progress, client)
+    ctl = _abstract_and_control(
+        model, mode, classes, eps, x_hat0, engine, progress, client, store=pstore
+    )
     timings.update(ctl.seconds)
 
     bd = _bound(model, classes, network, nets, V0, err_data, eps, ctl, simulate, progress, client)
     timings.update(bd.seconds)
-    bounds, paper_ref = bd.bounds, bd.paper_reference
 
     guarantee = _guarantee(model, mode, classes, chosen, ctl, bd)
 
-    data: dict[str, Any] = {
-        "model": {
-            "name": model.name,
-            "path": model.path,
-            "description": model.description,
-            "N": model.N,
-            "classes": len(classes),
-            "coupling": model.coupling_kind,
-            "coupling_nnz": int(model.M.nnz),
-            "tau": model.tau,
-            "spec": {
-                "kind": spec.kind,
-                "horizon": T,
-                "eps": spec.eps,
-                "closeness_target": spec.closeness_target,
-                "safe": classes[0].model.safe.to_dict(),
-                "target": None
-                if classes[0].model.target is None
-                else classes[0].model.target.to_dict(),
-                **(
-                    {}
-                    if spec.automaton is None
-                    else {
-                        "automaton": {
-                            "states": spec.automaton.states,
-                            "initial": spec.automaton.initial,
-                            "accepting": spec.automaton.accepting,
-                            "transitions": [
-                                {"from": a, "guard": g_, "to": b_}
-                                for a, g_, b_ in spec.automaton.transitions
-                            ],
-                        }
-                    }
-                ),
-            },
-        },
-        "mode": mode,
-        "classes": [],
-        "network": {m: bounds[m]["network"] for m in bounds},
-        "network_errors": net_errors,
-        "bounds": bounds,
-        "paper_reference": paper_ref,
-        "guarantee": guarantee,
-    }
-    for c in classes:
-        d = dict(c.info)
-        d["certificates"] = {m: c.certificates[m].to_dict() for m in c.certificates}
-        d["certificate_errors"] = c.cert_errors
-        data["classes"].append(d)
-
     sim = None
     curve = None
+    mc = None
     if simulate:
         checked = _check_by_simulation(
             model, mode, classes, eps, x_hat0, ctl, bd, paths, seed, memory_limit, progress, client
         )
-        sim, curve = checked.simulation, checked.curve
+        sim, curve, mc = checked.simulation, checked.curve, checked.monte_carlo
         timings.update(checked.seconds)
-        data["monte_carlo"] = checked.monte_carlo
-        data["bound_curve"] = checked.bound_curve
     timings["total"] = time.perf_counter() - t_all
-    data["timings"] = timings
-    data["provenance"] = provenance(
-        model, None if not simulate else (model.simulation.seed if seed is None else seed)
-    )
     return RunResult(
-        data=_jsonable(data), simulation=sim, bound_curve=curve, controllers=ctl.refined
+        model=_model_summary(model, classes),
+        mode=mode,
+        classes=ctl.classes,
+        network_errors=net_errors,
+        bounds=bd.bounds,
+        paper_reference=bd.paper_reference,
+        guarantee=guarantee,
+        monte_carlo=mc,
+        timings=timings,
+        provenance=provenance(
+            model, None if not simulate else (model.simulation.seed if seed is None else seed)
+        ),
+        simulation=sim,
+        bound_curve=curve,
+        controllers=ctl.refined,
+    )
+
+
+def _model_summary(model: Model, classes: list[_Class]) -> ModelSummary:
+    """results.json's ``model``: what the run read."""
+    spec = model.spec
+    aut = spec.automaton
+    return ModelSummary(
+        name=model.name,
+        path=model.path,
+        description=model.description,
+        N=model.N,
+        classes=len(classes),
+        coupling=model.coupling_kind,
+        coupling_nnz=int(model.M.nnz),
+        tau=model.tau,
+        spec={
+            "kind": spec.kind,
+            "horizon": spec.horizon,
+            "eps": spec.eps,
+            "closeness_target": spec.closeness_target,
+            "safe": classes[0].model.safe.to_dict(),
+            "target": None
+            if classes[0].model.target is None
+            else classes[0].model.target.to_dict(),
+            **(
+                {}
+                if aut is None
+                else {
+                    "automaton": {
+                        "states": aut.states,
+                        "initial": aut.initial,
+                        "accepting": aut.accepting,
+                        "transitions": [
+                            {"from": a, "guard": g_, "to": b_} for a, g_, b_ in aut.transitions
+                        ],
+                    }
+                }
+            ),
+        },
     )
 
 
@@ -1731,82 +1731,68 @@ def provenance(model: Model, seed: int | None) -> dict[str, Any]:
 def _mc_summary(
     sim: SimulationResult,
     eps: float,
-    bounds: dict[str, Any],
+    bounds: dict[str, ModeBounds],
     p_abs: float,
-    p_abs_sub: np.ndarray,
-    classes: list[_Class],
-) -> dict[str, Any]:
+    checks_of_curve: dict[str, Any],
+) -> MonteCarlo:
+    """The Monte Carlo frequencies with their intervals, and whether each bound lies below
+    the upper end of its interval."""
     n = sim.paths
     k_close = sim.close_count_inf(eps)
     k_close2 = sim.close_count(eps)
     k_safe = int(sim.concrete_ok.sum())
-    k_safe_c = int(sim.concrete_ok_continuous.sum())
-    k_abs = int(sim.abstract_ok.sum())
-    k_in = int(sim.in_X.sum())
 
-    def est(k: int) -> dict[str, Any]:
+    def est(k: int) -> Estimate:
         lo, hi = clopper_pearson(k, n, CONFIDENCE)
-        return {"successes": k, "paths": n, "estimate": k / n, "ci95": [lo, hi]}
+        return Estimate(successes=k, paths=n, estimate=k / n, ci95=(lo, hi))
 
     checks = {}
     for m, b in bounds.items():
         checks[m] = {
             "closeness_lower_le_mc_upper": bool(
-                b["closeness_probability_lower"] <= clopper_pearson(k_close, n)[1]
+                b.closeness_probability_lower <= clopper_pearson(k_close, n)[1]
             ),
             "end_to_end_lower_le_mc_upper": bool(
-                b["end_to_end_lower"] <= clopper_pearson(k_safe, n)[1]
+                b.end_to_end_lower <= clopper_pearson(k_safe, n)[1]
             ),
         }
-        for name, e in b.get("methods", {}).items():
+        for name, e in b.methods.items():
             if "closeness_bound" in e:
                 k = k_close if e["norm"] == "inf" else k_close2
                 checks[m][f"{name}_lower_le_mc_upper"] = bool(
                     e["closeness_probability_lower"] <= clopper_pearson(k, n)[1]
                 )
-    return {
-        "paths": n,
-        "seed": sim.seed,
-        "substeps": sim.substeps,
-        "method": sim.method,
-        "closeness": est(k_close),
-        "closeness_norm": "inf",
-        "closeness_2": est(k_close2),
-        "concrete_spec": est(k_safe),
-        "concrete_spec_continuous": est(k_safe_c),
-        "abstract_spec": est(k_abs),
-        "abstract_spec_formal": p_abs,
-        "abstract_left_X_hat": est(int(sim.abstract_sink.sum())),
-        "stayed_in_X": est(k_in),
-        "distance_sup": {
-            "mean": float(sim.sup("2").mean()),
-            "max": float(sim.sup("2").max()),
-            "quantiles": {str(q): float(np.quantile(sim.sup("2"), q)) for q in (0.5, 0.9, 0.99)},
-        },
-        "inputs": sim.nu_stats,
-        "inputs_warning": (
+    sup = sim.sup("2")
+    return MonteCarlo(
+        paths=n,
+        seed=sim.seed,
+        substeps=sim.substeps,
+        method=sim.method,
+        closeness=est(k_close),
+        closeness_norm="inf",
+        closeness_2=est(k_close2),
+        concrete_spec=est(k_safe),
+        concrete_spec_continuous=est(int(sim.concrete_ok_continuous.sum())),
+        abstract_spec=est(int(sim.abstract_ok.sum())),
+        abstract_spec_formal=p_abs,
+        abstract_left_X_hat=est(int(sim.abstract_sink.sum())),
+        stayed_in_X=est(int(sim.in_X.sum())),
+        distance_sup=DistanceSup(
+            mean=float(sup.mean()),
+            max=float(sup.max()),
+            median=float(np.quantile(sup, 0.5)),
+            q90=float(np.quantile(sup, 0.9)),
+            q99=float(np.quantile(sup, 0.99)),
+        ),
+        inputs=sim.nu_stats,
+        inputs_warning=(
             "the paper bounds no input set: these are the concrete inputs ν(t) the interface "
             "Eq_405a needed (large κ̃ means a large gain K)"
         ),
-        "bound_checks": checks,
-        "seconds": sim.seconds,
-    }
-
-
-CURVE_KEYS = (
-    "eps",
-    "sound",
-    "sound_inf",
-    "paper",
-    "paper_reference",
-    "methods",
-    "mc",
-    "mc_lo",
-    "mc_hi",
-    "mc_inf",
-    "mc_inf_lo",
-    "mc_inf_hi",
-)
+        bound_checks=checks,
+        curve_checks=checks_of_curve,
+        seconds=float(sim.seconds),
+    )
 
 
 def _bound_curve(
@@ -1975,7 +1961,17 @@ def run(
         from ctabs.report import prepare_output
 
         # An unwritable or unsafe --out must fail now, not after the whole run.
-        prepare_output(out)
+        out = prepare_output(out)
+        if kw.get("client") is not None and kw.get("store") is None:
+            import os
+
+            from ctabs.policy_store import PolicyStore
+
+            # next to out: on its disk (the system's temporary directory may be in
+            # memory), hidden, and removed by a later run if this process dies
+            kw["store"] = PolicyStore.temporary_in(
+                out.parent, prefix=f".{out.name}.tmp-{os.getpid()}-policies-"
+            )
     result = run_model(model, mode=mode, quiet=quiet, **kw)
     _interrupt.check()  # a Ctrl-C the run could not see: write nothing
     if out is not None:
@@ -1995,7 +1991,7 @@ def check_model(model: Model, *, quiet: bool = True) -> dict[str, Any]:
     )
     # the internal inputs ŵ the MDPs would range over (refusals surface here already)
     w_sets = _internal_inputs(model, classes, model.mode)
-    return _jsonable(
+    return jsonable(
         {
             "model": model.name,
             "N": model.N,
@@ -2016,7 +2012,7 @@ def check_model(model: Model, *, quiet: bool = True) -> dict[str, Any]:
                 }
                 for c in classes
             ],
-            "network": {m: _net_info(nc) for m, nc in nets.items()},
+            "network": {m: network_info(nc) for m, nc in nets.items()},
             "network_errors": net_errors,
             "timings": timings,
         }
