@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from _models import ROOM, parse_text
 from ctabs.distributed import check_plan, mdp_task_bytes, policy_bytes, worker_budget
-from ctabs.pipeline import _classes
+from ctabs.pipeline import _classes, _monte_carlo_sizes
 from ctabs.simulate import PATH_BLOCK, GroupSpec, chunk_sizes, simulate_closed_loop
 from dask.distributed import Client, LocalCluster, get_task_stream
 from test_cli import _ctabs
@@ -334,10 +334,10 @@ def test_a_plan_that_cannot_fit_is_refused_before_it_starts(client, hetero):
     assert not any(str(k).startswith("ctabs-") for k in client.who_has())
 
 
-def test_a_monte_carlo_that_cannot_hold_the_policies_is_refused(client):
+def test_the_monte_carlo_maps_one_policy_row_and_is_refused_naming_the_estimate(client):
     # 20 classes of 8000 cells (3 inputs, no abstraction noise) over 200 steps: the
-    # policies (1 byte per state-step; every Monte Carlo task holds all of them) outgrow
-    # any single class's MDP task and a chunk of paths
+    # policies (1 byte per state-step) outgrow any single class's MDP task; they stay in
+    # the store, and a Monte Carlo task maps one class's row of one step at a time
     model = parse_text(
         _hetero_text(counts=8000),
         "long.toml",
@@ -345,13 +345,25 @@ def test_a_monte_carlo_that_cannot_hold_the_policies_is_refused(client):
     )
     assert model.subsystems[0].abstraction.inputs.shape[0] == 3
     policies = N_CLASSES * 200 * (8000 + 1)
-    plan = check_plan(client, model)
+    row = 8000 + 1
+    # a budget of all the policies: refused while every task held them, fits now
+    plan = check_plan(client, model, memory_limit=policies)
     assert plan["policies"] == policy_bytes(_classes(model), 200) == policies
-    assert plan["mdp_task"] < policies
-    with pytest.raises(ctabs.MemoryLimitError, match=r"^client: the Monte Carlo's plan") as ei:
-        ctabs.run_model(model, client=client, memory_limit=policies)
-    assert (ei.value.estimate_bytes, ei.value.limit_bytes) == (policies, policies)
-    assert f"({policies} bytes)" in str(ei.value)
+    assert plan["policy_mapped"] == row and plan["mdp_task"] < policies
+    sizes = _monte_carlo_sizes(model)
+    assert plan["monte_carlo_chunk"] == chunk_sizes(policies - row, **sizes)[1]
+    # 10^5 paths on a budget that holds the MDP tasks: refused naming the chunk's
+    # estimate beside the row, which is the threshold (that many bytes fit, one fewer not)
+    mdp = plan["mdp_task"]
+    with pytest.raises(ctabs.MemoryLimitError, match=r"^paths/substeps: ") as ei:
+        check_plan(client, model, paths=100_000, memory_limit=mdp)
+    est = ei.value.estimate_bytes
+    assert ei.value.limit_bytes == mdp - row and f"({est} bytes)" in str(ei.value)
+    got = check_plan(client, model, paths=100_000, memory_limit=row + est)
+    assert got["monte_carlo_chunk"] == est
+    with pytest.raises(ctabs.MemoryLimitError, match=r"^paths/substeps: ") as ei:
+        check_plan(client, model, paths=100_000, memory_limit=row + est - 1)
+    assert ei.value.limit_bytes == est - 1
     assert not any(str(k).startswith("ctabs-") for k in client.who_has())
     # without the Monte Carlo the same budget holds every MDP task
     assert check_plan(client, model, simulate=False, memory_limit=policies)["policies"] == policies
@@ -470,3 +482,97 @@ def test_ctrl_c_cancels_the_run_and_exits_130(tmp_path):
     assert p.returncode == 130, rest
     assert "ctabs: interrupted" in rest
     assert not (tmp_path / "o").exists()
+
+
+def _policy_files(root: Path) -> list[Path]:
+    return sorted(p for p in root.rglob("*") if p.is_file() and p.name != ".ctabs-store-token")
+
+
+def test_a_policy_store_gives_the_numbers_and_controllers_on_two_workers(
+    client, hetero, tmp_path
+):
+    model, ref = hetero
+    res = ctabs.run_model(model, client=client, store=tmp_path / "store")
+    assert _numbers(res.to_dict()) == _numbers(ref.to_dict())
+    _same_simulation(res.simulation, ref.simulation)
+    # one .npy per class, written by the workers, and nothing half-written beside them
+    (run,) = (tmp_path / "store").iterdir()
+    files = _policy_files(run)
+    assert [p.name for p in files] == sorted(f"class{c}.npy" for c in range(N_CLASSES))
+    for a, b in zip(res.controllers, ref.controllers, strict=True):
+        pol = a.abstract.policy
+        # the client maps the file read-only; it holds no copy
+        assert isinstance(pol, np.memmap) and not pol.flags.writeable
+        assert Path(pol.filename).parent == run
+        np.testing.assert_array_equal(pol, b.abstract.policy)
+    # saved controllers load back equal to the in-memory ones of the in-process run
+    from ctabs.report import write_controllers
+
+    write_controllers(res, tmp_path / "controllers")
+    for a, b in zip(ctabs.load_controllers(tmp_path / "controllers"), ref.controllers, strict=True):
+        np.testing.assert_array_equal(a.abstract.policy, b.abstract.policy)
+        np.testing.assert_array_equal(a.interface.K, b.interface.K)
+
+
+def test_a_temporary_store_is_removed_with_the_run_controllers(client, tmp_path, monkeypatch):
+    import gc
+
+    monkeypatch.setattr("tempfile.tempdir", str(tmp_path))
+    model = parse_text(_hetero_text(n=3, paths=100), "small.toml")
+    ref = ctabs.run_model(model, simulate=False)
+    res = ctabs.run_model(model, simulate=False, client=client)
+    (tmp,) = tmp_path.glob("ctabs-policies-*")
+    assert len(_policy_files(tmp)) == 3
+    assert _numbers(res.to_dict()) == _numbers(ref.to_dict())
+    del res
+    gc.collect()
+    assert not tmp.exists()
+
+
+def test_a_store_a_worker_cannot_see_is_refused_naming_store(client, hetero, tmp_path):
+    model, _ = hetero
+    # the workers read the token file through ctabs.policy_store._read_token: make it
+    # find nothing there, as on a machine where the path is not shared
+    client.run(
+        exec,
+        "import ctabs.policy_store as s\ns._saved = s._read_token\ns._read_token = lambda p: None",
+    )
+    try:
+        with pytest.raises(ctabs.InvalidArgumentError, match=r"^store: the worker tcp://") as ei:
+            ctabs.run_model(model, client=client, store=tmp_path / "s")
+    finally:
+        client.run(exec, "import ctabs.policy_store as s\ns._read_token = s._saved")
+    assert ei.value.argument == "store"
+    assert "cannot see the policy store" in str(ei.value) and str(tmp_path / "s") in str(ei.value)
+    # refused before the first task
+    assert not any(str(k).startswith("ctabs-") for k in client.who_has())
+
+
+def test_the_monte_carlo_plan_carries_references_not_policies(client, tmp_path):
+    import pickle
+
+    import ctabs.distributed as dist
+
+    # 3 classes of 8000 cells over 200 steps: 4.8 MB of policies
+    model = parse_text(
+        _hetero_text(n=3, paths=300, counts=8000),
+        "long.toml",
+        **{"horizon = 5": "horizon = 200", "noise_std = [0.02]\n": "", "[0.1]": "[0.0002]"},
+    )
+    policies = 3 * 200 * (8000 + 1)
+    seen: list[int] = []
+    monte_carlo = dist.monte_carlo
+
+    def sized(client_, plan, bar):
+        seen.append(len(pickle.dumps(plan)))
+        return monte_carlo(client_, plan, bar)
+
+    dist.monte_carlo = sized
+    try:
+        res = ctabs.run_model(model, client=client, store=tmp_path / "s")
+    finally:
+        dist.monte_carlo = monte_carlo
+    assert sum(c.abstract.policy.nbytes for c in res.controllers) == policies
+    # what travels to every Monte Carlo task: the plan with three references
+    (size,) = seen
+    assert size < policies / 100

@@ -3,7 +3,8 @@
 ``ctabs run FILE [--out DIR] [--mode sound|paper] [--paths N] [--quiet]``
     the whole pipeline; writes results.json, report.md and figures into DIR. With
     ``--workers N`` its tasks run on a local Dask cluster of N worker processes, with
-    ``--scheduler ADDRESS`` on an existing one (docs/distributed.md).
+    ``--scheduler ADDRESS`` on an existing one (docs/distributed.md); ``--store DIR``
+    keeps the per-class policies in DIR (a path every worker sees).
 ``ctabs check FILE``
     validate the model file and print the certificate summary (no MDPs).
 ``ctabs export FILE DIR [--format prism|storm|drn]``
@@ -167,6 +168,14 @@ def _parser() -> argparse.ArgumentParser:
         metavar="ADDRESS",
         help="run the tasks on the Dask cluster whose scheduler is at ADDRESS "
         "(e.g. tcp://scheduler-host:8786)",
+    )
+    r.add_argument(
+        "--store",
+        default=None,
+        metavar="DIR",
+        help="write the per-class policies to a new run-<id>/ directory in DIR, kept "
+        "after the run (with --scheduler: a path every worker sees); default with "
+        "--workers/--scheduler a temporary directory next to --out",
     )
     c = sub.add_parser(
         "check",
@@ -347,6 +356,7 @@ def _main(args: argparse.Namespace) -> int:
                         paths=args.paths,
                         seed=args.seed,
                         client=client,
+                        store=args.store,
                     )
             finally:
                 if client is not None:

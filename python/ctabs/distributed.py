@@ -11,13 +11,14 @@ chunks of paths, the closeness queries (each method's bound at ε, the inverse q
 pure function of its arguments under a key fixed by the run, submitted with
 ``retries=2``: a task whose worker dies is run again elsewhere and gives the same result.
 
-What comes back to the client is only what the run needs: per class the policy (T ×
-n_states in the smallest unsigned int that holds the input indices, 1 byte for up to 256
-inputs) and a few numbers; the MDP kernels and value arrays stay on the workers and are
-dropped with their task. The policies go back out to every worker in the Monte Carlo's
-plan, so :func:`check_plan` counts them in each Monte Carlo task. Per Monte Carlo chunk:
-two float64 and five flags per path, the distance traces of the first paths, the recorded
-paths and input samples.
+What comes back to the client is only what the run needs: per class a reference to its
+policy, which the task wrote to the run's policy store (:mod:`ctabs.policy_store`, a
+directory every worker and the client see; :func:`check_store` checks that before the
+first task), and a few numbers; the MDP kernels and value arrays stay on the workers and
+are dropped with their task. The Monte Carlo's plan carries the references, and a chunk
+maps one class's policy row of one step at a time (:func:`policy_row_bytes`). Per Monte
+Carlo chunk: two float64 and five flags per path, the distance traces of the first paths,
+the recorded paths and input samples.
 """
 
 from __future__ import annotations
@@ -36,12 +37,14 @@ __all__ = [
     "automaton_states",
     "check_mdp_memory",
     "check_plan",
+    "check_store",
     "connect",
     "local_cluster",
     "map_tasks",
     "mdp_task_bytes",
     "monte_carlo",
     "policy_bytes",
+    "policy_row_bytes",
     "worker_budget",
 ]
 
@@ -128,7 +131,9 @@ def mdp_task_bytes(
     holds a SciPy copy of the kernel (int64 indices: 16 bytes per nonzero); the value
     iteration keeps ``T + 1`` float64 value rows and ``T`` policy rows, each ``n_q`` times
     for an automaton specification with ``n_q`` states (the product's values and
-    policies). An upper estimate for a dense kernel, not a measurement.
+    policies), and the sparse engine's column layout (16-bit offsets: 2 bytes per
+    nonzero, a u32 base, length and reach per choice, a dead-state flag per state). An
+    upper estimate for a dense kernel, not a measurement.
     """
     counts = [int(c) for c in counts]
     n_cells = math.prod(counts)
@@ -147,7 +152,8 @@ def mdp_task_bytes(
     n_states = n_cells + 1
     policy = 1 if n_inputs <= 1 << 8 else 2 if n_inputs <= 1 << 16 else 4
     vi = (8 * (horizon + 1) * n_states + policy * horizon * n_states) * int(n_q)
-    return kernel + scipy_copy + vi
+    offsets = 2 * nnz + 12 * n_choices + n_states
+    return kernel + scipy_copy + vi + offsets
 
 
 def automaton_states(model: Any) -> int:
@@ -157,21 +163,31 @@ def automaton_states(model: Any) -> int:
     return 1 if aut is None else len(aut.states)
 
 
+def _row_bytes(c: Any, n_q: int) -> int:
+    """Bytes of one step of a class's policy: ``n_states × n_q`` entries in the smallest
+    unsigned int that holds the input indices."""
+    from ctabs.pipeline import _make_grid
+
+    grid = c.grid if c.grid is not None else _make_grid(c.model)
+    n_inputs = int(c.model.abstraction.inputs.shape[0])
+    item = 1 if n_inputs <= 1 << 8 else 2 if n_inputs <= 1 << 16 else 4
+    return item * (int(np.prod(np.asarray(grid.counts))) + 1) * int(n_q)
+
+
 def policy_bytes(classes: Sequence[Any], horizon: int, n_q: int = 1) -> int:
     """Bytes of every class's policy (``T × n_states`` in the smallest unsigned int that
     holds the input indices, times the automaton's states for an automaton
-    specification): what the client gathers and what every Monte Carlo task holds, since
-    its plan carries all the refined controllers."""
-    from ctabs.pipeline import _make_grid
+    specification): what the run's policy store holds on disk. No process holds them
+    all: the client and the Monte Carlo map the files (:func:`policy_row_bytes`)."""
+    return sum(int(horizon) * _row_bytes(c, n_q) for c in classes)
 
-    total = 0
-    for c in classes:
-        grid = c.grid if c.grid is not None else _make_grid(c.model)
-        n_inputs = int(c.model.abstraction.inputs.shape[0])
-        item = 1 if n_inputs <= 1 << 8 else 2 if n_inputs <= 1 << 16 else 4
-        n_states = int(np.prod(np.asarray(grid.counts))) + 1
-        total += item * int(horizon) * n_states * int(n_q)
-    return total
+
+def policy_row_bytes(classes: Sequence[Any], n_q: int = 1) -> int:
+    """The most bytes of policy a Monte Carlo chunk has mapped at once: the largest
+    class's row of one step (``n_states × n_q`` entries). A chunk maps one row at a time,
+    reads the entries of the cells its paths are in and unmaps it; the pages it read stay
+    in the page cache, which the kernel reclaims (they are clean copies of the file)."""
+    return max((_row_bytes(c, n_q) for c in classes), default=0)
 
 
 def _class_estimate(c: Any, horizon: int, n_internal: int, n_q: int = 1) -> int:
@@ -239,15 +255,18 @@ def check_plan(
 ) -> dict[str, int]:
     """The memory per task of a distributed run, checked before anything runs.
 
-    Returns ``{"worker_budget", "mdp_task", "policies", "monte_carlo_chunk"}`` in bytes:
-    a Monte Carlo task holds the policies of every class (:func:`policy_bytes`, in its
-    plan) and its chunk of paths, sized to fit what the policies leave of the budget.
+    Returns ``{"worker_budget", "mdp_task", "policies", "policy_mapped",
+    "monte_carlo_chunk"}`` in bytes: ``policies`` is what the run's policy store holds
+    on disk (:func:`policy_bytes`; no process holds it), a Monte Carlo task maps at most
+    one class's policy row at a time (``policy_mapped``, :func:`policy_row_bytes`) and
+    holds its chunk of paths, sized to fit what that row leaves of the budget.
 
     Raises
     ------
     MemoryLimitError
-        When an MDP task, the policies, or the policies and one Monte Carlo chunk of the
-        smallest size would not fit a worker (the message names the estimate).
+        When an MDP task, or one policy row and one Monte Carlo chunk of the smallest
+        size, would not fit a worker (the message names the estimate; the row is
+        smaller than the MDP task that wrote it).
     """
     from ctabs.pipeline import _classes, _monte_carlo_sizes
     from ctabs.simulate import chunk_sizes
@@ -261,20 +280,42 @@ def check_plan(
         "mdp_task": check_mdp_memory(client, classes, T, None, budget, n_q),
     }
     out["policies"] = policy_bytes(classes, T, n_q)
+    out["policy_mapped"] = policy_row_bytes(classes, n_q)
     out["monte_carlo_chunk"] = 0
     if simulate:
-        if out["policies"] >= budget:
-            raise MemoryLimitError(
-                f"client: the Monte Carlo's plan holds the policies of every class, about "
-                f"{out['policies'] / 2**30:.4g} GiB ({out['policies']} bytes), at or above "
-                f"the {budget / 2**30:.4g} GiB a worker has per task; use workers with "
-                "more memory, a shorter horizon or coarser grids, or simulate=False",
-                out["policies"],
-                budget,
-            )
+        # below the MDP task's estimate, which holds the whole policy: it fits
+        row = out["policy_mapped"]
         sizes = _monte_carlo_sizes(model, paths)
-        out["monte_carlo_chunk"] = chunk_sizes(budget - out["policies"], **sizes)[1]
+        out["monte_carlo_chunk"] = chunk_sizes(budget - row, **sizes)[1]
     return out
+
+
+def check_store(client: Any, store: Any) -> None:
+    """Refuse a policy store that a worker cannot see, before the first task.
+
+    The client writes a token file into ``store`` (a
+    :class:`~ctabs.policy_store.PolicyStore`); every worker must read it back and be
+    able to create a file there.
+
+    Raises
+    ------
+    InvalidArgumentError
+        Naming ``store``, the directory and the first worker that cannot see it.
+    """
+    from ctabs.policy_store import see_store
+
+    token = store.write_token()
+    _workers(client)
+    seen = client.run(see_store, str(store.path), token)
+    for addr in sorted(seen):
+        why = seen[addr]
+        if why is not None:
+            raise InvalidArgumentError(
+                f"store: the worker {addr} cannot see the policy store {store.path}: {why}; "
+                "give a store on a path that every worker and the client see (a shared "
+                "file system), e.g. ctabs run FILE --store DIR",
+                "store",
+            )
 
 
 def _identity(x: Any) -> Any:

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 
 from ctabs.exceptions import InvalidArgumentError
+from ctabs.policy_store import PolicyRef
 
 __all__ = ["AbstractController", "Controller", "Interface", "load_controller", "load_controllers"]
 
@@ -39,8 +40,11 @@ class AbstractController:
         The quantization Π of ``X̂`` (cell centres are the abstract states).
     inputs : ndarray, (n_u, n̂)
         Abstract input shifts ν̂ (the abstract state dimension n̂, ``time-discretized``).
-    policy : ndarray of int, (T, n_cells + 1)
-        Input index per step and state (the sink is the last state).
+    policy : ndarray of int, (T, n_cells + 1), or ctabs.policy_store.PolicyRef
+        Input index per step and state (the sink is the last state). A
+        :class:`~ctabs.policy_store.PolicyRef` (a policy in a store, docs/distributed.md)
+        is mapped read-only; pickling the controller then sends the reference only, and
+        :meth:`abstract_input` reads one step's row at a time from the file.
     noise_std : ndarray, (n,), optional
         Per-axis standard deviation of ``R̃ς`` (diagonal ``R̃``); None for R̃ = 0.
     D_tilde : ndarray, (n, p), optional
@@ -57,6 +61,30 @@ class AbstractController:
     noise_std: np.ndarray | None = None
     D_tilde: np.ndarray | None = None
     R_tilde: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        self._stored: tuple[Any, np.ndarray] | None = None
+        if isinstance(self.policy, PolicyRef):
+            ref = self.policy
+            self.policy = ref.open()
+            self._stored = (ref, self.policy)
+
+    def _ref(self) -> Any:
+        """The store reference of the policy, if it is still the mapped store file."""
+        st = self.__dict__.get("_stored")
+        return st[0] if st is not None and self.policy is st[1] else None
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = dict(self.__dict__)
+        state.pop("_stored", None)
+        ref = self._ref()
+        if ref is not None:
+            state["policy"] = ref  # the reference, not the array
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self.__post_init__()
 
     @property
     def horizon(self) -> int:
@@ -99,16 +127,16 @@ class AbstractController:
         ``q``, the automaton state of each entry of ``index`` (ctabs.automaton).
         """
         if k >= self.horizon:
-            u = np.zeros(index.shape, dtype=np.int64)
-        elif self.policy.ndim == 3:
-            if q is None:
-                raise InvalidArgumentError(
-                    "q: this policy depends on the automaton state; pass q", "q"
-                )
-            u = np.asarray(self.policy[k], dtype=np.int64)[index, q]
-        else:
-            u = np.asarray(self.policy[k], dtype=np.int64)[index]
-        return self.inputs[u]
+            return self.inputs[np.zeros(index.shape, dtype=np.int64)]
+        if self.policy.ndim == 3 and q is None:
+            raise InvalidArgumentError("q: this policy depends on the automaton state; pass q", "q")
+        ref = self._ref()
+        # a stored policy: map step k's row alone, so that only the pages of the visited
+        # cells are read and none stays mapped after the step
+        row = ref.row(k) if ref is not None else np.asarray(self.policy)[k]
+        u = row[index] if self.policy.ndim == 2 else row[index, q]
+        del row
+        return self.inputs[np.asarray(u, dtype=np.int64)]
 
 
 @dataclass
