@@ -307,7 +307,9 @@ def test_many_chunks_give_the_numbers_of_one_chunk(hetero):
 
 
 def test_the_mdp_estimate_bounds_the_kernel_it_builds():
-    # the estimate must not undercount what build_mdp stores (12 bytes per nonzero)
+    # the estimate must not undercount what build_mdp stores (12 bytes per nonzero), the
+    # value and policy rows, and the sparse engine's 16-bit column offsets (2 bytes per
+    # nonzero, a u32 base, length and reach per choice: rust/src/vi.rs, encode_offsets)
     for counts, sigma, cutoff in (([21], [0.02], 1e-12), ([40, 30], [0.05, 0.0], 1e-9)):
         lower, upper = [0.0] * len(counts), [1.0] * len(counts)
         g = ctabs.Grid(lower, upper, counts=counts)
@@ -315,7 +317,8 @@ def test_the_mdp_estimate_bounds_the_kernel_it_builds():
         inputs = np.array([[k * w[0]] + [0.0] * (len(counts) - 1) for k in (-2, 0, 2)])
         mdp = ctabs.build_mdp(g, inputs, noise_std=sigma, cutoff=cutoff)
         est = mdp_task_bytes(counts, w.tolist(), len(inputs), 1, sigma, cutoff, 10)
-        assert est >= 12 * mdp.nnz + 8 * mdp.n_choices + (8 * 11 + 10) * mdp.n_states
+        stored = 12 * mdp.nnz + 8 * mdp.n_choices + (8 * 11 + 10) * mdp.n_states
+        assert est >= stored + 2 * mdp.nnz + 12 * mdp.n_choices
 
 
 def test_a_plan_that_cannot_fit_is_refused_before_it_starts(client, hetero):

@@ -288,16 +288,17 @@ def test_keep_initial_gives_step_zero_and_the_whole_policy(engine):
 def test_memory_estimate_uses_the_policy_dtype(monkeypatch):
     import ctabs.synthesis
 
-    # One state, horizon 1000, keep="initial": two value rows (16 B) + 1000 policy entries.
+    # One state, horizon 1000, keep="initial": three value rows (24 B, the most either
+    # engine holds) + 1000 policy entries.
     monkeypatch.setattr(ctabs.synthesis, "default_memory_limit", lambda: 2000)
     one = ctabs.FiniteMDP.from_csr([0, 1], [0], [1.0], [0, 1])
-    r = ctabs.safety(one, [True], 1000, keep="initial")  # uint8: 1016 B
-    assert r.policy.dtype == np.uint8 and r.policy.nbytes + 16 <= 2000
+    r = ctabs.safety(one, [True], 1000, keep="initial")  # uint8: 1024 B
+    assert r.policy.dtype == np.uint8 and r.policy.nbytes + 24 <= 2000
     n_in = 300
     wide = ctabs.FiniteMDP.from_csr(
         np.arange(n_in + 1), np.zeros(n_in, np.int64), np.ones(n_in), [0, n_in]
     )
     assert ctabs.safety(wide, [True], 2, keep="initial").policy.dtype == np.uint16
     with pytest.raises(ctabs.MemoryLimitError) as e:
-        ctabs.safety(wide, [True], 1000, keep="initial")  # uint16: 2016 B
-    assert e.value.estimate_bytes == 2016
+        ctabs.safety(wide, [True], 1000, keep="initial")  # uint16: 2024 B
+    assert e.value.estimate_bytes == 2024

@@ -242,8 +242,9 @@ def _solve(
     eng = _resolve_engine(mdp, engine)
     # The kept values (float64) plus the policy, stored in the smallest of uint8/16/32
     # that holds every input index (as both engines do); with keep="initial" the engines
-    # hold two value rows.
-    rows = h + 1 if kept == "all" else 2
+    # hold three value rows (the structured engine's output and two scratch rows; the
+    # sparse engine's pipelined schedules the same, its per-step sweeps two).
+    rows = h + 1 if kept == "all" else 3
     need = rows * mdp.n_states * 8 + h * mdp.n_states * _policy_bytes(mdp)
     limit = default_memory_limit()
     if need > limit:
@@ -319,8 +320,8 @@ def safety(
     keep : {"all", "initial"}
         ``"all"``: ``values`` of every step, shape ``(horizon + 1, n_states)``.
         ``"initial"``: only step 0, shape ``(1, n_states)`` — the same numbers as row 0
-        of ``"all"`` — holding two value rows instead of ``horizon + 1`` (10^7 states at
-        horizon 50: 0.16 GB instead of 4.1 GB). The policy is complete either way.
+        of ``"all"`` — holding at most three value rows instead of ``horizon + 1`` (10^7
+        states at horizon 50: 0.24 GB instead of 4.1 GB). The policy is complete either way.
         Ignored for ``horizon=None`` (one row).
     precision : float
         ``horizon=None`` only: stop when ``max(upper − lower) <= precision``, in (0, 1).
