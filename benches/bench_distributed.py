@@ -107,6 +107,11 @@ def numbers(d: dict[str, Any]) -> dict[str, Any]:
     return d
 
 
+#: Pickled bytes of a :class:`ctabs.policy_store.PolicyRef` (path, shape, dtype, sizes),
+#: about; a path of 100 characters.
+REF_BYTES = 250
+
+
 def _size(obj: Any) -> int:
     return len(pickle.dumps(obj, protocol=5))
 
@@ -180,8 +185,13 @@ def instrumented_run(model: Any) -> tuple[dict[str, dict[str, Any]], dict[str, A
     pl._solve_class = rec.wrap("mdp", pl._solve_class)
     pl._query = rec.wrap(lambda a: f"closeness query: {a[0]}", pl._query)
     sim.run_chunk = rec.wrap("monte carlo chunk", sim.run_chunk)
+    from ctabs.policy_store import PolicyStore
+
+    store = PolicyStore.temporary_in()
     try:
-        res = ctabs.run_model(model)
+        # with a store, as a distributed run: the MDP tasks return references and the
+        # Monte Carlo's plan carries no policy
+        res = ctabs.run_model(model, store=store)
     finally:
         pl._synthesize, pl._solve_class, pl._query, sim.run_chunk = saved
     table = rec.table()
@@ -236,8 +246,10 @@ def on_paper(
     nonzeros times the horizon, and the nonzeros in the cells (the same σ/η); a Monte
     Carlo path costs in proportion to the network's size (subsystems), at the measured
     cost per path and subsystem. Memory per worker: :func:`ctabs.distributed.mdp_task_bytes`
-    for one MDP task, and the Monte Carlo chunk's estimate (``chunk_sizes``) plus the
-    policies of every class, which each worker holds for the Monte Carlo.
+    for one MDP task, and the Monte Carlo chunk's estimate (``chunk_sizes``) plus one
+    class's policy row of one step, the most a chunk maps at once (the policies are in the
+    run's store, docs/distributed.md). The plan sent to each worker: the measured plan
+    without its policies, per class, plus a reference (:data:`REF_BYTES`) per class.
     """
     from ctabs.distributed import mdp_task_bytes
     from ctabs.simulate import PATH_BLOCK, chunk_sizes
@@ -252,6 +264,7 @@ def on_paper(
     n_states = n * n + 1
     policy_bytes = horizon * n_states  # uint8: 9 inputs
     policies = classes * policy_bytes
+    row = n_states  # one step of one class's policy: what a chunk maps at once
     sizes = dict(
         paths=paths,
         horizon=horizon,
@@ -264,8 +277,8 @@ def on_paper(
         n_record=5,
         record_dim=2,
     )
-    # the chunk alone; the policies come on top (every Monte Carlo task holds the plan)
-    chunk_paths, chunk_bytes = chunk_sizes(worker_memory, 10_000, **sizes)
+    # the chunk in what one mapped policy row leaves of the worker
+    chunk_paths, chunk_bytes = chunk_sizes(worker_memory - row, 10_000, **sizes)
     mc = table["monte carlo chunk"]
     mc_per_path_sub = mc["seconds_total"] / (mc["paths"] * mc["subsystems"])
     cert_s = (
@@ -291,11 +304,17 @@ def on_paper(
         math.ceil(classes / workers) * (cert_s + mdp_s)
         + math.ceil(n_blocks / workers) * mc_per_path_sub * PATH_BLOCK * classes
     )
-    mdp_back = policy_bytes + 200  # the policy and a few numbers
+    mdp_back = REF_BYTES + 200  # the policy's reference and a few numbers
+    # the measured plan less its policies, per class (interfaces, grids, initial states)
+    per_class = (mc["bytes_shared"] - mc["policy_bytes"]) / mc["subsystems"]
+    plan = classes * (per_class + REF_BYTES)
     moved = {
         "mdp_results_to_client": classes * mdp_back,
-        "plan_to_each_worker": policies,
-        "plan_to_all_workers": workers * policies,
+        "policies_to_store": policies,
+        "plan_to_each_worker": plan,
+        "plan_to_all_workers": workers * plan,
+        # a chunk reads a page of each class's row per path and step at most
+        "store_reads_per_chunk_max": min(policies, horizon * chunk_paths[0] * classes * 4096),
         "chunk_results_to_client": paths * (mc["bytes_to_client_per_path"]),
     }
     return {
@@ -310,8 +329,9 @@ def on_paper(
         "memory_mdp_task": mdp_bytes,
         "memory_policies": policies,
         "memory_mc_chunk": chunk_bytes,
-        "memory_mc_worker": chunk_bytes + policies,
-        "mc_fits_worker": chunk_bytes + policies <= worker_memory,
+        "memory_policy_mapped": row,
+        "memory_mc_worker": chunk_bytes + row,
+        "mc_fits_worker": chunk_bytes + row <= worker_memory,
         "memory_mdp_stage_fits_worker": mdp_bytes <= worker_memory,
         "mc_chunk_paths": chunk_paths[0],
         "bytes_moved": moved,
@@ -373,10 +393,15 @@ def markdown(out: dict[str, Any]) -> str:
         f"{p['tasks']['monte_carlo_chunks']} Monte Carlo chunks of {p['mc_chunk_paths']} paths |",
         f"| nonzeros per MDP | {p['nnz_per_mdp']:.3g} |",
         f"| memory: one MDP task (`mdp_task_bytes`) | {_b(p['memory_mdp_task'])} |",
-        f"| memory: all policies (client; every Monte Carlo task) | {_b(p['memory_policies'])} |",
-        f"| memory: one Monte Carlo chunk (`chunk_sizes`) | {_b(p['memory_mc_chunk'])} |",
-        f"| bytes moved: policies to the client | {_b(mv['mdp_results_to_client'])} |",
+        f"| policies (on disk, in the store; no process holds them) | {_b(p['memory_policies'])} |",
+        f"| memory: one Monte Carlo chunk (`chunk_sizes`) + one mapped policy row | "
+        f"{_b(p['memory_mc_chunk'])} + {_b(p['memory_policy_mapped'])} |",
+        f"| bytes moved: MDP results (references) to the client | "
+        f"{_b(mv['mdp_results_to_client'])} |",
+        f"| bytes moved: policies written to the store | {_b(mv['policies_to_store'])} |",
         f"| bytes moved: the plan to every worker | {_b(mv['plan_to_all_workers'])} |",
+        f"| bytes read from the store per chunk (at most) | "
+        f"{_b(mv['store_reads_per_chunk_max'])} |",
         f"| bytes moved: chunk results to the client | {_b(mv['chunk_results_to_client'])} |",
         f"| seconds: certificate pair / MDP task / Monte Carlo chunk | "
         f"{p['seconds_certificate_pair']:.3g} / {p['seconds_mdp']:.3g} / "
@@ -452,6 +477,7 @@ def main(argv: list[str] | None = None) -> int:
     mc["paths"] = facts["paths"]
     mc["subsystems"] = a.classes
     mc["bytes_to_client_per_path"] = mc["bytes_to_client_median"] / facts["chunk_paths"]
+    mc["policy_bytes"] = 0  # the plan was measured with a store: it holds no policy
     cells_measured = facts["n_states_median"] - 1
     paper = on_paper(
         table, cells_measured=cells_measured, nnz_measured=facts["nnz_median"], horizon=a.horizon

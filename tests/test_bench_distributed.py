@@ -41,6 +41,9 @@ def test_the_on_paper_estimate_is_the_arithmetic_of_its_functions():
             "paths": 4000,
             "subsystems": 20,
             "bytes_to_client_per_path": 300.0,
+            # the measured plan: 20 classes of 2000 bytes besides 20 policies of 10^5
+            "bytes_shared": 20 * 2000 + 2_000_000,
+            "policy_bytes": 2_000_000,
         },
     }
     got = bench.on_paper(measured, cells_measured=10_000, nnz_measured=2_000_000, horizon=10)
@@ -50,8 +53,9 @@ def test_the_on_paper_estimate_is_the_arithmetic_of_its_functions():
     )
     policies = 10_000 * 10 * (n * n + 1)
     assert got["memory_policies"] == policies
+    row = n * n + 1  # one step of one class's policy, uint8
     sizes, chunk = chunk_sizes(
-        16 * 2**30,
+        16 * 2**30 - row,
         10_000,
         paths=100_000,
         horizon=10,
@@ -65,8 +69,10 @@ def test_the_on_paper_estimate_is_the_arithmetic_of_its_functions():
         record_dim=2,
     )
     assert sum(sizes) == 100_000
-    assert got["memory_mc_chunk"] == chunk and got["memory_mc_worker"] == chunk + policies
-    assert got["mc_fits_worker"] is False  # 100 GB of policies on a 16 GiB worker
+    # the policies stay in the store: a chunk maps one row of one class at a time
+    assert got["memory_mc_chunk"] == chunk and got["memory_mc_worker"] == chunk + row
+    assert got["memory_policy_mapped"] == row
+    assert got["mc_fits_worker"] is True and chunk + row <= 16 * 2**30
     assert got["tasks"] == {"certificates": 20_000, "mdp": 10_000, "monte_carlo_chunks": len(sizes)}
     # costs scaled by cells (100×) for the MDP, by paths × subsystems for the Monte Carlo
     assert math.isclose(got["seconds_mdp"], 0.5 * 100, rel_tol=1e-12)
@@ -74,7 +80,10 @@ def test_the_on_paper_estimate_is_the_arithmetic_of_its_functions():
     assert math.isclose(got["seconds_mc_chunk"], per * sizes[0] * 10_000, rel_tol=1e-12)
     wall = 100 * 0.05 + 100 * 50.0 + math.ceil(len(sizes) / 100) * per * sizes[0] * 10_000
     assert math.isclose(got["wall_seconds"], wall, rel_tol=1e-12)
-    assert got["bytes_moved"]["plan_to_all_workers"] == 100 * policies
+    # the plan: per class its measured 2000 bytes and a reference, to each of 100 workers
+    plan = 10_000 * (2000 + bench.REF_BYTES)
+    assert math.isclose(got["bytes_moved"]["plan_to_all_workers"], 100 * plan, rel_tol=1e-12)
+    assert got["bytes_moved"]["policies_to_store"] == policies
     blocks = math.ceil(100_000 / 256)  # PATH_BLOCK
     wall = 100 * (0.05 + 50.0) + math.ceil(blocks / 100) * per * 256 * 10_000
     assert math.isclose(got["wall_seconds_block_chunks"], wall, rel_tol=1e-12)

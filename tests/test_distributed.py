@@ -401,7 +401,9 @@ def test_the_plan_counts_one_policy_layer_per_automaton_state(client):
     assert safety_like == four
 
 
-def test_a_killed_worker_is_retried_and_the_numbers_stay(client, hetero):
+@pytest.mark.parametrize("stage", ["certificate", "mdp"])
+def test_a_killed_worker_is_retried_and_the_numbers_stay(client, hetero, stage):
+    # "mdp": the worker dies while the MDP tasks write their policies to the store
     model, ref = hetero
     pids = client.run(os.getpid)  # worker address -> pid
     killed: list[int] = []
@@ -410,7 +412,7 @@ def test_a_killed_worker_is_retried_and_the_numbers_stay(client, hetero):
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and not killed:
             for addr, keys in client.processing().items():
-                if any(str(k).startswith("ctabs-certificate-") for k in keys) and addr in pids:
+                if any(str(k).startswith(f"ctabs-{stage}-") for k in keys) and addr in pids:
                     os.kill(pids[addr], signal.SIGKILL)
                     killed.append(pids[addr])
                     return
@@ -491,9 +493,7 @@ def _policy_files(root: Path) -> list[Path]:
     return sorted(p for p in root.rglob("*") if p.is_file() and p.name != ".ctabs-store-token")
 
 
-def test_a_policy_store_gives_the_numbers_and_controllers_on_two_workers(
-    client, hetero, tmp_path
-):
+def test_a_policy_store_gives_the_numbers_and_controllers_on_two_workers(client, hetero, tmp_path):
     model, ref = hetero
     res = ctabs.run_model(model, client=client, store=tmp_path / "store")
     assert _numbers(res.to_dict()) == _numbers(ref.to_dict())

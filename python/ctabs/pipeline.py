@@ -887,13 +887,14 @@ def _solve_class(
         )
     t_reach = time.perf_counter() - t1
     extra = {} if aut_info is None else {"automaton": aut_info}
+    kept: Any = policy
     if store is not None:
         from ctabs.policy_store import write_policy
 
-        policy = write_policy(store, c.index, policy)
+        kept = write_policy(store, c.index, policy)
     return {
         **extra,
-        "policy": policy,
+        "policy": kept,
         "p_abs": values0[s0s],
         "nu_hat_sup": nu,
         "noisy": "noise_std" in kw or "R_tilde" in kw,
@@ -1148,7 +1149,8 @@ def _abstract_and_control(
     store: Any = None,
 ) -> Control:
     """Each class's finite MDP, its controller (value iteration) and the reachable
-    ``||ν̂||`` (tasks on ``client`` when given; policies in ``store`` when given), and each class's :class:`ClassResult`."""
+    ``||ν̂||`` (tasks on ``client`` when given; policies in ``store`` when given), and
+    each class's :class:`ClassResult`."""
     spec = model.spec
     T = spec.horizon
     # finite MDPs and controllers, one per class

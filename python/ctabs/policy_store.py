@@ -208,4 +208,3 @@ class PolicyStore:
     def __repr__(self) -> str:
         kind = "temporary" if self.temporary else "kept"
         return f"PolicyStore({str(self.path)!r}, {kind})"
-
