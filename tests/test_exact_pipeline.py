@@ -181,11 +181,12 @@ def test_vacuous_quantization_dominated_advice_has_no_kappa_tilde_hint():
     """Half a cell (0.1) above ε = 0.05: no gain can help, so the advice names the
     quantization and ctabs gives no κ̃ hint."""
     model = parse_text(ROOMS3, "coarse", COUNTS="5", NOISE="noise_std = [0.01]", EPS="0.05")
-    d = ctabs.run_model(model, simulate=False).to_dict()
+    res = ctabs.run_model(model, simulate=False)
+    d = res.to_dict()
     b = d["bounds"]["sound"]
     assert b["vacuous"]
     assert b["error_budget"]["bounded_quantization"] >= 0.05
     advice = " ".join(b["advice"])
     assert "quantization" in advice and "does not shrink it" in advice
     assert "kappa_tilde_for_closeness_0.9" not in b
-    assert "κ̃ ≈" not in __import__("ctabs.report").report.render_report(d)
+    assert "κ̃ ≈" not in __import__("ctabs.report").report.render_report(res)

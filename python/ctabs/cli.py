@@ -29,10 +29,13 @@ import sys
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from ctabs.exceptions import CtabsError, InvalidArgumentError, ModelFileError
 from ctabs.modes import MODE_NAMES, mode_of
+
+if TYPE_CHECKING:
+    from ctabs.results import RunResult
 
 __all__ = ["main"]
 
@@ -50,50 +53,48 @@ def _fmt(x: float | None) -> str:
     return f"{x:.4g}" if 1e-3 <= abs(x) < 1e5 or x == 0 else f"{x:.3e}"
 
 
-def _summary(res: dict[str, Any]) -> str:
-    g = res["guarantee"]
-    b = res["bounds"]
+def _summary(res: RunResult) -> str:
+    g = res.guarantee
+    b = res.bounds
     lines = [
-        f"{res['model']['name']}: N = {res['model']['N']}, ε = {_fmt(g['eps'])}, "
-        f"T_d = {g['horizon']}, mode = {g['mode']}",
+        f"{res.model.name}: N = {res.model.N}, ε = {_fmt(g.eps)}, "
+        f"T_d = {g.horizon}, mode = {g.mode}",
         f"  P_abs (abstraction, "
-        f"{'robust labels at ε' if g.get('kind') == 'automaton' else 'ε-deflated spec'}) = "
-        f"{_p(g['p_abs'])}, "
-        f"||ν̂||∞ = {_fmt(g['nu_hat_sup'])}",
+        f"{'robust labels at ε' if g.kind == 'automaton' else 'ε-deflated spec'}) = "
+        f"{_p(g.p_abs)}, "
+        f"||ν̂||∞ = {_fmt(g.nu_hat_sup)}",
     ]
     for m in MODE_NAMES:
         if m in b:
             lines.append(
-                f"  {m:5s}: closeness bound {_p(b[m]['closeness_bound'])} "
-                f"({b[m].get('closeness_method', 'kushner')}), "
-                f"P_abs − P_close = {_p(b[m]['end_to_end_lower'])}"
-                + ("  (vacuous)" if b[m]["vacuous"] else "")
+                f"  {m:5s}: closeness bound {_p(b[m].closeness_bound)} "
+                f"({b[m].closeness_method}), "
+                f"P_abs − P_close = {_p(b[m].end_to_end_lower)}"
+                + ("  (vacuous)" if b[m].vacuous else "")
                 + ("" if mode_of(m).guarantee else "  [not a guarantee]")
             )
     snd = b.get("sound")
-    if snd and snd["vacuous"]:
+    if snd and snd.vacuous:
         extra = ""
-        kt = snd.get("kappa_tilde_for_closeness_0.9")
+        kt = None if snd.budget is None else snd.budget.kappa_tilde_for_closeness_09
         if kt is not None:
             extra = f", or κ̃ ≈ {_fmt(kt)} at this ε"
-        lines.append(
-            f"  sound closeness ≥ 0.9 needs ε ≥ {_fmt(snd['eps_for_closeness_0.9'])}{extra}"
-        )
-    pr = res.get("paper_reference")
+        lines.append(f"  sound closeness ≥ 0.9 needs ε ≥ {_fmt(snd.eps_for_closeness_09)}{extra}")
+    pr = res.paper_reference
     if pr:
         lines.append(
-            f"  paper mode with ||ν̂||∞ = {_fmt(pr['nu_hat_sup'])}: closeness ≥ "
-            f"{_p(pr['closeness_probability_lower'])}"
+            f"  paper mode with ||ν̂||∞ = {_fmt(pr.nu_hat_sup)}: closeness ≥ "
+            f"{_p(pr.closeness_probability_lower)}"
         )
-    mc = res.get("monte_carlo")
+    mc = res.monte_carlo
     if mc:
-        c, s = mc["closeness"], mc["concrete_spec"]
+        c, s = mc.closeness, mc.concrete_spec
         lines.append(
-            f"  Monte Carlo ({mc['paths']} paths): P(close) = {_p(c['estimate'])} "
-            f"[{_p(c['ci95'][0])}, {_p(c['ci95'][1])}], P(spec) = {_p(s['estimate'])} "
-            f"[{_p(s['ci95'][0])}, {_p(s['ci95'][1])}]"
+            f"  Monte Carlo ({mc.paths} paths): P(close) = {_p(c.estimate)} "
+            f"[{_p(c.ci95[0])}, {_p(c.ci95[1])}], P(spec) = {_p(s.estimate)} "
+            f"[{_p(s.ci95[0])}, {_p(s.ci95[1])}]"
         )
-    cc = (mc or {}).get("curve_checks") or {}
+    cc = {} if mc is None else mc.curve_checks
     for m, chk in cc.items():
         if not chk["contradicted"]:
             if m == "sound_inf":
@@ -102,13 +103,13 @@ def _summary(res: dict[str, Any]) -> str:
                     "of the bound-vs-ε curve"
                 )
             continue
-        rng = ", ".join(f"[{_fmt(a)}, {_fmt(b)}]" for a, b in chk["eps_ranges"])
+        rng = ", ".join(f"[{_fmt(lo)}, {_fmt(hi)}]" for lo, hi in chk["eps_ranges"])
         who = {"paper": "paper-mode bound", "paper_reference": "paper bound ([paper] ||ν̂||∞)"}
         lines.append(
             f"  {who.get(m, m)} CONTRADICTED by the Monte Carlo interval at ε ∈ {rng}"
             + ("  (not a guarantee)" if m in who else "  — A BUG, please report")
         )
-    lines.append(f"  ({g['assumptions']})")
+    lines.append(f"  ({g.assumptions})")
     return "\n".join(lines)
 
 
@@ -363,7 +364,7 @@ def _main(args: argparse.Namespace) -> int:
                     client.close()
                 if cluster is not None:
                     cluster.close()
-            print(_summary(res.to_dict()))
+            print(_summary(res))
             figs = "figures" if res.simulation is not None else "no figures (--no-simulation)"
             print(f"  wrote {out}/results.json, {out}/report.md, {out}/controllers/ and {figs}")
         elif args.command == "check":

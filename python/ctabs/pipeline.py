@@ -1112,7 +1112,7 @@ def _class_result(
         nu_hat_sup=sorted({float(nu_sub[i]) for i in c.members}),
         seconds_build=r["seconds_build"],
         seconds_value_iteration=r["seconds_value_iteration"],
-        automaton=r.get("automaton"),
+        automaton=jsonable(r.get("automaton")),
         certificates=dict(c.certificates),
         certificate_errors=dict(c.cert_errors),
     )
@@ -1330,7 +1330,7 @@ def _bound(
             vacuous=bool(p_abs - pc <= 0.0),
             eps_for_closeness_09=ok[best]["eps_for_closeness_0.9"],
             eps_for_nonvacuous_closeness=got[best][1],
-            methods=methods,
+            methods=jsonable(methods),
         )
     budget = None
     if "sound" in nets:
@@ -1338,7 +1338,7 @@ def _bound(
         vacuous = bounds["sound"].vacuous
         if "budget" in sbq:
             advice, gain_helps = _advice(sbq["budget"], eps) if vacuous else ([], False)
-            budget = ErrorBudget(sbq["budget"], advice, gain_helps, sbq.get("kappa_d"))
+            budget = ErrorBudget(jsonable(sbq["budget"]), advice, gain_helps, sbq.get("kappa_d"))
         else:
             budget = ErrorBudget({"error": sbq["budget_error"]}, [], None, sbq.get("kappa_d"))
         budget = replace(budget, kappa_d_error=sbq.get("kappa_d_error"))
@@ -1786,13 +1786,13 @@ def _mc_summary(
             q90=float(np.quantile(sup, 0.9)),
             q99=float(np.quantile(sup, 0.99)),
         ),
-        inputs=sim.nu_stats,
+        inputs=jsonable(sim.nu_stats),
         inputs_warning=(
             "the paper bounds no input set: these are the concrete inputs ν(t) the interface "
             "Eq_405a needed (large κ̃ means a large gain K)"
         ),
         bound_checks=checks,
-        curve_checks=checks_of_curve,
+        curve_checks=jsonable(checks_of_curve),
         seconds=float(sim.seconds),
     )
 

@@ -19,7 +19,8 @@ from typing import Any
 import numpy as np
 
 from ctabs.exceptions import InvalidArgumentError
-from ctabs.modes import mode_of
+from ctabs.modes import MODE_NAMES, mode_of
+from ctabs.results import Estimate, RunResult
 from ctabs.stats import clopper_pearson
 
 log = logging.getLogger("ctabs")
@@ -188,7 +189,7 @@ def write_outputs(result: Any, model: Any, out: str | Path) -> Path:
         with open(tmp / _RESULTS, "w", encoding="utf-8") as fh:
             json.dump(data, fh, indent=2, ensure_ascii=False, allow_nan=False)
             fh.write("\n")
-        (tmp / "report.md").write_text(render_report(data), encoding="utf-8")
+        (tmp / "report.md").write_text(render_report(result, figs), encoding="utf-8")
         old = None
         if out.is_dir():
             old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-{pid}-", dir=out.parent))
@@ -237,21 +238,20 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
     import matplotlib.pyplot as plt
     from matplotlib.patches import Rectangle
 
-    d = result.to_dict()
-    g = d["guarantee"]
-    eps = float(g["eps"])
+    g = result.guarantee
+    eps = float(g.eps)
     out: dict[str, str] = {}
     rep = sim.record_index
     sub = model.subsystems[rep]
     C1 = sub.C1
-    P = _class_of(d, model, rep)
+    P = _class_of(result, model, rep)
     T = sim.horizon
     tau = sim.tau
     unit = getattr(model, "time_unit", None)
     t_label = f"t [{unit}]" if unit else "t (in the unit of τ)"
     tk_label = f"t = kτ [{unit}]" if unit else "t = kτ (in the unit of τ)"
     n_plot = int(getattr(getattr(model, "simulation", None), "plot_paths", 20))
-    target = sub.target if g.get("kind") == "reach_avoid" else None
+    target = sub.target if g.kind == "reach_avoid" else None
 
     # Fig. 2: closed-loop trajectories of a representative subsystem with the safe band
     y = sim.record_xi @ C1.T  # (paths, fine, q1)
@@ -267,7 +267,7 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
         for col in range(ncol):
             ax = axes[j, col]
             lo, hi = sub.safe.lower[j], sub.safe.upper[j]
-            if col == 0 and g.get("kind") == "automaton":
+            if col == 0 and g.kind == "automaton":
                 # no safe set: the automaton's propositions are boxes in the plane of ζ1
                 ax.axhspan(lo, hi, color="tab:gray", alpha=0.08, label="C1 X")
             elif col == 0:
@@ -305,7 +305,7 @@ def write_figures(result: Any, model: Any, directory: Path) -> dict[str, str]:
     out["trajectories"] = FIGURES["trajectories"]
 
     props = getattr(sub, "propositions", None)
-    if g.get("kind") == "automaton" and props and q1 == 2:
+    if g.kind == "automaton" and props and q1 == 2:
         # an automaton on planar outputs: the propositions' boxes and the paths in the plane
         fig, ax = plt.subplots(figsize=(6, 6))
         for c, (name, box) in zip(itertools.cycle(_BOX_COLOURS), props.items(), strict=False):
@@ -451,11 +451,11 @@ def _log_ticks(ax: Any, lo: float, hi: float) -> None:
     )
 
 
-def _class_of(d: dict[str, Any], model: Any, i: int) -> np.ndarray:
+def _class_of(result: RunResult, model: Any, i: int) -> np.ndarray:
     """P of the certificate of subsystem i (in the run's mode)."""
-    for c in d["classes"]:
-        if i in c["member_indices"]:
-            return np.asarray(c["certificates"][d["mode"]]["P"], dtype=float)
+    for c in result.classes:
+        if i in c.member_indices:
+            return np.asarray(c.certificates[result.mode].P, dtype=float)
     return np.eye(model.subsystems[i].n)
 
 
@@ -498,10 +498,10 @@ def _mat(a: Any) -> str:
     return "[" + "; ".join(", ".join(_f(x) for x in row) for row in m) + "]"
 
 
-def _box(b: dict[str, Any]) -> str:
+def _box(lower: Any, upper: Any) -> str:
     """A box as a product of intervals, ``[20.3, 20.7] × [0, 1]``."""
-    lo = np.asarray(b["lower"], dtype=float).ravel()
-    hi = np.asarray(b["upper"], dtype=float).ravel()
+    lo = np.asarray(lower, dtype=float).ravel()
+    hi = np.asarray(upper, dtype=float).ravel()
     return " × ".join(f"[{_f(a)}, {_f(c)}]" for a, c in zip(lo, hi, strict=True))
 
 
@@ -514,9 +514,9 @@ def _vals(v: Any, fmt: Any = None) -> str:
     return f"{fmt(min(xs))} to {fmt(max(xs))} ({len(xs)} values over the members)"
 
 
-def _ci(e: dict[str, Any]) -> str:
-    lo, hi = e["ci95"]
-    return f"{_p(e['estimate'])} (95 % CI [{_p(lo)}, {_p(hi)}], {e['successes']}/{e['paths']})"
+def _ci(e: Estimate) -> str:
+    lo, hi = e.ci95
+    return f"{_p(e.estimate)} (95 % CI [{_p(lo)}, {_p(hi)}], {e.successes}/{e.paths})"
 
 
 _CURVE_NAMES = {
@@ -536,8 +536,8 @@ def _ranges(r: list[list[float]]) -> str:
 
 def _curve_section(add: Any, cc: dict[str, Any], curve: dict[str, Any]) -> None:
     """The bound-vs-ε curve against the Monte Carlo interval, at every ε of the figure."""
-    eps = curve.get("eps") or []
-    span = f" in [{_f(min(eps))}, {_f(max(eps))}]" if eps else ""
+    eps = np.asarray(curve.get("eps", []), dtype=float)
+    span = f" in [{_f(eps.min())}, {_f(eps.max())}]" if eps.size else ""
     add("")
     add("### Bounds along the ε curve (fig_bound_vs_eps.png)")
     add("")
@@ -590,13 +590,13 @@ _METHOD_WORDS = {
 }
 
 
-def _closeness_section(add: Any, d: dict[str, Any]) -> None:
+def _closeness_section(add: Any, r: RunResult) -> None:
     """Every closeness bound at the chosen ε side by side with the Monte Carlo estimate,
     and the exact law's error budget."""
-    g = d["guarantee"]
-    b = d["bounds"]
-    mc = d.get("monte_carlo") or {}
-    add(f"## Closeness at ε = {_f(g['eps'])}, side by side")
+    g = r.guarantee
+    b = r.bounds
+    mc = r.monte_carlo
+    add(f"## Closeness at ε = {_f(g.eps)}, side by side")
     add("")
     add(
         "Each row bounds P(sup_k ||ζ(kτ) − ζ̂(k)|| ≥ ε) over k = 0..T_d in its norm; a 2-norm "
@@ -605,7 +605,7 @@ def _closeness_section(add: Any, d: dict[str, Any]) -> None:
     add("")
     add("| method | norm | bound | P_abs − bound | ε for closeness ≥ 0.9 | status |")
     add("|---|---|---|---|---|---|")
-    for name, e in (b.get("sound") or {}).get("methods", {}).items():
+    for name, e in (b["sound"].methods if "sound" in b else {}).items():
         if "closeness_bound" not in e:
             add(f"| {_METHOD_WORDS.get(name, name)} | {e['norm']} | — | — | — | {e['error']} |")
             continue
@@ -614,30 +614,30 @@ def _closeness_section(add: Any, d: dict[str, Any]) -> None:
             f"{_p(e['end_to_end_lower'])} | {_f(e['eps_for_closeness_0.9'])} | sound |"
         )
     if "paper" in b:
-        e = b["paper"]
+        pb = b["paper"]
         add(
             f"| the paper's bound (Thm_1a with its printed constants) | 2 | "
-            f"{_p(e['closeness_bound'])} | {_p(e['end_to_end_lower'])} | "
-            f"{_f(e['eps_for_closeness_0.9'])} | NOT a guarantee |"
+            f"{_p(pb.closeness_bound)} | {_p(pb.end_to_end_lower)} | "
+            f"{_f(pb.eps_for_closeness_09)} | NOT a guarantee |"
         )
-    pr = d.get("paper_reference")
+    pr = r.paper_reference
     if pr:
         add(
-            f"| the paper's bound with its ||ν̂||∞ = {_f(pr['nu_hat_sup'])} | 2 | "
-            f"{_p(pr['closeness_bound'])} | — | — | NOT a guarantee |"
+            f"| the paper's bound with its ||ν̂||∞ = {_f(pr.nu_hat_sup)} | 2 | "
+            f"{_p(pr.closeness_bound)} | — | — | NOT a guarantee |"
         )
-    for key, norm in (("closeness", "inf"), ("closeness_2", "2")):
-        est = mc.get(key)
-        if est:
-            far = est["paths"] - est["successes"]
-            lo, hi = clopper_pearson(far, est["paths"])
+    if mc is not None:
+        for est, norm in ((mc.closeness, "inf"), (mc.closeness_2, "2")):
+            far = est.paths - est.successes
+            lo, hi = clopper_pearson(far, est.paths)
             add(
-                f"| Monte Carlo of the closed loop ({est['paths']} paths) | {norm} | "
-                f"{_f(far / est['paths'])} [{_f(lo)}, {_f(hi)}] (95 % CI) | — | — | estimate |"
+                f"| Monte Carlo of the closed loop ({est.paths} paths) | {norm} | "
+                f"{_f(far / est.paths)} [{_f(lo)}, {_f(hi)}] (95 % CI) | — | — | estimate |"
             )
     add("")
-    bud = (b.get("sound") or {}).get("error_budget")
-    if bud and "error" not in bud:
+    sb = b["sound"].budget if "sound" in b else None
+    bud = None if sb is None else sb.error_budget
+    if sb is not None and bud and "error" not in bud:
         add("Error budget of the exact law (largest output coordinate, after T_d steps):")
         add("")
         add("| source | size |")
@@ -648,93 +648,95 @@ def _closeness_section(add: Any, d: dict[str, Any]) -> None:
         add(f"| bounded: internal inputs ŵ over Ŵ | {_f(bud['bounded_w_hat'])} |")
         add(f"| bounded: quantization (η/2 per axis) | {_f(bud['bounded_quantization'])} |")
         add(f"| deterministic: drift b and initial error | {_f(bud['deterministic_b_and_e0'])} |")
-        kd = b["sound"].get("kappa_d")
+        kd = sb.kappa_d
         if kd is not None:
             add(f"| κ_d (discrete-time contraction of the sampled error, 2-norm) | {_f(kd)} |")
         add("")
 
 
-def render_report(d: dict[str, Any]) -> str:
-    """report.md from the results dictionary."""
-    m = d["model"]
-    g = d["guarantee"]
-    mode = d["mode"]
+def render_report(r: RunResult, figures: dict[str, str] | None = None) -> str:
+    """report.md from a run's result and the figures written beside it."""
+    m = r.model
+    g = r.guarantee
+    mode = r.mode
     other = mode_of(mode).other.name
-    b = d["bounds"]
+    b = r.bounds
+    sb = b.get("sound")
     L: list[str] = []
     add = L.append
-    add(f"# ctabs report: {m['name']}")
+    add(f"# ctabs report: {m.name}")
     add("")
-    if m.get("description"):
-        add(m["description"])
+    if m.description:
+        add(m.description)
         add("")
     add(
-        f"Network of N = {m['N']} subsystems ({m['classes']} distinct), coupling "
-        f"`{m['coupling']}` (nnz(M) = {m['coupling_nnz']}), sampling time τ = {_f(m['tau'])}, "
-        f"{m['spec']['kind']} over T_d = {m['spec']['horizon']} steps, ε = {_f(g['eps'])} "
-        f"({g['eps_source']}). Guarantee mode: **{mode}**."
+        f"Network of N = {m.N} subsystems ({m.classes} distinct), coupling "
+        f"`{m.coupling}` (nnz(M) = {m.coupling_nnz}), sampling time τ = {_f(m.tau)}, "
+        f"{g.kind} over T_d = {g.horizon} steps, ε = {_f(g.eps)} "
+        f"({g.eps_source}). Guarantee mode: **{mode}**."
     )
     add("")
 
     add("## Guarantee")
     add("")
-    e2e = g["end_to_end_lower"]
+    e2e = g.end_to_end_lower
     spec_words = (
         "stays in its safe set"
-        if g["kind"] == "safety"
+        if g.kind == "safety"
         else "is accepted by its automaton (labels read at the sampling instants)"
-        if g["kind"] == "automaton"
+        if g.kind == "automaton"
         else "reaches its target while staying in its safe set"
     )
     if mode_of(mode).guarantee:
-        if g["vacuous"]:
+        if g.vacuous:
             add(
-                f"**The sound end-to-end guarantee is vacuous at ε = {_f(g['eps'])}**: "
-                f"P_abs = {_p(g['p_abs'])} and the sound closeness bound is "
-                f"{_p(g['closeness_bound'])}, so P_abs − P_close = "
-                f"{_p(g['p_abs'] - g['closeness_bound'])} ≤ 0 and nothing is guaranteed."
+                f"**The sound end-to-end guarantee is vacuous at ε = {_f(g.eps)}**: "
+                f"P_abs = {_p(g.p_abs)} and the sound closeness bound is "
+                f"{_p(g.closeness_bound)}, so P_abs − P_close = "
+                f"{_p(g.p_abs - g.closeness_bound)} ≤ 0 and nothing is guaranteed."
             )
-            e90 = b["sound"].get("eps_for_closeness_0.9")
-            e_any = b["sound"].get("eps_for_nonvacuous_closeness")
+            e90 = None if sb is None else sb.eps_for_closeness_09
+            e_any = None if sb is None else sb.eps_for_nonvacuous_closeness
             add("")
             add(
                 f"The smallest ε with a non-trivial sound closeness bound (< 1) is "
                 f"{_f(e_any)}; P(every output coordinate within ε at every kτ) ≥ 0.9 needs "
-                f"ε ≥ {_f(e90)} (with the synthesized ||ν̂||∞ = {_f(g['nu_hat_sup'])})."
+                f"ε ≥ {_f(e90)} (with the synthesized ||ν̂||∞ = {_f(g.nu_hat_sup)})."
             )
-            for a in b["sound"].get("advice") or []:
+            budget = None if sb is None else sb.budget
+            for a in [] if budget is None else budget.advice:
                 add(f"- What dominates: {a}.")
-            kt = b["sound"].get("kappa_tilde_for_closeness_0.9")
+            kt = None if budget is None else budget.kappa_tilde_for_closeness_09
             if kt is not None:
                 add(
-                    f"- At ε = {_f(g['eps'])} a sound closeness probability ≥ 0.9 needs "
+                    f"- At ε = {_f(g.eps)} a sound closeness probability ≥ 0.9 needs "
                     f"κ̃ ≈ {_f(kt)} (inverse query, checked; the gain K grows with κ̃)."
                 )
         else:
             add(
                 f"With probability at least **{_p(e2e)}** every subsystem of the concrete "
-                f"network {spec_words} at every sampling instant kτ, k = 0..{g['horizon']}."
+                f"network {spec_words} at every sampling instant kτ, k = 0..{g.horizon}."
             )
     else:
         add(f"Paper-mode number (NOT a guarantee, docs/soundness.md): P_abs − P_close = {_p(e2e)}.")
     add("")
-    what = "robust labels at ε" if g["kind"] == "automaton" else "ε-deflated spec"
-    add(f"- P_abs (abstraction, {what}) = {_p(g['p_abs'])}: {g['p_abs_rule']}.")
-    if g.get("automaton_rule"):
-        add(f"- Automaton: {g['automaton_rule']}.")
-    meth = g.get("closeness_method", "kushner")
+    what = "robust labels at ε" if g.kind == "automaton" else "ε-deflated spec"
+    add(f"- P_abs (abstraction, {what}) = {_p(g.p_abs)}: {g.p_abs_rule}.")
+    if g.automaton_rule:
+        add(f"- Automaton: {g.automaton_rule}.")
+    meth = g.closeness_method
     add(
-        f"- P_close = P(sup_k ||ζ(kτ) − ζ̂(k)||∞ ≥ ε) ≤ {_p(g['closeness_bound'])} "
+        f"- P_close = P(sup_k ||ζ(kτ) − ζ̂(k)||∞ ≥ ε) ≤ {_p(g.closeness_bound)} "
         f"({_METHOD_WORDS.get(meth, meth)}, {mode} constants, "
-        f"||ν̂||∞ = {_f(g['nu_hat_sup'])})."
+        f"||ν̂||∞ = {_f(g.nu_hat_sup)})."
     )
-    add(f"- ||ν̂||∞ = {g['nu_hat_sup_rule']}.")
-    add(f"- Assumptions: {g['assumptions']}.")
+    add(f"- ||ν̂||∞ = {g.nu_hat_sup_rule}.")
+    add(f"- Assumptions: {g.assumptions}.")
     add("")
-    _closeness_section(add, d)
+    _closeness_section(add, r)
     add("## Sound and paper numbers side by side")
     add("")
-    modes = [x for x in ("sound", "paper") if x in b]
+    modes = [x for x in MODE_NAMES if x in b]
     add("| quantity | " + " | ".join(modes) + " |")
     add("|---|" + "---|" * len(modes))
 
@@ -747,49 +749,47 @@ def render_report(d: dict[str, Any]) -> str:
                 vals.append("—")
         add(f"| {name} | " + " | ".join(vals) + " |")
 
-    c0 = d["classes"][0]["certificates"]
-    row("κ̃ (Con_1)", lambda x: c0[x]["kappa_tilde"])
-    row("κ̂ = κ̃ − j/π", lambda x: c0[x]["kappa_hat"])
-    row("κ_i", lambda x: c0[x]["kappa"])
-    row("ψ_i", lambda x: c0[x]["psi"])
-    row("ρ_ext,i gain L", lambda x: c0[x]["rho_gain"])
-    row("α_i gain c", lambda x: c0[x]["alpha_gain"])
-    row("Q", lambda x: np.asarray(c0[x]["Q"]).ravel()[0])
-    row("H", lambda x: np.asarray(c0[x]["H"]).ravel()[0] if np.size(c0[x]["H"]) else None)
-    row("network κ", lambda x: b[x]["network"]["kappa"])
-    row("network ψ", lambda x: b[x]["network"]["psi"])
-    row("network ρ_ext gain", lambda x: b[x]["network"]["rho_gain"])
-    row("network α gain", lambda x: b[x]["network"]["alpha_gain"])
-    row("Con_1a margin (≤ 0)", lambda x: b[x]["network"]["margin"])
-    row("V0", lambda x: b[x]["V0"])
-    row("ψ̂ = ρ_ext(||ν̂||∞) + ψ", lambda x: b[x]["psi_hat"])
-    row(f"closeness bound at ε = {_f(g['eps'])}", lambda x: b[x]["closeness_bound"], _p)
-    row("P_abs − P_close", lambda x: b[x]["end_to_end_lower"], _p)
-    row("ε for closeness ≥ 0.9", lambda x: b[x]["eps_for_closeness_0.9"])
-    cc = (d.get("monte_carlo") or {}).get("curve_checks") or {}
+    c0 = r.classes[0].certificates
+    row("κ̃ (Con_1)", lambda x: c0[x].kappa_tilde)
+    row("κ̂ = κ̃ − j/π", lambda x: c0[x].kappa_hat)
+    row("κ_i", lambda x: c0[x].kappa)
+    row("ψ_i", lambda x: c0[x].psi)
+    row("ρ_ext,i gain L", lambda x: c0[x].rho_gain)
+    row("α_i gain c", lambda x: c0[x].alpha_gain)
+    row("Q", lambda x: np.asarray(c0[x].Q).ravel()[0])
+    row("H", lambda x: np.asarray(c0[x].H).ravel()[0] if np.size(c0[x].H) else None)
+    row("network κ", lambda x: b[x].network.kappa)
+    row("network ψ", lambda x: b[x].network.psi)
+    row("network ρ_ext gain", lambda x: b[x].network.rho_gain)
+    row("network α gain", lambda x: b[x].network.alpha_gain)
+    row("Con_1a margin (≤ 0)", lambda x: b[x].network.margin)
+    row("V0", lambda x: b[x].V0)
+    row("ψ̂ = ρ_ext(||ν̂||∞) + ψ", lambda x: b[x].psi_hat)
+    row(f"closeness bound at ε = {_f(g.eps)}", lambda x: b[x].closeness_bound, _p)
+    row("P_abs − P_close", lambda x: b[x].end_to_end_lower, _p)
+    row("ε for closeness ≥ 0.9", lambda x: b[x].eps_for_closeness_09)
+    cc = {} if r.monte_carlo is None else r.monte_carlo.curve_checks
     if cc:
-        row(
-            "closeness bound contradicted by Monte Carlo at ε ∈",
-            lambda x: (
-                _ranges(cc[_STATED.get(x, x)]["eps_ranges"])
-                if cc[_STATED.get(x, x)]["contradicted"]
-                else "never"
-            ),
-        )
+
+        def contradicted(x: str) -> str:
+            chk = cc[_STATED.get(x, x)]
+            return _ranges(chk["eps_ranges"]) if chk["contradicted"] else "never"
+
+        row("closeness bound contradicted by Monte Carlo at ε ∈", contradicted)
     add("")
-    pr = d.get("paper_reference")
+    pr = r.paper_reference
     if pr:
         add(
-            f"Paper reproduction: with the ||ν̂||∞ = {_f(pr['nu_hat_sup'])} of the model's "
-            f"`[paper]` table, the paper-mode constants give ψ̂ = {_f(pr['psi_hat'])} and "
-            f"P(||ζ(kτ) − ζ̂(k)|| ≤ ε ∀k ≤ T_d) ≥ **{_p(pr['closeness_probability_lower'])}** "
-            f"(the paper prints 0.91). {pr['note']}."
+            f"Paper reproduction: with the ||ν̂||∞ = {_f(pr.nu_hat_sup)} of the model's "
+            f"`[paper]` table, the paper-mode constants give ψ̂ = {_f(pr.psi_hat)} and "
+            f"P(||ζ(kτ) − ζ̂(k)|| ≤ ε ∀k ≤ T_d) ≥ **{_p(pr.closeness_probability_lower)}** "
+            f"(the paper prints 0.91). {pr.note}."
         )
         add("")
-    for x, err in d.get("network_errors", {}).items():
+    for x, err in r.network_errors.items():
         add(f"- {x} mode composition failed: {err}")
-    for i, c in enumerate(d["classes"]):
-        for x, err in c.get("certificate_errors", {}).items():
+    for i, c in enumerate(r.classes):
+        for x, err in c.certificate_errors.items():
             add(f"- class {i}: {x} mode certificate failed: {err}")
     add(
         f"Paper mode uses the paper's printed formulas (Gronwall factor τe^(−κ̃τ), κ̃ in "
@@ -800,99 +800,100 @@ def render_report(d: dict[str, Any]) -> str:
 
     add("## Abstractions and controllers")
     add("")
-    for i, c in enumerate(d["classes"]):
-        gr = c["grid"]
-        mdp = c["mdp"]
+    for i, c in enumerate(r.classes):
+        gr = c.grid
+        mdp = c.mdp
+        ro = c.reduced_order
+        w = c.w_hat
         add(
-            f"- class {i} ({c['members']} subsystem(s)): grid of "
-            f"{' × '.join(str(int(k)) for k in gr['counts'])} cells on X̂ = "
-            f"{_box({'lower': gr['lower'], 'upper': gr['upper']})}, cell widths "
-            f"{_vec(gr['widths'])}; "
-            f"δ used = {_f(c['delta'])} ({c['delta_reason']}); {c['n_inputs']} abstract "
-            f"inputs (max norm {_f(c['input_max_norm'])}); R̃ noise std "
-            f"{_vec(c['noise_std']) if c['noise_std'] is not None else 0}; MDP "
-            f"{mdp['n_states']} "
-            f"states, {mdp['n_choices']} choices, {mdp['nnz']} nonzeros, largest dropped "
-            f"mass {_f(mdp['dropped_mass'])}; deflated safe box "
-            f"{_box(c['safe_abstract'])}{' (EMPTY)' if c['safe_abstract_empty'] else ''} "
-            f"({c['n_safe_states']} safe cells); engine {c['engine']}; P_abs,i = "
-            f"{_vals(c['p_abs'], _p)}; max ||ν̂_i|| over reachable states = "
-            f"{_vals(c['nu_hat_sup'])}; build {_f(c['seconds_build'])} s, "
-            f"value iteration {_f(c['seconds_value_iteration'])} s."
+            f"- class {i} ({c.members} subsystem(s)): grid of "
+            f"{' × '.join(str(int(k)) for k in gr.counts)} cells on X̂ = "
+            f"{_box(gr.lower, gr.upper)}, cell widths "
+            f"{_vec(gr.widths)}; "
+            f"δ used = {_f(c.delta)} ({c.delta_reason}); {c.n_inputs} abstract "
+            f"inputs (max norm {_f(c.input_max_norm)}); R̃ noise std "
+            f"{_vec(c.noise_std) if c.noise_std is not None else 0}; MDP "
+            f"{mdp.n_states} "
+            f"states, {mdp.n_choices} choices, {mdp.nnz} nonzeros, largest dropped "
+            f"mass {_f(mdp.dropped_mass)}; deflated safe box "
+            f"{_box(c.safe_abstract.lower, c.safe_abstract.upper)}"
+            f"{' (EMPTY)' if c.safe_abstract_empty else ''} "
+            f"({c.n_safe_states} safe cells); engine {c.engine}; P_abs,i = "
+            f"{_vals(c.p_abs, _p)}; max ||ν̂_i|| over reachable states = "
+            f"{_vals(c.nu_hat_sup)}; build {_f(c.seconds_build)} s, "
+            f"value iteration {_f(c.seconds_value_iteration)} s."
             + (
-                f" Reduced-order abstraction ({ro['P_source']} P, "
-                f"{ro['n']} × {ro['n_hat']}): the abstract state ξ̂ ∈ R^{ro['n_hat']} holds "
-                f"{', '.join(ro['abstract_coordinates'])}; abstracted away: "
-                f"{', '.join(ro['abstracted_away'])} (carried by the error ξ − Pξ̂, which the "
+                f" Reduced-order abstraction ({ro.P_source} P, "
+                f"{ro.n} × {ro.n_hat}): the abstract state ξ̂ ∈ R^{ro.n_hat} holds "
+                f"{', '.join(ro.abstract_coordinates)}; abstracted away: "
+                f"{', '.join(ro.abstracted_away)} (carried by the error ξ − Pξ̂, which the "
                 "closeness bound covers)."
-                if (ro := c.get("reduced_order")) and ro["n_hat"] < ro["n"]
+                if ro.n_hat < ro.n
                 else ""
             )
             + (
-                f" Internal inputs: D̃ = {_mat(c['D_tilde'])}; the MDP's adversarial ŵ "
+                f" Internal inputs: D̃ = {_mat(c.D_tilde)}; the MDP's adversarial ŵ "
                 "ranges over "
-                f"{c['w_hat']['n_points']} points covering all {c['w_hat']['n_reachable']} "
-                f"values ŵ can take (from {_f(c['w_hat']['min'][0])} to "
-                f"{_f(c['w_hat']['max'][0])} on axis 0; {c['w_hat']['source']})."
-                if c.get("w_hat")
+                f"{w.n_points} points covering all {w.n_reachable} "
+                f"values ŵ can take (from {_f(w.min[0])} to "
+                f"{_f(w.max[0])} on axis 0; {w.source})."
+                if w is not None
                 else ""
             )
         )
     add("")
 
-    mc = d.get("monte_carlo")
-    if mc:
+    mc = r.monte_carlo
+    if mc is not None:
         add("## Monte Carlo check of the closed loop")
         add("")
         add(
-            f"{mc['paths']} paths (seed {mc['seed']}), exact discretization with "
-            f"{mc['substeps']} sub-steps per period, refined controllers (Eq_405a)."
+            f"{mc.paths} paths (seed {mc.seed}), exact discretization with "
+            f"{mc.substeps} sub-steps per period, refined controllers (Eq_405a)."
         )
         add("")
-        add(f"- P(sup_k ||ζ(kτ) − ζ̂(k)||∞ < ε) ≈ {_ci(mc['closeness'])}")
-        if mc.get("closeness_2"):
-            add(f"- P(sup_k ||ζ(kτ) − ζ̂(k)||₂ < ε) ≈ {_ci(mc['closeness_2'])}")
+        add(f"- P(sup_k ||ζ(kτ) − ζ̂(k)||∞ < ε) ≈ {_ci(mc.closeness)}")
+        add(f"- P(sup_k ||ζ(kτ) − ζ̂(k)||₂ < ε) ≈ {_ci(mc.closeness_2)}")
         for x in modes:
-            add(f"  - formal lower bound ({x}): {_p(b[x]['closeness_probability_lower'])}")
-        add(f"- P(concrete network meets the spec at every kτ) ≈ {_ci(mc['concrete_spec'])}")
+            add(f"  - formal lower bound ({x}): {_p(b[x].closeness_probability_lower)}")
+        add(f"- P(concrete network meets the spec at every kτ) ≈ {_ci(mc.concrete_spec)}")
         for x in modes:
-            add(f"  - formal lower bound ({x}): {_p(b[x]['end_to_end_lower'])}")
-        if g["kind"] == "safety":
+            add(f"  - formal lower bound ({x}): {_p(b[x].end_to_end_lower)}")
+        if g.kind == "safety":
             add(
                 f"- also at every sub-step (between samples, not covered by the guarantee): "
-                f"{_ci(mc['concrete_spec_continuous'])}"
+                f"{_ci(mc.concrete_spec_continuous)}"
             )
         abs_words = (
             "the abstraction's robust labels allowed the concrete automaton run, which accepted"
-            if g["kind"] == "automaton"
+            if g.kind == "automaton"
             else "abstraction meets the deflated spec"
         )
         add(
-            f"- {abs_words}: {_ci(mc['abstract_spec'])}; value "
-            f"iteration says {_p(mc['abstract_spec_formal'])}"
+            f"- {abs_words}: {_ci(mc.abstract_spec)}; value "
+            f"iteration says {_p(mc.abstract_spec_formal)}"
         )
-        add(f"- some abstraction left X̂: {_ci(mc['abstract_left_X_hat'])}")
-        add(f"- every concrete state stayed in X at every kτ: {_ci(mc['stayed_in_X'])}")
-        ds = mc["distance_sup"]
+        add(f"- some abstraction left X̂: {_ci(mc.abstract_left_X_hat)}")
+        add(f"- every concrete state stayed in X at every kτ: {_ci(mc.stayed_in_X)}")
+        ds = mc.distance_sup
         add(
-            f"- sup_k ||ζ − ζ̂||: mean {_f(ds['mean'])}, median {_f(ds['quantiles']['0.5'])}, "
-            f"99 % quantile {_f(ds['quantiles']['0.99'])}, max {_f(ds['max'])}"
+            f"- sup_k ||ζ − ζ̂||: mean {_f(ds.mean)}, median {_f(ds.median)}, "
+            f"99 % quantile {_f(ds.q99)}, max {_f(ds.max)}"
         )
-        for x, chk in mc["bound_checks"].items():
+        for x, chk in mc.bound_checks.items():
             ok = chk["closeness_lower_le_mc_upper"] and chk["end_to_end_lower_le_mc_upper"]
             add(
                 f"- {x} bounds ≤ upper end of the Monte Carlo 95 % interval: "
                 f"{'yes' if ok else '**NO — the bound is contradicted by the simulation**'}"
             )
-        cc = mc.get("curve_checks") or {}
-        if cc:
-            _curve_section(add, cc, d.get("bound_curve") or {})
+        if mc.curve_checks:
+            _curve_section(add, mc.curve_checks, r.bound_curve or {})
         add("")
         add("### Concrete inputs ν(t)")
         add("")
-        add(f"**Warning:** {mc['inputs_warning']}.")
+        add(f"**Warning:** {mc.inputs_warning}.")
         add("")
-        for i, st in enumerate(mc["inputs"]):
+        for i, st in enumerate(mc.inputs):
             pc = st["percentiles"]
             add(
                 f"- class {i}: min {_vec(st['min'])}, max "
@@ -902,7 +903,7 @@ def render_report(d: dict[str, Any]) -> str:
             )
         add("")
 
-    figs = d.get("figures") or {}
+    figs = figures or {}
     if figs:
         add("## Figures")
         add("")
@@ -918,7 +919,7 @@ def render_report(d: dict[str, Any]) -> str:
         for k, f in figs.items():
             add(f"![{cap.get(k, k)}]({f})")
             add("")
-    t = d.get("timings", {})
+    t = r.timings
     if t:
         add("## Timings (seconds)")
         add("")
