@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
 from ctabs import _validation as _v
+from ctabs.modes import MODE_NAMES
 
 Check = Callable[[_v.Fail, Any, str], Any]
 T = TypeVar("T", bound="Table")
@@ -217,7 +218,7 @@ class ModelTable(Table):
 class OptionsTable(Table):
     """``[options]`` (``mu`` is checked against the number of subsystems)."""
 
-    mode: str | None = key(_one_of("sound", "paper"))
+    mode: str | None = key(_one_of(*MODE_NAMES))
     tau: float | None = key(_v.toml_positive, missing="(the sampling time)")
     time_unit: str | None = key(_short_text)
     mu: Any = key()

@@ -27,6 +27,7 @@ from ctabs import _modelschema as _s
 from ctabs import _validation as _v
 from ctabs.boxes import Box
 from ctabs.exceptions import ModelFileError
+from ctabs.modes import MODE_NAMES
 from ctabs.systems import _SubsystemDims
 
 __all__ = [
@@ -339,7 +340,7 @@ def _abstraction(
             W_hat = _box(ctx, a.W_hat, f"{key}.W_hat", p)
             # optional: by default the pipeline enumerates the exact set of values ŵ can
             # take (the neighbours' cell centres through M̂ Ĉ2); given points are checked
-            # to contain that set (ctabs.pipeline.internal_input_values)
+            # to contain that set (ctabs._inputs.internal_input_values)
             if a.given("w_points"):
                 w_points = _v.toml_array(ctx.fail, a.w_points, f"{key}.w_points")
                 if w_points.ndim == 1 and p == 1:
@@ -778,7 +779,7 @@ def parse_model(data: dict[str, Any], path: str = "<model>") -> Model:
     description = mdl.description or ""
 
     opts = _s.OptionsTable.read(ctx.fail, doc.options or {}, "options")
-    mode = opts.mode or "sound"
+    mode = opts.mode or MODE_NAMES[0]  # the sound one
     tau = opts.tau
     assert tau is not None  # required: read() refuses a file without it
     time_unit = opts.time_unit
