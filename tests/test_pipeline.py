@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from pathlib import Path
 
 import ctabs
@@ -10,6 +12,7 @@ import pytest
 import scipy.sparse as sp
 from _models import ROOM, parse_text
 from ctabs.pipeline import reachable_input_sup
+from ctabs.results import jsonable
 from ctabs.stats import clopper_pearson
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -240,3 +243,74 @@ def test_closeness_target_chooses_eps() -> None:
     nu_prior = np.sqrt(3) * np.abs(model.subsystems[0].abstraction.inputs).max()
     assert ctabs.closeness_bound(net, g["eps"], 6, nu_prior) <= 0.2 + 1e-12
     assert ctabs.closeness_bound(net, g["eps"] * 0.999, 6, nu_prior) > 0.2
+
+
+def _same(attr: object, entry: object) -> bool:
+    """A typed attribute equals its results.json entry (a record through its to_dict(),
+    a Box through its ends, a certificate through its to_dict())."""
+    if hasattr(attr, "to_dict"):
+        attr = attr.to_dict()
+    return bool(json.dumps(jsonable(attr)) == json.dumps(entry))
+
+
+def test_run_result_round_trips_through_json_and_its_attributes_are_the_dict() -> None:
+    """results.json is strict JSON (no NaN), reads back equal (keys in order), and every
+    typed attribute the report and the CLI read is the dictionary entry of the same name;
+    the Monte Carlo frequencies are recounted from the simulation's own arrays."""
+    from _models import SMALL
+
+    model = parse_text(SMALL, "small.toml")
+    res = ctabs.run_model(model, paths=300, seed=9)
+    d = res.to_dict()
+    text = json.dumps(d, allow_nan=False)
+    back = json.loads(text)
+    assert back == d and list(back) == list(d) and json.dumps(back) == text
+    assert res["guarantee"] is d["guarantee"] and res.data is d
+
+    g = res.guarantee
+    for f in dataclasses.fields(g):
+        if getattr(g, f.name) is not None:
+            assert _same(getattr(g, f.name), d["guarantee"][f.name]), f.name
+    assert g["end_to_end_lower"] == g.end_to_end_lower  # the README's ["key"] access
+    assert g.end_to_end_lower == max(0.0, g.p_abs - g.closeness_bound)
+    assert list(res.bounds) == list(d["bounds"]) == ["sound", "paper"]
+    for m, b in res.bounds.items():
+        e = d["bounds"][m]
+        assert b.network.kappa == e["network"]["kappa"] and b.mode == e["mode"] == m
+        assert b.network.psi == e["network"]["psi"] and b.network.margin == e["network"]["margin"]
+        assert b.closeness_bound == e["closeness_bound"] and b.vacuous is e["vacuous"]
+        assert b.eps_for_closeness_09 == e["eps_for_closeness_0.9"]
+        assert b.methods == e["methods"] and b.psi_hat == e["psi_hat"]
+    sb = res.bounds["sound"].budget
+    assert sb is not None and sb.error_budget == d["bounds"]["sound"]["error_budget"]
+    assert sb.kappa_d == d["bounds"]["sound"]["kappa_d"]
+    assert ("kappa_tilde_for_closeness_0.9" in d["bounds"]["sound"]) is sb.kappa_tilde_queried
+    assert "budget" not in d["bounds"]["paper"] and res.bounds["paper"].budget is None
+
+    assert len(res.classes) == len(d["classes"]) == 1
+    c, e = res.classes[0], d["classes"][0]
+    assert c.member_indices == e["member_indices"] == [0, 1, 2] and c.members == 3
+    for name in ("grid", "mdp", "reduced_order", "safe_abstract", "target_abstract", "w_hat"):
+        assert _same(getattr(c, name), e[name]), name
+    assert c.grid.counts == [21] and c.mdp.n_states == e["mdp"]["n_states"] == 22
+    assert c.p_abs == e["p_abs"] and c.nu_hat_sup == e["nu_hat_sup"] and c.engine == e["engine"]
+    for m, cert in c.certificates.items():
+        assert _same(cert, e["certificates"][m])
+        assert cert.kappa_tilde == e["certificates"][m]["kappa_tilde"] == 191.8
+
+    mc, sim = res.monte_carlo, res.simulation
+    assert mc is not None and sim is not None and mc.paths == sim.paths == 300
+    assert mc.concrete_spec.successes == int(sim.concrete_ok.sum())
+    assert mc.closeness.successes == sim.close_count_inf(g.eps)
+    assert mc.stayed_in_X.successes == int(sim.in_X.sum())
+    for name in ("closeness", "closeness_2", "concrete_spec", "abstract_spec", "stayed_in_X"):
+        est = getattr(mc, name)
+        assert _same(est, d["monte_carlo"][name]), name
+        assert est.estimate == est.successes / 300
+        assert est.ci95 == clopper_pearson(est.successes, 300, 0.95)
+    assert _same(mc.distance_sup, d["monte_carlo"]["distance_sup"])
+    assert mc.distance_sup.max == float(sim.sup("2").max())
+    assert mc.curve_checks == d["monte_carlo"]["curve_checks"]
+    assert mc.bound_checks == d["monte_carlo"]["bound_checks"]
+    assert res.model.N == d["model"]["N"] == 3 and res.model.name == "small"
+    assert res.mode == d["mode"] == "sound"
