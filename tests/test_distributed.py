@@ -451,6 +451,28 @@ def test_cli_runs_on_a_scheduler_and_refuses_bad_worker_counts(client, tmp_path)
     assert sorted(set(got) - set(ref.to_dict())) == ["controllers", "figures"]
     got = {k: v for k, v in got.items() if k not in ("controllers", "figures")}
     assert _numbers(got) == _numbers(ref.to_dict())
+    # the temporary policy store next to --out is gone with the process
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".o.")]
+    # --store: the policies stay there, and the saved controllers hold the same ones
+    r = _ctabs(
+        "run",
+        str(f),
+        "--out",
+        str(tmp_path / "o2"),
+        "--no-simulation",
+        "--quiet",
+        "--scheduler",
+        address,
+        "--store",
+        str(tmp_path / "store"),
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stderr
+    (run,) = (tmp_path / "store").iterdir()
+    saved = ctabs.load_controllers(tmp_path / "o2" / "controllers")
+    for c, a in enumerate(ref.controllers):
+        np.testing.assert_array_equal(np.load(run / f"class{c}.npy"), a.abstract.policy)
+        np.testing.assert_array_equal(saved[c].abstract.policy, a.abstract.policy)
     r = _ctabs("run", str(f), "--workers", "0", cwd=tmp_path)
     assert r.returncode == 2 and "--workers must be >= 1" in r.stderr
     r = _ctabs("run", str(f), "--workers", "2", "--scheduler", address, cwd=tmp_path)
