@@ -280,7 +280,11 @@ def test_run_result_round_trips_through_json_and_its_attributes_are_the_dict() -
         assert b.network.psi == e["network"]["psi"] and b.network.margin == e["network"]["margin"]
         assert b.closeness_bound == e["closeness_bound"] and b.vacuous is e["vacuous"]
         assert b.eps_for_closeness_09 == e["eps_for_closeness_0.9"]
-        assert b.methods == e["methods"] and b.psi_hat == e["psi_hat"]
+        assert list(b.methods) == list(e["methods"]) and b.psi_hat == e["psi_hat"]
+        for name, mb in b.methods.items():
+            assert _same(mb, e["methods"][name]), name
+            assert mb.closeness_bound == e["methods"][name]["closeness_bound"]
+            assert mb.eps_for_closeness_09 == e["methods"][name]["eps_for_closeness_0.9"]
     sb = res.bounds["sound"].budget
     assert sb is not None and sb.error_budget == d["bounds"]["sound"]["error_budget"]
     assert sb.kappa_d == d["bounds"]["sound"]["kappa_d"]
@@ -310,7 +314,11 @@ def test_run_result_round_trips_through_json_and_its_attributes_are_the_dict() -
         assert est.ci95 == clopper_pearson(est.successes, 300, 0.95)
     assert _same(mc.distance_sup, d["monte_carlo"]["distance_sup"])
     assert mc.distance_sup.max == float(sim.sup("2").max())
-    assert mc.curve_checks == d["monte_carlo"]["curve_checks"]
+    assert list(mc.curve_checks) == list(d["monte_carlo"]["curve_checks"])
+    for name, chk in mc.curve_checks.items():
+        e = d["monte_carlo"]["curve_checks"][name]
+        assert _same(chk, e) and chk.contradicted is e["contradicted"], name
+        assert chk.n_eps == e["n_eps"] == len(res.bound_curve["eps"]), name
     assert mc.bound_checks == d["monte_carlo"]["bound_checks"]
     assert res.model.N == d["model"]["N"] == 3 and res.model.name == "small"
     assert res.mode == d["mode"] == "sound"

@@ -96,14 +96,14 @@ def _summary(res: RunResult) -> str:
         )
     cc = {} if mc is None else mc.curve_checks
     for m, chk in cc.items():
-        if not chk["contradicted"]:
+        if not chk.contradicted:
             if m == "sound_inf":
                 lines.append(
-                    f"  sound bounds above the Monte Carlo interval at all {chk['n_eps']} ε "
+                    f"  sound bounds above the Monte Carlo interval at all {chk.n_eps} ε "
                     "of the bound-vs-ε curve"
                 )
             continue
-        rng = ", ".join(f"[{_fmt(lo)}, {_fmt(hi)}]" for lo, hi in chk["eps_ranges"])
+        rng = ", ".join(f"[{_fmt(lo)}, {_fmt(hi)}]" for lo, hi in chk.eps_ranges)
         who = {"paper": "paper-mode bound", "paper_reference": "paper bound ([paper] ||ν̂||∞)"}
         lines.append(
             f"  {who.get(m, m)} CONTRADICTED by the Monte Carlo interval at ε ∈ {rng}"

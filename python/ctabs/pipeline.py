@@ -49,6 +49,7 @@ from ctabs.modes import mode_of
 from ctabs.refine import AbstractController, Controller, Interface
 from ctabs.results import (
     ClassResult,
+    CurveCheck,
     DistanceSup,
     ErrorBudget,
     Estimate,
@@ -56,6 +57,7 @@ from ctabs.results import (
     Guarantee,
     InternalInputs,
     MdpSize,
+    MethodBound,
     ModeBounds,
     ModelSummary,
     MonteCarlo,
@@ -1330,7 +1332,7 @@ def _bound(
             vacuous=bool(p_abs - pc <= 0.0),
             eps_for_closeness_09=ok[best]["eps_for_closeness_0.9"],
             eps_for_nonvacuous_closeness=got[best][1],
-            methods=jsonable(methods),
+            methods={k: MethodBound.of(jsonable(e)) for k, e in methods.items()},
         )
     budget = None
     if "sound" in nets:
@@ -1759,10 +1761,10 @@ def _mc_summary(
             ),
         }
         for name, e in b.methods.items():
-            if "closeness_bound" in e:
-                k = k_close if e["norm"] == "inf" else k_close2
+            if e.closeness_probability_lower is not None:
+                k = k_close if e.norm == "inf" else k_close2
                 checks[m][f"{name}_lower_le_mc_upper"] = bool(
-                    e["closeness_probability_lower"] <= clopper_pearson(k, n)[1]
+                    e.closeness_probability_lower <= clopper_pearson(k, n)[1]
                 )
     sup = sim.sup("2")
     return MonteCarlo(
@@ -1792,7 +1794,7 @@ def _mc_summary(
             "Eq_405a needed (large κ̃ means a large gain K)"
         ),
         bound_checks=checks,
-        curve_checks=jsonable(checks_of_curve),
+        curve_checks={k: CurveCheck.of(v) for k, v in checks_of_curve.items()},
         seconds=float(sim.seconds),
     )
 

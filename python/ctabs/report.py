@@ -20,7 +20,7 @@ import numpy as np
 
 from ctabs.exceptions import InvalidArgumentError
 from ctabs.modes import MODE_NAMES, mode_of
-from ctabs.results import Estimate, RunResult
+from ctabs.results import CurveCheck, Estimate, RunResult
 from ctabs.stats import clopper_pearson
 
 log = logging.getLogger("ctabs")
@@ -534,7 +534,7 @@ def _ranges(r: list[list[float]]) -> str:
     return ", ".join(f"[{_f(a)}, {_f(b)}]" if a != b else _f(a) for a, b in r)
 
 
-def _curve_section(add: Any, cc: dict[str, Any], curve: dict[str, Any]) -> None:
+def _curve_section(add: Any, cc: dict[str, CurveCheck], curve: dict[str, Any]) -> None:
     """The bound-vs-ε curve against the Monte Carlo interval, at every ε of the figure."""
     eps = np.asarray(curve.get("eps", []), dtype=float)
     span = f" in [{_f(eps.min())}, {_f(eps.max())}]" if eps.size else ""
@@ -550,23 +550,20 @@ def _curve_section(add: Any, cc: dict[str, Any], curve: dict[str, Any]) -> None:
     add("")
     for name, chk in cc.items():
         what = _CURVE_NAMES.get(name, name)
-        if not chk["contradicted"]:
-            add(f"- {what}: never contradicted (at all {chk['n_eps']} ε values{span}).")
+        if not chk.contradicted:
+            add(f"- {what}: never contradicted (at all {chk.n_eps} ε values{span}).")
             continue
         if name not in ("paper", "paper_reference"):
             lead = f"- **{what}: CONTRADICTED — a bug, please report it**"
         else:
             lead = f"- **{what} is NOT a guarantee**: contradicted"
         add(
-            f"{lead} at {chk['n_contradicted']} of {chk['n_eps']} ε values, ε ∈ "
-            f"{_ranges(chk['eps_ranges'])} (largest shortfall below the interval "
-            f"{_f(chk['largest_shortfall'])})."
+            f"{lead} at {chk.n_contradicted} of {chk.n_eps} ε values, ε ∈ "
+            f"{_ranges(chk.eps_ranges)} (largest shortfall below the interval "
+            f"{_f(chk.largest_shortfall)})."
         )
     rows = [
-        (n, e)
-        for n, chk in cc.items()
-        if n in ("paper", "paper_reference")
-        for e in chk["examples"]
+        (n, e) for n, chk in cc.items() if n in ("paper", "paper_reference") for e in chk.examples
     ]
     if rows:
         add("")
@@ -606,12 +603,12 @@ def _closeness_section(add: Any, r: RunResult) -> None:
     add("| method | norm | bound | P_abs − bound | ε for closeness ≥ 0.9 | status |")
     add("|---|---|---|---|---|---|")
     for name, e in (b["sound"].methods if "sound" in b else {}).items():
-        if "closeness_bound" not in e:
-            add(f"| {_METHOD_WORDS.get(name, name)} | {e['norm']} | — | — | — | {e['error']} |")
+        if e.error is not None:
+            add(f"| {_METHOD_WORDS.get(name, name)} | {e.norm} | — | — | — | {e.error} |")
             continue
         add(
-            f"| {_METHOD_WORDS.get(name, name)} | {e['norm']} | {_p(e['closeness_bound'])} | "
-            f"{_p(e['end_to_end_lower'])} | {_f(e['eps_for_closeness_0.9'])} | sound |"
+            f"| {_METHOD_WORDS.get(name, name)} | {e.norm} | {_p(e.closeness_bound)} | "
+            f"{_p(e.end_to_end_lower)} | {_f(e.eps_for_closeness_09)} | sound |"
         )
     if "paper" in b:
         pb = b["paper"]
@@ -773,7 +770,7 @@ def render_report(r: RunResult, figures: dict[str, str] | None = None) -> str:
 
         def contradicted(x: str) -> str:
             chk = cc[_STATED.get(x, x)]
-            return _ranges(chk["eps_ranges"]) if chk["contradicted"] else "never"
+            return _ranges(chk.eps_ranges) if chk.contradicted else "never"
 
         row("closeness bound contradicted by Monte Carlo at ε ∈", contradicted)
     add("")

@@ -23,9 +23,11 @@ from ctabs.exceptions import InvalidArgumentError
 
 __all__ = [
     "ClassResult",
+    "CurveCheck",
     "ErrorBudget",
     "Estimate",
     "Guarantee",
+    "MethodBound",
     "ModeBounds",
     "ModelSummary",
     "MonteCarlo",
@@ -177,6 +179,48 @@ class ErrorBudget(_Section):
 
 
 @dataclass(frozen=True)
+class MethodBound(_Section):
+    """One closeness method's bound at ε, its end-to-end bound and its ε for closeness
+    0.9, or the error that stopped it (then the numbers are None and not written)."""
+
+    method: str
+    norm: str
+    closeness_bound: float | None = None
+    closeness_probability_lower: float | None = None
+    end_to_end_lower: float | None = None
+    eps_for_closeness_09: float | None = None
+    error: str | None = None
+
+    @classmethod
+    def of(cls, entry: dict[str, Any]) -> MethodBound:
+        """From the pipeline's entry (results.json's spelling)."""
+        if "error" in entry:
+            return cls(entry["method"], entry["norm"], error=entry["error"])
+        return cls(
+            entry["method"],
+            entry["norm"],
+            entry["closeness_bound"],
+            entry["closeness_probability_lower"],
+            entry["end_to_end_lower"],
+            entry["eps_for_closeness_0.9"],
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        if self.error is not None:
+            return jsonable({"method": self.method, "norm": self.norm, "error": self.error})
+        return jsonable(
+            {
+                "method": self.method,
+                "norm": self.norm,
+                "closeness_bound": self.closeness_bound,
+                "closeness_probability_lower": self.closeness_probability_lower,
+                "end_to_end_lower": self.end_to_end_lower,
+                "eps_for_closeness_0.9": self.eps_for_closeness_09,
+            }
+        )
+
+
+@dataclass(frozen=True)
 class ModeBounds(_Section):
     """One mode's closeness bound (the smallest of its methods) and end-to-end bound
     (results.json's ``bounds[mode]``)."""
@@ -194,9 +238,9 @@ class ModeBounds(_Section):
     vacuous: bool
     eps_for_closeness_09: float | None
     eps_for_nonvacuous_closeness: float | None
-    methods: dict[str, dict[str, Any]]
-    """Each closeness method's entry (bound, its end-to-end bound, its ε for 0.9, or the
-    error that stopped it)."""
+    methods: dict[str, MethodBound]
+    """Each closeness method's bound (by name: ``gaussian_inf``, ``gaussian_2``,
+    ``kushner``)."""
     budget: ErrorBudget | None = None
     """The error budget (sound mode only)."""
 
@@ -214,7 +258,7 @@ class ModeBounds(_Section):
             "vacuous": self.vacuous,
             "eps_for_closeness_0.9": self.eps_for_closeness_09,
             "eps_for_nonvacuous_closeness": self.eps_for_nonvacuous_closeness,
-            "methods": self.methods,
+            "methods": {k: v.to_dict() for k, v in self.methods.items()},
         }
         if self.budget is not None:
             d.update(self.budget.to_dict())
@@ -446,6 +490,45 @@ class DistanceSup(_Section):
 
 
 @dataclass(frozen=True)
+class CurveCheck(_Section):
+    """Where along the bound-vs-ε curve the Monte Carlo data contradicts one bound
+    (:func:`ctabs.pipeline.curve_checks`)."""
+
+    norm: str
+    contradicted: bool
+    n_contradicted: int
+    n_eps: int
+    confidence_simultaneous: float
+    eps_ranges: list[list[float]]
+    """The ranges of ε where it is contradicted, ``[first, last]`` each."""
+    largest_shortfall: float
+    examples: list[dict[str, Any]]
+    """A few contradicted points: ε, the bound, the estimate and its interval."""
+    nu_hat_sup: float | None = None
+    """The ||ν̂||∞ of the ``[paper]`` table (``paper_reference`` only, then written)."""
+
+    @classmethod
+    def of(cls, entry: dict[str, Any]) -> CurveCheck:
+        """From :func:`ctabs.pipeline.curve_checks`' entry."""
+        return cls(**jsonable(entry))
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {
+            "norm": self.norm,
+            "contradicted": self.contradicted,
+            "n_contradicted": self.n_contradicted,
+            "n_eps": self.n_eps,
+            "confidence_simultaneous": self.confidence_simultaneous,
+            "eps_ranges": self.eps_ranges,
+            "largest_shortfall": self.largest_shortfall,
+            "examples": self.examples,
+        }
+        if self.nu_hat_sup is not None:
+            d["nu_hat_sup"] = self.nu_hat_sup
+        return jsonable(d)
+
+
+@dataclass(frozen=True)
 class MonteCarlo(_Section):
     """The closed-loop Monte Carlo against the bounds (results.json's ``monte_carlo``)."""
 
@@ -470,8 +553,9 @@ class MonteCarlo(_Section):
     inputs_warning: str
     bound_checks: dict[str, dict[str, bool]]
     """Per mode, whether each bound lies below the upper end of its interval."""
-    curve_checks: dict[str, dict[str, Any]]
-    """:func:`ctabs.pipeline.curve_checks` of the bound-vs-ε curve."""
+    curve_checks: dict[str, CurveCheck]
+    """Per curve of the bound-vs-ε figure (``sound``, ``sound_inf``, each method,
+    ``paper``, ``paper_reference``)."""
     seconds: float
 
     def to_dict(self) -> dict[str, Any]:
@@ -495,7 +579,7 @@ class MonteCarlo(_Section):
                 "inputs_warning": self.inputs_warning,
                 "bound_checks": self.bound_checks,
                 "seconds": self.seconds,
-                "curve_checks": self.curve_checks,
+                "curve_checks": {k: v.to_dict() for k, v in self.curve_checks.items()},
             }
         )
 
