@@ -286,10 +286,12 @@ def test_run_result_round_trips_through_json_and_its_attributes_are_the_dict() -
             assert mb.closeness_bound == e["methods"][name]["closeness_bound"]
             assert mb.eps_for_closeness_09 == e["methods"][name]["eps_for_closeness_0.9"]
     sb = res.bounds["sound"].budget
-    assert sb is not None and sb.error_budget == d["bounds"]["sound"]["error_budget"]
+    assert sb is not None and sb.terms is not None and sb.budget_error is None
+    assert _same(sb.terms, d["bounds"]["sound"]["error_budget"])
+    assert sb.terms.horizon == model.spec.horizon == 5
     assert sb.kappa_d == d["bounds"]["sound"]["kappa_d"]
     assert ("kappa_tilde_for_closeness_0.9" in d["bounds"]["sound"]) is sb.kappa_tilde_queried
-    assert "budget" not in d["bounds"]["paper"] and res.bounds["paper"].budget is None
+    assert "error_budget" not in d["bounds"]["paper"] and res.bounds["paper"].budget is None
 
     assert len(res.classes) == len(d["classes"]) == 1
     c, e = res.classes[0], d["classes"][0]
@@ -320,5 +322,9 @@ def test_run_result_round_trips_through_json_and_its_attributes_are_the_dict() -
         assert _same(chk, e) and chk.contradicted is e["contradicted"], name
         assert chk.n_eps == e["n_eps"] == len(res.bound_curve["eps"]), name
     assert mc.bound_checks == d["monte_carlo"]["bound_checks"]
+    assert [_same(x, e) for x, e in zip(mc.inputs, d["monte_carlo"]["inputs"], strict=True)] == [
+        True
+    ]
+    assert mc.inputs[0].members == 3
     assert res.model.N == d["model"]["N"] == 3 and res.model.name == "small"
     assert res.mode == d["mode"] == "sound"

@@ -48,6 +48,7 @@ from ctabs.modelfile import Box, Model, SubsystemModel, load_model
 from ctabs.modes import mode_of
 from ctabs.refine import AbstractController, Controller, Interface
 from ctabs.results import (
+    BudgetTerms,
     ClassResult,
     CurveCheck,
     DistanceSup,
@@ -55,6 +56,7 @@ from ctabs.results import (
     Estimate,
     GridInfo,
     Guarantee,
+    InputStats,
     InternalInputs,
     MdpSize,
     MethodBound,
@@ -1340,9 +1342,10 @@ def _bound(
         vacuous = bounds["sound"].vacuous
         if "budget" in sbq:
             advice, gain_helps = _advice(sbq["budget"], eps) if vacuous else ([], False)
-            budget = ErrorBudget(jsonable(sbq["budget"]), advice, gain_helps, sbq.get("kappa_d"))
+            terms = BudgetTerms.of(jsonable(sbq["budget"]))
+            budget = ErrorBudget(terms, None, advice, gain_helps, sbq.get("kappa_d"))
         else:
-            budget = ErrorBudget({"error": sbq["budget_error"]}, [], None, sbq.get("kappa_d"))
+            budget = ErrorBudget(None, sbq["budget_error"], [], None, sbq.get("kappa_d"))
         budget = replace(budget, kappa_d_error=sbq.get("kappa_d_error"))
     e90 = [e for e in answers]
     seconds = {"closeness": time.perf_counter() - t1}
@@ -1788,7 +1791,7 @@ def _mc_summary(
             q90=float(np.quantile(sup, 0.9)),
             q99=float(np.quantile(sup, 0.99)),
         ),
-        inputs=jsonable(sim.nu_stats),
+        inputs=[InputStats.of(x) for x in sim.nu_stats],
         inputs_warning=(
             "the paper bounds no input set: these are the concrete inputs ν(t) the interface "
             "Eq_405a needed (large κ̃ means a large gain K)"

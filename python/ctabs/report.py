@@ -633,18 +633,18 @@ def _closeness_section(add: Any, r: RunResult) -> None:
             )
     add("")
     sb = b["sound"].budget if "sound" in b else None
-    bud = None if sb is None else sb.error_budget
-    if sb is not None and bud and "error" not in bud:
+    bud = None if sb is None else sb.terms
+    if sb is not None and bud is not None:
         add("Error budget of the exact law (largest output coordinate, after T_d steps):")
         add("")
         add("| source | size |")
         add("|---|---|")
-        add(f"| noise standard deviation, concrete G (Σ) | {_f(bud['noise_sd_concrete'])} |")
-        add(f"| noise standard deviation, abstraction R̃ | {_f(bud['noise_sd_abstraction'])} |")
-        add(f"| bounded: abstract inputs ν̂ | {_f(bud['bounded_nu_hat'])} |")
-        add(f"| bounded: internal inputs ŵ over Ŵ | {_f(bud['bounded_w_hat'])} |")
-        add(f"| bounded: quantization (η/2 per axis) | {_f(bud['bounded_quantization'])} |")
-        add(f"| deterministic: drift b and initial error | {_f(bud['deterministic_b_and_e0'])} |")
+        add(f"| noise standard deviation, concrete G (Σ) | {_f(bud.noise_sd_concrete)} |")
+        add(f"| noise standard deviation, abstraction R̃ | {_f(bud.noise_sd_abstraction)} |")
+        add(f"| bounded: abstract inputs ν̂ | {_f(bud.bounded_nu_hat)} |")
+        add(f"| bounded: internal inputs ŵ over Ŵ | {_f(bud.bounded_w_hat)} |")
+        add(f"| bounded: quantization (η/2 per axis) | {_f(bud.bounded_quantization)} |")
+        add(f"| deterministic: drift b and initial error | {_f(bud.deterministic_b_and_e0)} |")
         kd = sb.kappa_d
         if kd is not None:
             add(f"| κ_d (discrete-time contraction of the sampled error, 2-norm) | {_f(kd)} |")
@@ -891,11 +891,11 @@ def render_report(r: RunResult, figures: dict[str, str] | None = None) -> str:
         add(f"**Warning:** {mc.inputs_warning}.")
         add("")
         for i, st in enumerate(mc.inputs):
-            pc = st["percentiles"]
+            pc = st.percentiles
             add(
-                f"- class {i}: min {_vec(st['min'])}, max "
-                f"{_vec(st['max'])}, max ||ν|| {_f(st['max_norm'])}; percentiles "
-                f"(over {st['percentile_paths']} paths) 1 %: {_vec(pc['1'])}, "
+                f"- class {i}: min {_vec(st.min)}, max "
+                f"{_vec(st.max)}, max ||ν|| {_f(st.max_norm)}; percentiles "
+                f"(over {st.percentile_paths} paths) 1 %: {_vec(pc['1'])}, "
                 f"50 %: {_vec(pc['50'])}, 99 %: {_vec(pc['99'])}"
             )
         add("")

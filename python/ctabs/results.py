@@ -22,11 +22,13 @@ from ctabs.boxes import Box
 from ctabs.exceptions import InvalidArgumentError
 
 __all__ = [
+    "BudgetTerms",
     "ClassResult",
     "CurveCheck",
     "ErrorBudget",
     "Estimate",
     "Guarantee",
+    "InputStats",
     "MethodBound",
     "ModeBounds",
     "ModelSummary",
@@ -151,12 +153,50 @@ class Guarantee(_Section):
 
 
 @dataclass(frozen=True)
+class BudgetTerms(_Section):
+    """What the sampled output error is made of, at the worst output coordinate after
+    ``horizon`` steps (:func:`ctabs.exact.error_budget`): the noise standard deviations
+    and the bounded and deterministic parts."""
+
+    horizon: int
+    noise_sd_concrete: float
+    """Through the concrete noise G (Σ)."""
+    noise_sd_abstraction: float
+    """Through the abstraction's noise R̃."""
+    bounded_nu_hat: float
+    bounded_w_hat: float
+    bounded_quantization: float
+    """The quantization, η/2 per axis."""
+    deterministic_b_and_e0: float
+    """From the drift b and the initial error e(0)."""
+
+    @classmethod
+    def of(cls, entry: dict[str, Any]) -> BudgetTerms:
+        """From :func:`ctabs.exact.error_budget`'s dictionary."""
+        return cls(**entry)
+
+    def to_dict(self) -> dict[str, Any]:
+        return jsonable(
+            {
+                "horizon": self.horizon,
+                "noise_sd_concrete": self.noise_sd_concrete,
+                "noise_sd_abstraction": self.noise_sd_abstraction,
+                "bounded_nu_hat": self.bounded_nu_hat,
+                "bounded_w_hat": self.bounded_w_hat,
+                "bounded_quantization": self.bounded_quantization,
+                "deterministic_b_and_e0": self.deterministic_b_and_e0,
+            }
+        )
+
+
+@dataclass(frozen=True)
 class ErrorBudget(_Section):
     """The sound mode's error budget of the exact law and what it says: the advice when
     the guarantee is vacuous and, when a larger κ̃ helps, the κ̃ a 0.9 closeness needs."""
 
-    error_budget: dict[str, Any]
-    """The budget's entries (or ``{"error": ...}`` when it could not be computed)."""
+    terms: BudgetTerms | None
+    """None when the budget could not be computed (``budget_error`` says why)."""
+    budget_error: str | None
     advice: list[str]
     larger_kappa_tilde_helps: bool | None
     """None when the budget could not be computed (then not written)."""
@@ -167,7 +207,12 @@ class ErrorBudget(_Section):
     """Whether the κ̃ query ran (its answer, None when out of reach, is written then)."""
 
     def to_dict(self) -> dict[str, Any]:
-        d: dict[str, Any] = {"error_budget": self.error_budget, "advice": self.advice}
+        d: dict[str, Any] = {
+            "error_budget": {"error": self.budget_error}
+            if self.terms is None
+            else self.terms.to_dict(),
+            "advice": self.advice,
+        }
         if self.larger_kappa_tilde_helps is not None:
             d["larger_kappa_tilde_helps"] = self.larger_kappa_tilde_helps
         d["kappa_d"] = self.kappa_d
@@ -529,6 +574,38 @@ class CurveCheck(_Section):
 
 
 @dataclass(frozen=True)
+class InputStats(_Section):
+    """One class's concrete inputs ν(t) over the Monte Carlo (the interface ``Eq_405a``
+    bounds no input set)."""
+
+    members: int
+    min: list[float]
+    max: list[float]
+    max_norm: float
+    percentiles: dict[str, list[float]]
+    """Per percentile ("0.1", "1", "5", "50", "95", "99", "99.9") the per-axis value."""
+    percentile_paths: int
+    """The paths the percentiles are taken over."""
+
+    @classmethod
+    def of(cls, entry: dict[str, Any]) -> InputStats:
+        """From an entry of :attr:`ctabs.SimulationResult.nu_stats`."""
+        return cls(**jsonable(entry))
+
+    def to_dict(self) -> dict[str, Any]:
+        return jsonable(
+            {
+                "members": self.members,
+                "min": self.min,
+                "max": self.max,
+                "max_norm": self.max_norm,
+                "percentiles": self.percentiles,
+                "percentile_paths": self.percentile_paths,
+            }
+        )
+
+
+@dataclass(frozen=True)
 class MonteCarlo(_Section):
     """The closed-loop Monte Carlo against the bounds (results.json's ``monte_carlo``)."""
 
@@ -548,8 +625,8 @@ class MonteCarlo(_Section):
     abstract_left_X_hat: Estimate
     stayed_in_X: Estimate
     distance_sup: DistanceSup
-    inputs: list[dict[str, Any]]
-    """Per class the concrete inputs' statistics (:attr:`SimulationResult.nu_stats`)."""
+    inputs: list[InputStats]
+    """Per class."""
     inputs_warning: str
     bound_checks: dict[str, dict[str, bool]]
     """Per mode, whether each bound lies below the upper end of its interval."""
@@ -575,7 +652,7 @@ class MonteCarlo(_Section):
                 "abstract_left_X_hat": self.abstract_left_X_hat.to_dict(),
                 "stayed_in_X": self.stayed_in_X.to_dict(),
                 "distance_sup": self.distance_sup.to_dict(),
-                "inputs": self.inputs,
+                "inputs": [x.to_dict() for x in self.inputs],
                 "inputs_warning": self.inputs_warning,
                 "bound_checks": self.bound_checks,
                 "seconds": self.seconds,
