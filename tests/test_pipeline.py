@@ -280,12 +280,18 @@ def test_run_result_round_trips_through_json_and_its_attributes_are_the_dict() -
         assert b.network.psi == e["network"]["psi"] and b.network.margin == e["network"]["margin"]
         assert b.closeness_bound == e["closeness_bound"] and b.vacuous is e["vacuous"]
         assert b.eps_for_closeness_09 == e["eps_for_closeness_0.9"]
-        assert b.methods == e["methods"] and b.psi_hat == e["psi_hat"]
+        assert list(b.methods) == list(e["methods"]) and b.psi_hat == e["psi_hat"]
+        for name, mb in b.methods.items():
+            assert _same(mb, e["methods"][name]), name
+            assert mb.closeness_bound == e["methods"][name]["closeness_bound"]
+            assert mb.eps_for_closeness_09 == e["methods"][name]["eps_for_closeness_0.9"]
     sb = res.bounds["sound"].budget
-    assert sb is not None and sb.error_budget == d["bounds"]["sound"]["error_budget"]
+    assert sb is not None and sb.terms is not None and sb.budget_error is None
+    assert _same(sb.terms, d["bounds"]["sound"]["error_budget"])
+    assert sb.terms.horizon == model.spec.horizon == 5
     assert sb.kappa_d == d["bounds"]["sound"]["kappa_d"]
     assert ("kappa_tilde_for_closeness_0.9" in d["bounds"]["sound"]) is sb.kappa_tilde_queried
-    assert "budget" not in d["bounds"]["paper"] and res.bounds["paper"].budget is None
+    assert "error_budget" not in d["bounds"]["paper"] and res.bounds["paper"].budget is None
 
     assert len(res.classes) == len(d["classes"]) == 1
     c, e = res.classes[0], d["classes"][0]
@@ -310,7 +316,15 @@ def test_run_result_round_trips_through_json_and_its_attributes_are_the_dict() -
         assert est.ci95 == clopper_pearson(est.successes, 300, 0.95)
     assert _same(mc.distance_sup, d["monte_carlo"]["distance_sup"])
     assert mc.distance_sup.max == float(sim.sup("2").max())
-    assert mc.curve_checks == d["monte_carlo"]["curve_checks"]
+    assert list(mc.curve_checks) == list(d["monte_carlo"]["curve_checks"])
+    for name, chk in mc.curve_checks.items():
+        e = d["monte_carlo"]["curve_checks"][name]
+        assert _same(chk, e) and chk.contradicted is e["contradicted"], name
+        assert chk.n_eps == e["n_eps"] == len(res.bound_curve["eps"]), name
     assert mc.bound_checks == d["monte_carlo"]["bound_checks"]
+    assert [_same(x, e) for x, e in zip(mc.inputs, d["monte_carlo"]["inputs"], strict=True)] == [
+        True
+    ]
+    assert mc.inputs[0].members == 3
     assert res.model.N == d["model"]["N"] == 3 and res.model.name == "small"
     assert res.mode == d["mode"] == "sound"

@@ -48,14 +48,18 @@ from ctabs.modelfile import Box, Model, SubsystemModel, load_model
 from ctabs.modes import mode_of
 from ctabs.refine import AbstractController, Controller, Interface
 from ctabs.results import (
+    BudgetTerms,
     ClassResult,
+    CurveCheck,
     DistanceSup,
     ErrorBudget,
     Estimate,
     GridInfo,
     Guarantee,
+    InputStats,
     InternalInputs,
     MdpSize,
+    MethodBound,
     ModeBounds,
     ModelSummary,
     MonteCarlo,
@@ -1330,7 +1334,7 @@ def _bound(
             vacuous=bool(p_abs - pc <= 0.0),
             eps_for_closeness_09=ok[best]["eps_for_closeness_0.9"],
             eps_for_nonvacuous_closeness=got[best][1],
-            methods=jsonable(methods),
+            methods={k: MethodBound.of(jsonable(e)) for k, e in methods.items()},
         )
     budget = None
     if "sound" in nets:
@@ -1338,9 +1342,10 @@ def _bound(
         vacuous = bounds["sound"].vacuous
         if "budget" in sbq:
             advice, gain_helps = _advice(sbq["budget"], eps) if vacuous else ([], False)
-            budget = ErrorBudget(jsonable(sbq["budget"]), advice, gain_helps, sbq.get("kappa_d"))
+            terms = BudgetTerms.of(jsonable(sbq["budget"]))
+            budget = ErrorBudget(terms, None, advice, gain_helps, sbq.get("kappa_d"))
         else:
-            budget = ErrorBudget({"error": sbq["budget_error"]}, [], None, sbq.get("kappa_d"))
+            budget = ErrorBudget(None, sbq["budget_error"], [], None, sbq.get("kappa_d"))
         budget = replace(budget, kappa_d_error=sbq.get("kappa_d_error"))
     e90 = [e for e in answers]
     seconds = {"closeness": time.perf_counter() - t1}
@@ -1759,10 +1764,10 @@ def _mc_summary(
             ),
         }
         for name, e in b.methods.items():
-            if "closeness_bound" in e:
-                k = k_close if e["norm"] == "inf" else k_close2
+            if e.closeness_probability_lower is not None:
+                k = k_close if e.norm == "inf" else k_close2
                 checks[m][f"{name}_lower_le_mc_upper"] = bool(
-                    e["closeness_probability_lower"] <= clopper_pearson(k, n)[1]
+                    e.closeness_probability_lower <= clopper_pearson(k, n)[1]
                 )
     sup = sim.sup("2")
     return MonteCarlo(
@@ -1786,13 +1791,13 @@ def _mc_summary(
             q90=float(np.quantile(sup, 0.9)),
             q99=float(np.quantile(sup, 0.99)),
         ),
-        inputs=jsonable(sim.nu_stats),
+        inputs=[InputStats.of(x) for x in sim.nu_stats],
         inputs_warning=(
             "the paper bounds no input set: these are the concrete inputs ν(t) the interface "
             "Eq_405a needed (large κ̃ means a large gain K)"
         ),
         bound_checks=checks,
-        curve_checks=jsonable(checks_of_curve),
+        curve_checks={k: CurveCheck.of(v) for k, v in checks_of_curve.items()},
         seconds=float(sim.seconds),
     )
 

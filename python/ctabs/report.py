@@ -20,7 +20,7 @@ import numpy as np
 
 from ctabs.exceptions import InvalidArgumentError
 from ctabs.modes import MODE_NAMES, mode_of
-from ctabs.results import Estimate, RunResult
+from ctabs.results import CurveCheck, Estimate, RunResult
 from ctabs.stats import clopper_pearson
 
 log = logging.getLogger("ctabs")
@@ -534,7 +534,7 @@ def _ranges(r: list[list[float]]) -> str:
     return ", ".join(f"[{_f(a)}, {_f(b)}]" if a != b else _f(a) for a, b in r)
 
 
-def _curve_section(add: Any, cc: dict[str, Any], curve: dict[str, Any]) -> None:
+def _curve_section(add: Any, cc: dict[str, CurveCheck], curve: dict[str, Any]) -> None:
     """The bound-vs-ε curve against the Monte Carlo interval, at every ε of the figure."""
     eps = np.asarray(curve.get("eps", []), dtype=float)
     span = f" in [{_f(eps.min())}, {_f(eps.max())}]" if eps.size else ""
@@ -550,23 +550,20 @@ def _curve_section(add: Any, cc: dict[str, Any], curve: dict[str, Any]) -> None:
     add("")
     for name, chk in cc.items():
         what = _CURVE_NAMES.get(name, name)
-        if not chk["contradicted"]:
-            add(f"- {what}: never contradicted (at all {chk['n_eps']} ε values{span}).")
+        if not chk.contradicted:
+            add(f"- {what}: never contradicted (at all {chk.n_eps} ε values{span}).")
             continue
         if name not in ("paper", "paper_reference"):
             lead = f"- **{what}: CONTRADICTED — a bug, please report it**"
         else:
             lead = f"- **{what} is NOT a guarantee**: contradicted"
         add(
-            f"{lead} at {chk['n_contradicted']} of {chk['n_eps']} ε values, ε ∈ "
-            f"{_ranges(chk['eps_ranges'])} (largest shortfall below the interval "
-            f"{_f(chk['largest_shortfall'])})."
+            f"{lead} at {chk.n_contradicted} of {chk.n_eps} ε values, ε ∈ "
+            f"{_ranges(chk.eps_ranges)} (largest shortfall below the interval "
+            f"{_f(chk.largest_shortfall)})."
         )
     rows = [
-        (n, e)
-        for n, chk in cc.items()
-        if n in ("paper", "paper_reference")
-        for e in chk["examples"]
+        (n, e) for n, chk in cc.items() if n in ("paper", "paper_reference") for e in chk.examples
     ]
     if rows:
         add("")
@@ -606,12 +603,12 @@ def _closeness_section(add: Any, r: RunResult) -> None:
     add("| method | norm | bound | P_abs − bound | ε for closeness ≥ 0.9 | status |")
     add("|---|---|---|---|---|---|")
     for name, e in (b["sound"].methods if "sound" in b else {}).items():
-        if "closeness_bound" not in e:
-            add(f"| {_METHOD_WORDS.get(name, name)} | {e['norm']} | — | — | — | {e['error']} |")
+        if e.error is not None:
+            add(f"| {_METHOD_WORDS.get(name, name)} | {e.norm} | — | — | — | {e.error} |")
             continue
         add(
-            f"| {_METHOD_WORDS.get(name, name)} | {e['norm']} | {_p(e['closeness_bound'])} | "
-            f"{_p(e['end_to_end_lower'])} | {_f(e['eps_for_closeness_0.9'])} | sound |"
+            f"| {_METHOD_WORDS.get(name, name)} | {e.norm} | {_p(e.closeness_bound)} | "
+            f"{_p(e.end_to_end_lower)} | {_f(e.eps_for_closeness_09)} | sound |"
         )
     if "paper" in b:
         pb = b["paper"]
@@ -636,18 +633,18 @@ def _closeness_section(add: Any, r: RunResult) -> None:
             )
     add("")
     sb = b["sound"].budget if "sound" in b else None
-    bud = None if sb is None else sb.error_budget
-    if sb is not None and bud and "error" not in bud:
+    bud = None if sb is None else sb.terms
+    if sb is not None and bud is not None:
         add("Error budget of the exact law (largest output coordinate, after T_d steps):")
         add("")
         add("| source | size |")
         add("|---|---|")
-        add(f"| noise standard deviation, concrete G (Σ) | {_f(bud['noise_sd_concrete'])} |")
-        add(f"| noise standard deviation, abstraction R̃ | {_f(bud['noise_sd_abstraction'])} |")
-        add(f"| bounded: abstract inputs ν̂ | {_f(bud['bounded_nu_hat'])} |")
-        add(f"| bounded: internal inputs ŵ over Ŵ | {_f(bud['bounded_w_hat'])} |")
-        add(f"| bounded: quantization (η/2 per axis) | {_f(bud['bounded_quantization'])} |")
-        add(f"| deterministic: drift b and initial error | {_f(bud['deterministic_b_and_e0'])} |")
+        add(f"| noise standard deviation, concrete G (Σ) | {_f(bud.noise_sd_concrete)} |")
+        add(f"| noise standard deviation, abstraction R̃ | {_f(bud.noise_sd_abstraction)} |")
+        add(f"| bounded: abstract inputs ν̂ | {_f(bud.bounded_nu_hat)} |")
+        add(f"| bounded: internal inputs ŵ over Ŵ | {_f(bud.bounded_w_hat)} |")
+        add(f"| bounded: quantization (η/2 per axis) | {_f(bud.bounded_quantization)} |")
+        add(f"| deterministic: drift b and initial error | {_f(bud.deterministic_b_and_e0)} |")
         kd = sb.kappa_d
         if kd is not None:
             add(f"| κ_d (discrete-time contraction of the sampled error, 2-norm) | {_f(kd)} |")
@@ -773,7 +770,7 @@ def render_report(r: RunResult, figures: dict[str, str] | None = None) -> str:
 
         def contradicted(x: str) -> str:
             chk = cc[_STATED.get(x, x)]
-            return _ranges(chk["eps_ranges"]) if chk["contradicted"] else "never"
+            return _ranges(chk.eps_ranges) if chk.contradicted else "never"
 
         row("closeness bound contradicted by Monte Carlo at ε ∈", contradicted)
     add("")
@@ -894,11 +891,11 @@ def render_report(r: RunResult, figures: dict[str, str] | None = None) -> str:
         add(f"**Warning:** {mc.inputs_warning}.")
         add("")
         for i, st in enumerate(mc.inputs):
-            pc = st["percentiles"]
+            pc = st.percentiles
             add(
-                f"- class {i}: min {_vec(st['min'])}, max "
-                f"{_vec(st['max'])}, max ||ν|| {_f(st['max_norm'])}; percentiles "
-                f"(over {st['percentile_paths']} paths) 1 %: {_vec(pc['1'])}, "
+                f"- class {i}: min {_vec(st.min)}, max "
+                f"{_vec(st.max)}, max ||ν|| {_f(st.max_norm)}; percentiles "
+                f"(over {st.percentile_paths} paths) 1 %: {_vec(pc['1'])}, "
                 f"50 %: {_vec(pc['50'])}, 99 %: {_vec(pc['99'])}"
             )
         add("")

@@ -22,10 +22,14 @@ from ctabs.boxes import Box
 from ctabs.exceptions import InvalidArgumentError
 
 __all__ = [
+    "BudgetTerms",
     "ClassResult",
+    "CurveCheck",
     "ErrorBudget",
     "Estimate",
     "Guarantee",
+    "InputStats",
+    "MethodBound",
     "ModeBounds",
     "ModelSummary",
     "MonteCarlo",
@@ -149,12 +153,50 @@ class Guarantee(_Section):
 
 
 @dataclass(frozen=True)
+class BudgetTerms(_Section):
+    """What the sampled output error is made of, at the worst output coordinate after
+    ``horizon`` steps (:func:`ctabs.exact.error_budget`): the noise standard deviations
+    and the bounded and deterministic parts."""
+
+    horizon: int
+    noise_sd_concrete: float
+    """Through the concrete noise G (Σ)."""
+    noise_sd_abstraction: float
+    """Through the abstraction's noise R̃."""
+    bounded_nu_hat: float
+    bounded_w_hat: float
+    bounded_quantization: float
+    """The quantization, η/2 per axis."""
+    deterministic_b_and_e0: float
+    """From the drift b and the initial error e(0)."""
+
+    @classmethod
+    def of(cls, entry: dict[str, Any]) -> BudgetTerms:
+        """From :func:`ctabs.exact.error_budget`'s dictionary."""
+        return cls(**entry)
+
+    def to_dict(self) -> dict[str, Any]:
+        return jsonable(
+            {
+                "horizon": self.horizon,
+                "noise_sd_concrete": self.noise_sd_concrete,
+                "noise_sd_abstraction": self.noise_sd_abstraction,
+                "bounded_nu_hat": self.bounded_nu_hat,
+                "bounded_w_hat": self.bounded_w_hat,
+                "bounded_quantization": self.bounded_quantization,
+                "deterministic_b_and_e0": self.deterministic_b_and_e0,
+            }
+        )
+
+
+@dataclass(frozen=True)
 class ErrorBudget(_Section):
     """The sound mode's error budget of the exact law and what it says: the advice when
     the guarantee is vacuous and, when a larger κ̃ helps, the κ̃ a 0.9 closeness needs."""
 
-    error_budget: dict[str, Any]
-    """The budget's entries (or ``{"error": ...}`` when it could not be computed)."""
+    terms: BudgetTerms | None
+    """None when the budget could not be computed (``budget_error`` says why)."""
+    budget_error: str | None
     advice: list[str]
     larger_kappa_tilde_helps: bool | None
     """None when the budget could not be computed (then not written)."""
@@ -165,7 +207,12 @@ class ErrorBudget(_Section):
     """Whether the κ̃ query ran (its answer, None when out of reach, is written then)."""
 
     def to_dict(self) -> dict[str, Any]:
-        d: dict[str, Any] = {"error_budget": self.error_budget, "advice": self.advice}
+        d: dict[str, Any] = {
+            "error_budget": {"error": self.budget_error}
+            if self.terms is None
+            else self.terms.to_dict(),
+            "advice": self.advice,
+        }
         if self.larger_kappa_tilde_helps is not None:
             d["larger_kappa_tilde_helps"] = self.larger_kappa_tilde_helps
         d["kappa_d"] = self.kappa_d
@@ -174,6 +221,48 @@ class ErrorBudget(_Section):
         if self.kappa_tilde_queried:
             d["kappa_tilde_for_closeness_0.9"] = self.kappa_tilde_for_closeness_09
         return jsonable(d)
+
+
+@dataclass(frozen=True)
+class MethodBound(_Section):
+    """One closeness method's bound at ε, its end-to-end bound and its ε for closeness
+    0.9, or the error that stopped it (then the numbers are None and not written)."""
+
+    method: str
+    norm: str
+    closeness_bound: float | None = None
+    closeness_probability_lower: float | None = None
+    end_to_end_lower: float | None = None
+    eps_for_closeness_09: float | None = None
+    error: str | None = None
+
+    @classmethod
+    def of(cls, entry: dict[str, Any]) -> MethodBound:
+        """From the pipeline's entry (results.json's spelling)."""
+        if "error" in entry:
+            return cls(entry["method"], entry["norm"], error=entry["error"])
+        return cls(
+            entry["method"],
+            entry["norm"],
+            entry["closeness_bound"],
+            entry["closeness_probability_lower"],
+            entry["end_to_end_lower"],
+            entry["eps_for_closeness_0.9"],
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        if self.error is not None:
+            return jsonable({"method": self.method, "norm": self.norm, "error": self.error})
+        return jsonable(
+            {
+                "method": self.method,
+                "norm": self.norm,
+                "closeness_bound": self.closeness_bound,
+                "closeness_probability_lower": self.closeness_probability_lower,
+                "end_to_end_lower": self.end_to_end_lower,
+                "eps_for_closeness_0.9": self.eps_for_closeness_09,
+            }
+        )
 
 
 @dataclass(frozen=True)
@@ -194,9 +283,9 @@ class ModeBounds(_Section):
     vacuous: bool
     eps_for_closeness_09: float | None
     eps_for_nonvacuous_closeness: float | None
-    methods: dict[str, dict[str, Any]]
-    """Each closeness method's entry (bound, its end-to-end bound, its ε for 0.9, or the
-    error that stopped it)."""
+    methods: dict[str, MethodBound]
+    """Each closeness method's bound (by name: ``gaussian_inf``, ``gaussian_2``,
+    ``kushner``)."""
     budget: ErrorBudget | None = None
     """The error budget (sound mode only)."""
 
@@ -214,7 +303,7 @@ class ModeBounds(_Section):
             "vacuous": self.vacuous,
             "eps_for_closeness_0.9": self.eps_for_closeness_09,
             "eps_for_nonvacuous_closeness": self.eps_for_nonvacuous_closeness,
-            "methods": self.methods,
+            "methods": {k: v.to_dict() for k, v in self.methods.items()},
         }
         if self.budget is not None:
             d.update(self.budget.to_dict())
@@ -446,6 +535,77 @@ class DistanceSup(_Section):
 
 
 @dataclass(frozen=True)
+class CurveCheck(_Section):
+    """Where along the bound-vs-ε curve the Monte Carlo data contradicts one bound
+    (:func:`ctabs.pipeline.curve_checks`)."""
+
+    norm: str
+    contradicted: bool
+    n_contradicted: int
+    n_eps: int
+    confidence_simultaneous: float
+    eps_ranges: list[list[float]]
+    """The ranges of ε where it is contradicted, ``[first, last]`` each."""
+    largest_shortfall: float
+    examples: list[dict[str, Any]]
+    """A few contradicted points: ε, the bound, the estimate and its interval."""
+    nu_hat_sup: float | None = None
+    """The ||ν̂||∞ of the ``[paper]`` table (``paper_reference`` only, then written)."""
+
+    @classmethod
+    def of(cls, entry: dict[str, Any]) -> CurveCheck:
+        """From :func:`ctabs.pipeline.curve_checks`' entry."""
+        return cls(**jsonable(entry))
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {
+            "norm": self.norm,
+            "contradicted": self.contradicted,
+            "n_contradicted": self.n_contradicted,
+            "n_eps": self.n_eps,
+            "confidence_simultaneous": self.confidence_simultaneous,
+            "eps_ranges": self.eps_ranges,
+            "largest_shortfall": self.largest_shortfall,
+            "examples": self.examples,
+        }
+        if self.nu_hat_sup is not None:
+            d["nu_hat_sup"] = self.nu_hat_sup
+        return jsonable(d)
+
+
+@dataclass(frozen=True)
+class InputStats(_Section):
+    """One class's concrete inputs ν(t) over the Monte Carlo (the interface ``Eq_405a``
+    bounds no input set)."""
+
+    members: int
+    min: list[float]
+    max: list[float]
+    max_norm: float
+    percentiles: dict[str, list[float]]
+    """Per percentile ("0.1", "1", "5", "50", "95", "99", "99.9") the per-axis value."""
+    percentile_paths: int
+    """The paths the percentiles are taken over."""
+
+    @classmethod
+    def of(cls, entry: dict[str, Any]) -> InputStats:
+        """From an entry of :attr:`ctabs.SimulationResult.nu_stats`."""
+        return cls(**jsonable(entry))
+
+    def to_dict(self) -> dict[str, Any]:
+        return jsonable(
+            {
+                "members": self.members,
+                "min": self.min,
+                "max": self.max,
+                "max_norm": self.max_norm,
+                "percentiles": self.percentiles,
+                "percentile_paths": self.percentile_paths,
+            }
+        )
+
+
+@dataclass(frozen=True)
 class MonteCarlo(_Section):
     """The closed-loop Monte Carlo against the bounds (results.json's ``monte_carlo``)."""
 
@@ -465,13 +625,14 @@ class MonteCarlo(_Section):
     abstract_left_X_hat: Estimate
     stayed_in_X: Estimate
     distance_sup: DistanceSup
-    inputs: list[dict[str, Any]]
-    """Per class the concrete inputs' statistics (:attr:`SimulationResult.nu_stats`)."""
+    inputs: list[InputStats]
+    """Per class."""
     inputs_warning: str
     bound_checks: dict[str, dict[str, bool]]
     """Per mode, whether each bound lies below the upper end of its interval."""
-    curve_checks: dict[str, dict[str, Any]]
-    """:func:`ctabs.pipeline.curve_checks` of the bound-vs-ε curve."""
+    curve_checks: dict[str, CurveCheck]
+    """Per curve of the bound-vs-ε figure (``sound``, ``sound_inf``, each method,
+    ``paper``, ``paper_reference``)."""
     seconds: float
 
     def to_dict(self) -> dict[str, Any]:
@@ -491,11 +652,11 @@ class MonteCarlo(_Section):
                 "abstract_left_X_hat": self.abstract_left_X_hat.to_dict(),
                 "stayed_in_X": self.stayed_in_X.to_dict(),
                 "distance_sup": self.distance_sup.to_dict(),
-                "inputs": self.inputs,
+                "inputs": [x.to_dict() for x in self.inputs],
                 "inputs_warning": self.inputs_warning,
                 "bound_checks": self.bound_checks,
                 "seconds": self.seconds,
-                "curve_checks": self.curve_checks,
+                "curve_checks": {k: v.to_dict() for k, v in self.curve_checks.items()},
             }
         )
 
