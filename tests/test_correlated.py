@@ -498,3 +498,38 @@ def test_affine_kernel_with_correlated_noise():
             )
             assert p == pytest.approx(sc, abs=2e-12)  # as in test_2d_cells_match_scipy
     assert 0 <= mdp.dropped_mass < 1e-9
+
+
+def test_deterministic_axis_on_a_cell_face_is_refused():
+    # half a cell on the axis without noise: the successor is exactly on a face
+    g = ctabs.Grid([0.0, 0.0, 0.0], [1.0, 1.0, 1.0], counts=[4, 4, 4])
+    R = np.zeros((3, 2))
+    R[:2, :2] = [[0.1, 0.0], [0.05, 0.08]]
+    with pytest.raises(ctabs.InvalidArgumentError, match="inputs") as e:
+        ctabs.build_mdp(g, [[0.0, 0.0, 0.125]], R_tilde=R)
+    assert "axis 2" in str(e.value)
+
+
+def test_deterministic_axis_successor_is_the_quantizer_of_the_mean():
+    # off the half-cell lattice, every row's cell on the noiseless axis is Π(centre + shift)
+    rng = np.random.default_rng(1)
+    rows = 0
+    for _ in range(60):
+        lo = rng.uniform(-1e3, 1e3, 3)
+        g = ctabs.Grid(lo, lo + rng.uniform(1e-3, 1e3, 3), counts=rng.integers(1, 6, 3))
+        shifts = 0.5 * rng.integers(-4, 5, size=(6, 3)) + rng.uniform(-0.45, 0.45, (6, 3))
+        shifts = shifts * g.widths
+        R = np.zeros((3, 2))
+        R[:2, :2] = np.array([[1.0, 0.0], [0.5, 0.8]]) * g.widths[:2].mean()
+        A = ctabs.build_mdp(g, shifts, R_tilde=R, cutoff=0.0).to_scipy()[0].tocsr()
+        means = (g.centers()[:, None, :] + shifts[None]).reshape(-1, 3)
+        c = g.centers()[0]
+        for r in range(g.n_cells * len(shifts)):
+            cols = A.indices[A.indptr[r] : A.indptr[r + 1]]
+            cols = cols[cols < g.n_cells]
+            i = g.index_of(np.array([[c[0], c[1], means[r, 2]]]))[0]
+            want = set() if i == g.n_cells else {int(g.multi_index(i)[2])}
+            if cols.size:  # else all of the row's mass left the grid on axes 0, 1
+                assert set(g.multi_index(cols)[:, 2].tolist()) == want
+                rows += 1
+    assert rows > 1000

@@ -22,7 +22,8 @@
 //!
 //! A deterministic axis (σ_j = 0) has a one-cell stencil at `i + q`: cells are half-open,
 //! so a point exactly on the box's upper face goes to the sink (sound: it only lowers
-//! safety values).
+//! safety values). A shift on the half-cell lattice puts the point exactly on a face, where
+//! Π depends on rounding: refused (`FACE_TOL`), as the pipeline refuses it.
 
 #![allow(clippy::needless_range_loop)] // index loops mirror the multi-index math
 
@@ -38,6 +39,10 @@ use std::collections::HashMap;
 
 /// Correlations below this (relative to σ_i σ_j) count as zero, as in `build_mdp`.
 pub const CORRELATION_TOL: f64 = 1e-12;
+
+/// A deterministic axis's shift this close (in cells) to the half-cell lattice counts as
+/// landing on a face (the run pipeline refuses the same case before it builds a kernel).
+const FACE_TOL: f64 = 1e-9;
 /// Largest block of mutually correlated axes whose rectangle probabilities are computed.
 pub const MAX_BLOCK: usize = 3;
 
@@ -380,6 +385,21 @@ impl CorrPlan {
                     return Err(CoreError::invalid(
                         "inputs",
                         "an input shift is too large for the grid",
+                    ));
+                }
+                if sigma[j] == 0.0 && (delta - delta.round()).abs() < FACE_TOL {
+                    // Without noise on axis j the successor is one cell; a shift of half a
+                    // cell (modulo whole cells) puts it exactly on a face, where Π of
+                    // centre + shift depends on the last bit of the sum, which the shared
+                    // stencil cannot follow row by row (the diagonal kernel applies Π per row).
+                    return Err(CoreError::invalid(
+                        "inputs",
+                        format!(
+                            "input {c} moves by {} on axis {j}, which has no noise: the \
+                             successors land exactly on cell faces, where the cell is decided \
+                             by rounding; move the input off the half-cell lattice",
+                            spec.shifts[c * d + j]
+                        ),
                     ));
                 }
                 q[c * d + j] = qj as isize;
