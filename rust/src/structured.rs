@@ -1567,9 +1567,10 @@ mod simd {
         let safe: &[bool; W] = safe[i..i + W].try_into().unwrap();
         let vals: &mut [f64; W] = (&mut vals[i..i + W]).try_into().unwrap();
         let pols: &mut [P; W] = (&mut pols[i..i + W]).try_into().unwrap();
-        // SAFETY (every `lanes` call below): `sep_line_b` asserted o + n <= len for each
-        // offset o, and i + W <= n (the slices above have length W).
-        let mut best = *unsafe { lanes::<W>(y, yoffs[0], i) };
+        // SAFETY: here and at every `lanes` call below, `sep_line_b` asserted
+        // o + n <= len for each offset o, and i + W <= n (the slices above have length W).
+        let first = unsafe { lanes::<W>(y, yoffs[0], i) };
+        let mut best = *first;
         for &o in &yoffs[1..] {
             // SAFETY: see above.
             let q = unsafe { lanes::<W>(y, o, i) };
@@ -1591,7 +1592,11 @@ mod simd {
             let q = unsafe { lanes::<W>(c, o, i) };
             let uf = u as f64;
             for l in 0..W {
-                ix[l] = if q[l] >= thr[l] && ix[l] == unset { uf } else { ix[l] };
+                ix[l] = if q[l] >= thr[l] && ix[l] == unset {
+                    uf
+                } else {
+                    ix[l]
+                };
             }
             if u % 2 == 1 && max_lane::<W>(&ix) < unset {
                 break;
