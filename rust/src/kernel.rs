@@ -1,15 +1,17 @@
 //! Transition kernels of the finite abstraction `x̂' = Π(x̂ + ν̂ + D̃ŵ + R̃ς)` (eq.
 //! `Eq:1`) with a diagonal covariance: the cell probability factors over the axes.
 //!
-//! Truncation rule (shared with the structured engine): on each axis the 1-D cell
-//! probabilities `p_j(i)` below `cutoff` (or exactly 0) are dropped; the row's entries are
-//! the products of the kept per-axis values; `1 − Σ kept` goes to the sink, never
-//! renormalized, so every safety probability computed on the kernel stays a lower bound.
+//! Truncation rule (one function for every engine, `structured::axis_row_at`): on each
+//! axis the 1-D cell probabilities `p_j(i)` below `cutoff` (or exactly 0) are dropped; the
+//! row's entries are the products of the kept per-axis values; `1 − Σ kept` goes to the
+//! sink, never renormalized, so every safety probability computed on the kernel stays a
+//! lower bound.
 
 use crate::error::{try_filled, try_push, try_with_capacity, CoreError, CoreResult};
 use crate::grid::Grid;
 use crate::mdp::SparseMdp;
-use crate::normal::{cell_prob, interval_prob};
+use crate::normal::interval_prob;
+use crate::structured::{axis_row_at, Axis1d};
 use crate::rows::{write_row, Run};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -172,66 +174,29 @@ impl KernelSpec<'_> {
         let mut runs = try_with_capacity(n * nc, "the per-axis kernel tables")?;
         let mut values: Vec<f64> = Vec::new();
         let what = "the per-axis kernel tables";
+        let ax = &Axis1d::from_grid(g, self.sigma)[j];
+        let mut row = Vec::new();
         for c in 0..nc {
             for i in 0..n {
                 let mean = g.axis_center(j, i) + self.shifts[c * d + j];
                 let offset = values.len() as u32;
+                axis_row_at(ax, mean, self.cutoff, &mut row);
+                for &(_, v) in &row {
+                    try_push(&mut values, v, what)?;
+                }
+                let start = row.first().map_or(0, |e| e.0 as u32);
+                let len = row.len() as u32;
                 let run = if sigma == 0.0 {
-                    match g.axis_index(j, mean) {
-                        Some(k) => {
-                            try_push(&mut values, 1.0, what)?;
-                            AxisRun {
-                                start: k as u32,
-                                offset,
-                                len: 1,
-                                kept: 1.0,
-                                inside: 1.0,
-                            }
-                        }
-                        None => AxisRun {
-                            offset,
-                            ..Default::default()
-                        },
+                    // Π of the mean: one cell with probability 1, or none (the sink's).
+                    let hit = len as f64;
+                    AxisRun {
+                        start,
+                        offset,
+                        len,
+                        kept: hit,
+                        inside: hit,
                     }
                 } else {
-                    let p = |k: usize| {
-                        let (lo, hi) = g.axis_edges(j, k);
-                        cell_prob(lo, hi, mean, sigma)
-                    };
-                    let keep = |v: f64| v > 0.0 && v >= self.cutoff;
-                    // The interval probability is log-concave in the interval's position,
-                    // so the kept cells form one run around the cell nearest the mean.
-                    let peak = ((mean - g.lower[j]) / g.widths[j])
-                        .floor()
-                        .clamp(0.0, (n - 1) as f64) as usize;
-                    let mut lo = peak;
-                    let mut hi = peak; // exclusive end once extended
-                    let mut buf_left = Vec::new();
-                    let pk = p(peak);
-                    if keep(pk) {
-                        hi = peak + 1;
-                        while lo > 0 {
-                            let v = p(lo - 1);
-                            if !keep(v) {
-                                break;
-                            }
-                            buf_left.push(v);
-                            lo -= 1;
-                        }
-                        for &v in buf_left.iter().rev() {
-                            try_push(&mut values, v, what)?;
-                        }
-                        try_push(&mut values, pk, what)?;
-                        while hi < n {
-                            let v = p(hi);
-                            if !keep(v) {
-                                break;
-                            }
-                            try_push(&mut values, v, what)?;
-                            hi += 1;
-                        }
-                    }
-                    let len = (hi - lo) as u32;
                     // Clamped: a sum of cell probabilities can exceed 1 by an ulp, and
                     // with every factor in [0, 1] "the row's product of kept masses is
                     // < 1" is exactly "some axis' kept mass is < 1", which `plan` counts
@@ -240,7 +205,7 @@ impl KernelSpec<'_> {
                     let inside =
                         interval_prob((g.lower[j] - mean) / sigma, (g.upper[j] - mean) / sigma);
                     AxisRun {
-                        start: lo as u32,
+                        start,
                         offset,
                         len,
                         kept,

@@ -27,9 +27,9 @@ use crate::normal::cell_prob;
 use rayon::prelude::*;
 use std::collections::HashMap;
 
-// ---- 1-D rows (TRUNCATION RULE), the same floating-point recipe as the core's kernel
-// (`kernel.rs`: centre, edges, Π and the scan from the peak cell), so both engines see
-// bit-identical per-axis probabilities on the real rows. ----
+// ---- 1-D rows (TRUNCATION RULE). `axis_row_at` is the rule's one implementation: the
+// shift kernel (`kernel.rs`), the affine kernel (`affine.rs`) and this engine all call it,
+// so every engine sees bit-identical per-axis probabilities on the real rows. ----
 
 /// One grid axis with its noise standard deviation (0 = deterministic on this axis).
 #[derive(Clone, Debug, PartialEq)]
