@@ -11,8 +11,8 @@ use crate::error::{try_filled, try_push, try_with_capacity, CoreError, CoreResul
 use crate::grid::Grid;
 use crate::mdp::SparseMdp;
 use crate::normal::interval_prob;
-use crate::structured::{axis_row_at, Axis1d};
 use crate::rows::{write_row, Run};
+use crate::structured::{axis_row_at, Axis1d};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
 

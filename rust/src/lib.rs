@@ -10,6 +10,7 @@ pub mod kernel;
 pub mod mdp;
 pub mod mvn;
 pub mod normal;
+pub mod recursion;
 #[doc(hidden)]
 pub mod roofline;
 pub mod rows;

@@ -32,6 +32,7 @@ use crate::kernel::{kernel_bytes, split_state_chunks, KernelStats};
 use crate::mdp::SparseMdp;
 use crate::mvn::{condition3, rect2, rect3, EPS3};
 use crate::normal::interval_prob;
+use crate::recursion::{Problem, Recursion};
 use crate::vi::{PolicyInt, TIE_TOL};
 use rayon::prelude::*;
 use std::collections::HashMap;
@@ -677,28 +678,19 @@ impl CorrPlan {
         cancel: &mut dyn FnMut() -> bool,
     ) -> CoreResult<()> {
         let n = self.n_cells;
-        let ns = n + 1;
-        if safe.len() != ns || target.is_some_and(|t| t.len() != ns) {
-            return Err(CoreError::invalid(
-                "safe",
-                format!("expected {ns} flags (one per state, sink included)"),
-            ));
-        }
-        let rows = if keep_all { horizon + 1 } else { 1 };
-        if values.len() != rows * ns || policy.len() != horizon * ns {
-            return Err(CoreError::invalid(
-                "values",
-                "output buffer has the wrong length",
-            ));
-        }
         let n_w = self.n_internal;
         let n_u = self.n_choices / n_w;
-        if n_u - 1 > P::MAX as usize {
-            return Err(CoreError::invalid(
-                "policy",
-                "index type too small for the inputs",
-            ));
-        }
+        let rec = Recursion {
+            problem: Problem {
+                safe,
+                target,
+                horizon,
+            },
+            n_states: n + 1,
+            sink: Some(n),
+            keep_all,
+        };
+        rec.check(n_u, values, policy)?;
         let d = self.counts.len();
         let ranges = self.class_ranges();
         let what = "the structured engine's buffers";
@@ -726,27 +718,8 @@ impl CorrPlan {
                 out
             })
             .collect();
-        let mut a_buf = try_filled(ns, 0.0, what)?;
-        let mut b_buf = try_filled(ns, 0.0, what)?;
-        let init = |dst: &mut [f64]| {
-            for (s, v) in dst.iter_mut().enumerate() {
-                let hit = match target {
-                    Some(t) => t[s],
-                    None => safe[s],
-                };
-                *v = if hit && s < n { 1.0 } else { 0.0 };
-            }
-        };
-        init(&mut a_buf);
-        if keep_all {
-            values[horizon * ns..].copy_from_slice(&a_buf);
-        }
         let counts = &self.counts;
-        for k in (0..horizon).rev() {
-            if cancel() {
-                return Err(CoreError::Interrupted);
-            }
-            let next = &a_buf;
+        let mut step = |_k: usize, next: &[f64], cur: &mut [f64], pol: &mut [P]| {
             for (cl, arr) in arrays.iter_mut().enumerate() {
                 let r = &ranges[cl];
                 let ll = r[d - 1].1;
@@ -791,8 +764,6 @@ impl CorrPlan {
             }
             let arrays = &arrays;
             let ranges = &ranges;
-            let cur = &mut b_buf;
-            let pol = &mut policy[k * ns..(k + 1) * ns];
             cur[..n]
                 .par_chunks_mut(256)
                 .zip(pol[..n].par_chunks_mut(256))
@@ -847,15 +818,8 @@ impl CorrPlan {
                 });
             cur[n] = 0.0;
             pol[n] = P::default();
-            std::mem::swap(&mut a_buf, &mut b_buf);
-            if keep_all {
-                values[k * ns..(k + 1) * ns].copy_from_slice(&a_buf);
-            }
-        }
-        if !keep_all {
-            values.copy_from_slice(&a_buf);
-        }
-        Ok(())
+        };
+        rec.run(&mut step, values, policy, cancel)
     }
 }
 

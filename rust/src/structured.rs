@@ -144,6 +144,7 @@ pub fn axis_row_at(ax: &Axis1d, m: f64, cutoff: f64, out: &mut Vec<(usize, f64)>
     }
 }
 
+use crate::recursion::{Problem, Recursion};
 pub use crate::vi::{PolicyInt, TIE_TOL};
 
 /// Largest difference of a 1-D probability accepted when one operator serves two shifts
@@ -547,46 +548,17 @@ impl Plan {
         cancel: &mut dyn FnMut() -> bool,
     ) -> CoreResult<()> {
         let n_cells = self.n_cells();
-        let n_states = n_cells + 1;
-        if safe.len() != n_states {
-            return Err(CoreError::invalid(
-                "safe",
-                format!(
-                    "expected {n_states} flags (one per state, sink included), got {}",
-                    safe.len()
-                ),
-            ));
-        }
-        if let Some(t) = target {
-            if t.len() != n_states {
-                return Err(CoreError::invalid(
-                    "target",
-                    format!(
-                        "expected {n_states} flags (one per state, sink included), got {}",
-                        t.len()
-                    ),
-                ));
-            }
-        }
-        let rows = if keep_all { horizon + 1 } else { 1 };
-        if values.len() != rows * n_states {
-            return Err(CoreError::invalid(
-                "values",
-                "output buffer has the wrong length",
-            ));
-        }
-        if policy.len() != horizon * n_states {
-            return Err(CoreError::invalid(
-                "policy",
-                "output buffer has the wrong length",
-            ));
-        }
-        if self.n_u - 1 > P::MAX as usize {
-            return Err(CoreError::invalid(
-                "policy",
-                "index type too small for the inputs",
-            ));
-        }
+        let rec = Recursion {
+            problem: Problem {
+                safe,
+                target,
+                horizon,
+            },
+            n_states: n_cells + 1,
+            sink: Some(n_cells),
+            keep_all,
+        };
+        rec.check(self.n_u, values, policy)?;
         let d = self.axes.len();
         let counts: Vec<usize> = self.axes.iter().map(|a| a.count).collect();
         let what = "the structured engine's buffers";
@@ -615,52 +587,11 @@ impl Plan {
                 try_filled(m, 0.0, what)
             })
             .collect::<CoreResult<_>>()?;
-        let mut scratch_vals: Vec<Vec<f64>> = if keep_all {
-            Vec::new()
-        } else {
-            vec![
-                try_filled(n_states, 0.0, what)?,
-                try_filled(n_states, 0.0, what)?,
-            ]
-        };
-
-        // terminal values
-        let init = |dst: &mut [f64]| {
-            for (s, v) in dst.iter_mut().enumerate() {
-                let hit = match target {
-                    Some(t) => t[s],
-                    None => safe[s],
-                };
-                *v = if hit && s < n_cells { 1.0 } else { 0.0 };
-            }
-        };
-        if keep_all {
-            init(&mut values[horizon * n_states..]);
-        } else {
-            init(&mut scratch_vals[0]);
-        }
-
-        for k in (0..horizon).rev() {
-            if cancel() {
-                return Err(CoreError::Interrupted);
-            }
-            let (next, cur): (&[f64], &mut [f64]) = if keep_all {
-                let (a, b) = values.split_at_mut((k + 1) * n_states);
-                (&b[..n_states], &mut a[k * n_states..])
-            } else {
-                let (a, b) = scratch_vals.split_at_mut(1);
-                // step parity: next lives in a[0] when (horizon - 1 - k) is even
-                if (horizon - 1 - k) % 2 == 0 {
-                    (&a[0][..], &mut b[0][..])
-                } else {
-                    (&b[0][..], &mut a[0][..])
-                }
-            };
+        let mut step = |_k: usize, next: &[f64], cur: &mut [f64], pol_k: &mut [P]| {
             let v_grid = &next[..n_cells];
             if let Some(sp) = sep {
-                let pol_k = &mut policy[k * n_states..(k + 1) * n_states];
                 self.step_sep(sp, v_grid, safe, target, cur, pol_k, &mut sep_scratch);
-                continue;
+                return;
             }
             // partial convolutions, depth-first over the sorted classes
             let mut prev: Option<&Vec<usize>> = None;
@@ -694,23 +625,9 @@ impl Plan {
                     }
                 }
             }
-            self.bellman(
-                &class_arrays,
-                safe,
-                target,
-                cur,
-                &mut policy[k * n_states..(k + 1) * n_states],
-            );
-        }
-        if !keep_all {
-            let last = if horizon % 2 == 0 {
-                &scratch_vals[0]
-            } else {
-                &scratch_vals[1]
-            };
-            values.copy_from_slice(last);
-        }
-        Ok(())
+            self.bellman(&class_arrays, safe, target, cur, pol_k);
+        };
+        rec.run(&mut step, values, policy, cancel)
     }
 
     /// Axis-0 planes per work chunk and the number of chunks of the separable step: one

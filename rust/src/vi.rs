@@ -11,8 +11,9 @@
 //! differences gives no bound on its error. The unbounded problems are solved by interval
 //! iteration in `interval.rs`, which reuses this module's row kernels.
 
-use crate::error::{CoreError, CoreResult};
+use crate::error::CoreResult;
 use crate::mdp::{check_structure, MdpRef};
+use crate::recursion::{BlockStep, Pipeline, Recursion, Step};
 use rayon::prelude::*;
 
 /// Tie rule shared with the structured engine: the policy is the smallest input whose
@@ -22,29 +23,7 @@ pub const TIE_TOL: f64 = 1e-12;
 /// States per parallel task.
 const CHUNK: usize = 256;
 
-/// Unsigned integer types a policy can be stored in.
-pub trait PolicyInt: Copy + Send + Sync + Default {
-    const MAX: u64;
-    fn from_usize(x: usize) -> Self;
-}
-macro_rules! policy_int {
-    ($($t:ty),*) => {$(
-        impl PolicyInt for $t {
-            const MAX: u64 = <$t>::MAX as u64;
-            #[inline]
-            fn from_usize(x: usize) -> Self { x as $t }
-        }
-    )*};
-}
-policy_int!(u8, u16, u32);
-
-/// The masks of a problem: safety (`target = None`) or reach-avoid.
-#[derive(Debug, Clone, Copy)]
-pub struct Problem<'a> {
-    pub safe: &'a [bool],
-    pub target: Option<&'a [bool]>,
-    pub horizon: usize,
-}
+pub use crate::recursion::{PolicyInt, Problem};
 
 /// The largest number of inputs (choice groups) of any state.
 pub fn max_inputs(m: &MdpRef<'_>) -> usize {
@@ -655,7 +634,7 @@ pub enum Layout {
     /// 16-bit offsets from a per-row base ([`Offsets`]), falling back to plain when a
     /// row spans more than 65535 columns. One parallel sweep per step.
     Offsets,
-    /// [`Layout::Offsets`] with the steps pipelined across threads (see [`pipelined`]);
+    /// [`Layout::Offsets`] with the steps pipelined across threads (see [`Pipeline`]);
     /// per-step sweeps where the pipeline does not apply (one thread, a row reading far
     /// ahead of its state, the offsets fallback).
     Pipelined,
@@ -707,34 +686,14 @@ pub fn value_iteration_keep<P: PolicyInt>(
 ) -> CoreResult<()> {
     check_structure(m)?;
     let n = m.n_states;
-    if pb.safe.len() != n {
-        return Err(CoreError::invalid(
-            "safe",
-            format!("mask has {} entries, the MDP has {n} states", pb.safe.len()),
-        ));
-    }
-    if let Some(t) = pb.target {
-        if t.len() != n {
-            return Err(CoreError::invalid(
-                "target",
-                format!("mask has {} entries, the MDP has {n} states", t.len()),
-            ));
-        }
-    }
-    if (max_inputs(m) as u64) > P::MAX + 1 {
-        return Err(CoreError::invalid(
-            "policy",
-            "policy integer type too small for the inputs",
-        ));
-    }
+    let rec = Recursion {
+        problem: *pb,
+        n_states: n,
+        sink: None,
+        keep_all,
+    };
+    rec.check(max_inputs(m), values, policy)?;
     let h = pb.horizon;
-    let rows = if keep_all { h + 1 } else { 1 };
-    if values.len() != rows * n || policy.len() != h * n {
-        return Err(CoreError::invalid(
-            "values",
-            "output buffers have the wrong size",
-        ));
-    }
     let dead: Vec<bool> = (0..n)
         .map(|s| !pb.safe[s] && !pb.target.is_some_and(|t| t[s]))
         .collect();
@@ -751,52 +710,26 @@ pub fn value_iteration_keep<P: PolicyInt>(
             None => encode_offsets(m, &dead).map_or(Cols::Plain, Cols::Offsets),
         },
     };
+    let engine = Sparse { m, cols: &cols, pb };
     let pipe = matches!(layout, Layout::Pipelined | Layout::StencilsPipelined);
     if let (true, Some(hi)) = (pipe, cols.hi()) {
-        if let Some(plan) = PipePlan::new(m, hi, pb) {
-            return pipelined(m, &cols, pb, &plan, keep_all, values, policy, cancel);
+        if let Some(plan) = pipeline(m, hi, pb) {
+            return rec.run_pipelined(&engine, &plan, values, policy, cancel);
         }
     }
-    let cols = &cols;
-    let terminal = |term: &mut [f64]| {
-        for s in 0..n {
-            term[s] = match pb.target {
-                Some(t) => t[s] as u8 as f64,
-                None => pb.safe[s] as u8 as f64,
-            };
-        }
-    };
-    // keep_all = false: steps alternate between `values` and `other`; the terminal step
-    // starts in the buffer that makes step 0 land in `values` (h even: `values`).
-    let mut other: Vec<f64> = Vec::new();
-    if keep_all {
-        terminal(&mut values[h * n..]);
-    } else {
-        other
-            .try_reserve_exact(if h == 0 { 0 } else { n })
-            .map_err(|_| CoreError::MemoryLimit {
-                estimate_bytes: n as u64 * 8,
-                limit_bytes: 0,
-                what: "the second value buffer".into(),
-            })?;
-        if h > 0 {
-            other.resize(n, 0.0);
-        }
-        terminal(if h % 2 == 0 { &mut *values } else { &mut other });
-    }
-    for k in (0..h).rev() {
-        if cancel() {
-            return Err(CoreError::Interrupted);
-        }
-        let (next, out): (&[f64], &mut [f64]) = if keep_all {
-            let (head, tail) = values.split_at_mut((k + 1) * n);
-            (&tail[..n], &mut head[k * n..])
-        } else if k % 2 == 0 {
-            (&other[..], &mut values[..])
-        } else {
-            (&values[..], &mut other[..])
-        };
-        let pol = &mut policy[k * n..(k + 1) * n];
+    rec.run(&mut &engine, values, policy, cancel)
+}
+
+/// The sparse engine's step: [`step_chunk`] over parallel chunks of states.
+struct Sparse<'a> {
+    m: &'a MdpRef<'a>,
+    cols: &'a Cols,
+    pb: &'a Problem<'a>,
+}
+
+impl<P: PolicyInt> Step<P> for &Sparse<'_> {
+    fn step(&mut self, _k: usize, next: &[f64], out: &mut [f64], pol: &mut [P]) {
+        let (m, cols, pb) = (self.m, self.cols, self.pb);
         out.par_chunks_mut(CHUNK)
             .zip(pol.par_chunks_mut(CHUNK))
             .enumerate()
@@ -805,259 +738,74 @@ pub fn value_iteration_keep<P: PolicyInt>(
                 unsafe { step_chunk(m, cols, pb, c * CHUNK, next.as_ptr(), o, p, scratch) }
             });
     }
-    Ok(())
+}
+
+impl<P: PolicyInt> BlockStep<P> for Sparse<'_> {
+    type Scratch = Scratch;
+
+    unsafe fn step_block(
+        &self,
+        _k: usize,
+        a: usize,
+        next: *const f64,
+        out: &mut [f64],
+        pol: &mut [P],
+        scratch: &mut Scratch,
+    ) {
+        // SAFETY: the caller's contract is `step_chunk`'s.
+        unsafe { step_chunk(self.m, self.cols, self.pb, a, next, out, pol, scratch) }
+    }
 }
 
 /// States per block of the step pipeline: the unit of its progress counters.
 const PIPE_BLOCK: usize = 256;
 
-/// Where the step pipeline applies, and what each block of states waits for.
-struct PipePlan {
-    threads: usize,
-    /// `need[j]`: block `j` may run once the previous step has produced the values of
-    /// the states below `need[j]` (non-decreasing in `j`).
-    need: Vec<usize>,
-}
-
-impl PipePlan {
-    /// `None` when the pipeline would not help: a horizon below 2, few blocks, or rows
-    /// reading far ahead of their state (then the next step could start only near the
-    /// end of the previous one).
-    fn new(m: &MdpRef<'_>, hi: &[u32], pb: &Problem<'_>) -> Option<PipePlan> {
-        let threads = rayon::current_num_threads().min(pb.horizon).min(8);
-        let n = m.n_states;
-        let nb = n.div_ceil(PIPE_BLOCK);
-        if pb.horizon < 2 || nb < 8 * threads {
-            return None;
-        }
-        let mut need: Vec<usize> = (0..nb)
-            .into_par_iter()
-            .map(|j| {
-                let (a, z) = (j * PIPE_BLOCK, ((j + 1) * PIPE_BLOCK).min(n));
-                (a..z)
-                    // Rows of target and unsafe states are never evaluated.
-                    .filter(|&s| pb.safe[s] && !pb.target.is_some_and(|t| t[s]))
-                    .flat_map(|s| m.row_groups[s] as usize..m.row_groups[s + 1] as usize)
-                    .map(|r| hi[r] as usize)
-                    .max()
-                    .unwrap_or(0)
-            })
-            .collect();
-        let mut run = 0;
-        let mut lead = 0;
-        for (j, x) in need.iter_mut().enumerate() {
-            run = run.max(*x);
-            *x = run;
-            lead = lead.max(run.saturating_sub((j + 1) * PIPE_BLOCK));
-        }
-        // A lead of n/8 lets a step start after an eighth of the previous one; the task
-        // order needs the lag 2·lead + 2·threads below the blocks of a step (else a
-        // task would wait for a later one).
-        let lead_blocks = lead.div_ceil(PIPE_BLOCK) + 1;
-        (lead <= n / 8 && 2 * lead_blocks + 2 * threads + 1 < nb)
-            .then_some(PipePlan { threads, need })
+/// Where the step pipeline applies, and what each block of states waits for: `None`
+/// when the pipeline would not help (a horizon below 2, few blocks, or rows reading far
+/// ahead of their state: then the next step could start only near the end of the
+/// previous one).
+fn pipeline(m: &MdpRef<'_>, hi: &[u32], pb: &Problem<'_>) -> Option<Pipeline> {
+    let threads = rayon::current_num_threads().min(pb.horizon).min(8);
+    let n = m.n_states;
+    let nb = n.div_ceil(PIPE_BLOCK);
+    if pb.horizon < 2 || nb < 8 * threads {
+        return None;
     }
-}
-
-/// A raw pointer shared by the pipeline's threads; what each may touch through it is
-/// fixed by the progress counters (see [`pipelined`]).
-#[derive(Clone, Copy)]
-struct SharedPtr<T>(*mut T);
-// SAFETY: the pointees are plain numbers; `pipelined` hands every element to one writer
-// at a time and lets readers read it only after the writer has published it.
-unsafe impl<T> Send for SharedPtr<T> {}
-// SAFETY: as for Send.
-unsafe impl<T> Sync for SharedPtr<T> {}
-impl<T> SharedPtr<T> {
-    /// The pointer (a method, so that closures capture the whole Sync wrapper).
-    fn get(self) -> *mut T {
-        self.0
-    }
-}
-
-/// The value iteration with two steps in flight at a time. The work is one list of
-/// tasks (step, block of [`PIPE_BLOCK`] states) that the threads claim in order from an
-/// atomic counter: the steps `h − 1, h − 3, …` and `h − 2, h − 4, …` are two chains of
-/// sweeps, merged so that the second runs a fixed lag of blocks behind the first. Block
-/// `j` of step `k` waits until step `k + 1` has finished its blocks up to `need[j]`
-/// (one frontier per step). With kernels whose rows read near their own state (grid
-/// abstractions: a few grid lines), step `k` then reads the kernel rows that step
-/// `k + 1` has just brought into the cache: one trip to memory per two steps instead of
-/// one per step, with one thread too. Tasks are claimed, not assigned, so a thread that
-/// loses its core to another process holds up one block, not a whole step. Every value
-/// is computed by the same arithmetic as in the per-step sweep, so the results are
-/// bit-identical.
-///
-/// Buffers: `keep_all` uses the rows of `values`; else 3 rotating rows (step `k` in row
-/// `k mod 3`, row 0 being `values`): step `k` overwrites step `k + 3`, read by step
-/// `k + 2`, which must have finished first (the second wait in the worker).
-#[allow(clippy::too_many_arguments)]
-fn pipelined<P: PolicyInt>(
-    m: &MdpRef<'_>,
-    cols: &Cols,
-    pb: &Problem<'_>,
-    plan: &PipePlan,
-    keep_all: bool,
-    values: &mut [f64],
-    policy: &mut [P],
-    cancel: &mut dyn FnMut() -> bool,
-) -> CoreResult<()> {
-    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-    let (n, h, nt) = (m.n_states, pb.horizon, plan.threads);
-    let mut extra: Vec<f64> = Vec::new();
-    if !keep_all {
-        extra
-            .try_reserve_exact(2 * n)
-            .map_err(|_| CoreError::AllocationFailed {
-                bytes: (2 * n * 8) as u64,
-                what: "the pipeline's value buffers".into(),
-            })?;
-        extra.resize(2 * n, 0.0);
-    }
-    let vp = SharedPtr(values.as_mut_ptr());
-    let ep = SharedPtr(extra.as_mut_ptr());
-    let pp = SharedPtr(policy.as_mut_ptr());
-    // The buffer of step k.
-    let buf = move |k: usize| -> *mut f64 {
-        // SAFETY: within the allocations: k <= h rows of `values` (keep_all), else
-        // 1 <= k mod 3 <= 2 rows of `extra`.
-        unsafe {
-            if keep_all {
-                vp.get().add(k * n)
-            } else {
-                match k % 3 {
-                    0 => vp.get(),
-                    i => ep.get().add((i - 1) * n),
-                }
-            }
-        }
-    };
-    {
-        // SAFETY: the terminal step's buffer, n values, no other thread running yet.
-        let term = unsafe { std::slice::from_raw_parts_mut(buf(h), n) };
-        for (s, x) in term.iter_mut().enumerate() {
-            *x = match pb.target {
-                Some(t) => t[s] as u8 as f64,
-                None => pb.safe[s] as u8 as f64,
-            };
-        }
-    }
-    let nb = plan.need.len();
-    // Blocks of step k + 1 that block j of step k waits for.
-    let need_blocks: Vec<usize> = plan.need.iter().map(|&x| x.div_ceil(PIPE_BLOCK)).collect();
-    let lead = need_blocks
-        .iter()
-        .enumerate()
-        .map(|(j, &b)| b.saturating_sub(j))
-        .max()
-        .unwrap_or(0);
-    // The task order: two chains of steps (h − 1, h − 3, … and h − 2, h − 4, …), each
-    // a sweep over the blocks, merged so that chain 2 runs `lag` blocks behind chain 1:
-    // block j of a step is claimed about 2·lag tasks after block j of the step before,
-    // while its kernel rows are still in the cache.
-    let lag = lead + 2 * nt;
-    let mut order: Vec<(usize, u32)> = Vec::with_capacity(h * nb);
-    for d in 0..h {
-        let (chain, t0) = (d % 2, (d / 2) * nb);
-        for b in 0..nb {
-            order.push((2 * (t0 + b) + chain * (2 * lag + 1), (d * nb + b) as u32));
-        }
-    }
-    order.sort_unstable_by_key(|x| x.0);
-    // done[d][b]: block b of step h − 1 − d is written; frontier[d]: blocks 0..f done.
-    let done: Vec<AtomicBool> = (0..h * nb).map(|_| AtomicBool::new(false)).collect();
-    let frontier: Vec<AtomicUsize> = (0..h).map(|_| AtomicUsize::new(0)).collect();
-    let next_task = AtomicUsize::new(0);
-    let abort = AtomicBool::new(false);
-    let finished = |d: usize| -> usize {
-        // Step h (the terminal values) counts as done.
-        if d == usize::MAX {
-            nb
-        } else {
-            frontier[d].load(Ordering::SeqCst)
-        }
-    };
-    let wait = |d: usize, blocks: usize| -> bool {
-        let mut spins = 0u32;
-        while finished(d) < blocks {
-            if abort.load(Ordering::Relaxed) {
-                return false;
-            }
-            spins += 1;
-            if spins < 1 << 10 {
-                std::hint::spin_loop();
-            } else {
-                // The thread we wait for may have lost its core to another process.
-                std::thread::yield_now();
-            }
-        }
-        true
-    };
-    let worker = |t: usize, cancel: &mut dyn FnMut() -> bool| {
-        let mut scratch = Scratch::default();
-        let mut since_check = usize::MAX;
-        loop {
-            if t == 0 && since_check >= nb {
-                since_check = 0;
-                if cancel() {
-                    abort.store(true, Ordering::Relaxed);
-                }
-            }
-            since_check = since_check.saturating_add(1);
-            if abort.load(Ordering::Relaxed) {
-                return;
-            }
-            let g = next_task.fetch_add(1, Ordering::Relaxed);
-            let Some(&(_, task)) = order.get(g) else {
-                return;
-            };
-            let (d, j) = (task as usize / nb, task as usize % nb);
-            let k = h - 1 - d;
-            // Step k reads step k + 1 (d − 1) below need[j], and overwrites (rotating
-            // buffers) what step k + 2 (d − 2) read: both must be far enough.
-            if !wait(d.wrapping_sub(1), need_blocks[j]) || (d >= 2 && !wait(d - 2, nb)) {
-                return;
-            }
-            let (next, out) = (buf(k + 1) as *const f64, buf(k));
+    let mut need: Vec<usize> = (0..nb)
+        .into_par_iter()
+        .map(|j| {
             let (a, z) = (j * PIPE_BLOCK, ((j + 1) * PIPE_BLOCK).min(n));
-            // SAFETY: block j of step k is one task, claimed by one thread; others read
-            // it only after `frontier[d]` covers it (SeqCst below, after the writes).
-            // `next` is read below need[j], covered by frontier[d − 1] (waited for
-            // above), and its buffer is not rewritten before step k − 1 ends, which
-            // waits for this step to finish (the second wait, two steps on).
-            unsafe {
-                let o = std::slice::from_raw_parts_mut(out.add(a), z - a);
-                let p = std::slice::from_raw_parts_mut(pp.get().add(k * n + a), z - a);
-                step_chunk(m, cols, pb, a, next, o, p, &mut scratch);
-            }
-            done[d * nb + j].store(true, Ordering::SeqCst);
-            // Advance the frontier over every block done; whoever finishes the block at
-            // the frontier carries it on (SeqCst: no thread misses another's block).
-            loop {
-                let f = frontier[d].load(Ordering::SeqCst);
-                if f >= nb || !done[d * nb + f].load(Ordering::SeqCst) {
-                    break;
-                }
-                let _ = frontier[d].compare_exchange(f, f + 1, Ordering::SeqCst, Ordering::SeqCst);
-            }
-        }
-    };
-    std::thread::scope(|sc| {
-        for t in 1..nt {
-            let worker = &worker;
-            sc.spawn(move || worker(t, &mut || false));
-        }
-        worker(0, cancel);
-    });
-    if abort.load(Ordering::Relaxed) {
-        return Err(CoreError::Interrupted);
+            (a..z)
+                // Rows of target and unsafe states are never evaluated.
+                .filter(|&s| pb.safe[s] && !pb.target.is_some_and(|t| t[s]))
+                .flat_map(|s| m.row_groups[s] as usize..m.row_groups[s + 1] as usize)
+                .map(|r| hi[r] as usize)
+                .max()
+                .unwrap_or(0)
+        })
+        .collect();
+    let mut run = 0;
+    let mut lead = 0;
+    for (j, x) in need.iter_mut().enumerate() {
+        run = run.max(*x);
+        *x = run;
+        lead = lead.max(run.saturating_sub((j + 1) * PIPE_BLOCK));
     }
-    Ok(())
+    // A lead of n/8 lets a step start after an eighth of the previous one; the task
+    // order needs the lag 2·lead + 2·threads below the blocks of a step (else a
+    // task would wait for a later one).
+    let lead_blocks = lead.div_ceil(PIPE_BLOCK) + 1;
+    (lead <= n / 8 && 2 * lead_blocks + 2 * threads + 1 < nb).then_some(Pipeline {
+        threads,
+        block: PIPE_BLOCK,
+        need,
+    })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::error::CoreError;
     use crate::grid::Grid;
     use crate::kernel::{build, KernelSpec};
     use crate::mdp::{SparseMdp, ROW_SUM_TOL};
@@ -1291,7 +1039,7 @@ mod tests {
                         .map(|s| !safe[s] && !tgt.is_some_and(|t: &[bool]| t[s]))
                         .collect();
                     let q = encode_offsets(&r, &dead).unwrap();
-                    let applies = pool.install(|| PipePlan::new(&r, &q.hi, &pb).is_some());
+                    let applies = pool.install(|| pipeline(&r, &q.hi, &pb).is_some());
                     assert_eq!(applies, h >= 2, "h = {h}");
                     let rows = if keep_all { h + 1 } else { 1 };
                     let mut out = vec![];

@@ -1,0 +1,398 @@
+//! The backward recursion of the finite-horizon problems, shared by every engine.
+//!
+//! Safety and reach-avoid over a horizon T are one recursion whatever the engine (docs/
+//! method.md §7): V_T is 1 on the safe (reach-avoid: target) states and 0 elsewhere, then
+//! V_k = T(V_{k+1}) for k = T − 1, …, 0, together with row k of the policy. The engines
+//! differ only in how they compute one step: a sparse matrix–vector product (`vi.rs`),
+//! separable banded convolutions (`structured.rs`), dense correlated stencils
+//! (`stencil.rs`). Everything around the step is here, once:
+//! - the checks of the masks and the output buffers;
+//! - the terminal values;
+//! - where each V_k lives: row k of `values` (keep all), or two buffers in turn arranged
+//!   so that V_0 lands in `values` (keep step 0 only: 2 × n_states values instead of
+//!   (T + 1) × n_states, no copy at the end);
+//! - the policy row handed to step k;
+//! - the interrupt check before every step (Ctrl-C, `CoreError::Interrupted`).
+//!
+//! Why one driver: these concerns were written three times, with three buffer schemes
+//! and three sets of messages; a change to one of them (a keep mode, a progress report)
+//! would have had to be made, and tested, in each engine. An engine implements [`Step`];
+//! the driver owns the loop.
+//!
+//! The sparse engine's pipelined schedule (two steps in flight, see
+//! [`Recursion::run_pipelined`]) is a second entry rather than an engine that advances two
+//! steps per call: its tasks run across the whole horizon (one chain of steps runs a fixed
+//! lag behind the other), so cutting it into pairs of steps would add a barrier, a pipeline
+//! fill and a drain per pair. It needs an engine that can compute any block of states of a
+//! step on its own ([`BlockStep`]); the buffers, terminal values and interrupts are the
+//! same as in [`Recursion::run`].
+
+use crate::error::{try_filled, CoreError, CoreResult};
+
+/// Unsigned integer types a policy can be stored in.
+pub trait PolicyInt: Copy + Send + Sync + Default {
+    const MAX: u64;
+    fn from_usize(x: usize) -> Self;
+}
+macro_rules! policy_int {
+    ($($t:ty),*) => {$(
+        impl PolicyInt for $t {
+            const MAX: u64 = <$t>::MAX as u64;
+            #[inline]
+            fn from_usize(x: usize) -> Self { x as $t }
+        }
+    )*};
+}
+policy_int!(u8, u16, u32);
+
+/// The masks of a problem: safety (`target = None`) or reach-avoid.
+#[derive(Debug, Clone, Copy)]
+pub struct Problem<'a> {
+    pub safe: &'a [bool],
+    pub target: Option<&'a [bool]>,
+    pub horizon: usize,
+}
+
+/// One engine's Bellman step: V_k into `out` and policy row k into `policy` (both
+/// n_states long) from V_{k+1} in `next`. Unsafe and target states included: the
+/// engine applies the masks (a target state has value 1, an unsafe one 0, both policy 0).
+pub trait Step<P: PolicyInt> {
+    fn step(&mut self, k: usize, next: &[f64], out: &mut [f64], policy: &mut [P]);
+}
+
+impl<P: PolicyInt, F: FnMut(usize, &[f64], &mut [f64], &mut [P])> Step<P> for F {
+    #[inline]
+    fn step(&mut self, k: usize, next: &[f64], out: &mut [f64], policy: &mut [P]) {
+        self(k, next, out, policy)
+    }
+}
+
+/// [`Step`] on one block of states, for the pipelined schedule.
+pub trait BlockStep<P: PolicyInt>: Sync {
+    /// Per-thread buffers of the step.
+    type Scratch: Default;
+
+    /// V_k and policy row k on the states `a .. a + out.len()`.
+    ///
+    /// # Safety
+    /// `next` points to n_states values of V_{k+1}; those the block reads (below the
+    /// block's `need`, see [`Pipeline`]) are initialized and not written concurrently.
+    unsafe fn step_block(
+        &self,
+        k: usize,
+        a: usize,
+        next: *const f64,
+        out: &mut [f64],
+        policy: &mut [P],
+        scratch: &mut Self::Scratch,
+    );
+}
+
+/// A finite-horizon recursion: the problem, the engine's size, the keep mode.
+#[derive(Debug, Clone, Copy)]
+pub struct Recursion<'a> {
+    pub problem: Problem<'a>,
+    /// States per step: the length of the masks, of every V_k and of every policy row.
+    pub n_states: usize,
+    /// A state whose value is 0 at every step whatever its flags (the structured engines'
+    /// sink, whose flags are ignored); the engine's step must keep it at 0.
+    pub sink: Option<usize>,
+    /// Keep every V_k (`values` has (T + 1) × n_states entries) or V_0 only (n_states).
+    pub keep_all: bool,
+}
+
+impl Recursion<'_> {
+    /// Checks the masks and the output buffers; `n_inputs` is the most inputs of a state
+    /// (the policy type must hold their indices).
+    pub fn check<P: PolicyInt>(
+        &self,
+        n_inputs: usize,
+        values: &[f64],
+        policy: &[P],
+    ) -> CoreResult<()> {
+        let n = self.n_states;
+        let per_state = if self.sink.is_some() {
+            "one per state, sink included"
+        } else {
+            "one per state"
+        };
+        let masks = [
+            ("safe", Some(self.problem.safe)),
+            ("target", self.problem.target),
+        ];
+        for (name, mask) in masks {
+            if let Some(m) = mask.filter(|m| m.len() != n) {
+                return Err(CoreError::invalid(
+                    name,
+                    format!("mask has {} entries, expected {n} ({per_state})", m.len()),
+                ));
+            }
+        }
+        if n_inputs as u64 > P::MAX.saturating_add(1) {
+            return Err(CoreError::invalid(
+                "policy",
+                format!("policy integer type too small for {n_inputs} inputs"),
+            ));
+        }
+        let h = self.problem.horizon;
+        let rows = if self.keep_all { h + 1 } else { 1 };
+        for (name, len, want) in [
+            ("values", values.len(), rows * n),
+            ("policy", policy.len(), h * n),
+        ] {
+            if len != want {
+                return Err(CoreError::invalid(
+                    name,
+                    format!("output buffer has {len} entries, expected {want}"),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    /// V_T: 1 on the safe (reach-avoid: target) states, 0 elsewhere and on the sink.
+    pub fn terminal(&self, out: &mut [f64]) {
+        let pb = &self.problem;
+        for (s, v) in out.iter_mut().enumerate() {
+            let hit = match pb.target {
+                Some(t) => t[s],
+                None => pb.safe[s],
+            };
+            *v = (hit && self.sink != Some(s)) as u8 as f64;
+        }
+    }
+
+    /// Runs the recursion with one `engine` step per k = T − 1, …, 0; `cancel` is called
+    /// before every step, `true` aborting with [`CoreError::Interrupted`]. The caller has
+    /// run [`Recursion::check`].
+    pub fn run<P: PolicyInt, E: Step<P> + ?Sized>(
+        &self,
+        engine: &mut E,
+        values: &mut [f64],
+        policy: &mut [P],
+        cancel: &mut dyn FnMut() -> bool,
+    ) -> CoreResult<()> {
+        let (n, h) = (self.n_states, self.problem.horizon);
+        // Keep step 0 only: V_k lives in `values` for even k, in `other` for odd k.
+        let mut other: Vec<f64> = Vec::new();
+        if self.keep_all {
+            self.terminal(&mut values[h * n..]);
+        } else {
+            if h > 0 {
+                other = try_filled(n, 0.0, "the second value buffer")?;
+            }
+            self.terminal(if h % 2 == 0 { &mut *values } else { &mut other });
+        }
+        for k in (0..h).rev() {
+            if cancel() {
+                return Err(CoreError::Interrupted);
+            }
+            let (next, out): (&[f64], &mut [f64]) = if self.keep_all {
+                let (head, tail) = values.split_at_mut((k + 1) * n);
+                (&tail[..n], &mut head[k * n..])
+            } else if k % 2 == 0 {
+                (&other[..], &mut values[..])
+            } else {
+                (&values[..], &mut other[..])
+            };
+            engine.step(k, next, out, &mut policy[k * n..(k + 1) * n]);
+        }
+        Ok(())
+    }
+
+    /// [`Recursion::run`] with two steps in flight at a time (see [`Pipeline`]); with
+    /// keep step 0 only, 3 rotating buffers (V_k in buffer k mod 3, buffer 0 being
+    /// `values`). Bit-identical to `run` when `step_block` computes each state as the
+    /// per-step step does.
+    pub fn run_pipelined<P: PolicyInt, E: BlockStep<P>>(
+        &self,
+        engine: &E,
+        plan: &Pipeline,
+        values: &mut [f64],
+        policy: &mut [P],
+        cancel: &mut dyn FnMut() -> bool,
+    ) -> CoreResult<()> {
+        use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+        let (n, h, nt, bs) = (
+            self.n_states,
+            self.problem.horizon,
+            plan.threads,
+            plan.block,
+        );
+        let keep_all = self.keep_all;
+        let mut extra: Vec<f64> = Vec::new();
+        if !keep_all {
+            extra = try_filled(2 * n, 0.0, "the pipeline's value buffers")?;
+        }
+        let vp = SharedPtr(values.as_mut_ptr());
+        let ep = SharedPtr(extra.as_mut_ptr());
+        let pp = SharedPtr(policy.as_mut_ptr());
+        // The buffer of step k.
+        let buf = move |k: usize| -> *mut f64 {
+            // SAFETY: within the allocations: k <= h rows of `values` (keep_all), else
+            // 1 <= k mod 3 <= 2 rows of `extra`.
+            unsafe {
+                if keep_all {
+                    vp.get().add(k * n)
+                } else {
+                    match k % 3 {
+                        0 => vp.get(),
+                        i => ep.get().add((i - 1) * n),
+                    }
+                }
+            }
+        };
+        // SAFETY: the terminal step's buffer, n values, no other thread running yet.
+        self.terminal(unsafe { std::slice::from_raw_parts_mut(buf(h), n) });
+        let nb = plan.need.len();
+        // Blocks of step k + 1 that block j of step k waits for.
+        let need_blocks: Vec<usize> = plan.need.iter().map(|&x| x.div_ceil(bs)).collect();
+        let lead = need_blocks
+            .iter()
+            .enumerate()
+            .map(|(j, &b)| b.saturating_sub(j))
+            .max()
+            .unwrap_or(0);
+        // The task order: two chains of steps (h − 1, h − 3, … and h − 2, h − 4, …), each
+        // a sweep over the blocks, merged so that chain 2 runs `lag` blocks behind chain 1:
+        // block j of a step is claimed about 2·lag tasks after block j of the step before,
+        // while its kernel rows are still in the cache.
+        let lag = lead + 2 * nt;
+        let mut order: Vec<(usize, u32)> = Vec::with_capacity(h * nb);
+        for d in 0..h {
+            let (chain, t0) = (d % 2, (d / 2) * nb);
+            for b in 0..nb {
+                order.push((2 * (t0 + b) + chain * (2 * lag + 1), (d * nb + b) as u32));
+            }
+        }
+        order.sort_unstable_by_key(|x| x.0);
+        // done[d][b]: block b of step h − 1 − d is written; frontier[d]: blocks 0..f done.
+        let done: Vec<AtomicBool> = (0..h * nb).map(|_| AtomicBool::new(false)).collect();
+        let frontier: Vec<AtomicUsize> = (0..h).map(|_| AtomicUsize::new(0)).collect();
+        let next_task = AtomicUsize::new(0);
+        let abort = AtomicBool::new(false);
+        let finished = |d: usize| -> usize {
+            // Step h (the terminal values) counts as done.
+            if d == usize::MAX {
+                nb
+            } else {
+                frontier[d].load(Ordering::SeqCst)
+            }
+        };
+        let wait = |d: usize, blocks: usize| -> bool {
+            let mut spins = 0u32;
+            while finished(d) < blocks {
+                if abort.load(Ordering::Relaxed) {
+                    return false;
+                }
+                spins += 1;
+                if spins < 1 << 10 {
+                    std::hint::spin_loop();
+                } else {
+                    // The thread we wait for may have lost its core to another process.
+                    std::thread::yield_now();
+                }
+            }
+            true
+        };
+        let worker = |t: usize, cancel: &mut dyn FnMut() -> bool| {
+            let mut scratch = E::Scratch::default();
+            let mut since_check = usize::MAX;
+            loop {
+                // About once per step's worth of tasks, on one thread (`cancel` is not
+                // Sync): the interrupt check of `run`.
+                if t == 0 && since_check >= nb {
+                    since_check = 0;
+                    if cancel() {
+                        abort.store(true, Ordering::Relaxed);
+                    }
+                }
+                since_check = since_check.saturating_add(1);
+                if abort.load(Ordering::Relaxed) {
+                    return;
+                }
+                let g = next_task.fetch_add(1, Ordering::Relaxed);
+                let Some(&(_, task)) = order.get(g) else {
+                    return;
+                };
+                let (d, j) = (task as usize / nb, task as usize % nb);
+                let k = h - 1 - d;
+                // Step k reads step k + 1 (d − 1) below need[j], and overwrites (rotating
+                // buffers) what step k + 2 (d − 2) read: both must be far enough.
+                if !wait(d.wrapping_sub(1), need_blocks[j]) || (d >= 2 && !wait(d - 2, nb)) {
+                    return;
+                }
+                let (next, out) = (buf(k + 1) as *const f64, buf(k));
+                let (a, z) = (j * bs, ((j + 1) * bs).min(n));
+                // SAFETY: block j of step k is one task, claimed by one thread; others read
+                // it only after `frontier[d]` covers it (SeqCst below, after the writes).
+                // `next` is read below need[j], covered by frontier[d − 1] (waited for
+                // above), and its buffer is not rewritten before step k − 1 ends, which
+                // waits for this step to finish (the second wait, two steps on).
+                unsafe {
+                    let o = std::slice::from_raw_parts_mut(out.add(a), z - a);
+                    let p = std::slice::from_raw_parts_mut(pp.get().add(k * n + a), z - a);
+                    engine.step_block(k, a, next, o, p, &mut scratch);
+                }
+                done[d * nb + j].store(true, Ordering::SeqCst);
+                // Advance the frontier over every block done; whoever finishes the block at
+                // the frontier carries it on (SeqCst: no thread misses another's block).
+                loop {
+                    let f = frontier[d].load(Ordering::SeqCst);
+                    if f >= nb || !done[d * nb + f].load(Ordering::SeqCst) {
+                        break;
+                    }
+                    let _ =
+                        frontier[d].compare_exchange(f, f + 1, Ordering::SeqCst, Ordering::SeqCst);
+                }
+            }
+        };
+        std::thread::scope(|sc| {
+            for t in 1..nt {
+                let worker = &worker;
+                sc.spawn(move || worker(t, &mut || false));
+            }
+            worker(0, cancel);
+        });
+        if abort.load(Ordering::Relaxed) {
+            return Err(CoreError::Interrupted);
+        }
+        Ok(())
+    }
+}
+
+/// The pipelined schedule of [`Recursion::run_pipelined`]: the work is one list of tasks
+/// (step, block of `block` states) that `threads` threads claim in order from an atomic
+/// counter. The steps T − 1, T − 3, … and T − 2, T − 4, … are two chains of sweeps, merged
+/// so that the second runs a fixed lag of blocks behind the first; block j of step k waits
+/// until step k + 1 has finished its blocks up to `need[j]` (one frontier per step). With
+/// kernels whose rows read near their own state (grid abstractions: a few grid lines), step
+/// k then reads the kernel rows that step k + 1 has just brought into the cache: one trip
+/// to memory per two steps instead of one per step, with one thread too. Tasks are claimed,
+/// not assigned, so a thread that loses its core to another process holds up one block, not
+/// a whole step.
+#[derive(Debug, Clone)]
+pub struct Pipeline {
+    pub threads: usize,
+    /// States per block: the unit of the progress counters.
+    pub block: usize,
+    /// `need[j]`: block j may run once the previous step has produced the values of the
+    /// states below `need[j]` (non-decreasing in j; one entry per block).
+    pub need: Vec<usize>,
+}
+
+/// A raw pointer shared by the pipeline's threads; what each may touch through it is
+/// fixed by the progress counters (see [`Recursion::run_pipelined`]).
+#[derive(Clone, Copy)]
+struct SharedPtr<T>(*mut T);
+// SAFETY: the pointees are plain numbers; `run_pipelined` hands every element to one
+// writer at a time and lets readers read it only after the writer has published it.
+unsafe impl<T> Send for SharedPtr<T> {}
+// SAFETY: as for Send.
+unsafe impl<T> Sync for SharedPtr<T> {}
+impl<T> SharedPtr<T> {
+    /// The pointer (a method, so that closures capture the whole Sync wrapper).
+    fn get(self) -> *mut T {
+        self.0
+    }
+}
