@@ -396,3 +396,278 @@ impl<T> SharedPtr<T> {
         self.0
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A step with a closed form: V_k(s) = ½ V_{k+1}(s + 1) (0 for the last state),
+    /// target states 1, unsafe states 0; policy row k is k on every state. From
+    /// V_T = 1 on safe states, V_{T−m}(s) = 2^−m when the states s, …, s + m are all safe
+    /// (and s + m < n), else 0 (no target).
+    struct Halve<'a> {
+        pb: Problem<'a>,
+        calls: usize,
+    }
+
+    impl Halve<'_> {
+        fn at(&self, k: usize, s: usize, next: &[f64]) -> (f64, u8) {
+            let n = next.len();
+            let v = if self.pb.target.is_some_and(|t| t[s]) {
+                1.0
+            } else if !self.pb.safe[s] || s + 1 == n {
+                0.0
+            } else {
+                0.5 * next[s + 1]
+            };
+            (v, k as u8)
+        }
+    }
+
+    impl Step<u8> for Halve<'_> {
+        fn step(&mut self, k: usize, next: &[f64], out: &mut [f64], pol: &mut [u8]) {
+            self.calls += 1;
+            for s in 0..out.len() {
+                (out[s], pol[s]) = self.at(k, s, next);
+            }
+        }
+    }
+
+    /// The closed form of [`Halve`] with safety masks (no target).
+    fn truth(safe: &[bool], sink: Option<usize>, h: usize, k: usize) -> Vec<f64> {
+        let n = safe.len();
+        let m = h - k;
+        (0..n)
+            .map(|s| {
+                let ok = s + m < n && (s..=s + m).all(|t| safe[t] && sink != Some(t));
+                if ok {
+                    0.5f64.powi(m as i32)
+                } else {
+                    0.0
+                }
+            })
+            .collect()
+    }
+
+    fn masks(n: usize) -> Vec<bool> {
+        (0..n).map(|s| s % 7 != 3).collect()
+    }
+
+    #[test]
+    fn every_step_and_step_zero_match_the_closed_form() {
+        let n = 40;
+        let safe = masks(n);
+        for sink in [None, Some(n - 1)] {
+            for h in [0usize, 1, 2, 5, 6] {
+                let pb = Problem {
+                    safe: &safe,
+                    target: None,
+                    horizon: h,
+                };
+                for keep_all in [true, false] {
+                    let rec = Recursion {
+                        problem: pb,
+                        n_states: n,
+                        sink,
+                        keep_all,
+                    };
+                    let rows = if keep_all { h + 1 } else { 1 };
+                    let mut values = vec![f64::NAN; rows * n];
+                    let mut policy = vec![u8::MAX; h * n];
+                    rec.check(1, &values, &policy).unwrap();
+                    let mut e = Halve { pb, calls: 0 };
+                    rec.run(&mut e, &mut values, &mut policy, &mut || false)
+                        .unwrap();
+                    assert_eq!(e.calls, h);
+                    for k in 0..rows {
+                        let k_of_row = if keep_all { k } else { 0 };
+                        assert_eq!(
+                            values[k * n..(k + 1) * n],
+                            truth(&safe, sink, h, k_of_row)[..],
+                            "h {h}, keep_all {keep_all}, row {k}"
+                        );
+                    }
+                    for k in 0..h {
+                        assert!(policy[k * n..(k + 1) * n].iter().all(|&p| p == k as u8));
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn target_states_start_at_one() {
+        let n = 10;
+        let safe = vec![true; n];
+        let target: Vec<bool> = (0..n).map(|s| s == 6).collect();
+        let pb = Problem {
+            safe: &safe,
+            target: Some(&target),
+            horizon: 3,
+        };
+        let rec = Recursion {
+            problem: pb,
+            n_states: n,
+            sink: None,
+            keep_all: true,
+        };
+        let mut values = vec![f64::NAN; 4 * n];
+        let mut policy = vec![0u8; 3 * n];
+        let mut e = Halve { pb, calls: 0 };
+        rec.run(&mut e, &mut values, &mut policy, &mut || false)
+            .unwrap();
+        // Reaching state 6 from s takes 6 − s halvings and must happen within the steps
+        // left: V_k(s) = 2^−(6−s) for 6 − h + k <= s <= 6, else 0.
+        for k in 0..=3 {
+            for s in 0..n {
+                let want = if s <= 6 && 6 - s <= 3 - k {
+                    0.5f64.powi((6 - s) as i32)
+                } else {
+                    0.0
+                };
+                assert_eq!(values[k * n + s], want, "k {k}, s {s}");
+            }
+        }
+    }
+
+    #[test]
+    fn cancel_stops_before_the_next_step() {
+        let n = 12;
+        let safe = vec![true; n];
+        let h = 8;
+        let pb = Problem {
+            safe: &safe,
+            target: None,
+            horizon: h,
+        };
+        for stop_at in 1..=h {
+            let rec = Recursion {
+                problem: pb,
+                n_states: n,
+                sink: None,
+                keep_all: true,
+            };
+            let mut values = vec![f64::NAN; (h + 1) * n];
+            let mut policy = vec![0u8; h * n];
+            let mut e = Halve { pb, calls: 0 };
+            let mut asked = 0;
+            let mut cancel = || {
+                asked += 1;
+                asked == stop_at
+            };
+            let r = rec.run(&mut e, &mut values, &mut policy, &mut cancel);
+            assert!(matches!(r, Err(CoreError::Interrupted)));
+            assert_eq!(e.calls, stop_at - 1);
+            // The steps done before the interrupt are complete.
+            for k in h + 1 - stop_at..=h {
+                assert_eq!(values[k * n..(k + 1) * n], truth(&safe, None, h, k)[..]);
+            }
+        }
+    }
+
+    #[test]
+    fn bad_masks_and_buffers_name_the_argument() {
+        let n = 5;
+        let (safe, short) = (vec![true; n], vec![true; n - 1]);
+        let rec = |safe, target, keep_all| Recursion {
+            problem: Problem {
+                safe,
+                target,
+                horizon: 2,
+            },
+            n_states: n,
+            sink: Some(n - 1),
+            keep_all,
+        };
+        let name = |r: CoreResult<()>| match r {
+            Err(CoreError::InvalidArgument { arg, .. }) => arg,
+            other => panic!("{other:?}"),
+        };
+        let (v3, v1, p2) = (vec![0.0; 3 * n], vec![0.0; n], vec![0u8; 2 * n]);
+        assert_eq!(name(rec(&short, None, true).check(1, &v3, &p2)), "safe");
+        assert_eq!(
+            name(rec(&safe, Some(&short), true).check(1, &v3, &p2)),
+            "target"
+        );
+        assert_eq!(name(rec(&safe, None, true).check(1, &v1, &p2)), "values");
+        assert_eq!(name(rec(&safe, None, false).check(1, &v3, &p2)), "values");
+        assert_eq!(
+            name(rec(&safe, None, false).check(1, &v1, &p2[1..])),
+            "policy"
+        );
+        assert_eq!(name(rec(&safe, None, true).check(257, &v3, &p2)), "policy");
+        rec(&safe, None, true).check(256, &v3, &p2).unwrap();
+        rec(&safe, None, false).check(256, &v1, &p2).unwrap();
+    }
+
+    impl BlockStep<u8> for Halve<'_> {
+        type Scratch = ();
+
+        unsafe fn step_block(
+            &self,
+            k: usize,
+            a: usize,
+            next: *const f64,
+            out: &mut [f64],
+            pol: &mut [u8],
+            _: &mut (),
+        ) {
+            let n = self.pb.safe.len();
+            // SAFETY: the caller's contract; the block reads below need = its end + 1.
+            let next = unsafe { std::slice::from_raw_parts(next, n) };
+            for (i, (o, p)) in out.iter_mut().zip(pol.iter_mut()).enumerate() {
+                (*o, *p) = self.at(k, a + i, next);
+            }
+        }
+    }
+
+    #[test]
+    fn pipelined_schedule_matches_the_closed_form() {
+        let (n, block) = (64 * 16 + 5, 16);
+        let safe = masks(n);
+        let nb = n.div_ceil(block);
+        let need: Vec<usize> = (0..nb).map(|j| ((j + 1) * block + 1).min(n)).collect();
+        for threads in [1, 4] {
+            for h in [2usize, 3, 9, 10] {
+                for keep_all in [true, false] {
+                    let pb = Problem {
+                        safe: &safe,
+                        target: None,
+                        horizon: h,
+                    };
+                    let rec = Recursion {
+                        problem: pb,
+                        n_states: n,
+                        sink: None,
+                        keep_all,
+                    };
+                    let plan = Pipeline {
+                        threads,
+                        block,
+                        need: need.clone(),
+                    };
+                    let rows = if keep_all { h + 1 } else { 1 };
+                    let mut values = vec![f64::NAN; rows * n];
+                    let mut policy = vec![u8::MAX; h * n];
+                    let e = Halve { pb, calls: 0 };
+                    rec.run_pipelined(&e, &plan, &mut values, &mut policy, &mut || false)
+                        .unwrap();
+                    for k in 0..rows {
+                        let k_of_row = if keep_all { k } else { 0 };
+                        assert_eq!(
+                            values[k * n..(k + 1) * n],
+                            truth(&safe, None, h, k_of_row)[..],
+                            "threads {threads}, h {h}, keep_all {keep_all}, row {k}"
+                        );
+                    }
+                    for k in 0..h {
+                        assert!(policy[k * n..(k + 1) * n].iter().all(|&p| p == k as u8));
+                    }
+                    // Interrupted at once: no result, the error says so.
+                    let r = rec.run_pipelined(&e, &plan, &mut values, &mut policy, &mut || true);
+                    assert!(matches!(r, Err(CoreError::Interrupted)));
+                }
+            }
+        }
+    }
+}
