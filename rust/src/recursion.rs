@@ -408,6 +408,8 @@ mod tests {
     struct Halve<'a> {
         pb: Problem<'a>,
         calls: usize,
+        /// V_k(s) = ¼ V_{k+1}(s + 1) + ¼ V_{k+1}(s mod 8) instead: every block reads block 0.
+        back: bool,
     }
 
     impl Halve<'_> {
@@ -417,6 +419,8 @@ mod tests {
                 1.0
             } else if !self.pb.safe[s] || s + 1 == n {
                 0.0
+            } else if self.back {
+                0.25 * next[s + 1] + 0.25 * next[s % 8]
             } else {
                 0.5 * next[s + 1]
             };
@@ -475,7 +479,11 @@ mod tests {
                     let mut values = vec![f64::NAN; rows * n];
                     let mut policy = vec![u8::MAX; h * n];
                     rec.check(1, &values, &policy).unwrap();
-                    let mut e = Halve { pb, calls: 0 };
+                    let mut e = Halve {
+                        pb,
+                        calls: 0,
+                        back: false,
+                    };
                     rec.run(&mut e, &mut values, &mut policy, &mut || false)
                         .unwrap();
                     assert_eq!(e.calls, h);
@@ -513,7 +521,11 @@ mod tests {
         };
         let mut values = vec![f64::NAN; 4 * n];
         let mut policy = vec![0u8; 3 * n];
-        let mut e = Halve { pb, calls: 0 };
+        let mut e = Halve {
+            pb,
+            calls: 0,
+            back: false,
+        };
         rec.run(&mut e, &mut values, &mut policy, &mut || false)
             .unwrap();
         // Reaching state 6 from s takes 6 − s halvings and must happen within the steps
@@ -549,7 +561,11 @@ mod tests {
             };
             let mut values = vec![f64::NAN; (h + 1) * n];
             let mut policy = vec![0u8; h * n];
-            let mut e = Halve { pb, calls: 0 };
+            let mut e = Halve {
+                pb,
+                calls: 0,
+                back: false,
+            };
             let mut asked = 0;
             let mut cancel = || {
                 asked += 1;
@@ -613,6 +629,11 @@ mod tests {
             _: &mut (),
         ) {
             let n = self.pb.safe.len();
+            // Some blocks slow, as on a shared machine, so that a block that ran before
+            // its inputs were published would read the NaN the buffers start with.
+            if self.calls == 1 && (a / 16 + k) % 5 == 0 {
+                std::thread::sleep(std::time::Duration::from_micros(200));
+            }
             // SAFETY: the caller's contract; the block reads below need = its end + 1.
             let next = unsafe { std::slice::from_raw_parts(next, n) };
             for (i, (o, p)) in out.iter_mut().zip(pol.iter_mut()).enumerate() {
@@ -649,17 +670,29 @@ mod tests {
                     let rows = if keep_all { h + 1 } else { 1 };
                     let mut values = vec![f64::NAN; rows * n];
                     let mut policy = vec![u8::MAX; h * n];
-                    let e = Halve { pb, calls: 0 };
+                    // `calls` = 1: slow blocks.
+                    let mut e = Halve {
+                        pb,
+                        calls: 1,
+                        back: true,
+                    };
                     rec.run_pipelined(&e, &plan, &mut values, &mut policy, &mut || false)
                         .unwrap();
+                    // The truth: the same step, one fresh vector per step, in order.
+                    let mut want = vec![safe.iter().map(|&x| x as u8 as f64).collect::<Vec<_>>()];
+                    for k in (0..h).rev() {
+                        let next = &want[0];
+                        let v: Vec<f64> = (0..n).map(|s| e.at(k, s, next).0).collect();
+                        want.insert(0, v);
+                    }
                     for k in 0..rows {
-                        let k_of_row = if keep_all { k } else { 0 };
                         assert_eq!(
                             values[k * n..(k + 1) * n],
-                            truth(&safe, None, h, k_of_row)[..],
+                            want[k][..],
                             "threads {threads}, h {h}, keep_all {keep_all}, row {k}"
                         );
                     }
+                    e.calls = 0;
                     for k in 0..h {
                         assert!(policy[k * n..(k + 1) * n].iter().all(|&p| p == k as u8));
                     }
