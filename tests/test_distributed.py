@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from _models import ROOM, parse_text
 from ctabs.distributed import check_plan, mdp_task_bytes, policy_bytes, worker_budget
-from ctabs.pipeline import _classes
+from ctabs.pipeline import _classes, _monte_carlo_sizes
 from ctabs.simulate import PATH_BLOCK, GroupSpec, chunk_sizes, simulate_closed_loop
 from dask.distributed import Client, LocalCluster, get_task_stream
 from test_cli import _ctabs
@@ -307,7 +307,9 @@ def test_many_chunks_give_the_numbers_of_one_chunk(hetero):
 
 
 def test_the_mdp_estimate_bounds_the_kernel_it_builds():
-    # the estimate must not undercount what build_mdp stores (12 bytes per nonzero)
+    # the estimate must not undercount what build_mdp stores (12 bytes per nonzero), the
+    # value and policy rows, and the sparse engine's 16-bit column offsets (2 bytes per
+    # nonzero, a u32 base, length and reach per choice: rust/src/vi.rs, encode_offsets)
     for counts, sigma, cutoff in (([21], [0.02], 1e-12), ([40, 30], [0.05, 0.0], 1e-9)):
         lower, upper = [0.0] * len(counts), [1.0] * len(counts)
         g = ctabs.Grid(lower, upper, counts=counts)
@@ -315,7 +317,8 @@ def test_the_mdp_estimate_bounds_the_kernel_it_builds():
         inputs = np.array([[k * w[0]] + [0.0] * (len(counts) - 1) for k in (-2, 0, 2)])
         mdp = ctabs.build_mdp(g, inputs, noise_std=sigma, cutoff=cutoff)
         est = mdp_task_bytes(counts, w.tolist(), len(inputs), 1, sigma, cutoff, 10)
-        assert est >= 12 * mdp.nnz + 8 * mdp.n_choices + (8 * 11 + 10) * mdp.n_states
+        stored = 12 * mdp.nnz + 8 * mdp.n_choices + (8 * 11 + 10) * mdp.n_states
+        assert est >= stored + 2 * mdp.nnz + 12 * mdp.n_choices
 
 
 def test_a_plan_that_cannot_fit_is_refused_before_it_starts(client, hetero):
@@ -334,10 +337,10 @@ def test_a_plan_that_cannot_fit_is_refused_before_it_starts(client, hetero):
     assert not any(str(k).startswith("ctabs-") for k in client.who_has())
 
 
-def test_a_monte_carlo_that_cannot_hold_the_policies_is_refused(client):
+def test_the_monte_carlo_maps_one_policy_row_and_is_refused_naming_the_estimate(client):
     # 20 classes of 8000 cells (3 inputs, no abstraction noise) over 200 steps: the
-    # policies (1 byte per state-step; every Monte Carlo task holds all of them) outgrow
-    # any single class's MDP task and a chunk of paths
+    # policies (1 byte per state-step) outgrow any single class's MDP task; they stay in
+    # the store, and a Monte Carlo task maps one class's row of one step at a time
     model = parse_text(
         _hetero_text(counts=8000),
         "long.toml",
@@ -345,13 +348,25 @@ def test_a_monte_carlo_that_cannot_hold_the_policies_is_refused(client):
     )
     assert model.subsystems[0].abstraction.inputs.shape[0] == 3
     policies = N_CLASSES * 200 * (8000 + 1)
-    plan = check_plan(client, model)
+    row = 8000 + 1
+    # a budget of all the policies: refused while every task held them, fits now
+    plan = check_plan(client, model, memory_limit=policies)
     assert plan["policies"] == policy_bytes(_classes(model), 200) == policies
-    assert plan["mdp_task"] < policies
-    with pytest.raises(ctabs.MemoryLimitError, match=r"^client: the Monte Carlo's plan") as ei:
-        ctabs.run_model(model, client=client, memory_limit=policies)
-    assert (ei.value.estimate_bytes, ei.value.limit_bytes) == (policies, policies)
-    assert f"({policies} bytes)" in str(ei.value)
+    assert plan["policy_mapped"] == row and plan["mdp_task"] < policies
+    sizes = _monte_carlo_sizes(model)
+    assert plan["monte_carlo_chunk"] == chunk_sizes(policies - row, **sizes)[1]
+    # 10^5 paths on a budget that holds the MDP tasks: refused naming the chunk's
+    # estimate beside the row, which is the threshold (that many bytes fit, one fewer not)
+    mdp = plan["mdp_task"]
+    with pytest.raises(ctabs.MemoryLimitError, match=r"^paths/substeps: ") as ei:
+        check_plan(client, model, paths=100_000, memory_limit=mdp)
+    est = ei.value.estimate_bytes
+    assert ei.value.limit_bytes == mdp - row and f"({est} bytes)" in str(ei.value)
+    got = check_plan(client, model, paths=100_000, memory_limit=row + est)
+    assert got["monte_carlo_chunk"] == est
+    with pytest.raises(ctabs.MemoryLimitError, match=r"^paths/substeps: ") as ei:
+        check_plan(client, model, paths=100_000, memory_limit=row + est - 1)
+    assert ei.value.limit_bytes == est - 1
     assert not any(str(k).startswith("ctabs-") for k in client.who_has())
     # without the Monte Carlo the same budget holds every MDP task
     assert check_plan(client, model, simulate=False, memory_limit=policies)["policies"] == policies
@@ -386,7 +401,9 @@ def test_the_plan_counts_one_policy_layer_per_automaton_state(client):
     assert safety_like == four
 
 
-def test_a_killed_worker_is_retried_and_the_numbers_stay(client, hetero):
+@pytest.mark.parametrize("stage", ["certificate", "mdp"])
+def test_a_killed_worker_is_retried_and_the_numbers_stay(client, hetero, stage):
+    # "mdp": the worker dies while the MDP tasks write their policies to the store
     model, ref = hetero
     pids = client.run(os.getpid)  # worker address -> pid
     killed: list[int] = []
@@ -395,7 +412,7 @@ def test_a_killed_worker_is_retried_and_the_numbers_stay(client, hetero):
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and not killed:
             for addr, keys in client.processing().items():
-                if any(str(k).startswith("ctabs-certificate-") for k in keys) and addr in pids:
+                if any(str(k).startswith(f"ctabs-{stage}-") for k in keys) and addr in pids:
                     os.kill(pids[addr], signal.SIGKILL)
                     killed.append(pids[addr])
                     return
@@ -434,6 +451,28 @@ def test_cli_runs_on_a_scheduler_and_refuses_bad_worker_counts(client, tmp_path)
     assert sorted(set(got) - set(ref.to_dict())) == ["controllers", "figures"]
     got = {k: v for k, v in got.items() if k not in ("controllers", "figures")}
     assert _numbers(got) == _numbers(ref.to_dict())
+    # the temporary policy store next to --out is gone with the process
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".o.")]
+    # --store: the policies stay there, and the saved controllers hold the same ones
+    r = _ctabs(
+        "run",
+        str(f),
+        "--out",
+        str(tmp_path / "o2"),
+        "--no-simulation",
+        "--quiet",
+        "--scheduler",
+        address,
+        "--store",
+        str(tmp_path / "store"),
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stderr
+    (run,) = (tmp_path / "store").iterdir()
+    saved = ctabs.load_controllers(tmp_path / "o2" / "controllers")
+    for c, a in enumerate(ref.controllers):
+        np.testing.assert_array_equal(np.load(run / f"class{c}.npy"), a.abstract.policy)
+        np.testing.assert_array_equal(saved[c].abstract.policy, a.abstract.policy)
     r = _ctabs("run", str(f), "--workers", "0", cwd=tmp_path)
     assert r.returncode == 2 and "--workers must be >= 1" in r.stderr
     r = _ctabs("run", str(f), "--workers", "2", "--scheduler", address, cwd=tmp_path)
@@ -470,3 +509,95 @@ def test_ctrl_c_cancels_the_run_and_exits_130(tmp_path):
     assert p.returncode == 130, rest
     assert "ctabs: interrupted" in rest
     assert not (tmp_path / "o").exists()
+
+
+def _policy_files(root: Path) -> list[Path]:
+    return sorted(p for p in root.rglob("*") if p.is_file() and p.name != ".ctabs-store-token")
+
+
+def test_a_policy_store_gives_the_numbers_and_controllers_on_two_workers(client, hetero, tmp_path):
+    model, ref = hetero
+    res = ctabs.run_model(model, client=client, store=tmp_path / "store")
+    assert _numbers(res.to_dict()) == _numbers(ref.to_dict())
+    _same_simulation(res.simulation, ref.simulation)
+    # one .npy per class, written by the workers, and nothing half-written beside them
+    (run,) = (tmp_path / "store").iterdir()
+    files = _policy_files(run)
+    assert [p.name for p in files] == sorted(f"class{c}.npy" for c in range(N_CLASSES))
+    for a, b in zip(res.controllers, ref.controllers, strict=True):
+        pol = a.abstract.policy
+        # the client maps the file read-only; it holds no copy
+        assert isinstance(pol, np.memmap) and not pol.flags.writeable
+        assert Path(pol.filename).parent == run
+        np.testing.assert_array_equal(pol, b.abstract.policy)
+    # saved controllers load back equal to the in-memory ones of the in-process run
+    from ctabs.report import write_controllers
+
+    write_controllers(res, tmp_path / "controllers")
+    for a, b in zip(ctabs.load_controllers(tmp_path / "controllers"), ref.controllers, strict=True):
+        np.testing.assert_array_equal(a.abstract.policy, b.abstract.policy)
+        np.testing.assert_array_equal(a.interface.K, b.interface.K)
+
+
+def test_a_temporary_store_is_removed_with_the_run_controllers(client, tmp_path, monkeypatch):
+    import gc
+
+    monkeypatch.setattr("tempfile.tempdir", str(tmp_path))
+    model = parse_text(_hetero_text(n=3, paths=100), "small.toml")
+    ref = ctabs.run_model(model, simulate=False)
+    res = ctabs.run_model(model, simulate=False, client=client)
+    (tmp,) = tmp_path.glob("ctabs-policies-*")
+    assert len(_policy_files(tmp)) == 3
+    assert _numbers(res.to_dict()) == _numbers(ref.to_dict())
+    del res
+    gc.collect()
+    assert not tmp.exists()
+
+
+def test_a_store_a_worker_cannot_see_is_refused_naming_store(client, hetero, tmp_path):
+    model, _ = hetero
+    # the workers read the token file through ctabs.policy_store._read_token: make it
+    # find nothing there, as on a machine where the path is not shared
+    client.run(
+        exec,
+        "import ctabs.policy_store as s\ns._saved = s._read_token\ns._read_token = lambda p: None",
+    )
+    try:
+        with pytest.raises(ctabs.InvalidArgumentError, match=r"^store: the worker tcp://") as ei:
+            ctabs.run_model(model, client=client, store=tmp_path / "s")
+    finally:
+        client.run(exec, "import ctabs.policy_store as s\ns._read_token = s._saved")
+    assert ei.value.argument == "store"
+    assert "cannot see the policy store" in str(ei.value) and str(tmp_path / "s") in str(ei.value)
+    # refused before the first task
+    assert not any(str(k).startswith("ctabs-") for k in client.who_has())
+
+
+def test_the_monte_carlo_plan_carries_references_not_policies(client, tmp_path):
+    import pickle
+
+    import ctabs.distributed as dist
+
+    # 3 classes of 8000 cells over 200 steps: 4.8 MB of policies
+    model = parse_text(
+        _hetero_text(n=3, paths=300, counts=8000),
+        "long.toml",
+        **{"horizon = 5": "horizon = 200", "noise_std = [0.02]\n": "", "[0.1]": "[0.0002]"},
+    )
+    policies = 3 * 200 * (8000 + 1)
+    seen: list[int] = []
+    monte_carlo = dist.monte_carlo
+
+    def sized(client_, plan, bar):
+        seen.append(len(pickle.dumps(plan)))
+        return monte_carlo(client_, plan, bar)
+
+    dist.monte_carlo = sized
+    try:
+        res = ctabs.run_model(model, client=client, store=tmp_path / "s")
+    finally:
+        dist.monte_carlo = monte_carlo
+    assert sum(c.abstract.policy.nbytes for c in res.controllers) == policies
+    # what travels to every Monte Carlo task: the plan with three references
+    (size,) = seen
+    assert size < policies / 100
