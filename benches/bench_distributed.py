@@ -90,7 +90,7 @@ plot_paths = 5
 
 
 def load(classes: int, cells: float, horizon: int, paths: int) -> Any:
-    from ctabs.modelfile import parse_model
+    from ctabs.app.modelfile import parse_model
 
     return parse_model(tomllib.loads(model_text(classes, cells, horizon, paths)), "hetero2d")
 
@@ -107,7 +107,7 @@ def numbers(d: dict[str, Any]) -> dict[str, Any]:
     return d
 
 
-#: Pickled bytes of a :class:`ctabs.policy_store.PolicyRef` (path, shape, dtype, sizes),
+#: Pickled bytes of a :class:`ctabs.app.policy_store.PolicyRef` (path, shape, dtype, sizes),
 #: about; a path of 100 characters.
 REF_BYTES = 250
 
@@ -176,8 +176,8 @@ class _Recorder:
 def instrumented_run(model: Any) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
     """One in-process run with every task function wrapped (see :class:`_Recorder`)."""
     import ctabs
-    import ctabs.pipeline as pl
-    import ctabs.simulate as sim
+    import ctabs.app.pipeline as pl
+    import ctabs.simulation.simulate as sim
 
     rec = _Recorder()
     saved = (pl._synthesize, pl._solve_class, pl._query, sim.run_chunk)
@@ -185,7 +185,7 @@ def instrumented_run(model: Any) -> tuple[dict[str, dict[str, Any]], dict[str, A
     pl._solve_class = rec.wrap("mdp", pl._solve_class)
     pl._query = rec.wrap(lambda a: f"closeness query: {a[0]}", pl._query)
     sim.run_chunk = rec.wrap("monte carlo chunk", sim.run_chunk)
-    from ctabs.policy_store import PolicyStore
+    from ctabs.app.policy_store import PolicyStore
 
     store = PolicyStore.temporary_in()
     try:
@@ -245,14 +245,14 @@ def on_paper(
     build, the value iteration and the reachable-ν̂ pass are linear in the kernel's
     nonzeros times the horizon, and the nonzeros in the cells (the same σ/η); a Monte
     Carlo path costs in proportion to the network's size (subsystems), at the measured
-    cost per path and subsystem. Memory per worker: :func:`ctabs.distributed.mdp_task_bytes`
+    cost per path and subsystem. Memory per worker: :func:`ctabs.app.distributed.mdp_task_bytes`
     for one MDP task, and the Monte Carlo chunk's estimate (``chunk_sizes``) plus one
     class's policy row of one step, the most a chunk maps at once (the policies are in the
     run's store, docs/distributed.md). The plan sent to each worker: the measured plan
     without its policies, per class, plus a reference (:data:`REF_BYTES`) per class.
     """
-    from ctabs.distributed import mdp_task_bytes
-    from ctabs.simulate import PATH_BLOCK, chunk_sizes
+    from ctabs.app.distributed import mdp_task_bytes
+    from ctabs.simulation.simulate import PATH_BLOCK, chunk_sizes
 
     n = round(math.sqrt(cells))
     eta = 2.0 / n
@@ -437,7 +437,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     import ctabs
-    from ctabs.distributed import local_cluster
+    from ctabs.app.distributed import local_cluster
 
     model = load(a.classes, a.cells, a.horizon, a.paths)
     load0 = os.getloadavg()
@@ -464,7 +464,7 @@ def main(argv: list[str] | None = None) -> int:
             t_dist.append(t)
             same = same and numbers(got) == numbers(ref)
             print(f"{a.workers} workers: {t:.2f} s (identical numbers: {same})", flush=True)
-        from ctabs.distributed import check_plan
+        from ctabs.app.distributed import check_plan
 
         plan = check_plan(client, model)
     finally:

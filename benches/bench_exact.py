@@ -12,8 +12,8 @@ tables.
   This script builds Φ, Γ and Σ itself, from the certificate's K, F, P and the subsystem
   matrices only: Γ and e^{A_K τ} from scipy's ``expm`` of the augmented matrix
   ``[[A_K, I], [0, 0]]τ``, Σ by adaptive quadrature (``scipy.integrate.quad_vec``) of
-  ``e^{A_K s} G Gᵀ e^{A_Kᵀ s}`` over [0, τ]; nothing from ``ctabs.exact``. It then samples the
-  recursion ``e(k+1) = Φ e(k) + Γb + h(k)``, ``h ~ N(0, Σ)``, ``e(0) = 0`` and estimates
+  ``e^{A_K s} G Gᵀ e^{A_Kᵀ s}`` over [0, τ]; nothing from ``ctabs.certificates.exact``. It then
+  samples the recursion ``e(k+1) = Φ e(k) + Γb + h(k)``, ``h ~ N(0, Σ)``, ``e(0) = 0`` and estimates
   ``P(∃ k ≤ T, j : |(C1 e_k)_j| ≥ ε)`` with a 95 % Clopper–Pearson interval. One run of
   the sampler gives every ε: it records each path's ``max_k max_j |(C1 e_k)_j|`` (and
   ``max_k ‖C1 e_k‖₂``). The networks: the case study (100 rooms) and random heterogeneous
@@ -150,7 +150,7 @@ def independent_sigma(c) -> np.ndarray:
 
 def independent_law(netcert) -> tuple[sp.csr_matrix, np.ndarray, sp.csr_matrix, sp.csr_matrix]:
     """Φ (sparse), Γb, the Cholesky factor L of blockdiag(Σ_i) and C1, from the
-    certificates' K, F and the subsystem matrices (not from ``ctabs.exact``)."""
+    certificates' K, F and the subsystem matrices (not from ``ctabs.certificates.exact``)."""
     net = netcert.network
     certs = netcert.certificates
     Phi_blk, GD_blk, C2_blk, C1_blk, L_blk, gb = [], [], [], [], [], []
@@ -210,9 +210,9 @@ def sample_sup(netcert, T: int, paths: int, seed: int, chunk: int = 100_000):
 
 
 def law_difference(netcert, Phi: sp.csr_matrix) -> tuple[float, float]:
-    """Relative differences of this script's Φ and Σ_i from ``ctabs.exact``'s (a check of
-    both; the bounds above use ctabs', the estimates this script's)."""
-    from ctabs import exact
+    """Relative differences of this script's Φ and Σ_i from ``ctabs.certificates.exact``'s (a
+    check of both; the bounds above use ctabs', the estimates this script's)."""
+    from ctabs.certificates import exact
 
     law = exact.error_law(netcert)
     d_phi = abs(law.Phi - Phi).max() / abs(Phi).max()
@@ -275,8 +275,9 @@ def random_network(seed: int):
 
 def large_network(seed: int, N: int, n_templates: int = 8):
     """A large heterogeneous network: ``n_templates`` random subsystems (as in
-    :func:`random_network`) repeated to N members, Σn_i above ``ctabs.exact.DENSE_LIMIT``,
-    so the ∞-norm bound uses the elementwise recursions instead of the exact covariance."""
+    :func:`random_network`) repeated to N members, Σn_i above
+    ``ctabs.certificates.exact.DENSE_LIMIT``, so the ∞-norm bound uses the elementwise
+    recursions instead of the exact covariance."""
     rng = np.random.default_rng(seed)
     temps, tcerts = [], []
     while len(temps) < n_templates:
@@ -383,7 +384,7 @@ def bench_tight(paths: int, n_random: int, seed0: int, large_paths: int = 0) -> 
                 if norm == "inf" and 1e-3 <= p <= 0.1:
                     worst = max(worst, ratio)
     if large_paths:
-        from ctabs import exact
+        from ctabs.certificates import exact
 
         for seed in range(seed0 + 50, seed0 + 60):
             try:
@@ -417,8 +418,8 @@ def bench_tight(paths: int, n_random: int, seed0: int, large_paths: int = 0) -> 
     dphi = max(d[0] for d in diffs)
     dsig = max(d[1] for d in diffs)
     print(
-        f"\nThis script's Φ and Σ against `ctabs.exact` (Lyapunov Σ), largest relative "
-        f"difference over these networks: Φ {dphi:.1e}, Σ {dsig:.1e}."
+        f"\nThis script's Φ and Σ against `ctabs.certificates.exact` (Lyapunov Σ), largest "
+        f"relative difference over these networks: Φ {dphi:.1e}, Σ {dsig:.1e}."
     )
 
 

@@ -67,7 +67,7 @@ def _median(f, repeat: int):
 
 def child_grid3d(n: int, horizon: int, keep: str, repeat: int) -> dict:
     import ctabs
-    from ctabs import _structured
+    from ctabs.abstraction import _structured
 
     grid, inputs, sigma, safe = _cube(n)
     t = time.perf_counter()

@@ -360,7 +360,7 @@ MUTANTS = [
         tests=STORM,
         what="R̃: variance used as standard deviation",
     ),
-    # -- the exact law of the sampled error (ctabs.exact, docs/exact-law.md) -------------
+    # -- the exact law of the sampled error (ctabs.certificates.exact, docs/exact-law.md) --
     M(
         "exact-drop-Gamma-b-dense",
         "exact.py",

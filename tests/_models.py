@@ -6,7 +6,7 @@ from __future__ import annotations
 import tomllib
 
 import numpy as np
-from ctabs.modelfile import Model, parse_model
+from ctabs.app.modelfile import Model, parse_model
 
 # The paper's room (Sec. 6): one temperature, heater input, ring neighbour coupling.
 ROOM = """[subsystems.room]

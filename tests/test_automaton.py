@@ -1,4 +1,4 @@
-"""Automaton specifications (ctabs.automaton): the guard grammar, determinism and
+"""Automaton specifications (ctabs.control.automaton): the guard grammar, determinism and
 completeness, robust labels, the three-valued product synthesis against an independent
 game-tree computation, safety and reach-avoid as special cases of the existing engines,
 the model file's ``kind = "automaton"`` (bad input names its key), and the end-to-end
@@ -14,7 +14,7 @@ from pathlib import Path
 import ctabs
 import numpy as np
 import pytest
-from ctabs.automaton import (
+from ctabs.control.automaton import (
     DFA,
     Labels,
     Proposition,
@@ -22,8 +22,8 @@ from ctabs.automaton import (
     robust_labels,
     synthesize,
 )
-from ctabs.automaton import _evaluate as evaluate_guard
-from ctabs.automaton import _valuation_bits as valuation_bits
+from ctabs.control.automaton import _evaluate as evaluate_guard
+from ctabs.control.automaton import _valuation_bits as valuation_bits
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -323,7 +323,7 @@ def test_three_valued_min_against_a_game_tree(n_w, seed):
     step the controller picks u (max), the adversary ŵ (min), the MDP the successor, and
     then the adversary a valuation among those the three-valued labels of the successor
     allow (min); the automaton state is recomputed from the whole valuation history with
-    the hand-written δ. Nothing is shared with ctabs.automaton but the labels' meaning."""
+    the hand-written δ. Nothing is shared with ctabs.control.automaton but the labels' meaning."""
     mdp, P = _tiny_mdp(n_w, seed)
     dfa = DFA(
         [Proposition("A", [0.0], [1.0]), Proposition("C", [0.0], [1.0])],
@@ -431,7 +431,7 @@ def _bad(mutate) -> ctabs.ModelFileError:
     data = copy.deepcopy(_example())
     mutate(data)
     with pytest.raises(ctabs.ModelFileError) as e:
-        ctabs.modelfile.parse_model(data, "seq.toml")
+        ctabs.app.modelfile.parse_model(data, "seq.toml")
     return e.value
 
 
@@ -544,7 +544,7 @@ def test_template_overrides_a_proposition():
     data["subsystems"]["mass"]["spec"] = {
         "propositions": {"A": {"lower": [0.3, 0.3]}}  # upper from [spec.propositions]
     }
-    m = ctabs.modelfile.parse_model(data, "seq.toml")
+    m = ctabs.app.modelfile.parse_model(data, "seq.toml")
     box = m.subsystems[0].propositions["A"]
     assert box.lower.tolist() == [0.3, 0.3] and box.upper.tolist() == [1.0, 1.0]
 
@@ -605,7 +605,7 @@ def test_robust_labels_lower_the_value_on_the_example(sequencing_run):
     mdp = ctabs.build_mdp(
         grid, sub.abstraction.inputs, noise_std=sub.abstraction.noise_std, cutoff=1e-12
     )
-    dfa = ctabs.automaton.dfa_of(m.spec.automaton, sub.propositions)
+    dfa = ctabs.control.automaton.dfa_of(m.spec.automaton, sub.propositions)
     y = grid.centers() @ sub.C1.T
     v = {}
     for e in (0.0, eps):
@@ -642,7 +642,7 @@ def _corridor(paths: int) -> ctabs.Model:
             "B": {"lower": [0.6, -0.004], "upper": [1.0, 0.004]},
         },
     )
-    return ctabs.modelfile.parse_model(d, "corridor.toml")
+    return ctabs.app.modelfile.parse_model(d, "corridor.toml")
 
 
 def test_negative_control_exact_labels_overclaim(monkeypatch):
@@ -657,7 +657,7 @@ def test_negative_control_exact_labels_overclaim(monkeypatch):
     assert g["p_abs"] == 0.0 and g["end_to_end_lower"] == 0.0
     assert mc["concrete_spec"]["ci95"][0] >= g["end_to_end_lower"]
 
-    import ctabs.automaton as aut
+    import ctabs.control.automaton as aut
 
     original = aut.solve_model_class
 
@@ -675,7 +675,7 @@ def test_negative_control_exact_labels_overclaim(monkeypatch):
 
 
 def test_cli_runs_an_automaton_model(tmp_path, capsys):
-    from ctabs.cli import main
+    from ctabs.app.cli import main
 
     out = tmp_path / "seq"
     rc = main(["run", str(EXAMPLE), "--out", str(out), "--paths", "300", "--quiet"])

@@ -1,4 +1,4 @@
-"""The product synthesis of ctabs.automaton against Storm: the product MDP exported state by
+"""The product synthesis of ctabs.control.automaton against Storm: the product MDP exported state by
 state, ``Pmax=? [F<=k "accept"]`` compared with the values at every step k, to 1e-9.
 
 Storm's model checks one fixed labelling, so the product needs one valuation per state:
@@ -29,7 +29,7 @@ import pytest
 import stormpy
 import stormpy.datastructures
 import stormpy.models
-from ctabs.automaton import DFA, Proposition, product_mdp, robust_labels, synthesize
+from ctabs.control.automaton import DFA, Proposition, product_mdp, robust_labels, synthesize
 from test_storm import to_storm
 
 TOL = 1e-9

@@ -7,9 +7,9 @@ import importlib.util
 import math
 from pathlib import Path
 
-from ctabs.distributed import mdp_task_bytes, policy_bytes
-from ctabs.pipeline import _classes
-from ctabs.simulate import chunk_sizes
+from ctabs.app.distributed import mdp_task_bytes, policy_bytes
+from ctabs.app.pipeline import _classes
+from ctabs.simulation.simulate import chunk_sizes
 
 _PATH = Path(__file__).resolve().parent.parent / "benches" / "bench_distributed.py"
 _spec = importlib.util.spec_from_file_location("bench_distributed", _PATH)

@@ -6,18 +6,18 @@ import itertools
 import pickle
 import re
 
-import ctabs.modelfile
+import ctabs.app.modelfile
 import numpy as np
 import pytest
 from ctabs import _validation as v
-from ctabs.automaton import Proposition
+from ctabs.abstraction.grid import Grid
 from ctabs.boxes import Box
+from ctabs.control.automaton import Proposition
 from ctabs.exceptions import InvalidArgumentError
-from ctabs.grid import Grid
 
 
 def test_one_type_everywhere():
-    m = ctabs.modelfile
+    m = ctabs.app.modelfile
     assert m.Box is Box
     g = Grid([0.0, 1.0], [2.0, 3.0], counts=[2, 2])
     assert g.box == Box([0.0, 1.0], [2.0, 3.0])

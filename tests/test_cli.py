@@ -12,7 +12,7 @@ from pathlib import Path
 import ctabs
 import pytest
 from _models import SMALL
-from ctabs.modelfile import parse_model
+from ctabs.app.modelfile import parse_model
 
 
 def _ctabs(*args: str, cwd: Path) -> subprocess.CompletedProcess:

@@ -7,7 +7,7 @@ import math
 import ctabs
 import numpy as np
 import pytest
-from ctabs.closeness import _bound
+from ctabs.certificates.closeness import _bound
 from ctabs.exceptions import ConditionError, InvalidArgumentError
 
 KT, TAU, NU = 191.8, 0.1, 9.785e-5
@@ -202,7 +202,7 @@ def test_monte_carlo_check_has_power_for_one_room():
     on a Gaussian error, so only ε near the bound's vacuous edge gives a point with
     power; the constants themselves are checked exactly in test_mut_storage.py and
     test_mut_kushner.py. Negative control: the paper's constants at the same ε fail."""
-    from ctabs.stats import clopper_pearson
+    from ctabs.simulation.stats import clopper_pearson
 
     net = ctabs.Network([room()], np.zeros((1, 1)))
     certs = {}

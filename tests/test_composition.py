@@ -276,7 +276,7 @@ def sla_block(mats):
 @pytest.mark.parametrize("seed", range(6))
 def test_superlu_fallback_agrees_with_dense(seed, monkeypatch):
     from ctabs import _core
-    from ctabs.composition import _llt
+    from ctabs.certificates.composition import _llt
 
     rng = np.random.default_rng(100 + seed)
     n = 50

@@ -9,8 +9,8 @@ import json
 import ctabs
 import numpy as np
 import pytest
-from ctabs.modelfile import load_model
-from ctabs.simulate import GroupSpec, simulate_closed_loop
+from ctabs.app.modelfile import load_model
+from ctabs.simulation.simulate import GroupSpec, simulate_closed_loop
 from test_cli import SMALL, _ctabs
 
 # two classes: subsystem 1 has another B
@@ -56,7 +56,7 @@ def test_loaded_controller_reproduces_the_run(tmp_path):
     model = load_model(_write(tmp_path, TWO))
     res = ctabs.run_model(model, paths=200, seed=4)
     out = tmp_path / "out"
-    from ctabs.report import write_outputs
+    from ctabs.app.report import write_outputs
 
     write_outputs(res, model, out)
     loaded = ctabs.load_controllers(out / "controllers")

@@ -346,8 +346,8 @@ def test_model_file_with_correlated_noise_runs_and_matches_monte_carlo():
     the probability value iteration computes (Clopper–Pearson, 99.9 %)."""
     import tomllib
 
-    from ctabs.modelfile import parse_model
-    from ctabs.stats import clopper_pearson
+    from ctabs.app.modelfile import parse_model
+    from ctabs.simulation.stats import clopper_pearson
 
     res = ctabs.run_model(parse_model(tomllib.loads(NOISY2), "corr.toml"))
     d = res.to_dict()
@@ -367,7 +367,7 @@ def test_model_file_with_correlated_noise_runs_and_matches_monte_carlo():
 def test_model_file_refuses_four_correlated_axes():
     import tomllib
 
-    from ctabs.modelfile import parse_model
+    from ctabs.app.modelfile import parse_model
 
     text = NOISY2
     g = "[[0.1, 0, 0, 0], [0.05, 0.1, 0, 0], [0.05, 0.05, 0.1, 0], [0.05, 0.05, 0.05, 0.1]]"
@@ -427,9 +427,9 @@ def _correlated_network(scale: float):
 def test_exact_law_bound_with_correlated_noise_against_monte_carlo(norm):
     """Σ_h = Σ + P R̃R̃ᵀ Pᵀ with a correlated R̃: the exact-law closeness bound is at least
     the lower end of the 99.9 % Clopper–Pearson interval of 10^5 samples of the error
-    recursion (sampled with the full Σ_h, built without ctabs.exact); dropping R̃ from
+    recursion (sampled with the full Σ_h, built without ctabs.certificates.exact); dropping R̃ from
     the law gives a bound below that end, so the samples see R̃'s contribution."""
-    from ctabs.closeness import Closeness
+    from ctabs.certificates.closeness import Closeness
     from test_exact import cp_interval, sample_sup
 
     nc = _correlated_network(0.03)

@@ -18,9 +18,9 @@ import ctabs
 import numpy as np
 import pytest
 from _models import ROOM, parse_text
-from ctabs.distributed import check_plan, mdp_task_bytes, policy_bytes, worker_budget
-from ctabs.pipeline import _classes, _monte_carlo_sizes
-from ctabs.simulate import PATH_BLOCK, GroupSpec, chunk_sizes, simulate_closed_loop
+from ctabs.app.distributed import check_plan, mdp_task_bytes, policy_bytes, worker_budget
+from ctabs.app.pipeline import _classes, _monte_carlo_sizes
+from ctabs.simulation.simulate import PATH_BLOCK, GroupSpec, chunk_sizes, simulate_closed_loop
 from dask.distributed import Client, LocalCluster, get_task_stream
 from test_cli import _ctabs
 from test_exact_pipeline import ROOMS3
@@ -151,7 +151,7 @@ def _stages(stream: list[dict]) -> dict[str, int]:
 def test_heterogeneous_network_identical_on_two_workers(client, hetero, monkeypatch):
     model, ref = hetero
     assert ref["model"]["classes"] == N_CLASSES
-    import ctabs.pipeline as pipeline
+    import ctabs.app.pipeline as pipeline
 
     monkeypatch.setattr(pipeline, "Progress", _Bars)
     _Bars.log = []
@@ -291,7 +291,7 @@ def test_many_chunks_give_the_numbers_of_one_chunk(hetero):
     _same_simulation(many, one)
     # one byte less and not even one block fits: the run is refused up front, naming
     # the estimate
-    import ctabs.pipeline as pipeline
+    import ctabs.app.pipeline as pipeline
 
     def no_work(*a: object, **k: object) -> None:
         raise AssertionError("the pipeline started (certificates) before refusing")
@@ -386,7 +386,7 @@ def test_the_plan_counts_one_policy_layer_per_automaton_state(client):
     # the MDP task holds 4 value and policy layers too
     safety_like = check_plan(client, model, simulate=False)["mdp_task"]
     c = classes[0]
-    grid = ctabs.pipeline._make_grid(c.model)
+    grid = ctabs.app.pipeline._make_grid(c.model)
     args = (
         np.asarray(grid.counts).tolist(),
         np.asarray(grid.widths, dtype=float).tolist(),
@@ -531,7 +531,7 @@ def test_a_policy_store_gives_the_numbers_and_controllers_on_two_workers(client,
         assert Path(pol.filename).parent == run
         np.testing.assert_array_equal(pol, b.abstract.policy)
     # saved controllers load back equal to the in-memory ones of the in-process run
-    from ctabs.report import write_controllers
+    from ctabs.app.report import write_controllers
 
     write_controllers(res, tmp_path / "controllers")
     for a, b in zip(ctabs.load_controllers(tmp_path / "controllers"), ref.controllers, strict=True):
@@ -556,17 +556,18 @@ def test_a_temporary_store_is_removed_with_the_run_controllers(client, tmp_path,
 
 def test_a_store_a_worker_cannot_see_is_refused_naming_store(client, hetero, tmp_path):
     model, _ = hetero
-    # the workers read the token file through ctabs.policy_store._read_token: make it
+    # the workers read the token file through ctabs.app.policy_store._read_token: make it
     # find nothing there, as on a machine where the path is not shared
     client.run(
         exec,
-        "import ctabs.policy_store as s\ns._saved = s._read_token\ns._read_token = lambda p: None",
+        "import ctabs.app.policy_store as s\n"
+        "s._saved = s._read_token\ns._read_token = lambda p: None",
     )
     try:
         with pytest.raises(ctabs.InvalidArgumentError, match=r"^store: the worker tcp://") as ei:
             ctabs.run_model(model, client=client, store=tmp_path / "s")
     finally:
-        client.run(exec, "import ctabs.policy_store as s\ns._read_token = s._saved")
+        client.run(exec, "import ctabs.app.policy_store as s\ns._read_token = s._saved")
     assert ei.value.argument == "store"
     assert "cannot see the policy store" in str(ei.value) and str(tmp_path / "s") in str(ei.value)
     # refused before the first task
@@ -576,7 +577,7 @@ def test_a_store_a_worker_cannot_see_is_refused_naming_store(client, hetero, tmp
 def test_the_monte_carlo_plan_carries_references_not_policies(client, tmp_path):
     import pickle
 
-    import ctabs.distributed as dist
+    import ctabs.app.distributed as dist
 
     # 3 classes of 8000 cells over 200 steps: 4.8 MB of policies
     model = parse_text(

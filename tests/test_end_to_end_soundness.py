@@ -17,9 +17,9 @@ import ctabs
 import numpy as np
 import pytest
 from _models import random_network_block, toml_matrix
+from ctabs.app.modelfile import parse_model
 from ctabs.exceptions import CtabsError
-from ctabs.modelfile import parse_model
-from ctabs.stats import clopper_pearson
+from ctabs.simulation.stats import clopper_pearson
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = sorted((ROOT / "examples").glob("*.toml"))

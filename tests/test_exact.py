@@ -1,6 +1,6 @@
 """The exact-law closeness bounds (docs/exact-law.md) against independent truths.
 
-The truth is built here without ``ctabs.exact``: Φ, Γ from ``scipy.linalg.expm`` and a
+The truth is built here without ``ctabs.certificates.exact``: Φ, Γ from ``scipy.linalg.expm`` and a
 quadrature of ``e^{A_K s}``, Σ from Van Loan's block exponential (accurate for the
 moderate gains used here), the network operator assembled densely, and 10^5 Monte Carlo
 samples of the recursion ``e(k+1) = Φe(k) + Γb + u(k) + h(k)`` with a bounded ``u`` at
@@ -22,8 +22,8 @@ import ctabs
 import numpy as np
 import pytest
 import scipy.linalg as sla
-from ctabs import exact
-from ctabs.closeness import Closeness
+from ctabs.certificates import exact
+from ctabs.certificates.closeness import Closeness
 from ctabs.exceptions import CtabsError, InvalidArgumentError
 from scipy.integrate import quad_vec
 from scipy.stats import binomtest
@@ -41,7 +41,7 @@ def cp_interval(k: int, n: int, conf: float = CONF) -> tuple[float, float]:
 
 
 def truth_blocks(cert):
-    """Φ_i, Γ_i, Σ_i of one certificate, independently of ctabs.exact."""
+    """Φ_i, Γ_i, Σ_i of one certificate, independently of ctabs.certificates.exact."""
     s = cert.subsystem
     n = s.n
     A_K = s.A + s.B @ cert.K

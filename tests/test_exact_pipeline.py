@@ -18,11 +18,11 @@ import ctabs
 import numpy as np
 import pytest
 from _models import ROOM, parse_text
-from ctabs import exact
 from ctabs._progress import Progress
-from ctabs.closeness import Closeness
-from ctabs.pipeline import _certify, _classes, _stacked_error_data, _x_hat0_batch
-from ctabs.stats import clopper_pearson
+from ctabs.app.pipeline import _certify, _classes, _stacked_error_data, _x_hat0_batch
+from ctabs.certificates import exact
+from ctabs.certificates.closeness import Closeness
+from ctabs.simulation.stats import clopper_pearson
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -189,4 +189,4 @@ def test_vacuous_quantization_dominated_advice_has_no_kappa_tilde_hint():
     advice = " ".join(b["advice"])
     assert "quantization" in advice and "does not shrink it" in advice
     assert "kappa_tilde_for_closeness_0.9" not in b
-    assert "κ̃ ≈" not in __import__("ctabs.report").report.render_report(res)
+    assert "κ̃ ≈" not in __import__("ctabs.app.report").app.report.render_report(res)

@@ -14,7 +14,7 @@ import pytest
 import scipy.sparse as sp
 import stormpy
 from _models import ROOM
-from ctabs.modelfile import load_model
+from ctabs.app.modelfile import load_model
 from test_cli import _ctabs
 
 TOL = 1e-9
@@ -366,7 +366,7 @@ def test_cli_export_of_internal_inputs_is_the_controllers_worst_case(tmp_path):
     assert model.nr_states == (T + 1) * 22
     # ctabs' own max–min values of the same abstraction
     m = load_model(f)
-    from ctabs.pipeline import _classes, _internal_inputs, _make_grid
+    from ctabs.app.pipeline import _classes, _internal_inputs, _make_grid
 
     classes = _classes(m)
     for c in classes:

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import ctabs
 import pytest
-from ctabs.cli import main as cli_main
+from ctabs.app.cli import main as cli_main
 from ctabs.exceptions import CtabsError
 
 ROOT = Path(__file__).resolve().parents[1]

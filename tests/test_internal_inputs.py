@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 from _models import parse_text, random_network_block, toml_matrix
+from ctabs.app.modelfile import parse_model
+from ctabs.app.pipeline import internal_input_values
 from ctabs.exceptions import ConditionError, ModelFileError
-from ctabs.modelfile import parse_model
-from ctabs.pipeline import internal_input_values
-from ctabs.stats import clopper_pearson
+from ctabs.simulation.stats import clopper_pearson
 
 LINE = """
 [options]

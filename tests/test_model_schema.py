@@ -1,4 +1,4 @@
-"""The model file's schema (ctabs._modelschema) against its two other descriptions: the
+"""The model file's schema (ctabs.app._modelschema) against its two other descriptions: the
 key tables of docs/model-file.md, read here as Markdown, and the parser's own
 "unknown key (allowed: ...)" messages."""
 
@@ -11,9 +11,9 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from ctabs import _modelschema as S
+from ctabs.app import _modelschema as S
+from ctabs.app.modelfile import parse_model
 from ctabs.exceptions import ModelFileError
-from ctabs.modelfile import parse_model
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "model-file.md"

@@ -9,8 +9,8 @@ import ctabs
 import numpy as np
 import pytest
 from _models import ROOM
+from ctabs.app.modelfile import load_model, parse_model
 from ctabs.exceptions import ModelFileError
-from ctabs.modelfile import load_model, parse_model
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = sorted((ROOT / "examples").glob("*.toml"))

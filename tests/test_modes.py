@@ -1,4 +1,5 @@
-"""The mode strategy objects (ctabs.modes) against closed forms and the paper's formulas."""
+"""The mode strategy objects (ctabs.certificates.modes) against closed forms and the paper's
+formulas."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import math
 
 import ctabs
 import pytest
-from ctabs.modes import MODE_NAMES, PaperMode, SoundMode, mode_of
+from ctabs.certificates.modes import MODE_NAMES, PaperMode, SoundMode, mode_of
 from scipy.integrate import quad
 
 

@@ -21,7 +21,7 @@ from dataclasses import replace
 import ctabs
 import numpy as np
 import pytest
-from ctabs.closeness import _bound
+from ctabs.certificates.closeness import _bound
 from hypothesis import given, settings
 from hypothesis import strategies as st
 

@@ -16,8 +16,8 @@ import ctabs
 import matplotlib
 import numpy as np
 import pytest
-from ctabs.modelfile import load_model
-from ctabs.stats import clopper_pearson
+from ctabs.app.modelfile import load_model
+from ctabs.simulation.stats import clopper_pearson
 from scipy.stats import beta
 from test_cli import SMALL, _ctabs
 
@@ -64,7 +64,7 @@ def test_figures(tmp_path, captured):
     )
     model = load_model(_write(tmp_path, text))
     res = ctabs.run_model(model)
-    from ctabs.report import write_figures
+    from ctabs.app.report import write_figures
 
     out = write_figures(res, model, tmp_path)
     assert set(out) >= {"trajectories", "inputs", "closeness"}

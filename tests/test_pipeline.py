@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 from _models import ROOM, parse_text
-from ctabs.pipeline import reachable_input_sup
-from ctabs.results import jsonable
-from ctabs.stats import clopper_pearson
+from ctabs.app.pipeline import reachable_input_sup
+from ctabs.app.results import jsonable
+from ctabs.simulation.stats import clopper_pearson
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,4 +1,4 @@
-"""The policy store (ctabs.policy_store) in-process: a run with a store gives the numbers
+"""The policy store (ctabs.app.policy_store) in-process: a run with a store gives the numbers
 of the in-memory run, its controllers map the files read-only and pickle to references,
 a Monte Carlo chunk reads only the rows it needs, and a write that fails leaves no file."""
 
@@ -10,7 +10,7 @@ import ctabs
 import numpy as np
 import pytest
 from _models import parse_text
-from ctabs.policy_store import PolicyRef, PolicyStore, write_policy
+from ctabs.app.policy_store import PolicyRef, PolicyStore, write_policy
 from test_distributed import _hetero_text, _numbers, _same_simulation
 
 

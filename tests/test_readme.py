@@ -11,8 +11,8 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from ctabs.app.modelfile import parse_model
 from ctabs.exceptions import ModelFileError
-from ctabs.modelfile import parse_model
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text(encoding="utf-8")

@@ -14,10 +14,10 @@ from pathlib import Path
 import ctabs
 import numpy as np
 import pytest
+from ctabs.app.modelfile import parse_model
+from ctabs.certificates.storage import abstracted_directions, con2_basis
 from ctabs.exceptions import ConditionError, InvalidArgumentError, ModelFileError
-from ctabs.modelfile import parse_model
-from ctabs.stats import clopper_pearson
-from ctabs.storage import abstracted_directions, con2_basis
+from ctabs.simulation.stats import clopper_pearson
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLE = ROOT / "examples" / "double_integrators4.toml"
@@ -432,7 +432,7 @@ def test_controller_with_rectangular_P_round_trips(tmp_path):
 
 def _independent_law(cert):
     """Φ_i = e^{A_K τ} + Γ B F, Γ = ∫₀^τ e^{A_K s} ds and Σ_i = ∫₀^τ e^{A_K s}GGᵀe^{A_Kᵀs} ds,
-    by quadrature (independent of ctabs.exact)."""
+    by quadrature (independent of ctabs.certificates.exact)."""
     from scipy.integrate import quad_vec
     from scipy.linalg import expm
 

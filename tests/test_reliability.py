@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 from _models import SMALL
 from ctabs import _validation as v
-from ctabs.cli import main as cli_main
+from ctabs.app.cli import main as cli_main
 from ctabs.exceptions import (
     CtabsError,
     InvalidArgumentError,
@@ -179,7 +179,7 @@ def test_a_40000_by_40000_grid_is_refused_from_the_arithmetic():
 def test_structured_outputs_are_refused_before_the_plan():
     # 10^7 states x horizon 10^8: the outputs alone are ~10^16 bytes
     cls, _, dt, rss = _refusal(
-        "from ctabs import _structured\n"
+        "from ctabs.abstraction import _structured\n"
         "g = ctabs.Grid([0, 0], [1, 1], counts=[10_000, 1_000])\n"
         "m = ctabs.build_mdp(g, [[0.0, 0.0]], materialize=False)\n"
         "safe = __import__('numpy').ones(m.n_states, bool)\n"
@@ -465,7 +465,7 @@ def small_model(tmp_path_factory):
     ],
 )
 def test_run_model_checks_arguments_before_any_work(small_model, kw, arg, monkeypatch):
-    monkeypatch.setattr(ctabs.pipeline, "_certify", _no_work)  # refused up front
+    monkeypatch.setattr(ctabs.app.pipeline, "_certify", _no_work)  # refused up front
     with pytest.raises(InvalidArgumentError) as ei:
         ctabs.run_model(small_model, **kw)
     names(ei, arg)
@@ -476,7 +476,7 @@ def _no_work(*args: object, **kwargs: object) -> None:
 
 
 def test_run_model_refuses_a_terabyte_monte_carlo_up_front(small_model, monkeypatch):
-    monkeypatch.setattr(ctabs.pipeline, "_certify", _no_work)
+    monkeypatch.setattr(ctabs.app.pipeline, "_certify", _no_work)
     for kw, name in ((dict(paths=10**13), "paths = 10000000000000"), (dict(), "substeps")):
         m = small_model
         if not kw:
@@ -506,11 +506,11 @@ def test_monte_carlo_estimate_counts_what_the_simulation_holds():
         record_dim=1,
         nu_sample_paths=0,
     )
-    b = ctabs.simulate.monte_carlo_bytes(**sizes)
+    b = ctabs.simulation.simulate.monte_carlo_bytes(**sizes)
     assert b == 10**5 * (8 * (100 + 30 + 20 + 102) + 60)
     sizes["substeps"] = 10**9
     sizes["n_record"] = 20
-    assert ctabs.simulate.monte_carlo_bytes(**sizes) > 20 * 50 * 10**9 * 8
+    assert ctabs.simulation.simulate.monte_carlo_bytes(**sizes) > 20 * 50 * 10**9 * 8
 
 
 @pytest.mark.parametrize(
@@ -610,7 +610,7 @@ def test_extreme_values_never_reach_the_solver(matrix, extra):
 
 def test_a_panic_inside_the_solver_becomes_a_solver_error(monkeypatch):
     import cvxpy as cp
-    from ctabs import _lmi
+    from ctabs.certificates import _lmi
 
     class FakePanic(BaseException):  # pyo3's PanicException derives from BaseException
         pass
@@ -627,7 +627,7 @@ def test_a_panic_inside_the_solver_becomes_a_solver_error(monkeypatch):
 
 def test_lmi_data_beyond_the_limit_are_refused_before_solving():
     import cvxpy as cp
-    from ctabs import _lmi
+    from ctabs.certificates import _lmi
 
     X = cp.Variable((2, 2), symmetric=True)
     prob = cp.Problem(cp.Minimize(cp.trace(X)), [X >> np.diag([1e13, 1.0])])
@@ -701,7 +701,7 @@ def test_out_that_is_a_regular_file_is_never_replaced(tmp_path):
 
 
 def test_out_that_is_a_foreign_directory_is_not_replaced(tmp_path):
-    from ctabs.report import prepare_output
+    from ctabs.app.report import prepare_output
 
     d = tmp_path / "home"
     d.mkdir()
@@ -718,7 +718,7 @@ def test_out_that_is_a_foreign_directory_is_not_replaced(tmp_path):
 
 
 def test_unwritable_out_fails_before_the_run(tmp_path, monkeypatch, capsys):
-    import ctabs.pipeline as pipeline
+    import ctabs.app.pipeline as pipeline
 
     f = _write(tmp_path, "m.toml", SMALL)
 
@@ -763,7 +763,7 @@ def test_model_names_stay_inside_the_output_folder_and_dirs_respect_the_umask(tm
     work = tmp_path / "work"
     work.mkdir()
     code = (
-        "import os, sys; os.umask(0o027); from ctabs.cli import main; "
+        "import os, sys; os.umask(0o027); from ctabs.app.cli import main; "
         f"sys.exit(main(['run', {str(f)!r}, '--no-simulation', '-q']))"
     )
     r = subprocess.run(
@@ -784,7 +784,7 @@ def test_model_names_stay_inside_the_output_folder_and_dirs_respect_the_umask(tm
 
 
 def test_output_names_are_single_safe_components():
-    from ctabs.report import output_name
+    from ctabs.app.report import output_name
 
     for name in ["../escaped", "/etc/passwd", "a/../../b", "..", ".hidden", "", "x\x00y", "c:\\w"]:
         s = output_name(name)
@@ -794,7 +794,7 @@ def test_output_names_are_single_safe_components():
 
 
 def test_an_interrupted_runs_temporary_directory_is_cleaned_up(tmp_path):
-    from ctabs.report import prepare_output
+    from ctabs.app.report import prepare_output
 
     # a process id that is not running: the child's, after it exited
     dead = subprocess.run(
@@ -813,7 +813,7 @@ def test_an_interrupted_runs_temporary_directory_is_cleaned_up(tmp_path):
 
 
 def test_unexpected_exceptions_in_the_cli_are_one_line(tmp_path, monkeypatch, capsys):
-    import ctabs.pipeline as pipeline
+    import ctabs.app.pipeline as pipeline
 
     f = _write(tmp_path, "m.toml", SMALL)
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import scipy.linalg as sla
 import scipy.sparse as sp
-from ctabs.refine import AbstractController, Interface
-from ctabs.simulate import GroupSpec, exact_discretization, simulate_closed_loop
+from ctabs.control.refine import AbstractController, Interface
+from ctabs.simulation.simulate import GroupSpec, exact_discretization, simulate_closed_loop
 from scipy.integrate import quad_vec
 
 

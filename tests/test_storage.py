@@ -188,7 +188,7 @@ def test_lipschitz_constant_bounds_storage_differences():
 
 
 def test_lipschitz_zonotope_bound_is_sound_for_large_n():
-    from ctabs.storage import VERTEX_LIMIT, _lipschitz
+    from ctabs.certificates.storage import VERTEX_LIMIT, _lipschitz
 
     n = VERTEX_LIMIT // 2 + 1  # forces the generator bound
     rng = np.random.default_rng(0)

@@ -11,7 +11,7 @@ import re
 import ctabs
 import numpy as np
 import pytest
-from ctabs import _structured
+from ctabs.abstraction import _structured
 from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
 from scipy.special import ndtr
 

@@ -237,8 +237,8 @@ def test_auto_picks_the_structured_engine_when_it_applies():
 
 
 def test_auto_falls_back_to_the_kernel_when_structured_buffers_do_not_fit(monkeypatch):
-    import ctabs.mdp
-    from ctabs import _structured
+    import ctabs.abstraction.mdp
+    from ctabs.abstraction import _structured
 
     # 30 internal inputs at irregular offsets: one buffer per stencil class.
     grid = ctabs.Grid([0.0, 0.0], [3.0, 3.0], counts=[12, 12])
@@ -248,8 +248,9 @@ def test_auto_falls_back_to_the_kernel_when_structured_buffers_do_not_fit(monkey
     )
     safe = np.append(np.ones(grid.n_cells, bool), False)
     need = _structured.plan_info(mdp.structure)["working_bytes"]
-    # The structured engine reads its limit from ctabs.mdp; the synthesis check does not.
-    monkeypatch.setattr(ctabs.mdp, "default_memory_limit", lambda: need // 2)
+    # The structured engine reads its limit from ctabs.abstraction.mdp; the synthesis check does
+    # not.
+    monkeypatch.setattr(ctabs.abstraction.mdp, "default_memory_limit", lambda: need // 2)
     r = ctabs.safety(mdp, safe, 3)
     assert r.engine == "sparse"
     with pytest.raises(ctabs.MemoryLimitError):
@@ -286,11 +287,11 @@ def test_keep_initial_gives_step_zero_and_the_whole_policy(engine):
 
 
 def test_memory_estimate_uses_the_policy_dtype(monkeypatch):
-    import ctabs.synthesis
+    import ctabs.control.synthesis
 
     # One state, horizon 1000, keep="initial": three value rows (24 B, the most either
     # engine holds) + 1000 policy entries.
-    monkeypatch.setattr(ctabs.synthesis, "default_memory_limit", lambda: 2000)
+    monkeypatch.setattr(ctabs.control.synthesis, "default_memory_limit", lambda: 2000)
     one = ctabs.FiniteMDP.from_csr([0, 1], [0], [1.0], [0, 1])
     r = ctabs.safety(one, [True], 1000, keep="initial")  # uint8: 1024 B
     assert r.policy.dtype == np.uint8 and r.policy.nbytes + 24 <= 2000

@@ -1,16 +1,30 @@
 """ctabs: compositional finite abstractions of continuous-time stochastic networks."""
 
-from ctabs import automaton, exact
 from ctabs._core import __version__
-from ctabs.affine import build_affine_mdp
-from ctabs.closeness import (
+from ctabs.abstraction.affine import build_affine_mdp
+from ctabs.abstraction.grid import Grid
+from ctabs.abstraction.mdp import FiniteMDP, ShiftStructure, build_mdp
+from ctabs.app.modelfile import Model, load_model
+from ctabs.app.pipeline import RunResult, check_model, export_model, export_prism, run, run_model
+from ctabs.certificates import exact
+from ctabs.certificates.closeness import (
     Closeness,
     KappaTildeResult,
     closeness_bound,
     epsilon_for_confidence,
     kappa_tilde_for_confidence,
 )
-from ctabs.composition import NetworkCertificate, check_con_1a, compose, con_1a_matrix
+from ctabs.certificates.composition import NetworkCertificate, check_con_1a, compose, con_1a_matrix
+from ctabs.certificates.storage import StorageCertificate, synthesize_storage
+from ctabs.control import automaton
+from ctabs.control.refine import (
+    AbstractController,
+    Controller,
+    Interface,
+    load_controller,
+    load_controllers,
+)
+from ctabs.control.synthesis import SynthesisResult, reach_avoid, safety
 from ctabs.exceptions import (
     CompositionError,
     ConditionError,
@@ -21,21 +35,8 @@ from ctabs.exceptions import (
     ModelFileError,
     SolverError,
 )
-from ctabs.grid import Grid
-from ctabs.mdp import FiniteMDP, ShiftStructure, build_mdp
-from ctabs.modelfile import Model, load_model
-from ctabs.pipeline import RunResult, check_model, export_model, export_prism, run, run_model
-from ctabs.refine import (
-    AbstractController,
-    Controller,
-    Interface,
-    load_controller,
-    load_controllers,
-)
-from ctabs.simulate import simulate_closed_loop
-from ctabs.stats import clopper_pearson
-from ctabs.storage import StorageCertificate, synthesize_storage
-from ctabs.synthesis import SynthesisResult, reach_avoid, safety
+from ctabs.simulation.simulate import simulate_closed_loop
+from ctabs.simulation.stats import clopper_pearson
 from ctabs.systems import AffineSubsystem, Network
 
 __all__ = [

@@ -2,6 +2,6 @@
 
 import sys
 
-from ctabs.cli import main
+from ctabs.app.cli import main
 
 sys.exit(main())

@@ -405,14 +405,14 @@ def names(x: Iterable[Any], name: str) -> list[str]:
 # TOML has integers, so an integral float is not an integer here; its numbers feed LMIs
 # and cell counts, so their magnitude is bounded; and the messages say "must be ...",
 # naming the dotted key. Each check takes ``fail(key, why)``, which builds the exception
-# (ctabs.modelfile passes one that adds the file's path and raises ModelFileError);
+# (ctabs.app.modelfile passes one that adds the file's path and raises ModelFileError);
 # :func:`_fail` gives an InvalidArgumentError.
 
 Fail = Callable[[str, str], Exception]
 
 # Largest magnitude of a number in a model file. Its matrices, boxes and constants feed
-# LMIs (Clarabel's tolerances are relative, see ctabs._lmi.DATA_LIMIT) and products such
-# as cell counts and Lipschitz constants; beyond this, float64 loses the small entries
+# LMIs (Clarabel's tolerances are relative, see ctabs.certificates._lmi.DATA_LIMIT) and
+# products such as cell counts and Lipschitz constants; beyond this, float64 loses the small entries
 # or overflows downstream. Rescale the units instead.
 MAX_MAGNITUDE = 1e12
 

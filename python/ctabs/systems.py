@@ -266,7 +266,7 @@ def _topology_args(subsystem: Any, n: Any, weight: Any, minimum: int) -> tuple[i
         )
     n = _v.integer(n, "n", minimum=minimum)
     weight = _v.real(weight, "weight")
-    from ctabs.mdp import default_memory_limit
+    from ctabs.abstraction.mdp import default_memory_limit
 
     entries = 2 * n * max(subsystem.p, 1)
     need = n * _NETWORK_BYTES_PER_SUBSYSTEM + entries * _NETWORK_BYTES_PER_COUPLING_ENTRY

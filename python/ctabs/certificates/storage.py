@@ -12,8 +12,8 @@ computes the constants of Theorem ``Thm_3a``:
   place of φ, κ̃ in place of κ̂, its printed ρ_ext and ψ). They are *not* guarantees
   (docs/soundness.md); use them to compare with the paper.
 
-Each mode's formulas live in :mod:`ctabs.modes`; :func:`synthesize_storage` runs its steps
-in order: argument checks, ``Con_1``, ``Con_2``/``Con_3``, κ̄ and X̄ of ``Eq_8a``, and the
+Each mode's formulas live in :mod:`ctabs.certificates.modes`; :func:`synthesize_storage` runs its
+steps in order: argument checks, ``Con_1``, ``Con_2``/``Con_3``, κ̄ and X̄ of ``Eq_8a``, and the
 constants.
 """
 
@@ -29,10 +29,10 @@ import cvxpy as cp
 import numpy as np
 import scipy.linalg as sla
 
-from ctabs import _lmi
 from ctabs import _validation as _v
+from ctabs.certificates import _lmi
+from ctabs.certificates.modes import MODE_NAMES, Mode, mode_of
 from ctabs.exceptions import ConditionError, InfeasibleError, InvalidArgumentError, SolverError
-from ctabs.modes import MODE_NAMES, Mode, mode_of
 from ctabs.systems import AffineSubsystem
 
 __all__ = ["StorageCertificate", "abstracted_directions", "con2_basis", "synthesize_storage"]
@@ -1274,7 +1274,7 @@ def _check_storage_arguments(
 
 def _parse_pi(pi: Any, mode: Mode) -> float | None:
     """Young's-inequality weight π: a positive number (default 1), or None for ``"auto"``
-    (only where the mode has the trade-off, see :attr:`ctabs.modes.Mode.pi_auto`)."""
+    (only where the mode has the trade-off, see :attr:`ctabs.certificates.modes.Mode.pi_auto`)."""
     if isinstance(pi, str):
         if pi != "auto":
             raise InvalidArgumentError(f"pi must be a number or 'auto', got {pi!r}", "pi")
@@ -1472,7 +1472,7 @@ def _storage_constants(
     decay: float,
 ) -> tuple[float, float, float, float]:
     """The constants of ``Thm_3a``: ``(alpha_gain, κ, rho_gain, ψ)``, ρ_ext and ψ in the
-    mode's formulas (:meth:`ctabs.modes.Mode.rho_psi`).
+    mode's formulas (:meth:`ctabs.certificates.modes.Mode.rho_psi`).
 
     Raises
     ------

@@ -105,7 +105,7 @@ def internal_input_values(
     per-axis centres, so the set is the iterated Minkowski sum over neighbours j and
     their axes a of ``{c · (M_ij Ĉ2_j)[:, a] : c an axis-a centre}``, deduplicated after
     every sum (a lattice for uniform grids and integer couplings). The neighbours' sink
-    is not a cell centre and is not covered: see ``ctabs.pipeline._internal_inputs`` for why
+    is not a cell centre and is not covered: see ``ctabs.app.pipeline._internal_inputs`` for why
     that is sound for safety.
 
     Parameters

@@ -9,7 +9,7 @@ tests/test_model_schema.py) all come from these fields. A field may carry
 - ``missing``: the key is required, and this is the reason given when it is absent.
 
 What depends on other keys (the shape of a matrix depends on n, "exactly one of eps or
-closeness_target") is checked by the section builders of :mod:`ctabs.modelfile`, which
+closeness_target") is checked by the section builders of :mod:`ctabs.app.modelfile`, which
 read the raw values from the instance :meth:`Table.read` returns. Absent keys are None
 (TOML has no null). Nothing read here is executed.
 """
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import Any, ClassVar, TypeVar
 
 from ctabs import _validation as _v
-from ctabs.modes import MODE_NAMES
+from ctabs.certificates.modes import MODE_NAMES
 
 Check = Callable[[_v.Fail, Any, str], Any]
 T = TypeVar("T", bound="Table")

@@ -155,7 +155,7 @@ class Guarantee(_Section):
 @dataclass(frozen=True)
 class BudgetTerms(_Section):
     """What the sampled output error is made of, at the worst output coordinate after
-    ``horizon`` steps (:func:`ctabs.exact.error_budget`): the noise standard deviations
+    ``horizon`` steps (:func:`ctabs.certificates.exact.error_budget`): the noise standard deviations
     and the bounded and deterministic parts."""
 
     horizon: int
@@ -172,7 +172,7 @@ class BudgetTerms(_Section):
 
     @classmethod
     def of(cls, entry: dict[str, Any]) -> BudgetTerms:
-        """From :func:`ctabs.exact.error_budget`'s dictionary."""
+        """From :func:`ctabs.certificates.exact.error_budget`'s dictionary."""
         return cls(**entry)
 
     def to_dict(self) -> dict[str, Any]:
@@ -537,7 +537,7 @@ class DistanceSup(_Section):
 @dataclass(frozen=True)
 class CurveCheck(_Section):
     """Where along the bound-vs-ε curve the Monte Carlo data contradicts one bound
-    (:func:`ctabs.pipeline.curve_checks`)."""
+    (:func:`ctabs.app.pipeline.curve_checks`)."""
 
     norm: str
     contradicted: bool
@@ -554,7 +554,7 @@ class CurveCheck(_Section):
 
     @classmethod
     def of(cls, entry: dict[str, Any]) -> CurveCheck:
-        """From :func:`ctabs.pipeline.curve_checks`' entry."""
+        """From :func:`ctabs.app.pipeline.curve_checks`' entry."""
         return cls(**jsonable(entry))
 
     def to_dict(self) -> dict[str, Any]:

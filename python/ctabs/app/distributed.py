@@ -12,7 +12,7 @@ pure function of its arguments under a key fixed by the run, submitted with
 ``retries=2``: a task whose worker dies is run again elsewhere and gives the same result.
 
 What comes back to the client is only what the run needs: per class a reference to its
-policy, which the task wrote to the run's policy store (:mod:`ctabs.policy_store`, a
+policy, which the task wrote to the run's policy store (:mod:`ctabs.app.policy_store`, a
 directory every worker and the client see; :func:`check_store` checks that before the
 first task), and a few numbers; the MDP kernels and value arrays stay on the workers and
 are dropped with their task. The Monte Carlo's plan carries the references, and a chunk
@@ -101,7 +101,7 @@ def worker_budget(client: Any, memory_limit: int | None = None) -> int:
     """Bytes one task may use: the smallest worker memory limit divided by its threads
     (tasks on one worker run side by side), at most ``memory_limit``. A worker without
     a limit counts as 80 % of this machine's memory."""
-    from ctabs.mdp import default_memory_limit
+    from ctabs.abstraction.mdp import default_memory_limit
 
     per = []
     for w in _workers(client).values():
@@ -166,7 +166,7 @@ def automaton_states(model: Any) -> int:
 def _row_bytes(c: Any, n_q: int) -> int:
     """Bytes of one step of a class's policy: ``n_states × n_q`` entries in the smallest
     unsigned int that holds the input indices."""
-    from ctabs.pipeline import _make_grid
+    from ctabs.app.pipeline import _make_grid
 
     grid = c.grid if c.grid is not None else _make_grid(c.model)
     n_inputs = int(c.model.abstraction.inputs.shape[0])
@@ -191,7 +191,7 @@ def policy_row_bytes(classes: Sequence[Any], n_q: int = 1) -> int:
 
 
 def _class_estimate(c: Any, horizon: int, n_internal: int, n_q: int = 1) -> int:
-    from ctabs.pipeline import _make_grid
+    from ctabs.app.pipeline import _make_grid
 
     ab = c.model.abstraction
     grid = c.grid if c.grid is not None else _make_grid(c.model)
@@ -268,8 +268,8 @@ def check_plan(
         size, would not fit a worker (the message names the estimate; the row is
         smaller than the MDP task that wrote it).
     """
-    from ctabs.pipeline import _classes, _monte_carlo_sizes
-    from ctabs.simulate import chunk_sizes
+    from ctabs.app.pipeline import _classes, _monte_carlo_sizes
+    from ctabs.simulation.simulate import chunk_sizes
 
     budget = worker_budget(client, memory_limit)
     classes = _classes(model)
@@ -294,7 +294,7 @@ def check_store(client: Any, store: Any) -> None:
     """Refuse a policy store that a worker cannot see, before the first task.
 
     The client writes a token file into ``store`` (a
-    :class:`~ctabs.policy_store.PolicyStore`); every worker must read it back and be
+    :class:`~ctabs.app.policy_store.PolicyStore`); every worker must read it back and be
     able to create a file there.
 
     Raises
@@ -302,7 +302,7 @@ def check_store(client: Any, store: Any) -> None:
     InvalidArgumentError
         Naming ``store``, the directory and the first worker that cannot see it.
     """
-    from ctabs.policy_store import see_store
+    from ctabs.app.policy_store import see_store
 
     token = store.write_token()
     _workers(client)
@@ -396,9 +396,9 @@ def map_tasks(
 
 
 def monte_carlo(client: Any, plan: Any, bar: Any) -> Any:
-    """The chunks of a :class:`~ctabs.simulate.MonteCarloPlan` as tasks, merged exactly
-    (:func:`~ctabs.simulate.merge_chunks`): the same result as in this process."""
-    from ctabs.simulate import merge_chunks, run_chunk
+    """The chunks of a :class:`~ctabs.simulation.simulate.MonteCarloPlan` as tasks, merged exactly
+    (:func:`~ctabs.simulation.simulate.merge_chunks`): the same result as in this process."""
+    from ctabs.simulation.simulate import merge_chunks, run_chunk
 
     dd = _require()
     run = uuid.uuid4().hex[:12]

@@ -4,7 +4,7 @@
 A class's MDP task writes its policy there itself (:func:`write_policy`: a temporary
 file in the same directory, renamed into place, so a retried task never leaves a
 half-written file) and returns a :class:`PolicyRef` (path, shape, dtype, bytes) instead
-of the array. :class:`ctabs.refine.AbstractController` maps a referenced policy
+of the array. :class:`ctabs.control.refine.AbstractController` maps a referenced policy
 read-only (``numpy.load(..., mmap_mode="r")``) and pickles only the reference, so a
 Monte Carlo chunk on another process maps the file and reads the entries of the cells
 its paths visit, one step's row at a time (:meth:`PolicyRef.row`).
@@ -29,7 +29,7 @@ from ctabs.exceptions import CtabsError, InvalidArgumentError
 __all__ = ["PolicyRef", "PolicyStore", "write_policy"]
 
 #: The file the client writes into a store for the workers to read back
-#: (:func:`ctabs.distributed.check_store`).
+#: (:func:`ctabs.app.distributed.check_store`).
 TOKEN_FILE = ".ctabs-store-token"
 
 

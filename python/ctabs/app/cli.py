@@ -31,11 +31,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from ctabs.certificates.modes import MODE_NAMES, mode_of
 from ctabs.exceptions import CtabsError, InvalidArgumentError, ModelFileError
-from ctabs.modes import MODE_NAMES, mode_of
 
 if TYPE_CHECKING:
-    from ctabs.results import RunResult
+    from ctabs.app.results import RunResult
 
 __all__ = ["main"]
 
@@ -319,17 +319,17 @@ def _main(args: argparse.Namespace) -> int:
     _setup_logging(getattr(args, "verbose", 0), quietness)
     if quietness > 0:
         args.quiet = True
-    from ctabs.modelfile import load_model
+    from ctabs.app.modelfile import load_model
 
     try:
         model = load_model(args.file)
         if args.command == "run":
-            from ctabs.pipeline import run
+            from ctabs.app.pipeline import run
 
             if args.paths is not None and args.paths < 1:
                 print("ctabs: error: --paths must be >= 1", file=sys.stderr)
                 return 2
-            from ctabs.report import output_name
+            from ctabs.app.report import output_name
 
             if args.workers is not None and args.workers < 1:
                 print("ctabs: error: --workers must be >= 1", file=sys.stderr)
@@ -338,11 +338,11 @@ def _main(args: argparse.Namespace) -> int:
             cluster = client = None
             try:
                 if args.workers is not None:
-                    from ctabs.distributed import local_cluster
+                    from ctabs.app.distributed import local_cluster
 
                     cluster, client = local_cluster(args.workers)
                 elif args.scheduler is not None:
-                    from ctabs.distributed import connect
+                    from ctabs.app.distributed import connect
 
                     client = connect(args.scheduler)
                 from ctabs._interrupt import sigint_guard
@@ -368,7 +368,7 @@ def _main(args: argparse.Namespace) -> int:
             figs = "figures" if res.simulation is not None else "no figures (--no-simulation)"
             print(f"  wrote {out}/results.json, {out}/report.md, {out}/controllers/ and {figs}")
         elif args.command == "check":
-            from ctabs.pipeline import check_model
+            from ctabs.app.pipeline import check_model
 
             info = check_model(model, quiet=args.quiet)
             if args.json:
@@ -407,7 +407,7 @@ def _main(args: argparse.Namespace) -> int:
                             f"values, the MDP ranges over {w['n_points']} ({w['source']})"
                         )
         else:
-            from ctabs.pipeline import export_model
+            from ctabs.app.pipeline import export_model
 
             bad = _writable_dir(args.dir)
             if bad is not None:

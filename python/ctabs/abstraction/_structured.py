@@ -37,8 +37,8 @@ from numpy.typing import NDArray
 
 from ctabs import _core
 from ctabs import _validation as _v
+from ctabs.control.synthesis import KEEP, Keep
 from ctabs.exceptions import InvalidArgumentError
-from ctabs.synthesis import KEEP, Keep
 
 __all__ = ["applies", "plan_info", "value_iteration"]
 
@@ -102,7 +102,7 @@ def _plan(structure: Any, memory_limit: int = 2**64 - 1) -> _core.StructuredPlan
     plan's working memory.
     """
     _check(structure)
-    from ctabs.mdp import ShiftStructure
+    from ctabs.abstraction.mdp import ShiftStructure
 
     if not isinstance(structure, ShiftStructure):
         return _build(structure, memory_limit)
@@ -147,7 +147,7 @@ def value_iteration(
         memory-saving path (two value buffers instead of ``horizon + 1``; 10^7 states ×
         horizon 50 is 4 GB of values otherwise). The policy is always complete.
     memory_limit : int, optional
-        Bytes; default: ``ctabs.mdp.default_memory_limit()``. The estimate covers the
+        Bytes; default: ``ctabs.abstraction.mdp.default_memory_limit()``. The estimate covers the
         engine's buffers and the outputs.
 
     Returns
@@ -165,7 +165,7 @@ def value_iteration(
     s = _v.mask(safe, "safe", n_states, sink=n_states - 1)
     t = None if target is None else _v.mask(target, "target", n_states, sink=n_states - 1)
     if memory_limit is None:
-        from ctabs.mdp import default_memory_limit
+        from ctabs.abstraction.mdp import default_memory_limit
 
         limit = int(default_memory_limit())
     else:

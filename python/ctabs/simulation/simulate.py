@@ -22,7 +22,7 @@ The paths run in chunks that fit a memory budget (:func:`chunk_sizes`); every bl
 ``numpy.random.SeedSequence(seed).spawn``, so the result depends on ``paths`` and
 ``seed`` only, however the paths are chunked or distributed (docs/distributed.md).
 
-The parts of a chunk (``ctabs._closed_loop``): the network layout, a stepper per
+The parts of a chunk (``ctabs.simulation._closed_loop``): the network layout, a stepper per
 integrator, the specification monitor and the recorder; :func:`run_chunk` is the loop
 over sampling periods and sub-steps that calls them.
 """
@@ -37,8 +37,10 @@ import numpy as np
 import scipy.sparse as sp
 
 from ctabs import _validation as _v
-from ctabs._closed_loop import Chunk as _Chunk
-from ctabs._closed_loop import (
+from ctabs.control.refine import AbstractController, Interface
+from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
+from ctabs.simulation._closed_loop import Chunk as _Chunk
+from ctabs.simulation._closed_loop import (
     NetworkLayout,
     Normal,
     Recorder,
@@ -50,9 +52,7 @@ from ctabs._closed_loop import (
     make_monitor,
     make_stepper,
 )
-from ctabs._closed_loop import mm as _mm
-from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
-from ctabs.refine import AbstractController, Interface
+from ctabs.simulation._closed_loop import mm as _mm
 
 __all__ = [
     "PATH_BLOCK",
@@ -97,7 +97,7 @@ class GroupSpec:
         The ε-deflated safe box the abstract controller was synthesized for (on Ĉ1 ξ̂).
     target, target_abs : (lower, upper) or None
         Reach-avoid target (concrete and deflated).
-    monitor : ctabs.automaton.SpecMonitor, optional
+    monitor : ctabs.control.automaton.SpecMonitor, optional
         ``kind = "automaton"``: carries the automaton state along each subsystem's run,
         driven by the concrete outputs (the policy is applied at that state), and the set
         of states the abstraction's robust labels allow.
@@ -232,7 +232,7 @@ def chunk_sizes(
 
     The chunk is the largest run of blocks whose :func:`monte_carlo_bytes`, plus what the
     run keeps for every path, stays within ``limit`` (default
-    ``ctabs.mdp.default_memory_limit()``). It depends on the sizes and the limit only.
+    ``ctabs.abstraction.mdp.default_memory_limit()``). It depends on the sizes and the limit only.
 
     Returns
     -------
@@ -248,7 +248,7 @@ def chunk_sizes(
         estimate.
     """
     if limit is None:
-        from ctabs.mdp import default_memory_limit
+        from ctabs.abstraction.mdp import default_memory_limit
 
         limit = default_memory_limit()
     paths = int(sizes["paths"])
@@ -289,7 +289,7 @@ def check_monte_carlo_memory(
     limit: int | None = None, trace_paths: int | None = None, **sizes: int
 ) -> int:
     """Refuse a Monte Carlo of which not even one chunk of :data:`PATH_BLOCK` paths fits
-    in ``limit`` (default ``ctabs.mdp.default_memory_limit()``); returns the estimated
+    in ``limit`` (default ``ctabs.abstraction.mdp.default_memory_limit()``); returns the estimated
     peak of the chunked run (:func:`chunk_sizes`).
 
     Raises
@@ -304,7 +304,7 @@ def check_monte_carlo_memory(
 class MonteCarloPlan:
     """Everything a chunk of the Monte Carlo needs, fixed before any path runs.
 
-    Picklable, so that chunks can run in other processes (``ctabs.distributed``). The
+    Picklable, so that chunks can run in other processes (``ctabs.app.distributed``). The
     chunk ``c`` covers paths ``starts[c] : starts[c] + sizes[c]`` and draws from the
     generators of the blocks ``block_seeds[starts[c] // PATH_BLOCK : ...]``.
     ``layout`` places every subsystem in the network's stacked vectors, ``stepper``
@@ -391,7 +391,7 @@ def plan_monte_carlo(
         paths if trace_paths is None else _v.integer(trace_paths, "trace_paths", minimum=0)
     )
     if memory_limit is not None:
-        from ctabs.mdp import _memory_limit
+        from ctabs.abstraction.mdp import _memory_limit
 
         memory_limit = _memory_limit(memory_limit)
     if len(x0) != len(x_hat0):
@@ -703,7 +703,7 @@ def simulate_closed_loop(
         for ``method="euler"``).
     method : {"exact", "euler"}
     kind : {"safety", "reach_avoid", "automaton"}
-        ``"automaton"``: every group carries a ``monitor`` (ctabs.automaton.SpecMonitor).
+        ``"automaton"``: every group carries a ``monitor`` (ctabs.control.automaton.SpecMonitor).
     n_record, representative : int
         How many paths (the first ones) of which subsystem to keep for the trajectory
         figure.
@@ -715,7 +715,7 @@ def simulate_closed_loop(
         ``distance``/``distance_inf``; default all. The sup over time of every path is
         kept in ``distance_sup``/``distance_inf_sup`` either way.
     memory_limit : int, optional
-        Bytes the run may hold (default ``ctabs.mdp.default_memory_limit()``): sets the
+        Bytes the run may hold (default ``ctabs.abstraction.mdp.default_memory_limit()``): sets the
         chunk size.
     progress : callable, optional
         Called with 1 after each sampling period of each chunk.

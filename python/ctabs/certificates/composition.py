@@ -19,16 +19,16 @@ import cvxpy as cp
 import numpy as np
 import scipy.sparse as sp
 
-from ctabs import _lmi
 from ctabs import _validation as _v
+from ctabs.certificates import _lmi
+from ctabs.certificates.modes import Mode, mode_of
+from ctabs.certificates.storage import StorageCertificate, _eq8a_lhs, _verify_eq8a
 from ctabs.exceptions import (
     CompositionError,
     InfeasibleError,
     InvalidArgumentError,
     SolverError,
 )
-from ctabs.modes import Mode, mode_of
-from ctabs.storage import StorageCertificate, _eq8a_lhs, _verify_eq8a
 from ctabs.systems import Classes, Network
 
 __all__ = ["NetworkCertificate", "compose", "con_1a_matrix", "check_con_1a"]
@@ -129,8 +129,9 @@ class NetworkCertificate:
 
     @property
     def error_law(self) -> Any:
-        """The exact law of the sampled error (:class:`ctabs.exact.ErrorLaw`; sound mode)."""
-        from ctabs.closeness import error_law_of
+        """The exact law of the sampled error (:class:`ctabs.certificates.exact.ErrorLaw`; sound
+        mode)."""
+        from ctabs.certificates.closeness import error_law_of
 
         return error_law_of(self)
 

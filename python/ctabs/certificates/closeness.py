@@ -3,7 +3,8 @@
 Two sound methods bound ``P{sup_{0≤k≤T} ‖ζ(kτ) − ζ̂(k)‖ ≥ ε}``:
 
 * ``"gaussian"``: the exact law of the sampled error (Gaussian plus a bounded part),
-  ctabs' own bound (:mod:`ctabs.exact`, docs/exact-law.md), in the 2-norm or the ∞-norm;
+  ctabs' own bound (:mod:`ctabs.certificates.exact`, docs/exact-law.md), in the 2-norm or the
+  ∞-norm;
 * ``"kushner"``: Theorem ``Thm_1a``. The SSF inequality ``E[V'] ≤ κ V + ψ̂``
   (``ψ̂ = ρ_ext(‖ν̂‖∞) + ψ``) is fed to Kushner's supermartingale bounds, which are stated
   for ``E[V'] − V ≤ −κ_K V + ψ̂``; hence ``κ_K = 1 − κ`` (sound mode). Paper mode uses
@@ -24,12 +25,12 @@ import numpy as np
 from scipy.optimize import brentq
 
 from ctabs import _validation as _v
-from ctabs import exact
-from ctabs.composition import NetworkCertificate, compose
-from ctabs.exact import ErrorLaw
+from ctabs.certificates import exact
+from ctabs.certificates.composition import NetworkCertificate, compose
+from ctabs.certificates.exact import ErrorLaw
+from ctabs.certificates.modes import mode_of
+from ctabs.certificates.storage import synthesize_storage
 from ctabs.exceptions import ConditionError, CtabsError, InvalidArgumentError
-from ctabs.modes import mode_of
-from ctabs.storage import synthesize_storage
 from ctabs.systems import Network
 
 __all__ = [

@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
+from ctabs.app.policy_store import PolicyRef
 from ctabs.exceptions import InvalidArgumentError
-from ctabs.policy_store import PolicyRef
 
 __all__ = ["AbstractController", "Controller", "Interface", "load_controller", "load_controllers"]
 
@@ -40,9 +40,9 @@ class AbstractController:
         The quantization Π of ``X̂`` (cell centres are the abstract states).
     inputs : ndarray, (n_u, n̂)
         Abstract input shifts ν̂ (the abstract state dimension n̂, ``time-discretized``).
-    policy : ndarray of int, (T, n_cells + 1), or ctabs.policy_store.PolicyRef
+    policy : ndarray of int, (T, n_cells + 1), or ctabs.app.policy_store.PolicyRef
         Input index per step and state (the sink is the last state). A
-        :class:`~ctabs.policy_store.PolicyRef` (a policy in a store, docs/distributed.md)
+        :class:`~ctabs.app.policy_store.PolicyRef` (a policy in a store, docs/distributed.md)
         is mapped read-only; pickling the controller then sends the reference only, and
         :meth:`abstract_input` reads one step's row at a time from the file.
     noise_std : ndarray, (n,), optional
@@ -124,7 +124,7 @@ class AbstractController:
         """ν̂(k) for states ``index`` (any shape); beyond the horizon the smallest input.
 
         A policy of an automaton specification has shape (T, n_cells + 1, n_q) and needs
-        ``q``, the automaton state of each entry of ``index`` (ctabs.automaton).
+        ``q``, the automaton state of each entry of ``index`` (ctabs.control.automaton).
         """
         if k >= self.horizon:
             return self.inputs[np.zeros(index.shape, dtype=np.int64)]
@@ -278,7 +278,7 @@ class Controller:
 
     def abstract_input(self, k: int, x_hat: Any, q: Any = None) -> np.ndarray:
         """``ν̂(k)`` of the policy in the cell of ``ξ̂`` (leading axes kept); ``q`` the
-        automaton state for an automaton specification (ctabs.automaton.SpecMonitor)."""
+        automaton state for an automaton specification (ctabs.control.automaton.SpecMonitor)."""
         qq = None if q is None else np.asarray(q, dtype=np.int64)
         return self.abstract.abstract_input(int(k), self.abstract_state(x_hat), qq)
 
@@ -355,7 +355,7 @@ class Controller:
         unquantized (the abstraction is in its sink). ``rng`` draws ς when the
         abstraction has noise, ``w_hat`` is ŵ(k) when it has internal inputs (each
         required then); ``q`` is the automaton state for an automaton specification (the
-        state the concrete outputs drive, ctabs.automaton.SpecMonitor)."""
+        state the concrete outputs drive, ctabs.control.automaton.SpecMonitor)."""
         xh = self._points(x_hat, "x_hat", abstract=True)
         nxt = xh + self.abstract_input(k, xh, q)
         a = self.abstract
@@ -439,7 +439,7 @@ class Controller:
 
 
 def _controller_from(js: Path) -> Controller:
-    from ctabs.grid import Grid
+    from ctabs.abstraction.grid import Grid
 
     try:
         doc = json.loads(js.read_text(encoding="utf-8"))

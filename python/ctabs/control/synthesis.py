@@ -28,8 +28,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from ctabs import _core
 from ctabs import _validation as _v
+from ctabs.abstraction.mdp import FiniteMDP, default_memory_limit
 from ctabs.exceptions import InvalidArgumentError, MemoryLimitError, SolverError
-from ctabs.mdp import FiniteMDP, default_memory_limit
 
 __all__ = ["SynthesisResult", "safety", "reach_avoid", "TIE_TOL"]
 
@@ -99,7 +99,7 @@ class SynthesisResult:
 def _structured_applies(mdp: FiniteMDP) -> bool:
     if mdp.structure is None:
         return False
-    return bool(importlib.import_module("ctabs._structured").applies(mdp.structure))
+    return bool(importlib.import_module("ctabs.abstraction._structured").applies(mdp.structure))
 
 
 def _resolve_engine(mdp: FiniteMDP, engine: object) -> str:
@@ -257,7 +257,7 @@ def _solve(
         )
     problem = "safety" if t is None else "reach_avoid"
     if eng == "structured":
-        structured = importlib.import_module("ctabs._structured")
+        structured = importlib.import_module("ctabs.abstraction._structured")
         try:
             values, policy = structured.value_iteration(mdp.structure, s, t, h, keep=kept)
         except MemoryLimitError:

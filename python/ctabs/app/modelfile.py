@@ -5,7 +5,7 @@ problem is reported as a :class:`~ctabs.exceptions.ModelFileError` whose one-lin
 names the file and the dotted key that is wrong, and says why. The format is documented
 in docs/model-file.md.
 
-The tables and their keys are declared once, in :mod:`ctabs._modelschema`; the section
+The tables and their keys are declared once, in :mod:`ctabs.app._modelschema`; the section
 builders below check what depends on several keys or on the dimensions.
 """
 
@@ -23,11 +23,11 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from ctabs import _modelschema as _s
 from ctabs import _validation as _v
+from ctabs.app import _modelschema as _s
 from ctabs.boxes import Box
+from ctabs.certificates.modes import MODE_NAMES
 from ctabs.exceptions import ModelFileError
-from ctabs.modes import MODE_NAMES
 from ctabs.systems import _SubsystemDims
 
 __all__ = [
@@ -73,7 +73,7 @@ class CertificateOptions:
     K: np.ndarray | None = None
     P: np.ndarray | None = None  # n × n̂ (resolved at load time when the file says "auto")
     F: np.ndarray | None = None
-    P_auto: bool = False  # the file says P = "auto" (ctabs.storage.con2_basis)
+    P_auto: bool = False  # the file says P = "auto" (ctabs.certificates.storage.con2_basis)
 
 
 @dataclass
@@ -320,7 +320,7 @@ def _abstraction(
         R_tilde = np.diag(noise_std)
     elif a.given("R_tilde"):
         R_tilde = _v.toml_matrix(ctx.fail, a.R_tilde, f"{key}.R_tilde", n, None)
-        from ctabs.mdp import correlation_blocks
+        from ctabs.abstraction.mdp import correlation_blocks
 
         cov = R_tilde @ R_tilde.T
         big = [b for b in correlation_blocks(cov) if len(b) > 3]
@@ -340,7 +340,7 @@ def _abstraction(
             W_hat = _box(ctx, a.W_hat, f"{key}.W_hat", p)
             # optional: by default the pipeline enumerates the exact set of values ŵ can
             # take (the neighbours' cell centres through M̂ Ĉ2); given points are checked
-            # to contain that set (ctabs._inputs.internal_input_values)
+            # to contain that set (ctabs.abstraction._inputs.internal_input_values)
             if a.given("w_points"):
                 w_points = _v.toml_array(ctx.fail, a.w_points, f"{key}.w_points")
                 if w_points.ndim == 1 and p == 1:
@@ -372,7 +372,7 @@ def _abstraction(
 def _P(ctx: _Ctx, value: Any, key: str, A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, bool]:
     """certificate.P: "auto" (resolved here: the largest P with Con_2), or an n × n̂ matrix
     with 1 ≤ n̂ ≤ n (a list of n numbers is one column, n̂ = 1)."""
-    from ctabs.storage import _con2_remedy, con2_basis
+    from ctabs.certificates.storage import _con2_remedy, con2_basis
 
     n = A.shape[0]
     if isinstance(value, str):
@@ -663,7 +663,7 @@ def _automaton(ctx: _Ctx, spec: _s.SpecTable) -> AutomatonOptions:
 def _check_automaton(ctx: _Ctx, aut: AutomatonOptions, sub: SubsystemModel) -> None:
     """Build the automaton once per class (determinism and completeness are checked
     there) and turn its complaints into model-file errors that name the key."""
-    from ctabs.automaton import dfa_of
+    from ctabs.control.automaton import dfa_of
     from ctabs.exceptions import InvalidArgumentError
 
     try:

@@ -53,10 +53,10 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
 from ctabs import _validation as _v
+from ctabs.abstraction.mdp import FiniteMDP, default_memory_limit
 from ctabs.boxes import Box
+from ctabs.control.synthesis import TIE_TOL
 from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
-from ctabs.mdp import FiniteMDP, default_memory_limit
-from ctabs.synthesis import TIE_TOL
 
 __all__ = [
     "DFA",
@@ -353,7 +353,7 @@ class DFA:
         for k, p in enumerate(props):
             if not isinstance(p, Proposition):
                 raise InvalidArgumentError(
-                    f"propositions[{k}]: need a ctabs.automaton.Proposition, got "
+                    f"propositions[{k}]: need a ctabs.control.automaton.Proposition, got "
                     f"{type(p).__name__}",
                     "propositions",
                 )
@@ -660,7 +660,7 @@ def robust_labels(
     """
     if not isinstance(dfa, DFA):
         raise InvalidArgumentError(
-            f"dfa: need a ctabs.automaton.DFA, got {type(dfa).__name__}", "dfa"
+            f"dfa: need a ctabs.control.automaton.DFA, got {type(dfa).__name__}", "dfa"
         )
     e = _v.real(eps, "eps", lo=0.0)
     y = np.asarray(outputs, dtype=np.float64)
@@ -710,7 +710,7 @@ class AutomatonResult:
         ``1[q accepting]``). ``keep == "initial"`` keeps step 0 only.
     policy : ndarray of unsigned int, shape (horizon, n_states, n_q)
         The input index to apply at step k in state x with automaton state q (the smallest
-        within :data:`ctabs.synthesis.TIE_TOL` of the best).
+        within :data:`ctabs.control.synthesis.TIE_TOL` of the best).
     horizon : int
     keep : str
     dfa : DFA
@@ -799,7 +799,7 @@ def synthesize(
         raise InvalidArgumentError(f"mdp: need a ctabs.FiniteMDP, got {type(mdp).__name__}", "mdp")
     if not isinstance(dfa, DFA):
         raise InvalidArgumentError(
-            f"dfa: need a ctabs.automaton.DFA, got {type(dfa).__name__}", "dfa"
+            f"dfa: need a ctabs.control.automaton.DFA, got {type(dfa).__name__}", "dfa"
         )
     if not isinstance(labels, Labels):
         raise InvalidArgumentError(
@@ -972,8 +972,8 @@ def dfa_of(automaton: Any, propositions: Mapping[str, Any], subsystem: int | Non
 
     Parameters
     ----------
-    automaton : ctabs.modelfile.AutomatonOptions
-    propositions : mapping of name to ctabs.modelfile.Box
+    automaton : ctabs.app.modelfile.AutomatonOptions
+    propositions : mapping of name to ctabs.app.modelfile.Box
         The subsystem's boxes (``SubsystemModel.propositions``), in file order.
     subsystem : int, optional
     """

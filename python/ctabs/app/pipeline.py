@@ -1,6 +1,6 @@
 """The whole method, end to end (docs/method.md).
 
-``run_model`` takes a validated :class:`~ctabs.modelfile.Model` and
+``run_model`` takes a validated :class:`~ctabs.app.modelfile.Model` and
 
 1. synthesizes one storage certificate per distinct subsystem (``Thm_3a``), in the
    chosen mode and, for comparison, in the other one;
@@ -33,21 +33,16 @@ import numpy as np
 from ctabs import _interrupt
 from ctabs._blas import one_blas_thread
 from ctabs._core import __version__
-from ctabs._inputs import W_HAT_LIMIT as W_HAT_LIMIT
-from ctabs._inputs import dedupe as _dedupe
-from ctabs._inputs import internal_input_values as internal_input_values
-from ctabs._inputs import network_nu_hat as _network_nu_hat
-from ctabs._inputs import reachable_input_sup as reachable_input_sup
 from ctabs._progress import Progress
-from ctabs.closeness import Closeness, kappa_tilde_for_confidence
-from ctabs.composition import compose
-from ctabs.exceptions import CtabsError, InvalidArgumentError
-from ctabs.grid import Grid
-from ctabs.mdp import build_mdp
-from ctabs.modelfile import Box, Model, SubsystemModel, load_model
-from ctabs.modes import mode_of
-from ctabs.refine import AbstractController, Controller, Interface
-from ctabs.results import (
+from ctabs.abstraction._inputs import W_HAT_LIMIT as W_HAT_LIMIT
+from ctabs.abstraction._inputs import dedupe as _dedupe
+from ctabs.abstraction._inputs import internal_input_values as internal_input_values
+from ctabs.abstraction._inputs import network_nu_hat as _network_nu_hat
+from ctabs.abstraction._inputs import reachable_input_sup as reachable_input_sup
+from ctabs.abstraction.grid import Grid
+from ctabs.abstraction.mdp import build_mdp
+from ctabs.app.modelfile import Box, Model, SubsystemModel, load_model
+from ctabs.app.results import (
     BudgetTerms,
     ClassResult,
     CurveCheck,
@@ -69,10 +64,15 @@ from ctabs.results import (
     jsonable,
     network_info,
 )
-from ctabs.simulate import GroupSpec, SimulationResult, plan_monte_carlo, run_monte_carlo
-from ctabs.stats import clopper_pearson
-from ctabs.storage import synthesize_storage
-from ctabs.synthesis import Engine, reach_avoid, safety
+from ctabs.certificates.closeness import Closeness, kappa_tilde_for_confidence
+from ctabs.certificates.composition import compose
+from ctabs.certificates.modes import mode_of
+from ctabs.certificates.storage import synthesize_storage
+from ctabs.control.refine import AbstractController, Controller, Interface
+from ctabs.control.synthesis import Engine, reach_avoid, safety
+from ctabs.exceptions import CtabsError, InvalidArgumentError
+from ctabs.simulation.simulate import GroupSpec, SimulationResult, plan_monte_carlo, run_monte_carlo
+from ctabs.simulation.stats import clopper_pearson
 from ctabs.systems import AffineSubsystem, Classes, Network
 
 __all__ = ["RunResult", "run", "run_model", "check_model", "export_model", "export_prism"]
@@ -398,7 +398,7 @@ def _smallest_eps(cl: Closeness, target: float, method: str, norm: str) -> float
 def _reduced_order_info(c: _Class, cert: Any) -> dict[str, Any]:
     """n, n̂, where P came from and the directions the abstraction leaves out, in words
     (the model file's ``states`` names when given, else vectors)."""
-    from ctabs.storage import abstracted_directions
+    from ctabs.certificates.storage import abstracted_directions
 
     comp = cert.abstracted_away()
     names = c.model.state_names
@@ -592,11 +592,11 @@ def _stage(
     args: list[tuple[Any, ...]],
 ) -> list[Any]:
     """``[fn(*a) for a in args]`` under one progress bar counting the finished tasks: in
-    order here, or as tasks on ``client`` (``ctabs.distributed.map_tasks``). ``fn`` is
+    order here, or as tasks on ``client`` (``ctabs.app.distributed.map_tasks``). ``fn`` is
     pure, so both give the same results."""
     with progress.bar(desc, total=len(args), unit="task") as bar:
         if client is not None:
-            from ctabs.distributed import map_tasks
+            from ctabs.app.distributed import map_tasks
 
             return map_tasks(client, fn, args, bar, name)
         out = []
@@ -632,7 +632,7 @@ def _certify(
         t0 = time.perf_counter()
         with progress.bar(f"certificates ({mode})", total=len(classes), unit="class") as bar:
             if client is not None:
-                from ctabs.distributed import map_tasks
+                from ctabs.app.distributed import map_tasks
 
                 got = map_tasks(
                     client,
@@ -695,7 +695,7 @@ def _noise_kw(ab: Any) -> dict[str, Any]:
     if ab.noise_std is None or not np.any(ab.noise_std > 0):
         return {}
     if ab.R_tilde is not None:
-        from ctabs.mdp import correlation_blocks
+        from ctabs.abstraction.mdp import correlation_blocks
 
         if any(len(b) > 1 for b in correlation_blocks(ab.R_tilde @ ab.R_tilde.T)):
             return {"R_tilde": ab.R_tilde}
@@ -741,7 +741,7 @@ def _check_run_args(
     """The arguments of :func:`run_model`, and the Monte Carlo's memory, checked before
     any work."""
     from ctabs import _validation as v
-    from ctabs.simulate import check_monte_carlo_memory
+    from ctabs.simulation.simulate import check_monte_carlo_memory
 
     if not isinstance(model, Model):
         raise InvalidArgumentError(
@@ -758,7 +758,7 @@ def _check_run_args(
     v.seed(seed)
     v.choice(engine, "engine", ("auto", "sparse", "structured"))
     if memory_limit is not None:
-        from ctabs.mdp import _memory_limit
+        from ctabs.abstraction.mdp import _memory_limit
 
         memory_limit = _memory_limit(memory_limit)
     if simulate:
@@ -766,10 +766,10 @@ def _check_run_args(
 
 
 def _policy_store(store: Any, client: Any) -> Any:
-    """The run's :class:`~ctabs.policy_store.PolicyStore`: in ``store`` when given, else
+    """The run's :class:`~ctabs.app.policy_store.PolicyStore`: in ``store`` when given, else
     (with ``client``) a temporary one; None for an in-process run without ``store``.
     With ``client`` every worker must see it."""
-    from ctabs.policy_store import PolicyStore
+    from ctabs.app.policy_store import PolicyStore
 
     if store is None and client is None:
         return None
@@ -778,7 +778,7 @@ def _policy_store(store: Any, client: Any) -> Any:
     else:
         st = PolicyStore.temporary_in() if store is None else PolicyStore(store)
     if client is not None:
-        from ctabs.distributed import check_store
+        from ctabs.app.distributed import check_store
 
         try:
             check_store(client, st)
@@ -790,8 +790,9 @@ def _policy_store(store: Any, client: Any) -> Any:
 
 def _monte_carlo_sizes(model: Model, paths: int | None = None) -> dict[str, int]:
     """The sizes of the model's closed-loop Monte Carlo that its memory estimate needs
-    (:func:`ctabs.simulate.chunk_sizes`, :func:`ctabs.simulate.check_monte_carlo_memory`):
-    the paths (the model file's unless given), the traced paths, the network's dimensions."""
+    (:func:`ctabs.simulation.simulate.chunk_sizes`,
+    :func:`ctabs.simulation.simulate.check_monte_carlo_memory`): the paths (the model file's
+    unless given), the traced paths, the network's dimensions."""
     so = model.simulation
     subs = model.subsystems
     rep_sub = subs[min(so.representative, len(subs) - 1)]
@@ -814,7 +815,7 @@ def _spec_monitor(spec: Any, c: _Class, eps: float) -> Any:
     """The simulation's automaton monitor of a class (None unless ``kind = "automaton"``)."""
     if spec.automaton is None:
         return None
-    from ctabs.automaton import SpecMonitor, dfa_of
+    from ctabs.control.automaton import SpecMonitor, dfa_of
 
     dfa = dfa_of(spec.automaton, c.model.propositions or {})
     return SpecMonitor(dfa, float(eps))
@@ -834,12 +835,12 @@ def _solve_class(
 ) -> dict[str, Any]:
     """One class's MDP build, value iteration and reachable ``||ν̂||`` (a pure task).
 
-    ``store``: a policy store's directory (:class:`ctabs.policy_store.PolicyStore`); the
+    ``store``: a policy store's directory (:class:`ctabs.app.policy_store.PolicyStore`); the
     task then writes its policy there (``class<c>.npy``, atomically) and returns its
-    :class:`~ctabs.policy_store.PolicyRef` instead of the array.
+    :class:`~ctabs.app.policy_store.PolicyRef` instead of the array.
 
     ``model_automaton`` (``kind = "automaton"``): the model's
-    :class:`~ctabs.modelfile.AutomatonOptions`; the policy then depends on the automaton
+    :class:`~ctabs.app.modelfile.AutomatonOptions`; the policy then depends on the automaton
     state too (T × n_states × n_q).
 
     Returns only what the run needs: the policy (T × n_states, the smallest unsigned
@@ -865,7 +866,7 @@ def _solve_class(
     vi: Any
     if kind == "automaton":
         # product with the automaton, robust labels at ε (docs/guarantees.md)
-        from ctabs.automaton import solve_model_class
+        from ctabs.control.automaton import solve_model_class
 
         y = np.asarray(c.grid.centers(), dtype=float) @ (c.model.C1 @ cert.P).T
         assert c.model.propositions is not None and model_automaton is not None
@@ -893,7 +894,7 @@ def _solve_class(
     extra = {} if aut_info is None else {"automaton": aut_info}
     kept: Any = policy
     if store is not None:
-        from ctabs.policy_store import write_policy
+        from ctabs.app.policy_store import write_policy
 
         kept = write_policy(store, c.index, policy)
     return {
@@ -931,7 +932,7 @@ def _solve_classes(
     store: Any = None,
 ) -> list[dict[str, Any]]:
     """:func:`_solve_class` for every class: in order here, or as tasks on ``client``;
-    with a :class:`~ctabs.policy_store.PolicyStore` each task writes its policy there
+    with a :class:`~ctabs.app.policy_store.PolicyStore` each task writes its policy there
     and the client gets references (held by the store: a temporary one lives as long)."""
     path = None if store is None else str(store.path)
     args = [
@@ -951,7 +952,7 @@ def _solve_classes(
     ]
     with progress.bar("MDPs + controllers", total=len(classes), unit="class") as bar:
         if client is not None:
-            from ctabs.distributed import check_mdp_memory, map_tasks
+            from ctabs.app.distributed import check_mdp_memory, map_tasks
 
             n_w = {k: len(w["points"]) for k, w in w_sets.items()}
             n_q = 1 if automaton is None else len(automaton.states)
@@ -1435,7 +1436,7 @@ def _check_by_simulation(
     n_paths = paths if paths is not None else so.paths
     mc_limit = memory_limit
     if client is not None:
-        from ctabs.distributed import automaton_states, policy_row_bytes, worker_budget
+        from ctabs.app.distributed import automaton_states, policy_row_bytes, worker_budget
 
         # the policies are in the store: a chunk maps one class's row of one step at a
         # time (as check_plan counts)
@@ -1461,7 +1462,7 @@ def _check_by_simulation(
         with progress.bar("closed-loop Monte Carlo", total=T * plan.n_chunks, unit="step") as bar:
             sim = run_monte_carlo(plan, progress=bar.update)
     else:
-        from ctabs.distributed import monte_carlo
+        from ctabs.app.distributed import monte_carlo
 
         with progress.bar("closed-loop Monte Carlo", total=plan.n_chunks, unit="chunk") as bar:
             sim = monte_carlo(client, plan, bar)
@@ -1579,7 +1580,7 @@ def run_model(
         Bytes the Monte Carlo may hold at once (default 80 % of the machine's memory;
         with ``client``, also at most a worker's limit per thread): sets its chunk size,
         which changes no number.
-    store : path-like or ctabs.policy_store.PolicyStore, optional
+    store : path-like or ctabs.app.policy_store.PolicyStore, optional
         A directory for the per-class policies (docs/distributed.md, "What is kept
         where"): each class's MDP task writes its policy to a fresh ``run-<id>/``
         subdirectory of it, kept after the run, and the controllers map these files
@@ -1603,7 +1604,7 @@ def run_model(
     """
     _check_run_args(model, mode, simulate, paths, seed, quiet, engine, memory_limit)
     if client is not None:
-        from ctabs.distributed import check_plan
+        from ctabs.app.distributed import check_plan
 
         check_plan(client, model, paths=paths, simulate=simulate, memory_limit=memory_limit)
     pstore = _policy_store(store, client)
@@ -1965,14 +1966,14 @@ def run(
         )
     model = path_or_model if isinstance(path_or_model, Model) else load_model(path_or_model)
     if out is not None:
-        from ctabs.report import prepare_output
+        from ctabs.app.report import prepare_output
 
         # An unwritable or unsafe --out must fail now, not after the whole run.
         out = prepare_output(out)
         if kw.get("client") is not None and kw.get("store") is None:
             import os
 
-            from ctabs.policy_store import PolicyStore
+            from ctabs.app.policy_store import PolicyStore
 
             # next to out: on its disk (the system's temporary directory may be in
             # memory), hidden, and removed by a later run if this process dies
@@ -1982,7 +1983,7 @@ def run(
     result = run_model(model, mode=mode, quiet=quiet, **kw)
     _interrupt.check()  # a Ctrl-C the run could not see: write nothing
     if out is not None:
-        from ctabs.report import write_outputs
+        from ctabs.app.report import write_outputs
 
         with Progress(quiet).bar("results.json, report.md, figures"):
             write_outputs(result, model, out)
@@ -2067,7 +2068,7 @@ def export_model(
     if model.spec.automaton is not None:
         raise InvalidArgumentError(
             "model: exporting a model with kind = 'automaton' is not supported (the files "
-            "label safe/target states); build the product with ctabs.automaton.product_mdp "
+            "label safe/target states); build the product with ctabs.control.automaton.product_mdp "
             "and export that",
             "model",
         )

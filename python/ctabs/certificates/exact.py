@@ -45,10 +45,10 @@ import scipy.linalg as sla
 import scipy.sparse as sp
 from scipy import special
 
-from ctabs import _lmi
 from ctabs import _validation as _v
+from ctabs.certificates import _lmi
+from ctabs.certificates.modes import mode_of
 from ctabs.exceptions import ConditionError, InvalidArgumentError, SolverError
-from ctabs.modes import mode_of
 from ctabs.systems import Classes
 
 __all__ = [
@@ -183,7 +183,7 @@ def _block_diag(
     col_off: np.ndarray,
     shape: tuple[int, int],
 ) -> sp.csr_matrix:
-    from ctabs.composition import _block_diag as bd
+    from ctabs.certificates.composition import _block_diag as bd
 
     return bd(list(blocks), groups, np.ones(groups.of.size), row_off, col_off, shape)
 
@@ -288,7 +288,7 @@ def error_law(netcert: Any) -> ErrorLaw:
         A paper-mode certificate: its constants are not a guarantee, so the exact law is
         not combined with them (use ``method="kushner"``).
     """
-    from ctabs.composition import NetworkCertificate
+    from ctabs.certificates.composition import NetworkCertificate
 
     if not isinstance(netcert, NetworkCertificate):
         raise InvalidArgumentError(
@@ -411,7 +411,7 @@ def discrete_certificate(law: ErrorLaw) -> DiscreteCertificate:
     SolverError
         The solver's answer fails its a posteriori check.
     """
-    from ctabs.composition import (
+    from ctabs.certificates.composition import (
         JOINT_LIMIT,
         _con1a_operators,
         _gershgorin_constraints,
@@ -482,7 +482,7 @@ def discrete_certificate(law: ErrorLaw) -> DiscreteCertificate:
     mu = mu_cls[cls]
     margin, used = 0.0, "none"
     if Qn:
-        from ctabs.composition import _block_diag as bd
+        from ctabs.certificates.composition import _block_diag as bd
 
         po, qo = net.p_offsets[:-1], net.q2_offsets[:-1]
         P_tot = int(net.p_offsets[-1])

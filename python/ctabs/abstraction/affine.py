@@ -21,9 +21,9 @@ from numpy.typing import ArrayLike
 from ctabs import _core
 from ctabs import _validation as _v
 from ctabs._validation import _numeric_array
+from ctabs.abstraction.grid import Grid, as_matrix, as_vector
+from ctabs.abstraction.mdp import FiniteMDP, _memory_limit
 from ctabs.exceptions import InvalidArgumentError
-from ctabs.grid import Grid, as_matrix, as_vector
-from ctabs.mdp import FiniteMDP, _memory_limit
 
 __all__ = ["build_affine_mdp"]
 

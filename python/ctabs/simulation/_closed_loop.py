@@ -1,4 +1,4 @@
-"""The parts of the closed-loop Monte Carlo of :mod:`ctabs.simulate`.
+"""The parts of the closed-loop Monte Carlo of :mod:`ctabs.simulation.simulate`.
 
 - :class:`NetworkLayout`: which subsystem's states, internal inputs and internal outputs
   sit where in the network's stacked vectors, and the coupling ``w = M ζ2``.
@@ -13,7 +13,7 @@
   distance traces, recorded paths, input samples), handed back as a :class:`Chunk`.
 
 Only the steppers and :func:`abstract_successor` draw random numbers, through the
-chunk's streams, in the order :func:`ctabs.simulate.run_chunk` calls them: that order
+chunk's streams, in the order :func:`ctabs.simulation.simulate.run_chunk` calls them: that order
 fixes every number of a run.
 """
 
@@ -146,7 +146,7 @@ class NetworkLayout:
 
     @classmethod
     def build(cls, groups: Sequence[Any], M: Any, n_subsystems: int) -> NetworkLayout:
-        """Lay out ``groups`` (``ctabs.simulate.GroupSpec``) over ``n_subsystems``.
+        """Lay out ``groups`` (``ctabs.simulation.simulate.GroupSpec``) over ``n_subsystems``.
 
         Raises
         ------
@@ -577,7 +577,7 @@ class BoxMonitor:
 
     Parameters
     ----------
-    groups : sequence of ctabs.simulate.GroupSpec
+    groups : sequence of ctabs.simulation.simulate.GroupSpec
         Their ``safe``, ``target``, ``safe_abs``, ``target_abs`` boxes.
     n_paths : int
     reach : bool
@@ -633,7 +633,7 @@ class BoxMonitor:
 
 
 class AutomatonMonitor:
-    """``kind = "automaton"``: every group's ``monitor`` (ctabs.automaton.SpecMonitor).
+    """``kind = "automaton"``: every group's ``monitor`` (ctabs.control.automaton.SpecMonitor).
 
     The automaton state of every subsystem is driven by its concrete outputs at the
     sampling instants (the labels the guarantee reads; the policy is applied at that
@@ -642,7 +642,7 @@ class AutomatonMonitor:
 
     Parameters
     ----------
-    groups : sequence of ctabs.simulate.GroupSpec
+    groups : sequence of ctabs.simulation.simulate.GroupSpec
     n_paths : int
     """
 
@@ -697,7 +697,7 @@ def make_monitor(kind: str, groups: Sequence[Any], n_paths: int) -> BoxMonitor |
 
 @dataclass
 class Chunk:
-    """What one chunk of paths observed (merged by ``ctabs.simulate.merge_chunks``)."""
+    """What one chunk of paths observed (merged by ``ctabs.simulation.simulate.merge_chunks``)."""
 
     index: int
     sup2: np.ndarray
@@ -732,7 +732,7 @@ class Recorder:
 
     Parameters
     ----------
-    groups : sequence of ctabs.simulate.GroupSpec
+    groups : sequence of ctabs.simulation.simulate.GroupSpec
     n_paths, start : int
         The chunk's paths and the index in the run of its first path.
     horizon, substeps : int

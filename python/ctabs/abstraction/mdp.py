@@ -20,8 +20,8 @@ from numpy.typing import ArrayLike, NDArray
 from ctabs import _core
 from ctabs import _validation as _v
 from ctabs._validation import _numeric_array
+from ctabs.abstraction.grid import Grid, as_matrix, as_vector
 from ctabs.exceptions import InvalidArgumentError
-from ctabs.grid import Grid, as_matrix, as_vector
 
 __all__ = ["FiniteMDP", "ShiftStructure", "build_mdp", "default_memory_limit"]
 

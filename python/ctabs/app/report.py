@@ -18,10 +18,10 @@ from typing import Any
 
 import numpy as np
 
+from ctabs.app.results import CurveCheck, Estimate, RunResult
+from ctabs.certificates.modes import MODE_NAMES, mode_of
 from ctabs.exceptions import InvalidArgumentError
-from ctabs.modes import MODE_NAMES, mode_of
-from ctabs.results import CurveCheck, Estimate, RunResult
-from ctabs.stats import clopper_pearson
+from ctabs.simulation.stats import clopper_pearson
 
 log = logging.getLogger("ctabs")
 

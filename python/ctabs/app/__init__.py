@@ -1,0 +1,3 @@
+"""The application: model files, the run pipeline, reports, the command line and distributed (Dask)
+execution.
+"""
