@@ -30,7 +30,7 @@ from dataclasses import replace
 import ctabs
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from test_soundness import certificate_rhs, exact_expected_storage
 
@@ -125,6 +125,8 @@ def kappa_cases(draw):
 
 @settings(max_examples=40, deadline=None)
 @given(kappa_cases())
+# κ̄ ≪ ‖Le‖: the SDP's X̄22 overshot Eq_8a by the solver's tolerance (a SolverError before)
+@example((0.0, 0.0, 0.5, 0.625, 0.5, 22.4, 0.0, 1.0))
 def test_kappa_term_large_error_is_sound_and_tight(case):
     a, b, g, kt, tau, pi, e0, F = case
     sub = scalar_subsystem(a, b, g)

@@ -832,6 +832,35 @@ def _verify_eq8a(
     )
 
 
+def _largest_nsd_shift(A0: np.ndarray, B: np.ndarray, s_hi: float) -> float:
+    """The largest s ≤ ``s_hi`` with λ_max(A0 + sB) ≤ 0 in floating point (B ⪰ 0, so
+    λ_max is nondecreasing in s), by doubling back-off then bisection; ``s_hi`` when it
+    already holds or no feasible s is found (the a-posteriori check then reports it)."""
+
+    def lam(s: float) -> float:
+        return float(np.max(np.linalg.eigvalsh(A0 + s * B)))
+
+    if lam(s_hi) <= 0:
+        return s_hi
+    step = max(abs(s_hi), 1.0) * 1e-14
+    lo = s_hi - step
+    while lam(lo) > 0:
+        step *= 2.0
+        if step > 1e6 * max(abs(s_hi), 1.0):
+            return s_hi
+        lo = s_hi - step
+    hi = s_hi
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        if lam(mid) <= 0:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
 def _solve_eq8a(
     sub: AffineSubsystem,
     M_bar: np.ndarray,
@@ -861,6 +890,14 @@ def _solve_eq8a(
     prob = cp.Problem(cp.Maximize(s), cons)
     _lmi.solve(prob, "Eq_8a", f"the Eq_8a LMI in X̄ (κ̄ = {kappa_bar:.6g}, π = {pi:.6g})")
     sv = float(_lmi.value(s))
+    if cc > 0:
+        # The interior-point answer can overshoot the largest feasible s by the solver's
+        # tolerance relative to ‖Le‖, more than SOLVE_MARGIN·s_e absorbs when κ̄ ≪ ‖Le‖
+        # (found on a scalar system), and then fails the a-posteriori check. λ_max of the
+        # e-block is nondecreasing in s (C2ᵀC2 ⪰ 0): back off to where it is ≤ 0, which
+        # changes nothing where the answer already passed.
+        A0 = _lmi.sym(Le - kappa_bar * M_bar)
+        sv = _largest_nsd_shift(A0, _lmi.sym(C2.T @ C2), sv)
     Xb = np.zeros((p + q2, p + q2))
     Xb[:p, :p] = X11
     Xb[p:, p:] = -sv * np.eye(q2)
