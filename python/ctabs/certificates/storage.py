@@ -12,8 +12,8 @@ computes the constants of Theorem ``Thm_3a``:
   place of φ, κ̃ in place of κ̂, its printed ρ_ext and ψ). They are *not* guarantees
   (docs/soundness.md); use them to compare with the paper.
 
-Each mode's formulas live in :mod:`ctabs.modes`; :func:`synthesize_storage` runs its steps
-in order: argument checks, ``Con_1``, ``Con_2``/``Con_3``, κ̄ and X̄ of ``Eq_8a``, and the
+Each mode's formulas live in :mod:`ctabs.certificates.modes`; :func:`synthesize_storage` runs its
+steps in order: argument checks, ``Con_1``, ``Con_2``/``Con_3``, κ̄ and X̄ of ``Eq_8a``, and the
 constants.
 """
 
@@ -29,10 +29,10 @@ import cvxpy as cp
 import numpy as np
 import scipy.linalg as sla
 
-from ctabs import _lmi
 from ctabs import _validation as _v
+from ctabs.certificates import _lmi
+from ctabs.certificates.modes import MODE_NAMES, Mode, mode_of
 from ctabs.exceptions import ConditionError, InfeasibleError, InvalidArgumentError, SolverError
-from ctabs.modes import MODE_NAMES, Mode, mode_of
 from ctabs.systems import AffineSubsystem
 
 __all__ = ["StorageCertificate", "abstracted_directions", "con2_basis", "synthesize_storage"]
@@ -832,6 +832,35 @@ def _verify_eq8a(
     )
 
 
+def _largest_nsd_shift(A0: np.ndarray, B: np.ndarray, s_hi: float) -> float:
+    """The largest s ≤ ``s_hi`` with λ_max(A0 + sB) ≤ 0 in floating point (B ⪰ 0, so
+    λ_max is nondecreasing in s), by doubling back-off then bisection; ``s_hi`` when it
+    already holds or no feasible s is found (the a-posteriori check then reports it)."""
+
+    def lam(s: float) -> float:
+        return float(np.max(np.linalg.eigvalsh(A0 + s * B)))
+
+    if lam(s_hi) <= 0:
+        return s_hi
+    step = max(abs(s_hi), 1.0) * 1e-14
+    lo = s_hi - step
+    while lam(lo) > 0:
+        step *= 2.0
+        if step > 1e6 * max(abs(s_hi), 1.0):
+            return s_hi
+        lo = s_hi - step
+    hi = s_hi
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        if lam(mid) <= 0:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
 def _solve_eq8a(
     sub: AffineSubsystem,
     M_bar: np.ndarray,
@@ -861,6 +890,14 @@ def _solve_eq8a(
     prob = cp.Problem(cp.Maximize(s), cons)
     _lmi.solve(prob, "Eq_8a", f"the Eq_8a LMI in X̄ (κ̄ = {kappa_bar:.6g}, π = {pi:.6g})")
     sv = float(_lmi.value(s))
+    if cc > 0:
+        # The interior-point answer can overshoot the largest feasible s by the solver's
+        # tolerance relative to ‖Le‖, more than SOLVE_MARGIN·s_e absorbs when κ̄ ≪ ‖Le‖
+        # (found on a scalar system), and then fails the a-posteriori check. λ_max of the
+        # e-block is nondecreasing in s (C2ᵀC2 ⪰ 0): back off to where it is ≤ 0, which
+        # changes nothing where the answer already passed.
+        A0 = _lmi.sym(Le - kappa_bar * M_bar)
+        sv = _largest_nsd_shift(A0, _lmi.sym(C2.T @ C2), sv)
     Xb = np.zeros((p + q2, p + q2))
     Xb[:p, :p] = X11
     Xb[p:, p:] = -sv * np.eye(q2)
@@ -1274,7 +1311,7 @@ def _check_storage_arguments(
 
 def _parse_pi(pi: Any, mode: Mode) -> float | None:
     """Young's-inequality weight π: a positive number (default 1), or None for ``"auto"``
-    (only where the mode has the trade-off, see :attr:`ctabs.modes.Mode.pi_auto`)."""
+    (only where the mode has the trade-off, see :attr:`ctabs.certificates.modes.Mode.pi_auto`)."""
     if isinstance(pi, str):
         if pi != "auto":
             raise InvalidArgumentError(f"pi must be a number or 'auto', got {pi!r}", "pi")
@@ -1472,7 +1509,7 @@ def _storage_constants(
     decay: float,
 ) -> tuple[float, float, float, float]:
     """The constants of ``Thm_3a``: ``(alpha_gain, κ, rho_gain, ψ)``, ρ_ext and ψ in the
-    mode's formulas (:meth:`ctabs.modes.Mode.rho_psi`).
+    mode's formulas (:meth:`ctabs.certificates.modes.Mode.rho_psi`).
 
     Raises
     ------
