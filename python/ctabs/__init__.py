@@ -1,5 +1,7 @@
 """ctabs: compositional finite abstractions of continuous-time stochastic networks."""
 
+import sys as _sys
+
 from ctabs._core import __version__
 from ctabs.abstraction.affine import build_affine_mdp
 from ctabs.abstraction.grid import Grid
@@ -38,6 +40,11 @@ from ctabs.exceptions import (
 from ctabs.simulation.simulate import simulate_closed_loop
 from ctabs.simulation.stats import clopper_pearson
 from ctabs.systems import AffineSubsystem, Network
+
+# The two public sub-modules keep their import paths (``import ctabs.exact``,
+# ``from ctabs.automaton import DFA``) now that they live in sub-packages.
+_sys.modules.setdefault("ctabs.exact", exact)
+_sys.modules.setdefault("ctabs.automaton", automaton)
 
 __all__ = [
     "__version__",
