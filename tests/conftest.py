@@ -3,6 +3,8 @@ NumPy value iteration."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import ctabs
 import numpy as np
 import pytest
@@ -54,3 +56,55 @@ def numpy_value_iteration(
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(12345)
+
+
+def interrupted_by_ctrl_c(call: Callable[[], object], after: float = 0.3) -> bool:
+    """Run ``call`` while SIGINT is sent to this process ``after`` seconds in; True iff it
+    ended in ``KeyboardInterrupt``.
+
+    A Python-level SIGINT handler that runs inside a garbage-collector callback (Hypothesis
+    installs one for the whole session) has its ``KeyboardInterrupt`` dropped ("Exception
+    ignored in ..."), so the handler may fire without interrupting anything. The collector
+    is therefore off during the call, and while the call still runs a lost signal is sent
+    again (every ``after`` seconds): what this checks is that the engine stops on a
+    SIGINT that reaches it, not the interpreter's delivery.
+    """
+    import gc
+    import os
+    import signal
+    import threading
+
+    running = threading.Event()
+    armed = threading.Event()
+
+    def handler(signum: int, frame: object) -> None:
+        if armed.is_set():
+            armed.clear()
+            raise KeyboardInterrupt
+
+    def fire() -> None:
+        while not done.wait(after):
+            if running.is_set():
+                armed.set()
+                os.kill(os.getpid(), signal.SIGINT)
+
+    done = threading.Event()
+    previous = signal.signal(signal.SIGINT, handler)
+    was_enabled = gc.isenabled()
+    gc.disable()
+    t = threading.Thread(target=fire, daemon=True)
+    running.set()
+    t.start()
+    try:
+        call()
+    except KeyboardInterrupt:
+        return True
+    finally:
+        running.clear()
+        armed.clear()
+        done.set()
+        t.join()
+        signal.signal(signal.SIGINT, previous)
+        if was_enabled:
+            gc.enable()
+    return False

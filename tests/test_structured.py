@@ -249,9 +249,7 @@ def test_memory_is_linear_in_states_not_in_nonzeros():
 
 
 def test_ctrl_c_interrupts_between_steps():
-    import os
-    import signal
-    import threading
+    from conftest import interrupted_by_ctrl_c
 
     grid = ctabs.Grid([0.0, 0.0], [1.0, 1.0], counts=[1000, 1000])
     eta = grid.widths
@@ -259,13 +257,7 @@ def test_ctrl_c_interrupts_between_steps():
     mdp = ctabs.build_mdp(grid, inputs, noise_std=0.6 * eta, materialize=False)
     safe = np.append(np.ones(grid.n_cells, bool), False)
     # Several seconds of steps (10^6 cells); the interrupt comes after 0.3 s.
-    t = threading.Timer(0.3, lambda: os.kill(os.getpid(), signal.SIGINT))
-    t.start()
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            ctabs.safety(mdp, safe, 500, keep="initial")
-    finally:
-        t.cancel()
+    assert interrupted_by_ctrl_c(lambda: ctabs.safety(mdp, safe, 500, keep="initial"))
 
 
 def _box_case(windows, counts, sigma_cells, seed, lower=0.0):

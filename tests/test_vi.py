@@ -122,21 +122,13 @@ def test_policy_dtype_grows_with_the_number_of_inputs():
 
 
 def test_ctrl_c_interrupts_between_steps():
-    import os
-    import signal
-    import threading
+    from conftest import interrupted_by_ctrl_c
 
     grid = ctabs.Grid([0.0, 0.0], [1.0, 1.0], counts=[200, 200])
     mdp = ctabs.build_mdp(grid, np.zeros((8, 2)), noise_std=0.004)
     safe = np.ones(mdp.n_states, bool)
     # About 5 s of work here (8e6 nonzeros per step); the interrupt comes after 0.3 s.
-    t = threading.Timer(0.3, lambda: os.kill(os.getpid(), signal.SIGINT))
-    t.start()
-    try:
-        with pytest.raises(KeyboardInterrupt):
-            ctabs.safety(mdp, safe, 1000, engine="sparse")
-    finally:
-        t.cancel()
+    assert interrupted_by_ctrl_c(lambda: ctabs.safety(mdp, safe, 1000, engine="sparse"))
 
 
 def test_value_arrays_beyond_the_memory_limit_are_refused():
