@@ -17,10 +17,7 @@ fn setup(n: usize) -> (Grid, Vec<f64>, Vec<f64>) {
 }
 
 fn kernel(m: &SparseMdp) -> (Vec<i64>, Vec<i64>) {
-    (
-        m.row_groups.iter().map(|&x| x as i64).collect(),
-        m.indptr.iter().map(|&x| x as i64).collect(),
-    )
+    m.offsets64()
 }
 
 fn bench_kernel(c: &mut Criterion) {

@@ -17,7 +17,6 @@ use criterion::{criterion_group, BenchmarkId, Criterion, Throughput};
 use ctabs::affine::{self, AffineSpec};
 use ctabs::grid::Grid;
 use ctabs::kernel::{build, KernelSpec};
-use ctabs::mdp::MdpRef;
 use ctabs::structured::{Axis1d, Plan};
 use ctabs::vi::{value_iteration, Problem};
 
@@ -72,16 +71,8 @@ fn bench_engines(c: &mut Criterion) {
             n_internal: 1,
         };
         let (m, _) = build(spec, u64::MAX).unwrap();
-        let rg: Vec<i64> = m.row_groups.iter().map(|&x| x as i64).collect();
-        let ip: Vec<i64> = m.indptr.iter().map(|&x| x as i64).collect();
-        let r = MdpRef {
-            n_states: m.n_states,
-            row_groups: &rg,
-            indptr: &ip,
-            indices: &m.indices,
-            data: &m.data,
-            n_internal: 1,
-        };
+        let off = m.offsets64();
+        let r = m.view(&off);
         grp.bench_with_input(BenchmarkId::new("sparse", n), &n, |b, _| {
             let mut v = vec![0.0; (HORIZON + 1) * ns];
             let mut p = vec![0u8; HORIZON * ns];

@@ -40,6 +40,28 @@ impl SparseMdp {
     pub fn nnz(&self) -> usize {
         self.data.len()
     }
+
+    /// The row groups and row pointers as the i64 arrays an [`MdpRef`] borrows (NumPy's
+    /// layout); with [`SparseMdp::view`], how Rust callers (tests, benches) run the engines
+    /// on a kernel they built.
+    pub fn offsets64(&self) -> (Vec<i64>, Vec<i64>) {
+        (
+            self.row_groups.iter().map(|&x| x as i64).collect(),
+            self.indptr.iter().map(|&x| x as i64).collect(),
+        )
+    }
+
+    /// A borrowed view with the offsets from [`SparseMdp::offsets64`].
+    pub fn view<'a>(&'a self, offsets: &'a (Vec<i64>, Vec<i64>)) -> MdpRef<'a> {
+        MdpRef {
+            n_states: self.n_states,
+            row_groups: &offsets.0,
+            indptr: &offsets.1,
+            indices: &self.indices,
+            data: &self.data,
+            n_internal: self.n_internal,
+        }
+    }
 }
 
 /// Checks the structure of the arrays (cheap: O(states + choices) plus a parallel scan of

@@ -1853,7 +1853,6 @@ mod tests {
     #[test]
     fn long_axes_match_core_sparse_engine() {
         use crate::kernel::{build, KernelSpec};
-        use crate::mdp::MdpRef;
         use crate::vi::{value_iteration, Problem};
         for (lower, upper, counts, sigma) in [
             (vec![0.0], vec![9.0], vec![9001usize], vec![1.7e-3]),
@@ -1882,16 +1881,8 @@ mod tests {
                 n_internal: 1,
             };
             let (m, _) = build(spec, u64::MAX).unwrap();
-            let rg: Vec<i64> = m.row_groups.iter().map(|&x| x as i64).collect();
-            let ip: Vec<i64> = m.indptr.iter().map(|&x| x as i64).collect();
-            let r = MdpRef {
-                n_states: m.n_states,
-                row_groups: &rg,
-                indptr: &ip,
-                indices: &m.indices,
-                data: &m.data,
-                n_internal: 1,
-            };
+            let off = m.offsets64();
+            let r = m.view(&off);
             let n = m.n_states;
             let safe: Vec<bool> = (0..n).map(|s| s + 1 < n && s % 997 != 0).collect();
             let h = 3;
@@ -2047,7 +2038,6 @@ mod tests {
     #[test]
     fn box_chunks_match_per_input_max_and_sparse_engine() {
         use crate::kernel::{build, KernelSpec};
-        use crate::mdp::MdpRef;
         use crate::vi::{value_iteration, Problem};
         for (counts, win, sig) in [
             (vec![400usize, 6], vec![5i64, 3], vec![0.7, 0.4]),
@@ -2114,16 +2104,8 @@ mod tests {
                     n_internal: 1,
                 };
                 let (m, _) = build(spec, u64::MAX).unwrap();
-                let rg: Vec<i64> = m.row_groups.iter().map(|&x| x as i64).collect();
-                let ip: Vec<i64> = m.indptr.iter().map(|&x| x as i64).collect();
-                let r = MdpRef {
-                    n_states: m.n_states,
-                    row_groups: &rg,
-                    indptr: &ip,
-                    indices: &m.indices,
-                    data: &m.data,
-                    n_internal: 1,
-                };
+                let off = m.offsets64();
+                let r = m.view(&off);
                 let pb = Problem {
                     safe: &safe,
                     target: tgt,

@@ -812,10 +812,7 @@ mod tests {
     use proptest::prelude::*;
 
     fn as_ref(m: &SparseMdp) -> (Vec<i64>, Vec<i64>) {
-        (
-            m.row_groups.iter().map(|&x| x as i64).collect(),
-            m.indptr.iter().map(|&x| x as i64).collect(),
-        )
+        m.offsets64()
     }
 
     /// A random 1- to 3-D Gaussian or deterministic kernel.
