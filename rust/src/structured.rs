@@ -644,14 +644,15 @@ impl Plan {
     }
 
     /// Plane sizes of the separable step: grid plane P (axes 1 ..), extended plane PB
-    /// (class rows on axes 1 ..), its axis-0 stencil width and window ring length.
+    /// (class rows on axes 1 ..), the B ring's length (axis-0 stencil width + 1: the
+    /// axis-0 pass makes two C planes at a time) and the window's length.
     fn sep_sizes(&self) -> (usize, usize, usize, usize) {
         let key = &self.classes[0];
         let d = self.axes.len();
         let p: usize = (1..d).map(|j| self.axes[j].count).product();
         let pb: usize = (1..d).map(|j| self.ops[j][key[j]].n_rows).product();
         let op0 = &self.ops[0][key[0]];
-        (p, pb, op0.w.max(1), op0.n_rows - self.axes[0].count + 1)
+        (p, pb, op0.w + 1, op0.n_rows - self.axes[0].count + 1)
     }
 
     fn sep_scratch_len(&self) -> usize {
@@ -659,7 +660,7 @@ impl Plan {
         let vh = self.sep.as_ref().map_or(0, |sp| {
             sp.sets.iter().map(|st| st.len() + 1).max().unwrap_or(0) * pb
         });
-        w0 * pb + ring * pb + ring * p + 2 * pb + vh + 2 * self.n_u
+        w0 * pb + (ring + 1) * pb + ring * p + 2 * pb + vh + 2 * self.n_u
     }
 
     fn sep_scratch(&self) -> CoreResult<SepScratch> {
@@ -667,7 +668,7 @@ impl Plan {
         let what = "the structured engine's buffers";
         Ok(SepScratch {
             b1: try_filled(w0 * pb, 0.0, what)?,
-            c: try_filled(ring * pb, 0.0, what)?,
+            c: try_filled((ring + 1) * pb, 0.0, what)?,
             y: try_filled(ring * p, 0.0, what)?,
             ta: try_filled(pb, 0.0, what)?,
             tb: try_filled(pb, 0.0, what)?,
@@ -777,10 +778,16 @@ impl Plan {
             yoffs,
         } = sc;
         let m = d - 1;
+        // C ring: one plane more than the window (the pair's second plane is made before
+        // the first one's output lines read the window)
+        let cr = ring + 1;
         let mut next_q = (x_lo as isize + base0).max(0) as usize;
-        for pl in x_lo..x_hi + ring - 1 {
+        let end = x_hi + ring - 1;
+        let mut pl = x_lo;
+        while pl < end {
+            let last = (pl + 1).min(end - 1);
             if w0 > 0 {
-                let q_hi = (pl as isize + base0 + w0 as isize - 1).min(n0 as isize - 1);
+                let q_hi = (last as isize + base0 + w0 as isize - 1).min(n0 as isize - 1);
                 while next_q as isize <= q_hi {
                     let q = next_q;
                     let dst = &mut b1[(q % wr) * pb..(q % wr + 1) * pb];
@@ -799,78 +806,115 @@ impl Plan {
                     next_q += 1;
                 }
             }
-            let mut taps: Vec<(f64, &[f64])> = Vec::with_capacity(w0);
-            for t in 0..w0 {
-                let q = pl as isize + base0 + t as isize;
-                if q < 0 || q >= n0 as isize {
-                    continue;
+            // axis-0 pass: C(p) = Σ_t k0_t(p) · B(p + base0 + t) over the in-grid planes with
+            // a nonzero coefficient, in increasing t (as `pass_impl`). Planes pl and pl + 1
+            // run together: B plane q is tap q − pl − base0 of pl and q − pl − 1 − base0 of
+            // pl + 1, so each sum still takes its taps in increasing t; a tap one of the two
+            // lacks gets coefficient 0.0 there, whose product with a finite B is ±0.0 and
+            // leaves the sum (≥ +0.0, never −0.0) unchanged.
+            let coef0 = |p_out: usize, q: isize| -> f64 {
+                let t = q - p_out as isize - base0;
+                if t >= 0 && (t as usize) < w0 {
+                    op0.coef[t as usize * nr0 + p_out]
+                } else {
+                    0.0
                 }
-                let cf = op0.coef[t * nr0 + pl];
-                if cf == 0.0 {
-                    continue;
+            };
+            if last > pl {
+                let mut taps: Vec<(f64, f64, &[f64])> = Vec::with_capacity(w0 + 1);
+                for q in pl as isize + base0..pl as isize + base0 + w0 as isize + 1 {
+                    if q < 0 || q >= n0 as isize {
+                        continue;
+                    }
+                    let (k_a, k_b) = (coef0(pl, q), coef0(pl + 1, q));
+                    if k_a == 0.0 && k_b == 0.0 {
+                        continue;
+                    }
+                    let qs = q as usize % wr;
+                    taps.push((k_a, k_b, &b1[qs * pb..(qs + 1) * pb]));
                 }
-                let q = q as usize % wr;
-                taps.push((cf, &b1[q * pb..(q + 1) * pb]));
+                let (sa, sb) = (pl % cr, (pl + 1) % cr);
+                let (lo, hi) = (sa.min(sb), sa.max(sb));
+                let (c_a, c_b) = c.split_at_mut(hi * pb);
+                let (c_a, c_b) = (&mut c_a[lo * pb..(lo + 1) * pb], &mut c_b[..pb]);
+                let (dst_a, dst_b) = if sa < sb { (c_a, c_b) } else { (c_b, c_a) };
+                simd::conv2(dst_a, dst_b, &taps);
+            } else {
+                let mut taps: Vec<(f64, &[f64])> = Vec::with_capacity(w0);
+                for q in pl as isize + base0..pl as isize + base0 + w0 as isize {
+                    if q < 0 || q >= n0 as isize {
+                        continue;
+                    }
+                    let cf = coef0(pl, q);
+                    if cf == 0.0 {
+                        continue;
+                    }
+                    let qs = q as usize % wr;
+                    taps.push((cf, &b1[qs * pb..(qs + 1) * pb]));
+                }
+                let cs = pl % cr;
+                simd::conv(&mut c[cs * pb..(cs + 1) * pb], &taps);
             }
-            let cs = pl % ring;
-            simd::conv(&mut c[cs * pb..(cs + 1) * pb], &taps);
-            chain(
-                m,
-                &c[cs * pb..(cs + 1) * pb],
-                &mut y[cs * p..(cs + 1) * p],
-                ta,
-                tb,
-                |k| shape_len(&max_shapes[k + 1]),
-                |k, src, out| {
-                    let j = d - 1 - k;
-                    max_pass(&sp.sets[j], src, &max_shapes[k], j - 1, n[j], out, vh)
-                },
-            );
-            if pl + 1 < x_lo + ring {
-                continue;
-            }
-            // output plane x: Y and C planes x .. x + ring are in the rings
-            let x = pl + 1 - ring;
-            let slot = |o: usize| (x + o) % ring;
-            for line in 0..p / l {
-                let f = x * p + line * l;
-                let mut rem = line;
-                let mut line_c = 0;
-                for j in (1..d - 1).rev() {
-                    line_c += (rem % n[j]) * stride_c[j];
-                    rem /= n[j];
-                }
-                for (of, (&c0, &cr)) in offs.iter_mut().zip(sp.ch0.iter().zip(&sp.ch_rest)) {
-                    *of = slot(c0) * pb + line_c + cr;
-                }
-                for (yo, &o0) in yoffs.iter_mut().zip(&sp.sets[0]) {
-                    *yo = slot(o0) * p + line * l;
-                }
-                let o = f - x_lo * p;
-                simd::sep_line(
-                    c,
-                    offs,
-                    y,
-                    yoffs,
-                    &safe[f..f + l],
-                    &mut vals[o..o + l],
-                    &mut pols[o..o + l],
+            for pl in pl..=last {
+                let cs = pl % cr;
+                chain(
+                    m,
+                    &c[cs * pb..(cs + 1) * pb],
+                    &mut y[(pl % ring) * p..(pl % ring + 1) * p],
+                    ta,
+                    tb,
+                    |k| shape_len(&max_shapes[k + 1]),
+                    |k, src, out| {
+                        let j = d - 1 - k;
+                        max_pass(&sp.sets[j], src, &max_shapes[k], j - 1, n[j], out, vh)
+                    },
                 );
-                if let Some(t) = target {
-                    // target lanes: value 1, input 0 (v·0 + 1 = 1, v·1 + 0 = v)
-                    for ((v, pu), &g) in vals[o..o + l]
-                        .iter_mut()
-                        .zip(pols[o..o + l].iter_mut())
-                        .zip(&t[f..f + l])
-                    {
-                        let gf = g as u8 as f64;
-                        *v = *v * (1.0 - gf) + gf;
-                        if g {
-                            *pu = P::default();
+                if pl + 1 < x_lo + ring {
+                    continue;
+                }
+                // output plane x: Y and C planes x .. x + ring are in the rings
+                let x = pl + 1 - ring;
+                for line in 0..p / l {
+                    let f = x * p + line * l;
+                    let mut rem = line;
+                    let mut line_c = 0;
+                    for j in (1..d - 1).rev() {
+                        line_c += (rem % n[j]) * stride_c[j];
+                        rem /= n[j];
+                    }
+                    for (of, (&c0, &cr_)) in offs.iter_mut().zip(sp.ch0.iter().zip(&sp.ch_rest)) {
+                        *of = ((x + c0) % cr) * pb + line_c + cr_;
+                    }
+                    for (yo, &o0) in yoffs.iter_mut().zip(&sp.sets[0]) {
+                        *yo = ((x + o0) % ring) * p + line * l;
+                    }
+                    let o = f - x_lo * p;
+                    simd::sep_line(
+                        c,
+                        offs,
+                        y,
+                        yoffs,
+                        &safe[f..f + l],
+                        &mut vals[o..o + l],
+                        &mut pols[o..o + l],
+                    );
+                    if let Some(t) = target {
+                        // target lanes: value 1, input 0 (v·0 + 1 = 1, v·1 + 0 = v)
+                        for ((v, pu), &g) in vals[o..o + l]
+                            .iter_mut()
+                            .zip(pols[o..o + l].iter_mut())
+                            .zip(&t[f..f + l])
+                        {
+                            let gf = g as u8 as f64;
+                            *v = *v * (1.0 - gf) + gf;
+                            if g {
+                                *pu = P::default();
+                            }
                         }
                     }
                 }
             }
+            pl = last + 1;
         }
     }
 
@@ -1088,51 +1132,44 @@ fn pass_impl(op: &AxisOp, input: &[f64], in_shape: &[usize], a: usize, out: &mut
         const BLK: usize = 4096;
         let n_in_u = n_in as usize;
         let nblk = nr.div_ceil(BLK);
-        let body = |it: usize| {
+        let w = op.w;
+        // Rows whose taps leave the grid read a copy of the line padded with zeros: the
+        // taps outside add coef · 0.0 = +0.0, which leaves the sum (never −0.0, it starts
+        // at +0.0) unchanged, so every row runs in the vector sweep with the same bits as
+        // a sum over the in-grid taps only.
+        let body = |pad: &mut Vec<f64>, it: usize| {
             let o = it / nblk;
             let b0 = (it % nblk) * BLK;
             let b1 = (b0 + BLK).min(nr);
             // SAFETY: work item (o, block) alone writes out[o, b0..b1].
             let oline = unsafe { std::slice::from_raw_parts_mut(ptr.0.add(o * nr + b0), b1 - b0) };
             let iline = &input[o * n_in_u..(o + 1) * n_in_u];
-            // rows whose taps all lie in the grid: one register-blocked sweep
-            let w = op.w as isize;
-            let i_lo = (-base).clamp(b0 as isize, b1 as isize) as usize;
-            let i_hi = (n_in - base - w + 1).clamp(i_lo as isize, b1 as isize) as usize;
-            let edge = |r: usize| {
-                let mut acc = 0.0;
-                for t in 0..op.w {
-                    let col = r as isize + base + t as isize;
-                    if col >= 0 && col < n_in {
-                        acc += op.coef[t * nr + r] * iline[col as usize];
-                    }
+            // rows b0 .. b1 read the columns c_lo .. c_lo + span
+            let span = b1 - b0 + w - 1;
+            let c_lo = b0 as isize + base;
+            let src: &[f64] = if c_lo >= 0 && c_lo + span as isize <= n_in {
+                &iline[c_lo as usize..c_lo as usize + span]
+            } else {
+                pad.clear();
+                pad.resize(span, 0.0);
+                let lo = c_lo.max(0);
+                let hi = (c_lo + span as isize).min(n_in);
+                if lo < hi {
+                    pad[(lo - c_lo) as usize..(hi - c_lo) as usize]
+                        .copy_from_slice(&iline[lo as usize..hi as usize]);
                 }
-                acc
+                pad
             };
-            for r in b0..i_lo {
-                oline[r - b0] = edge(r);
-            }
-            if i_hi > i_lo {
-                let s0 = (i_lo as isize + base) as usize;
-                simd::conv_v(
-                    &mut oline[i_lo - b0..i_hi - b0],
-                    &op.coef[i_lo..],
-                    nr,
-                    &iline[s0..],
-                    op.w,
-                );
-            }
-            for r in i_hi.max(i_lo)..b1 {
-                oline[r - b0] = edge(r);
-            }
+            simd::conv_v(oline, &op.coef[b0..], nr, src, w);
         };
         if par {
             (0..outer * nblk)
                 .into_par_iter()
                 .with_min_len(16)
-                .for_each(body);
+                .for_each_init(Vec::new, body);
         } else {
-            (0..outer * nblk).for_each(body);
+            let mut pad = Vec::new();
+            (0..outer * nblk).for_each(|it| body(&mut pad, it));
         }
     } else {
         const BLK: usize = 1024;
@@ -1368,6 +1405,38 @@ mod simd {
             dst[j] = a;
         }
     }
+    /// Lanes per register block of `conv2_b`: 4 AVX-512 accumulators per output plane.
+    const LANES2: usize = 32;
+    /// Two outputs from one pass over the sources: dst_a = Σ c_a·src, dst_b = Σ c_b·src, each
+    /// in tap order from 0.0 (each source block is loaded once for both).
+    #[inline(always)]
+    fn conv2_b(dst_a: &mut [f64], dst_b: &mut [f64], taps: &[(f64, f64, &[f64])]) {
+        let n = dst_a.len();
+        let dst_b = &mut dst_b[..n];
+        let mut i = 0;
+        while i + LANES2 <= n {
+            let (mut a, mut b) = ([0.0f64; LANES2], [0.0f64; LANES2]);
+            for &(ca, cb, s) in taps {
+                let s = &s[i..i + LANES2];
+                for l in 0..LANES2 {
+                    a[l] += ca * s[l];
+                    b[l] += cb * s[l];
+                }
+            }
+            dst_a[i..i + LANES2].copy_from_slice(&a);
+            dst_b[i..i + LANES2].copy_from_slice(&b);
+            i += LANES2;
+        }
+        for j in i..n {
+            let (mut a, mut b) = (0.0, 0.0);
+            for &(ca, cb, s) in taps {
+                a += ca * s[j];
+                b += cb * s[j];
+            }
+            dst_a[j] = a;
+            dst_b[j] = b;
+        }
+    }
     /// As `conv_b` with one coefficient per output entry: tap t multiplies
     /// `coef[t * nr + i]` by `src[t + i]`.
     #[inline(always)]
@@ -1577,6 +1646,7 @@ mod simd {
         sep_line_b(c, offs, y, yoffs, safe, vals, pols)
     }
     dispatch!(conv, conv_b, (dst: &mut [f64], taps: &[(f64, &[f64])]));
+    dispatch!(conv2, conv2_b, (dst_a: &mut [f64], dst_b: &mut [f64], taps: &[(f64, f64, &[f64])]));
     dispatch!(conv_v, conv_v_b, (dst: &mut [f64], coef: &[f64], nr: usize, src: &[f64], w: usize));
     dispatch!(vmax, vmax_b, (best: &mut [f64], q: &[f64]));
     dispatch!(vmax2, vmax2_b, (dst: &mut [f64], a: &[f64], b: &[f64]));
