@@ -652,7 +652,12 @@ impl Plan {
         let p: usize = (1..d).map(|j| self.axes[j].count).product();
         let pb: usize = (1..d).map(|j| self.ops[j][key[j]].n_rows).product();
         let op0 = &self.ops[0][key[0]];
-        (p, pb, op0.w + 1, op0.n_rows - self.axes[0].count + 1)
+        (
+            p,
+            pb,
+            op0.w + AX0_PLANES - 1,
+            op0.n_rows - self.axes[0].count + 1,
+        )
     }
 
     fn sep_scratch_len(&self) -> usize {
@@ -660,7 +665,7 @@ impl Plan {
         let vh = self.sep.as_ref().map_or(0, |sp| {
             sp.sets.iter().map(|st| st.len() + 1).max().unwrap_or(0) * pb
         });
-        w0 * pb + (ring + 1) * pb + ring * p + 2 * pb + vh + 2 * self.n_u
+        w0 * pb + (ring + AX0_PLANES - 1) * pb + ring * p + 2 * pb + vh + 2 * self.n_u
     }
 
     fn sep_scratch(&self) -> CoreResult<SepScratch> {
@@ -668,7 +673,7 @@ impl Plan {
         let what = "the structured engine's buffers";
         Ok(SepScratch {
             b1: try_filled(w0 * pb, 0.0, what)?,
-            c: try_filled((ring + 1) * pb, 0.0, what)?,
+            c: try_filled((ring + AX0_PLANES - 1) * pb, 0.0, what)?,
             y: try_filled(ring * p, 0.0, what)?,
             ta: try_filled(pb, 0.0, what)?,
             tb: try_filled(pb, 0.0, what)?,
@@ -780,12 +785,12 @@ impl Plan {
         let m = d - 1;
         // C ring: one plane more than the window (the pair's second plane is made before
         // the first one's output lines read the window)
-        let cr = ring + 1;
+        let cr = ring + AX0_PLANES - 1;
         let mut next_q = (x_lo as isize + base0).max(0) as usize;
         let end = x_hi + ring - 1;
         let mut pl = x_lo;
         while pl < end {
-            let last = (pl + 1).min(end - 1);
+            let last = (pl + AX0_PLANES - 1).min(end - 1);
             if w0 > 0 {
                 let q_hi = (last as isize + base0 + w0 as isize - 1).min(n0 as isize - 1);
                 while next_q as isize <= q_hi {
@@ -807,11 +812,11 @@ impl Plan {
                 }
             }
             // axis-0 pass: C(p) = Σ_t k0_t(p) · B(p + base0 + t) over the in-grid planes with
-            // a nonzero coefficient, in increasing t (as `pass_impl`). Planes pl and pl + 1
-            // run together: B plane q is tap q − pl − base0 of pl and q − pl − 1 − base0 of
-            // pl + 1, so each sum still takes its taps in increasing t; a tap one of the two
-            // lacks gets coefficient 0.0 there, whose product with a finite B is ±0.0 and
-            // leaves the sum (≥ +0.0, never −0.0) unchanged.
+            // a nonzero coefficient, in increasing t (as `pass_impl`). AX0_PLANES planes
+            // pl + j run together: B plane q is tap q − pl − j − base0 of plane pl + j, so
+            // each sum still takes its taps in increasing t; a tap a plane lacks gets
+            // coefficient 0.0 there, whose product with a finite B is ±0.0 and leaves the
+            // sum (≥ +0.0, never −0.0) unchanged.
             let coef0 = |p_out: usize, q: isize| -> f64 {
                 let t = q - p_out as isize - base0;
                 if t >= 0 && (t as usize) < w0 {
@@ -820,40 +825,44 @@ impl Plan {
                     0.0
                 }
             };
-            if last > pl {
-                let mut taps: Vec<(f64, f64, &[f64])> = Vec::with_capacity(w0 + 1);
-                for q in pl as isize + base0..pl as isize + base0 + w0 as isize + 1 {
+            if last + 1 - pl == AX0_PLANES {
+                let mut taps: Vec<([f64; AX0_PLANES], &[f64])> =
+                    Vec::with_capacity(w0 + AX0_PLANES - 1);
+                for q in pl as isize + base0..pl as isize + base0 + (w0 + AX0_PLANES - 1) as isize {
                     if q < 0 || q >= n0 as isize {
                         continue;
                     }
-                    let (k_a, k_b) = (coef0(pl, q), coef0(pl + 1, q));
-                    if k_a == 0.0 && k_b == 0.0 {
+                    let ks: [f64; AX0_PLANES] = std::array::from_fn(|j| coef0(pl + j, q));
+                    if ks.iter().all(|&k| k == 0.0) {
                         continue;
                     }
                     let qs = q as usize % wr;
-                    taps.push((k_a, k_b, &b1[qs * pb..(qs + 1) * pb]));
+                    taps.push((ks, &b1[qs * pb..(qs + 1) * pb]));
                 }
-                let (sa, sb) = (pl % cr, (pl + 1) % cr);
-                let (lo, hi) = (sa.min(sb), sa.max(sb));
-                let (c_a, c_b) = c.split_at_mut(hi * pb);
-                let (c_a, c_b) = (&mut c_a[lo * pb..(lo + 1) * pb], &mut c_b[..pb]);
-                let (dst_a, dst_b) = if sa < sb { (c_a, c_b) } else { (c_b, c_a) };
-                simd::conv2(dst_a, dst_b, &taps);
+                // the group's planes are consecutive, so distinct slots of the C ring
+                let mut slots: Vec<Option<&mut [f64]>> = c.chunks_mut(pb).map(Some).collect();
+                let dsts: [&mut [f64]; AX0_PLANES] =
+                    std::array::from_fn(|j| slots[(pl + j) % cr].take().unwrap());
+                simd::conv_planes(dsts, &taps);
             } else {
+                // the chunk's last planes, fewer than a group: one at a time
                 let mut taps: Vec<(f64, &[f64])> = Vec::with_capacity(w0);
-                for q in pl as isize + base0..pl as isize + base0 + w0 as isize {
-                    if q < 0 || q >= n0 as isize {
-                        continue;
+                for p_out in pl..=last {
+                    taps.clear();
+                    for q in p_out as isize + base0..p_out as isize + base0 + w0 as isize {
+                        if q < 0 || q >= n0 as isize {
+                            continue;
+                        }
+                        let cf = coef0(p_out, q);
+                        if cf == 0.0 {
+                            continue;
+                        }
+                        let qs = q as usize % wr;
+                        taps.push((cf, &b1[qs * pb..(qs + 1) * pb]));
                     }
-                    let cf = coef0(pl, q);
-                    if cf == 0.0 {
-                        continue;
-                    }
-                    let qs = q as usize % wr;
-                    taps.push((cf, &b1[qs * pb..(qs + 1) * pb]));
+                    let cs = p_out % cr;
+                    simd::conv(&mut c[cs * pb..(cs + 1) * pb], &taps);
                 }
-                let cs = pl % cr;
-                simd::conv(&mut c[cs * pb..(cs + 1) * pb], &taps);
             }
             for pl in pl..=last {
                 let cs = pl % cr;
@@ -1038,6 +1047,11 @@ impl Plan {
             );
     }
 }
+
+/// C planes per axis-0 sweep of the separable step: each block of a B plane loaded from
+/// the ring (L2 or L3, not L1) serves this many outputs. Measured at 150³ on one thread:
+/// 2 planes −12 % CPU time against 1, 4 and 8 a few % more (8 kept).
+const AX0_PLANES: usize = 8;
 
 /// Per-chunk buffers of the separable step (see `Plan::step_sep`).
 struct SepScratch {
@@ -1303,7 +1317,7 @@ fn herk_rows(src: &[f64], inner: usize, m: usize, n_out: usize, dst: &mut [f64],
 /// crate is built for generic x86-64). IEEE add/mul/max/compare give the same bits
 /// either way.
 mod simd {
-    use super::{PolicyInt, TIE_TOL};
+    use super::{PolicyInt, AX0_PLANES, TIE_TOL};
 
     macro_rules! dispatch {
         ($name:ident, $body:ident, ($($a:ident: $t:ty),*)) => {
@@ -1405,37 +1419,47 @@ mod simd {
             dst[j] = a;
         }
     }
-    /// Lanes per register block of `conv2_b`: 4 AVX-512 accumulators per output plane.
-    const LANES2: usize = 32;
-    /// Two outputs from one pass over the sources: dst_a = Σ c_a·src, dst_b = Σ c_b·src, each
-    /// in tap order from 0.0 (each source block is loaded once for both).
+    /// Lanes per register block of `conv_planes_b`: one AVX-512 register per output.
+    const LANES_K: usize = 8;
+    /// K outputs from one pass over the sources: dst_j = Σ c_j·src, each in tap order from
+    /// 0.0 (each source block is loaded once for all K).
     #[inline(always)]
-    fn conv2_b(dst_a: &mut [f64], dst_b: &mut [f64], taps: &[(f64, f64, &[f64])]) {
-        let n = dst_a.len();
-        let dst_b = &mut dst_b[..n];
+    fn conv_k_b<const K: usize>(dst: [&mut [f64]; K], taps: &[([f64; K], &[f64])]) {
+        let n = dst[0].len();
+        for d in dst.iter() {
+            assert_eq!(d.len(), n, "conv_planes: output lengths");
+        }
         let mut i = 0;
-        while i + LANES2 <= n {
-            let (mut a, mut b) = ([0.0f64; LANES2], [0.0f64; LANES2]);
-            for &(ca, cb, s) in taps {
-                let s = &s[i..i + LANES2];
-                for l in 0..LANES2 {
-                    a[l] += ca * s[l];
-                    b[l] += cb * s[l];
+        while i + LANES_K <= n {
+            let mut acc = [[0.0f64; LANES_K]; K];
+            for &(ks, s) in taps {
+                let s = &s[i..i + LANES_K];
+                for j in 0..K {
+                    for l in 0..LANES_K {
+                        acc[j][l] += ks[j] * s[l];
+                    }
                 }
             }
-            dst_a[i..i + LANES2].copy_from_slice(&a);
-            dst_b[i..i + LANES2].copy_from_slice(&b);
-            i += LANES2;
-        }
-        for j in i..n {
-            let (mut a, mut b) = (0.0, 0.0);
-            for &(ca, cb, s) in taps {
-                a += ca * s[j];
-                b += cb * s[j];
+            for j in 0..K {
+                dst[j][i..i + LANES_K].copy_from_slice(&acc[j]);
             }
-            dst_a[j] = a;
-            dst_b[j] = b;
+            i += LANES_K;
         }
+        for x in i..n {
+            let mut acc = [0.0f64; K];
+            for &(ks, s) in taps {
+                for j in 0..K {
+                    acc[j] += ks[j] * s[x];
+                }
+            }
+            for j in 0..K {
+                dst[j][x] = acc[j];
+            }
+        }
+    }
+    #[inline(always)]
+    fn conv_planes_b(dst: [&mut [f64]; AX0_PLANES], taps: &[([f64; AX0_PLANES], &[f64])]) {
+        conv_k_b::<AX0_PLANES>(dst, taps)
     }
     /// As `conv_b` with one coefficient per output entry: tap t multiplies
     /// `coef[t * nr + i]` by `src[t + i]`.
@@ -1593,8 +1617,12 @@ mod simd {
             // clamped like the sparse engine (sums of kept entries may exceed 1 by an ulp);
             // b·1 = b, b·0 = +0 (b ≥ 0 after the clamp)
             vals[l] = best[l].clamp(0.0, 1.0) * s as f64;
-            // through u32 (n_u fits: checked in `run`), which vectorizes
-            pols[l] = P::from_usize(ix[l] as u32 as usize);
+            // ix[l] is an input index 0 ..= n_u − 1 (every lane is resolved), and n_u fits
+            // u32 (checked in `run`): the unchecked conversion is exact and, unlike the
+            // saturating `as`, vectorizes (one instruction for all lanes, not one per lane)
+            // SAFETY: a whole number in 0 .. 2^32 converts to u32 exactly.
+            let u = unsafe { ix[l].to_int_unchecked::<u32>() };
+            pols[l] = P::from_usize(u as usize);
         }
     }
     /// `sep_line_b`, dispatched like the others (`dispatch!` takes no type parameters).
@@ -1646,7 +1674,7 @@ mod simd {
         sep_line_b(c, offs, y, yoffs, safe, vals, pols)
     }
     dispatch!(conv, conv_b, (dst: &mut [f64], taps: &[(f64, &[f64])]));
-    dispatch!(conv2, conv2_b, (dst_a: &mut [f64], dst_b: &mut [f64], taps: &[(f64, f64, &[f64])]));
+    dispatch!(conv_planes, conv_planes_b, (dst: [&mut [f64]; AX0_PLANES], taps: &[([f64; AX0_PLANES], &[f64])]));
     dispatch!(conv_v, conv_v_b, (dst: &mut [f64], coef: &[f64], nr: usize, src: &[f64], w: usize));
     dispatch!(vmax, vmax_b, (best: &mut [f64], q: &[f64]));
     dispatch!(vmax2, vmax2_b, (dst: &mut [f64], a: &[f64], b: &[f64]));
