@@ -1048,6 +1048,9 @@ impl Plan {
     }
 }
 
+/// Lines ahead of the one convolved whose input the last-axis pass prefetches.
+const PREFETCH_LINES: usize = 2;
+
 /// C planes per axis-0 sweep of the separable step: each block of a B plane loaded from
 /// the ring (L2 or L3, not L1) serves this many outputs. Measured at 150³ on one thread:
 /// 2 planes −12 % CPU time against 1, 4 and 8 a few % more (8 kept).
@@ -1158,6 +1161,13 @@ fn pass_impl(op: &AxisOp, input: &[f64], in_shape: &[usize], a: usize, out: &mut
             // SAFETY: work item (o, block) alone writes out[o, b0..b1].
             let oline = unsafe { std::slice::from_raw_parts_mut(ptr.0.add(o * nr + b0), b1 - b0) };
             let iline = &input[o * n_in_u..(o + 1) * n_in_u];
+            // the input comes from memory (the value array): ask for the line PREFETCH_LINES
+            // ahead while this one is convolved
+            if it % nblk == 0 && o + PREFETCH_LINES < outer {
+                simd::prefetch(
+                    &input[(o + PREFETCH_LINES) * n_in_u..(o + PREFETCH_LINES + 1) * n_in_u],
+                );
+            }
             // rows b0 .. b1 read the columns c_lo .. c_lo + span
             let span = b1 - b0 + w - 1;
             let c_lo = b0 as isize + base;
@@ -1608,7 +1618,9 @@ mod simd {
                     ix[l]
                 };
             }
-            if u % 2 == 1 && max_lane::<W>(&ix) < unset {
+            // after input 0 (in a block where every lane is within the tie window at input
+            // 0, e.g. where all inputs give ≈ 1, that ends the scan), then every second one
+            if (u == 0 || u % 2 == 1) && max_lane::<W>(&ix) < unset {
                 break;
             }
         }
@@ -1624,6 +1636,21 @@ mod simd {
             let u = unsafe { ix[l].to_int_unchecked::<u32>() };
             pols[l] = P::from_usize(u as usize);
         }
+    }
+    /// Hints the cache lines of `src` into L1 (a hint only: no effect on any value).
+    #[inline]
+    pub fn prefetch(src: &[f64]) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+            for k in (0..src.len()).step_by(8) {
+                // SAFETY: a prefetch of an address inside `src`; it reads nothing and
+                // cannot fault.
+                unsafe { _mm_prefetch::<_MM_HINT_T0>(src.as_ptr().add(k) as *const i8) };
+            }
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        let _ = src;
     }
     /// `sep_line_b`, dispatched like the others (`dispatch!` takes no type parameters).
     #[inline]
