@@ -1282,12 +1282,16 @@ fn max_rows<'a>(dst: &mut [f64], mut rows: impl Iterator<Item = &'a [f64]>) {
     let first = rows.next().expect("max_rows: no rows");
     match rows.next() {
         None => dst.copy_from_slice(first),
-        Some(second) => {
-            simd::vmax2(dst, first, second);
-            for r in rows {
-                simd::vmax(dst, r);
+        Some(second) => match rows.next() {
+            None => simd::vmax2(dst, first, second),
+            Some(third) => {
+                // three at a time: one pass over dst instead of two
+                simd::vmax3(dst, first, second, third);
+                for r in rows {
+                    simd::vmax(dst, r);
+                }
             }
-        }
+        },
     }
 }
 
@@ -1370,6 +1374,13 @@ mod simd {
     fn vmax2_b(dst: &mut [f64], a: &[f64], b: &[f64]) {
         for ((d, &x), &y) in dst.iter_mut().zip(a).zip(b) {
             *d = if y > x { y } else { x };
+        }
+    }
+    #[inline(always)]
+    fn vmax3_b(dst: &mut [f64], a: &[f64], b: &[f64], c: &[f64]) {
+        for (((d, &x), &y), &z) in dst.iter_mut().zip(a).zip(b).zip(c) {
+            let m = if y > x { y } else { x };
+            *d = if z > m { z } else { m };
         }
     }
     #[inline(always)]
@@ -1560,16 +1571,15 @@ mod simd {
         // SAFETY: the caller's contract keeps o + i .. o + i + W inside `src`.
         unsafe { &*(src.as_ptr().add(o + i) as *const [f64; W]) }
     }
-    /// The largest of W values ≥ 0, as a tree (a sequential fold compiles to scalar code).
+    /// Whether some lane equals `x` (a bitwise or of the lane compares: mask registers,
+    /// no horizontal max).
     #[inline(always)]
-    fn max_lane<const W: usize>(v: &[f64; W]) -> f64 {
-        let mx = |a: f64, b: f64| if b > a { b } else { a };
-        let mut acc = [0.0f64; 8];
-        for (j, &x) in v.iter().enumerate() {
-            acc[j % 8] = mx(acc[j % 8], x);
+    fn any_eq<const W: usize>(v: &[f64; W], x: f64) -> bool {
+        let mut any = false;
+        for &a in v {
+            any |= a == x;
         }
-        let a4 = [0, 1, 2, 3].map(|l| mx(acc[l], acc[l + 4]));
-        mx(mx(a4[0], a4[2]), mx(a4[1], a4[3]))
+        any
     }
     /// Lanes i .. i + W of `sep_line_b` (W a constant: the lanes stay in registers).
     #[allow(clippy::too_many_arguments)]
@@ -1618,9 +1628,9 @@ mod simd {
                     ix[l]
                 };
             }
-            // after input 0 (in a block where every lane is within the tie window at input
-            // 0, e.g. where all inputs give ≈ 1, that ends the scan), then every second one
-            if (u == 0 || u % 2 == 1) && max_lane::<W>(&ix) < unset {
+            // after every input: the test is a few mask instructions, and a block where
+            // every lane is within the tie window at input 0 (all inputs ≈ 1) ends at once
+            if !any_eq::<W>(&ix, unset) {
                 break;
             }
         }
@@ -1705,6 +1715,7 @@ mod simd {
     dispatch!(conv_v, conv_v_b, (dst: &mut [f64], coef: &[f64], nr: usize, src: &[f64], w: usize));
     dispatch!(vmax, vmax_b, (best: &mut [f64], q: &[f64]));
     dispatch!(vmax2, vmax2_b, (dst: &mut [f64], a: &[f64], b: &[f64]));
+    dispatch!(vmax3, vmax3_b, (dst: &mut [f64], a: &[f64], b: &[f64], c: &[f64]));
     dispatch!(vmin, vmin_b, (acc: &mut [f64], q: &[f64]));
     dispatch!(tie_first, tie_first_b, (idx: &mut [f64], thr: &[f64], q: &[f64], u: f64, unset: f64));
     dispatch!(all_below, all_below_b, (idx: &[f64], unset: f64) -> bool);
