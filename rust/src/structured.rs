@@ -665,7 +665,7 @@ impl Plan {
         let vh = self.sep.as_ref().map_or(0, |sp| {
             sp.sets.iter().map(|st| st.len() + 1).max().unwrap_or(0) * pb
         });
-        w0 * pb + (ring + AX0_PLANES - 1) * pb + ring * p + 2 * pb + vh + 2 * self.n_u
+        w0 * pb + (ring + AX0_PLANES - 1) * pb + ring * p + 2 * pb + vh + 4 * self.n_u
     }
 
     fn sep_scratch(&self) -> CoreResult<SepScratch> {
@@ -680,6 +680,8 @@ impl Plan {
             vh: Vec::new(),
             offs: vec![0; self.n_u],
             yoffs: vec![0; self.sep.as_ref().map_or(0, |sp| sp.sets[0].len())],
+            offs0: vec![0; self.n_u],
+            yoffs0: vec![0; self.sep.as_ref().map_or(0, |sp| sp.sets[0].len())],
         })
     }
 
@@ -781,6 +783,8 @@ impl Plan {
             vh,
             offs,
             yoffs,
+            offs0,
+            yoffs0,
         } = sc;
         let m = d - 1;
         // C ring: one plane more than the window (the pair's second plane is made before
@@ -883,6 +887,13 @@ impl Plan {
                 }
                 // output plane x: Y and C planes x .. x + ring are in the rings
                 let x = pl + 1 - ring;
+                // the planes' starts in the rings, once per plane (a division each)
+                for (ob, (&c0, &cr_)) in offs0.iter_mut().zip(sp.ch0.iter().zip(&sp.ch_rest)) {
+                    *ob = ((x + c0) % cr) * pb + cr_;
+                }
+                for (yb, &o0) in yoffs0.iter_mut().zip(&sp.sets[0]) {
+                    *yb = ((x + o0) % ring) * p;
+                }
                 for line in 0..p / l {
                     let f = x * p + line * l;
                     let mut rem = line;
@@ -891,11 +902,11 @@ impl Plan {
                         line_c += (rem % n[j]) * stride_c[j];
                         rem /= n[j];
                     }
-                    for (of, (&c0, &cr_)) in offs.iter_mut().zip(sp.ch0.iter().zip(&sp.ch_rest)) {
-                        *of = ((x + c0) % cr) * pb + line_c + cr_;
+                    for (of, &ob) in offs.iter_mut().zip(offs0.iter()) {
+                        *of = ob + line_c;
                     }
-                    for (yo, &o0) in yoffs.iter_mut().zip(&sp.sets[0]) {
-                        *yo = ((x + o0) % ring) * p + line * l;
+                    for (yo, &yb) in yoffs.iter_mut().zip(yoffs0.iter()) {
+                        *yo = yb + line * l;
                     }
                     let o = f - x_lo * p;
                     simd::sep_line(
@@ -1070,6 +1081,9 @@ struct SepScratch {
     vh: Vec<f64>,
     offs: Vec<usize>,
     yoffs: Vec<usize>,
+    /// The same for the output plane's first line.
+    offs0: Vec<usize>,
+    yoffs0: Vec<usize>,
 }
 
 /// Runs steps k = 0 .. m of `f(k, input, output)` from `src` to `dst` through the
