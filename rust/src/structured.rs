@@ -1724,6 +1724,113 @@ mod simd {
         }
         sep_line_b(c, offs, y, yoffs, safe, vals, pols)
     }
+    /// The kernels this step added, compiled three ways (baseline, AVX2, AVX-512F as
+    /// `dispatch!` does), give the same bits on the same inputs.
+    #[cfg(test)]
+    mod paths {
+        use super::*;
+
+        fn data(n: usize, seed: u64) -> Vec<f64> {
+            let mut st = seed | 1;
+            (0..n)
+                .map(|_| {
+                    st ^= st << 13;
+                    st ^= st >> 7;
+                    st ^= st << 17;
+                    // ties on purpose: a quarter of the values are 0.5
+                    let x = (st >> 11) as f64 / (1u64 << 53) as f64;
+                    if st % 4 == 0 {
+                        0.5
+                    } else {
+                        x
+                    }
+                })
+                .collect()
+        }
+
+        type Out = (Vec<u64>, Vec<u64>, Vec<u64>, Vec<u8>);
+
+        #[inline(always)]
+        fn body(n: usize) -> Out {
+            let src: Vec<Vec<f64>> = (0..AX0_PLANES + 8).map(|k| data(n, 7 + k as u64)).collect();
+            let taps: Vec<([f64; AX0_PLANES], &[f64])> = src
+                .iter()
+                .enumerate()
+                .map(|(k, s)| {
+                    let ks = std::array::from_fn(|j| {
+                        if (j + k) % 5 == 0 {
+                            0.0
+                        } else {
+                            0.1 + 0.01 * (j + k) as f64
+                        }
+                    });
+                    (ks, &s[..])
+                })
+                .collect();
+            let mut out = vec![vec![0.0; n]; AX0_PLANES];
+            {
+                let mut it = out.iter_mut();
+                let dst: [&mut [f64]; AX0_PLANES] =
+                    std::array::from_fn(|_| &mut it.next().unwrap()[..]);
+                conv_planes_b(dst, &taps);
+            }
+            let mut m3 = vec![0.0; n];
+            vmax3_b(&mut m3, &src[0], &src[1], &src[2]);
+            // a line kernel over 27 inputs whose lines overlap in one buffer
+            let c = data(n + 40, 99);
+            let offs: Vec<usize> = (0..27).map(|u| (u * 7) % 41).collect();
+            // Y as the caller makes it: the lane's max over the inputs is the max over the
+            // Y rows (here the first row; the second is below it)
+            let best: Vec<f64> = (0..n)
+                .map(|i| offs.iter().map(|&o| c[o + i]).fold(0.0, f64::max))
+                .collect();
+            let y: Vec<f64> = best
+                .iter()
+                .chain(best.iter())
+                .enumerate()
+                .map(|(k, &b)| if k < n { b } else { b * 0.5 })
+                .collect();
+            let yoffs = [n, 0];
+            let safe: Vec<bool> = (0..n).map(|i| i % 7 != 3).collect();
+            let mut vals = vec![0.0; n];
+            let mut pols = vec![0u8; n];
+            sep_line_b(&c, &offs, &y, &yoffs, &safe, &mut vals, &mut pols);
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<u64>>();
+            (bits(&out.concat()), bits(&m3), bits(&vals), pols)
+        }
+
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx2")]
+        unsafe fn body_avx2(n: usize) -> Out {
+            body(n)
+        }
+        #[cfg(target_arch = "x86_64")]
+        #[target_feature(enable = "avx512f")]
+        unsafe fn body_avx512(n: usize) -> Out {
+            body(n)
+        }
+
+        #[test]
+        fn kernels_have_the_same_bits_on_every_path() {
+            // 77 = 2·32 + 8 + 5: every block width of the kernels runs
+            for n in [5usize, 77, 300] {
+                let base = body(n);
+                // the policy is a real tie-rule index: below 27 on safe lanes, 0 elsewhere
+                assert!(base.3.iter().all(|&u| u < 27));
+                #[cfg(target_arch = "x86_64")]
+                {
+                    if std::arch::is_x86_feature_detected!("avx2") {
+                        // SAFETY: the CPU supports AVX2 (checked just above).
+                        assert_eq!(unsafe { body_avx2(n) }, base, "avx2, n = {n}");
+                    }
+                    if std::arch::is_x86_feature_detected!("avx512f") {
+                        // SAFETY: the CPU supports AVX-512F (checked just above).
+                        assert_eq!(unsafe { body_avx512(n) }, base, "avx512, n = {n}");
+                    }
+                }
+            }
+        }
+    }
     dispatch!(conv, conv_b, (dst: &mut [f64], taps: &[(f64, &[f64])]));
     dispatch!(conv_planes, conv_planes_b, (dst: [&mut [f64]; AX0_PLANES], taps: &[([f64; AX0_PLANES], &[f64])]));
     dispatch!(conv_v, conv_v_b, (dst: &mut [f64], coef: &[f64], nr: usize, src: &[f64], w: usize));
