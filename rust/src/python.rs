@@ -564,7 +564,17 @@ fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(build_affine_correlated_kernel, m)?)?;
     m.add_function(wrap_pyfunction!(_triad, m)?)?;
     m.add_function(wrap_pyfunction!(_read_stream, m)?)?;
+    m.add_function(wrap_pyfunction!(_sparse_simd, m)?)?;
     Ok(())
+}
+
+/// Lets the sparse engine use its SIMD row kernel (`True`, the default) or the scalar one;
+/// returns the previous setting. Same bits either way (benches/bench_roofline.py; not part
+/// of the API).
+#[doc(hidden)]
+#[pyfunction]
+fn _sparse_simd(on: bool) -> bool {
+    vi::set_simd(on)
 }
 
 /// Seconds of each repetition of a STREAM triad on three float64 arrays of `n` entries

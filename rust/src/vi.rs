@@ -292,6 +292,91 @@ unsafe fn row_dot_offsets_ptr(m: &MdpRef<'_>, q: &Offsets, r: usize, v: *const f
     }
 }
 
+/// The row kernels of [`Layout::Offsets`] and [`Layout::Pipelined`]: the scalar
+/// [`row_dot_offsets_ptr`], or the same sums 4 lanes wide with AVX2 (chosen at run time;
+/// the crate is built for generic x86-64). Both give the same bits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RowKernel {
+    Scalar,
+    Avx2,
+}
+
+/// How far ahead, in entries of the row arrays, the SIMD kernel prefetches the
+/// probabilities and the offsets: 4 KiB of each. Without it one core kept about 8
+/// lines of each stream in flight (what the hardware prefetcher issues), too few to
+/// reach the bandwidth; 1–8 KiB measured alike (benches/README.md, "Roofline").
+const PREFETCH_DATA: usize = 512;
+const PREFETCH_OFF: usize = 2048;
+
+/// `false` makes [`row_kernel`] pick the scalar kernel (benches compare both).
+static SIMD: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(true);
+
+/// Lets [`row_kernel`] pick a SIMD kernel (`true`, the default) or not, and returns the
+/// previous setting. For benches/bench_roofline.py: results are the same bits either way.
+#[doc(hidden)]
+pub fn set_simd(on: bool) -> bool {
+    SIMD.swap(on, std::sync::atomic::Ordering::Relaxed)
+}
+
+/// The row kernel of this CPU: AVX2 where it has it and [`set_simd`] allows it.
+pub fn row_kernel() -> RowKernel {
+    #[cfg(target_arch = "x86_64")]
+    if SIMD.load(std::sync::atomic::Ordering::Relaxed)
+        && std::arch::is_x86_feature_detected!("avx2")
+    {
+        return RowKernel::Avx2;
+    }
+    RowKernel::Scalar
+}
+
+/// [`row_dot_offsets_ptr`] with AVX2: lane t of one accumulator is the scalar kernel's
+/// `s_t` (entry k goes to lane k mod 4, added in the same order), a separate multiply and
+/// add (no FMA: it would round once instead of twice), the tail into lane 0, then
+/// `(s0 + s1) + (s2 + s3)`. The value loads are a 4-element gather: a third of the load
+/// instructions of the scalar kernel, which in cache is bound by them.
+///
+/// # Safety
+/// As [`row_dot_offsets_ptr`], on a CPU with AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn row_dot_offsets_avx2(m: &MdpRef<'_>, q: &Offsets, r: usize, v: *const f64) -> f64 {
+    use std::arch::x86_64::*;
+    // SAFETY: as in `row_dot_offsets_ptr`: the first len[r] entries of the row lie within
+    // indptr[r]..indptr[r+1], each base + off < n_states; a 4-entry chunk is read only
+    // when all 4 are among them (8 bytes of offsets, 32 of data, 4 values).
+    unsafe {
+        let a = *m.indptr.get_unchecked(r) as usize;
+        let n = *q.len.get_unchecked(r) as usize;
+        let vb = v.add(*q.base.get_unchecked(r) as usize);
+        let dat = m.data.as_ptr().add(a);
+        let off = q.off.as_ptr().add(a);
+        let mut acc = _mm256_setzero_pd();
+        let mut k = 0;
+        while k + 4 <= n {
+            // One prefetch per cache line of each stream; a prefetch past the end of
+            // the arrays is a hint, never a fault.
+            if k % 8 == 0 {
+                _mm_prefetch::<_MM_HINT_T0>(dat.wrapping_add(k + PREFETCH_DATA) as *const i8);
+            }
+            if k % 32 == 0 {
+                _mm_prefetch::<_MM_HINT_T0>(off.wrapping_add(k + PREFETCH_OFF) as *const i8);
+            }
+            let o = _mm_cvtepu16_epi32(_mm_loadl_epi64(off.add(k) as *const __m128i));
+            let x = _mm256_i32gather_pd::<8>(vb, o);
+            acc = _mm256_add_pd(acc, _mm256_mul_pd(_mm256_loadu_pd(dat.add(k)), x));
+            k += 4;
+        }
+        let mut s = [0.0f64; 4];
+        _mm256_storeu_pd(s.as_mut_ptr(), acc);
+        while k < n {
+            s[0] += *dat.add(k) * *vb.add(*off.add(k) as usize);
+            k += 1;
+        }
+        (s[0] + s[1]) + (s[2] + s[3])
+    }
+}
+
 /// Column indices as a per-row base and a shared stencil: row `r` reads the values
 /// `base[r] + off .. base[r] + off + len` for the runs `(off, len)` of stencil `pat[r]`
 /// (runs `ptr[p] .. ptr[p + 1]` of `off` / `len`), in the order of its entries in
@@ -553,6 +638,53 @@ unsafe fn step_chunk<P: PolicyInt>(
     m: &MdpRef<'_>,
     cols: &Cols,
     pb: &Problem<'_>,
+    kernel: RowKernel,
+    s0: usize,
+    next: *const f64,
+    out: &mut [f64],
+    pol: &mut [P],
+    scratch: &mut Scratch,
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        /// The whole chunk compiled with AVX2, so that the row kernel inlines.
+        #[target_feature(enable = "avx2")]
+        #[allow(clippy::too_many_arguments)]
+        unsafe fn avx2<P: PolicyInt>(
+            m: &MdpRef<'_>,
+            cols: &Cols,
+            pb: &Problem<'_>,
+            s0: usize,
+            next: *const f64,
+            out: &mut [f64],
+            pol: &mut [P],
+            scratch: &mut Scratch,
+        ) {
+            // SAFETY: the caller's contract; the CPU has AVX2.
+            unsafe { step_chunk_body::<P, true>(m, cols, pb, s0, next, out, pol, scratch) }
+        }
+        if kernel == RowKernel::Avx2 {
+            // SAFETY: the caller's contract; `RowKernel::Avx2` is only chosen (by
+            // `row_kernel`) on a CPU with AVX2.
+            return unsafe { avx2(m, cols, pb, s0, next, out, pol, scratch) };
+        }
+    }
+    let _ = kernel;
+    // SAFETY: the caller's contract.
+    unsafe { step_chunk_body::<P, false>(m, cols, pb, s0, next, out, pol, scratch) }
+}
+
+/// [`step_chunk`] with the AVX2 row kernel (`AVX2`, in a function compiled for AVX2) or
+/// the scalar one.
+///
+/// # Safety
+/// As [`step_chunk`]; with `AVX2`, a CPU with AVX2.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+unsafe fn step_chunk_body<P: PolicyInt, const AVX2: bool>(
+    m: &MdpRef<'_>,
+    cols: &Cols,
+    pb: &Problem<'_>,
     s0: usize,
     next: *const f64,
     out: &mut [f64],
@@ -590,6 +722,8 @@ unsafe fn step_chunk<P: PolicyInt>(
                     match cols {
                         Cols::Plain => row_dot_ptr(m, rr, next),
                         Cols::Runs(q) => row_dot_runs(m, q, rr, next),
+                        #[cfg(target_arch = "x86_64")]
+                        Cols::Offsets(q) if AVX2 => row_dot_offsets_avx2(m, q, rr, next),
                         Cols::Offsets(q) => row_dot_offsets_ptr(m, q, rr, next),
                         Cols::Stencils(q) => row_dot_stencil(m, q, rr, next, tmp),
                     }
@@ -684,6 +818,30 @@ pub fn value_iteration_keep<P: PolicyInt>(
     policy: &mut [P],
     cancel: &mut dyn FnMut() -> bool,
 ) -> CoreResult<()> {
+    value_iteration_kernel(
+        m,
+        pb,
+        layout,
+        row_kernel(),
+        keep_all,
+        values,
+        policy,
+        cancel,
+    )
+}
+
+/// [`value_iteration_keep`] with the row kernel given (tests run both).
+#[allow(clippy::too_many_arguments)]
+fn value_iteration_kernel<P: PolicyInt>(
+    m: &MdpRef<'_>,
+    pb: &Problem<'_>,
+    layout: Layout,
+    kernel: RowKernel,
+    keep_all: bool,
+    values: &mut [f64],
+    policy: &mut [P],
+    cancel: &mut dyn FnMut() -> bool,
+) -> CoreResult<()> {
     check_structure(m)?;
     let n = m.n_states;
     let rec = Recursion {
@@ -710,7 +868,12 @@ pub fn value_iteration_keep<P: PolicyInt>(
             None => encode_offsets(m, &dead).map_or(Cols::Plain, Cols::Offsets),
         },
     };
-    let engine = Sparse { m, cols: &cols, pb };
+    let engine = Sparse {
+        m,
+        cols: &cols,
+        pb,
+        kernel,
+    };
     let pipe = matches!(layout, Layout::Pipelined | Layout::StencilsPipelined);
     if let (true, Some(hi)) = (pipe, cols.hi()) {
         if let Some(plan) = pipeline(m, hi, pb) {
@@ -725,17 +888,18 @@ struct Sparse<'a> {
     m: &'a MdpRef<'a>,
     cols: &'a Cols,
     pb: &'a Problem<'a>,
+    kernel: RowKernel,
 }
 
 impl<P: PolicyInt> Step<P> for &Sparse<'_> {
     fn step(&mut self, _k: usize, next: &[f64], out: &mut [f64], pol: &mut [P]) {
-        let (m, cols, pb) = (self.m, self.cols, self.pb);
+        let (m, cols, pb, kernel) = (self.m, self.cols, self.pb, self.kernel);
         out.par_chunks_mut(CHUNK)
             .zip(pol.par_chunks_mut(CHUNK))
             .enumerate()
             .for_each_init(Scratch::default, |scratch, (c, (o, p))| {
                 // SAFETY: `next` is a whole step's values, read-only during this step.
-                unsafe { step_chunk(m, cols, pb, c * CHUNK, next.as_ptr(), o, p, scratch) }
+                unsafe { step_chunk(m, cols, pb, kernel, c * CHUNK, next.as_ptr(), o, p, scratch) }
             });
     }
 }
@@ -753,7 +917,19 @@ impl<P: PolicyInt> BlockStep<P> for Sparse<'_> {
         scratch: &mut Scratch,
     ) {
         // SAFETY: the caller's contract is `step_chunk`'s.
-        unsafe { step_chunk(self.m, self.cols, self.pb, a, next, out, pol, scratch) }
+        unsafe {
+            step_chunk(
+                self.m,
+                self.cols,
+                self.pb,
+                self.kernel,
+                a,
+                next,
+                out,
+                pol,
+                scratch,
+            )
+        }
     }
 }
 
@@ -966,9 +1142,120 @@ mod tests {
         assert!(out[0].0.iter().any(|&x| x > 0.01 && x < 0.99));
     }
 
+    /// The row kernels this CPU runs: the scalar one, and AVX2 where the CPU has it.
+    fn kernels() -> Vec<RowKernel> {
+        let mut k = vec![RowKernel::Scalar];
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            k.push(RowKernel::Avx2);
+        }
+        k
+    }
+
+    /// The AVX2 row kernel against the scalar one, bit for bit, on rows of every length
+    /// 0 ..= 70 (every remainder mod 4, rows shorter than one vector), offsets spanning
+    /// up to 65535 columns, probabilities and values spread over many binades (so that
+    /// the roundings differ between summation orders: a kernel adding in another order
+    /// would fail), and a row whose trailing dead entry is dropped.
+    #[test]
+    fn simd_row_kernel_is_bit_identical_to_the_scalar_one() {
+        let n = 70_000usize;
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        let mut rnd = move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        };
+        let (mut ip, mut idx, mut dat) = (vec![0i64], vec![], vec![]);
+        for rep in 0..40 {
+            for len in 0..=70usize {
+                let span = if rep % 2 == 0 { 300 } else { 65_000 };
+                let lo = (rnd() % (n as u64 - span)) as u32;
+                let mut cols: Vec<u32> = (0..len).map(|_| lo + (rnd() % span) as u32).collect();
+                cols.sort_unstable();
+                cols.dedup();
+                // The last state is dead: a row ending there drops that entry.
+                if rep % 5 == 0 {
+                    cols.push(n as u32 - 1);
+                }
+                for &c in &cols {
+                    let e = (rnd() % 40) as i32;
+                    dat.push((rnd() % 1000 + 1) as f64 / 1000.0 * 2f64.powi(-e));
+                    idx.push(c);
+                }
+                ip.push(idx.len() as i64);
+            }
+        }
+        let rows = ip.len() - 1;
+        // Only the rows are read here (the encoder and the row kernels), not the states.
+        let rg: Vec<i64> = (0..=rows as i64).collect();
+        let m = MdpRef {
+            n_states: n,
+            row_groups: &rg,
+            indptr: &ip,
+            indices: &idx,
+            data: &dat,
+            n_internal: 1,
+        };
+        let mut dead = vec![false; n];
+        dead[n - 1] = true;
+        let q = encode_offsets(&m, &dead).unwrap();
+        let v: Vec<f64> = (0..n)
+            .map(|s| {
+                if s == n - 1 {
+                    0.0
+                } else {
+                    (rnd() % 1_000_001) as f64 / 1e6 * 2f64.powi(-((rnd() % 30) as i32))
+                }
+            })
+            .collect();
+        let mut vector_rows = 0;
+        for r in 0..rows {
+            // SAFETY: `q` encodes `m`; `v` has n_states values.
+            let a = unsafe { row_dot_offsets_ptr(&m, &q, r, v.as_ptr()) };
+            // An independent check of the scalar kernel: the same products summed in
+            // row order. The terms are non-negative, so each of the two sums is within
+            // (len - 1)·ε of the exact one, relative (the standard bound for recursive
+            // summation); they may differ by twice that.
+            let (s, t) = (ip[r] as usize, ip[r + 1] as usize);
+            let naive: f64 = (s..t).map(|k| dat[k] * v[idx[k] as usize]).sum();
+            let tol = 2.0 * (t - s) as f64 * f64::EPSILON * naive;
+            assert!((a - naive).abs() <= tol, "row {r}: {a} vs {naive}");
+            for kernel in kernels() {
+                let b = match kernel {
+                    RowKernel::Scalar => a,
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: as above; the CPU has AVX2 (`kernels`).
+                    RowKernel::Avx2 => unsafe { row_dot_offsets_avx2(&m, &q, r, v.as_ptr()) },
+                    #[cfg(not(target_arch = "x86_64"))]
+                    RowKernel::Avx2 => unreachable!(),
+                };
+                assert_eq!(a.to_bits(), b.to_bits(), "row {r}, {kernel:?}");
+            }
+            vector_rows += usize::from(q.len[r] >= 4);
+        }
+        assert!(vector_rows > rows / 2);
+        #[cfg(target_arch = "x86_64")]
+        assert_eq!(
+            kernels().len(),
+            1 + usize::from(std::arch::is_x86_feature_detected!("avx2"))
+        );
+    }
+
+    #[test]
+    fn set_simd_chooses_the_row_kernel() {
+        let before = set_simd(false);
+        assert_eq!(row_kernel(), RowKernel::Scalar);
+        set_simd(true);
+        assert_eq!(row_kernel(), *kernels().last().unwrap());
+        set_simd(before);
+    }
+
     /// The pipelined steps and the stencil layout against the per-step sweeps with
     /// offsets: the same arithmetic, so the same bits, for 2 and 3 threads, both buffer
-    /// schemes, safety and reach-avoid, with and without internal inputs.
+    /// schemes, safety and reach-avoid, with and without internal inputs, with each row
+    /// kernel of the CPU.
     #[test]
     fn pipelined_steps_are_bit_identical_to_per_step_sweeps() {
         let g = Grid::new(&[0.0, 0.0], &[1.0, 1.0], &[120, 90]).unwrap();
@@ -1043,21 +1330,27 @@ mod tests {
                     let st = encode_stencils(&r, &dead).unwrap();
                     assert!(st.ptr.len() - 1 < 200, "a grid kernel has few stencils");
                     assert_eq!(st.hi, q.hi);
-                    let lays = [
-                        Layout::Offsets,
-                        Layout::Pipelined,
-                        Layout::Stencils,
-                        Layout::StencilsPipelined,
-                        Layout::Auto,
-                    ];
-                    for lay in lays {
+                    let mut lays = vec![];
+                    for kernel in kernels() {
+                        for lay in [
+                            Layout::Offsets,
+                            Layout::Pipelined,
+                            Layout::Stencils,
+                            Layout::StencilsPipelined,
+                            Layout::Auto,
+                        ] {
+                            lays.push((lay, kernel));
+                        }
+                    }
+                    for &(lay, kernel) in &lays {
                         let mut v = vec![f64::NAN; rows * n];
                         let mut p = vec![u8::MAX; h * n];
                         pool.install(|| {
-                            value_iteration_keep(
+                            value_iteration_kernel(
                                 &r,
                                 &pb,
                                 lay,
+                                kernel,
                                 keep_all,
                                 &mut v,
                                 &mut p,
