@@ -13,8 +13,9 @@ Usage: python benches/bench_roofline.py [--mib 1024] [--n 460] [--horizon 50] [-
 2. The value iteration of ``bench_vi.py --perturbed`` (the 2-D Gaussian kernel of n²
    cells with its probabilities randomly perturbed, loaded with ``FiniteMDP.from_csr``;
    n = 460: 5.25·10^7 nonzeros), horizon 50, with each column layout and schedule of
-   the sparse engine, repeats interleaved, median of the whole call. Values and policies
-   must be bit-identical across them.
+   the sparse engine (the offsets layout also with its scalar row kernel instead of the
+   AVX2 one, ``_core._sparse_simd``), repeats interleaved, median of the whole call.
+   Values and policies must be bit-identical across them.
 3. The table: bytes per nonzero of each layout (from the encoded arrays), the measured
    rate, the bound bandwidth / bytes, and the fraction of the bound reached.
 
@@ -121,22 +122,29 @@ def main() -> None:
         f"{mdp.n_choices} choices, {mdp.nnz:.4g} nonzeros ({evaluated / (mdp.nnz * h):.0%} "
         f"in rows of safe states); horizon {h}"
     )
+    # (layout, SIMD row kernel allowed): the offsets rows also with the scalar kernel.
     layouts = {
-        "offsets, per-step sweeps": "offsets",
-        "offsets, pipelined": "pipelined",
-        "stencils, per-step sweeps": "stencils",
-        "stencils, pipelined": "stencils_pipelined",
+        "offsets, per-step sweeps": ("offsets", True),
+        "offsets, pipelined": ("pipelined", True),
+        "offsets, sweeps, scalar": ("offsets", False),
+        "offsets, pipelined, scalar": ("pipelined", False),
+        "stencils, per-step sweeps": ("stencils", True),
+        "stencils, pipelined": ("stencils_pipelined", True),
     }
     times: dict[str, list[float]] = {k: [] for k in layouts}
+    cpu: dict[str, list[float]] = {k: [] for k in layouts}
     out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for _ in range(args.repeat):
-        for name, lay in layouts.items():
-            t = time.perf_counter()
+        for name, (lay, simd) in layouts.items():
+            _core._sparse_simd(simd)
+            t, c = time.perf_counter(), time.process_time()
             v, p = _core.value_iteration(
                 mdp.n_states, rg, ip, mdp.indices, mdp.data, 1, s, None, h, layout=lay
             )
             times[name].append(time.perf_counter() - t)
+            cpu[name].append(time.process_time() - c)
             out[name] = (v, p)
+    _core._sparse_simd(True)
     ref = out["offsets, per-step sweeps"]
     for name, (v, p) in out.items():
         assert np.array_equal(v, ref[0]) and np.array_equal(p, ref[1]), name
@@ -146,7 +154,8 @@ def main() -> None:
     triad2 = bw.get("triad, 2 thread(s)", float("nan"))
     print(
         f"\n{'layout, schedule':28s} {'median s':>9s} {'nnz/s':>9s} {'B/nnz':>6s} "
-        f"{'B/nnz·step':>10s} {'bound (read)':>12s} {'fraction':>8s} {'triad bound':>11s}"
+        f"{'B/nnz·step':>10s} {'bound (read)':>12s} {'fraction':>8s} {'triad bound':>11s} "
+        f"{'CPU s':>6s}"
     )
     for name, ts in times.items():
         t = statistics.median(ts)
@@ -158,11 +167,14 @@ def main() -> None:
         bound = read[2] * 1e9 / per_step
         print(
             f"{name:28s} {t:9.3f} {rate:9.3g} {b:6.2f} {per_step:10.2f} {bound:12.3g} "
-            f"{rate / bound:8.0%} {triad2 * 1e9 / per_step:11.3g}"
+            f"{rate / bound:8.0%} {triad2 * 1e9 / per_step:11.3g} "
+            f"{statistics.median(cpu[name]):6.2f}"
         )
     print(
         "(nnz/s counts the nonzeros in rows of safe states, the ones multiplied; "
-        "bound = 2-thread read bandwidth / bytes per nonzero-step)"
+        "bound = 2-thread read bandwidth / bytes per nonzero-step; CPU s = median process "
+        "CPU time of the call, both threads, which on a shared machine moves less than the "
+        "wall time; 'scalar' = the SIMD row kernel switched off, same bits)"
     )
     print(f"machine after the runs: {machine()}")
 
