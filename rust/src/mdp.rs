@@ -146,6 +146,16 @@ pub fn check_structure(m: &MdpRef<'_>) -> CoreResult<()> {
         ));
     }
     let n = m.n_states as u32;
+    // A vectorized max per chunk, and the position only on failure: the per-element
+    // `position_any` ran at a quarter of the memory bandwidth, about one value-iteration
+    // step's time on 5·10^7 nonzeros, paid by every call.
+    let in_range = m
+        .indices
+        .par_chunks(1 << 16)
+        .all(|c| c.iter().fold(0u32, |a, &j| a.max(j)) < n);
+    if in_range {
+        return Ok(());
+    }
     if let Some(k) = m.indices.par_iter().position_any(|&j| j >= n) {
         return Err(CoreError::invalid(
             "indices",

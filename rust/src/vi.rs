@@ -240,8 +240,9 @@ pub fn encode_offsets(m: &MdpRef<'_>, dead: &[bool]) -> Option<Offsets> {
             b[r - r0] = lo;
             l[r - r0] = (z - a) as u32;
             e[r - r0] = if z > a { hi + 1 } else { 0 };
-            for (k, &c) in cols.iter().enumerate() {
-                o[a - first + k] = (c - lo) as u16;
+            // Zipped slices, no index arithmetic: the loop vectorizes.
+            for (d, &c) in o[a - first..a - first + cols.len()].iter_mut().zip(cols) {
+                *d = (c - lo) as u16;
             }
         }
         true
