@@ -199,3 +199,44 @@ pub fn validate(m: &MdpRef<'_>) -> CoreResult<()> {
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// An out-of-range column is found and named wherever it sits among many chunks of
+    /// the chunked range check, and an in-range MDP passes.
+    #[test]
+    fn index_range_check_names_the_entry() {
+        let n = 300_000usize;
+        let rg: Vec<i64> = (0..=n as i64).collect();
+        let ip: Vec<i64> = (0..=n as i64).collect();
+        let dat = vec![1.0; n];
+        let good: Vec<u32> = (0..n as u32).rev().collect();
+        let m = |idx: &[u32]| -> CoreResult<()> {
+            check_structure(&MdpRef {
+                n_states: n,
+                row_groups: &rg,
+                indptr: &ip,
+                indices: idx,
+                data: &dat,
+                n_internal: 1,
+            })
+        };
+        assert_eq!(m(&good), Ok(()));
+        for k in [0, 65_535, 65_536, 200_001, n - 1] {
+            let mut bad = good.clone();
+            bad[k] = n as u32;
+            let e = m(&bad).unwrap_err();
+            let msg = format!("{e}");
+            assert!(
+                matches!(&e, CoreError::InvalidArgument { arg, .. } if arg == "indices"),
+                "{e:?}"
+            );
+            assert!(
+                msg.contains(&format!("entry {k} = {n} is not a state")),
+                "{msg}"
+            );
+        }
+    }
+}
