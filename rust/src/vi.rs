@@ -783,12 +783,14 @@ pub enum Layout {
 }
 
 /// The layout of [`Layout::Auto`]: the one measured fastest in benches/README.md
-/// ("Roofline": on a shared, loaded machine the pipelined stencils were 1.35× faster
-/// than the per-step offsets sweep in one run and 0.8–0.9× in three others; unmeasured
-/// idle).
+/// ("Roofline"). With the AVX2 row kernel and its prefetch, the pipelined offsets beat the
+/// per-step offsets sweep in every run of the fifth session (1.08–1.17×, machine shared,
+/// load 4–5) as they had in both near-idle runs before (1.09× and 1.15×); the stencil
+/// layouts have neither the SIMD kernel nor the prefetch and fell behind. Every layout
+/// gives the same bits, so the choice changes no result.
 /// Measured on grid kernels (runs of ~7 columns), the runs layout saves bandwidth too,
 /// but its per-run overhead and its encoding (~4 steps' time per call) ate the gain.
-pub const AUTO: Layout = Layout::Offsets;
+pub const AUTO: Layout = Layout::Pipelined;
 
 /// [`value_iteration`] with an explicit [`Layout`] (both give identical results up to
 /// the order of floating-point additions within a row).
@@ -1452,35 +1454,48 @@ mod tests {
         };
         let n = m.n_states;
         let safe: Vec<bool> = (0..n).map(|s| s + 1 < n).collect();
-        let pool = rayon::ThreadPoolBuilder::new()
-            .num_threads(2)
-            .build()
-            .unwrap();
-        let h = 20;
-        let pb = Problem {
-            safe: &safe,
-            target: None,
-            horizon: h,
-        };
-        let mut calls = 0;
-        let mut v = vec![0.0; n];
-        let mut p = vec![0u8; h * n];
-        let res = pool.install(|| {
-            value_iteration_keep(
-                &r,
-                &pb,
-                Layout::Pipelined,
-                false,
-                &mut v,
-                &mut p,
-                &mut || {
-                    calls += 1;
-                    calls == 3
-                },
-            )
-        });
-        assert_eq!(res, Err(CoreError::Interrupted));
-        assert_eq!(calls, 3);
+        // One thread runs every task and checks once per step's worth of them, so the
+        // third check comes; with two, the checking thread may lose its core on a shared
+        // machine while the other finishes the run (then no third check, and no error).
+        for threads in [1usize, 2] {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            let h = 20;
+            let pb = Problem {
+                safe: &safe,
+                target: None,
+                horizon: h,
+            };
+            let dead: Vec<bool> = safe.iter().map(|&x| !x).collect();
+            let q = encode_offsets(&r, &dead).unwrap();
+            assert!(pool.install(|| pipeline(&r, &q.hi, &pb).is_some()));
+            let mut calls = 0;
+            let mut v = vec![0.0; n];
+            let mut p = vec![0u8; h * n];
+            let res = pool.install(|| {
+                value_iteration_keep(
+                    &r,
+                    &pb,
+                    Layout::Pipelined,
+                    false,
+                    &mut v,
+                    &mut p,
+                    &mut || {
+                        calls += 1;
+                        calls == 3
+                    },
+                )
+            });
+            assert!(calls <= 3, "checked after the interrupt: {calls}");
+            if threads == 1 || calls == 3 {
+                assert_eq!(calls, 3);
+                assert_eq!(res, Err(CoreError::Interrupted));
+            } else {
+                assert_eq!(res, Ok(()));
+            }
+        }
     }
     #[test]
     fn keeping_step_zero_only_gives_the_same_step_zero_and_policy() {
