@@ -5,7 +5,9 @@
 //! are streamed once per step (10 bytes per nonzero with 16-bit column offsets, 8 with
 //! shared stencils; see [`Layout`]), states are processed in parallel chunks, and
 //! nothing is allocated per state. The pipelined schedules keep two steps in flight so
-//! that a row's data is fetched from memory once per two steps.
+//! that a row's data is fetched from memory once per two steps. The offsets layout's row
+//! kernel runs 4 lanes wide with AVX2 and prefetches its streams where the CPU has AVX2
+//! ([`RowKernel`]); both kernels give the same bits.
 //!
 //! No infinite horizon here: a plain value iteration that stops on small successive
 //! differences gives no bound on its error. The unbounded problems are solved by interval
@@ -303,9 +305,10 @@ pub enum RowKernel {
 }
 
 /// How far ahead, in entries of the row arrays, the SIMD kernel prefetches the
-/// probabilities and the offsets: 4 KiB of each. Without it one core kept about 8
-/// lines of each stream in flight (what the hardware prefetcher issues), too few to
-/// reach the bandwidth; 1–8 KiB measured alike (benches/README.md, "Roofline").
+/// probabilities and the offsets: 4 KiB of each. Without it one thread streaming a
+/// kernel far larger than the caches waited on memory (10 steps at 5·10^7 nonzeros:
+/// 0.98 s of CPU, 0.56–0.64 s with it); 4–8 KiB measured alike, 1 KiB gained nothing
+/// (benches/README.md, "Roofline").
 const PREFETCH_DATA: usize = 512;
 const PREFETCH_OFF: usize = 2048;
 
@@ -333,8 +336,8 @@ pub fn row_kernel() -> RowKernel {
 /// [`row_dot_offsets_ptr`] with AVX2: lane t of one accumulator is the scalar kernel's
 /// `s_t` (entry k goes to lane k mod 4, added in the same order), a separate multiply and
 /// add (no FMA: it would round once instead of twice), the tail into lane 0, then
-/// `(s0 + s1) + (s2 + s3)`. The value loads are a 4-element gather: a third of the load
-/// instructions of the scalar kernel, which in cache is bound by them.
+/// `(s0 + s1) + (s2 + s3)`. The 4 value loads are one gather; in cache the kernel is
+/// 1.1× the scalar one, and its prefetch ([`PREFETCH_DATA`]) is what pays on large MDPs.
 ///
 /// # Safety
 /// As [`row_dot_offsets_ptr`], on a CPU with AVX2.
