@@ -120,3 +120,30 @@ def test_a_store_path_that_is_a_file_is_refused_naming_store(small, tmp_path):
     with pytest.raises(ctabs.InvalidArgumentError, match=r"^store: need a directory") as ei:
         PolicyStore(3)  # type: ignore[arg-type]
     assert ei.value.argument == "store"
+
+
+@pytest.mark.parametrize(
+    "exc", [KeyboardInterrupt(), ctabs.MemoryLimitError("paths: no chunk fits")]
+)
+def test_a_failed_run_leaves_nothing_in_the_users_store(small, tmp_path, monkeypatch, exc):
+    # the run fails after every class wrote its policy (a Ctrl-C or an error in the Monte
+    # Carlo stage): its run-<id>/ directory goes with the controllers it never returned
+    import ctabs.app.pipeline as pipeline
+
+    model, _ = small
+    written = []
+
+    def fail(*args, **kw):
+        (run,) = tmp_path.iterdir()
+        written.extend(sorted(p.name for p in run.glob("*.npy")))
+        raise exc
+
+    monkeypatch.setattr(pipeline, "_check_by_simulation", fail)
+    with pytest.raises(type(exc)):
+        ctabs.run_model(model, store=tmp_path)
+    assert written == ["class0.npy", "class1.npy", "class2.npy"]
+    assert list(tmp_path.iterdir()) == []
+    # a run that does not fail keeps its directory, as before
+    monkeypatch.undo()
+    ctabs.run_model(model, simulate=False, store=tmp_path)
+    assert [p.name[:4] for p in tmp_path.iterdir()] == ["run-"]

@@ -1608,58 +1608,80 @@ def run_model(
 
         check_plan(client, model, paths=paths, simulate=simulate, memory_limit=memory_limit)
     pstore = _policy_store(store, client)
-    progress = Progress(quiet)
-    t_all = time.perf_counter()
-    mode = mode or model.mode
-    other = mode_of(mode).other.name
-    classes = _classes(model)
-    timings: dict[str, float] = {}
+    try:
+        progress = Progress(quiet)
+        t_all = time.perf_counter()
+        mode = mode or model.mode
+        other = mode_of(mode).other.name
+        classes = _classes(model)
+        timings: dict[str, float] = {}
 
-    cd = _certify_stage(model, classes, [mode, other], progress, client)
-    timings.update(cd.seconds)
-    network, nets, net_errors, x_hat0 = cd.network, cd.nets, cd.net_errors, cd.x_hat0
-    V0, err_data = cd.V0, cd.err_data
-    netcert = nets[mode]
-    chosen = _choose_eps(model, mode, classes, netcert, V0[mode], err_data[mode], progress, client)
-    eps = chosen.value
-
-    ctl = _abstract_and_control(
-        model, mode, classes, eps, x_hat0, engine, progress, client, store=pstore
-    )
-    timings.update(ctl.seconds)
-
-    bd = _bound(model, classes, network, nets, V0, err_data, eps, ctl, simulate, progress, client)
-    timings.update(bd.seconds)
-
-    guarantee = _guarantee(model, mode, classes, chosen, ctl, bd)
-
-    sim = None
-    curve = None
-    mc = None
-    if simulate:
-        checked = _check_by_simulation(
-            model, mode, classes, eps, x_hat0, ctl, bd, paths, seed, memory_limit, progress, client
+        cd = _certify_stage(model, classes, [mode, other], progress, client)
+        timings.update(cd.seconds)
+        network, nets, net_errors, x_hat0 = cd.network, cd.nets, cd.net_errors, cd.x_hat0
+        V0, err_data = cd.V0, cd.err_data
+        netcert = nets[mode]
+        chosen = _choose_eps(
+            model, mode, classes, netcert, V0[mode], err_data[mode], progress, client
         )
-        sim, curve, mc = checked.simulation, checked.curve, checked.monte_carlo
-        timings.update(checked.seconds)
-    timings["total"] = time.perf_counter() - t_all
-    return RunResult(
-        model=_model_summary(model, classes),
-        mode=mode,
-        classes=ctl.classes,
-        network_errors=net_errors,
-        bounds=bd.bounds,
-        paper_reference=bd.paper_reference,
-        guarantee=guarantee,
-        monte_carlo=mc,
-        timings=timings,
-        provenance=provenance(
-            model, None if not simulate else (model.simulation.seed if seed is None else seed)
-        ),
-        simulation=sim,
-        bound_curve=curve,
-        controllers=ctl.refined,
-    )
+        eps = chosen.value
+
+        ctl = _abstract_and_control(
+            model, mode, classes, eps, x_hat0, engine, progress, client, store=pstore
+        )
+        timings.update(ctl.seconds)
+
+        bd = _bound(
+            model, classes, network, nets, V0, err_data, eps, ctl, simulate, progress, client
+        )
+        timings.update(bd.seconds)
+
+        guarantee = _guarantee(model, mode, classes, chosen, ctl, bd)
+
+        sim = None
+        curve = None
+        mc = None
+        if simulate:
+            checked = _check_by_simulation(
+                model,
+                mode,
+                classes,
+                eps,
+                x_hat0,
+                ctl,
+                bd,
+                paths,
+                seed,
+                memory_limit,
+                progress,
+                client,
+            )
+            sim, curve, mc = checked.simulation, checked.curve, checked.monte_carlo
+            timings.update(checked.seconds)
+        timings["total"] = time.perf_counter() - t_all
+        return RunResult(
+            model=_model_summary(model, classes),
+            mode=mode,
+            classes=ctl.classes,
+            network_errors=net_errors,
+            bounds=bd.bounds,
+            paper_reference=bd.paper_reference,
+            guarantee=guarantee,
+            monte_carlo=mc,
+            timings=timings,
+            provenance=provenance(
+                model, None if not simulate else (model.simulation.seed if seed is None else seed)
+            ),
+            simulation=sim,
+            bound_curve=curve,
+            controllers=ctl.refined,
+        )
+    except BaseException:
+        # a failed or interrupted run keeps no half-written store (a kept store's
+        # run-<id>/ directory included): its controllers were never returned
+        if pstore is not None:
+            pstore.discard()
+        raise
 
 
 def _model_summary(model: Model, classes: list[_Class]) -> ModelSummary:
