@@ -351,6 +351,25 @@ def _b(x: float) -> str:
     return f"{x:.0f} B"
 
 
+def _stage_table(out: dict[str, Any]) -> list[str]:
+    """Per-stage seconds (results.json ``timings``), medians over the timed runs."""
+    runs_in, runs_d = out.get("in_process_stages") or [], out.get("distributed_stages") or []
+    if not runs_in or not runs_d:
+        return []
+    names = [k for k in runs_in[0] if all(k in r for r in runs_in + runs_d)]
+    L = [
+        "",
+        f"| stage (results.json `timings`) | in-process median s | `--workers {out['workers']}` "
+        "median s | ratio |",
+        "|---|---|---|---|",
+    ]
+    for k in names:
+        a = statistics.median(r[k] for r in runs_in)
+        b = statistics.median(r[k] for r in runs_d)
+        L.append(f"| {k} | {a:.3g} | {b:.3g} | {a / b if b > 0 else math.inf:.2f}× |")
+    return L
+
+
 def markdown(out: dict[str, Any]) -> str:
     """The tables of benches/README.md ("Distributed") from a result of this script."""
     L = [
@@ -367,6 +386,9 @@ def markdown(out: dict[str, Any]) -> str:
         f"numbers: {out['identical_numbers']}. Load average before / after: "
         + " / ".join(f"{v[0]:.1f}" for v in (out["load_average_before"], out["load_average_after"]))
         + ".",
+    ]
+    L += _stage_table(out)
+    L += [
         "",
         "| task | tasks | median s | total s | to worker (median) | to client (median) "
         "| shared, once per worker |",
@@ -444,6 +466,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{a.classes} classes, {a.cells:g} cells, H = {a.horizon}, {a.paths} paths", flush=True)
 
     t_in, t_dist, ref, same = [], [], None, True
+    stages_in: list[dict[str, float]] = []
+    stages_dist: list[dict[str, float]] = []
     if a.timed_from is not None:
         # the timed runs of an earlier, interrupted run of this script (its printed log)
         text = a.timed_from.read_text()
@@ -454,6 +478,7 @@ def main(argv: list[str] | None = None) -> int:
     for _ in range(a.repeat if a.timed_from is None else 0):
         t, ref = timed(model)
         t_in.append(t)
+        stages_in.append(ref["timings"])
         print(f"in-process: {t:.2f} s", flush=True)
     cluster, client = local_cluster(a.workers)
     try:
@@ -462,6 +487,7 @@ def main(argv: list[str] | None = None) -> int:
         for _ in range(a.repeat if a.timed_from is None else 0):
             t, got = timed(model, client)
             t_dist.append(t)
+            stages_dist.append(got["timings"])
             same = same and numbers(got) == numbers(ref)
             print(f"{a.workers} workers: {t:.2f} s (identical numbers: {same})", flush=True)
         from ctabs.app.distributed import check_plan
@@ -508,6 +534,9 @@ def main(argv: list[str] | None = None) -> int:
         "ratio": statistics.median(t_in) / statistics.median(t_dist),
         "identical_numbers": same,
         "in_process_timings": None if ref is None else ref["timings"],
+        # results.json's per-stage seconds of every timed run (the stages of run_model)
+        "in_process_stages": stages_in,
+        "distributed_stages": stages_dist,
         "plan": plan,
         "facts": facts,
         "per_task": table,
