@@ -210,6 +210,18 @@ fn kernel_dict<'py>(
     Ok(d)
 }
 
+/// A Ctrl-C that `ctabs._interrupt`'s handler recorded. The handler may have run inside a
+/// garbage-collector callback, where Python drops its `KeyboardInterrupt`: the kernels'
+/// cancel checks read this flag besides the pending signals, so they stop anyway.
+static INTERRUPTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Sets or clears the recorded Ctrl-C (`ctabs._interrupt`; not part of the API).
+#[doc(hidden)]
+#[pyfunction]
+fn _set_interrupted(flag: bool) {
+    INTERRUPTED.store(flag, std::sync::atomic::Ordering::SeqCst);
+}
+
 /// Runs `f` with the GIL released, handing it a cancel callback that re-attaches to check
 /// for Ctrl-C; a pending Python signal error wins over the core result.
 fn detach_cancellable<F>(py: Python<'_>, f: F) -> PyResult<()>
@@ -219,6 +231,10 @@ where
     let mut pending: Option<PyErr> = None;
     let res = py.detach(|| {
         let mut cancel = || {
+            if INTERRUPTED.load(std::sync::atomic::Ordering::SeqCst) {
+                pending = Some(PyKeyboardInterrupt::new_err(()));
+                return true;
+            }
             Python::attach(|py| match py.check_signals() {
                 Ok(()) => false,
                 Err(e) => {
@@ -564,6 +580,7 @@ fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(build_affine_correlated_kernel, m)?)?;
     m.add_function(wrap_pyfunction!(_triad, m)?)?;
     m.add_function(wrap_pyfunction!(_read_stream, m)?)?;
+    m.add_function(wrap_pyfunction!(_set_interrupted, m)?)?;
     Ok(())
 }
 

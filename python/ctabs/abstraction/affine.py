@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ctabs import _core
+from ctabs import _core, _interrupt
 from ctabs import _validation as _v
 from ctabs._validation import _numeric_array
 from ctabs.abstraction.grid import Grid, as_matrix, as_vector
@@ -60,6 +60,7 @@ def _noise(
     return s, None
 
 
+@_interrupt.guarded
 def build_affine_mdp(
     grid: Grid,
     A_tilde: ArrayLike,

@@ -17,7 +17,7 @@ import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
 
-from ctabs import _core
+from ctabs import _core, _interrupt
 from ctabs import _validation as _v
 from ctabs._validation import _numeric_array
 from ctabs.abstraction.grid import Grid, as_matrix, as_vector
@@ -721,6 +721,7 @@ def _eye_if_scalar(x: ArrayLike, dim: int, name: str) -> ArrayLike:
         raise InvalidArgumentError(f"{name}: not a number or matrix: {x!r}", name) from None
 
 
+@_interrupt.guarded
 def build_mdp(
     grid: Grid,
     inputs: ArrayLike,

@@ -1540,6 +1540,7 @@ def _guarantee(
     )
 
 
+@_interrupt.guarded
 def run_model(
     model: Model,
     *,
@@ -1966,6 +1967,7 @@ def curve_checks(curve: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+@_interrupt.guarded
 def run(
     path_or_model: str | Path | Model,
     *,
@@ -2012,6 +2014,7 @@ def run(
     return result
 
 
+@_interrupt.guarded
 def check_model(model: Model, *, quiet: bool = True) -> dict[str, Any]:
     """Validate a model and compute the certificates and composition (no MDPs)."""
     classes = _classes(model)

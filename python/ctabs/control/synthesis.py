@@ -26,7 +26,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ctabs import _core
+from ctabs import _core, _interrupt
 from ctabs import _validation as _v
 from ctabs.abstraction.mdp import FiniteMDP, default_memory_limit
 from ctabs.exceptions import InvalidArgumentError, MemoryLimitError, SolverError
@@ -281,6 +281,7 @@ def _solve(
     )
 
 
+@_interrupt.guarded
 def safety(
     mdp: FiniteMDP,
     safe: ArrayLike,
@@ -347,6 +348,7 @@ def safety(
     return _solve(mdp, safe, None, horizon, engine, keep, precision, max_iterations)
 
 
+@_interrupt.guarded
 def reach_avoid(
     mdp: FiniteMDP,
     target: ArrayLike,

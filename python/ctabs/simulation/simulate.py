@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
+from ctabs import _interrupt
 from ctabs import _validation as _v
 from ctabs.control.refine import AbstractController, Interface
 from ctabs.exceptions import InvalidArgumentError, MemoryLimitError
@@ -659,6 +660,7 @@ def run_monte_carlo(
     return merge_chunks(plan, chunks, time.perf_counter() - t0)
 
 
+@_interrupt.guarded
 def simulate_closed_loop(
     groups: Sequence[GroupSpec],
     M: sp.spmatrix,
