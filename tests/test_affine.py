@@ -78,14 +78,34 @@ def test_kernel_matches_scipy(seed):
     assert mdp.structure is None and mdp.dropped_mass >= 0
 
 
-def test_identity_dynamics_equal_the_shift_kernel():
-    grid = ctabs.Grid([0.0, -1.0], [1.0, 1.0], counts=[5, 8])
-    nu = np.array([[0.0, 0.0], [0.2, 0.25], [-0.13, -0.5]])
-    sigma = [0.1, 0.0]
-    a = ctabs.build_affine_mdp(grid, np.eye(2), np.eye(2), nu, noise_std=sigma)
-    b = ctabs.build_mdp(grid, nu, noise_std=sigma)
-    for x, y in zip(a.to_scipy()[0].toarray(), b.to_scipy()[0].toarray(), strict=True):
-        np.testing.assert_array_equal(x, y)
+@pytest.mark.parametrize(
+    "grid, nu, sigma, cutoff",
+    [
+        (
+            ctabs.Grid([0.0, -1.0], [1.0, 1.0], counts=[5, 8]),
+            [[0.0, 0.0], [0.2, 0.25], [-0.13, -0.5]],
+            [0.1, 0.0],
+            1e-12,
+        ),
+        # found by search: at cell (20, 10) axis 0 keeps 1 + 2^-52 and axis 1 keeps
+        # 1 - 2^-53, whose product rounds to 1; the shift kernel caps each axis at 1 and
+        # gives the row a (zero) sink entry, the affine kernel used to multiply uncapped
+        (
+            ctabs.Grid([0.0, 0.0], [1.1629423559672432, 0.7873837941898374], counts=[23, 11]),
+            [[-0.061595030448033605, -0.38920915390282557]],
+            [0.01962688529314514, 0.03178848151310725],
+            1e-12,
+        ),
+    ],
+)
+def test_identity_dynamics_equal_the_shift_kernel(grid, nu, sigma, cutoff):
+    nu = np.asarray(nu)
+    a = ctabs.build_affine_mdp(grid, np.eye(2), np.eye(2), nu, noise_std=sigma, cutoff=cutoff)
+    b = ctabs.build_mdp(grid, nu, noise_std=sigma, cutoff=cutoff)
+    # the same kernel entry for entry, stored zeros included
+    for name in ("row_groups", "indptr", "indices", "data"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert a.dropped_mass == b.dropped_mass
 
 
 def test_decoupled_rooms_factorize():

@@ -150,7 +150,9 @@ impl Ctx<'_> {
             }
             let ax = &self.axes[j];
             axis_row_at(ax, mean, self.spec.cutoff, buf);
-            let kept: f64 = buf.iter().map(|e| e.1).sum();
+            // capped as the shift kernel does (a sum of kept entries may exceed 1 by an
+            // ulp): a row has a sink entry iff some axis keeps less than 1, in both kernels
+            let kept: f64 = buf.iter().map(|e| e.1).sum::<f64>().min(1.0);
             let inside = if ax.sigma == 0.0 {
                 kept
             } else {
