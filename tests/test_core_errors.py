@@ -236,3 +236,28 @@ def test_the_compiled_grid_and_plan_refuse_inconsistent_arrays():
     with pytest.raises(ctabs.MemoryLimitError) as e:
         _core.check_structured_outputs(g, 3, 10**6, True, 10**6)
     assert e.value.estimate_bytes > 10**6
+
+
+@pytest.mark.parametrize("engine", ["finite", "unbounded"])
+@pytest.mark.parametrize("which", ["safe", "target"])
+def test_both_recursions_name_a_mask_of_the_wrong_length(engine, which):
+    # two states, one self-loop each: every engine checks its masks the same way
+    args = (
+        2,
+        np.array([0, 1, 2], np.int64),
+        np.array([0, 1, 2], np.int64),
+        np.array([0, 1], np.uint32),
+        np.ones(2),
+        1,
+    )
+    safe, target = np.ones(2, bool), np.zeros(2, bool)
+    if which == "safe":
+        safe = np.ones(3, bool)
+    else:
+        target = np.zeros(1, bool)
+    with raises_named(which) as ei:
+        if engine == "finite":
+            _core.value_iteration(*args, safe, target, 2)
+        else:
+            _core.interval_iteration(*args, safe, target, 1e-9, 100)
+    assert "expected 2 (one per state)" in str(ei.value)

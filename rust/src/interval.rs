@@ -452,31 +452,24 @@ pub fn solve<P: PolicyInt>(
             format!("need a finite number > 0, got {}", pb.precision),
         ));
     }
-    if pb.safe.len() != n {
-        return Err(CoreError::invalid(
-            "safe",
-            format!("mask has {} entries, the MDP has {n} states", pb.safe.len()),
-        ));
-    }
-    if let Some(t) = pb.target {
-        if t.len() != n {
+    crate::recursion::check_problem::<P>(
+        pb.safe,
+        pb.target,
+        n,
+        "one per state",
+        crate::vi::max_inputs(m),
+    )?;
+    for (name, len) in [
+        ("values", lower.len()),
+        ("values", upper.len()),
+        ("policy", policy.len()),
+    ] {
+        if len != n {
             return Err(CoreError::invalid(
-                "target",
-                format!("mask has {} entries, the MDP has {n} states", t.len()),
+                name,
+                format!("output buffer has {len} entries, expected {n}"),
             ));
         }
-    }
-    if lower.len() != n || upper.len() != n || policy.len() != n {
-        return Err(CoreError::invalid(
-            "values",
-            "output buffers have the wrong size",
-        ));
-    }
-    if (crate::vi::max_inputs(m) as u64) > P::MAX + 1 {
-        return Err(CoreError::invalid(
-            "policy",
-            "policy integer type too small for the inputs",
-        ));
     }
     let g = Graph::new(m)?;
     // fixed[s]: Some(value) where the graph analysis decides it; choice[s]: its row.

@@ -88,6 +88,32 @@ pub trait BlockStep<P: PolicyInt>: Sync {
     );
 }
 
+/// The masks' lengths (`n` entries, `per_state` says which) and the policy type's range
+/// (`n_inputs` indices), as every engine checks them.
+pub fn check_problem<P: PolicyInt>(
+    safe: &[bool],
+    target: Option<&[bool]>,
+    n: usize,
+    per_state: &str,
+    n_inputs: usize,
+) -> CoreResult<()> {
+    for (name, mask) in [("safe", Some(safe)), ("target", target)] {
+        if let Some(m) = mask.filter(|m| m.len() != n) {
+            return Err(CoreError::invalid(
+                name,
+                format!("mask has {} entries, expected {n} ({per_state})", m.len()),
+            ));
+        }
+    }
+    if n_inputs as u64 > P::MAX.saturating_add(1) {
+        return Err(CoreError::invalid(
+            "policy",
+            format!("policy integer type too small for {n_inputs} inputs"),
+        ));
+    }
+    Ok(())
+}
+
 /// A finite-horizon recursion: the problem, the engine's size, the keep mode.
 #[derive(Debug, Clone, Copy)]
 pub struct Recursion<'a> {
@@ -116,24 +142,13 @@ impl Recursion<'_> {
         } else {
             "one per state"
         };
-        let masks = [
-            ("safe", Some(self.problem.safe)),
-            ("target", self.problem.target),
-        ];
-        for (name, mask) in masks {
-            if let Some(m) = mask.filter(|m| m.len() != n) {
-                return Err(CoreError::invalid(
-                    name,
-                    format!("mask has {} entries, expected {n} ({per_state})", m.len()),
-                ));
-            }
-        }
-        if n_inputs as u64 > P::MAX.saturating_add(1) {
-            return Err(CoreError::invalid(
-                "policy",
-                format!("policy integer type too small for {n_inputs} inputs"),
-            ));
-        }
+        check_problem::<P>(
+            self.problem.safe,
+            self.problem.target,
+            n,
+            per_state,
+            n_inputs,
+        )?;
         let h = self.problem.horizon;
         let rows = if self.keep_all { h + 1 } else { 1 };
         for (name, len, want) in [
