@@ -249,6 +249,14 @@ def test_structured_engine_matches_the_stored_kernel(case):
     assert lazy.nnz == mdp.nnz and lazy.dropped_mass == mdp.dropped_mass
     c = ctabs.reach_avoid(lazy, target, safe, h)
     assert np.array_equal(c.values, b.values)
+    # the engine ran on the stencils that the build computed (handed over, not rebuilt),
+    # and they are those a fresh plan computes
+    from ctabs.abstraction import _structured
+
+    held = _structured._PLANS.get(lazy.structure)
+    assert held is not None and _structured._plan(lazy.structure) is held
+    fresh = _structured._build(lazy.structure, 2**64 - 1)
+    assert fresh is not held and fresh.info() == held.info()
 
 
 def test_values_equal_storm():

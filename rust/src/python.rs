@@ -1026,13 +1026,19 @@ fn build_correlated_kernel<'py>(
         n_internal,
         memory_limit,
     )?;
-    let m = if materialize {
-        Some(
-            py.detach(|| plan.materialize(memory_limit))
-                .map_err(|e| to_pyerr(py, e))?,
-        )
-    } else {
-        None
+    if materialize {
+        let m = py
+            .detach(|| plan.materialize(memory_limit))
+            .map_err(|e| to_pyerr(py, e))?;
+        return kernel_dict(py, &plan.stats, Some(m));
+    }
+    // the engine's plan is what was just built: handed over so that it is not built again
+    let d = kernel_dict(py, &plan.stats, None)?;
+    let n_inputs = plan.n_choices / plan.n_internal;
+    let held = PyStructuredPlan {
+        plan: PlanKind::Correlated(plan),
+        n_inputs,
     };
-    kernel_dict(py, &plan.stats, m)
+    d.set_item("plan", Py::new(py, held)?)?;
+    Ok(d)
 }

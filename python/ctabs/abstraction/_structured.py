@@ -115,6 +115,12 @@ def _plan(structure: Any, memory_limit: int = 2**64 - 1) -> _core.StructuredPlan
     return plan
 
 
+def adopt(structure: Any, plan: _core.StructuredPlan) -> None:
+    """Keep ``plan``, built for ``structure`` by the kernel builder, as its plan."""
+    with _PLANS_LOCK:
+        _PLANS.setdefault(structure, plan)
+
+
 def plan_info(structure: Any) -> dict[str, int]:
     """The engine's plan: ``n_classes`` (distinct stencils: separable ones after
     whole-cell sharing, or the correlated ones), ``working_bytes`` (memory besides the

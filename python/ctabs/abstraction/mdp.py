@@ -870,6 +870,11 @@ def build_mdp(
         cutoff=cut,
         noise_cov=None if noise_cov is None else _readonly(noise_cov.copy()),
     )
+    if "plan" in out:
+        # the correlated stencils the unmaterialized build just computed
+        from ctabs.abstraction._structured import adopt
+
+        adopt(structure, out["plan"])
     return FiniteMDP(
         n_states=out["n_states"],
         n_choices=out["n_choices"],
