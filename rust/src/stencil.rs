@@ -59,6 +59,9 @@ pub struct CorrSpec<'a> {
     pub n_internal: usize,
 }
 
+/// A kept stencil entry in [`CorrPlan::run`]: its box-relative cell per axis and value.
+type Entry = ([isize; 16], f64);
+
 /// One stencil: a dense box of cells relative to `i + q`, row-major (last axis fastest).
 #[derive(Debug, Clone)]
 pub struct Stencil {
@@ -667,18 +670,22 @@ impl CorrPlan {
             .collect()
     }
 
-    /// Bytes the structured engine needs besides its outputs: one array per stencil over
-    /// its choices' reach, plus the stencils and one value buffer per step.
+    /// Bytes [`CorrPlan::run`] allocates besides its outputs (and the driver's value rows,
+    /// which the output check counts): one array per stencil over its choices' reach and
+    /// the stencils' kept entries with their box-relative cells.
     pub fn working_bytes(&self) -> u64 {
         let arrays: u64 = self
             .class_ranges()
             .iter()
             .map(|r| r.iter().fold(8u64, |a, &(_, n)| a.saturating_mul(n as u64)))
             .fold(0, u64::saturating_add);
-        let st: u64 = self.stencils.iter().map(|s| 24 * s.len() as u64).sum();
-        arrays
-            .saturating_add(st)
-            .saturating_add(16 * (self.n_cells as u64 + 1))
+        let entry = std::mem::size_of::<Entry>() as u64;
+        let entries: u64 = self
+            .stencils
+            .iter()
+            .map(|s| s.vals.iter().filter(|&&v| v > 0.0).count() as u64 * entry)
+            .sum();
+        arrays.saturating_add(entries)
     }
 
     /// Structured value iteration with the dense non-separable stencils: per step and
@@ -719,7 +726,7 @@ impl CorrPlan {
             .map(|r| try_filled(r.iter().map(|x| x.1).product(), 0.0, what))
             .collect::<CoreResult<_>>()?;
         // kept entries per stencil: (box-relative cell per axis, value)
-        let entries: Vec<Vec<([isize; 16], f64)>> = self
+        let entries: Vec<Vec<Entry>> = self
             .stencils
             .iter()
             .map(|st| {
