@@ -19,7 +19,7 @@ use crate::kernel::{
 use crate::mdp::SparseMdp;
 use crate::normal::interval_prob;
 use crate::rows::{row_len, write_row, Run};
-use crate::structured::{axis_row_at, Axis1d};
+use crate::truncation::{axis_row_at, Axis1d};
 use rayon::prelude::*;
 
 /// The affine map, validated by [`AffineSpec::validate`].

@@ -1,7 +1,7 @@
 //! Transition kernels of the finite abstraction `x̂' = Π(x̂ + ν̂ + D̃ŵ + R̃ς)` (eq.
 //! `Eq:1`) with a diagonal covariance: the cell probability factors over the axes.
 //!
-//! Truncation rule (one function for every engine, `structured::axis_row_at`): on each
+//! Truncation rule (one function for every engine, `truncation::axis_row_at`): on each
 //! axis the 1-D cell probabilities `p_j(i)` below `cutoff` (or exactly 0) are dropped; the
 //! row's entries are the products of the kept per-axis values; `1 − Σ kept` goes to the
 //! sink, never renormalized, so every safety probability computed on the kernel stays a
@@ -12,7 +12,7 @@ use crate::grid::Grid;
 use crate::mdp::SparseMdp;
 use crate::normal::interval_prob;
 use crate::rows::{write_row, Run};
-use crate::structured::{axis_row_at, Axis1d};
+use crate::truncation::{axis_row_at, Axis1d};
 use rayon::prelude::*;
 use std::sync::atomic::{AtomicU64, Ordering};
 

@@ -17,6 +17,7 @@ pub mod rows;
 pub mod sparse;
 pub mod stencil;
 pub mod structured;
+pub mod truncation;
 pub mod vi;
 
 #[cfg(feature = "python")]

@@ -683,7 +683,7 @@ impl PyStructuredPlan {
                     ));
                 }
                 let sh = slice(&shifts, "shifts")?;
-                let axes = crate::structured::Axis1d::from_grid(grid, sigma);
+                let axes = crate::truncation::Axis1d::from_grid(grid, sigma);
                 PlanKind::Separable(
                     py.detach(|| {
                         crate::structured::Plan::new(
