@@ -186,6 +186,9 @@ def test_heterogeneous_network_identical_on_two_workers(client, hetero, monkeypa
     _same_simulation(res.simulation, ref.simulation)
     for a, b in zip(res.controllers, ref.controllers, strict=True):
         np.testing.assert_array_equal(a.abstract.policy, b.abstract.policy)
+    # 600 paths are 3 blocks: one chunk in this process, one per worker thread on the
+    # cluster (512 + 88 paths), and the same numbers
+    assert ref.simulation.chunks == 1 and res.simulation.chunks == 2
 
 
 @pytest.mark.parametrize("name", ["coupled_ring4", "oscillators3", "rooms100"])
@@ -273,6 +276,12 @@ def test_many_chunks_give_the_numbers_of_one_chunk(hetero):
             lo = mid + 1
     got, _ = chunk_sizes(lo, 10_000, **sizes)
     assert got == [PATH_BLOCK, PATH_BLOCK, so.paths - 2 * PATH_BLOCK]
+    # a chunk per worker thread: at most ⌈blocks / min_chunks⌉ blocks each, whatever fits
+    assert chunk_sizes(None, 10_000, 2, **sizes)[0] == [2 * PATH_BLOCK, so.paths - 2 * PATH_BLOCK]
+    assert chunk_sizes(None, 10_000, 3, **sizes)[0] == got
+    assert chunk_sizes(None, 10_000, 99, **sizes)[0] == got
+    big = {**sizes, "paths": 40 * PATH_BLOCK}
+    assert chunk_sizes(None, 10_000, 3, **big)[0] == [14 * PATH_BLOCK] * 2 + [12 * PATH_BLOCK]
     kw = dict(
         tau=model.tau,
         horizon=model.spec.horizon,

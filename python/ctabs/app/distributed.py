@@ -97,6 +97,11 @@ def _workers(client: Any) -> dict[str, Any]:
     return workers
 
 
+def worker_threads(client: Any) -> int:
+    """Threads of all the cluster's workers (tasks that can run side by side)."""
+    return max(1, sum(max(1, int(w.get("nthreads") or 1)) for w in _workers(client).values()))
+
+
 def worker_budget(client: Any, memory_limit: int | None = None) -> int:
     """Bytes one task may use: the smallest worker memory limit divided by its threads
     (tasks on one worker run side by side), at most ``memory_limit``. A worker without

@@ -1435,13 +1435,22 @@ def _check_by_simulation(
     so = model.simulation
     n_paths = paths if paths is not None else so.paths
     mc_limit = memory_limit
+    min_chunks = 1
     if client is not None:
-        from ctabs.app.distributed import automaton_states, policy_row_bytes, worker_budget
+        from ctabs.app.distributed import (
+            automaton_states,
+            policy_row_bytes,
+            worker_budget,
+            worker_threads,
+        )
 
         # the policies are in the store: a chunk maps one class's row of one step at a
         # time (as check_plan counts)
         held = policy_row_bytes(classes, automaton_states(model))
         mc_limit = worker_budget(client, memory_limit) - held
+        # a chunk for every worker thread (blocks of paths carry the seeds, so the
+        # chunking changes no number)
+        min_chunks = worker_threads(client)
     plan = plan_monte_carlo(
         groups,
         model.M,
@@ -1457,6 +1466,7 @@ def _check_by_simulation(
         representative=so.representative,
         trace_paths=max(so.plot_paths, TRACE_PATHS),
         memory_limit=mc_limit,
+        min_chunks=min_chunks,
     )
     if client is None:
         with progress.bar("closed-loop Monte Carlo", total=T * plan.n_chunks, unit="step") as bar:

@@ -227,13 +227,18 @@ def _kept_bytes(paths: int, horizon: int, trace_paths: int) -> int:
 
 
 def chunk_sizes(
-    limit: int | None = None, trace_paths: int | None = None, **sizes: int
+    limit: int | None = None,
+    trace_paths: int | None = None,
+    min_chunks: int = 1,
+    **sizes: int,
 ) -> tuple[list[int], int]:
     """Split ``sizes["paths"]`` into chunks of whole :data:`PATH_BLOCK` blocks that fit.
 
     The chunk is the largest run of blocks whose :func:`monte_carlo_bytes`, plus what the
     run keeps for every path, stays within ``limit`` (default
-    ``ctabs.abstraction.mdp.default_memory_limit()``). It depends on the sizes and the limit only.
+    ``ctabs.abstraction.mdp.default_memory_limit()``), and at most a ``min_chunks``-th of
+    the blocks (so that many workers get one each). It depends on the sizes, the limit
+    and ``min_chunks`` only; the chunking changes no number of the run.
 
     Returns
     -------
@@ -272,7 +277,8 @@ def chunk_sizes(
             need(first),
             limit,
         )
-    lo, hi = 1, min(n_blocks, MAX_CHUNK_BLOCKS)  # lo blocks fit; find the most that do
+    # lo blocks fit; find the most that do
+    lo, hi = 1, max(1, min(n_blocks, MAX_CHUNK_BLOCKS, -(-n_blocks // max(1, min_chunks))))
     while lo < hi:
         mid = (lo + hi + 1) // 2
         if need(min(paths, mid * PATH_BLOCK)) <= limit:
@@ -371,9 +377,12 @@ def plan_monte_carlo(
     nu_sample_paths: int = 200,
     trace_paths: int | None = None,
     memory_limit: int | None = None,
+    min_chunks: int = 1,
 ) -> MonteCarloPlan:
     """Validate the arguments of :func:`simulate_closed_loop`, discretize the closed
-    loop and split the paths into chunks that fit ``memory_limit``."""
+    loop and split the paths into chunks that fit ``memory_limit``, at least
+    ``min_chunks`` of them where there are that many blocks of paths (one per worker
+    thread of a cluster; the chunking changes no number)."""
     method = _v.choice(method, "method", ("exact", "euler"))
     kind = _v.choice(kind, "kind", ("safety", "reach_avoid", "automaton"))
     if kind == "automaton" and any(g.monitor is None for g in groups):
@@ -387,6 +396,7 @@ def plan_monte_carlo(
     seed = _v.seed(seed)
     n_record = _v.integer(n_record, "n_record", minimum=0)
     nu_sample_paths = _v.integer(nu_sample_paths, "nu_sample_paths", minimum=0)
+    min_chunks = _v.integer(min_chunks, "min_chunks", minimum=1)
     representative = _v.integer(representative, "representative", minimum=0)
     trace_paths = (
         paths if trace_paths is None else _v.integer(trace_paths, "trace_paths", minimum=0)
@@ -408,6 +418,7 @@ def plan_monte_carlo(
     sizes, estimate = chunk_sizes(
         memory_limit,
         trace_paths,
+        min_chunks,
         paths=paths,
         horizon=horizon,
         substeps=substeps,
