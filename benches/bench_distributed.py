@@ -277,8 +277,9 @@ def on_paper(
         n_record=5,
         record_dim=2,
     )
-    # the chunk in what one mapped policy row leaves of the worker
-    chunk_paths, chunk_bytes = chunk_sizes(worker_memory - row, 10_000, **sizes)
+    # the chunk in what one mapped policy row leaves of the worker, at most a
+    # workers-th of the blocks (as run_model chunks on a cluster of single-threaded workers)
+    chunk_paths, chunk_bytes = chunk_sizes(worker_memory - row, 10_000, workers, **sizes)
     mc = table["monte carlo chunk"]
     mc_per_path_sub = mc["seconds_total"] / (mc["paths"] * mc["subsystems"])
     cert_s = (
@@ -428,7 +429,7 @@ def markdown(out: dict[str, Any]) -> str:
         f"| seconds: certificate pair / MDP task / Monte Carlo chunk | "
         f"{p['seconds_certificate_pair']:.3g} / {p['seconds_mdp']:.3g} / "
         f"{p['seconds_mc_chunk']:.3g} |",
-        f"| expected wall time (chunks as sized by memory) | {p['wall_seconds']:.0f} s |",
+        f"| expected wall time (chunks as run_model sizes them) | {p['wall_seconds']:.0f} s |",
         f"| expected wall time (chunks of one block of 256 paths) | "
         f"{p['wall_seconds_block_chunks']:.0f} s |",
     ]

@@ -57,6 +57,7 @@ def test_the_on_paper_estimate_is_the_arithmetic_of_its_functions():
     sizes, chunk = chunk_sizes(
         16 * 2**30 - row,
         10_000,
+        100,  # a chunk for each of the 100 workers
         paths=100_000,
         horizon=10,
         substeps=1,
@@ -69,6 +70,7 @@ def test_the_on_paper_estimate_is_the_arithmetic_of_its_functions():
         record_dim=2,
     )
     assert sum(sizes) == 100_000
+    assert len(sizes) == 98 and sizes[0] == 4 * 256  # 391 blocks: ⌈391 / 100⌉ per chunk
     # the policies stay in the store: a chunk maps one row of one class at a time
     assert got["memory_mc_chunk"] == chunk and got["memory_mc_worker"] == chunk + row
     assert got["memory_policy_mapped"] == row
