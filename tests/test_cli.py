@@ -176,3 +176,75 @@ def test_internal_inputs_through_the_command(tmp_path: Path) -> None:
     assert r.returncode == 2
     assert "abstraction.w_points" in r.stderr and "misses 40 of the 41" in r.stderr
     assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    ("text", "size"),
+    [
+        ("4GiB", 4 * 2**30),
+        ("4G", 4 * 2**30),
+        ("4 gib", 4 * 2**30),
+        ("1.1GB", 1_100_000_000),
+        ("500MB", 500_000_000),
+        ("1.5k", 1536),
+        ("1e9", 10**9),
+        ("12", 12),
+        ("0", None),
+        ("0.5", None),
+        ("-3", None),
+        ("4GiBs", None),
+        ("1e30", None),
+        ("", None),
+    ],
+)
+def test_memory_limit_sizes(text, size):
+    from ctabs.app.cli import parse_size
+
+    assert parse_size(text) == size
+
+
+def test_memory_limit_sets_the_chunks_and_changes_no_number(tmp_path: Path) -> None:
+    from ctabs.app.pipeline import _monte_carlo_sizes
+    from ctabs.simulation.simulate import PATH_BLOCK, chunk_sizes
+
+    f = tmp_path / "small.toml"
+    f.write_text(SMALL)
+    model = parse_model(tomllib.loads(SMALL), str(f))
+    paths = 3 * PATH_BLOCK
+    sizes = _monte_carlo_sizes(model, paths)
+    # the smallest limit that holds one block of paths: three chunks
+    lo, hi = 1, 1 << 40
+    while lo < hi:
+        mid = (lo + hi) // 2
+        try:
+            chunk_sizes(mid, **sizes)
+            hi = mid
+        except ctabs.MemoryLimitError:
+            lo = mid + 1
+    limit = lo
+    assert chunk_sizes(limit, **sizes)[0] == [PATH_BLOCK] * 3
+    assert chunk_sizes(None, **sizes)[0] == [paths]
+    runs = {}
+    for name, extra in (("one", []), ("three", ["--memory-limit", str(limit)])):
+        out = tmp_path / name
+        r = _ctabs("run", str(f), "--out", str(out), "--quiet", "--paths", str(paths), *extra,
+                   cwd=tmp_path)  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        runs[name] = json.loads((out / "results.json").read_text())
+    skip = ("timings", "seconds")
+    a, b = _numbers(runs["one"]), _numbers(runs["three"])
+    assert [k for k in a if not any(s in k for s in skip)] == [
+        k for k in b if not any(s in k for s in skip)
+    ]
+    for k in a:
+        if not any(s in k for s in skip):
+            assert a[k] == b[k], k
+    # a size that is not one is refused naming the flag, and nothing is written
+    out = tmp_path / "bad"
+    r = _ctabs("run", str(f), "--out", str(out), "--memory-limit", "lots", cwd=tmp_path)
+    assert r.returncode == 2 and "--memory-limit" in r.stderr and "'lots'" in r.stderr
+    assert not out.exists()
+    # one byte holds no block of paths: refused before the run, naming paths and the estimate
+    r = _ctabs("run", str(f), "--out", str(out), "--memory-limit", "1", cwd=tmp_path)
+    assert r.returncode == 1 and "paths" in r.stderr and "GiB" in r.stderr, r.stderr
+    assert not out.exists()

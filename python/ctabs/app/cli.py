@@ -171,6 +171,14 @@ def _parser() -> argparse.ArgumentParser:
         "(e.g. tcp://scheduler-host:8786)",
     )
     r.add_argument(
+        "--memory-limit",
+        default=None,
+        metavar="SIZE",
+        help="memory the Monte Carlo may hold at once, e.g. 4GiB, 500MB or bytes (default "
+        "80%% of this machine's; with a cluster also at most a worker's per thread): sets "
+        "its chunk size, which changes no number",
+    )
+    r.add_argument(
         "--store",
         default=None,
         metavar="DIR",
@@ -263,6 +271,44 @@ def _setup_logging(verbose: int, quietness: int) -> None:
         log.addHandler(h)
 
 
+_UNITS = {
+    "": 1,
+    "b": 1,
+    "k": 2**10,
+    "kib": 2**10,
+    "kb": 10**3,
+    "m": 2**20,
+    "mib": 2**20,
+    "mb": 10**6,
+    "g": 2**30,
+    "gib": 2**30,
+    "gb": 10**9,
+    "t": 2**40,
+    "tib": 2**40,
+    "tb": 10**12,
+}
+
+
+def parse_size(text: str) -> int | None:
+    """Bytes of a size such as ``4GiB``, ``4G`` (binary), ``500MB`` (decimal) or ``1e9``;
+    None unless it is a whole number of bytes >= 1."""
+    import re
+
+    m = re.fullmatch(r"\s*([0-9]*\.?[0-9]+(?:[eE][+-]?[0-9]+)?)\s*([A-Za-z]*)\s*", text)
+    if m is None or m.group(2).lower() not in _UNITS:
+        return None
+    from decimal import Decimal, InvalidOperation
+
+    try:
+        value = Decimal(m.group(1)) * _UNITS[m.group(2).lower()]
+    except InvalidOperation:
+        return None
+    # exact decimal arithmetic: 1.1GB is 1 100 000 000 bytes, not a rounding of it
+    if not (1 <= value < 2**64 and value == value.to_integral_value()):
+        return None
+    return int(value)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``ctabs`` command; returns the exit status.
 
@@ -334,6 +380,16 @@ def _main(args: argparse.Namespace) -> int:
             if args.workers is not None and args.workers < 1:
                 print("ctabs: error: --workers must be >= 1", file=sys.stderr)
                 return 2
+            memory_limit = None
+            if args.memory_limit is not None:
+                memory_limit = parse_size(args.memory_limit)
+                if memory_limit is None:
+                    print(
+                        "ctabs: error: --memory-limit: need a size such as 4GiB, 500MB or a "
+                        f"number of bytes >= 1, got {args.memory_limit!r}",
+                        file=sys.stderr,
+                    )
+                    return 2
             out = args.out if args.out is not None else f"out/{output_name(model.name)}"
             cluster = client = None
             try:
@@ -358,6 +414,7 @@ def _main(args: argparse.Namespace) -> int:
                         seed=args.seed,
                         client=client,
                         store=args.store,
+                        memory_limit=memory_limit,
                     )
             finally:
                 if client is not None:
