@@ -277,8 +277,9 @@ def on_paper(
         n_record=5,
         record_dim=2,
     )
-    # the chunk in what one mapped policy row leaves of the worker
-    chunk_paths, chunk_bytes = chunk_sizes(worker_memory - row, 10_000, **sizes)
+    # the chunk in what one mapped policy row leaves of the worker, at most a
+    # workers-th of the blocks (as run_model chunks on a cluster of single-threaded workers)
+    chunk_paths, chunk_bytes = chunk_sizes(worker_memory - row, 10_000, workers, **sizes)
     mc = table["monte carlo chunk"]
     mc_per_path_sub = mc["seconds_total"] / (mc["paths"] * mc["subsystems"])
     cert_s = (
@@ -351,6 +352,25 @@ def _b(x: float) -> str:
     return f"{x:.0f} B"
 
 
+def _stage_table(out: dict[str, Any]) -> list[str]:
+    """Per-stage seconds (results.json ``timings``), medians over the timed runs."""
+    runs_in, runs_d = out.get("in_process_stages") or [], out.get("distributed_stages") or []
+    if not runs_in or not runs_d:
+        return []
+    names = [k for k in runs_in[0] if all(k in r for r in runs_in + runs_d)]
+    L = [
+        "",
+        f"| stage (results.json `timings`) | in-process median s | `--workers {out['workers']}` "
+        "median s | ratio |",
+        "|---|---|---|---|",
+    ]
+    for k in names:
+        a = statistics.median(r[k] for r in runs_in)
+        b = statistics.median(r[k] for r in runs_d)
+        L.append(f"| {k} | {a:.3g} | {b:.3g} | {a / b if b > 0 else math.inf:.2f}× |")
+    return L
+
+
 def markdown(out: dict[str, Any]) -> str:
     """The tables of benches/README.md ("Distributed") from a result of this script."""
     L = [
@@ -367,6 +387,9 @@ def markdown(out: dict[str, Any]) -> str:
         f"numbers: {out['identical_numbers']}. Load average before / after: "
         + " / ".join(f"{v[0]:.1f}" for v in (out["load_average_before"], out["load_average_after"]))
         + ".",
+    ]
+    L += _stage_table(out)
+    L += [
         "",
         "| task | tasks | median s | total s | to worker (median) | to client (median) "
         "| shared, once per worker |",
@@ -406,7 +429,7 @@ def markdown(out: dict[str, Any]) -> str:
         f"| seconds: certificate pair / MDP task / Monte Carlo chunk | "
         f"{p['seconds_certificate_pair']:.3g} / {p['seconds_mdp']:.3g} / "
         f"{p['seconds_mc_chunk']:.3g} |",
-        f"| expected wall time (chunks as sized by memory) | {p['wall_seconds']:.0f} s |",
+        f"| expected wall time (chunks as run_model sizes them) | {p['wall_seconds']:.0f} s |",
         f"| expected wall time (chunks of one block of 256 paths) | "
         f"{p['wall_seconds_block_chunks']:.0f} s |",
     ]
@@ -444,6 +467,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{a.classes} classes, {a.cells:g} cells, H = {a.horizon}, {a.paths} paths", flush=True)
 
     t_in, t_dist, ref, same = [], [], None, True
+    stages_in: list[dict[str, float]] = []
+    stages_dist: list[dict[str, float]] = []
     if a.timed_from is not None:
         # the timed runs of an earlier, interrupted run of this script (its printed log)
         text = a.timed_from.read_text()
@@ -454,6 +479,7 @@ def main(argv: list[str] | None = None) -> int:
     for _ in range(a.repeat if a.timed_from is None else 0):
         t, ref = timed(model)
         t_in.append(t)
+        stages_in.append(ref["timings"])
         print(f"in-process: {t:.2f} s", flush=True)
     cluster, client = local_cluster(a.workers)
     try:
@@ -462,6 +488,7 @@ def main(argv: list[str] | None = None) -> int:
         for _ in range(a.repeat if a.timed_from is None else 0):
             t, got = timed(model, client)
             t_dist.append(t)
+            stages_dist.append(got["timings"])
             same = same and numbers(got) == numbers(ref)
             print(f"{a.workers} workers: {t:.2f} s (identical numbers: {same})", flush=True)
         from ctabs.app.distributed import check_plan
@@ -508,6 +535,9 @@ def main(argv: list[str] | None = None) -> int:
         "ratio": statistics.median(t_in) / statistics.median(t_dist),
         "identical_numbers": same,
         "in_process_timings": None if ref is None else ref["timings"],
+        # results.json's per-stage seconds of every timed run (the stages of run_model)
+        "in_process_stages": stages_in,
+        "distributed_stages": stages_dist,
         "plan": plan,
         "facts": facts,
         "per_task": table,
