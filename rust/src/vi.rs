@@ -588,6 +588,12 @@ unsafe fn row_dot_stencil(
         let (mut s0, mut s1, mut s2, mut s3) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
         let mut k = 0;
         while k + 4 <= n {
+            // As in the AVX2 offsets kernel: one prefetch per cache line, 4 KiB ahead.
+            #[cfg(target_arch = "x86_64")]
+            if k % 8 == 0 {
+                use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+                _mm_prefetch::<_MM_HINT_T0>(dat.wrapping_add(k + PREFETCH_DATA) as *const i8);
+            }
             s0 += *dat.add(k) * *tmp.add(k);
             s1 += *dat.add(k + 1) * *tmp.add(k + 1);
             s2 += *dat.add(k + 2) * *tmp.add(k + 2);
