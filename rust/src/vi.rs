@@ -793,10 +793,10 @@ pub enum Layout {
 
 /// The layout of [`Layout::Auto`]: the one measured fastest in benches/README.md
 /// ("Roofline"). With the AVX2 row kernel and its prefetch, the pipelined offsets beat the
-/// per-step offsets sweep in every run of the fifth session (1.08–1.17×, machine shared,
-/// load 4–5) as they had in both near-idle runs before (1.09× and 1.15×); the stencil
-/// layouts have neither the SIMD kernel nor the prefetch and fell behind. Every layout
-/// gives the same bits, so the choice changes no result.
+/// per-step offsets sweep in every run of the fifth session (1.07–1.17×, machine shared,
+/// load 3–5) as they had in both near-idle runs before (1.09× and 1.15×); the stencil
+/// layouts (no SIMD kernel) used more CPU time for the same steps. Every layout gives the
+/// same bits, so the choice changes no result.
 /// Measured on grid kernels (runs of ~7 columns), the runs layout saves bandwidth too,
 /// but its per-run overhead and its encoding (~4 steps' time per call) ate the gain.
 pub const AUTO: Layout = Layout::Pipelined;
