@@ -257,9 +257,16 @@ pub fn encode_offsets(m: &MdpRef<'_>, dead: &[bool]) -> Option<Offsets> {
     })
 }
 
+/// One row's dot product with `v`, with the [`row_kernel`] of this CPU (the same bits
+/// either way): the interval iteration's entry, which has no chunk loop to dispatch once.
 #[inline]
 pub(crate) fn row_dot_offsets(m: &MdpRef<'_>, q: &Offsets, r: usize, v: &[f64]) -> f64 {
     debug_assert_eq!(v.len(), m.n_states);
+    #[cfg(target_arch = "x86_64")]
+    if row_kernel() == RowKernel::Avx2 {
+        // SAFETY: v has n_states entries, all initialized; the CPU has AVX2.
+        return unsafe { row_dot_offsets_avx2(m, q, r, v.as_ptr()) };
+    }
     // SAFETY: v has n_states entries, all initialized.
     unsafe { row_dot_offsets_ptr(m, q, r, v.as_ptr()) }
 }
