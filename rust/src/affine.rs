@@ -19,7 +19,7 @@ use crate::kernel::{
 use crate::mdp::SparseMdp;
 use crate::normal::interval_prob;
 use crate::rows::{row_len, write_row, Run};
-use crate::structured::{axis_row_at, Axis1d};
+use crate::truncation::{axis_row_at, Axis1d};
 use rayon::prelude::*;
 
 /// The affine map, validated by [`AffineSpec::validate`].
@@ -150,7 +150,9 @@ impl Ctx<'_> {
             }
             let ax = &self.axes[j];
             axis_row_at(ax, mean, self.spec.cutoff, buf);
-            let kept: f64 = buf.iter().map(|e| e.1).sum();
+            // capped as the shift kernel does (a sum of kept entries may exceed 1 by an
+            // ulp): a row has a sink entry iff some axis keeps less than 1, in both kernels
+            let kept: f64 = buf.iter().map(|e| e.1).sum::<f64>().min(1.0);
             let inside = if ax.sigma == 0.0 {
                 kept
             } else {

@@ -210,6 +210,18 @@ fn kernel_dict<'py>(
     Ok(d)
 }
 
+/// A Ctrl-C that `ctabs._interrupt`'s handler recorded. The handler may have run inside a
+/// garbage-collector callback, where Python drops its `KeyboardInterrupt`: the kernels'
+/// cancel checks read this flag besides the pending signals, so they stop anyway.
+static INTERRUPTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Sets or clears the recorded Ctrl-C (`ctabs._interrupt`; not part of the API).
+#[doc(hidden)]
+#[pyfunction]
+fn _set_interrupted(flag: bool) {
+    INTERRUPTED.store(flag, std::sync::atomic::Ordering::SeqCst);
+}
+
 /// Runs `f` with the GIL released, handing it a cancel callback that re-attaches to check
 /// for Ctrl-C; a pending Python signal error wins over the core result.
 fn detach_cancellable<F>(py: Python<'_>, f: F) -> PyResult<()>
@@ -219,6 +231,10 @@ where
     let mut pending: Option<PyErr> = None;
     let res = py.detach(|| {
         let mut cancel = || {
+            if INTERRUPTED.load(std::sync::atomic::Ordering::SeqCst) {
+                pending = Some(PyKeyboardInterrupt::new_err(()));
+                return true;
+            }
             Python::attach(|py| match py.check_signals() {
                 Ok(()) => false,
                 Err(e) => {
@@ -564,7 +580,18 @@ fn core_module(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(build_affine_correlated_kernel, m)?)?;
     m.add_function(wrap_pyfunction!(_triad, m)?)?;
     m.add_function(wrap_pyfunction!(_read_stream, m)?)?;
+    m.add_function(wrap_pyfunction!(_sparse_simd, m)?)?;
+    m.add_function(wrap_pyfunction!(_set_interrupted, m)?)?;
     Ok(())
+}
+
+/// Lets the sparse engine use its SIMD row kernel (`True`, the default) or the scalar one;
+/// returns the previous setting. Same bits either way (benches/bench_roofline.py; not part
+/// of the API).
+#[doc(hidden)]
+#[pyfunction]
+fn _sparse_simd(on: bool) -> bool {
+    vi::set_simd(on)
 }
 
 /// Seconds of each repetition of a STREAM triad on three float64 arrays of `n` entries
@@ -666,7 +693,7 @@ impl PyStructuredPlan {
                     ));
                 }
                 let sh = slice(&shifts, "shifts")?;
-                let axes = crate::structured::Axis1d::from_grid(grid, sigma);
+                let axes = crate::truncation::Axis1d::from_grid(grid, sigma);
                 PlanKind::Separable(
                     py.detach(|| {
                         crate::structured::Plan::new(
@@ -1009,13 +1036,19 @@ fn build_correlated_kernel<'py>(
         n_internal,
         memory_limit,
     )?;
-    let m = if materialize {
-        Some(
-            py.detach(|| plan.materialize(memory_limit))
-                .map_err(|e| to_pyerr(py, e))?,
-        )
-    } else {
-        None
+    if materialize {
+        let m = py
+            .detach(|| plan.materialize(memory_limit))
+            .map_err(|e| to_pyerr(py, e))?;
+        return kernel_dict(py, &plan.stats, Some(m));
+    }
+    // the engine's plan is what was just built: handed over so that it is not built again
+    let d = kernel_dict(py, &plan.stats, None)?;
+    let n_inputs = plan.n_choices / plan.n_internal;
+    let held = PyStructuredPlan {
+        plan: PlanKind::Correlated(plan),
+        n_inputs,
     };
-    kernel_dict(py, &plan.stats, m)
+    d.set_item("plan", Py::new(py, held)?)?;
+    Ok(d)
 }

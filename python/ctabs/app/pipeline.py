@@ -1435,13 +1435,22 @@ def _check_by_simulation(
     so = model.simulation
     n_paths = paths if paths is not None else so.paths
     mc_limit = memory_limit
+    min_chunks = 1
     if client is not None:
-        from ctabs.app.distributed import automaton_states, policy_row_bytes, worker_budget
+        from ctabs.app.distributed import (
+            automaton_states,
+            policy_row_bytes,
+            worker_budget,
+            worker_threads,
+        )
 
         # the policies are in the store: a chunk maps one class's row of one step at a
         # time (as check_plan counts)
         held = policy_row_bytes(classes, automaton_states(model))
         mc_limit = worker_budget(client, memory_limit) - held
+        # a chunk for every worker thread (blocks of paths carry the seeds, so the
+        # chunking changes no number)
+        min_chunks = worker_threads(client)
     plan = plan_monte_carlo(
         groups,
         model.M,
@@ -1457,6 +1466,7 @@ def _check_by_simulation(
         representative=so.representative,
         trace_paths=max(so.plot_paths, TRACE_PATHS),
         memory_limit=mc_limit,
+        min_chunks=min_chunks,
     )
     if client is None:
         with progress.bar("closed-loop Monte Carlo", total=T * plan.n_chunks, unit="step") as bar:
@@ -1540,6 +1550,7 @@ def _guarantee(
     )
 
 
+@_interrupt.guarded
 def run_model(
     model: Model,
     *,
@@ -1608,58 +1619,80 @@ def run_model(
 
         check_plan(client, model, paths=paths, simulate=simulate, memory_limit=memory_limit)
     pstore = _policy_store(store, client)
-    progress = Progress(quiet)
-    t_all = time.perf_counter()
-    mode = mode or model.mode
-    other = mode_of(mode).other.name
-    classes = _classes(model)
-    timings: dict[str, float] = {}
+    try:
+        progress = Progress(quiet)
+        t_all = time.perf_counter()
+        mode = mode or model.mode
+        other = mode_of(mode).other.name
+        classes = _classes(model)
+        timings: dict[str, float] = {}
 
-    cd = _certify_stage(model, classes, [mode, other], progress, client)
-    timings.update(cd.seconds)
-    network, nets, net_errors, x_hat0 = cd.network, cd.nets, cd.net_errors, cd.x_hat0
-    V0, err_data = cd.V0, cd.err_data
-    netcert = nets[mode]
-    chosen = _choose_eps(model, mode, classes, netcert, V0[mode], err_data[mode], progress, client)
-    eps = chosen.value
-
-    ctl = _abstract_and_control(
-        model, mode, classes, eps, x_hat0, engine, progress, client, store=pstore
-    )
-    timings.update(ctl.seconds)
-
-    bd = _bound(model, classes, network, nets, V0, err_data, eps, ctl, simulate, progress, client)
-    timings.update(bd.seconds)
-
-    guarantee = _guarantee(model, mode, classes, chosen, ctl, bd)
-
-    sim = None
-    curve = None
-    mc = None
-    if simulate:
-        checked = _check_by_simulation(
-            model, mode, classes, eps, x_hat0, ctl, bd, paths, seed, memory_limit, progress, client
+        cd = _certify_stage(model, classes, [mode, other], progress, client)
+        timings.update(cd.seconds)
+        network, nets, net_errors, x_hat0 = cd.network, cd.nets, cd.net_errors, cd.x_hat0
+        V0, err_data = cd.V0, cd.err_data
+        netcert = nets[mode]
+        chosen = _choose_eps(
+            model, mode, classes, netcert, V0[mode], err_data[mode], progress, client
         )
-        sim, curve, mc = checked.simulation, checked.curve, checked.monte_carlo
-        timings.update(checked.seconds)
-    timings["total"] = time.perf_counter() - t_all
-    return RunResult(
-        model=_model_summary(model, classes),
-        mode=mode,
-        classes=ctl.classes,
-        network_errors=net_errors,
-        bounds=bd.bounds,
-        paper_reference=bd.paper_reference,
-        guarantee=guarantee,
-        monte_carlo=mc,
-        timings=timings,
-        provenance=provenance(
-            model, None if not simulate else (model.simulation.seed if seed is None else seed)
-        ),
-        simulation=sim,
-        bound_curve=curve,
-        controllers=ctl.refined,
-    )
+        eps = chosen.value
+
+        ctl = _abstract_and_control(
+            model, mode, classes, eps, x_hat0, engine, progress, client, store=pstore
+        )
+        timings.update(ctl.seconds)
+
+        bd = _bound(
+            model, classes, network, nets, V0, err_data, eps, ctl, simulate, progress, client
+        )
+        timings.update(bd.seconds)
+
+        guarantee = _guarantee(model, mode, classes, chosen, ctl, bd)
+
+        sim = None
+        curve = None
+        mc = None
+        if simulate:
+            checked = _check_by_simulation(
+                model,
+                mode,
+                classes,
+                eps,
+                x_hat0,
+                ctl,
+                bd,
+                paths,
+                seed,
+                memory_limit,
+                progress,
+                client,
+            )
+            sim, curve, mc = checked.simulation, checked.curve, checked.monte_carlo
+            timings.update(checked.seconds)
+        timings["total"] = time.perf_counter() - t_all
+        return RunResult(
+            model=_model_summary(model, classes),
+            mode=mode,
+            classes=ctl.classes,
+            network_errors=net_errors,
+            bounds=bd.bounds,
+            paper_reference=bd.paper_reference,
+            guarantee=guarantee,
+            monte_carlo=mc,
+            timings=timings,
+            provenance=provenance(
+                model, None if not simulate else (model.simulation.seed if seed is None else seed)
+            ),
+            simulation=sim,
+            bound_curve=curve,
+            controllers=ctl.refined,
+        )
+    except BaseException:
+        # a failed or interrupted run keeps no half-written store (a kept store's
+        # run-<id>/ directory included): its controllers were never returned
+        if pstore is not None:
+            pstore.discard()
+        raise
 
 
 def _model_summary(model: Model, classes: list[_Class]) -> ModelSummary:
@@ -1944,6 +1977,7 @@ def curve_checks(curve: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+@_interrupt.guarded
 def run(
     path_or_model: str | Path | Model,
     *,
@@ -1990,6 +2024,7 @@ def run(
     return result
 
 
+@_interrupt.guarded
 def check_model(model: Model, *, quiet: bool = True) -> dict[str, Any]:
     """Validate a model and compute the certificates and composition (no MDPs)."""
     classes = _classes(model)
