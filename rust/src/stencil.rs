@@ -1129,8 +1129,16 @@ mod tests {
             proptest::prop_assert_eq!(m.nnz(), plan.stats.nnz);
             for r in 0..m.n_choices() {
                 let row = &m.data[m.indptr[r]..m.indptr[r + 1]];
-                let cells: f64 = row[..row.len() - 1].iter().sum();
-                proptest::prop_assert!(cells <= 1.0 && row.iter().all(|&p| p >= 0.0));
+                // Each probability is its exact value rounded (a few ulps), and the exact
+                // cell masses sum to at most 1; so the computed sum may pass 1 by rounding
+                // alone, at most about (entries + 1) ulps (seen: 1 + 2^-52 on a 1-D row
+                // with no cutoff, the case in proptest-regressions). The sink entry is then
+                // max(0, 1 − Σ) = 0 and the engines clamp values to [0, 1], as the shift
+                // kernel does.
+                let cells: f64 = row.iter().take(row.len() - 1).sum();
+                let slack = (row.len() as f64 + 1.0) * 4.0 * f64::EPSILON;
+                proptest::prop_assert!(cells <= 1.0 + slack, "row {r}: {cells}");
+                proptest::prop_assert!(row.iter().all(|&p| p >= 0.0));
             }
             let ns = g.n_cells + 1;
             let safe: Vec<bool> = (0..ns).map(|s| s < g.n_cells && s % 5 != 2).collect();
