@@ -278,7 +278,7 @@ def chunk_sizes(
             limit,
         )
     # lo blocks fit; find the most that do
-    lo, hi = 1, max(1, min(n_blocks, MAX_CHUNK_BLOCKS, -(-n_blocks // max(1, min_chunks))))
+    lo, hi = 1, min(n_blocks, MAX_CHUNK_BLOCKS, -(-n_blocks // max(1, min_chunks)))
     while lo < hi:
         mid = (lo + hi + 1) // 2
         if need(min(paths, mid * PATH_BLOCK)) <= limit:
