@@ -67,6 +67,14 @@ impl SparseMdp {
 /// Checks the structure of the arrays (cheap: O(states + choices) plus a parallel scan of
 /// the column indices), so the value iteration may index without bounds checks.
 pub fn check_structure(m: &MdpRef<'_>) -> CoreResult<()> {
+    check_rows(m)?;
+    check_indices(m)
+}
+
+/// [`check_structure`] without the scan of the column indices ([`check_indices`]): the
+/// value iteration fuses that scan into its encoding of the columns, which reads them
+/// anyway.
+pub(crate) fn check_rows(m: &MdpRef<'_>) -> CoreResult<()> {
     let n_choices = m.indptr.len().checked_sub(1).ok_or_else(|| {
         CoreError::invalid("indptr", "must have at least one entry (n_choices + 1)")
     })?;
@@ -145,6 +153,11 @@ pub fn check_structure(m: &MdpRef<'_>) -> CoreResult<()> {
             format!("decreases at row {r}"),
         ));
     }
+    Ok(())
+}
+
+/// The rest of [`check_structure`] after [`check_rows`]: every column index is a state.
+pub(crate) fn check_indices(m: &MdpRef<'_>) -> CoreResult<()> {
     let n = m.n_states as u32;
     // A vectorized max per chunk, and the position only on failure: the per-element
     // `position_any` ran at a quarter of the memory bandwidth, about one value-iteration

@@ -14,7 +14,7 @@
 //! iteration in `interval.rs`, which reuses this module's row kernels.
 
 use crate::error::CoreResult;
-use crate::mdp::{check_structure, MdpRef};
+use crate::mdp::{check_indices, check_rows, check_structure, MdpRef};
 use crate::recursion::{BlockStep, Pipeline, Recursion, Step};
 use rayon::prelude::*;
 
@@ -199,22 +199,68 @@ pub struct Offsets {
 
 /// Encodes `m` as [`Offsets`], or `None` when some row spans more than 65535 columns
 /// (before its trailing dead entry). `dead[s]`: the value of `s` is 0 at every step.
+/// The column indices must have passed [`check_structure`].
 pub fn encode_offsets(m: &MdpRef<'_>, dead: &[bool]) -> Option<Offsets> {
+    match encode_offsets_impl::<false>(m, dead) {
+        Encoded::Done(q) => Some(q),
+        Encoded::Wide | Encoded::OutOfRange => None,
+    }
+}
+
+/// [`encode_offsets`] of an MDP whose rows passed [`check_rows`] but whose column indices
+/// are unchecked: the range check of [`check_indices`] fused into the encoding's single
+/// read of the indices (they are 210 MB at 5·10^7 nonzeros; reading them twice cost about
+/// two steps' time per call). Errors exactly as [`check_indices`].
+fn encode_offsets_checked(m: &MdpRef<'_>, dead: &[bool]) -> CoreResult<Option<Offsets>> {
+    match encode_offsets_impl::<true>(m, dead) {
+        Encoded::Done(q) => Ok(Some(q)),
+        // The full scan names the first bad entry it finds, as `check_structure` does;
+        // a wide row with every index in range falls back to the plain layout.
+        Encoded::Wide | Encoded::OutOfRange => check_indices(m).map(|()| None),
+    }
+}
+
+/// The outcome of [`encode_offsets_impl`].
+enum Encoded {
+    Done(Offsets),
+    /// A row spans more than 65535 columns.
+    Wide,
+    /// A column index is not a state (only looked for with `CHECK`).
+    OutOfRange,
+}
+
+/// [`encode_offsets`], checking with `CHECK` that every column index is below `n_states`
+/// (else the indices must have been checked before). Parallel over blocks of rows, each
+/// writing its own part of the fresh arrays once (no zero fill before).
+fn encode_offsets_impl<const CHECK: bool>(m: &MdpRef<'_>, dead: &[bool]) -> Encoded {
+    use std::mem::MaybeUninit;
     let n_rows = m.indptr.len() - 1;
-    let mut off = vec![0u16; m.data.len()];
-    let mut base = vec![0u32; n_rows];
-    let mut len = vec![0u32; n_rows];
-    let mut hi_end = vec![0u32; n_rows];
+    let nnz = m.data.len();
+    let n = m.n_states as u32;
+    let mut off: Vec<u16> = Vec::with_capacity(nnz);
+    let mut base: Vec<u32> = Vec::with_capacity(n_rows);
+    let mut len: Vec<u32> = Vec::with_capacity(n_rows);
+    let mut hi_end: Vec<u32> = Vec::with_capacity(n_rows);
+    type Task<'a> = (
+        usize,
+        usize,
+        &'a mut [MaybeUninit<u16>],
+        &'a mut [MaybeUninit<u32>],
+        &'a mut [MaybeUninit<u32>],
+        &'a mut [MaybeUninit<u32>],
+    );
     // Disjoint output slices per block of rows, filled in parallel.
-    let mut tasks = Vec::with_capacity(n_rows / RUN_CHUNK + 1);
+    let mut tasks: Vec<Task<'_>> = Vec::with_capacity(n_rows / RUN_CHUNK + 1);
     {
-        let (mut o, mut b, mut l) = (&mut off[..], &mut base[..], &mut len[..]);
-        let mut e = &mut hi_end[..];
+        let mut o = &mut off.spare_capacity_mut()[..nnz];
+        let mut b = &mut base.spare_capacity_mut()[..n_rows];
+        let mut l = &mut len.spare_capacity_mut()[..n_rows];
+        let mut e = &mut hi_end.spare_capacity_mut()[..n_rows];
         let mut r0 = 0;
         while r0 < n_rows {
             let r1 = (r0 + RUN_CHUNK).min(n_rows);
-            let nnz = (m.indptr[r1] - m.indptr[r0]) as usize;
-            let (oa, ob) = std::mem::take(&mut o).split_at_mut(nnz);
+            let k = (m.indptr[r1] - m.indptr[r0]) as usize;
+            let (oa, ob) = std::mem::take(&mut o).split_at_mut(k);
             let (ba, bb) = std::mem::take(&mut b).split_at_mut(r1 - r0);
             let (la, lb) = std::mem::take(&mut l).split_at_mut(r1 - r0);
             let (ea, eb) = std::mem::take(&mut e).split_at_mut(r1 - r0);
@@ -225,31 +271,69 @@ pub fn encode_offsets(m: &MdpRef<'_>, dead: &[bool]) -> Option<Offsets> {
             e = eb;
             r0 = r1;
         }
+        // The rows cover 0..nnz (`check_rows`), so the blocks fill every entry.
+        debug_assert!(o.is_empty());
     }
+    let wide = std::sync::atomic::AtomicBool::new(false);
     let ok = tasks.into_par_iter().all(|(r0, r1, o, b, l, e)| {
         let first = m.indptr[r0] as usize;
         for r in r0..r1 {
-            let (a, mut z) = (m.indptr[r] as usize, m.indptr[r + 1] as usize);
-            if z > a && dead[m.indices[z - 1] as usize] {
-                z -= 1;
+            let (a, z_all) = (m.indptr[r] as usize, m.indptr[r + 1] as usize);
+            let mut z = z_all;
+            if z > a {
+                let last = m.indices[z - 1];
+                if CHECK && last >= n {
+                    return false;
+                }
+                if dead[last as usize] {
+                    z -= 1;
+                }
             }
             let cols = &m.indices[a..z];
-            let lo = cols.iter().copied().min().unwrap_or(0);
-            let hi = cols.iter().copied().max().unwrap_or(0);
-            if hi - lo > u16::MAX as u32 {
+            // One pass for both (the row is in L1 after it): min and max vectorize.
+            let (lo, hi) = cols
+                .iter()
+                .fold((u32::MAX, 0u32), |(lo, hi), &c| (lo.min(c), hi.max(c)));
+            let lo = if cols.is_empty() { 0 } else { lo };
+            if CHECK && hi >= n {
                 return false;
             }
-            b[r - r0] = lo;
-            l[r - r0] = (z - a) as u32;
-            e[r - r0] = if z > a { hi + 1 } else { 0 };
+            if hi - lo > u16::MAX as u32 {
+                wide.store(true, std::sync::atomic::Ordering::Relaxed);
+                return false;
+            }
+            b[r - r0].write(lo);
+            l[r - r0].write((z - a) as u32);
+            e[r - r0].write(if z > a { hi + 1 } else { 0 });
+            // The dropped trailing entry's slot is never read; it is written too, so
+            // that every entry of `off` is initialized.
+            let dst = &mut o[a - first..z_all - first];
             // Zipped slices, no index arithmetic: the loop vectorizes.
-            for (d, &c) in o[a - first..a - first + cols.len()].iter_mut().zip(cols) {
-                *d = (c - lo) as u16;
+            for (d, &c) in dst.iter_mut().zip(cols) {
+                d.write((c - lo) as u16);
+            }
+            for d in &mut dst[cols.len()..] {
+                d.write(0);
             }
         }
         true
     });
-    ok.then_some(Offsets {
+    if !ok {
+        return if wide.into_inner() {
+            Encoded::Wide
+        } else {
+            Encoded::OutOfRange
+        };
+    }
+    // SAFETY: the blocks cover rows 0..n_rows and entries 0..nnz (indptr runs from 0 to
+    // nnz, non-decreasing: `check_rows`), and every task wrote each entry of its slices.
+    unsafe {
+        off.set_len(nnz);
+        base.set_len(n_rows);
+        len.set_len(n_rows);
+        hi_end.set_len(n_rows);
+    }
+    Encoded::Done(Offsets {
         base,
         len,
         off,
@@ -861,7 +945,16 @@ fn value_iteration_kernel<P: PolicyInt>(
     policy: &mut [P],
     cancel: &mut dyn FnMut() -> bool,
 ) -> CoreResult<()> {
-    check_structure(m)?;
+    let layout = if layout == Layout::Auto { AUTO } else { layout };
+    let h = pb.horizon;
+    // The offsets layouts check the column indices while they encode them (one read of
+    // the indices instead of two); every other path checks them first.
+    let fused = h > 0 && matches!(layout, Layout::Offsets | Layout::Pipelined);
+    if fused {
+        check_rows(m)?;
+    } else {
+        check_structure(m)?;
+    }
     let n = m.n_states;
     let rec = Recursion {
         problem: *pb,
@@ -869,18 +962,22 @@ fn value_iteration_kernel<P: PolicyInt>(
         sink: None,
         keep_all,
     };
-    rec.check(max_inputs(m), values, policy)?;
-    let h = pb.horizon;
+    if let Err(e) = rec.check(max_inputs(m), values, policy) {
+        // The errors in the order of the unfused checks: the indices' first.
+        if fused {
+            check_indices(m)?;
+        }
+        return Err(e);
+    }
     let dead: Vec<bool> = (0..n)
         .map(|s| !pb.safe[s] && !pb.target.is_some_and(|t| t[s]))
         .collect();
-    let layout = if layout == Layout::Auto { AUTO } else { layout };
     let cols = match layout {
         Layout::Plain | Layout::Auto => Cols::Plain,
         _ if h == 0 => Cols::Plain,
         Layout::Runs => Cols::Runs(encode_runs(m)),
         Layout::Offsets | Layout::Pipelined => {
-            encode_offsets(m, &dead).map_or(Cols::Plain, Cols::Offsets)
+            encode_offsets_checked(m, &dead)?.map_or(Cols::Plain, Cols::Offsets)
         }
         Layout::Stencils | Layout::StencilsPipelined => match encode_stencils(m, &dead) {
             Some(q) => Cols::Stencils(q),
@@ -1577,6 +1674,95 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    /// The offsets layouts check the column indices inside their encoding: every layout
+    /// must still reject an out-of-range index with `check_structure`'s error (the same
+    /// entry named), wherever it sits (first, middle or last entry of a row, where the
+    /// encoder looks up whether the state is dead; in a row spanning more than 65535
+    /// columns, which the encoder refuses), also when a mask is wrong too (the index
+    /// error comes first, as before), and accept the same arrays with the index fixed.
+    #[test]
+    fn every_layout_rejects_bad_indices_as_the_structure_check() {
+        let n = 70_000usize;
+        // Row r of state r: 3 entries, b, b + 1 and b + 2 for b = min(r, n - 3).
+        let rg: Vec<i64> = (0..=n as i64).collect();
+        let ip: Vec<i64> = (0..=n as i64).map(|r| 3 * r).collect();
+        let plain: Vec<u32> = (0..n as u32)
+            .map(|r| r.min(n as u32 - 3))
+            .flat_map(|b| [b, b + 1, b + 2])
+            .collect();
+        // The same with the row of state 7 spanning 69 991 columns to a safe state.
+        let mut wide = plain.clone();
+        wide[3 * 7 + 2] = n as u32 - 2;
+        let dat = vec![1.0 / 3.0; 3 * n];
+        let safe: Vec<bool> = (0..n).map(|s| s % 3 != 0).collect();
+        let h = 4;
+        let layouts = [
+            Layout::Plain,
+            Layout::Runs,
+            Layout::Offsets,
+            Layout::Pipelined,
+            Layout::Stencils,
+            Layout::StencilsPipelined,
+            Layout::Auto,
+        ];
+        let solve = |idx: &[u32], lay: Layout, mask: &[bool]| {
+            let m = MdpRef {
+                n_states: n,
+                row_groups: &rg,
+                indptr: &ip,
+                indices: idx,
+                data: &dat,
+                n_internal: 1,
+            };
+            let pb = Problem {
+                safe: mask,
+                target: None,
+                horizon: h,
+            };
+            let mut v = vec![0.0; (h + 1) * n];
+            let mut p = vec![0u8; h * n];
+            (
+                check_structure(&m),
+                value_iteration_with(&m, &pb, lay, &mut v, &mut p, &mut || false),
+            )
+        };
+        let dead: Vec<bool> = safe.iter().map(|&s| !s).collect();
+        for (idx, fits) in [(&plain, true), (&wide, false)] {
+            let m = MdpRef {
+                n_states: n,
+                row_groups: &rg,
+                indptr: &ip,
+                indices: idx,
+                data: &dat,
+                n_internal: 1,
+            };
+            assert_eq!(encode_offsets(&m, &dead).is_some(), fits);
+        }
+        for (lay, good) in layouts.into_iter().flat_map(|l| [(l, &plain), (l, &wide)]) {
+            assert_eq!(solve(good, lay, &safe), (Ok(()), Ok(())), "{lay:?}");
+            // Entries 0, 1 and 2 of rows 0, 7 (wide), 40 000 and n - 1; a dead
+            // (unsafe) state's index n is looked up in the row's last entry.
+            for k in [0, 1, 2, 21, 22, 23, 120_001, 120_002, 3 * n - 1] {
+                let mut bad = good.clone();
+                bad[k] = n as u32 + (k as u32 % 2);
+                let (want, got) = solve(&bad, lay, &safe);
+                let want = want.unwrap_err();
+                assert!(
+                    matches!(&want, CoreError::InvalidArgument { arg, .. } if arg == "indices"),
+                    "{want:?}"
+                );
+                assert_eq!(got, Err(want.clone()), "{lay:?}, entry {k}");
+                let (_, got) = solve(&bad, lay, &safe[1..]);
+                assert_eq!(got, Err(want), "{lay:?}, entry {k}, short mask");
+            }
+            let (_, got) = solve(good, lay, &safe[1..]);
+            assert!(
+                matches!(&got, Err(CoreError::InvalidArgument { arg, .. }) if arg == "safe"),
+                "{got:?}"
+            );
         }
     }
 
