@@ -19,7 +19,7 @@
 //! would have had to be made, and tested, in each engine. An engine implements [`Step`];
 //! the driver owns the loop.
 //!
-//! The sparse engine's pipelined schedule (two steps in flight, see
+//! The sparse engine's pipelined schedule (several steps in flight, see
 //! [`Recursion::run_pipelined`]) is a second entry rather than an engine that advances two
 //! steps per call: its tasks run across the whole horizon (one chain of steps runs a fixed
 //! lag behind the other), so cutting it into pairs of steps would add a barrier, a pipeline
@@ -215,9 +215,9 @@ impl Recursion<'_> {
         Ok(())
     }
 
-    /// [`Recursion::run`] with two steps in flight at a time (see [`Pipeline`]); with
-    /// keep step 0 only, 3 rotating buffers (V_k in buffer k mod 3, buffer 0 being
-    /// `values`). Bit-identical to `run` when `step_block` computes each state as the
+    /// [`Recursion::run`] with `plan.depth` steps in flight at a time (see [`Pipeline`]);
+    /// with keep step 0 only, depth + 1 rotating buffers (V_k in buffer k mod (depth + 1),
+    /// buffer 0 being `values`). Bit-identical to `run` when `step_block` computes each state as the
     /// per-step step does.
     pub fn run_pipelined<P: PolicyInt, E: BlockStep<P>>(
         &self,
@@ -234,10 +234,12 @@ impl Recursion<'_> {
             plan.threads,
             plan.block,
         );
+        // Steps in flight: the chains of the task order, below.
+        let c = plan.depth.max(2);
         let keep_all = self.keep_all;
         let mut extra: Vec<f64> = Vec::new();
         if !keep_all {
-            extra = try_filled(2 * n, 0.0, "the pipeline's value buffers")?;
+            extra = try_filled(c * n, 0.0, "the pipeline's value buffers")?;
         }
         let vp = SharedPtr(values.as_mut_ptr());
         let ep = SharedPtr(extra.as_mut_ptr());
@@ -245,12 +247,12 @@ impl Recursion<'_> {
         // The buffer of step k.
         let buf = move |k: usize| -> *mut f64 {
             // SAFETY: within the allocations: k <= h rows of `values` (keep_all), else
-            // 1 <= k mod 3 <= 2 rows of `extra`.
+            // 1 <= k mod (c + 1) <= c rows of `extra`.
             unsafe {
                 if keep_all {
                     vp.get().add(k * n)
                 } else {
-                    match k % 3 {
+                    match k % (c + 1) {
                         0 => vp.get(),
                         i => ep.get().add((i - 1) * n),
                     }
@@ -268,16 +270,17 @@ impl Recursion<'_> {
             .map(|(j, &b)| b.saturating_sub(j))
             .max()
             .unwrap_or(0);
-        // The task order: two chains of steps (h − 1, h − 3, … and h − 2, h − 4, …), each
-        // a sweep over the blocks, merged so that chain 2 runs `lag` blocks behind chain 1:
-        // block j of a step is claimed about 2·lag tasks after block j of the step before,
-        // while its kernel rows are still in the cache.
+        // The task order: c chains of steps (chain i: h − 1 − i, h − 1 − i − c, …), each a
+        // sweep over the blocks, merged so that chain i runs i·lag blocks behind chain 0:
+        // block j of a step is claimed about c·lag tasks after block j of the step before,
+        // while its kernel rows are still in the cache (c = 2: chains h − 1, h − 3, … and
+        // h − 2, h − 4, …).
         let lag = lead + 2 * nt;
         let mut order: Vec<(usize, u32)> = Vec::with_capacity(h * nb);
         for d in 0..h {
-            let (chain, t0) = (d % 2, (d / 2) * nb);
+            let (chain, t0) = (d % c, (d / c) * nb);
             for b in 0..nb {
-                order.push((2 * (t0 + b) + chain * (2 * lag + 1), (d * nb + b) as u32));
+                order.push((c * (t0 + b) + chain * (c * lag + 1), (d * nb + b) as u32));
             }
         }
         order.sort_unstable_by_key(|x| x.0);
@@ -333,8 +336,8 @@ impl Recursion<'_> {
                 let (d, j) = (task as usize / nb, task as usize % nb);
                 let k = h - 1 - d;
                 // Step k reads step k + 1 (d − 1) below need[j], and overwrites (rotating
-                // buffers) what step k + 2 (d − 2) read: both must be far enough.
-                if !wait(d.wrapping_sub(1), need_blocks[j]) || (d >= 2 && !wait(d - 2, nb)) {
+                // buffers) what step k + c (d − c) read: both must be far enough.
+                if !wait(d.wrapping_sub(1), need_blocks[j]) || (d >= c && !wait(d - c, nb)) {
                     return;
                 }
                 let (next, out) = (buf(k + 1) as *const f64, buf(k));
@@ -342,8 +345,9 @@ impl Recursion<'_> {
                 // SAFETY: block j of step k is one task, claimed by one thread; others read
                 // it only after `frontier[d]` covers it (SeqCst below, after the writes).
                 // `next` is read below need[j], covered by frontier[d − 1] (waited for
-                // above), and its buffer is not rewritten before step k − 1 ends, which
-                // waits for this step to finish (the second wait, two steps on).
+                // above), and its buffer is not rewritten before step k − c (keep step 0
+                // only: c + 1 rotating buffers) runs, which waits for this step to finish
+                // (the second wait, c steps on).
                 unsafe {
                     let o = std::slice::from_raw_parts_mut(out.add(a), z - a);
                     let p = std::slice::from_raw_parts_mut(pp.get().add(k * n + a), z - a);
@@ -378,17 +382,22 @@ impl Recursion<'_> {
 
 /// The pipelined schedule of [`Recursion::run_pipelined`]: the work is one list of tasks
 /// (step, block of `block` states) that `threads` threads claim in order from an atomic
-/// counter. The steps T − 1, T − 3, … and T − 2, T − 4, … are two chains of sweeps, merged
-/// so that the second runs a fixed lag of blocks behind the first; block j of step k waits
-/// until step k + 1 has finished its blocks up to `need[j]` (one frontier per step). With
-/// kernels whose rows read near their own state (grid abstractions: a few grid lines), step
-/// k then reads the kernel rows that step k + 1 has just brought into the cache: one trip
-/// to memory per two steps instead of one per step, with one thread too. Tasks are claimed,
+/// counter. With `depth` = 2 the steps T − 1, T − 3, … and T − 2, T − 4, … are two chains
+/// of sweeps, merged so that the second runs a fixed lag of blocks behind the first (with
+/// `depth` = c, c chains, each a lag behind the one before); block j of step k waits until
+/// step k + 1 has finished its blocks up to `need[j]` (one frontier per step). With kernels
+/// whose rows read near their own state (grid abstractions: a few grid lines), step k then
+/// reads the kernel rows that step k + 1 has just brought into the cache: one trip to
+/// memory per `depth` steps instead of one per step, with one thread too. Tasks are claimed,
 /// not assigned, so a thread that loses its core to another process holds up one block, not
 /// a whole step.
 #[derive(Debug, Clone)]
 pub struct Pipeline {
     pub threads: usize,
+    /// Steps in flight (at least 2): the task order needs
+    /// `(depth − 1)·(lead + 2·threads) + lead < blocks` (lead: the most blocks a block's
+    /// `need` runs ahead of it), else a task would wait for one claimed after it.
+    pub depth: usize,
     /// States per block: the unit of the progress counters.
     pub block: usize,
     /// `need[j]`: block j may run once the previous step has produced the values of the
@@ -663,7 +672,7 @@ mod tests {
         let safe = masks(n);
         let nb = n.div_ceil(block);
         let need: Vec<usize> = (0..nb).map(|j| ((j + 1) * block + 1).min(n)).collect();
-        for threads in [1, 4] {
+        for (threads, depth) in [(1, 2), (4, 2), (1, 3), (4, 3), (2, 4), (4, 4)] {
             for h in [2usize, 3, 9, 10] {
                 for keep_all in [true, false] {
                     let pb = Problem {
@@ -679,6 +688,7 @@ mod tests {
                     };
                     let plan = Pipeline {
                         threads,
+                        depth,
                         block,
                         need: need.clone(),
                     };
@@ -704,7 +714,8 @@ mod tests {
                         assert_eq!(
                             values[k * n..(k + 1) * n],
                             want[k][..],
-                            "threads {threads}, h {h}, keep_all {keep_all}, row {k}"
+                            "threads {threads}, depth {depth}, h {h}, keep_all {keep_all}, \
+                             row {k}"
                         );
                     }
                     e.calls = 0;

@@ -4,8 +4,9 @@
 //! and a max over the inputs of each state. The step is memory bound: the kernel arrays
 //! are streamed once per step (10 bytes per nonzero with 16-bit column offsets, 8 with
 //! shared stencils; see [`Layout`]), states are processed in parallel chunks, and
-//! nothing is allocated per state. The pipelined schedules keep two steps in flight so
-//! that a row's data is fetched from memory once per two steps. The offsets layout's row
+//! nothing is allocated per state. The pipelined schedules keep several steps in flight
+//! (up to 6, see [`PIPE_DEPTH`]) so that a row's data is fetched from memory once per that
+//! many steps. The offsets layout's row
 //! kernel runs 4 lanes wide with AVX2 and prefetches its streams where the CPU has AVX2
 //! ([`RowKernel`]); both kernels give the same bits.
 //!
@@ -926,6 +927,7 @@ pub fn value_iteration_keep<P: PolicyInt>(
         pb,
         layout,
         row_kernel(),
+        PIPE_DEPTH,
         keep_all,
         values,
         policy,
@@ -933,13 +935,15 @@ pub fn value_iteration_keep<P: PolicyInt>(
     )
 }
 
-/// [`value_iteration_keep`] with the row kernel given (tests run both).
+/// [`value_iteration_keep`] with the row kernel and the most steps in flight of the
+/// pipelined schedules given (tests run every kernel and several depths).
 #[allow(clippy::too_many_arguments)]
 fn value_iteration_kernel<P: PolicyInt>(
     m: &MdpRef<'_>,
     pb: &Problem<'_>,
     layout: Layout,
     kernel: RowKernel,
+    max_depth: usize,
     keep_all: bool,
     values: &mut [f64],
     policy: &mut [P],
@@ -992,7 +996,7 @@ fn value_iteration_kernel<P: PolicyInt>(
     };
     let pipe = matches!(layout, Layout::Pipelined | Layout::StencilsPipelined);
     if let (true, Some(hi)) = (pipe, cols.hi()) {
-        if let Some(plan) = pipeline(m, hi, pb) {
+        if let Some(plan) = pipeline(m, hi, pb, keep_all, max_depth) {
             return rec.run_pipelined(&engine, &plan, values, policy, cancel);
         }
     }
@@ -1052,11 +1056,26 @@ impl<P: PolicyInt> BlockStep<P> for Sparse<'_> {
 /// States per block of the step pipeline: the unit of its progress counters.
 const PIPE_BLOCK: usize = 256;
 
+/// The most steps in flight of the pipelined schedules (fewer where the task order does
+/// not fit them, see [`Pipeline::depth`]; 2 when only step 0's values are kept). A row is
+/// fetched from memory once per `depth` steps and re-read from the cache by the others.
+/// On the perturbed Gaussian MDP of benches/README.md ("Roofline", 5.25·10^7 nonzeros, one
+/// thread, CPU time of 20 steps) depths 2, 3, 4, 6, 8 took 0.80–0.85, 0.76–0.79, 0.75,
+/// 0.69–0.74 and 0.70 s; 12 and 16 were slower in some runs (their reuse window outgrows
+/// what the cache keeps).
+const PIPE_DEPTH: usize = 6;
+
 /// Where the step pipeline applies, and what each block of states waits for: `None`
 /// when the pipeline would not help (a horizon below 2, few blocks, or rows reading far
 /// ahead of their state: then the next step could start only near the end of the
 /// previous one).
-fn pipeline(m: &MdpRef<'_>, hi: &[u32], pb: &Problem<'_>) -> Option<Pipeline> {
+fn pipeline(
+    m: &MdpRef<'_>,
+    hi: &[u32],
+    pb: &Problem<'_>,
+    keep_all: bool,
+    max_depth: usize,
+) -> Option<Pipeline> {
     let threads = rayon::current_num_threads().min(pb.horizon).min(8);
     let n = m.n_states;
     let nb = n.div_ceil(PIPE_BLOCK);
@@ -1087,8 +1106,14 @@ fn pipeline(m: &MdpRef<'_>, hi: &[u32], pb: &Problem<'_>) -> Option<Pipeline> {
     // order needs the lag 2·lead + 2·threads below the blocks of a step (else a
     // task would wait for a later one).
     let lead_blocks = lead.div_ceil(PIPE_BLOCK) + 1;
-    (lead <= n / 8 && 2 * lead_blocks + 2 * threads + 1 < nb).then_some(Pipeline {
+    let fits = |c: usize| (c - 1) * (lead_blocks + 2 * threads) + lead_blocks + 1 < nb;
+    // Keeping step 0 only, the values take 3 rows (documented, and estimated by the
+    // callers): 2 steps in flight.
+    let most = if keep_all { max_depth.max(2) } else { 2 };
+    let depth = (2..=most).rev().find(|&c| fits(c))?;
+    (lead <= n / 8).then_some(Pipeline {
         threads,
+        depth,
         block: PIPE_BLOCK,
         need,
     })
@@ -1439,8 +1464,12 @@ mod tests {
                         .map(|s| !safe[s] && !tgt.is_some_and(|t: &[bool]| t[s]))
                         .collect();
                     let q = encode_offsets(&r, &dead).unwrap();
-                    let applies = pool.install(|| pipeline(&r, &q.hi, &pb).is_some());
-                    assert_eq!(applies, h >= 2, "h = {h}");
+                    let plan = |c| pool.install(|| pipeline(&r, &q.hi, &pb, keep_all, c));
+                    assert_eq!(plan(2).is_some(), h >= 2, "h = {h}");
+                    // Deeper pipelines where the task order fits them (keeping step 0
+                    // only: 2 steps in flight, 3 value rows).
+                    let deep = if keep_all && h >= 2 { 4 } else { 2 };
+                    assert_eq!(plan(4).map(|p| p.depth), (h >= 2).then_some(deep));
                     let rows = if keep_all { h + 1 } else { 1 };
                     let mut out = vec![];
                     let st = encode_stencils(&r, &dead).unwrap();
@@ -1455,10 +1484,13 @@ mod tests {
                             Layout::StencilsPipelined,
                             Layout::Auto,
                         ] {
-                            lays.push((lay, kernel));
+                            lays.push((lay, kernel, PIPE_DEPTH));
+                        }
+                        for depth in [2, 3, 4, 6] {
+                            lays.push((Layout::Pipelined, kernel, depth));
                         }
                     }
-                    for &(lay, kernel) in &lays {
+                    for &(lay, kernel, depth) in &lays {
                         let mut v = vec![f64::NAN; rows * n];
                         let mut p = vec![u8::MAX; h * n];
                         pool.install(|| {
@@ -1467,6 +1499,7 @@ mod tests {
                                 &pb,
                                 lay,
                                 kernel,
+                                depth,
                                 keep_all,
                                 &mut v,
                                 &mut p,
@@ -1583,7 +1616,7 @@ mod tests {
             };
             let dead: Vec<bool> = safe.iter().map(|&x| !x).collect();
             let q = encode_offsets(&r, &dead).unwrap();
-            assert!(pool.install(|| pipeline(&r, &q.hi, &pb).is_some()));
+            assert!(pool.install(|| pipeline(&r, &q.hi, &pb, false, PIPE_DEPTH).is_some()));
             let mut calls = 0;
             let mut v = vec![0.0; n];
             let mut p = vec![0u8; h * n];
