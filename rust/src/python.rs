@@ -368,7 +368,6 @@ fn run_vi<'py, P: PolicyInt + numpy::Element>(
     let nv = rows.checked_mul(n).ok_or_else(|| too_big("value"))?;
     let mut values: Vec<f64> = Vec::new();
     values.try_reserve_exact(nv).map_err(|_| too_big("value"))?;
-    vi::advise_huge_pages(values.as_mut_ptr().cast(), nv * 8);
     values.resize(nv, 0.0);
     let mut policy: Vec<P> = Vec::new();
     let np_ = h.checked_mul(n).ok_or_else(|| too_big("policy"))?;

@@ -221,34 +221,6 @@ fn encode_offsets_checked(m: &MdpRef<'_>, dead: &[bool]) -> CoreResult<Option<Of
     }
 }
 
-/// Asks Linux for transparent huge pages on the 2 MiB-aligned part of a fresh allocation
-/// of `bytes` bytes at `p`, before its first write (a hint: nothing else changes). The
-/// first write to each page faults, and the kernel zeroes the page: with 4 KiB pages the
-/// 105 MB offsets array of the bench's 5.25·10^7 nonzeros cost about 50 ms of faults per
-/// call (2 GB/s), with 2 MiB pages about 3.5× less (benches/README.md, "Roofline"). NumPy
-/// advises the same for its large arrays.
-pub(crate) fn advise_huge_pages(p: *mut u8, bytes: usize) {
-    #[cfg(not(target_os = "linux"))]
-    let _ = (p, bytes);
-    #[cfg(target_os = "linux")]
-    {
-        extern "C" {
-            fn madvise(addr: *mut std::ffi::c_void, len: usize, advice: i32) -> i32;
-        }
-        /// `MADV_HUGEPAGE` of <sys/mman.h>.
-        const MADV_HUGEPAGE: i32 = 14;
-        const HUGE: usize = 2 << 20;
-        let start = (p as usize).next_multiple_of(HUGE);
-        let end = (p as usize).saturating_add(bytes) / HUGE * HUGE;
-        if end > start {
-            // SAFETY: madvise only reads its arguments; the range lies within the
-            // caller's allocation, and MADV_HUGEPAGE changes no contents. Its error (an
-            // old kernel, THP off) leaves the pages as they were: ignored.
-            unsafe { madvise(start as *mut std::ffi::c_void, end - start, MADV_HUGEPAGE) };
-        }
-    }
-}
-
 /// The outcome of [`encode_offsets_impl`].
 enum Encoded {
     Done(Offsets),
@@ -267,7 +239,6 @@ fn encode_offsets_impl<const CHECK: bool>(m: &MdpRef<'_>, dead: &[bool]) -> Enco
     let nnz = m.data.len();
     let n = m.n_states as u32;
     let mut off: Vec<u16> = Vec::with_capacity(nnz);
-    advise_huge_pages(off.as_mut_ptr().cast(), nnz * 2);
     let mut base: Vec<u32> = Vec::with_capacity(n_rows);
     let mut len: Vec<u32> = Vec::with_capacity(n_rows);
     let mut hi_end: Vec<u32> = Vec::with_capacity(n_rows);
