@@ -39,6 +39,11 @@ sys.path.insert(0, str(Path(__file__).parent))
 from bench_vi import build, machine, perturbed  # noqa: E402
 
 
+# Steps in flight of the pipelined schedules on this MDP, keeping every step's values
+# (`vi::PIPE_DEPTH` in rust/src/vi.rs; 2 before the sixth session).
+DEPTH = 6
+
+
 def cache_sizes() -> str:
     """The cache sizes the kernel reports (L2, L3), for the record."""
     out = []
@@ -161,9 +166,9 @@ def main() -> None:
         t = statistics.median(ts)
         rate = evaluated / t
         b = nb["stencils" if name.startswith("stencils") else "offsets"]
-        # Pipelined: one trip to memory per 2 steps (2 threads), if the window between
-        # the two steps stays in the cache.
-        per_step = b / 2 if "pipelined" in name else b
+        # Pipelined: one trip to memory per DEPTH steps, if the window between the
+        # first and the last of them stays in the cache.
+        per_step = b / DEPTH if "pipelined" in name else b
         bound = read[2] * 1e9 / per_step
         print(
             f"{name:28s} {t:9.3f} {rate:9.3g} {b:6.2f} {per_step:10.2f} {bound:12.3g} "
