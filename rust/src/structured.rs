@@ -547,7 +547,39 @@ impl Plan {
         let vh = self.sep.as_ref().map_or(0, |sp| {
             sp.sets.iter().map(|st| st.len() + 1).max().unwrap_or(0) * pb
         });
-        w0 * pb + (ring + AX0_PLANES - 1) * pb + ring * p + 2 * pb + vh + 4 * self.n_u
+        let cr = ring + AX0_PLANES - 1;
+        w0 * pb
+            + cr * pb
+            + cr * p
+            + self.sep_z_len()
+            + 2 * pb
+            + vh
+            + (2 + 2 * AX0_PLANES) * self.n_u
+    }
+
+    /// Whether the in-plane maxima and the output lines run inside the axis-0 pass, row by
+    /// row along axis 1 (see `sep_chunk`): 3-D (a 2-D plane is one line) and at most
+    /// `FUSE_MAX_SET` offsets on axis 1 (maxed directly over that many rows; wider sets
+    /// keep van Herk on whole planes).
+    fn sep_fused(&self) -> bool {
+        self.axes.len() == 3
+            && self
+                .sep
+                .as_ref()
+                .is_some_and(|sp| sp.sets[1].len() <= FUSE_MAX_SET)
+    }
+
+    /// Length of the fused path's ring of rows maxed along axis 2: per plane of an
+    /// axis-0 group, the rows max(S_1) − min(S_1) + 1 that one row of Y needs.
+    fn sep_z_len(&self) -> usize {
+        match self.sep.as_ref() {
+            Some(sp) if self.sep_fused() => {
+                let s1 = &sp.sets[1];
+                let z_len: usize = (2..self.axes.len()).map(|j| self.axes[j].count).product();
+                AX0_PLANES * (s1[s1.len() - 1] - s1[0] + 1) * z_len
+            }
+            _ => 0,
+        }
     }
 
     fn sep_scratch(&self) -> CoreResult<SepScratch> {
@@ -556,14 +588,15 @@ impl Plan {
         Ok(SepScratch {
             b1: try_filled(w0 * pb, 0.0, what)?,
             c: try_filled((ring + AX0_PLANES - 1) * pb, 0.0, what)?,
-            y: try_filled(ring * p, 0.0, what)?,
+            y: try_filled((ring + AX0_PLANES - 1) * p, 0.0, what)?,
+            z: try_filled(self.sep_z_len(), 0.0, what)?,
             ta: try_filled(pb, 0.0, what)?,
             tb: try_filled(pb, 0.0, what)?,
             vh: Vec::new(),
             offs: vec![0; self.n_u],
             yoffs: vec![0; self.sep.as_ref().map_or(0, |sp| sp.sets[0].len())],
-            offs0: vec![0; self.n_u],
-            yoffs0: vec![0; self.sep.as_ref().map_or(0, |sp| sp.sets[0].len())],
+            offs0: vec![0; AX0_PLANES * self.n_u],
+            yoffs0: vec![0; AX0_PLANES * self.sep.as_ref().map_or(0, |sp| sp.sets[0].len())],
         })
     }
 
@@ -660,6 +693,7 @@ impl Plan {
             b1,
             c,
             y,
+            z,
             ta,
             tb,
             vh,
@@ -669,9 +703,68 @@ impl Plan {
             yoffs0,
         } = sc;
         let m = d - 1;
-        // C ring: one plane more than the window (the pair's second plane is made before
-        // the first one's output lines read the window)
+        // C and Y rings: AX0_PLANES − 1 planes more than the window (a group's later
+        // planes are made before the first one's output lines read the window)
         let cr = ring + AX0_PLANES - 1;
+        let fused = self.sep_fused();
+        // fused path: slabs of C along axis 1 (sl values each), maxed along axes 2 … into
+        // z_len values, a ring of zr of them per plane of the group
+        let sl = pb / r[1];
+        let z_len = p / n[1];
+        let s1 = &sp.sets[1];
+        let zr = s1[s1.len() - 1] - s1[0] + 1;
+        // output line `line` of plane x, from the C and Y rings (`offs0`, `yoffs0`: the
+        // plane's first line in them)
+        #[allow(clippy::too_many_arguments)]
+        let out_line = |c: &[f64],
+                        y: &[f64],
+                        offs: &mut [usize],
+                        yoffs: &mut [usize],
+                        offs0: &[usize],
+                        yoffs0: &[usize],
+                        x: usize,
+                        line: usize,
+                        vals: &mut [f64],
+                        pols: &mut [P]| {
+            let f = x * p + line * l;
+            let mut rem = line;
+            let mut line_c = 0;
+            for j in (1..d - 1).rev() {
+                line_c += (rem % n[j]) * stride_c[j];
+                rem /= n[j];
+            }
+            for (of, &ob) in offs.iter_mut().zip(offs0.iter()) {
+                *of = ob + line_c;
+            }
+            for (yo, &yb) in yoffs.iter_mut().zip(yoffs0.iter()) {
+                *yo = yb + line * l;
+            }
+            let o = f - x_lo * p;
+            simd::sep_line(
+                c,
+                offs,
+                y,
+                yoffs,
+                &safe[f..f + l],
+                &mut vals[o..o + l],
+                &mut pols[o..o + l],
+            );
+            if let Some(t) = target {
+                // target lanes: value 1, input 0 (v·0 + 1 = 1, v·1 + 0 = v)
+                for ((v, pu), &g) in vals[o..o + l]
+                    .iter_mut()
+                    .zip(pols[o..o + l].iter_mut())
+                    .zip(&t[f..f + l])
+                {
+                    let gf = g as u8 as f64;
+                    *v = *v * (1.0 - gf) + gf;
+                    if g {
+                        *pu = P::default();
+                    }
+                }
+            }
+        };
+        let (n_u, n_s0) = (self.n_u, sp.sets[0].len());
         let mut next_q = (x_lo as isize + base0).max(0) as usize;
         let end = x_hi + ring - 1;
         let mut pl = x_lo;
@@ -725,11 +818,93 @@ impl Plan {
                     let qs = q as usize % wr;
                     taps.push((ks, &b1[qs * pb..(qs + 1) * pb]));
                 }
-                // the group's planes are consecutive, so distinct slots of the C ring
-                let mut slots: Vec<Option<&mut [f64]>> = c.chunks_mut(pb).map(Some).collect();
-                let dsts: [&mut [f64]; AX0_PLANES] =
-                    std::array::from_fn(|j| slots[(pl + j) % cr].take().unwrap());
-                simd::conv_planes(dsts, &taps);
+                if !fused {
+                    // the group's planes are consecutive, so distinct slots of the C ring
+                    let mut slots: Vec<Option<&mut [f64]>> = c.chunks_mut(pb).map(Some).collect();
+                    let dsts: [&mut [f64]; AX0_PLANES] =
+                        std::array::from_fn(|j| slots[(pl + j) % cr].take().unwrap());
+                    simd::conv_planes(dsts, &taps);
+                } else {
+                    // FUSED (3-D): the group's C planes row by row along axis 1, and while
+                    // a row is in L1 its max along axis 2 (Z row i), the rows of Y it
+                    // completes (Y row x = max over k ∈ S_1 of Z row x + k, once row
+                    // x + max(S_1) is made) and the output lines those complete. Same sums
+                    // as the whole-plane pass (each entry's taps in the same order), a max
+                    // is exact, and an output line reads only C rows ≤ x + max(S_1) and Y
+                    // row x of planes ≤ its group plane: all made by then.
+                    let s1_hi = s1[s1.len() - 1];
+                    // per group plane j with an output plane x = pl + j + 1 − ring: its
+                    // first line in the rings (once per plane: a division each)
+                    let mut outs = [false; AX0_PLANES];
+                    for (j, out) in outs.iter_mut().enumerate() {
+                        let q = pl + j;
+                        if q + 1 < x_lo + ring {
+                            continue;
+                        }
+                        *out = true;
+                        let x = q + 1 - ring;
+                        for (ob, (&c0, &cr_)) in offs0[j * n_u..(j + 1) * n_u]
+                            .iter_mut()
+                            .zip(sp.ch0.iter().zip(&sp.ch_rest))
+                        {
+                            *ob = ((x + c0) % cr) * pb + cr_;
+                        }
+                        for (yb, &o0) in
+                            yoffs0[j * n_s0..(j + 1) * n_s0].iter_mut().zip(&sp.sets[0])
+                        {
+                            *yb = ((x + o0) % cr) * p;
+                        }
+                    }
+                    let mut taps_i: Vec<([f64; AX0_PLANES], &[f64])> =
+                        Vec::with_capacity(taps.len());
+                    for i in 0..r[1] {
+                        if i % FUSE_BAND == 0 {
+                            // C rows i .. i + FUSE_BAND in one call (long sweeps)
+                            let (lo, hi) = (i * sl, (i + FUSE_BAND).min(r[1]) * sl);
+                            taps_i.clear();
+                            taps_i.extend(taps.iter().map(|&(ks, src)| (ks, &src[lo..hi])));
+                            simd::conv_planes(group_rows(c, pb, cr, pl, lo, hi), &taps_i);
+                        }
+                        if i < s1[0] || i > n[1] - 1 + s1_hi {
+                            continue; // no row of Y reads this one
+                        }
+                        let (lo, hi) = (i * sl, (i + 1) * sl);
+                        for j in 0..AX0_PLANES {
+                            let cs = ((pl + j) % cr) * pb;
+                            let row = &c[cs + lo..cs + hi];
+                            let zs = (j * zr + i % zr) * z_len;
+                            max_rows(
+                                &mut z[zs..zs + z_len],
+                                sp.sets[2].iter().map(|&k| &row[k..k + z_len]),
+                            );
+                            let Some(x) = i.checked_sub(s1_hi) else {
+                                continue;
+                            };
+                            let ys = ((pl + j) % cr) * p + x * z_len;
+                            max_rows(
+                                &mut y[ys..ys + z_len],
+                                s1.iter().map(|&k| {
+                                    let zk = (j * zr + (x + k) % zr) * z_len;
+                                    &z[zk..zk + z_len]
+                                }),
+                            );
+                            if outs[j] {
+                                out_line(
+                                    c,
+                                    y,
+                                    offs,
+                                    yoffs,
+                                    &offs0[j * n_u..(j + 1) * n_u],
+                                    &yoffs0[j * n_s0..(j + 1) * n_s0],
+                                    pl + j + 1 - ring,
+                                    x,
+                                    vals,
+                                    pols,
+                                );
+                            }
+                        }
+                    }
+                }
             } else {
                 // the chunk's last planes, fewer than a group: one at a time
                 let mut taps: Vec<(f64, &[f64])> = Vec::with_capacity(w0);
@@ -750,70 +925,41 @@ impl Plan {
                     simd::conv(&mut c[cs * pb..(cs + 1) * pb], &taps);
                 }
             }
+            let y_done = fused && last + 1 - pl == AX0_PLANES;
             for pl in pl..=last {
                 let cs = pl % cr;
-                chain(
-                    m,
-                    &c[cs * pb..(cs + 1) * pb],
-                    &mut y[(pl % ring) * p..(pl % ring + 1) * p],
-                    ta,
-                    tb,
-                    |k| shape_len(&max_shapes[k + 1]),
-                    |k, src, out| {
-                        let j = d - 1 - k;
-                        max_pass(&sp.sets[j], src, &max_shapes[k], j - 1, n[j], out, vh)
-                    },
-                );
+                if y_done {
+                    continue; // Y and the output lines made slab by slab above
+                }
+                {
+                    chain(
+                        m,
+                        &c[cs * pb..(cs + 1) * pb],
+                        &mut y[(pl % cr) * p..(pl % cr + 1) * p],
+                        ta,
+                        tb,
+                        |k| shape_len(&max_shapes[k + 1]),
+                        |k, src, out| {
+                            let j = d - 1 - k;
+                            max_pass(&sp.sets[j], src, &max_shapes[k], j - 1, n[j], out, vh)
+                        },
+                    );
+                }
                 if pl + 1 < x_lo + ring {
                     continue;
                 }
                 // output plane x: Y and C planes x .. x + ring are in the rings
                 let x = pl + 1 - ring;
                 // the planes' starts in the rings, once per plane (a division each)
+                let (offs0, yoffs0) = (&mut offs0[..n_u], &mut yoffs0[..n_s0]);
                 for (ob, (&c0, &cr_)) in offs0.iter_mut().zip(sp.ch0.iter().zip(&sp.ch_rest)) {
                     *ob = ((x + c0) % cr) * pb + cr_;
                 }
                 for (yb, &o0) in yoffs0.iter_mut().zip(&sp.sets[0]) {
-                    *yb = ((x + o0) % ring) * p;
+                    *yb = ((x + o0) % cr) * p;
                 }
                 for line in 0..p / l {
-                    let f = x * p + line * l;
-                    let mut rem = line;
-                    let mut line_c = 0;
-                    for j in (1..d - 1).rev() {
-                        line_c += (rem % n[j]) * stride_c[j];
-                        rem /= n[j];
-                    }
-                    for (of, &ob) in offs.iter_mut().zip(offs0.iter()) {
-                        *of = ob + line_c;
-                    }
-                    for (yo, &yb) in yoffs.iter_mut().zip(yoffs0.iter()) {
-                        *yo = yb + line * l;
-                    }
-                    let o = f - x_lo * p;
-                    simd::sep_line(
-                        c,
-                        offs,
-                        y,
-                        yoffs,
-                        &safe[f..f + l],
-                        &mut vals[o..o + l],
-                        &mut pols[o..o + l],
-                    );
-                    if let Some(t) = target {
-                        // target lanes: value 1, input 0 (v·0 + 1 = 1, v·1 + 0 = v)
-                        for ((v, pu), &g) in vals[o..o + l]
-                            .iter_mut()
-                            .zip(pols[o..o + l].iter_mut())
-                            .zip(&t[f..f + l])
-                        {
-                            let gf = g as u8 as f64;
-                            *v = *v * (1.0 - gf) + gf;
-                            if g {
-                                *pu = P::default();
-                            }
-                        }
-                    }
+                    out_line(c, y, offs, yoffs, offs0, yoffs0, x, line, vals, pols);
                 }
             }
             pl = last + 1;
@@ -949,13 +1095,42 @@ const PREFETCH_LINES: usize = 2;
 /// 2 planes −12 % CPU time against 1, 4 and 8 a few % more (8 kept).
 const AX0_PLANES: usize = 8;
 
+/// Largest axis-1 offset set whose max runs inside the axis-0 pass (`Plan::sep_fused`).
+const FUSE_MAX_SET: usize = 4;
+
+/// Rows along axis 1 per call of the fused path's axis-0 pass.
+const FUSE_BAND: usize = 8;
+
+/// Entries lo .. hi of the C ring's planes pl .. pl + AX0_PLANES (slots modulo `cr`,
+/// planes of `pb` values; `cr` ≥ AX0_PLANES, so the slots are distinct).
+fn group_rows(
+    c: &mut [f64],
+    pb: usize,
+    cr: usize,
+    pl: usize,
+    lo: usize,
+    hi: usize,
+) -> [&mut [f64]; AX0_PLANES] {
+    let mut rows: [Option<&mut [f64]>; AX0_PLANES] = Default::default();
+    for (slot, plane) in c.chunks_mut(pb).enumerate() {
+        let j = (slot + cr - pl % cr) % cr;
+        if j < AX0_PLANES {
+            rows[j] = Some(&mut plane[lo..hi]);
+        }
+    }
+    rows.map(|r| r.expect("group_rows: a slot per plane"))
+}
+
 /// Per-chunk buffers of the separable step (see `Plan::step_sep`).
 struct SepScratch {
     /// Ring of the last w_0 planes convolved along axes 1 …
     b1: Vec<f64>,
-    /// Rings of the complete convolution C and of its in-plane max Y, one window long.
+    /// Rings of the complete convolution C and of its in-plane max Y, one window plus
+    /// one axis-0 group long.
     c: Vec<f64>,
     y: Vec<f64>,
+    /// The fused path's ring of C slabs maxed along axes 2 … (`Plan::sep_z_len`).
+    z: Vec<f64>,
     /// Ping-pong planes of the in-plane passes, van Herk rows; per input its line's start
     /// in the C ring, per axis-0 offset its line's start in the Y ring.
     ta: Vec<f64>,
@@ -1346,8 +1521,9 @@ mod simd {
         for d in dst.iter() {
             assert_eq!(d.len(), n, "conv_planes: output lengths");
         }
-        let mut i = 0;
-        while i + LANES_K <= n {
+        // a function, not a closure: inlined, it gets the caller's target features
+        #[inline(always)]
+        fn block<const K: usize>(dst: &mut [&mut [f64]; K], taps: &[([f64; K], &[f64])], i: usize) {
             let mut acc = [[0.0f64; LANES_K]; K];
             for &(ks, s) in taps {
                 let s = &s[i..i + LANES_K];
@@ -1360,7 +1536,18 @@ mod simd {
             for j in 0..K {
                 dst[j][i..i + LANES_K].copy_from_slice(&acc[j]);
             }
+        }
+        let mut dst = dst;
+        let mut i = 0;
+        while i + LANES_K <= n {
+            block(&mut dst, taps, i);
             i += LANES_K;
+        }
+        if i < n && n >= LANES_K {
+            // the last n − i entries as one block ending at n (the fused path's slabs are
+            // rows, rarely a multiple of LANES_K): the entries it repeats get the same sums
+            block(&mut dst, taps, n - LANES_K);
+            i = n;
         }
         for x in i..n {
             let mut acc = [0.0f64; K];
@@ -2212,6 +2399,9 @@ mod tests {
             let mut plan =
                 Plan::new(Axis1d::from_grid(&g, &sigma), &shifts, n_u, 1, 1e-12).unwrap();
             assert!(plan.separable_max());
+            // 3-D with at most 4 offsets on axis 1: the fused axis-0 pass (rows of Y and
+            // output lines inside it) runs
+            assert_eq!(plan.sep_fused(), d == 3 && win[1] <= 4);
             assert!(plan.sep_chunks().1 > 1 || rayon::current_num_threads() == 1);
             let n = g.n_cells + 1;
             let safe: Vec<bool> = (0..n)
