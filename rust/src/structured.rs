@@ -1218,6 +1218,8 @@ fn pass_impl(op: &AxisOp, input: &[f64], in_shape: &[usize], a: usize, out: &mut
         // Work items are (line, block of rows), so a single long line (1-D grids) is
         // split across threads too.
         const BLK: usize = 4096;
+        // rows at each end of a line that may read outside the grid (one vector block)
+        const EDGE: usize = 8;
         let n_in_u = n_in as usize;
         let nblk = nr.div_ceil(BLK);
         let w = op.w;
@@ -1240,22 +1242,47 @@ fn pass_impl(op: &AxisOp, input: &[f64], in_shape: &[usize], a: usize, out: &mut
                 );
             }
             // rows b0 .. b1 read the columns c_lo .. c_lo + span
-            let span = b1 - b0 + w - 1;
+            let len = b1 - b0;
+            let span = len + w - 1;
             let c_lo = b0 as isize + base;
-            let src: &[f64] = if c_lo >= 0 && c_lo + span as isize <= n_in {
-                &iline[c_lo as usize..c_lo as usize + span]
-            } else {
+            let in_grid = |c0: isize, n: usize| c0 >= 0 && c0 + n as isize <= n_in;
+            // columns c0 .. c0 + n of the line, zero outside the grid
+            let padded = |pad: &mut Vec<f64>, c0: isize, n: usize| {
                 pad.clear();
-                pad.resize(span, 0.0);
-                let lo = c_lo.max(0);
-                let hi = (c_lo + span as isize).min(n_in);
+                pad.resize(n, 0.0);
+                let lo = c0.max(0);
+                let hi = (c0 + n as isize).min(n_in);
                 if lo < hi {
-                    pad[(lo - c_lo) as usize..(hi - c_lo) as usize]
+                    pad[(lo - c0) as usize..(hi - c0) as usize]
                         .copy_from_slice(&iline[lo as usize..hi as usize]);
                 }
-                pad
             };
-            simd::conv_v(oline, &op.coef[b0..], nr, src, w);
+            if in_grid(c_lo, span) {
+                simd::conv_v(
+                    oline,
+                    &op.coef[b0..],
+                    nr,
+                    &iline[c_lo as usize..][..span],
+                    w,
+                );
+            } else if len >= 3 * EDGE && in_grid(c_lo + EDGE as isize, span - 2 * EDGE) {
+                // only the first and last EDGE rows read outside the grid: those from short
+                // padded copies, the rest straight from the line (no copy of it)
+                padded(pad, c_lo, EDGE + w - 1);
+                simd::conv_v(&mut oline[..EDGE], &op.coef[b0..], nr, pad, w);
+                simd::conv_v(
+                    &mut oline[EDGE..len - EDGE],
+                    &op.coef[b0 + EDGE..],
+                    nr,
+                    &iline[(c_lo + EDGE as isize) as usize..][..span - 2 * EDGE],
+                    w,
+                );
+                padded(pad, c_lo + (len - EDGE) as isize, EDGE + w - 1);
+                simd::conv_v(&mut oline[len - EDGE..], &op.coef[b1 - EDGE..], nr, pad, w);
+            } else {
+                padded(pad, c_lo, span);
+                simd::conv_v(oline, &op.coef[b0..], nr, pad, w);
+            }
         };
         if par {
             (0..outer * nblk)
@@ -1595,6 +1622,21 @@ mod simd {
             dst[i..i + 8].copy_from_slice(&acc);
             i += 8;
         }
+        if i < n && n >= 8 {
+            // the last n − i rows as one block ending at n: the rows it repeats get the
+            // same sums again
+            let i = n - 8;
+            let mut acc = [0.0f64; 8];
+            for t in 0..w {
+                let c = &coef[t * nr + i..t * nr + i + 8];
+                let s = &src[t + i..t + i + 8];
+                for l in 0..8 {
+                    acc[l] += c[l] * s[l];
+                }
+            }
+            dst[i..i + 8].copy_from_slice(&acc);
+            return;
+        }
         for j in i..n {
             let mut a = 0.0;
             for t in 0..w {
@@ -1793,8 +1835,9 @@ mod simd {
         }
         sep_line_b(c, offs, y, yoffs, safe, vals, pols)
     }
-    /// The kernels this step added, compiled three ways (baseline, AVX2, AVX-512F as
-    /// `dispatch!` does), give the same bits on the same inputs.
+    /// The separable step's kernels, compiled three ways (baseline, AVX2, AVX-512F as
+    /// `dispatch!` does), give the same bits on the same inputs (and the convolutions the
+    /// bits of the plain sums in tap order).
     #[cfg(test)]
     mod paths {
         use super::*;
@@ -1817,7 +1860,7 @@ mod simd {
                 .collect()
         }
 
-        type Out = (Vec<u64>, Vec<u64>, Vec<u64>, Vec<u8>);
+        type Out = (Vec<u64>, Vec<u64>, Vec<u64>, Vec<u8>, Vec<u64>);
 
         #[inline(always)]
         fn body(n: usize) -> Out {
@@ -1864,8 +1907,25 @@ mod simd {
             let mut vals = vec![0.0; n];
             let mut pols = vec![0u8; n];
             sep_line_b(&c, &offs, &y, &yoffs, &safe, &mut vals, &mut pols);
+            // the last-axis pass's kernel, 9 taps with a coefficient per row
+            let w = 9;
+            let coef = data(w * n, 5);
+            let src_v = data(n + w - 1, 6);
+            let mut cv = vec![0.0; n];
+            conv_v_b(&mut cv, &coef, n, &src_v, w);
+            // every block (the overlapping last one too) is the plain sum in tap order
+            for (j, &v) in cv.iter().enumerate() {
+                let sum = (0..w).fold(0.0, |a, t| a + coef[t * n + j] * src_v[t + j]);
+                assert_eq!(v.to_bits(), sum.to_bits(), "conv_v row {j}");
+            }
+            for (j, plane) in out.iter().enumerate() {
+                for (x, &v) in plane.iter().enumerate() {
+                    let sum = taps.iter().fold(0.0, |a, (ks, s)| a + ks[j] * s[x]);
+                    assert_eq!(v.to_bits(), sum.to_bits(), "conv_planes {j} entry {x}");
+                }
+            }
             let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<u64>>();
-            (bits(&out.concat()), bits(&m3), bits(&vals), pols)
+            (bits(&out.concat()), bits(&m3), bits(&vals), pols, bits(&cv))
         }
 
         #[cfg(target_arch = "x86_64")]
