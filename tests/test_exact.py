@@ -479,6 +479,117 @@ def test_block_recursion_is_exact_within_rotating_subsystems(monkeypatch):
     assert np.all(elementwise >= 1.5 * dense.s[T])  # where the entrywise bound is not
 
 
+def _rotating_network(R_tilde: float = 0.0):
+    """Six weakly coupled 2-D subsystems whose closed loops rotate (|Φ_ii| has row sums
+    above 1 while Φ_ii contracts): the entrywise triangle inequality is loose there."""
+    w = 12.0
+    subs, certs = [], []
+    for _ in range(6):
+        s = ctabs.AffineSubsystem(
+            A=[[0.0, w], [-w, 0.0]],
+            B=np.eye(2),
+            C1=np.eye(2),
+            C2=[[1.0, 0.0]],
+            D=[[0.01], [0.0]],
+            G=0.2 * np.eye(2),
+            b=[0.0, 0.0],
+        )
+        subs.append(s)
+        box = ([-5.0, -5.0], [5.0, 5.0])
+        rt = R_tilde * np.eye(2) if R_tilde else None
+        certs.append(
+            ctabs.synthesize_storage(s, 0.1, X=box, X_hat=box, kappa_tilde=4.0, R_tilde=rt)
+        )
+    M = np.roll(np.eye(6), 1, axis=1) * 0.1
+    return ctabs.compose(ctabs.Network(subs, M), certs)
+
+
+def test_error_budget_is_what_the_bound_propagates():
+    """The error budget on the dense path against an independent dense computation
+    (``truth_network``): each noise's output variance Σ_m diag(C1 Φ^m Σ Φ^mᵀ C1ᵀ), and the
+    bounded ν̂ line as the worst case over input sequences in the box |u_j| ≤ ‖P_j‖ ν̂,
+    realized by the sign-aligned sequence; the total the bound uses is at least the worst
+    case over the inputs' own balls ‖ν̂_i‖₂ ≤ ν_i (realized too). The premise: on these
+    rotating subsystems the entrywise propagation (|C1| |Φ|^m, what the budget used
+    before) is ≥ 1.5× both truths, so a budget propagated that way fails the check."""
+    nc = _rotating_network(R_tilde=0.05)
+    law = nc.error_law
+    T = 10
+    N, n = 6, 12
+    nu = np.full(N, 0.03)
+    mo = exact.moments(law, T, nu, np.zeros(n), np.zeros(n))
+    assert mo.dense
+    bud = exact.error_budget(law, mo, nu, np.zeros(n))
+    Phi, _, _, C1, off = truth_network(nc)
+    certs = nc.certificates
+    Sc = sla.block_diag(*[truth_blocks(c)[2] for c in certs])
+    Sa = sla.block_diag(*[c.P @ c.R_tilde @ c.R_tilde.T @ c.P.T for c in certs])
+    box = np.concatenate([nu[i] * np.linalg.norm(c.P, axis=1) for i, c in enumerate(certs)])
+
+    def out_sd(S_step):
+        S = np.zeros((n, n))
+        for _ in range(T):
+            S = Phi @ S @ Phi.T + S_step
+        return float(np.sqrt(np.diag(C1 @ S @ C1.T).max()))
+
+    # Σ comes from an independent quadrature (rtol 1e-9 in the test above): 1e-7 here
+    assert bud["noise_sd_concrete"] == pytest.approx(out_sd(Sc), rel=1e-7)
+    assert bud["noise_sd_abstraction"] == pytest.approx(out_sd(Sa), rel=1e-7)
+    assert bud["noise_sd_total"] >= out_sd(Sc + Sa) * (1 - 1e-9)
+    # worst cases of (C1 e_T)_j, realized: u_m = P ν̂_m with ν̂_m aligned with row j of
+    # C1 Φ^(T-1-m) P, over the box (|u_j| ≤ ‖P_j‖ ν, the line's set) and over the balls
+    # ‖ν̂_m,i‖₂ ≤ ν_i (the inputs' own set, inside the box)
+    P = sla.block_diag(*[c.P for c in certs])
+    worst_box = worst_ball = 0.0
+    for j in range(C1.shape[0]):
+        e_box, e_ball = np.zeros(n), np.zeros(n)
+        for k in range(T):
+            row = C1[j] @ np.linalg.matrix_power(Phi, T - 1 - k)
+            rp = row @ P
+            v = np.zeros(n)
+            for i in range(N):
+                blk = rp[off[i] : off[i + 1]]
+                if np.any(blk):
+                    v[off[i] : off[i + 1]] = nu[i] * blk / np.linalg.norm(blk)
+            e_box = Phi @ e_box + box * np.sign(row)
+            e_ball = Phi @ e_ball + P @ v
+        worst_box = max(worst_box, float(C1[j] @ e_box))
+        worst_ball = max(worst_ball, float(C1[j] @ e_ball))
+    assert bud["bounded_nu_hat"] == pytest.approx(worst_box, rel=1e-7)
+    assert bud["bounded_w_hat"] == 0.0 and bud["bounded_quantization"] == 0.0
+    # what the bound uses holds the inputs' worst case and is at most the sum of the lines
+    assert worst_ball * (1 - 1e-9) <= bud["bounded_total"] <= bud["bounded_nu_hat"] * (1 + 1e-12)
+    # the premise: the entrywise propagation is far above both truths
+    absPhi, absC1 = np.abs(Phi), np.abs(C1)
+    beta, sig = np.zeros(n), np.zeros(n)
+    for _ in range(T):
+        beta = absPhi @ beta + box
+        sig = np.sqrt((absPhi @ sig) ** 2 + np.diag(Sc))
+    assert (absC1 @ beta).max() >= 1.5 * worst_box
+    assert (absC1 @ sig).max() >= 1.5 * out_sd(Sc)
+
+
+def test_advice_uses_what_the_bound_uses():
+    """The advice compares ε with the bounded part the bound uses, not the sum of the
+    lines: with ε between the two, it must not call the bounded part too large."""
+    from ctabs.app.pipeline import _advice
+
+    nc = _rotating_network()
+    law = nc.error_law
+    T, n = 10, 12
+    nu = np.full(6, 0.03)
+    eta = np.full(n, 0.02)
+    mo = exact.moments(law, T, nu, np.zeros(n), eta)
+    bud = exact.error_budget(law, mo, nu, eta)
+    lines = bud["bounded_nu_hat"] + bud["bounded_quantization"] + bud["deterministic_b_and_e0"]
+    assert bud["bounded_total"] < 0.95 * lines
+    eps = 0.5 * (bud["bounded_total"] + lines)
+    advice, _ = _advice(bud, eps)
+    assert not any("bounded part of the error reaches" in a for a in advice)
+    advice, _ = _advice(bud, 0.9 * bud["bounded_total"])
+    assert any("bounded part of the error reaches" in a for a in advice)
+
+
 # ------------------------------------------------------------- term-isolating checks
 #
 # A scalar subsystem with slow, positive Φ (κ̃τ ≈ 0.4) and one bounded source at a time,

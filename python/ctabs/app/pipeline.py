@@ -22,7 +22,6 @@ sets X and X̂, in the stated mode (paper mode is not a guarantee, docs/soundnes
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -456,14 +455,15 @@ def _method_entry(
 def _advice(budget: dict[str, Any], eps: float) -> tuple[list[str], bool]:
     """What shrinks the error budget, from the numbers that dominate it, and whether a
     stronger feedback (larger κ̃) is what would help."""
-    sd = math.hypot(budget["noise_sd_concrete"], budget["noise_sd_abstraction"])
+    sd = budget["noise_sd_total"]
     bounded = {
         "ν̂ (the abstract inputs the policy applies)": budget["bounded_nu_hat"],
         "ŵ (the abstract internal inputs over Ŵ)": budget["bounded_w_hat"],
         "quantization (half a cell per axis)": budget["bounded_quantization"],
         "the drift b and the initial error": budget["deterministic_b_and_e0"],
     }
-    total_b = sum(bounded.values())
+    # what the bound uses (at most the sum of the lines: they may peak at other coordinates)
+    total_b = budget["bounded_total"]
     out = []
     gain_helps = False
     if total_b >= eps:

@@ -641,10 +641,15 @@ def _closeness_section(add: Any, r: RunResult) -> None:
         add("|---|---|")
         add(f"| noise standard deviation, concrete G (Σ) | {_f(bud.noise_sd_concrete)} |")
         add(f"| noise standard deviation, abstraction R̃ | {_f(bud.noise_sd_abstraction)} |")
+        add(f"| noise standard deviation, both (as the bound uses it) | {_f(bud.noise_sd_total)} |")
         add(f"| bounded: abstract inputs ν̂ | {_f(bud.bounded_nu_hat)} |")
         add(f"| bounded: internal inputs ŵ over Ŵ | {_f(bud.bounded_w_hat)} |")
         add(f"| bounded: quantization (η/2 per axis) | {_f(bud.bounded_quantization)} |")
         add(f"| deterministic: drift b and initial error | {_f(bud.deterministic_b_and_e0)} |")
+        add(
+            "| bounded and deterministic together (as the bound uses them) | "
+            f"{_f(bud.bounded_total)} |"
+        )
         kd = sb.kappa_d
         if kd is not None:
             add(f"| κ_d (discrete-time contraction of the sampled error, 2-norm) | {_f(kd)} |")

@@ -163,12 +163,17 @@ class BudgetTerms(_Section):
     """Through the concrete noise G (Σ)."""
     noise_sd_abstraction: float
     """Through the abstraction's noise R̃."""
+    noise_sd_total: float
+    """Both noises together, as the bound uses them."""
     bounded_nu_hat: float
     bounded_w_hat: float
     bounded_quantization: float
     """The quantization, η/2 per axis."""
     deterministic_b_and_e0: float
     """From the drift b and the initial error e(0)."""
+    bounded_total: float
+    """The bounded and deterministic parts together, as the bound uses them at the last
+    instant: at most the sum of the four lines above."""
 
     @classmethod
     def of(cls, entry: dict[str, Any]) -> BudgetTerms:
@@ -181,10 +186,12 @@ class BudgetTerms(_Section):
                 "horizon": self.horizon,
                 "noise_sd_concrete": self.noise_sd_concrete,
                 "noise_sd_abstraction": self.noise_sd_abstraction,
+                "noise_sd_total": self.noise_sd_total,
                 "bounded_nu_hat": self.bounded_nu_hat,
                 "bounded_w_hat": self.bounded_w_hat,
                 "bounded_quantization": self.bounded_quantization,
                 "deterministic_b_and_e0": self.deterministic_b_and_e0,
+                "bounded_total": self.bounded_total,
             }
         )
 

@@ -1045,28 +1045,65 @@ def gaussian_bound(law: ErrorLaw, mo: Moments, eps: float, norm: str) -> float:
 def error_budget(law: ErrorLaw, mo: Moments, nu: np.ndarray, eta: np.ndarray) -> dict[str, Any]:
     """What the output error is made of, at the worst coordinate and the last instant:
     noise standard deviations (concrete Σ, abstraction R̃) and the bounded parts (ν̂, ŵ,
-    quantization q, the deterministic a_k from e(0) and b)."""
+    quantization q, the deterministic a_k from e(0) and b).
+
+    On the dense path (``mo.dense``) each line is propagated as the bound propagates it:
+    the bounded parts through ``|C1 Φ^m|`` and the variances exactly, so the four
+    bounded lines sum, per coordinate, to the dense recursion's bounded part. On larger
+    networks they come from the elementwise recursions (``|C1| |Φ|^m``), upper bounds of
+    each source's share. ``bounded_total`` and ``noise_sd_total`` are what the bound itself
+    uses at the last instant (the smaller of its recursions): the largest ``|m_j| + b_j``
+    and the largest ``s_j`` (docs/exact-law.md).
+    """
     T = mo.T
     ub = u_bound(law, nu, eta)
-    absPhi, absC1 = abs(law.Phi), abs(law.C1)
-    parts = {}
-    for name, vec in (("nu_hat", ub.elem_nu), ("w_hat", ub.elem_w), ("quantization", ub.elem_q)):
-        beta = np.zeros(law.n)
+    sources = (("nu_hat", ub.elem_nu), ("w_hat", ub.elem_w), ("quantization", ub.elem_q))
+    n, q = law.n, law.C1.shape[0]
+    parts = {name: np.zeros(q) for name, _ in sources}
+    var_c, var_a = np.zeros(q), np.zeros(q)
+    if mo.dense:
+        Pd = law.Phi.toarray()
+        Sc = _block_diag([lw.Sigma for lw in law.laws], law.groups, law.n_off, law.n_off, (n, n))
+        Sa = _block_diag(
+            [lw.Sigma_abs for lw in law.laws], law.groups, law.n_off, law.n_off, (n, n)
+        )
+        W = law.C1.toarray()  # C1 Φ^m
         for _ in range(T):
-            beta = absPhi @ beta + vec
-        parts[name] = float((absC1 @ beta).max()) if beta.size else 0.0
-    conc = _stack([np.diag(lw.Sigma).copy() for lw in law.laws], law.groups, law.n_off)
-    sd_c, sd_a = np.zeros(law.n), np.zeros(law.n)
-    abst = _stack([np.diag(lw.Sigma_abs).copy() for lw in law.laws], law.groups, law.n_off)
-    for _ in range(T):
-        sd_c = np.sqrt((absPhi @ sd_c) ** 2 + conc)
-        sd_a = np.sqrt((absPhi @ sd_a) ** 2 + abst)
+            absW = np.abs(W)
+            for name, vec in sources:
+                parts[name] += absW @ vec
+            # diag(C1 Φ^m Σ Φ^mᵀ C1ᵀ), summed over m: a sum of nonnegative terms
+            var_c += np.einsum("ij,ij->i", W, np.asarray((Sc @ W.T).T))
+            var_a += np.einsum("ij,ij->i", W, np.asarray((Sa @ W.T).T))
+            W = W @ Pd
+        sd_c = np.sqrt(np.clip(var_c, 0.0, None))
+        sd_a = np.sqrt(np.clip(var_a, 0.0, None))
+    else:
+        absPhi, absC1 = abs(law.Phi), abs(law.C1)
+        for name, vec in sources:
+            beta = np.zeros(n)
+            for _ in range(T):
+                beta = absPhi @ beta + vec
+            parts[name] = absC1 @ beta
+        conc = _stack([np.diag(lw.Sigma).copy() for lw in law.laws], law.groups, law.n_off)
+        abst = _stack([np.diag(lw.Sigma_abs).copy() for lw in law.laws], law.groups, law.n_off)
+        sc, sa = np.zeros(n), np.zeros(n)
+        for _ in range(T):
+            sc = np.sqrt((absPhi @ sc) ** 2 + conc)
+            sa = np.sqrt((absPhi @ sa) ** 2 + abst)
+        sd_c, sd_a = absC1 @ sc, absC1 @ sa
+
+    def worst(v: np.ndarray) -> float:
+        return float(v.max()) if v.size else 0.0
+
     return {
         "horizon": T,
-        "noise_sd_concrete": float((absC1 @ sd_c).max()) if T else 0.0,
-        "noise_sd_abstraction": float((absC1 @ sd_a).max()) if T else 0.0,
-        "bounded_nu_hat": parts["nu_hat"],
-        "bounded_w_hat": parts["w_hat"],
-        "bounded_quantization": parts["quantization"],
+        "noise_sd_concrete": worst(sd_c) if T else 0.0,
+        "noise_sd_abstraction": worst(sd_a) if T else 0.0,
+        "noise_sd_total": worst(mo.s[T]),
+        "bounded_nu_hat": worst(parts["nu_hat"]),
+        "bounded_w_hat": worst(parts["w_hat"]),
+        "bounded_quantization": worst(parts["quantization"]),
         "deterministic_b_and_e0": float(max(np.abs(m).max() if m.size else 0.0 for m in mo.m)),
+        "bounded_total": worst(np.abs(mo.m[T]) + mo.b[T]),
     }
