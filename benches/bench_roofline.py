@@ -38,7 +38,6 @@ from ctabs import _core
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_vi import build, machine, perturbed  # noqa: E402
 
-
 # Steps in flight of the pipelined schedules on this MDP, keeping every step's values
 # (`vi::PIPE_DEPTH` in rust/src/vi.rs; 2 before the sixth session).
 DEPTH = 6
