@@ -39,8 +39,8 @@ sys.path.insert(0, str(Path(__file__).parent))
 from bench_vi import build, machine, perturbed  # noqa: E402
 
 # Steps in flight of the pipelined schedules on this MDP, keeping every step's values
-# (`vi::PIPE_DEPTH` in rust/src/vi.rs; 2 before the sixth session).
-DEPTH = 6
+# (`vi::PIPE_DEPTH` in rust/src/vi.rs; 2 before the sixth session, 6 in its first half).
+DEPTH = 12
 
 
 def cache_sizes() -> str:

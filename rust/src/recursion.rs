@@ -668,12 +668,23 @@ mod tests {
 
     #[test]
     fn pipelined_schedule_matches_the_closed_form() {
-        let (n, block) = (64 * 16 + 5, 16);
+        // 193 blocks: room for 12 steps in flight with 4 threads, the task order
+        // `vi::pipeline` checks ((c − 1)·(lead + 2·threads) + lead + 1 < blocks)
+        let (n, block) = (3 * 64 * 16 + 5, 16);
         let safe = masks(n);
         let nb = n.div_ceil(block);
         let need: Vec<usize> = (0..nb).map(|j| ((j + 1) * block + 1).min(n)).collect();
-        for (threads, depth) in [(1, 2), (4, 2), (1, 3), (4, 3), (2, 4), (4, 4)] {
-            for h in [2usize, 3, 9, 10] {
+        for (threads, depth) in [
+            (1, 2),
+            (4, 2),
+            (1, 3),
+            (4, 3),
+            (2, 4),
+            (4, 4),
+            (2, 12),
+            (4, 12),
+        ] {
+            for h in [2usize, 3, 9, 10, 13] {
                 for keep_all in [true, false] {
                     let pb = Problem {
                         safe: &safe,

@@ -5,7 +5,7 @@
 //! are streamed once per step (10 bytes per nonzero with 16-bit column offsets, 8 with
 //! shared stencils; see [`Layout`]), states are processed in parallel chunks, and
 //! nothing is allocated per state. The pipelined schedules keep several steps in flight
-//! (up to 6, see [`PIPE_DEPTH`]) so that a row's data is fetched from memory once per that
+//! (up to 12, see [`PIPE_DEPTH`]) so that a row's data is fetched from memory once per that
 //! many steps. The offsets layout's row
 //! kernel runs 4 lanes wide with AVX2 and prefetches its streams where the CPU has AVX2
 //! ([`RowKernel`]); both kernels give the same bits.
@@ -1062,8 +1062,11 @@ const PIPE_BLOCK: usize = 256;
 /// On the perturbed Gaussian MDP of benches/README.md ("Roofline", 5.25·10^7 nonzeros, one
 /// thread, CPU time of 20 steps) depths 2, 3, 4, 6, 8 took 0.80–0.85, 0.76–0.79, 0.75,
 /// 0.69–0.74 and 0.70 s; 12 and 16 were slower in some runs (their reuse window outgrows
-/// what the cache keeps).
-const PIPE_DEPTH: usize = 6;
+/// what the cache keeps). On both threads of the idle 2-core VM, the 50-step call took
+/// 0.873–0.887 s at depth 6 and 0.826–0.858 s at 12 (medians of 5, four alternated runs;
+/// 10, 16, 20: 0.875–0.878, 0.841–0.851, 0.872–0.899), so 12. Every depth gives the
+/// same bits; a machine with a smaller last-level cache may prefer fewer.
+const PIPE_DEPTH: usize = 12;
 
 /// Where the step pipeline applies, and what each block of states waits for: `None`
 /// when the pipeline would not help (a horizon below 2, few blocks, or rows reading far
