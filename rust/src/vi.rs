@@ -1053,8 +1053,12 @@ impl<P: PolicyInt> BlockStep<P> for Sparse<'_> {
     }
 }
 
-/// States per block of the step pipeline: the unit of its progress counters.
-const PIPE_BLOCK: usize = 256;
+/// States per block of the step pipeline: the unit of its progress counters. Smaller
+/// blocks shorten the lag between the steps in flight (a shorter reuse window): on both
+/// threads of the idle 2-core VM the 50-step call on the perturbed Gaussian MDP took
+/// 0.810–0.841 s with 128, 0.824–0.876 with 64, 0.868–0.973 with 256 and 0.855–0.875
+/// with 512 (medians of 5, alternated runs, depth 12). Every size gives the same bits.
+const PIPE_BLOCK: usize = 128;
 
 /// The most steps in flight of the pipelined schedules (fewer where the task order does
 /// not fit them, see [`Pipeline::depth`]; 2 when only step 0's values are kept). A row is
