@@ -12,8 +12,7 @@ sparse engine is then also timed with the per-step sweeps it used before the ste
 pipeline (``layout="offsets"``), whose values and policies must be bit-identical.
 
 Prints the kernel build rate, the median time of each solver (repeats interleaved;
-Storm: model checking only, the model already built, in a child process of the run so that
-its ~2 GB model does not share the ctabs calls' process), nonzeros processed per second
+Storm: model checking only, the model already built), nonzeros processed per second
 (nnz × horizon / time) and the ratios against ctabs' sparse engine (the stored kernel,
 ``engine="sparse"``; ``ctabs.safety``'s default ``engine="auto"`` would pick the
 structured engine on this MDP, timed separately). The values are compared too: a
@@ -23,12 +22,10 @@ benchmark of wrong answers is no benchmark.
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
 import os
 import statistics
 import tempfile
 import time
-from multiprocessing.connection import Connection
 
 import ctabs
 import numpy as np
@@ -152,30 +149,23 @@ def main() -> None:
         solvers['ctabs safety, engine="structured"'] = lambda: run("structured")
     solvers["NumPy/SciPy CSR baseline"] = lambda: scipy_safety(mdp, safe, h)
     if not args.no_storm:
-        # Storm runs in a child process of this run (its model holds about 2 GB, which
-        # slowed the ctabs calls sharing its process by ~7 %): each solver in a process
-        # of its own, timed where it runs, the repeats still interleaved.
-        ctx = mp.get_context("spawn")
-        conn, child_end = ctx.Pipe()
-        d = tempfile.mkdtemp()
-        path = os.path.join(d, "m.drn")
-        t = time.perf_counter()
-        mdp.to_drn(path, safe=safe)
-        t_export = time.perf_counter() - t
-        child = ctx.Process(target=_storm_worker, args=(child_end, path, h), daemon=True)
-        child.start()
-        t_load = conn.recv()
-        os.remove(path)
-        os.rmdir(d)
-        print(
-            f"Storm model via DRN export ({t_export:.1f} s) + stormpy.build_model_from_drn "
-            f"({t_load:.1f} s) in a child process (not timed below)"
-        )
+        import stormpy
 
-        def storm() -> tuple[np.ndarray, float]:
-            conn.send(True)
-            dt, v = conn.recv()
-            return v, dt
+        with tempfile.TemporaryDirectory() as d:
+            path = os.path.join(d, "m.drn")
+            t = time.perf_counter()
+            mdp.to_drn(path, safe=safe)
+            model = stormpy.build_model_from_drn(path)
+            t_load = time.perf_counter() - t
+        print(
+            f"Storm model via DRN export + stormpy.build_model_from_drn: {t_load:.1f} s "
+            "(not timed below)"
+        )
+        prop = stormpy.parse_properties(f'Pmin=? [F<={h} !"safe"]')[0]
+
+        def storm() -> np.ndarray:
+            r = stormpy.model_checking(model, prop, only_initial_states=False)
+            return 1.0 - np.array(r.get_value_vector())
 
         solvers[f'Storm Pmin=? [F<={h} !"safe"] (model checking)'] = storm
 
@@ -185,12 +175,8 @@ def main() -> None:
     for _ in range(args.repeat):
         for name, f in solvers.items():
             t = time.perf_counter()
-            out = f()  # type: ignore[operator]
-            dt = time.perf_counter() - t
-            if isinstance(out, tuple):  # timed in its own process
-                out, dt = out
-            values[name] = out
-            times[name].append(dt)
+            values[name] = f()  # type: ignore[operator]
+            times[name].append(time.perf_counter() - t)
     ref = values[sparse]
     for name, v in list(values.items())[1:]:
         err = float(np.max(np.abs(v - ref)))
@@ -217,26 +203,7 @@ def main() -> None:
         print(f"{name:48s} {t:10.3f} {work / t:10.3g} {processed / t:10.3g} {t / t_ctabs:14.2f}x")
     if not args.perturbed:
         print("(structured: nnz/s is the rate the stored kernel would need; it stores none)")
-    if not args.no_storm:
-        conn.send(False)
-        child.join(timeout=60)
     print(f"machine after the runs: {machine()}")
-
-
-def _storm_worker(conn: Connection, path: str, h: int) -> None:
-    """Storm in its own process: load the model, then answer timed model-checking calls
-    until told to stop."""
-    import stormpy
-
-    t = time.perf_counter()
-    model = stormpy.build_model_from_drn(path)
-    conn.send(time.perf_counter() - t)
-    prop = stormpy.parse_properties(f'Pmin=? [F<={h} !"safe"]')[0]
-    while conn.recv():
-        t = time.perf_counter()
-        r = stormpy.model_checking(model, prop, only_initial_states=False)
-        dt = time.perf_counter() - t
-        conn.send((dt, 1.0 - np.array(r.get_value_vector())))
 
 
 if __name__ == "__main__":
