@@ -446,23 +446,7 @@ def test_block_recursion_is_exact_within_rotating_subsystems(monkeypatch):
     """Large networks use block recursions: within a subsystem whose closed loop rotates,
     the elementwise triangle inequality compounds (|Φ_ii| has row sums above 1) while
     the block covariance bound stays exact up to the weak coupling."""
-    w = 12.0
-    subs, certs = [], []
-    for _ in range(6):
-        s = ctabs.AffineSubsystem(
-            A=[[0.0, w], [-w, 0.0]],
-            B=np.eye(2),
-            C1=np.eye(2),
-            C2=[[1.0, 0.0]],
-            D=[[0.01], [0.0]],
-            G=0.2 * np.eye(2),
-            b=[0.0, 0.0],
-        )
-        subs.append(s)
-        box = ([-5.0, -5.0], [5.0, 5.0])
-        certs.append(ctabs.synthesize_storage(s, 0.1, X=box, X_hat=box, kappa_tilde=4.0))
-    M = np.roll(np.eye(6), 1, axis=1) * 0.1
-    nc = ctabs.compose(ctabs.Network(subs, M), certs)
+    nc = _rotating_network()
     law = nc.error_law
     T = 10
     nu, eta, e0 = np.zeros(6), np.zeros(12), np.zeros(12)
