@@ -1610,7 +1610,9 @@ mod simd {
             dst[i..i + LANES].copy_from_slice(&acc);
             i += LANES;
         }
-        while i + 8 <= n {
+        /// Rows i .. i + 8, taps in order.
+        #[inline(always)]
+        fn block8(dst: &mut [f64], coef: &[f64], nr: usize, src: &[f64], w: usize, i: usize) {
             let mut acc = [0.0f64; 8];
             for t in 0..w {
                 let c = &coef[t * nr + i..t * nr + i + 8];
@@ -1620,21 +1622,15 @@ mod simd {
                 }
             }
             dst[i..i + 8].copy_from_slice(&acc);
+        }
+        while i + 8 <= n {
+            block8(dst, coef, nr, src, w, i);
             i += 8;
         }
         if i < n && n >= 8 {
             // the last n − i rows as one block ending at n: the rows it repeats get the
             // same sums again
-            let i = n - 8;
-            let mut acc = [0.0f64; 8];
-            for t in 0..w {
-                let c = &coef[t * nr + i..t * nr + i + 8];
-                let s = &src[t + i..t + i + 8];
-                for l in 0..8 {
-                    acc[l] += c[l] * s[l];
-                }
-            }
-            dst[i..i + 8].copy_from_slice(&acc);
+            block8(dst, coef, nr, src, w, n - 8);
             return;
         }
         for j in i..n {
