@@ -11,7 +11,7 @@
 
 #![allow(clippy::needless_range_loop)] // index loops mirror the multi-index math
 
-use crate::error::{try_filled, try_with_capacity, CoreError, CoreResult};
+use crate::error::{try_with_capacity, try_zeroed, CoreError, CoreResult};
 use crate::grid::Grid;
 use crate::kernel::{
     check_kernel_lower_bound, check_sigma_cutoff, kernel_bytes, split_state_chunks, KernelStats,
@@ -317,13 +317,13 @@ pub fn build(spec: &AffineSpec<'_>, memory_limit: u64) -> CoreResult<(SparseMdp,
     let n_u = spec.n_u();
     let sink = g.n_cells as u32;
     let what = "the affine kernel";
-    let mut state_ptr = try_filled(g.n_cells + 1, 0usize, what)?;
+    let mut state_ptr = try_zeroed(g.n_cells + 1, what)?;
     for s in 0..g.n_cells {
         state_ptr[s + 1] = state_ptr[s] + per_state[s];
     }
-    let mut indices = try_filled(st.nnz, 0u32, what)?;
-    let mut data = try_filled(st.nnz, 0f64, what)?;
-    let mut indptr = try_filled(st.n_choices + 1, 0usize, what)?;
+    let mut indices = try_zeroed(st.nnz, what)?;
+    let mut data = try_zeroed(st.nnz, what)?;
+    let mut indptr = try_zeroed(st.n_choices + 1, what)?;
     // Disjoint mutable slices per chunk of states.
     let (chunks, (ir, dr, pr)) = split_state_chunks(
         &state_ptr,

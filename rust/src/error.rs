@@ -46,6 +46,38 @@ impl CoreError {
     }
 }
 
+/// Element types whose all-zero bit pattern is the value 0 ([`try_zeroed`]).
+pub trait ZeroBits: Copy {}
+impl ZeroBits for f64 {}
+impl ZeroBits for u8 {}
+impl ZeroBits for u16 {}
+impl ZeroBits for u32 {}
+impl ZeroBits for usize {}
+
+/// `n` zeros, or `AllocationFailed`. Zeroed memory from the allocator (`calloc`): a
+/// large block is fresh pages that the kernel zeroes when they are first written, by
+/// the threads that write them, instead of a fill here on one thread (on the 2-core VM
+/// faulting in 4 KiB pages runs at about 2.5 GB/s; the value array of a 50-step call on
+/// 2·10^5 states is 86 MB).
+pub fn try_zeroed<T: ZeroBits>(n: usize, what: &str) -> CoreResult<Vec<T>> {
+    let err = || CoreError::AllocationFailed {
+        bytes: (n as u64).saturating_mul(std::mem::size_of::<T>() as u64),
+        what: what.to_string(),
+    };
+    if n == 0 {
+        return Ok(Vec::new());
+    }
+    let layout = std::alloc::Layout::array::<T>(n).map_err(|_| err())?;
+    // SAFETY: the layout has a non-zero size (n > 0, and every ZeroBits type is sized > 0).
+    let p = unsafe { std::alloc::alloc_zeroed(layout) } as *mut T;
+    if p.is_null() {
+        return Err(err());
+    }
+    // SAFETY: allocated by the global allocator with the layout of n elements of T, all
+    // of them zero bits, which is a valid T (ZeroBits).
+    Ok(unsafe { Vec::from_raw_parts(p, n, n) })
+}
+
 /// A vector of `n` copies of `v`, or `AllocationFailed` instead of an abort when the
 /// allocator refuses (or `n` elements overflow the address space).
 pub fn try_filled<T: Clone>(n: usize, v: T, what: &str) -> CoreResult<Vec<T>> {
@@ -159,5 +191,31 @@ mod tests {
             })
         );
         assert!(CoreError::check_limit(10, 10, || "w".into()).is_ok());
+    }
+
+    /// Zeroed vectors read as zeros of every type, small and large (a large block comes
+    /// from fresh pages), and an impossible size is an error naming the buffer.
+    #[test]
+    fn zeroed_vectors_are_zeros_or_an_error() {
+        for n in [0usize, 1, 7, 1 << 22] {
+            let f: Vec<f64> = try_zeroed(n, "f").unwrap();
+            assert_eq!(f.len(), n);
+            assert!(f.iter().all(|&x| x.to_bits() == 0));
+            let u: Vec<u16> = try_zeroed(n, "u").unwrap();
+            assert!(u.len() == n && u.iter().all(|&x| x == 0));
+            let w: Vec<usize> = try_zeroed(n, "w").unwrap();
+            assert!(w.len() == n && w.iter().all(|&x| x == 0));
+        }
+        // Writable and growable like any vector of the global allocator.
+        let mut v: Vec<u32> = try_zeroed(3, "v").unwrap();
+        v[1] = 5;
+        v.push(9);
+        assert_eq!(v, [0, 5, 0, 9]);
+        for n in [1usize << 61, usize::MAX] {
+            let e = try_zeroed::<f64>(n, "a zeroed buffer").unwrap_err();
+            assert!(
+                matches!(e, CoreError::AllocationFailed { ref what, .. } if what == "a zeroed buffer")
+            );
+        }
     }
 }

@@ -38,7 +38,7 @@
 //! Only `n_internal == 1` is handled: with internal inputs the problem is a stochastic
 //! game, whose interval iteration needs another end-component treatment.
 
-use crate::error::{try_filled, CoreError, CoreResult};
+use crate::error::{try_zeroed, CoreError, CoreResult};
 use crate::mdp::{check_structure, MdpRef};
 use crate::vi::{encode_offsets, row_dot, row_dot_offsets, Offsets, PolicyInt};
 use rayon::prelude::*;
@@ -111,13 +111,13 @@ impl Graph {
                 format!("{n_rows} choices exceed the unbounded solver's u32 row index"),
             ));
         }
-        let mut row_state = try_filled(n_rows, 0u32, "the unbounded solver's row table")?;
+        let mut row_state = try_zeroed(n_rows, "the unbounded solver's row table")?;
         for s in 0..n {
             for r in rows_of(m, s) {
                 row_state[r] = s as u32;
             }
         }
-        let mut pred_ptr = try_filled(n + 1, 0usize, "the unbounded solver's predecessors")?;
+        let mut pred_ptr = try_zeroed(n + 1, "the unbounded solver's predecessors")?;
         for r in 0..n_rows {
             for j in succ(m, r) {
                 pred_ptr[j + 1] += 1;
@@ -127,7 +127,7 @@ impl Graph {
             pred_ptr[s + 1] += pred_ptr[s];
         }
         let mut fill = pred_ptr.clone();
-        let mut pred_row = try_filled(pred_ptr[n], 0u32, "the unbounded solver's predecessors")?;
+        let mut pred_row = try_zeroed(pred_ptr[n], "the unbounded solver's predecessors")?;
         for r in 0..n_rows {
             for j in succ(m, r) {
                 pred_row[fill[j]] = r as u32;

@@ -7,7 +7,7 @@
 //! sink, never renormalized, so every safety probability computed on the kernel stays a
 //! lower bound.
 
-use crate::error::{try_filled, try_push, try_with_capacity, CoreError, CoreResult};
+use crate::error::{try_push, try_with_capacity, try_zeroed, CoreError, CoreResult};
 use crate::grid::Grid;
 use crate::mdp::SparseMdp;
 use crate::normal::interval_prob;
@@ -512,7 +512,7 @@ pub fn materialize(plan: &Plan<'_>) -> CoreResult<SparseMdp> {
     let st = plan.stats;
     let what = "the kernel";
     // Row lengths first: the prefix sum gives every state its disjoint output slice.
-    let mut state_nnz = try_filled(g.n_cells + 1, 0usize, what)?;
+    let mut state_nnz = try_zeroed(g.n_cells + 1, what)?;
     state_nnz[1..]
         .par_iter_mut()
         .enumerate()
@@ -529,9 +529,9 @@ pub fn materialize(plan: &Plan<'_>) -> CoreResult<SparseMdp> {
         state_nnz[s + 1] += state_nnz[s];
     }
     let state_ptr = state_nnz;
-    let mut indices = try_filled(st.nnz, 0u32, what)?;
-    let mut data = try_filled(st.nnz, 0f64, what)?;
-    let mut indptr = try_filled(st.n_choices + 1, 0usize, what)?;
+    let mut indices = try_zeroed(st.nnz, what)?;
+    let mut data = try_zeroed(st.nnz, what)?;
+    let mut indptr = try_zeroed(st.n_choices + 1, what)?;
 
     let (chunks, (ir, dr, pr)) = split_state_chunks(
         &state_ptr,

@@ -10,7 +10,7 @@ use pyo3::exceptions::PyKeyboardInterrupt;
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
 
-use crate::error::{try_filled, try_with_capacity, CoreError};
+use crate::error::{try_with_capacity, try_zeroed, CoreError};
 use crate::grid::Grid;
 use crate::kernel::{self, KernelSpec, KernelStats};
 use crate::mdp::{self, MdpRef, SparseMdp};
@@ -366,15 +366,9 @@ fn run_vi<'py, P: PolicyInt + numpy::Element>(
         )
     };
     let nv = rows.checked_mul(n).ok_or_else(|| too_big("value"))?;
-    let mut values: Vec<f64> = Vec::new();
-    values.try_reserve_exact(nv).map_err(|_| too_big("value"))?;
-    values.resize(nv, 0.0);
-    let mut policy: Vec<P> = Vec::new();
+    let mut values: Vec<f64> = try_zeroed(nv, "").map_err(|_| too_big("value"))?;
     let np_ = h.checked_mul(n).ok_or_else(|| too_big("policy"))?;
-    policy
-        .try_reserve_exact(np_)
-        .map_err(|_| too_big("policy"))?;
-    policy.resize(np_, P::default());
+    let mut policy: Vec<P> = try_zeroed(np_, "").map_err(|_| too_big("policy"))?;
     detach_cancellable(py, |cancel| {
         vi::value_iteration_keep(m, pb, layout, keep_all, &mut values, &mut policy, cancel)
     })?;
@@ -418,7 +412,10 @@ fn value_iteration<'py>(
                 py,
                 CoreError::invalid(
                     "layout",
-                    format!("{layout:?} is not auto, plain, runs or offsets"),
+                    format!(
+                        "{layout:?} is not one of auto, plain, runs, offsets, pipelined, \
+                         stencils, stencils_pipelined"
+                    ),
                 ),
             ))
         }
@@ -457,9 +454,9 @@ fn run_interval<'py, P: PolicyInt + numpy::Element>(
 ) -> PyResult<Bracket<'py>> {
     let n = m.n_states;
     let what = "the unbounded solver's outputs";
-    let mut lower = try_filled(n, 0.0f64, what).map_err(|e| to_pyerr(py, e))?;
-    let mut upper = try_filled(n, 0.0f64, what).map_err(|e| to_pyerr(py, e))?;
-    let mut policy = try_filled(n, P::default(), what).map_err(|e| to_pyerr(py, e))?;
+    let mut lower = try_zeroed(n, what).map_err(|e| to_pyerr(py, e))?;
+    let mut upper = try_zeroed(n, what).map_err(|e| to_pyerr(py, e))?;
+    let mut policy: Vec<P> = try_zeroed(n, what).map_err(|e| to_pyerr(py, e))?;
     let mut outcome = None;
     detach_cancellable(py, |cancel| {
         outcome = Some(crate::interval::solve(
@@ -814,14 +811,9 @@ impl PyStructuredPlan {
                 what: what.into(),
             })
         };
-        let mut values =
-            try_filled(rows.checked_mul(n).ok_or_else(too_big)?, 0.0f64, what).map_err(err)?;
-        let mut policy = try_filled(
-            horizon.checked_mul(n).ok_or_else(too_big)?,
-            P::default(),
-            what,
-        )
-        .map_err(err)?;
+        let mut values = try_zeroed(rows.checked_mul(n).ok_or_else(too_big)?, what).map_err(err)?;
+        let mut policy: Vec<P> =
+            try_zeroed(horizon.checked_mul(n).ok_or_else(too_big)?, what).map_err(err)?;
         let plan = &self.plan;
         detach_cancellable(py, |cancel| match plan {
             PlanKind::Separable(p) => p.run(

@@ -27,10 +27,10 @@
 //! step on its own ([`BlockStep`]); the buffers, terminal values and interrupts are the
 //! same as in [`Recursion::run`].
 
-use crate::error::{try_filled, CoreError, CoreResult};
+use crate::error::{try_zeroed, CoreError, CoreResult};
 
 /// Unsigned integer types a policy can be stored in.
-pub trait PolicyInt: Copy + Send + Sync + Default {
+pub trait PolicyInt: Copy + Send + Sync + Default + crate::error::ZeroBits {
     const MAX: u64;
     fn from_usize(x: usize) -> Self;
 }
@@ -194,7 +194,7 @@ impl Recursion<'_> {
             self.terminal(&mut values[h * n..]);
         } else {
             if h > 0 {
-                other = try_filled(n, 0.0, "the second value buffer")?;
+                other = try_zeroed(n, "the second value buffer")?;
             }
             self.terminal(if h % 2 == 0 { &mut *values } else { &mut other });
         }
@@ -239,7 +239,7 @@ impl Recursion<'_> {
         let keep_all = self.keep_all;
         let mut extra: Vec<f64> = Vec::new();
         if !keep_all {
-            extra = try_filled(c * n, 0.0, "the pipeline's value buffers")?;
+            extra = try_zeroed(c * n, "the pipeline's value buffers")?;
         }
         let vp = SharedPtr(values.as_mut_ptr());
         let ep = SharedPtr(extra.as_mut_ptr());

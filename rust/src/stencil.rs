@@ -27,7 +27,7 @@
 
 #![allow(clippy::needless_range_loop)] // index loops mirror the multi-index math
 
-use crate::error::{try_filled, try_with_capacity, CoreError, CoreResult};
+use crate::error::{try_with_capacity, try_zeroed, CoreError, CoreResult};
 use crate::grid::Grid;
 use crate::kernel::{kernel_bytes, split_state_chunks, KernelStats};
 use crate::mdp::SparseMdp;
@@ -298,7 +298,7 @@ fn make_stencil(
         block_vals.push(v);
     }
     let n: usize = shape.iter().product();
-    let mut vals = try_filled(n, 0.0f64, "the correlated stencils")?;
+    let mut vals = try_zeroed(n, "the correlated stencils")?;
     let mut idx = vec![0usize; d];
     for flat in 0..n {
         let mut rem = flat;
@@ -583,7 +583,7 @@ impl CorrPlan {
         })?;
         let (n, nc) = (self.n_cells, self.n_choices);
         let what = "the kernel";
-        let mut state_ptr = try_filled(n + 1, 0usize, what)?;
+        let mut state_ptr = try_zeroed(n + 1, what)?;
         state_ptr[1..]
             .par_iter_mut()
             .enumerate()
@@ -600,9 +600,9 @@ impl CorrPlan {
             state_ptr[s + 1] += state_ptr[s];
         }
         debug_assert_eq!(state_ptr[n] + self.n_internal, self.stats.nnz);
-        let mut indices = try_filled(self.stats.nnz, 0u32, what)?;
-        let mut data = try_filled(self.stats.nnz, 0f64, what)?;
-        let mut indptr = try_filled(self.stats.n_choices + 1, 0usize, what)?;
+        let mut indices = try_zeroed(self.stats.nnz, what)?;
+        let mut data = try_zeroed(self.stats.nnz, what)?;
+        let mut indptr = try_zeroed(self.stats.n_choices + 1, what)?;
         let (chunks, (ir, dr, pr)) = split_state_chunks(
             &state_ptr,
             nc,
@@ -723,7 +723,7 @@ impl CorrPlan {
         let what = "the structured engine's buffers";
         let mut arrays: Vec<Vec<f64>> = ranges
             .iter()
-            .map(|r| try_filled(r.iter().map(|x| x.1).product(), 0.0, what))
+            .map(|r| try_zeroed(r.iter().map(|x| x.1).product(), what))
             .collect::<CoreResult<_>>()?;
         // kept entries per stencil: (box-relative cell per axis, value)
         let entries: Vec<Vec<Entry>> = self

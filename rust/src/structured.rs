@@ -21,7 +21,7 @@
 
 #![allow(clippy::needless_range_loop)] // index loops mirror the multi-index math
 
-use crate::error::{try_filled, try_with_capacity, CoreError, CoreResult};
+use crate::error::{try_with_capacity, try_zeroed, CoreError, CoreResult};
 use rayon::prelude::*;
 use std::collections::HashMap;
 
@@ -80,7 +80,7 @@ impl AxisOp {
             });
         }
         let w = (cmax - cmin + 1) as usize;
-        let mut coef = try_filled(w.saturating_mul(n_rows), 0.0, what)?;
+        let mut coef = try_zeroed(w.saturating_mul(n_rows), what)?;
         for (r, row) in rows.iter().enumerate() {
             let i = row_lo + r as isize;
             for &(k, p) in row {
@@ -453,7 +453,7 @@ impl Plan {
         };
         let n_arrays = if sep.is_some() { 0 } else { self.classes.len() };
         let mut class_arrays: Vec<Vec<f64>> = (0..n_arrays)
-            .map(|cl| try_filled(shape_len(&self.class_shape(cl)), 0.0, what))
+            .map(|cl| try_zeroed(shape_len(&self.class_shape(cl)), what))
             .collect::<CoreResult<_>>()?;
         let n_bufs = if sep.is_some() {
             0
@@ -466,7 +466,7 @@ impl Plan {
                     .map(|cl| shape_len(&self.level_shape(cl, level)))
                     .max()
                     .unwrap_or(0);
-                try_filled(m, 0.0, what)
+                try_zeroed(m, what)
             })
             .collect::<CoreResult<_>>()?;
         let mut step = |_k: usize, next: &[f64], cur: &mut [f64], pol_k: &mut [P]| {
@@ -586,12 +586,12 @@ impl Plan {
         let (p, pb, w0, ring) = self.sep_sizes();
         let what = "the structured engine's buffers";
         Ok(SepScratch {
-            b1: try_filled(w0 * pb, 0.0, what)?,
-            c: try_filled((ring + AX0_PLANES - 1) * pb, 0.0, what)?,
-            y: try_filled((ring + AX0_PLANES - 1) * p, 0.0, what)?,
-            z: try_filled(self.sep_z_len(), 0.0, what)?,
-            ta: try_filled(pb, 0.0, what)?,
-            tb: try_filled(pb, 0.0, what)?,
+            b1: try_zeroed(w0 * pb, what)?,
+            c: try_zeroed((ring + AX0_PLANES - 1) * pb, what)?,
+            y: try_zeroed((ring + AX0_PLANES - 1) * p, what)?,
+            z: try_zeroed(self.sep_z_len(), what)?,
+            ta: try_zeroed(pb, what)?,
+            tb: try_zeroed(pb, what)?,
             vh: Vec::new(),
             offs: vec![0; self.n_u],
             yoffs: vec![0; self.sep.as_ref().map_or(0, |sp| sp.sets[0].len())],
