@@ -284,6 +284,7 @@ impl Recursion<'_> {
             }
         }
         order.sort_unstable_by_key(|x| x.0);
+        check_order(&order, h, nb, c, &need_blocks)?;
         // done[d][b]: block b of step h − 1 − d is written; frontier[d]: blocks 0..f done.
         let done: Vec<AtomicBool> = (0..h * nb).map(|_| AtomicBool::new(false)).collect();
         let frontier: Vec<AtomicUsize> = (0..h).map(|_| AtomicUsize::new(0)).collect();
@@ -403,6 +404,41 @@ pub struct Pipeline {
     /// `need[j]`: block j may run once the previous step has produced the values of the
     /// states below `need[j]` (non-decreasing in j; one entry per block).
     pub need: Vec<usize>,
+}
+
+/// Checks that every task of the pipeline's claim `order` (`(key, d·nb + j)`, sorted)
+/// comes after every task it waits for: block `need_blocks[j] − 1` of step d − 1 and, from
+/// d = c on, the last block of step d − c. Then the earliest unfinished task never waits,
+/// so the threads cannot all wait (a plan whose depth does not fit would hang instead).
+fn check_order(
+    order: &[(usize, u32)],
+    h: usize,
+    nb: usize,
+    c: usize,
+    need_blocks: &[usize],
+) -> CoreResult<()> {
+    let mut pos = vec![0usize; h * nb];
+    for (g, &(_, task)) in order.iter().enumerate() {
+        pos[task as usize] = g;
+    }
+    for d in 0..h {
+        for (j, &nj) in need_blocks.iter().enumerate() {
+            let at = pos[d * nb + j];
+            let late = (d >= 1 && nj > 0 && pos[(d - 1) * nb + (nj - 1).min(nb - 1)] > at)
+                || (d >= c && pos[(d - c) * nb + nb - 1] > at);
+            if late {
+                return Err(CoreError::invalid(
+                    "plan",
+                    format!(
+                        "a pipeline of depth {c} over {nb} blocks orders block {j} of step {} \
+                         before a block it waits for; use a smaller depth (see Pipeline::depth)",
+                        h - 1 - d
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// A raw pointer shared by the pipeline's threads; what each may touch through it is
@@ -738,6 +774,73 @@ mod tests {
                     assert!(matches!(r, Err(CoreError::Interrupted)));
                 }
             }
+        }
+    }
+
+    /// A plan deeper than its blocks allow (the task order would make a block wait for
+    /// one claimed after it: on one thread that waits forever) is an error naming the
+    /// plan, at every depth where it does not fit, for every thread count; where it fits
+    /// the values are the closed form's.
+    #[test]
+    fn a_plan_that_does_not_fit_is_an_error_not_a_hang() {
+        let (n, block) = (65 * 16 - 3, 16);
+        let safe = masks(n);
+        let nb = n.div_ceil(block);
+        let need: Vec<usize> = (0..nb).map(|j| ((j + 1) * block + 1).min(n)).collect();
+        let h = 30;
+        let pb = Problem {
+            safe: &safe,
+            target: None,
+            horizon: h,
+        };
+        let rec = Recursion {
+            problem: pb,
+            n_states: n,
+            sink: None,
+            keep_all: true,
+        };
+        let e = Halve {
+            pb,
+            calls: 0,
+            back: true,
+        };
+        let mut want = vec![safe.iter().map(|&x| x as u8 as f64).collect::<Vec<_>>()];
+        for k in (0..h).rev() {
+            let v: Vec<f64> = (0..n).map(|s| e.at(k, s, &want[0]).0).collect();
+            want.insert(0, v);
+        }
+        let want: Vec<f64> = want.concat();
+        for threads in [1, 2, 4] {
+            let mut refused = vec![];
+            for depth in 2..=16 {
+                let plan = Pipeline {
+                    threads,
+                    depth,
+                    block,
+                    need: need.clone(),
+                };
+                let mut values = vec![f64::NAN; (h + 1) * n];
+                let mut policy = vec![u8::MAX; h * n];
+                match rec.run_pipelined(&e, &plan, &mut values, &mut policy, &mut || false) {
+                    Ok(()) => assert_eq!(values, want, "threads {threads}, depth {depth}"),
+                    Err(CoreError::InvalidArgument { arg, reason }) => {
+                        assert_eq!(arg, "plan");
+                        assert!(reason.contains(&format!("depth {depth}")), "{reason}");
+                        refused.push(depth);
+                    }
+                    Err(other) => panic!("{other:?}"),
+                }
+            }
+            // In closed form: block j waits for block j + 1 of the step before (lead 2),
+            // which for the first step of chain 0 is in chain c − 1, (c − 1)·(c·lag + 1)
+            // keys later, lag = lead + 2·threads: it fits when c·(nb − 1) exceeds that.
+            let lag = 2 + 2 * threads;
+            let want: Vec<usize> = (2..=16)
+                .filter(|&c| c * (nb - 1) <= (c - 1) * (c * lag + 1))
+                .collect();
+            assert_eq!(refused, want, "threads {threads}");
+            // Depth 12 on 65 blocks with 2 and 4 threads: the hang of the sixth session.
+            assert_eq!(refused.contains(&12), threads > 1);
         }
     }
 }
