@@ -417,9 +417,10 @@ fn check_order(
     c: usize,
     need_blocks: &[usize],
 ) -> CoreResult<()> {
-    let mut pos = vec![0usize; h * nb];
+    // Task ids are u32 (the order's), so positions are too.
+    let mut pos = vec![0u32; h * nb];
     for (g, &(_, task)) in order.iter().enumerate() {
-        pos[task as usize] = g;
+        pos[task as usize] = g as u32;
     }
     for d in 0..h {
         for (j, &nj) in need_blocks.iter().enumerate() {
