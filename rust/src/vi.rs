@@ -280,25 +280,46 @@ fn encode_offsets_impl<const CHECK: bool>(m: &MdpRef<'_>, dead: &[bool]) -> Enco
         let first = m.indptr[r0] as usize;
         for r in r0..r1 {
             let (a, z_all) = (m.indptr[r] as usize, m.indptr[r + 1] as usize);
-            let mut z = z_all;
-            if z > a {
-                let last = m.indices[z - 1];
-                if CHECK && last >= n {
-                    return false;
-                }
-                if dead[last as usize] {
-                    z -= 1;
+            #[cfg(target_arch = "x86_64")]
+            {
+                use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+                // The indices 4 KiB ahead, one prefetch per cache line of this row's
+                // span there: without it every row waited on its first lines.
+                let p = m.indices.as_ptr().wrapping_add(a + 1024) as *const i8;
+                let mut k = 0;
+                while k < 4 * (z_all - a) {
+                    // SAFETY: a prefetch is a hint; past the end of the array it never
+                    // faults.
+                    unsafe { _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(k)) };
+                    k += 64;
                 }
             }
-            let cols = &m.indices[a..z];
-            // One pass for both (the row is in L1 after it): min and max vectorize.
-            let (lo, hi) = cols
+            let Some((&last, body)) = m.indices[a..z_all].split_last() else {
+                b[r - r0].write(0);
+                l[r - r0].write(0);
+                e[r - r0].write(0);
+                continue;
+            };
+            // The row front to back, its last entry after the others: reading the last
+            // entry first (to see whether it is dropped) missed the cache on every row,
+            // ahead of the prefetchers, and took half of the encoder's time.
+            // One pass for both bounds: min and max vectorize.
+            let (lo, hi) = body
                 .iter()
                 .fold((u32::MAX, 0u32), |(lo, hi), &c| (lo.min(c), hi.max(c)));
-            let lo = if cols.is_empty() { 0 } else { lo };
-            if CHECK && hi >= n {
+            if CHECK && (hi >= n || last >= n) {
                 return false;
             }
+            let keep_last = !dead[last as usize];
+            let (lo, hi) = if keep_last {
+                (lo.min(last), hi.max(last))
+            } else if body.is_empty() {
+                (0, 0)
+            } else {
+                (lo, hi)
+            };
+            let z = if keep_last { z_all } else { z_all - 1 };
+            let cols = &m.indices[a..z];
             if hi - lo > u16::MAX as u32 {
                 wide.store(true, std::sync::atomic::Ordering::Relaxed);
                 return false;
