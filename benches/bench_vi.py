@@ -17,6 +17,11 @@ Storm: model checking only, the model already built), nonzeros processed per sec
 ``engine="sparse"``; ``ctabs.safety``'s default ``engine="auto"`` would pick the
 structured engine on this MDP, timed separately). The values are compared too: a
 benchmark of wrong answers is no benchmark.
+
+With ``--perturbed`` the run also measures the memory bandwidth (STREAM's triad on three
+arrays of ``--triad-mib`` MiB, both threads, before and after the timed runs) and prints
+each solver's rate as a fraction of issue 11's bound for a sweep per step: 10 bytes per
+nonzero at the triad's bandwidth.
 """
 
 from __future__ import annotations
@@ -73,6 +78,17 @@ def machine() -> str:
     return f"{model}, {os.cpu_count()} cores, load average {load}"
 
 
+# Issue 11's bytes per nonzero of a sweep per step (16-bit offsets and float64 values).
+BYTES_PER_NNZ = 10
+
+
+def triad_gbs(mib: int, repeat: int = 5) -> float:
+    """Median GB/s of STREAM's triad on 3 float64 arrays of `mib` MiB, 2 threads (24 B per
+    element, as STREAM counts)."""
+    n = mib * 2**20 // 8
+    return 24 * n / statistics.median(_core._triad(n, 2, repeat)) / 1e9
+
+
 def scipy_safety(mdp: ctabs.FiniteMDP, safe: np.ndarray, horizon: int) -> np.ndarray:
     """The baseline: one SciPy CSR product per step, then a max over each row group."""
     A, rg = mdp.to_scipy()
@@ -92,6 +108,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--no-storm", action="store_true")
     ap.add_argument("--perturbed", action="store_true", help="no shift structure (see above)")
+    ap.add_argument("--triad-mib", type=int, default=512, help="MiB per triad array")
     args = ap.parse_args()
     h = args.horizon
     if args.n is None:
@@ -169,6 +186,7 @@ def main() -> None:
 
         solvers[f'Storm Pmin=? [F<={h} !"safe"] (model checking)'] = storm
 
+    triad = [triad_gbs(args.triad_mib)] if args.perturbed else []
     # Interleaved repeats, so a burst of load from elsewhere hits every solver alike.
     times: dict[str, list[float]] = {k: [] for k in solvers}
     values: dict[str, np.ndarray] = {}
@@ -190,7 +208,6 @@ def main() -> None:
         )
     rows = [(name, statistics.median(ts)) for name, ts in times.items()]
     t_ctabs = rows[0][1]
-
     print(
         f"\nhorizon {h}, median of {args.repeat}; nnz/s = nnz × horizon / time; "
         f"evaluated nnz/s counts only the rows of safe states ({processed / work:.0%})"
@@ -203,6 +220,18 @@ def main() -> None:
         print(f"{name:48s} {t:10.3f} {work / t:10.3g} {processed / t:10.3g} {t / t_ctabs:14.2f}x")
     if not args.perturbed:
         print("(structured: nnz/s is the rate the stored kernel would need; it stores none)")
+    if triad:
+        triad.append(triad_gbs(args.triad_mib))
+        bw = statistics.mean(triad)
+        bound = bw * 1e9 / BYTES_PER_NNZ
+        print(
+            f"triad (2 threads, 3 × {args.triad_mib} MiB): {triad[0]:.1f} GB/s before, "
+            f"{triad[1]:.1f} after; bound of a sweep per step at {BYTES_PER_NNZ} B per "
+            f"nonzero: {bound:.3g} nnz/s"
+        )
+        for name, t in rows:
+            print(f"  {name:48s} {work / t / bound:6.2f} of the bound")
+
     print(f"machine after the runs: {machine()}")
 
 
