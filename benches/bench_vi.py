@@ -108,7 +108,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--no-storm", action="store_true")
     ap.add_argument("--perturbed", action="store_true", help="no shift structure (see above)")
-    ap.add_argument("--triad-mib", type=int, default=512, help="MiB per triad array")
+    ap.add_argument("--triad-mib", type=int, default=1024, help="MiB per triad array")
     args = ap.parse_args()
     h = args.horizon
     if args.n is None:
