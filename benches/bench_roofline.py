@@ -13,8 +13,9 @@ Usage: python benches/bench_roofline.py [--mib 1024] [--n 460] [--horizon 50] [-
 2. The value iteration of ``bench_vi.py --perturbed`` (the 2-D Gaussian kernel of n²
    cells with its probabilities randomly perturbed, loaded with ``FiniteMDP.from_csr``;
    n = 460: 5.25·10^7 nonzeros), horizon 50, with each column layout and schedule of
-   the sparse engine (the offsets layout also with its scalar row kernel instead of the
-   AVX2 one, ``_core._sparse_simd``), repeats interleaved, median of the whole call.
+   the sparse engine (also with the scalar row kernel instead of the AVX2 one,
+   ``_core._sparse_simd``; the default, ``layout="auto"``, is the pipelined stencils
+   since the seventh session), repeats interleaved, median of the whole call.
    Values and policies must be bit-identical across them.
 3. The table: bytes per nonzero of each layout (from the encoded arrays), the measured
    rate, the bound bandwidth / bytes, and the fraction of the bound reached.
@@ -126,7 +127,7 @@ def main() -> None:
         f"{mdp.n_choices} choices, {mdp.nnz:.4g} nonzeros ({evaluated / (mdp.nnz * h):.0%} "
         f"in rows of safe states); horizon {h}"
     )
-    # (layout, SIMD row kernel allowed): the offsets rows also with the scalar kernel.
+    # (layout, SIMD row kernel allowed): some rows also with the scalar kernel.
     layouts = {
         "offsets, per-step sweeps": ("offsets", True),
         "offsets, pipelined": ("pipelined", True),
@@ -134,6 +135,7 @@ def main() -> None:
         "offsets, pipelined, scalar": ("pipelined", False),
         "stencils, per-step sweeps": ("stencils", True),
         "stencils, pipelined": ("stencils_pipelined", True),
+        "stencils, pipelined, scalar": ("stencils_pipelined", False),
     }
     times: dict[str, list[float]] = {k: [] for k in layouts}
     cpu: dict[str, list[float]] = {k: [] for k in layouts}

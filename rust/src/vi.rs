@@ -3,12 +3,12 @@
 //! One step is a sparse matrix–vector product followed by a min over the internal inputs
 //! and a max over the inputs of each state. The step is memory bound: the kernel arrays
 //! are streamed once per step (10 bytes per nonzero with 16-bit column offsets, 8 with
-//! shared stencils; see [`Layout`]), states are processed in parallel chunks, and
-//! nothing is allocated per state. The pipelined schedules keep several steps in flight
-//! (up to 12, see [`PIPE_DEPTH`]) so that a row's data is fetched from memory once per that
-//! many steps. The offsets layout's row
-//! kernel runs 4 lanes wide with AVX2 and prefetches its streams where the CPU has AVX2
-//! ([`RowKernel`]); both kernels give the same bits.
+//! shared stencils, the default on grid kernels; see [`Layout`] and [`AUTO`]), states are
+//! processed in parallel chunks, and nothing is allocated per state. The pipelined
+//! schedules keep several steps in flight (up to 12, see [`PIPE_DEPTH`]) so that a row's
+//! data is fetched from memory once per that many steps. The offsets and stencil row
+//! kernels run 4 lanes wide with AVX2 and prefetch their streams where the CPU has AVX2
+//! ([`RowKernel`]); every kernel gives the same bits.
 //!
 //! No infinite horizon here: a plain value iteration that stops on small successive
 //! differences gives no bound on its error. The unbounded problems are solved by interval
@@ -494,27 +494,70 @@ unsafe fn row_dot_offsets_avx2(m: &MdpRef<'_>, q: &Offsets, r: usize, v: *const 
     }
 }
 
+/// [`row_dot_offsets_avx2`] with the row's offsets from its stencil's expanded entries
+/// ([`Stencils::off`], a few KiB that stay in L1) instead of from a per-nonzero array:
+/// the same offsets in the same order, so the same bits, and 8 bytes per nonzero from
+/// memory instead of 10.
+///
+/// # Safety
+/// `q` encodes `m`; `v` as in [`row_dot_ptr`], below `q.hi[r]`; a CPU with AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn row_dot_stencil_avx2(m: &MdpRef<'_>, q: &Stencils, r: usize, v: *const f64) -> f64 {
+    use std::arch::x86_64::*;
+    // SAFETY: encoded from validated indices: base + off < hi[r] <= n_states for each of
+    // the stencil's entries, as many as the row's entries after the dropped dead one,
+    // within indptr[r]..indptr[r+1]; the offsets fit i32 (checked by the encoder).
+    unsafe {
+        let a = *m.indptr.get_unchecked(r) as usize;
+        let p = *q.pat.get_unchecked(r) as usize;
+        let e0 = *q.ptr.get_unchecked(p) as usize;
+        let n = *q.ptr.get_unchecked(p + 1) as usize - e0;
+        let vb = v.add(*q.base.get_unchecked(r) as usize);
+        let dat = m.data.as_ptr().add(a);
+        let off = q.off.as_ptr().add(e0);
+        let mut acc = _mm256_setzero_pd();
+        let mut k = 0;
+        while k + 4 <= n {
+            if k % 8 == 0 {
+                _mm_prefetch::<_MM_HINT_T0>(dat.wrapping_add(k + PREFETCH_DATA) as *const i8);
+            }
+            let o = _mm_loadu_si128(off.add(k) as *const __m128i);
+            let x = _mm256_i32gather_pd::<8>(vb, o);
+            acc = _mm256_add_pd(acc, _mm256_mul_pd(_mm256_loadu_pd(dat.add(k)), x));
+            k += 4;
+        }
+        let mut s = [0.0f64; 4];
+        _mm256_storeu_pd(s.as_mut_ptr(), acc);
+        while k < n {
+            s[0] += *dat.add(k) * *vb.add(*off.add(k) as usize);
+            k += 1;
+        }
+        (s[0] + s[1]) + (s[2] + s[3])
+    }
+}
+
 /// Column indices as a per-row base and a shared stencil: row `r` reads the values
-/// `base[r] + off .. base[r] + off + len` for the runs `(off, len)` of stencil `pat[r]`
-/// (runs `ptr[p] .. ptr[p + 1]` of `off` / `len`), in the order of its entries in
-/// `data` (from `indptr[r]`); a trailing entry into a dead state is dropped as in
-/// [`Offsets`].
+/// `base[r] + off[t]` for the entries `t` in `ptr[p] .. ptr[p + 1]` of its stencil
+/// `p = pat[r]`, in the order of its entries in `data` (from `indptr[r]`); a trailing
+/// entry into a dead state is dropped as in [`Offsets`]. A stencil's offsets are the
+/// [`Offsets`] layout's `off` of each of its rows, so the row kernels are those of the
+/// offsets with the offsets read from the stencil table: the same bits.
 ///
 /// Grid kernels have few distinct stencils (one for the interior, a few near the faces
-/// of the grid), also after the probabilities are perturbed, so a row costs 8 bytes of
-/// columns (plus its `indptr`) whatever its length: ~8.3 bytes per nonzero in all
-/// instead of 10 with [`Offsets`].
+/// of the grid), also after the probabilities are perturbed. The table (here 25 stencils,
+/// 5 KB) stays in L1, so a row costs 8 bytes of columns (its base and stencil id, plus
+/// its `indptr`) whatever its length: ~8.3 bytes per nonzero in all instead of 10.4 with
+/// [`Offsets`], and a call allocates 12 bytes per row instead of 2 per nonzero.
 #[derive(Debug, Default)]
 pub struct Stencils {
     pub base: Vec<u32>,
     pub pat: Vec<u32>,
     pub ptr: Vec<u32>,
     pub off: Vec<u32>,
-    pub len: Vec<u32>,
     /// As [`Offsets::hi`].
     pub hi: Vec<u32>,
-    /// The most entries a stencil reads (the size of the row kernel's buffer).
-    pub max_len: usize,
 }
 
 /// A multiply–rotate hasher for the stencil keys (short `u32` slices): SipHash would
@@ -543,14 +586,39 @@ impl std::hash::Hasher for KeyHasher {
 type KeyMap = std::collections::HashMap<Vec<u32>, u32, std::hash::BuildHasherDefault<KeyHasher>>;
 
 /// Encodes `m` as [`Stencils`], or `None` when the rows do not share their stencils
-/// (more than one distinct stencil per 64 rows, or more than 2^16 runs in all) or a
-/// row spans 2^32 columns. `dead` as in [`encode_offsets`].
+/// (more than one distinct stencil per 64 rows, more than 256 in a block of rows, or
+/// more than 2^16 stencil entries in all) or a row spans 2^31 columns. `dead` as in
+/// [`encode_offsets`]. The column indices must have passed [`check_structure`].
 pub fn encode_stencils(m: &MdpRef<'_>, dead: &[bool]) -> Option<Stencils> {
+    match encode_stencils_impl::<false>(m, dead) {
+        StencilsEncoded::Done(q) => Some(q),
+        StencilsEncoded::Unshared | StencilsEncoded::OutOfRange => None,
+    }
+}
+
+/// The outcome of [`encode_stencils_impl`].
+enum StencilsEncoded {
+    Done(Stencils),
+    /// The rows do not share their stencils (see [`encode_stencils`]).
+    Unshared,
+    /// A column index is not a state (only looked for with `CHECK`).
+    OutOfRange,
+}
+
+/// [`encode_stencils`] of an MDP whose rows passed [`check_rows`], checking with `CHECK`
+/// that every column index is a state (in the encoding's one read of the indices, as
+/// [`encode_offsets_checked`] does).
+fn encode_stencils_impl<const CHECK: bool>(m: &MdpRef<'_>, dead: &[bool]) -> StencilsEncoded {
     let n_rows = m.indptr.len() - 1;
+    let n = m.n_states as u64;
     let max_pats = (n_rows / 64).max(64);
+    // Rows that share no stencils (a random MDP) give up within a few hundred rows, not
+    // after hashing every row.
+    let block_pats = max_pats.min(256);
     let mut base = vec![0u32; n_rows];
     let mut pat = vec![0u32; n_rows];
     let mut hi = vec![0u32; n_rows];
+    let bad = std::sync::atomic::AtomicBool::new(false);
     // Per block of rows: its distinct stencils (flattened off, len pairs) and each row's
     // local stencil id; the blocks' stencils are merged afterwards.
     let blocks: Option<Vec<Vec<Vec<u32>>>> = base
@@ -566,13 +634,32 @@ pub fn encode_stencils(m: &MdpRef<'_>, dead: &[bool]) -> Option<Stencils> {
             for i in 0..b.len() {
                 let r = blk * RUN_CHUNK + i;
                 let (a, mut z) = (m.indptr[r] as usize, m.indptr[r + 1] as usize);
-                if z > a && dead[m.indices[z - 1] as usize] {
-                    z -= 1;
+                #[cfg(target_arch = "x86_64")]
+                {
+                    use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+                    // As in the offsets encoder: the indices 4 KiB ahead.
+                    let q = m.indices.as_ptr().wrapping_add(a + 1024) as *const i8;
+                    let mut k = 0;
+                    while k < 4 * (z - a) {
+                        // SAFETY: a prefetch is a hint; past the end it never faults.
+                        unsafe { _mm_prefetch::<_MM_HINT_T0>(q.wrapping_add(k)) };
+                        k += 64;
+                    }
+                }
+                if z > a {
+                    let last = m.indices[z - 1];
+                    if CHECK && last as u64 >= n {
+                        bad.store(true, std::sync::atomic::Ordering::Relaxed);
+                        return None;
+                    }
+                    if dead[last as usize] {
+                        z -= 1;
+                    }
                 }
                 let cols = &m.indices[a..z];
                 let lo = cols.iter().copied().min().unwrap_or(0);
                 key.clear();
-                let mut end = 0u32;
+                let mut end = 0u64;
                 let mut k = 0;
                 while k < cols.len() {
                     let s = cols[k] - lo;
@@ -582,18 +669,26 @@ pub fn encode_stencils(m: &MdpRef<'_>, dead: &[bool]) -> Option<Stencils> {
                     }
                     key.push(s);
                     key.push(l as u32);
-                    end = end.max(s.checked_add(l as u32)?);
+                    end = end.max(s as u64 + l as u64);
                     k += l;
                 }
+                let top = lo as u64 + end;
+                if CHECK && z > a && top > n {
+                    bad.store(true, std::sync::atomic::Ordering::Relaxed);
+                    return None;
+                }
+                if end > i32::MAX as u64 || top > u32::MAX as u64 {
+                    return None;
+                }
                 b[i] = lo;
-                e[i] = if z > a { lo.checked_add(end)? } else { 0 };
+                e[i] = if z > a { top as u32 } else { 0 };
                 // Neighbouring rows (the inputs of one state) mostly share a stencil.
                 let id = if last != u32::MAX && keys[last as usize] == key {
                     last
                 } else if let Some(&id) = map.get(&key) {
                     id
                 } else {
-                    if keys.len() >= max_pats {
+                    if keys.len() >= block_pats {
                         return None;
                     }
                     let id = keys.len() as u32;
@@ -607,7 +702,13 @@ pub fn encode_stencils(m: &MdpRef<'_>, dead: &[bool]) -> Option<Stencils> {
             Some(keys)
         })
         .collect();
-    let blocks = blocks?;
+    let Some(blocks) = blocks else {
+        return if bad.into_inner() {
+            StencilsEncoded::OutOfRange
+        } else {
+            StencilsEncoded::Unshared
+        };
+    };
     // Global ids: the blocks' stencils merged in order.
     let mut map = KeyMap::default();
     let mut keys: Vec<&Vec<u32>> = Vec::new();
@@ -624,9 +725,19 @@ pub fn encode_stencils(m: &MdpRef<'_>, dead: &[bool]) -> Option<Stencils> {
                 .collect()
         })
         .collect();
-    let n_runs: usize = keys.iter().map(|k| k.len() / 2).sum();
-    if keys.len() > max_pats || n_runs > 1 << 16 {
-        return None;
+    // The table must stay in the cache.
+    let n_entries: usize = keys
+        .iter()
+        .map(|k| {
+            k.iter()
+                .skip(1)
+                .step_by(2)
+                .map(|&l| l as usize)
+                .sum::<usize>()
+        })
+        .sum();
+    if keys.len() > max_pats || n_entries > 1 << 16 {
+        return StencilsEncoded::Unshared;
     }
     pat.par_chunks_mut(RUN_CHUNK)
         .zip(&remap)
@@ -635,69 +746,37 @@ pub fn encode_stencils(m: &MdpRef<'_>, dead: &[bool]) -> Option<Stencils> {
         base,
         pat,
         ptr: Vec::with_capacity(keys.len() + 1),
-        off: Vec::with_capacity(n_runs),
-        len: Vec::with_capacity(n_runs),
+        off: Vec::with_capacity(n_entries),
         hi,
-        max_len: 0,
     };
     q.ptr.push(0);
     for k in keys {
-        let mut total = 0usize;
         for w in k.chunks_exact(2) {
-            q.off.push(w[0]);
-            q.len.push(w[1]);
-            total += w[1] as usize;
+            q.off.extend(w[0]..w[0] + w[1]);
         }
-        q.max_len = q.max_len.max(total);
         q.ptr.push(q.off.len() as u32);
     }
-    Some(q)
+    StencilsEncoded::Done(q)
 }
 
-/// The dot product of row `r` with `v` through [`Stencils`]: the row's values are
-/// copied run by run into `tmp` (contiguous loads from a vector in cache), then
-/// multiplied with the row's probabilities in exactly the order of
-/// [`row_dot_offsets_ptr`], so both layouts give the same bits.
+/// The dot product of row `r` with `v` through [`Stencils`]: [`row_dot_offsets_ptr`]
+/// with the row's offsets from its stencil (the same bits).
 ///
 /// # Safety
-/// `q` encodes `m`; `tmp` holds `q.max_len` values; `v` as in [`row_dot_ptr`].
+/// `q` encodes `m`; `v` as in [`row_dot_ptr`], below `q.hi[r]`.
 #[inline]
-unsafe fn row_dot_stencil(
-    m: &MdpRef<'_>,
-    q: &Stencils,
-    r: usize,
-    v: *const f64,
-    tmp: *mut f64,
-) -> f64 {
-    // SAFETY: encoded from validated indices: base + off + len <= hi[r] <= n_states for
-    // every run; the runs' total is the row's entry count after the dropped dead entry,
-    // <= max_len and within indptr[r]..indptr[r+1].
+unsafe fn row_dot_stencil(m: &MdpRef<'_>, q: &Stencils, r: usize, v: *const f64) -> f64 {
+    // SAFETY: encoded from validated indices: base + off < hi[r] <= n_states for each of
+    // the stencil's entries, as many as the row's entries after the dropped dead one,
+    // within indptr[r]..indptr[r+1].
     unsafe {
         let a = *m.indptr.get_unchecked(r) as usize;
         let p = *q.pat.get_unchecked(r) as usize;
+        let e0 = *q.ptr.get_unchecked(p) as usize;
+        let n = *q.ptr.get_unchecked(p + 1) as usize - e0;
         let vb = v.add(*q.base.get_unchecked(r) as usize);
-        let (p0, p1) = (
-            *q.ptr.get_unchecked(p) as usize,
-            *q.ptr.get_unchecked(p + 1) as usize,
-        );
-        let mut n = 0usize;
-        for t in p0..p1 {
-            let src = vb.add(*q.off.get_unchecked(t) as usize);
-            let l = *q.len.get_unchecked(t) as usize;
-            let dst = tmp.add(n);
-            // Fixed-size copies: a call to memcpy per short run would cost more.
-            let mut i = 0;
-            while i + 2 <= l {
-                *dst.add(i) = *src.add(i);
-                *dst.add(i + 1) = *src.add(i + 1);
-                i += 2;
-            }
-            if i < l {
-                *dst.add(i) = *src.add(i);
-            }
-            n += l;
-        }
         let dat = m.data.as_ptr().add(a);
+        let off = q.off.as_ptr().add(e0);
         let (mut s0, mut s1, mut s2, mut s3) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
         let mut k = 0;
         while k + 4 <= n {
@@ -707,14 +786,14 @@ unsafe fn row_dot_stencil(
                 use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
                 _mm_prefetch::<_MM_HINT_T0>(dat.wrapping_add(k + PREFETCH_DATA) as *const i8);
             }
-            s0 += *dat.add(k) * *tmp.add(k);
-            s1 += *dat.add(k + 1) * *tmp.add(k + 1);
-            s2 += *dat.add(k + 2) * *tmp.add(k + 2);
-            s3 += *dat.add(k + 3) * *tmp.add(k + 3);
+            s0 += *dat.add(k) * *vb.add(*off.add(k) as usize);
+            s1 += *dat.add(k + 1) * *vb.add(*off.add(k + 1) as usize);
+            s2 += *dat.add(k + 2) * *vb.add(*off.add(k + 2) as usize);
+            s3 += *dat.add(k + 3) * *vb.add(*off.add(k + 3) as usize);
             k += 4;
         }
         while k < n {
-            s0 += *dat.add(k) * *tmp.add(k);
+            s0 += *dat.add(k) * *vb.add(*off.add(k) as usize);
             k += 1;
         }
         (s0 + s1) + (s2 + s3)
@@ -745,8 +824,6 @@ impl Cols {
 struct Scratch {
     /// The inputs' values of one state.
     g: Vec<f64>,
-    /// One row's values ([`row_dot_stencil`]).
-    tmp: Vec<f64>,
 }
 
 /// One Bellman step for the states `s0 .. s0 + out.len()`.
@@ -815,12 +892,6 @@ unsafe fn step_chunk_body<P: PolicyInt, const AVX2: bool>(
     scratch: &mut Scratch,
 ) {
     let ni = m.n_internal;
-    if let Cols::Stencils(q) = cols {
-        if scratch.tmp.len() < q.max_len {
-            scratch.tmp.resize(q.max_len, 0.0);
-        }
-    }
-    let tmp = scratch.tmp.as_mut_ptr();
     for (k, (o, p)) in out.iter_mut().zip(pol.iter_mut()).enumerate() {
         let s = s0 + k;
         if pb.target.is_some_and(|t| t[s]) {
@@ -848,7 +919,9 @@ unsafe fn step_chunk_body<P: PolicyInt, const AVX2: bool>(
                         #[cfg(target_arch = "x86_64")]
                         Cols::Offsets(q) if AVX2 => row_dot_offsets_avx2(m, q, rr, next),
                         Cols::Offsets(q) => row_dot_offsets_ptr(m, q, rr, next),
-                        Cols::Stencils(q) => row_dot_stencil(m, q, rr, next, tmp),
+                        #[cfg(target_arch = "x86_64")]
+                        Cols::Stencils(q) if AVX2 => row_dot_stencil_avx2(m, q, rr, next),
+                        Cols::Stencils(q) => row_dot_stencil(m, q, rr, next),
                     }
                 };
                 g = g.min(x);
@@ -896,7 +969,7 @@ pub enum Layout {
     /// ahead of its state, the offsets fallback).
     Pipelined,
     /// Shared stencils ([`Stencils`]), falling back to [`Layout::Offsets`] when the
-    /// rows do not share them. One parallel sweep per step.
+    /// rows do not share them (then to plain). One parallel sweep per step.
     Stencils,
     /// [`Layout::Stencils`] with the steps pipelined as in [`Layout::Pipelined`].
     StencilsPipelined,
@@ -905,14 +978,17 @@ pub enum Layout {
 }
 
 /// The layout of [`Layout::Auto`]: the one measured fastest in benches/README.md
-/// ("Roofline"). With the AVX2 row kernel and its prefetch, the pipelined offsets beat the
-/// per-step offsets sweep in every run of the fifth session (1.07–1.17×, machine shared,
-/// load 3–5) as they had in both near-idle runs before (1.09× and 1.15×); the stencil
-/// layouts (no SIMD kernel) used more CPU time for the same steps. Every layout gives the
-/// same bits, so the choice changes no result.
+/// ("Roofline"). Since the seventh session the stencil layouts run the offsets kernels
+/// with the offsets read from the stencil table (8.4 instead of 10.4 bytes per nonzero
+/// from memory, 12 bytes per row allocated per call instead of 2 per nonzero); on the
+/// perturbed Gaussian MDP the pipelined stencils took 0.817 s against 0.903 for the
+/// pipelined offsets (medians of 12 calls alternated in one process, 1-step calls 0.084
+/// against 0.104). Where the rows share no stencils (any MDP that is not a grid kernel)
+/// the encoder gives up within a few hundred rows and the pipelined offsets run. Every
+/// layout gives the same bits, so the choice changes no result.
 /// Measured on grid kernels (runs of ~7 columns), the runs layout saves bandwidth too,
 /// but its per-run overhead and its encoding (~4 steps' time per call) ate the gain.
-pub const AUTO: Layout = Layout::Pipelined;
+pub const AUTO: Layout = Layout::StencilsPipelined;
 
 /// [`value_iteration`] with an explicit [`Layout`] (both give identical results up to
 /// the order of floating-point additions within a row).
@@ -974,7 +1050,11 @@ fn value_iteration_kernel<P: PolicyInt>(
     let h = pb.horizon;
     // The offsets layouts check the column indices while they encode them (one read of
     // the indices instead of two); every other path checks them first.
-    let fused = h > 0 && matches!(layout, Layout::Offsets | Layout::Pipelined);
+    let fused = h > 0
+        && matches!(
+            layout,
+            Layout::Offsets | Layout::Pipelined | Layout::Stencils | Layout::StencilsPipelined
+        );
     if fused {
         check_rows(m)?;
     } else {
@@ -1004,10 +1084,16 @@ fn value_iteration_kernel<P: PolicyInt>(
         Layout::Offsets | Layout::Pipelined => {
             encode_offsets_checked(m, &dead)?.map_or(Cols::Plain, Cols::Offsets)
         }
-        Layout::Stencils | Layout::StencilsPipelined => match encode_stencils(m, &dead) {
-            Some(q) => Cols::Stencils(q),
-            None => encode_offsets(m, &dead).map_or(Cols::Plain, Cols::Offsets),
-        },
+        Layout::Stencils | Layout::StencilsPipelined => {
+            match encode_stencils_impl::<true>(m, &dead) {
+                StencilsEncoded::Done(q) => Cols::Stencils(q),
+                // A bad index: the offsets encoder finds it again and names it as
+                // `check_structure` does.
+                StencilsEncoded::OutOfRange | StencilsEncoded::Unshared => {
+                    encode_offsets_checked(m, &dead)?.map_or(Cols::Plain, Cols::Offsets)
+                }
+            }
+        }
     };
     let engine = Sparse {
         m,

@@ -136,8 +136,9 @@ def mdp_task_bytes(
     holds a SciPy copy of the kernel (int64 indices: 16 bytes per nonzero); the value
     iteration keeps ``T + 1`` float64 value rows and ``T`` policy rows, each ``n_q`` times
     for an automaton specification with ``n_q`` states (the product's values and
-    policies), and the sparse engine's column layout (16-bit offsets: 2 bytes per
-    nonzero, a u32 base, length and reach per choice, a dead-state flag per state). An
+    policies), and the larger of the sparse engine's column layouts (16-bit offsets: 2
+    bytes per nonzero, a u32 base, length and reach per choice, a dead-state flag per
+    state; the shared stencils of grid kernels take 12 bytes per choice). An
     upper estimate for a dense kernel, not a measurement.
     """
     counts = [int(c) for c in counts]
