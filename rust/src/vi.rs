@@ -377,6 +377,123 @@ pub(crate) fn row_dot_offsets(m: &MdpRef<'_>, q: &Offsets, r: usize, v: &[f64]) 
     unsafe { row_dot_offsets_ptr(m, q, r, v.as_ptr()) }
 }
 
+/// Column offsets a row kernel reads: 16-bit per nonzero ([`Offsets`]) or 32-bit from a
+/// stencil table ([`Stencils`]).
+trait Off: Copy {
+    fn get(self) -> usize;
+    /// Four offsets as the gather's i32 lanes.
+    ///
+    /// # Safety
+    /// `p` points to 4 offsets, each below 2^31; a CPU with AVX2.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn load4(p: *const Self) -> std::arch::x86_64::__m128i;
+}
+impl Off for u16 {
+    #[inline(always)]
+    fn get(self) -> usize {
+        self as usize
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn load4(p: *const u16) -> std::arch::x86_64::__m128i {
+        use std::arch::x86_64::*;
+        // SAFETY: the caller's contract (8 bytes readable).
+        unsafe { _mm_cvtepu16_epi32(_mm_loadl_epi64(p as *const __m128i)) }
+    }
+}
+impl Off for u32 {
+    #[inline(always)]
+    fn get(self) -> usize {
+        self as usize
+    }
+    #[cfg(target_arch = "x86_64")]
+    #[inline(always)]
+    unsafe fn load4(p: *const u32) -> std::arch::x86_64::__m128i {
+        // SAFETY: the caller's contract (16 bytes readable).
+        unsafe { std::arch::x86_64::_mm_loadu_si128(p as *const std::arch::x86_64::__m128i) }
+    }
+}
+
+/// The sparse engine's row dot product `Σ_k dat[k]·vb[off[k]]` over `n` entries in its
+/// fixed order: entry k into `s_{k mod 4}` in order, the `n mod 4` trailing entries into
+/// `s0`, then `(s0 + s1) + (s2 + s3)`. Every row kernel of every layout computes exactly
+/// these sums, which is why the layouts give the same bits.
+///
+/// # Safety
+/// `dat` and `off` point to `n` entries, `vb[off[k]]` are initialized values.
+#[inline(always)]
+unsafe fn dot_scalar<O: Off>(dat: *const f64, off: *const O, vb: *const f64, n: usize) -> f64 {
+    // SAFETY: the caller's contract.
+    unsafe {
+        let (mut s0, mut s1, mut s2, mut s3) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
+        let mut k = 0;
+        while k + 4 <= n {
+            // As in the AVX2 kernel: one prefetch per cache line, 4 KiB ahead.
+            #[cfg(target_arch = "x86_64")]
+            if k % 8 == 0 {
+                use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+                _mm_prefetch::<_MM_HINT_T0>(dat.wrapping_add(k + PREFETCH_DATA) as *const i8);
+            }
+            s0 += *dat.add(k) * *vb.add((*off.add(k)).get());
+            s1 += *dat.add(k + 1) * *vb.add((*off.add(k + 1)).get());
+            s2 += *dat.add(k + 2) * *vb.add((*off.add(k + 2)).get());
+            s3 += *dat.add(k + 3) * *vb.add((*off.add(k + 3)).get());
+            k += 4;
+        }
+        while k < n {
+            s0 += *dat.add(k) * *vb.add((*off.add(k)).get());
+            k += 1;
+        }
+        (s0 + s1) + (s2 + s3)
+    }
+}
+
+/// [`dot_scalar`] with AVX2: lane t of one accumulator is `s_t` (4 probabilities loaded, 4
+/// offsets widened, a 4-element gather from the values, a multiply and an add, no FMA: it
+/// would round once instead of twice), the tail into lane 0, then `(s0 + s1) + (s2 + s3)`:
+/// the same bits. `PF_OFF`: prefetch the offsets too (a per-nonzero stream; a stencil
+/// table stays in L1).
+///
+/// # Safety
+/// As [`dot_scalar`], every offset below 2^31, on a CPU with AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+unsafe fn dot_avx2<O: Off, const PF_OFF: bool>(
+    dat: *const f64,
+    off: *const O,
+    vb: *const f64,
+    n: usize,
+) -> f64 {
+    use std::arch::x86_64::*;
+    // SAFETY: the caller's contract; a 4-entry chunk is read only when all 4 are among
+    // the n entries.
+    unsafe {
+        let mut acc = _mm256_setzero_pd();
+        let mut k = 0;
+        while k + 4 <= n {
+            // One prefetch per cache line of each stream; a prefetch past the end of
+            // the arrays is a hint, never a fault.
+            if k % 8 == 0 {
+                _mm_prefetch::<_MM_HINT_T0>(dat.wrapping_add(k + PREFETCH_DATA) as *const i8);
+            }
+            if PF_OFF && k % 32 == 0 {
+                _mm_prefetch::<_MM_HINT_T0>(off.wrapping_add(k + PREFETCH_OFF) as *const i8);
+            }
+            let x = _mm256_i32gather_pd::<8>(vb, O::load4(off.add(k)));
+            acc = _mm256_add_pd(acc, _mm256_mul_pd(_mm256_loadu_pd(dat.add(k)), x));
+            k += 4;
+        }
+        let mut s = [0.0f64; 4];
+        _mm256_storeu_pd(s.as_mut_ptr(), acc);
+        while k < n {
+            s[0] += *dat.add(k) * *vb.add((*off.add(k)).get());
+            k += 1;
+        }
+        (s[0] + s[1]) + (s[2] + s[3])
+    }
+}
+
 /// [`row_dot_offsets`] on a raw value vector: reads `v` only below `q.hi[r]`.
 ///
 /// # Safety
@@ -389,22 +506,7 @@ unsafe fn row_dot_offsets_ptr(m: &MdpRef<'_>, q: &Offsets, r: usize, v: *const f
         let a = *m.indptr.get_unchecked(r) as usize;
         let n = *q.len.get_unchecked(r) as usize;
         let vb = v.add(*q.base.get_unchecked(r) as usize);
-        let dat = m.data.as_ptr().add(a);
-        let off = q.off.as_ptr().add(a);
-        let (mut s0, mut s1, mut s2, mut s3) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
-        let mut k = 0;
-        while k + 4 <= n {
-            s0 += *dat.add(k) * *vb.add(*off.add(k) as usize);
-            s1 += *dat.add(k + 1) * *vb.add(*off.add(k + 1) as usize);
-            s2 += *dat.add(k + 2) * *vb.add(*off.add(k + 2) as usize);
-            s3 += *dat.add(k + 3) * *vb.add(*off.add(k + 3) as usize);
-            k += 4;
-        }
-        while k < n {
-            s0 += *dat.add(k) * *vb.add(*off.add(k) as usize);
-            k += 1;
-        }
-        (s0 + s1) + (s2 + s3)
+        dot_scalar(m.data.as_ptr().add(a), q.off.as_ptr().add(a), vb, n)
     }
 }
 
@@ -446,11 +548,8 @@ pub fn row_kernel() -> RowKernel {
     RowKernel::Scalar
 }
 
-/// [`row_dot_offsets_ptr`] with AVX2: lane t of one accumulator is the scalar kernel's
-/// `s_t` (entry k goes to lane k mod 4, added in the same order), a separate multiply and
-/// add (no FMA: it would round once instead of twice), the tail into lane 0, then
-/// `(s0 + s1) + (s2 + s3)`. The 4 value loads are one gather; in cache the kernel is
-/// 1.1× the scalar one, and its prefetch ([`PREFETCH_DATA`]) is what pays on large MDPs.
+/// [`row_dot_offsets_ptr`] with AVX2 ([`dot_avx2`]; the same bits). In cache the kernel
+/// is 1.1× the scalar one, and its prefetch ([`PREFETCH_DATA`]) is what pays on large MDPs.
 ///
 /// # Safety
 /// As [`row_dot_offsets_ptr`], on a CPU with AVX2.
@@ -458,83 +557,27 @@ pub fn row_kernel() -> RowKernel {
 #[target_feature(enable = "avx2")]
 #[inline]
 unsafe fn row_dot_offsets_avx2(m: &MdpRef<'_>, q: &Offsets, r: usize, v: *const f64) -> f64 {
-    use std::arch::x86_64::*;
-    // SAFETY: as in `row_dot_offsets_ptr`: the first len[r] entries of the row lie within
-    // indptr[r]..indptr[r+1], each base + off < n_states; a 4-entry chunk is read only
-    // when all 4 are among them (8 bytes of offsets, 32 of data, 4 values).
+    // SAFETY: as in `row_dot_offsets_ptr`; 16-bit offsets are below 2^31.
     unsafe {
         let a = *m.indptr.get_unchecked(r) as usize;
         let n = *q.len.get_unchecked(r) as usize;
         let vb = v.add(*q.base.get_unchecked(r) as usize);
-        let dat = m.data.as_ptr().add(a);
-        let off = q.off.as_ptr().add(a);
-        let mut acc = _mm256_setzero_pd();
-        let mut k = 0;
-        while k + 4 <= n {
-            // One prefetch per cache line of each stream; a prefetch past the end of
-            // the arrays is a hint, never a fault.
-            if k % 8 == 0 {
-                _mm_prefetch::<_MM_HINT_T0>(dat.wrapping_add(k + PREFETCH_DATA) as *const i8);
-            }
-            if k % 32 == 0 {
-                _mm_prefetch::<_MM_HINT_T0>(off.wrapping_add(k + PREFETCH_OFF) as *const i8);
-            }
-            let o = _mm_cvtepu16_epi32(_mm_loadl_epi64(off.add(k) as *const __m128i));
-            let x = _mm256_i32gather_pd::<8>(vb, o);
-            acc = _mm256_add_pd(acc, _mm256_mul_pd(_mm256_loadu_pd(dat.add(k)), x));
-            k += 4;
-        }
-        let mut s = [0.0f64; 4];
-        _mm256_storeu_pd(s.as_mut_ptr(), acc);
-        while k < n {
-            s[0] += *dat.add(k) * *vb.add(*off.add(k) as usize);
-            k += 1;
-        }
-        (s[0] + s[1]) + (s[2] + s[3])
+        dot_avx2::<u16, true>(m.data.as_ptr().add(a), q.off.as_ptr().add(a), vb, n)
     }
 }
 
-/// [`row_dot_offsets_avx2`] with the row's offsets from its stencil's expanded entries
-/// ([`Stencils::off`], a few KiB that stay in L1) instead of from a per-nonzero array:
-/// the same offsets in the same order, so the same bits, and 8 bytes per nonzero from
-/// memory instead of 10.
+/// [`row_dot_stencil`] with AVX2 ([`dot_avx2`]; the same bits).
 ///
 /// # Safety
-/// `q` encodes `m`; `v` as in [`row_dot_ptr`], below `q.hi[r]`; a CPU with AVX2.
+/// As [`row_dot_stencil`], on a CPU with AVX2.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[inline]
 unsafe fn row_dot_stencil_avx2(m: &MdpRef<'_>, q: &Stencils, r: usize, v: *const f64) -> f64 {
-    use std::arch::x86_64::*;
-    // SAFETY: encoded from validated indices: base + off < hi[r] <= n_states for each of
-    // the stencil's entries, as many as the row's entries after the dropped dead one,
-    // within indptr[r]..indptr[r+1]; the offsets fit i32 (checked by the encoder).
+    // SAFETY: as in `row_dot_stencil`; the offsets fit i32 (checked by the encoder).
     unsafe {
-        let a = *m.indptr.get_unchecked(r) as usize;
-        let p = *q.pat.get_unchecked(r) as usize;
-        let e0 = *q.ptr.get_unchecked(p) as usize;
-        let n = *q.ptr.get_unchecked(p + 1) as usize - e0;
-        let vb = v.add(*q.base.get_unchecked(r) as usize);
-        let dat = m.data.as_ptr().add(a);
-        let off = q.off.as_ptr().add(e0);
-        let mut acc = _mm256_setzero_pd();
-        let mut k = 0;
-        while k + 4 <= n {
-            if k % 8 == 0 {
-                _mm_prefetch::<_MM_HINT_T0>(dat.wrapping_add(k + PREFETCH_DATA) as *const i8);
-            }
-            let o = _mm_loadu_si128(off.add(k) as *const __m128i);
-            let x = _mm256_i32gather_pd::<8>(vb, o);
-            acc = _mm256_add_pd(acc, _mm256_mul_pd(_mm256_loadu_pd(dat.add(k)), x));
-            k += 4;
-        }
-        let mut s = [0.0f64; 4];
-        _mm256_storeu_pd(s.as_mut_ptr(), acc);
-        while k < n {
-            s[0] += *dat.add(k) * *vb.add(*off.add(k) as usize);
-            k += 1;
-        }
-        (s[0] + s[1]) + (s[2] + s[3])
+        let (dat, off, vb, n) = stencil_row(m, q, r, v);
+        dot_avx2::<u32, false>(dat, off, vb, n)
     }
 }
 
@@ -759,13 +802,17 @@ fn encode_stencils_impl<const CHECK: bool>(m: &MdpRef<'_>, dead: &[bool]) -> Ste
     StencilsEncoded::Done(q)
 }
 
-/// The dot product of row `r` with `v` through [`Stencils`]: [`row_dot_offsets_ptr`]
-/// with the row's offsets from its stencil (the same bits).
+/// Row `r`'s probabilities, stencil offsets, values from its base, and entry count.
 ///
 /// # Safety
-/// `q` encodes `m`; `v` as in [`row_dot_ptr`], below `q.hi[r]`.
-#[inline]
-unsafe fn row_dot_stencil(m: &MdpRef<'_>, q: &Stencils, r: usize, v: *const f64) -> f64 {
+/// `q` encodes `m`; `v` points to `n_states` values.
+#[inline(always)]
+unsafe fn stencil_row(
+    m: &MdpRef<'_>,
+    q: &Stencils,
+    r: usize,
+    v: *const f64,
+) -> (*const f64, *const u32, *const f64, usize) {
     // SAFETY: encoded from validated indices: base + off < hi[r] <= n_states for each of
     // the stencil's entries, as many as the row's entries after the dropped dead one,
     // within indptr[r]..indptr[r+1].
@@ -774,29 +821,26 @@ unsafe fn row_dot_stencil(m: &MdpRef<'_>, q: &Stencils, r: usize, v: *const f64)
         let p = *q.pat.get_unchecked(r) as usize;
         let e0 = *q.ptr.get_unchecked(p) as usize;
         let n = *q.ptr.get_unchecked(p + 1) as usize - e0;
-        let vb = v.add(*q.base.get_unchecked(r) as usize);
-        let dat = m.data.as_ptr().add(a);
-        let off = q.off.as_ptr().add(e0);
-        let (mut s0, mut s1, mut s2, mut s3) = (0.0f64, 0.0f64, 0.0f64, 0.0f64);
-        let mut k = 0;
-        while k + 4 <= n {
-            // As in the AVX2 offsets kernel: one prefetch per cache line, 4 KiB ahead.
-            #[cfg(target_arch = "x86_64")]
-            if k % 8 == 0 {
-                use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-                _mm_prefetch::<_MM_HINT_T0>(dat.wrapping_add(k + PREFETCH_DATA) as *const i8);
-            }
-            s0 += *dat.add(k) * *vb.add(*off.add(k) as usize);
-            s1 += *dat.add(k + 1) * *vb.add(*off.add(k + 1) as usize);
-            s2 += *dat.add(k + 2) * *vb.add(*off.add(k + 2) as usize);
-            s3 += *dat.add(k + 3) * *vb.add(*off.add(k + 3) as usize);
-            k += 4;
-        }
-        while k < n {
-            s0 += *dat.add(k) * *vb.add(*off.add(k) as usize);
-            k += 1;
-        }
-        (s0 + s1) + (s2 + s3)
+        (
+            m.data.as_ptr().add(a),
+            q.off.as_ptr().add(e0),
+            v.add(*q.base.get_unchecked(r) as usize),
+            n,
+        )
+    }
+}
+
+/// The dot product of row `r` with `v` through [`Stencils`]: [`dot_scalar`] with the
+/// row's offsets from its stencil, the sums of [`row_dot_offsets_ptr`] (the same bits).
+///
+/// # Safety
+/// `q` encodes `m`; `v` as in [`row_dot_ptr`], below `q.hi[r]`.
+#[inline]
+unsafe fn row_dot_stencil(m: &MdpRef<'_>, q: &Stencils, r: usize, v: *const f64) -> f64 {
+    // SAFETY: the caller's contract is `stencil_row`'s and `dot_scalar`'s.
+    unsafe {
+        let (dat, off, vb, n) = stencil_row(m, q, r, v);
+        dot_scalar(dat, off, vb, n)
     }
 }
 
