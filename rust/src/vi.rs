@@ -221,6 +221,26 @@ fn encode_offsets_checked(m: &MdpRef<'_>, dead: &[bool]) -> CoreResult<Option<Of
     }
 }
 
+/// Prefetches the column indices 4 KiB past the row `a .. z`, one prefetch per cache line
+/// of its span there. The encoders read the rows in order, but without it every row waited
+/// on its first lines (half of the offsets encoder's time).
+#[inline(always)]
+fn prefetch_indices(m: &MdpRef<'_>, a: usize, z: usize) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        let p = m.indices.as_ptr().wrapping_add(a + 1024) as *const i8;
+        let mut k = 0;
+        while k < 4 * (z - a) {
+            // SAFETY: a prefetch is a hint; past the end of the array it never faults.
+            unsafe { _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(k)) };
+            k += 64;
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = (m, a, z);
+}
+
 /// The outcome of [`encode_offsets_impl`].
 enum Encoded {
     Done(Offsets),
@@ -280,20 +300,7 @@ fn encode_offsets_impl<const CHECK: bool>(m: &MdpRef<'_>, dead: &[bool]) -> Enco
         let first = m.indptr[r0] as usize;
         for r in r0..r1 {
             let (a, z_all) = (m.indptr[r] as usize, m.indptr[r + 1] as usize);
-            #[cfg(target_arch = "x86_64")]
-            {
-                use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-                // The indices 4 KiB ahead, one prefetch per cache line of this row's
-                // span there: without it every row waited on its first lines.
-                let p = m.indices.as_ptr().wrapping_add(a + 1024) as *const i8;
-                let mut k = 0;
-                while k < 4 * (z_all - a) {
-                    // SAFETY: a prefetch is a hint; past the end of the array it never
-                    // faults.
-                    unsafe { _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(k)) };
-                    k += 64;
-                }
-            }
+            prefetch_indices(m, a, z_all);
             let Some((&last, body)) = m.indices[a..z_all].split_last() else {
                 b[r - r0].write(0);
                 l[r - r0].write(0);
@@ -677,18 +684,7 @@ fn encode_stencils_impl<const CHECK: bool>(m: &MdpRef<'_>, dead: &[bool]) -> Ste
             for i in 0..b.len() {
                 let r = blk * RUN_CHUNK + i;
                 let (a, mut z) = (m.indptr[r] as usize, m.indptr[r + 1] as usize);
-                #[cfg(target_arch = "x86_64")]
-                {
-                    use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
-                    // As in the offsets encoder: the indices 4 KiB ahead.
-                    let q = m.indices.as_ptr().wrapping_add(a + 1024) as *const i8;
-                    let mut k = 0;
-                    while k < 4 * (z - a) {
-                        // SAFETY: a prefetch is a hint; past the end it never faults.
-                        unsafe { _mm_prefetch::<_MM_HINT_T0>(q.wrapping_add(k)) };
-                        k += 64;
-                    }
-                }
+                prefetch_indices(m, a, z);
                 if z > a {
                     let last = m.indices[z - 1];
                     if CHECK && last as u64 >= n {
