@@ -307,10 +307,8 @@ fn encode_offsets_impl<const CHECK: bool>(m: &MdpRef<'_>, dead: &[bool]) -> Enco
                 e[r - r0].write(0);
                 continue;
             };
-            // The row front to back, its last entry after the others: reading the last
-            // entry first (to see whether it is dropped) missed the cache on every row,
-            // ahead of the prefetchers, and took half of the encoder's time.
-            // One pass for both bounds: min and max vectorize.
+            // The bounds of all entries but the last (one pass for both: min and max
+            // vectorize), then the last, which is dropped when its state is dead.
             let (lo, hi) = body
                 .iter()
                 .fold((u32::MAX, 0u32), |(lo, hi), &c| (lo.min(c), hi.max(c)));
