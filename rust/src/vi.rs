@@ -1640,6 +1640,8 @@ mod tests {
                         }
                         for depth in [2, 3, 4, 6] {
                             lays.push((Layout::Pipelined, kernel, depth));
+                            // The default since the seventh session.
+                            lays.push((Layout::StencilsPipelined, kernel, depth));
                         }
                     }
                     for &(lay, kernel, depth) in &lays {
