@@ -499,25 +499,46 @@ unsafe fn dot_avx2<O: Off, const PF_OFF: bool>(
     }
 }
 
+/// Row `r`'s probabilities, 16-bit offsets, values from its base, and entry count.
+///
+/// # Safety
+/// `q` encodes `m`; `v` points to `n_states` values.
+#[inline(always)]
+unsafe fn offsets_row(
+    m: &MdpRef<'_>,
+    q: &Offsets,
+    r: usize,
+    v: *const f64,
+) -> (*const f64, *const u16, *const f64, usize) {
+    // SAFETY: encoded from validated indices: base + off < n_states for the first len[r]
+    // entries of the row, which lie within indptr[r]..indptr[r+1].
+    unsafe {
+        let a = *m.indptr.get_unchecked(r) as usize;
+        (
+            m.data.as_ptr().add(a),
+            q.off.as_ptr().add(a),
+            v.add(*q.base.get_unchecked(r) as usize),
+            *q.len.get_unchecked(r) as usize,
+        )
+    }
+}
+
 /// [`row_dot_offsets`] on a raw value vector: reads `v` only below `q.hi[r]`.
 ///
 /// # Safety
 /// `q` encodes `m`; `v` as in [`row_dot_ptr`].
 #[inline]
 unsafe fn row_dot_offsets_ptr(m: &MdpRef<'_>, q: &Offsets, r: usize, v: *const f64) -> f64 {
-    // SAFETY: encoded from validated indices: base + off < n_states for the first len[r]
-    // entries of the row, which lie within indptr[r]..indptr[r+1].
+    // SAFETY: the caller's contract is `offsets_row`'s and `dot_scalar`'s.
     unsafe {
-        let a = *m.indptr.get_unchecked(r) as usize;
-        let n = *q.len.get_unchecked(r) as usize;
-        let vb = v.add(*q.base.get_unchecked(r) as usize);
-        dot_scalar(m.data.as_ptr().add(a), q.off.as_ptr().add(a), vb, n)
+        let (dat, off, vb, n) = offsets_row(m, q, r, v);
+        dot_scalar(dat, off, vb, n)
     }
 }
 
-/// The row kernels of [`Layout::Offsets`] and [`Layout::Pipelined`]: the scalar
-/// [`row_dot_offsets_ptr`], or the same sums 4 lanes wide with AVX2 (chosen at run time;
-/// the crate is built for generic x86-64). Both give the same bits.
+/// The row kernels of the offsets and stencil layouts: the scalar [`dot_scalar`], or the
+/// same sums 4 lanes wide with AVX2, [`dot_avx2`] (chosen at run time; the crate is built
+/// for generic x86-64). Both give the same bits.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RowKernel {
     Scalar,
@@ -553,8 +574,7 @@ pub fn row_kernel() -> RowKernel {
     RowKernel::Scalar
 }
 
-/// [`row_dot_offsets_ptr`] with AVX2 ([`dot_avx2`]; the same bits). In cache the kernel
-/// is 1.1× the scalar one, and its prefetch ([`PREFETCH_DATA`]) is what pays on large MDPs.
+/// [`row_dot_offsets_ptr`] with AVX2 ([`dot_avx2`]; the same bits).
 ///
 /// # Safety
 /// As [`row_dot_offsets_ptr`], on a CPU with AVX2.
@@ -564,10 +584,8 @@ pub fn row_kernel() -> RowKernel {
 unsafe fn row_dot_offsets_avx2(m: &MdpRef<'_>, q: &Offsets, r: usize, v: *const f64) -> f64 {
     // SAFETY: as in `row_dot_offsets_ptr`; 16-bit offsets are below 2^31.
     unsafe {
-        let a = *m.indptr.get_unchecked(r) as usize;
-        let n = *q.len.get_unchecked(r) as usize;
-        let vb = v.add(*q.base.get_unchecked(r) as usize);
-        dot_avx2::<u16, true>(m.data.as_ptr().add(a), q.off.as_ptr().add(a), vb, n)
+        let (dat, off, vb, n) = offsets_row(m, q, r, v);
+        dot_avx2::<u16, true>(dat, off, vb, n)
     }
 }
 
